@@ -1,0 +1,268 @@
+"""Channel schema and demonstrations: validation and NPZ / CSV I/O.
+
+A demonstration is one `(T_n, D)` array sampled at a fixed rate; demonstrations have
+different lengths. Every column is a *channel* with a name, a group and a unit:
+
+* ``observed``: sensors the device has (foot pressure, IMU, prosthesis joint angle),
+* ``latent``: biomechanics no device measures (knee force, muscle force),
+* ``control``: the prosthesis command.
+
+Everything here is plain NumPy: it runs before anything enters ``jit`` and raises
+``ValueError`` naming the problem. Loading never unpickles.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from typing import Iterable, NamedTuple, Sequence
+
+import numpy as np
+
+GROUPS = ("observed", "latent", "control")
+NPZ_FORMAT = "mpipjax.demonstrations"
+NPZ_VERSION = 1
+
+
+class Channel(NamedTuple):
+  """One signal: its name, group (observed / latent / control) and SI unit."""
+
+  name: str
+  group: str
+  unit: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Schema:
+  """An ordered set of channels; every group must hold at least one channel."""
+
+  channels: tuple[Channel, ...]
+
+  def __post_init__(self):
+    channels = tuple(Channel(*c) for c in self.channels)
+    object.__setattr__(self, "channels", channels)
+    if not channels:
+      raise ValueError("schema: needs at least one channel, got none")
+    names = [c.name for c in channels]
+    seen = set()
+    for c in channels:
+      if not isinstance(c.name, str) or not c.name:
+        raise ValueError(f"schema: channel names must be non-empty strings, got {c.name!r}")
+      if c.name in seen:
+        raise ValueError(f"schema: duplicate channel name {c.name!r} in {names}")
+      seen.add(c.name)
+      if c.group not in GROUPS:
+        raise ValueError(
+            f"schema: channel {c.name!r} has group {c.group!r}; expected one of {GROUPS}")
+      if not isinstance(c.unit, str):
+        raise ValueError(f"schema: channel {c.name!r} unit must be a string, got {c.unit!r}")
+    for g in GROUPS:
+      if not any(c.group == g for c in channels):
+        raise ValueError(f"schema: group {g!r} has no channel (channels: {names})")
+
+  @property
+  def names(self) -> tuple[str, ...]:
+    return tuple(c.name for c in self.channels)
+
+  @property
+  def groups(self) -> tuple[str, ...]:
+    return tuple(c.group for c in self.channels)
+
+  @property
+  def units(self) -> tuple[str, ...]:
+    return tuple(c.unit for c in self.channels)
+
+  def __len__(self) -> int:
+    return len(self.channels)
+
+  def index(self, name: str) -> int:
+    """Column of channel `name`; ValueError listing the valid names otherwise."""
+    try:
+      return self.names.index(name)
+    except ValueError:
+      raise ValueError(f"unknown channel {name!r}; valid channels: {list(self.names)}") from None
+
+  def indices(self, names: Iterable[str]) -> tuple[int, ...]:
+    return tuple(self.index(n) for n in names)
+
+  def group_indices(self, group: str) -> tuple[int, ...]:
+    if group not in GROUPS:
+      raise ValueError(f"unknown group {group!r}; expected one of {GROUPS}")
+    return tuple(i for i, c in enumerate(self.channels) if c.group == group)
+
+  def to_json(self) -> list[list[str]]:
+    return [list(c) for c in self.channels]
+
+  @classmethod
+  def from_json(cls, obj) -> "Schema":
+    if not isinstance(obj, list) or not all(isinstance(c, list) and len(c) == 3 for c in obj):
+      raise ValueError("schema: expected a list of [name, group, unit] triples")
+    return cls(tuple(Channel(*map(str, c)) for c in obj))
+
+
+def _check_array(i: int, arr, width: int) -> np.ndarray:
+  a = np.asarray(arr)
+  if a.ndim != 2:
+    raise ValueError(f"demonstration {i}: expected a (T, D) array of rank 2, got shape {a.shape}")
+  if a.shape[1] != width:
+    raise ValueError(
+        f"demonstration {i}: expected width D={width} (one column per channel), got {a.shape[1]}")
+  if not np.issubdtype(a.dtype, np.number):
+    raise ValueError(f"demonstration {i}: expected a numeric array, got dtype {a.dtype}")
+  a = a.astype(np.float64)
+  bad = ~np.isfinite(a)
+  if bad.any():
+    t, d = np.argwhere(bad)[0]
+    raise ValueError(
+        f"demonstration {i}: {int(bad.sum())} non-finite value(s) (NaN/inf), first at "
+        f"sample {t}, column {d}")
+  return a
+
+
+@dataclasses.dataclass(frozen=True)
+class Demonstrations:
+  """N demonstrations of one behaviour (e.g. strides), each a `(T_n, D)` array.
+
+  Attributes:
+    schema: the channels (columns), in order.
+    trajectories: tuple of `(T_n, D)` float64 arrays; lengths may differ.
+    sample_rate: samples per second (Hz), shared by all demonstrations.
+  """
+
+  schema: Schema
+  trajectories: tuple[np.ndarray, ...]
+  sample_rate: float
+
+  def __post_init__(self):
+    if not isinstance(self.schema, Schema):
+      raise ValueError(f"schema: expected a Schema, got {type(self.schema).__name__}")
+    if isinstance(self.trajectories, np.ndarray) and self.trajectories.ndim != 3:
+      raise ValueError(
+          "trajectories: expected a sequence of (T_n, D) arrays, got one array of shape "
+          f"{self.trajectories.shape}")
+    trajs = tuple(_check_array(i, a, len(self.schema)) for i, a in enumerate(self.trajectories))
+    if len(trajs) < 2:
+      raise ValueError(f"trajectories: need at least 2 demonstrations, got {len(trajs)}")
+    for i, a in enumerate(trajs):
+      if a.shape[0] < 2:
+        raise ValueError(f"demonstration {i}: needs at least 2 samples, got {a.shape[0]}")
+    rate = float(self.sample_rate)
+    if not np.isfinite(rate) or rate <= 0:
+      raise ValueError(f"sample_rate: expected a positive number of Hz, got {self.sample_rate!r}")
+    object.__setattr__(self, "trajectories", trajs)
+    object.__setattr__(self, "sample_rate", rate)
+
+  def __len__(self) -> int:
+    return len(self.trajectories)
+
+  @property
+  def lengths(self) -> np.ndarray:
+    return np.array([a.shape[0] for a in self.trajectories])
+
+  def check_length(self, min_samples: int) -> None:
+    """Raise if a demonstration is shorter than `min_samples` (what a basis fit needs)."""
+    short = [i for i, a in enumerate(self.trajectories) if a.shape[0] < min_samples]
+    if short:
+      raise ValueError(
+          f"demonstration {short[0]} has {self.trajectories[short[0]].shape[0]} samples; the "
+          f"basis needs at least {min_samples} ({len(short)} demonstration(s) too short)")
+
+  def select(self, names: Sequence[str]) -> "Demonstrations":
+    """The same demonstrations restricted to the channels `names` (in that order)."""
+    idx = list(self.schema.indices(names))
+    schema = Schema(tuple(self.schema.channels[i] for i in idx))
+    return Demonstrations(schema, tuple(a[:, idx] for a in self.trajectories), self.sample_rate)
+
+  def channel(self, name: str) -> tuple[np.ndarray, ...]:
+    j = self.schema.index(name)
+    return tuple(a[:, j] for a in self.trajectories)
+
+  # ---- NPZ -------------------------------------------------------------------------------
+
+  def save_npz(self, path: str | os.PathLike) -> None:
+    """Write one `.npz` (no pickle): a JSON header, the concatenated samples and offsets."""
+    header = {
+        "format": NPZ_FORMAT,
+        "version": NPZ_VERSION,
+        "schema": self.schema.to_json(),
+        "sample_rate": self.sample_rate,
+    }
+    lengths = self.lengths
+    np.savez(
+        path,
+        header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+        samples=np.concatenate(self.trajectories, axis=0),
+        lengths=lengths.astype(np.int64),
+    )
+
+  @classmethod
+  def load_npz(cls, path: str | os.PathLike) -> "Demonstrations":
+    with np.load(path, allow_pickle=False) as f:
+      for key in ("header", "samples", "lengths"):
+        if key not in f:
+          raise ValueError(f"{path}: not a demonstrations file (missing array {key!r})")
+      header = json.loads(f["header"].tobytes().decode())
+      samples, lengths = f["samples"], f["lengths"]
+    if header.get("format") != NPZ_FORMAT:
+      raise ValueError(f"{path}: format {header.get('format')!r}, expected {NPZ_FORMAT!r}")
+    if header.get("version") != NPZ_VERSION:
+      raise ValueError(
+          f"{path}: file version {header.get('version')!r}, this mpipjax reads version "
+          f"{NPZ_VERSION}")
+    if lengths.sum() != samples.shape[0]:
+      raise ValueError(f"{path}: lengths sum to {lengths.sum()} but there are "
+                       f"{samples.shape[0]} samples")
+    splits = np.cumsum(lengths)[:-1]
+    return cls(Schema.from_json(header["schema"]), tuple(np.split(samples, splits)),
+               header["sample_rate"])
+
+  # ---- CSV -------------------------------------------------------------------------------
+
+  def save_csv(self, directory: str | os.PathLike) -> None:
+    """One `demo_XXXX.csv` per demonstration; three header rows: names, groups, units.
+
+    The sample rate is written to `meta.json` beside them.
+    """
+    os.makedirs(directory, exist_ok=True)
+    with open(os.path.join(directory, "meta.json"), "w") as f:
+      json.dump({"format": NPZ_FORMAT + ".csv", "version": NPZ_VERSION,
+                 "sample_rate": self.sample_rate, "count": len(self)}, f)
+    for i, a in enumerate(self.trajectories):
+      with open(os.path.join(directory, f"demo_{i:04d}.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(self.schema.names)
+        w.writerow(self.schema.groups)
+        w.writerow(self.schema.units)
+        w.writerows(a.tolist())
+
+  @classmethod
+  def load_csv(cls, directory: str | os.PathLike) -> "Demonstrations":
+    meta_path = os.path.join(directory, "meta.json")
+    if not os.path.exists(meta_path):
+      raise ValueError(f"{directory}: missing meta.json (sample rate); not a demonstrations folder")
+    with open(meta_path) as f:
+      meta = json.load(f)
+    if meta.get("version") != NPZ_VERSION:
+      raise ValueError(f"{meta_path}: version {meta.get('version')!r}, expected {NPZ_VERSION}")
+    files = sorted(p for p in os.listdir(directory) if p.startswith("demo_") and p.endswith(".csv"))
+    if len(files) != meta.get("count", len(files)):
+      raise ValueError(f"{directory}: meta.json says {meta.get('count')} demos, found {len(files)}")
+    schema, trajs = None, []
+    for name in files:
+      with open(os.path.join(directory, name), newline="") as f:
+        rows = list(csv.reader(f))
+      if len(rows) < 3:
+        raise ValueError(f"{name}: expected 3 header rows (names, groups, units)")
+      s = Schema(tuple(Channel(n, g, u) for n, g, u in zip(rows[0], rows[1], rows[2])))
+      if schema is not None and s != schema:
+        raise ValueError(f"{name}: header differs from the first file's")
+      schema = s
+      try:
+        trajs.append(np.array(rows[3:], dtype=np.float64).reshape(-1, len(s)))
+      except ValueError as e:
+        raise ValueError(f"{name}: non-numeric or ragged sample rows ({e})") from None
+    if schema is None:
+      raise ValueError(f"{directory}: no demo_*.csv files")
+    return cls(schema, tuple(trajs), meta["sample_rate"])

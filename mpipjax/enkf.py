@@ -1,0 +1,354 @@
+"""Ensemble Bayesian interaction primitives (EnBIP): the filter over phase and weights.
+
+State of member `j`: `x_j = [phi_j, phidot_j, w_j]`; the ensemble `X` is `(E, 2 + W)`.
+
+Predict (constant phase velocity, piecewise white-noise acceleration on `(phi, phidot)`):
+
+    phi += phidot dt,   Q = q [[dt^4/4, dt^3/2], [dt^3/2, dt^2]]
+
+with `dt` the number of samples (at the demonstrations' rate) since the last update, so irregular
+updates work. For cyclic models a member whose phase passes 1 wraps to `phi - 1`, and its weights
+are pulled toward its prior member: `w <- w + pull (w_prior - w)` (default `pull = 0.25`: the last
+stride stays most of the estimate, while the spread that the updates shrink is partly restored so
+the filter keeps adapting stride after stride).
+
+Update with observation `y` and mask `m` (NaN in `y` also counts as unobserved), `h(x_j)_d =
+Phi(phi_j)^T w_{j,d}`, `A = X - mean`, `HA = HX - mean`:
+
+    S = HA^T HA / (E - 1) + R,   K = A^T HA S^{-1} / (E - 1),
+    X_j <- X_j + K (y + sqrt(R) eps_j - h(x_j))                      ("stochastic", Eq. 4-9)
+
+Unobserved channels get identity rows/columns in `S` and zero gain columns; shapes never change.
+The deterministic square-root update ("sqrt") is a serial ensemble square-root filter (Whitaker &
+Hamill 2002) over the observed channels, with the predicted observations carried as augmented
+state: no random numbers, and for a linear observation it gives the exact Kalman posterior mean
+and covariance of the ensemble prior at any ensemble size. The device runtime uses it.
+
+For cyclic models the phase mean and anomalies are circular.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpipjax.primitives import IPModel
+
+UPDATES = ("stochastic", "sqrt")
+INITS = ("demos", "prior")
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterConfig:
+  """Static (shape-fixing) filter settings.
+
+  Attributes:
+    ensemble_size: members `E`; `None` means one per demonstration (the paper's default). With
+      `init="demos"` it must be `None` or the number of demonstrations.
+    init: "demos" (members are the demonstration weights) or "prior" (`E` draws of N(mu, Sigma)).
+    update: "stochastic" (perturbed observations) or "sqrt" (deterministic square root).
+  """
+
+  ensemble_size: int | None = None
+  init: Literal["demos", "prior"] = "demos"
+  update: Literal["stochastic", "sqrt"] = "stochastic"
+
+  def __post_init__(self):
+    if self.init not in INITS:
+      raise ValueError(f"init: expected one of {INITS}, got {self.init!r}")
+    if self.update not in UPDATES:
+      raise ValueError(f"update: expected one of {UPDATES}, got {self.update!r}")
+    if self.ensemble_size is not None and (not isinstance(self.ensemble_size, (int, np.integer))
+                                           or self.ensemble_size < 2):
+      raise ValueError(f"ensemble_size: expected an integer >= 2 or None, got "
+                       f"{self.ensemble_size!r}")
+
+
+class FilterParams(NamedTuple):
+  """Traced filter settings: changing them never recompiles (sweeps vmap over them).
+
+  Attributes:
+    observation_noise: `(D,)` noise variance `R_d` per channel (default: the fit's).
+    noise_scale: scalar factor on `observation_noise`.
+    phase_process_noise: `q` of the white-noise acceleration model, (phase/sample^2)^2 per sample.
+    initial_phase_mean: mean of the members' initial phase.
+    initial_phase_std: std of the members' initial phase.
+    phase_velocity_std_scale: factor on the prior std of the initial phase velocity.
+    wrap_pull: in [0, 1], pull of a wrapping member's weights toward its prior member.
+  """
+
+  observation_noise: jax.Array
+  noise_scale: jax.Array
+  phase_process_noise: jax.Array
+  initial_phase_mean: jax.Array
+  initial_phase_std: jax.Array
+  phase_velocity_std_scale: jax.Array
+  wrap_pull: jax.Array
+
+
+class FilterState(NamedTuple):
+  """The ensemble `(E, 2 + W)` (`[phase, phase velocity, weights]`) and the prior weights."""
+
+  ensemble: jax.Array
+  prior_weights: jax.Array
+
+  @property
+  def phase(self) -> jax.Array:
+    return self.ensemble[:, 0]
+
+  @property
+  def phase_velocity(self) -> jax.Array:
+    return self.ensemble[:, 1]
+
+  @property
+  def weights(self) -> jax.Array:
+    return self.ensemble[:, 2:]
+
+
+class Diagnostics(NamedTuple):
+  """Per-step outputs: circular phase mean and std, predicted observation mean, and the mask
+  actually used (after NaNs were treated as missing)."""
+
+  phase_mean: jax.Array
+  phase_std: jax.Array
+  predicted_observation: jax.Array
+  used_mask: jax.Array
+
+
+def default_params(model: IPModel, **overrides) -> FilterParams:
+  """Filter params with the fit's observation noise; keyword overrides by field name."""
+  dtype = model.weight_mean.dtype
+  base = dict(
+      observation_noise=model.observation_noise,
+      noise_scale=1.0,
+      phase_process_noise=1e-10,
+      initial_phase_mean=0.0,
+      initial_phase_std=0.0,
+      phase_velocity_std_scale=1.0,
+      wrap_pull=0.25,
+  )
+  unknown = set(overrides) - set(base)
+  if unknown:
+    raise ValueError(f"unknown filter param(s) {sorted(unknown)}; valid: {sorted(base)}")
+  base.update(overrides)
+  return FilterParams(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
+
+
+def ensemble_size(model: IPModel, config: FilterConfig) -> int:
+  n = model.demo_weights.shape[0]
+  if config.init == "demos":
+    if config.ensemble_size not in (None, n):
+      raise ValueError(f"ensemble_size: init='demos' uses one member per demonstration ({n}), "
+                       f"got {config.ensemble_size}; use init='prior' for other sizes")
+    return n
+  return config.ensemble_size or n
+
+
+def init(model: IPModel, config: FilterConfig, params: FilterParams, key: jax.Array) -> FilterState:
+  """The initial ensemble: demo weights or prior draws, phase and phase velocity from priors."""
+  e = ensemble_size(model, config)
+  k_w, k_p, k_v = jax.random.split(key, 3)
+  dtype = model.weight_mean.dtype
+  if config.init == "demos":
+    weights = model.demo_weights
+  else:
+    chol = jnp.linalg.cholesky(model.weight_cov)
+    weights = model.weight_mean + jax.random.normal(k_w, (e, model.weight_mean.shape[0]),
+                                                    dtype) @ chol.T
+  phase = params.initial_phase_mean + params.initial_phase_std * jax.random.normal(k_p, (e,), dtype)
+  phase = _wrap_phase(model, phase)
+  vel_std = params.phase_velocity_std_scale * jnp.sqrt(model.phase_velocity_var)
+  velocity = model.phase_velocity_mean + vel_std * jax.random.normal(k_v, (e,), dtype)
+  ensemble = jnp.concatenate([phase[:, None], velocity[:, None], weights], axis=1)
+  return FilterState(ensemble, weights)
+
+
+def predict(model: IPModel, params: FilterParams, state: FilterState, key: jax.Array,
+            dt_steps=1.0) -> FilterState:
+  """Propagate every member `dt_steps` samples (constant phase velocity + process noise)."""
+  x = state.ensemble
+  dt = jnp.asarray(dt_steps, x.dtype)
+  eps = jax.random.normal(key, (x.shape[0],), x.dtype)
+  # Q = q g g^T with g = [dt^2/2, dt] is rank one: sample it through g.
+  noise = jnp.sqrt(params.phase_process_noise) * eps
+  phase = x[:, 0] + x[:, 1] * dt + noise * dt**2 / 2
+  velocity = x[:, 1] + noise * dt
+  weights = x[:, 2:]
+  if model.layout.cyclic:
+    wrapped = phase >= 1.0
+    weights = jnp.where(wrapped[:, None],
+                        weights + params.wrap_pull * (state.prior_weights - weights), weights)
+  phase = _wrap_phase(model, phase)
+  return state._replace(
+      ensemble=jnp.concatenate([phase[:, None], velocity[:, None], weights], axis=1))
+
+
+def observe(model: IPModel, ensemble: jax.Array) -> jax.Array:
+  """`h(x_j)`: every member's channels at its own phase, `(E, D)`."""
+  feats = model.basis(ensemble[:, 0])  # (E, B)
+  return jnp.einsum("eb,edb->ed", feats, model.channel_weights(ensemble[:, 2:]))
+
+
+def _wrap_phase(model: IPModel, phase):
+  if model.layout.cyclic:
+    return jnp.mod(phase, 1.0)
+  return jnp.clip(phase, 0.0, 1.0)
+
+
+def _mean_and_anomalies(model: IPModel, x: jax.Array):
+  """Ensemble mean and anomalies; circular in the phase column for cyclic models."""
+  mean = x.mean(axis=0)
+  anomalies = x - mean
+  if model.layout.cyclic:
+    ang = 2 * jnp.pi * x[:, 0]
+    phase_mean = jnp.mod(jnp.arctan2(jnp.sin(ang).mean(), jnp.cos(ang).mean()) / (2 * jnp.pi), 1.0)
+    d = jnp.mod(x[:, 0] - phase_mean + 0.5, 1.0) - 0.5
+    mean = mean.at[0].set(phase_mean)
+    anomalies = anomalies.at[:, 0].set(d)
+  return mean, anomalies
+
+
+def _clean(model: IPModel, obs, mask):
+  d = model.layout.n_channels
+  obs = jnp.asarray(obs)
+  if obs.shape != (d,):
+    raise ValueError(f"obs: expected shape ({d},) (one value per channel "
+                     f"{list(model.layout.names)}), got {obs.shape}")
+  mask = jnp.ones((d,), bool) if mask is None else jnp.asarray(mask)
+  if mask.shape != (d,):
+    raise ValueError(f"mask: expected shape ({d},), got {mask.shape}")
+  used = jnp.logical_and(mask.astype(bool), jnp.isfinite(obs))
+  # NaN never reaches arithmetic (keeps values and gradients finite).
+  return jnp.where(used, obs, 0.0).astype(model.weight_mean.dtype), used
+
+
+def update(model: IPModel, params: FilterParams, state: FilterState, obs, mask=None,
+           key: jax.Array | None = None, method: str = "stochastic") -> FilterState:
+  """Condition the ensemble on one observation (channels with `mask` False or NaN are skipped).
+
+  Args:
+    model: the fitted IP.
+    params: filter params (observation noise and scale).
+    state: the predicted ensemble.
+    obs: `(D,)` observation, any value (NaN included) where unobserved.
+    mask: `(D,)` bool, True where observed; `None` observes every finite channel.
+    key: PRNG key for the perturbed observations (stochastic method only).
+    method: "stochastic" or "sqrt" (deterministic).
+  """
+  if method not in UPDATES:
+    raise ValueError(f"method: expected one of {UPDATES}, got {method!r}")
+  y, used = _clean(model, obs, mask)
+  m = used.astype(y.dtype)
+  r = params.noise_scale * params.observation_noise
+  x = state.ensemble
+  e = x.shape[0]
+  hx = observe(model, x)
+  mean, a = _mean_and_anomalies(model, x)
+  hbar = hx.mean(axis=0)
+  ha = hx - hbar
+
+  if method == "stochastic":
+    if key is None:
+      raise ValueError("key: the stochastic update needs a PRNG key")
+    s = ha.T @ ha / (e - 1) + jnp.diag(r)
+    mm = m[:, None] * m[None, :]
+    s = s * mm + jnp.diag(1.0 - m)
+    cross = (a.T @ ha / (e - 1)) * m  # (S, D), zero columns where unobserved
+    chol = jnp.linalg.cholesky(s)
+    gain_t = jax.scipy.linalg.cho_solve((chol, True), cross.T)  # (D, S) = K^T
+    eps = jax.random.normal(key, hx.shape, y.dtype)
+    innovation = (y + jnp.sqrt(r) * eps - hx) * m
+    x_new = x + innovation @ gain_t
+  else:
+    n_state = x.shape[1]
+    z = jnp.concatenate([a, ha], axis=1)  # augmented anomalies (E, S + D)
+    zbar = jnp.concatenate([mean, hbar])
+
+    def assimilate(carry, d):
+      z, zbar = carry
+      hd = z[:, n_state + d]
+      p = hd @ hd / (e - 1)
+      s = p + r[d]
+      k = (z.T @ hd) / ((e - 1) * s)
+      zbar = zbar + m[d] * k * (y[d] - zbar[n_state + d])
+      alpha = 1.0 / (1.0 + jnp.sqrt(r[d] / s))
+      z = z - m[d] * alpha * hd[:, None] * k[None, :]
+      return (z, zbar), None
+
+    (z, zbar), _ = jax.lax.scan(assimilate, (z, zbar), jnp.arange(model.layout.n_channels))
+    x_new = zbar[:n_state] + z[:, :n_state]
+
+  phase = _wrap_phase(model, x_new[:, 0])
+  return state._replace(ensemble=x_new.at[:, 0].set(phase))
+
+
+def step(model: IPModel, params: FilterParams, state: FilterState, obs, mask, key: jax.Array,
+         *, method: str = "stochastic", dt_steps=1.0):
+  """Predict `dt_steps` samples ahead, then update on `obs`. Returns `(state, Diagnostics)`."""
+  k_pred, k_upd = jax.random.split(key)
+  state = predict(model, params, state, k_pred, dt_steps)
+  y_pred = observe(model, state.ensemble).mean(axis=0)
+  _, used = _clean(model, obs, mask)
+  state = update(model, params, state, obs, mask, k_upd, method)
+  phase_mean, phase_std = phase_stats(model, state)
+  return state, Diagnostics(phase_mean, phase_std, y_pred, used)
+
+
+def filter(model: IPModel, params: FilterParams, state: FilterState, observations, masks=None,
+           key: jax.Array | None = None, *, method: str = "stochastic", dt_steps=1.0):
+  """Run `step` over a `(T, D)` sequence with `lax.scan`. Returns `(final_state, Diagnostics)`
+  with `(T, ...)` leaves. `masks` is `(T, D)` bool or `None` (every finite value observed)."""
+  observations = jnp.asarray(observations)
+  d = model.layout.n_channels
+  if observations.ndim != 2 or observations.shape[1] != d:
+    raise ValueError(f"observations: expected shape (T, {d}), got {observations.shape}")
+  if masks is None:
+    masks = jnp.ones(observations.shape, bool)
+  masks = jnp.asarray(masks)
+  if masks.shape != observations.shape:
+    raise ValueError(f"masks: expected shape {observations.shape}, got {masks.shape}")
+  key = jax.random.PRNGKey(0) if key is None else key
+  keys = jax.random.split(key, observations.shape[0])
+
+  def body(s, inp):
+    y, m, k = inp
+    return step(model, params, s, y, m, k, method=method, dt_steps=dt_steps)
+
+  return jax.lax.scan(body, state, (observations, masks, keys))
+
+
+def phase_stats(model: IPModel, state: FilterState):
+  """Ensemble phase mean and std (circular for cyclic models)."""
+  mean, a = _mean_and_anomalies(model, state.ensemble)
+  return mean[0], jnp.sqrt(jnp.mean(a[:, 0] ** 2))
+
+
+def weight_posterior(state: FilterState):
+  """Sample mean `(W,)` and covariance `(W, W)` of the members' weights."""
+  w = state.weights
+  mean = w.mean(axis=0)
+  a = w - mean
+  return mean, a.T @ a / (w.shape[0] - 1)
+
+
+def forecast(model: IPModel, state: FilterState, phases, relative: bool = True):
+  """Mean and variance over members of every channel at `phases` `(K,)`.
+
+  With `relative=True` each member is evaluated at its own phase plus `phases` (how far ahead);
+  otherwise at the absolute `phases`. Phases past 1 wrap for cyclic models (clip otherwise).
+
+  Returns:
+    `(mean, var)`, each `(K, D)`.
+  """
+  phases = jnp.atleast_1d(jnp.asarray(phases, state.ensemble.dtype))
+  if phases.ndim != 1:
+    raise ValueError(f"phases: expected shape (K,), got {phases.shape}")
+  at = state.phase[:, None] + phases[None, :] if relative else \
+      jnp.broadcast_to(phases, (state.ensemble.shape[0], phases.shape[0]))
+  at = _wrap_phase(model, at)
+  values = jnp.einsum("ekb,edb->ekd", model.basis(at), model.channel_weights(state.weights))
+  return values.mean(axis=0), values.var(axis=0, ddof=1)
