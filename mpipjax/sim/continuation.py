@@ -1,0 +1,405 @@
+"""The walker's tuning world: sensors for the reflex walker, the intact-to-amputee continuation
+model, and batched closed-loop rollouts in plain MuJoCo (many ``MjData`` stepped in threads by
+``mujoco.rollout``, the JAX reflex step vmapped over walkers once per control step).
+
+Continuation (``continuation_model``): the *intact* model with, on the prosthesis side, the ankle
+muscles' force scaled by ``1 - a``, a position-actuator ankle spring ``a k`` (damping ``a b``)
+whose ctrl is the offset ``theta_ref``, and the shank / foot masses blended towards the
+prosthesis' by ``a``. ``a = 0`` is the intact walker, ``a = 1`` has no ankle muscles on that side
+and prosthetic masses; the last stage moves to ``model.build_model(variant="amputee")``.
+
+Walker sensors are MuJoCo sensors added to the spec (``add_walker_sensors``): joint positions and
+velocities, ankle (talus / prosthetic foot) frame position and velocity, muscle forces, and
+heel/toe touch sensors on sites around the contact spheres. After ``mj_step`` they hold the values
+of the step's forward pass (one physics step old), as any reading of ``data`` after a step does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mpipjax.sim import model as model_lib
+from mpipjax.sim import walker as walker_lib
+
+GRAVITY = 9.81
+
+
+class SensorIndex(NamedTuple):
+  """Addresses into ``sensordata`` of the walker sensors (``-1`` absent). Leg tuples are (r, l)."""
+
+  root_x: int
+  root_z: int
+  root_pitch: int
+  root_vx: int
+  root_pitch_vel: int
+  hip: tuple
+  hip_vel: tuple
+  knee: tuple
+  knee_vel: tuple
+  ankle: tuple
+  ankle_vel: tuple
+  mtp: tuple
+  foot_x: tuple
+  foot_vx: tuple
+  heel: tuple
+  toe: tuple
+  muscle: tuple  # per leg, per FORCE_FEEDBACK muscle: (adr, F_max) or (-1, 1)
+  total_weight: float
+
+
+def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> None:
+  """Add the reflex walker's sensors (named ``ws_*``) to a spec from ``model.build_spec``."""
+  pros = config.prosthesis_side if config.amputee else None
+
+  def sensor(name, stype, objtype, objname):
+    s = spec.add_sensor()
+    s.name = name
+    s.type = stype
+    s.objtype = objtype
+    s.objname = objname
+
+  S, O = mujoco.mjtSensor, mujoco.mjtObj
+  for j in ("root_x", "root_z", "root_pitch"):
+    sensor(f"ws_pos_{j}", S.mjSENS_JOINTPOS, O.mjOBJ_JOINT, j)
+  for j in ("root_x", "root_pitch"):
+    sensor(f"ws_vel_{j}", S.mjSENS_JOINTVEL, O.mjOBJ_JOINT, j)
+  for side in model_lib.SIDES:
+    for j in ("hip_flexion", "knee_angle", "ankle_angle"):
+      sensor(f"ws_pos_{j}_{side}", S.mjSENS_JOINTPOS, O.mjOBJ_JOINT, f"{j}_{side}")
+      sensor(f"ws_vel_{j}_{side}", S.mjSENS_JOINTVEL, O.mjOBJ_JOINT, f"{j}_{side}")
+    if side != pros:
+      sensor(f"ws_pos_mtp_angle_{side}", S.mjSENS_JOINTPOS, O.mjOBJ_JOINT, f"mtp_angle_{side}")
+    foot = f"pros_foot_{side}" if side == pros else f"talus_{side}"
+    sensor(f"ws_footpos_{side}", S.mjSENS_FRAMEPOS, O.mjOBJ_BODY, foot)
+    sensor(f"ws_footvel_{side}", S.mjSENS_FRAMELINVEL, O.mjOBJ_BODY, foot)
+    for part in ("heel", "toe"):
+      g = spec.geom(f"{part}_{side}")
+      site = g.parent.add_site()
+      site.name = f"ws_site_{part}_{side}"
+      site.pos = list(g.pos)
+      site.size = [1.5 * config.contact_radius, 0, 0]
+      site.group = 5
+      sensor(f"ws_touch_{part}_{side}", S.mjSENS_TOUCH, O.mjOBJ_SITE, site.name)
+    for m in walker_lib.FORCE_FEEDBACK:
+      name = f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
+      if any(a.name == name for a in spec.actuators):
+        sensor(f"ws_frc_{name}", S.mjSENS_ACTUATORFRC, O.mjOBJ_ACTUATOR, name)
+
+
+def sensor_index(model: mujoco.MjModel) -> SensorIndex:
+  """Addresses of the ``ws_*`` sensors in a compiled model."""
+
+  def adr(name):
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
+    return int(model.sensor_adr[i]) if i >= 0 else -1
+
+  legs = lambda fmt: tuple(adr(fmt.format(s)) for s in model_lib.SIDES)
+  muscle = []
+  for side in model_lib.SIDES:
+    row = []
+    for m in walker_lib.FORCE_FEEDBACK:
+      name = f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
+      a = adr(f"ws_frc_{name}")
+      fmax = 1.0
+      if a >= 0:
+        act = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+        fmax = float(model.actuator_gainprm[act, 2])
+      row.append((a, fmax))
+    muscle.append(tuple(row))
+  return SensorIndex(
+      root_x=adr("ws_pos_root_x"), root_z=adr("ws_pos_root_z"), root_pitch=adr("ws_pos_root_pitch"),
+      root_vx=adr("ws_vel_root_x"), root_pitch_vel=adr("ws_vel_root_pitch"),
+      hip=legs("ws_pos_hip_flexion_{}"), hip_vel=legs("ws_vel_hip_flexion_{}"),
+      knee=legs("ws_pos_knee_angle_{}"), knee_vel=legs("ws_vel_knee_angle_{}"),
+      ankle=legs("ws_pos_ankle_angle_{}"), ankle_vel=legs("ws_vel_ankle_angle_{}"),
+      mtp=legs("ws_pos_mtp_angle_{}"), foot_x=legs("ws_footpos_{}"), foot_vx=legs("ws_footvel_{}"),
+      heel=legs("ws_touch_heel_{}"), toe=legs("ws_touch_toe_{}"), muscle=tuple(muscle),
+      total_weight=float(np.sum(model.body_mass)) * GRAVITY)
+
+
+def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
+  """``sensordata`` (..., nsensordata) -> batched ``WalkerSensors`` (leg axis second to last)."""
+  sd = xp.asarray(sd)
+  col = lambda a: sd[..., a] if a >= 0 else xp.zeros(sd.shape[:-1], sd.dtype)
+  legs = lambda adrs: xp.stack([col(a) for a in adrs], axis=-1)
+  load = (legs(idx.heel) + legs(idx.toe)) / idx.total_weight
+  force = xp.stack([
+      xp.stack([-col(a) / fmax for a, fmax in idx.muscle[i]], axis=-1) for i in range(2)], axis=-2)
+  return walker_lib.WalkerSensors(
+      trunk_pitch=-col(idx.root_pitch), trunk_pitch_vel=-col(idx.root_pitch_vel),
+      pelvis_x=col(idx.root_x), pelvis_vx=col(idx.root_vx), load=load,
+      hip=legs(idx.hip), hip_vel=legs(idx.hip_vel), knee=legs(idx.knee),
+      knee_vel=legs(idx.knee_vel), ankle=legs(idx.ankle), mtp=legs(idx.mtp),
+      foot_x=legs(tuple(a if a < 0 else a for a in idx.foot_x)),
+      foot_vx=legs(idx.foot_vx), muscle_force=force)
+
+
+# ---- models -------------------------------------------------------------------------------
+class TuningModel(NamedTuple):
+  """A compiled model for tuning with its layouts."""
+
+  model: mujoco.MjModel
+  model_config: model_lib.ModelConfig
+  layout: model_lib.ModelLayout
+  sensors: SensorIndex
+  muscle_map: np.ndarray       # (2, 11) actuator id per (leg, MUSCLES) or -1
+  spring_actuator: int         # ankle spring (prosthesis or continuation) or -1
+  spring_side: int             # leg index of that spring or -1
+
+
+def _muscle_map(model: mujoco.MjModel) -> np.ndarray:
+  out = -np.ones((2, len(walker_lib.MUSCLES)), np.int64)
+  for i, side in enumerate(model_lib.SIDES):
+    for j, m in enumerate(walker_lib.MUSCLES):
+      out[i, j] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR,
+                                    f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}")
+  return out
+
+
+def tuning_model(config: model_lib.ModelConfig, continuation_side: str | None = None) -> TuningModel:
+  """Build ``config``'s model with walker sensors; for the intact variant optionally add a
+  continuation ankle spring (zero stiffness until ``set_continuation``) on ``continuation_side``."""
+  if continuation_side is not None and (config.amputee or continuation_side not in model_lib.SIDES):
+    raise ValueError(
+        f"continuation_side: needs the intact variant and 'r'/'l', got {continuation_side!r} "
+        f"with variant {config.variant!r}")
+  spec = model_lib.build_spec(config)
+  if continuation_side is not None:
+    act = spec.add_actuator()
+    act.name = f"continuation_spring_{continuation_side}"
+    act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+    act.target = f"ankle_angle_{continuation_side}"
+    act.set_to_position(kp=0.0, kv=0.0)
+    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    act.ctrlrange = list(config.offset_bounds)
+  add_walker_sensors(spec, config)
+  m = spec.compile()
+  lay = model_lib.layout(m, config)
+  if continuation_side is not None:
+    spring = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR,
+                               f"continuation_spring_{continuation_side}")
+    side = model_lib.SIDES.index(continuation_side)
+  else:
+    spring, side = lay.prosthesis_actuator, lay.prosthesis_side
+  return TuningModel(m, config, lay, sensor_index(m), _muscle_map(m), int(spring), int(side))
+
+
+def set_continuation(tm: TuningModel, a: float, base: mujoco.MjModel | None = None) -> None:
+  """Blend the continuation side from anatomical (a = 0) to prosthetic (a = 1), in place.
+
+  Ankle muscles' force x (1 - a); spring kp = a k, kv = a b; shank mass and the foot's
+  (talus + calcaneus + toes) mass blended linearly to the osim-rl prosthesis' (inertia scaled).
+  ``base`` is an unmodified copy of the model (its masses and forces are the a = 0 values).
+  """
+  if not 0.0 <= a <= 1.0:
+    raise ValueError(f"a: must be in [0, 1], got {a!r}")
+  m, cfg = tm.model, tm.model_config
+  base = base if base is not None else m
+  side = model_lib.SIDES[tm.spring_side]
+  for mus in walker_lib.ANKLE_MUSCLES:
+    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{walker_lib.MYOLEG_MUSCLES[mus]}_{side}")
+    if i >= 0:
+      m.actuator_gainprm[i, 2] = base.actuator_gainprm[i, 2] * (1.0 - a) + 1e-6
+      m.actuator_biasprm[i, 2] = base.actuator_biasprm[i, 2] * (1.0 - a) + 1e-6
+  s = tm.spring_actuator
+  k, b = cfg.ankle_stiffness * a, cfg.ankle_damping * a
+  m.actuator_gainprm[s, 0] = k
+  m.actuator_biasprm[s, 1] = -k
+  m.actuator_biasprm[s, 2] = -b
+  tib = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"tibia_{side}")
+  foot = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{n}_{side}") for n in ("talus", "calcn", "toes")]
+  foot_mass = sum(base.body_mass[f] for f in foot)
+  for bid, target in [(tib, cfg.prosthetic_shank_mass)] + [
+      (f, cfg.prosthetic_foot_mass * base.body_mass[f] / foot_mass) for f in foot]:
+    scale = (1 - a) + a * target / base.body_mass[bid]
+    m.body_mass[bid] = base.body_mass[bid] * scale
+    m.body_inertia[bid] = base.body_inertia[bid] * scale
+
+
+# ---- initial states -----------------------------------------------------------------------
+def initial_states(tm: TuningModel, params: walker_lib.WalkerParams, rng: np.random.Generator | None,
+                   n: int, joint_sd: float = 0.0, speed_frac: float = 0.0):
+  """``n`` physics states (mjSTATE_FULLPHYSICS) from the walker's initial-state multipliers,
+  with joint angles perturbed by N(0, joint_sd) and pelvis speed by U(-speed_frac, speed_frac).
+
+  ``params`` may be batched (leading axis n) or single.
+  """
+  m = tm.model
+  init = np.asarray(params.init, np.float64)
+  init = np.broadcast_to(init, (n, walker_lib.N_INIT))
+  phys = np.asarray(walker_lib.init_values(init, np), np.float64)
+  act0 = np.asarray(walker_lib.initial_activations(
+      walker_lib.WalkerParams(np.asarray(params.reflex), init), walker_lib.WalkerConfig(
+          prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None), np))
+  act0 = np.broadcast_to(act0, (n, 2, len(walker_lib.MUSCLES)))
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  states = np.zeros((n, mujoco.mj_stateSize(m, spec)))
+  d = mujoco.MjData(m)
+  names = ("hip_flexion_r", "hip_flexion_l", "knee_angle_r", "knee_angle_l", "ankle_angle_r",
+           "ankle_angle_l")
+  for i in range(n):
+    noise = rng.normal(0.0, joint_sd, 7) if (rng is not None and joint_sd > 0) else np.zeros(7)
+    joints = {"root_pitch": -(phys[i, 0] + noise[0])}
+    for k, name in enumerate(names):
+      lo, hi = m.jnt_range[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]
+      joints[name] = float(np.clip(phys[i, 1 + k] + noise[1 + k], lo + 1e-3, hi - 1e-3))
+    speed = phys[i, 7] * (1.0 + (rng.uniform(-speed_frac, speed_frac) if (rng is not None and speed_frac > 0) else 0.0))
+    qpos, qvel = model_lib.initial_state(m, tm.model_config, joints=joints, forward_speed=speed)
+    mujoco.mj_resetData(m, d)
+    d.qpos[:] = qpos
+    d.qvel[:] = qvel
+    for leg in range(2):
+      for j in range(len(walker_lib.MUSCLES)):
+        a = tm.muscle_map[leg, j]
+        if a >= 0:
+          d.act[m.actuator_actadr[a]] = act0[i, leg, j]
+    mujoco.mj_forward(m, d)
+    mujoco.mj_getState(m, d, states[i], spec)
+  return states
+
+
+# ---- batched closed-loop rollouts -----------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+  """duration (s), control period (s), fall thresholds, walker delay mode."""
+
+  duration: float = 10.0
+  control_dt: float = 0.01
+  delayed: bool = False
+  min_pelvis_height: float = 0.6
+  max_pitch: float = 1.0
+
+
+class RolloutResult(NamedTuple):
+  """Per walker: time alive (s), pelvis distance (m), fell flag, mean squared excitation,
+  number of prosthesis-side (or right) heel strikes, and optional logs."""
+
+  time_alive: np.ndarray
+  distance: np.ndarray
+  fell: np.ndarray
+  effort: np.ndarray
+  strikes: np.ndarray
+  strike_times: list
+  log: dict | None
+
+
+class BatchRunner:
+  """Closed-loop rollouts of many walkers: plain MuJoCo in threads + the vmapped JAX walker."""
+
+  def __init__(self, tm: TuningModel, rollout_config: RolloutConfig = RolloutConfig(),
+               nthread: int | None = None):
+    self.tm = tm
+    self.rc = rollout_config
+    nsub = rollout_config.control_dt / tm.model.opt.timestep
+    if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
+      raise ValueError(
+          f"rollout_config.control_dt: must be a multiple of the physics step "
+          f"{tm.model.opt.timestep}, got {rollout_config.control_dt}")
+    self.nsub = int(round(nsub))
+    self.nthread = nthread or max(1, (os.cpu_count() or 1))
+    self.datas = [mujoco.MjData(tm.model) for _ in range(self.nthread)]
+    self.wc = walker_lib.WalkerConfig(
+        control_dt=rollout_config.control_dt, delayed=rollout_config.delayed,
+        prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None)
+    idx = tm.sensors
+    wc = self.wc
+    mm = jnp.asarray(np.where(tm.muscle_map >= 0, tm.muscle_map, tm.model.nu))
+    nu = tm.model.nu
+
+    def init_fn(params, sd):
+      return walker_lib.init_state(params, walker_sensors(sd, idx), wc)
+
+    def step_fn(params, wstate, sd, offset):
+      s = walker_sensors(sd, idx)
+      wstate, exc = walker_lib.step(params, wstate, s, wc)
+      ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
+      if tm.spring_actuator >= 0:
+        ctrl = ctrl.at[tm.spring_actuator].set(offset)
+      return wstate, ctrl, jnp.mean(exc ** 2)
+
+    self._init = jax.jit(jax.vmap(init_fn))
+    self._step = jax.jit(jax.vmap(step_fn))
+    self._rollout = None
+
+  def run(self, params: walker_lib.WalkerParams, states: np.ndarray, offsets=None,
+          offset_fn=None, log: bool = False) -> RolloutResult:
+    """Roll out walkers from physics ``states`` (n, nstate) with batched ``params`` (leading n).
+
+    offsets: constant spring offsets (n,) (rad), or ``offset_fn(t, sensors_np, ctx) -> (n,)``
+    called every control step (e.g. the quasi-passive prosthesis). ``log`` keeps per-step
+    sensordata, ctrl and qpos (for demonstrations).
+    """
+    from mujoco import rollout as mj_rollout
+    m = self.tm.model
+    n = states.shape[0]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    sd0 = np.zeros((n, m.nsensordata))
+    d = self.datas[0]
+    for i in range(n):
+      mujoco.mj_setState(m, d, states[i], spec)
+      mujoco.mj_forward(m, d)
+      sd0[i] = d.sensordata
+    params = walker_lib.WalkerParams(jnp.asarray(params.reflex, jnp.float32),
+                                     jnp.asarray(params.init, jnp.float32))
+    wstate = self._init(params, jnp.asarray(sd0, jnp.float32))
+    offsets = np.zeros(n) if offsets is None else np.broadcast_to(np.asarray(offsets, float), (n,))
+    steps = int(round(self.rc.duration / self.rc.control_dt))
+    alive = np.ones(n, bool)
+    t_alive = np.full(n, self.rc.duration)
+    x0 = states[:, 1 + self.tm.layout.root_x_qpos].copy()  # state = [time, qpos, ...]
+    dist = np.zeros(n)
+    effort = np.zeros(n)
+    strikes = np.zeros(n, np.int64)
+    strike_times = [[] for _ in range(n)]
+    leg = self.tm.spring_side if self.tm.spring_side >= 0 else 0
+    idx = self.tm.sensors
+    prev_contact = np.zeros(n, bool)
+    logs = {"sensordata": [], "ctrl": [], "qpos": []} if log else None
+    sd = sd0
+    state = states.copy()
+    qz = 1 + self.tm.layout.root_z_qpos
+    qp = 1 + self.tm.layout.root_pitch_qpos
+    qx = 1 + self.tm.layout.root_x_qpos
+    with mj_rollout.Rollout(nthread=self.nthread) as ro:
+      for k in range(steps):
+        t = k * self.rc.control_dt
+        off = offsets if offset_fn is None else np.asarray(offset_fn(t, sd, None), float)
+        wstate, ctrl, eff = self._step(params, wstate, jnp.asarray(sd, jnp.float32),
+                                       jnp.asarray(off, jnp.float32))
+        ctrl = np.asarray(ctrl, np.float64)
+        out_state, out_sd = ro.rollout(m, self.datas, state, ctrl[:, None, :], nstep=self.nsub)
+        state = out_state[:, -1]
+        sd = out_sd[:, -1]
+        if log:
+          logs["sensordata"].append(sd.astype(np.float32))
+          logs["ctrl"].append(ctrl.astype(np.float32))
+          logs["qpos"].append(state[:, 1:1 + m.nq].astype(np.float32))
+        z, pitch = state[:, qz], state[:, qp]
+        bad = (~np.isfinite(state).all(axis=1)) | (z < self.rc.min_pelvis_height) | (
+            np.abs(pitch) > self.rc.max_pitch)
+        newly = alive & bad
+        t_alive[newly] = t + self.rc.control_dt
+        alive &= ~bad
+        dist = np.where(alive, state[:, qx] - x0, dist)
+        effort += np.where(alive, np.asarray(eff), 0.0)
+        load = (sd[:, idx.heel[leg]] + sd[:, idx.toe[leg]]) / idx.total_weight
+        contact = load > walker_lib.CONTACT_LOAD
+        hs = contact & ~prev_contact & alive
+        strikes += hs
+        for i in np.nonzero(hs)[0]:
+          strike_times[i].append(t)
+        prev_contact = contact
+        if not alive.any():
+          break
+    steps_alive = np.maximum(t_alive / self.rc.control_dt, 1)
+    return RolloutResult(t_alive, dist, ~alive, effort / steps_alive, strikes, strike_times,
+                         {k: np.stack(v, 1) for k, v in logs.items()} if log else None)
