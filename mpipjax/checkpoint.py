@@ -309,8 +309,9 @@ def load_model(directory, *, step: int | None = None, expected_channels=None,
   mgr = _manager(directory, ("model", "meta"), read_only=True)
   try:
     step = _pick_step(directory, mgr, step)
-    _check_items(directory, step, ("meta", "model"))
+    _check_items(directory, step, ("meta",))
     meta = _restore_meta(directory, mgr, step, MODEL_FORMAT)
+    _check_items(directory, step, ("model",))
     for key in ("layout", "basis_kind", "arrays"):
       if key not in meta:
         raise ValueError(f"checkpoint {os.fspath(directory)!r}: metadata lacks {key!r}")
@@ -400,8 +401,9 @@ def restore_state(directory, like, *, step: int | None = None) -> StateCheckpoin
     if step is None and not mgr.all_steps():
       return None
     step = _pick_step(directory, mgr, step)
-    _check_items(directory, step, ("meta", "state"))
+    _check_items(directory, step, ("meta",))
     meta = _restore_meta(directory, mgr, step, STATE_FORMAT)
+    _check_items(directory, step, ("state",))
     leaves, treedef = jax.tree_util.tree_flatten(like)
     want = [{"shape": list(np.shape(x)), "dtype": str(np.asarray(x).dtype)} for x in leaves]
     if meta.get("treedef") != str(treedef) or meta.get("leaves") != want:
