@@ -109,7 +109,13 @@ class ModelConfig:
         solver_iterations: constraint solver iterations (Newton). Few suffice for 4 sphere
             contacts and keep batched MJX steps uniform.
         ls_iterations: line-search iterations of the solver.
-        visual_meshes: keep the bone meshes as visual-only geoms (viewer); False drops them
+        coupled_armature: armature (kg or kg·m²) of the equality-coupled dofs (knee translations,
+      moving via points). MyoLeg's 1e-5 with 1 g via-point bodies and near-rigid couplings is
+      too ill-conditioned for MJX's float32 solver: a falling walker diverged from MuJoCo (C,
+      float64) after ~0.4 s and spun up; with 1e-3 and ``via_point_mass = 0.01`` the two agree.
+    via_point_mass: mass (kg) of MyoLeg's moving via-point bodies (1 g in MyoLeg; 10 bodies,
+      +0.09 kg in all at 0.01), inertia scaled with it.
+    visual_meshes: keep the bone meshes as visual-only geoms (viewer); False drops them
             (smaller model, faster ``mjx.put_model``; dynamics are identical).
     """
 
@@ -126,6 +132,8 @@ class ModelConfig:
     friction: float = 1.0
     solver_iterations: int = 8
     ls_iterations: int = 8
+    coupled_armature: float = 1e-3
+    via_point_mass: float = 0.01
     visual_meshes: bool = True
 
     def __post_init__(self):
@@ -165,6 +173,10 @@ class ModelConfig:
             raise ValueError(
                 f"ModelConfig.contact_radius must be <= 0.05 m, got {self.contact_radius!r}"
             )
+        for name in ("coupled_armature", "via_point_mass"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0.0 < v <= 0.1):
+                raise ValueError(f"ModelConfig.{name} must be a finite number in (0, 0.1], got {v!r}")
         for name in ("solver_iterations", "ls_iterations"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
@@ -505,6 +517,16 @@ def build_spec(config: ModelConfig = ModelConfig()) -> mujoco.MjSpec:
         if config.planar:
             for dof in ("hip_adduction", "hip_rotation"):
                 spec.delete(spec.joint(f"{dof}_{side}"))
+
+    # Conditioning for float32 MJX (see ModelConfig.coupled_armature).
+    for eq in spec.equalities:
+        if eq.type == mujoco.mjtEq.mjEQ_JOINT:
+            spec.joint(eq.name1).armature = config.coupled_armature
+    for body in spec.bodies:
+        if "-P" in body.name and 0.0 < body.mass <= 0.0011:
+            scale = config.via_point_mass / body.mass
+            body.mass = config.via_point_mass
+            body.inertia = np.array(body.inertia, float) * scale
 
     # Root: face +x; planar slides/hinge or the free joint.
     root = spec.body("Full Body")
