@@ -150,3 +150,52 @@ def test_bad_input_raises():
     W.check_params(W.WalkerParams(np.ones((2, 50)), np.ones(W.N_INIT)))
   with pytest.raises(ValueError, match="name"):
     W.load_params("no_such_set")
+
+
+@pytest.mark.parametrize("name,variant", [("intact", "intact"), ("amputee", "amputee")])
+def test_committed_params_keep_walking_on_cpu(name, variant):
+  """A short closed-loop rollout with the committed set walks a few strides on this MuJoCo."""
+  from mpipjax.sim import continuation as C
+  from mpipjax.sim import model as M
+  params, meta = W.load_params(name)
+  assert meta["model"] == variant
+  assert meta["mujoco"] and meta["command"] and "seed" in meta
+  tm = C.tuning_model(M.ModelConfig(variant=variant, visual_meshes=False,
+                                    timestep=meta["timestep"],
+                                    ankle_stiffness=meta["ankle_stiffness"]))
+  batched = W.WalkerParams(np.asarray(params.reflex)[None], np.asarray(params.init)[None])
+  states = C.initial_states(tm, batched, None, 1)
+  runner = C.BatchRunner(tm, C.RolloutConfig(duration=6.0, control_dt=meta["control_dt"]),
+                         nthread=1)
+  r = runner.run(batched, states)
+  assert not r.fell[0]
+  assert r.distance[0] > 4.0           # >= 0.67 m/s over 6 s
+  assert r.strikes[0] >= 4             # several right/prosthetic heel strikes
+
+
+def test_continuation_blends_ankle_from_muscles_to_spring():
+  import mujoco
+  from mpipjax.sim import continuation as C
+  from mpipjax.sim import model as M
+  cfg = M.ModelConfig(variant="intact", visual_meshes=False)
+  tm = C.tuning_model(cfg, continuation_side="r")
+  base = C.tuning_model(cfg, continuation_side="r").model
+  sol = mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_ACTUATOR, "soleus_r")
+  sol_l = mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_ACTUATOR, "soleus_l")
+  tib = mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_BODY, "tibia_r")
+  C.set_continuation(tm, 0.0, base)
+  assert tm.model.actuator_gainprm[tm.spring_actuator, 0] == 0.0
+  np.testing.assert_allclose(tm.model.actuator_gainprm[sol, 2], base.actuator_gainprm[sol, 2], rtol=1e-6)
+  C.set_continuation(tm, 1.0, base)
+  assert tm.model.actuator_gainprm[sol, 2] < 1e-3
+  assert tm.model.actuator_gainprm[sol_l, 2] == base.actuator_gainprm[sol_l, 2]
+  assert tm.model.actuator_gainprm[tm.spring_actuator, 0] == cfg.ankle_stiffness
+  np.testing.assert_allclose(tm.model.body_mass[tib], cfg.prosthetic_shank_mass)
+  # The spring acts: with the ankle deflected from the offset it returns a restoring torque.
+  d = mujoco.MjData(tm.model)
+  d.qpos[tm.layout.ankle_qpos[0]] = 0.1
+  d.ctrl[tm.spring_actuator] = 0.0
+  mujoco.mj_forward(tm.model, d)
+  assert d.actuator_force[tm.spring_actuator] == pytest.approx(-cfg.ankle_stiffness * 0.1, rel=1e-3)
+  with pytest.raises(ValueError, match="a:"):
+    C.set_continuation(tm, 1.5, base)

@@ -331,12 +331,14 @@ class BatchRunner:
     self._rollout = None
 
   def run(self, params: walker_lib.WalkerParams, states: np.ndarray, offsets=None,
-          offset_fn=None, log: bool = False) -> RolloutResult:
+          log: bool = False, on_step=None) -> RolloutResult:
     """Roll out walkers from physics ``states`` (n, nstate) with batched ``params`` (leading n).
 
-    offsets: constant spring offsets (n,) (rad), or ``offset_fn(t, sensors_np, ctx) -> (n,)``
-    called every control step (e.g. the quasi-passive prosthesis). ``log`` keeps per-step
-    sensordata, ctrl and qpos (for demonstrations).
+    offsets: None (0), constant spring offsets (n,) (rad), or a policy with ``reset(n)`` and
+    ``__call__(t, strike) -> (n,)`` offsets, called every control step with the spring-side heel
+    strikes of the last step (e.g. ``StrideOffsetPolicy``). ``log`` keeps per-step sensordata,
+    ctrl and qpos (for demonstrations). ``on_step(t, sensordata, state, ctrl, alive)`` is called
+    after every control step. Fallen walkers stop being stepped.
     """
     from mujoco import rollout as mj_rollout
     m = self.tm.model
@@ -351,7 +353,14 @@ class BatchRunner:
     params = walker_lib.WalkerParams(jnp.asarray(params.reflex, jnp.float32),
                                      jnp.asarray(params.init, jnp.float32))
     wstate = self._init(params, jnp.asarray(sd0, jnp.float32))
-    offsets = np.zeros(n) if offsets is None else np.broadcast_to(np.asarray(offsets, float), (n,))
+    policy = None
+    if offsets is None:
+      const = np.zeros(n)
+    elif hasattr(offsets, "reset"):
+      policy = offsets
+      policy.reset(n)
+    else:
+      const = np.broadcast_to(np.asarray(offsets, float), (n,))
     steps = int(round(self.rc.duration / self.rc.control_dt))
     alive = np.ones(n, bool)
     t_alive = np.full(n, self.rc.duration)
@@ -362,8 +371,10 @@ class BatchRunner:
     strike_times = [[] for _ in range(n)]
     leg = self.tm.spring_side if self.tm.spring_side >= 0 else 0
     idx = self.tm.sensors
-    prev_contact = np.zeros(n, bool)
-    logs = {"sensordata": [], "ctrl": [], "qpos": []} if log else None
+    prev_contact = np.ones(n, bool) if leg == 1 else np.zeros(n, bool)
+    hs = np.zeros(n, bool)
+    last_strike = np.full(n, -1.0)
+    logs = {"sensordata": [], "ctrl": [], "qpos": [], "state": []} if log else None
     sd = sd0
     state = states.copy()
     qz = 1 + self.tm.layout.root_z_qpos
@@ -372,17 +383,21 @@ class BatchRunner:
     with mj_rollout.Rollout(nthread=self.nthread) as ro:
       for k in range(steps):
         t = k * self.rc.control_dt
-        off = offsets if offset_fn is None else np.asarray(offset_fn(t, sd, None), float)
+        off = const if policy is None else np.asarray(policy(t, hs), float)
         wstate, ctrl, eff = self._step(params, wstate, jnp.asarray(sd, jnp.float32),
                                        jnp.asarray(off, jnp.float32))
         ctrl = np.asarray(ctrl, np.float64)
-        out_state, out_sd = ro.rollout(m, self.datas, state, ctrl[:, None, :], nstep=self.nsub)
-        state = out_state[:, -1]
-        sd = out_sd[:, -1]
+        live = np.nonzero(alive)[0]
+        out_state, out_sd = ro.rollout(m, self.datas,
+                                       state[live], ctrl[live, None, :], nstep=self.nsub)
+        state[live] = out_state[:, -1]
+        sd = sd.copy()
+        sd[live] = out_sd[:, -1]
         if log:
           logs["sensordata"].append(sd.astype(np.float32))
           logs["ctrl"].append(ctrl.astype(np.float32))
           logs["qpos"].append(state[:, 1:1 + m.nq].astype(np.float32))
+          logs["state"].append(state.copy())
         z, pitch = state[:, qz], state[:, qp]
         bad = (~np.isfinite(state).all(axis=1)) | (z < self.rc.min_pelvis_height) | (
             np.abs(pitch) > self.rc.max_pitch)
@@ -393,13 +408,58 @@ class BatchRunner:
         effort += np.where(alive, np.asarray(eff), 0.0)
         load = (sd[:, idx.heel[leg]] + sd[:, idx.toe[leg]]) / idx.total_weight
         contact = load > walker_lib.CONTACT_LOAD
-        hs = contact & ~prev_contact & alive
+        # A heel strike: the foot loads after >= 0.3 s since the last one (ignores chatter).
+        hs = contact & ~prev_contact & alive & (t + self.rc.control_dt - last_strike >= 0.3)
+        last_strike = np.where(hs, t + self.rc.control_dt, last_strike)
         strikes += hs
         for i in np.nonzero(hs)[0]:
-          strike_times[i].append(t)
+          strike_times[i].append(t + self.rc.control_dt)
         prev_contact = contact
+        if on_step is not None:
+          on_step(t + self.rc.control_dt, sd, state, ctrl, alive)
         if not alive.any():
           break
     steps_alive = np.maximum(t_alive / self.rc.control_dt, 1)
     return RolloutResult(t_alive, dist, ~alive, effort / steps_alive, strikes, strike_times,
                          {k: np.stack(v, 1) for k, v in logs.items()} if log else None)
+
+
+class StrideOffsetPolicy:
+  """The paper's training prosthesis: a quasi-passive offset curve over the gait cycle plus a
+  low-frequency random offset resampled at every prosthetic heel strike, both bounded.
+
+      theta_ref(t) = clip(A_qp c(phi) + r_k, lo, hi),   c(phi) = -exp(-((phi - 0.5) / 0.07)^2)
+
+  phi is the fraction of the previous stride's duration elapsed since the last prosthetic heel
+  strike (a push-off bump in late stance, intact-ankle-like); r_k ~ U(-A_r, A_r) per stride k.
+  """
+
+  def __init__(self, quasi_passive: float = 0.0, random: float = 0.0,
+               bounds: tuple[float, float] = (-0.2, 0.2), control_dt: float = 0.01,
+               seed: int = 0, first_stride: float = 1.1):
+    if not (quasi_passive >= 0 and random >= 0):
+      raise ValueError(f"quasi_passive, random: amplitudes must be >= 0, got {quasi_passive}, {random}")
+    self.qp, self.amp, self.bounds, self.dt = quasi_passive, random, bounds, control_dt
+    self.seed, self.first_stride = seed, first_stride
+
+  def reset(self, n: int) -> None:
+    self.rng = np.random.default_rng(self.seed)
+    self.n = n
+    self.t_strike = np.zeros(n)
+    self.period = np.full(n, self.first_stride)
+    self.r = self.rng.uniform(-self.amp, self.amp, n)
+    self.t = 0.0
+
+  def phase(self, t: float) -> np.ndarray:
+    return np.clip((t - self.t_strike) / self.period, 0.0, 1.0)
+
+  def __call__(self, t: float, strike: np.ndarray) -> np.ndarray:
+    strike = np.asarray(strike, bool)
+    if strike.any():
+      dur = t - self.t_strike[strike]
+      self.period[strike] = np.where((dur > 0.6) & (dur < 2.0), dur, self.period[strike])
+      self.t_strike[strike] = t
+      self.r[strike] = self.rng.uniform(-self.amp, self.amp, int(strike.sum()))
+    phi = self.phase(t)
+    curve = -np.exp(-((phi - 0.5) / 0.07) ** 2)
+    return np.clip(self.qp * curve + self.r, *self.bounds)

@@ -1,0 +1,471 @@
+"""Tune the reflex walker by CMA-ES (evosax) in stages, each from the last good solution.
+
+Stages (``--stages``, run in order):
+  intact        the intact planar model, symmetric reflex multipliers (51 + 26 dims), from a
+                published MyoAssist 2D set or a committed file (validates the port);
+  cont:<a>      the intact model with the prosthesis-side ankle blended to the spring by ``a``
+                (muscle force x (1 - a), spring a k, masses blended; ``continuation.py``),
+                asymmetric reflex multipliers (2 x 51 + 26 dims);
+  amputee       the transtibial amputee model (``model.py``), passive prosthesis (offset 0);
+  robust        the amputee with the training prosthesis (quasi-passive curve + random offsets
+                resampled per stride) and perturbed starts.
+
+Cost per rollout (mean over ``--rollouts`` per candidate: rollout 0 from the nominal start, the
+others from starts with joint angles +- N(0, 0.02 rad) and pelvis speed +-5 %):
+
+    J = 100 (1 - t_alive / T) + 20 (1 - min(1, x / (v_lo T))) + 10 ((|v - v_c| - w)_+ / 0.2)^2
+        + 10 effort + 5 (strides/s - 1.05)_+
+
+with v = x / t_alive, the target band [v_lo, v_hi] = v_c -+ w and effort the mean squared
+excitation. A stage ends when its best candidate's rollouts all survive T at v >= v_lo
+(or after ``--max-generations``); ``--min-generations`` forces refinement.
+
+Resumable: the CMA-ES state, stage index and best solution are saved with orbax every
+``--checkpoint-every`` generations under ``OUT/ckpt``; rerun with the same OUT to resume.
+Best parameters per stage go to ``OUT/walker_<stage>.json`` (with command, seed, MuJoCo version).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+
+from mpipjax.sim import continuation as C  # noqa: E402
+from mpipjax.sim import model as M  # noqa: E402
+from mpipjax.sim import walker as W  # noqa: E402
+
+
+def load_start(path: str) -> W.WalkerParams:
+  """A committed JSON set, or a published MyoAssist 2D text file (first 77 multipliers)."""
+  if path.endswith(".json"):
+    with open(path) as f:
+      obj = json.load(f)
+    return W.WalkerParams(np.asarray(obj["reflex"], np.float32), np.asarray(obj["init"], np.float32))
+  p = np.loadtxt(path)[:W.N_REFLEX + W.N_INIT]
+  return W.WalkerParams(np.tile(p[:W.N_REFLEX], (2, 1)).astype(np.float32),
+                        p[W.N_REFLEX:].astype(np.float32))
+
+
+def encode(params: W.WalkerParams, symmetric: bool) -> np.ndarray:
+  reflex = np.asarray(params.reflex)
+  r = reflex.mean(0) if symmetric else reflex.reshape(-1)
+  return np.concatenate([r, np.asarray(params.init)]).astype(np.float32)
+
+
+def decode(x: np.ndarray, symmetric: bool) -> W.WalkerParams:
+  """(..., D) search vectors -> batched WalkerParams; multipliers clipped to [0, 3]."""
+  x = np.clip(np.asarray(x, np.float32), 0.0, 3.0)
+  nr = W.N_REFLEX if symmetric else 2 * W.N_REFLEX
+  r = x[..., :nr]
+  reflex = np.stack([r, r], -2) if symmetric else r.reshape(x.shape[:-1] + (2, W.N_REFLEX))
+  return W.WalkerParams(reflex, x[..., nr:])
+
+
+class Stage:
+  def __init__(self, name: str, args):
+    self.name = name
+    self.offsets = None
+    if name == "intact":
+      self.tm = C.tuning_model(M.ModelConfig(variant="intact", visual_meshes=False,
+                                             timestep=args.timestep))
+      self.symmetric = True
+    elif name.startswith("cont:"):
+      a = float(name.split(":")[1])
+      cfg = M.ModelConfig(variant="intact", visual_meshes=False, timestep=args.timestep,
+                          ankle_stiffness=args.stiffness)
+      self.tm = C.tuning_model(cfg, continuation_side="r")
+      base = C.tuning_model(cfg, continuation_side="r").model
+      C.set_continuation(self.tm, a, base)
+      self.symmetric = False
+    elif name in ("amputee", "robust"):
+      self.tm = C.tuning_model(M.ModelConfig(variant="amputee", visual_meshes=False,
+                                             timestep=args.timestep, ankle_stiffness=args.stiffness))
+      self.symmetric = False
+      if name == "robust":
+        self.offsets = lambda seed: C.StrideOffsetPolicy(
+            quasi_passive=args.qp_amplitude, random=args.random_offset, seed=seed,
+            control_dt=args.control_dt)
+    else:
+      raise ValueError(f"--stages: unknown stage {name!r}")
+    self.runner = C.BatchRunner(self.tm, C.RolloutConfig(duration=args.duration,
+                                                        control_dt=args.control_dt),
+                                nthread=args.threads)
+
+
+class MaskedPolicy:
+  """A prosthesis policy applied to some walkers; the others get offset 0 (passive)."""
+
+  def __init__(self, policy, mask):
+    self.policy, self.mask = policy, np.asarray(mask, bool)
+
+  def reset(self, n):
+    self.policy.reset(n)
+
+  def __call__(self, t, strike):
+    return np.where(self.mask, self.policy(t, strike), 0.0)
+
+
+def evaluate(stage: Stage, xs: np.ndarray, args, gen_seed: int):
+  """Cost of each candidate (P, D) over ``args.rollouts`` starts; returns (cost, info)."""
+  P, K = xs.shape[0], args.rollouts
+  params = decode(np.repeat(xs, K, axis=0), stage.symmetric)
+  states = []
+  for k in range(K):
+    # Common random numbers: rollout k of every candidate sees the same perturbation.
+    sub = W.WalkerParams(params.reflex[k::K], params.init[k::K])
+    rng = np.random.default_rng([gen_seed, k]) if k > 0 else None
+    states.append(C.initial_states(stage.tm, sub, rng, P, joint_sd=args.joint_sd if k else 0.0,
+                                   speed_frac=args.speed_frac if k else 0.0))
+  states = np.stack(states, 1).reshape(P * K, -1)
+  offsets = None
+  if stage.offsets:
+    # Odd rollouts see the training prosthesis, even ones the passive one (offset 0).
+    offsets = MaskedPolicy(stage.offsets(gen_seed), (np.arange(P * K) % K) % 2 == 1)
+  r = stage.runner.run(params, states, offsets=offsets)
+  T = args.duration
+  v = r.distance / np.maximum(r.time_alive, 0.5)
+  vc, w = 0.5 * (args.v_lo + args.v_hi), 0.5 * (args.v_hi - args.v_lo)
+  strides_per_s = r.strikes / np.maximum(r.time_alive, 0.5)
+  cost = (100 * (1 - r.time_alive / T) + 20 * (1 - np.clip(r.distance / (args.v_lo * T), 0, 1))
+          + 10 * (np.maximum(np.abs(v - vc) - w, 0) / 0.2) ** 2 + 10 * r.effort
+          + 5 * np.maximum(strides_per_s - 1.05, 0))
+  cost = cost.reshape(P, K)
+  ok = ((r.time_alive >= T - 1e-6) & (v >= args.v_lo - 0.1)).reshape(P, K)
+  info = dict(alive=r.time_alive.reshape(P, K), speed=v.reshape(P, K), ok=ok,
+              strides=r.strikes.reshape(P, K), effort=r.effort.reshape(P, K),
+              steps=float(np.sum(r.time_alive)) / stage.tm.model.opt.timestep)
+  return cost.mean(1), info
+
+
+def provenance(args, stage_name, seed, extra):
+  return dict(
+      name=stage_name, command=" ".join(shlex.quote(a) for a in sys.argv), seed=seed,
+      mujoco=mujoco.__version__, jax=jax.__version__, timestep=args.timestep,
+      control_dt=args.control_dt, delayed=False, ankle_stiffness=args.stiffness,
+      model=("intact" if stage_name == "intact" or stage_name.startswith("cont:") else "amputee"),
+      prosthesis_side="r", **extra)
+
+
+def main(argv=None):
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+  ap.add_argument("--start", required=True, help="initial multipliers (.json or MyoAssist .txt)")
+  ap.add_argument("--stages", default="intact,cont:0.25,cont:0.5,cont:0.75,cont:1.0,amputee")
+  ap.add_argument("--out", required=True)
+  ap.add_argument("--popsize", type=int, default=32)
+  ap.add_argument("--rollouts", type=int, default=3)
+  ap.add_argument("--sigma", type=float, default=0.07)
+  ap.add_argument("--duration", type=float, default=10.0)
+  ap.add_argument("--max-generations", type=int, default=60)
+  ap.add_argument("--min-generations", type=int, default=1)
+  ap.add_argument("--time-budget", type=float, default=1e9, help="stop cleanly after this (s)")
+  ap.add_argument("--threads", type=int, default=None)
+  ap.add_argument("--timestep", type=float, default=0.002)
+  ap.add_argument("--control-dt", type=float, default=0.01)
+  ap.add_argument("--stiffness", type=float, default=225.0)
+  ap.add_argument("--v-lo", type=float, default=1.0)
+  ap.add_argument("--v-hi", type=float, default=1.4)
+  ap.add_argument("--joint-sd", type=float, default=0.02)
+  ap.add_argument("--speed-frac", type=float, default=0.05)
+  ap.add_argument("--qp-amplitude", type=float, default=0.1)
+  ap.add_argument("--random-offset", type=float, default=0.05)
+  ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument("--checkpoint-every", type=int, default=5)
+  ap.add_argument("--final-rollouts", type=int, default=8,
+                  help="fresh starts to re-score the best sample and the CMA-ES mean at stage end")
+  args = ap.parse_args(argv)
+  if args.popsize < 4:
+    raise ValueError(f"--popsize: needs >= 4, got {args.popsize}")
+  if args.rollouts < 1:
+    raise ValueError(f"--rollouts: needs >= 1, got {args.rollouts}")
+  jax.config.update("jax_platforms", "cpu")
+  from evosax.algorithms import CMA_ES
+  import orbax.checkpoint as ocp
+
+  os.makedirs(args.out, exist_ok=True)
+  t_start = time.time()
+  stages = args.stages.split(",")
+  best = load_start(args.start)
+  ckpt_dir = os.path.abspath(os.path.join(args.out, "ckpt"))
+  mgr = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(max_to_keep=2))
+  resume = None
+  meta_path = os.path.join(args.out, "resume.json")
+  if os.path.exists(meta_path):
+    with open(meta_path) as f:
+      resume = json.load(f)
+    best = W.WalkerParams(np.asarray(resume["best_reflex"], np.float32),
+                          np.asarray(resume["best_init"], np.float32))
+    print(f"resuming at stage {resume['stage']} generation {resume['generation']}", flush=True)
+  log = open(os.path.join(args.out, "progress.tsv"), "a")
+  log.write("stage\tgen\tbest_cost\tmean_cost\tok_frac_best\tspeed_best\tsigma\tevals_per_s"
+            "\tsteps_per_s\twall\n")
+  summary = []
+  gen_total = 0
+  for si, name in enumerate(stages):
+    if resume is not None and si < resume["stage"]:
+      continue
+    stage = Stage(name, args)
+    x0 = encode(best, stage.symmetric)
+    es = CMA_ES(population_size=args.popsize, solution=jnp.zeros(x0.shape[0]))
+    es_params = es.default_params.replace(std_init=args.sigma)
+    ask, tell = jax.jit(es.ask), jax.jit(es.tell)
+    state = es.init(jax.random.key(args.seed + si), jnp.asarray(x0), es_params)
+    gen0 = 0
+    if (resume is not None and si == resume["stage"] and resume["generation"] >= 0
+        and mgr.latest_step() is not None):
+      state = mgr.restore(mgr.latest_step(), args=ocp.args.StandardRestore(state))
+      gen0 = resume["generation"] + 1
+    resume = None
+    # Score the starting point once so a stage never returns something worse.
+    c0, i0 = evaluate(stage, x0[None], args, gen_seed=10_000 * si)
+    best_x, best_c, best_info = x0, float(c0[0]), {k: (v[0] if np.ndim(v) else v) for k, v in i0.items()}
+    print(f"[{name}] start cost {best_c:.2f} alive {best_info['alive']} speed "
+          f"{np.round(best_info['speed'], 2)}", flush=True)
+    t_stage = time.time()
+    done = bool(np.all(best_info["ok"])) and args.min_generations <= 0
+    g = gen0
+    gens_run = 0
+    while not done and g < args.max_generations:
+      if time.time() - t_start > args.time_budget:
+        break
+      t0 = time.time()
+      key = jax.random.key(args.seed * 1_000_003 + 7919 * si + g)
+      xs, state = ask(key, state, es_params)
+      xs_np = np.asarray(xs)
+      cost, info = evaluate(stage, xs_np, args, gen_seed=10_000 * si + g)
+      state, _ = tell(key, xs, jnp.asarray(cost, jnp.float32), state, es_params)
+      j = int(np.argmin(cost))
+      if cost[j] < best_c:
+        best_c, best_x = float(cost[j]), xs_np[j]
+        best_info = {k: (v[j] if np.ndim(v) else v) for k, v in info.items()}
+      dt = time.time() - t0
+      evals = xs_np.shape[0] * args.rollouts
+      sigma = float(state.std)
+      log.write(f"{name}\t{g}\t{best_c:.3f}\t{float(np.mean(cost)):.3f}\t"
+                f"{float(np.mean(best_info['ok'])):.2f}\t{float(np.mean(best_info['speed'])):.3f}\t"
+                f"{sigma:.4f}\t{evals / dt:.1f}\t{info['steps'] / dt:.0f}\t{time.time() - t_start:.1f}\n")
+      log.flush()
+      print(f"[{name}] gen {g} best {best_c:.2f} (gen min {cost[j]:.2f}, mean {np.mean(cost):.1f}) "
+            f"ok {np.sum(best_info['ok'])}/{args.rollouts} speed {np.round(best_info['speed'], 2)} "
+            f"alive {np.round(best_info['alive'], 1)} sigma {sigma:.3f} {evals / dt:.1f} evals/s "
+            f"{info['steps'] / dt / 1e3:.0f}k steps/s", flush=True)
+      gens_run += 1
+      if (g + 1) % args.checkpoint_every == 0:
+        mgr.save(gen_total + g, args=ocp.args.StandardSave(state))
+        mgr.wait_until_finished()
+        b = decode(best_x, stage.symmetric)
+        with open(os.path.join(args.out, "resume.json"), "w") as f:
+          json.dump(dict(stage=si, generation=g, best_reflex=np.asarray(b.reflex).tolist(),
+                         best_init=np.asarray(b.init).tolist()), f)
+      g += 1
+      done = bool(np.all(best_info["ok"])) and gens_run >= args.min_generations
+    gen_total += g
+    reached = bool(np.all(best_info["ok"]))
+    rescore = None
+    if gens_run > 0 and args.final_rollouts > 0:
+      # The best sample was scored on one draw of starts; re-score it and the CMA-ES mean on
+      # fresh starts and keep the better (the mean is often the more robust walker).
+      import copy
+      a2 = copy.copy(args)
+      a2.rollouts = args.final_rollouts
+      cand = np.stack([best_x, np.asarray(state.mean)])
+      cf, inf = evaluate(stage, cand, a2, gen_seed=10_000 * si + 9_999)
+      j = int(np.argmin(cf))
+      print(f"[{name}] final re-score on {a2.rollouts} fresh starts: best sample {cf[0]:.2f} "
+            f"(ok {int(inf['ok'][0].sum())}), CMA mean {cf[1]:.2f} (ok {int(inf['ok'][1].sum())}); "
+            f"keeping the {'mean' if j else 'best sample'}", flush=True)
+      best_x, best_c = cand[j], float(cf[j])
+      best_info = {k: (v[j] if np.ndim(v) else v) for k, v in inf.items()}
+      rescore = dict(kept="mean" if j else "best_sample", ok_fraction=float(np.mean(best_info["ok"])),
+                     rollouts=a2.rollouts)
+    best = decode(best_x, stage.symmetric)
+    wall = time.time() - t_stage
+    rec = dict(stage=name, generations=gens_run, best_cost=best_c, reached=reached, rescore=rescore,
+               speed=np.asarray(best_info["speed"]).round(3).tolist(),
+               alive=np.asarray(best_info["alive"]).round(2).tolist(), wall_s=round(wall, 1),
+               popsize=args.popsize, rollouts=args.rollouts, duration=args.duration)
+    summary.append(rec)
+    print(f"[{name}] done: {json.dumps(rec)}", flush=True)
+    W.save_params(os.path.join(args.out, f"walker_{name.replace(':', '_')}.json"), best,
+                  **provenance(args, name, args.seed, dict(tuning=rec)))
+    b = best
+    with open(os.path.join(args.out, "resume.json"), "w") as f:
+      # An unfinished stage restarts (CMA-ES from its best) on resume; a finished one is skipped.
+      json.dump(dict(stage=si + 1 if rec["reached"] else si, generation=-1, best_reflex=np.asarray(b.reflex).tolist(),
+                     best_init=np.asarray(b.init).tolist()), f)
+    if not rec["reached"]:
+      print(f"[{name}] did not reach its bar; stopping here", flush=True)
+      break
+    if time.time() - t_start > args.time_budget:
+      print("time budget spent", flush=True)
+      break
+  with open(os.path.join(args.out, "summary.json"), "a") as f:
+    f.write(json.dumps(summary) + "\n")
+  print("summary", json.dumps(summary), flush=True)
+
+
+# ---- evaluation against the issue's bars -----------------------------------------------------
+class GaitRecorder:
+  """Per-walker heel strikes, toe-offs and foot positions of both legs, from walker sensors."""
+
+  def __init__(self, tm: C.TuningModel, n: int):
+    self.idx = tm.sensors
+    self.n = n
+    self.prev = None
+    self.min_stride = 0.3
+    self.hs = [[[] for _ in range(n)] for _ in range(2)]   # (time, foot_x[this], foot_x[other])
+    self.to = [[[] for _ in range(n)] for _ in range(2)]
+
+  def __call__(self, t, sd, state, ctrl, alive):
+    idx = self.idx
+    load = np.stack([(sd[:, idx.heel[i]] + sd[:, idx.toe[i]]) / idx.total_weight for i in range(2)], 1)
+    contact = load > W.CONTACT_LOAD
+    fx = np.stack([sd[:, idx.foot_x[i]] for i in range(2)], 1)
+    if self.prev is not None:
+      for i in range(2):
+        for w in np.nonzero(contact[:, i] & ~self.prev[:, i] & alive)[0]:
+          if self.hs[i][w] and t - self.hs[i][w][-1][0] < self.min_stride:
+            continue  # contact chatter, not a new step
+          self.hs[i][w].append((t, fx[w, i], fx[w, 1 - i]))
+        for w in np.nonzero(~contact[:, i] & self.prev[:, i] & alive)[0]:
+          self.to[i][w].append(t)
+    self.prev = contact
+
+  def metrics(self, w: int, skip: int = 3):
+    """Stride time per leg, stance fraction per leg, step lengths per leg for walker w."""
+    out = {}
+    for i in range(2):
+      hs = np.array([h[0] for h in self.hs[i][w]])[skip:]
+      to = np.array(self.to[i][w])
+      stride = np.diff(hs)
+      stance = []
+      for a, b in zip(hs[:-1], hs[1:]):
+        t_off = to[(to > a) & (to < b)]
+        if len(t_off):
+          stance.append((t_off[0] - a) / (b - a))
+      out[f"stride_{i}"] = stride
+      out[f"stance_{i}"] = np.array(stance)
+      out[f"step_{i}"] = np.array([h[1] - h[2] for h in self.hs[i][w]])[skip:]
+    return out
+
+
+def evaluate_bar(tm: C.TuningModel, params: W.WalkerParams, n: int, strides: int, duration: float,
+                 offsets, seed: int, threads, control_dt: float, knee_walkers: int = 4):
+  """``n`` walkers from perturbed starts (joint angles sd 0.02 rad, pelvis speed +-5 %): how many
+  walk ``strides`` strides (spring-side / right heel strikes) without falling, and gait metrics."""
+  rng = np.random.default_rng(seed)
+  states = C.initial_states(tm, params, rng, n, joint_sd=0.02, speed_frac=0.05)
+  batched = W.WalkerParams(np.broadcast_to(np.asarray(params.reflex), (n, 2, W.N_REFLEX)),
+                           np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)))
+  runner = C.BatchRunner(tm, C.RolloutConfig(duration=duration, control_dt=control_dt), nthread=threads)
+  rec = GaitRecorder(tm, n)
+  t0 = time.time()
+  r = runner.run(batched, states, offsets=offsets, on_step=rec)
+  wall = time.time() - t0
+  leg = tm.spring_side if tm.spring_side >= 0 else 0
+  n_strides = np.array([max(len(rec.hs[leg][w]) - 1, 0) for w in range(n)])
+  walked = (n_strides >= strides) | ((~r.fell) & (n_strides >= strides))
+  walked_ok = n_strides >= strides
+  ms = [rec.metrics(w) for w in range(n)]
+  cat = lambda k: np.concatenate([m[k] for m in ms if len(m[k])]) if any(len(m[k]) for m in ms) else np.zeros(0)
+  speed = r.distance / np.maximum(r.time_alive, 1e-3)
+  step_p, step_o = cat(f"step_{leg}"), cat(f"step_{1 - leg}")
+  sl_p, sl_o = float(np.mean(step_p)) if len(step_p) else float("nan"), float(np.mean(step_o)) if len(step_o) else float("nan")
+  res = dict(
+      walkers=n, strides_required=strides, walked_fraction=float(np.mean(walked_ok)),
+      fell_fraction=float(np.mean(r.fell)), median_strides=float(np.median(n_strides)),
+      speed_mean=float(np.mean(speed[walked_ok])) if walked_ok.any() else float(np.mean(speed)),
+      speed_sd=float(np.std(speed[walked_ok])) if walked_ok.any() else float(np.std(speed)),
+      speed_in_band_fraction=float(np.mean(walked_ok & (speed >= 0.9) & (speed <= 1.4))),
+      stride_time_mean=[float(np.mean(cat(f"stride_{i}"))) if len(cat(f"stride_{i}")) else None for i in range(2)],
+      stride_time_sd=[float(np.std(cat(f"stride_{i}"))) if len(cat(f"stride_{i}")) else None for i in range(2)],
+      stance_fraction=[float(np.mean(cat(f"stance_{i}"))) if len(cat(f"stance_{i}")) else None for i in range(2)],
+      step_length=[sl_p, sl_o],
+      step_length_asymmetry_pct=float(200 * (sl_p - sl_o) / (sl_p + sl_o)),
+      legs_order="[spring/right side, other side]" if leg == 0 else "[left, right]",
+      wall_s=round(wall, 1), physics_steps_per_s=float(np.sum(r.time_alive) / tm.model.opt.timestep / wall))
+  # Knee reaction peaks (BW) and offset-load relation on a few walkers, from sensors.read_mujoco.
+  k = min(knee_walkers, n)
+  if k > 0:
+    runner_k = C.BatchRunner(tm, C.RolloutConfig(duration=min(duration, 20.0), control_dt=control_dt),
+                             nthread=threads)
+    sub = W.WalkerParams(batched.reflex[:k], batched.init[:k])
+    rk = runner_k.run(sub, states[:k], offsets=offsets, log=True)
+    from mpipjax.sim import demos as D
+    bw = tm.sensors.total_weight
+    peaks = {0: [], 1: []}
+    for w in range(k):
+      T = int(rk.time_alive[w] / control_dt)
+      ch, chans = D.channel_samples(tm, rk.log["state"][w, :T], rk.log["ctrl"][w, :T])
+      names = [c[0] for c in chans]
+      kr = np.stack([ch[:, names.index(f"knee_reaction_vertical_{s}")] for s in M.SIDES], 1)
+      strikes = []
+      for t in rk.strike_times[w]:
+        if not strikes or t - strikes[-1] * control_dt >= 0.3:  # debounce contact chatter
+          strikes.append(int(round(t / control_dt)))
+      for a, b in zip(strikes[1:-1], strikes[2:]):
+        for s in range(2):
+          peaks[s].append(kr[a:b, s].max() / bw)
+    res["knee_reaction_peak_bw"] = [float(np.mean(peaks[0])) if peaks[0] else None,
+                                    float(np.mean(peaks[1])) if peaks[1] else None]
+    res["knee_reaction_legs"] = "[r, l]"
+  return res
+
+
+def model_sides():
+  return M.SIDES
+
+
+def evaluate_main(argv):
+  ap = argparse.ArgumentParser(description="evaluate a walker against the issue's bars")
+  ap.add_argument("--params", required=True)
+  ap.add_argument("--model", choices=("intact", "amputee"), required=True)
+  ap.add_argument("--offsets", choices=("none", "training"), default="none")
+  ap.add_argument("--walkers", type=int, default=256)
+  ap.add_argument("--strides", type=int, default=60)
+  ap.add_argument("--duration", type=float, default=80.0)
+  ap.add_argument("--threads", type=int, default=None)
+  ap.add_argument("--timestep", type=float, default=0.002)
+  ap.add_argument("--control-dt", type=float, default=0.01)
+  ap.add_argument("--stiffness", type=float, default=225.0)
+  ap.add_argument("--qp-amplitude", type=float, default=0.1)
+  ap.add_argument("--random-offset", type=float, default=0.05)
+  ap.add_argument("--knee-walkers", type=int, default=4)
+  ap.add_argument("--seed", type=int, default=123)
+  ap.add_argument("--out", default=None)
+  args = ap.parse_args(argv)
+  jax.config.update("jax_platforms", "cpu")
+  params = load_start(args.params)
+  tm = C.tuning_model(M.ModelConfig(variant=args.model, visual_meshes=False, timestep=args.timestep,
+                                    ankle_stiffness=args.stiffness))
+  offsets = None
+  if args.offsets == "training":
+    offsets = C.StrideOffsetPolicy(quasi_passive=args.qp_amplitude, random=args.random_offset,
+                                   seed=args.seed, control_dt=args.control_dt)
+  res = evaluate_bar(tm, params, args.walkers, args.strides, args.duration, offsets, args.seed,
+                     args.threads, args.control_dt, args.knee_walkers)
+  res.update(params=args.params, model=args.model, offsets=args.offsets, mujoco=mujoco.__version__,
+             command=" ".join(shlex.quote(a) for a in sys.argv))
+  print(json.dumps(res), flush=True)
+  if args.out:
+    with open(args.out, "a") as f:
+      f.write(json.dumps(res) + "\n")
+  return res
+
+
+if __name__ == "__main__":
+  if len(sys.argv) > 1 and sys.argv[1] == "evaluate":
+    evaluate_main(sys.argv[2:])
+  else:
+    main()

@@ -1,0 +1,199 @@
+"""Training demonstrations as the paper made them: the reflex walker on the amputee model with the
+quasi-passive prosthesis plus low-frequency random offsets, segmented into strides.
+
+The prosthesis (``continuation.StrideOffsetPolicy``) sets the spring offset
+
+    theta_ref(t) = clip(A_qp c(phi(t)) + r_k, lo, hi),   r_k ~ U(-A_r, A_r) resampled per stride,
+
+an intact-ankle-like push-off bump over the gait phase ``phi`` plus a per-stride random offset.
+Strides run from one prosthetic heel strike to the next; each becomes one demonstration (a
+``(T_n, D)`` array at the control rate) with every channel of :mod:`mpipjax.sim.sensors`
+(observed: foot forces, thigh angles and rates, prosthesis ankle; control: the offset; latent:
+knee reaction / contact forces and moments, muscle forces and the paper's groups...).
+
+The walker reacts to the offsets only through its sensory feedback (foot load, joint angles,
+trunk pitch); :func:`offset_load_correlation` measures how much the offset moves the loads that
+follow, which is what MPIP needs to learn.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mpipjax import data as data_lib
+from mpipjax.sim import continuation as C
+from mpipjax.sim import model as model_lib
+from mpipjax.sim import sensors as sensors_lib
+from mpipjax.sim import walker as walker_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class SimulateConfig:
+  """What ``simulate`` runs.
+
+  params: name of a committed walker set (``mpipjax/data/walker_<name>.json``).
+  walkers: parallel walkers (each from a perturbed start: joint sd 0.02 rad, speed +-5 %).
+  duration: simulated seconds per walker.
+  quasi_passive: amplitude A_qp of the push-off offset curve (rad).
+  random_offset: half-width A_r of the per-stride random offset (rad).
+  skip_strides: strides dropped at the start of each walker (start-up transient).
+  min_stride, max_stride: strides outside this duration (s) are dropped (contact chatter, stumbles).
+  seed: random seed (starts and offsets).
+  threads: MuJoCo threads (None: all cores).
+  out: NPZ path to write (None: don't write).
+  """
+
+  params: str = "amputee"
+  walkers: int = 8
+  duration: float = 30.0
+  quasi_passive: float = 0.1
+  random_offset: float = 0.05
+  skip_strides: int = 2
+  min_stride: float = 0.4
+  max_stride: float = 2.0
+  seed: int = 0
+  threads: int | None = None
+  out: str | None = None
+
+  def __post_init__(self):
+    if not (isinstance(self.walkers, int) and self.walkers >= 1):
+      raise ValueError(f"walkers: must be an int >= 1, got {self.walkers!r}")
+    if not (self.duration > 0):
+      raise ValueError(f"duration: must be > 0 s, got {self.duration!r}")
+    for name in ("quasi_passive", "random_offset"):
+      if not (getattr(self, name) >= 0):
+        raise ValueError(f"{name}: must be >= 0 rad, got {getattr(self, name)!r}")
+    if not (0 < self.min_stride < self.max_stride):
+      raise ValueError(
+          f"min_stride, max_stride: need 0 < min_stride < max_stride, got "
+          f"{self.min_stride!r}, {self.max_stride!r}")
+    if self.skip_strides < 0:
+      raise ValueError(f"skip_strides: must be >= 0, got {self.skip_strides!r}")
+
+
+def model_config_for(meta: dict) -> model_lib.ModelConfig:
+  """The amputee ModelConfig a committed walker set was tuned on (from its metadata)."""
+  return model_lib.ModelConfig(
+      variant="amputee", visual_meshes=False, timestep=float(meta.get("timestep", 0.002)),
+      ankle_stiffness=float(meta.get("ankle_stiffness", 225.0)),
+      prosthesis_side=meta.get("prosthesis_side", "r"))
+
+
+def channel_samples(tm: C.TuningModel, states: np.ndarray, ctrls: np.ndarray) -> tuple[np.ndarray, tuple]:
+  """All :mod:`sensors` channels for physics states (T, nstate) with ctrl (T, nu): (T, D), channels."""
+  m = tm.model
+  slay = sensors_lib.sensor_layout(m, tm.model_config)
+  d = mujoco.MjData(m)
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  inputs = []
+  for s, u in zip(states, ctrls):
+    mujoco.mj_setState(m, d, s, spec)
+    d.ctrl[:] = u
+    mujoco.mj_forward(m, d)
+    inputs.append(sensors_lib.inputs_from_mujoco(m, d, slay))
+  batch = jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *inputs)
+  out = jax.jit(jax.vmap(lambda x: sensors_lib.compute(x, slay)))(batch)
+  return np.asarray(out, np.float64), sensors_lib.channels(slay)
+
+
+def _stride_bounds(strike_times, t_end, cfg: SimulateConfig, control_dt: float):
+  """(start, stop) sample indices of clean strides from one walker's prosthetic heel strikes."""
+  strikes = []
+  for t in strike_times:
+    if not strikes or t - strikes[-1] >= 0.3:  # debounce contact chatter
+      strikes.append(t)
+  out = []
+  for a, b in zip(strikes[cfg.skip_strides:], strikes[cfg.skip_strides + 1:]):
+    if b > t_end - 0.5:
+      break
+    if cfg.min_stride <= b - a <= cfg.max_stride:
+      out.append((int(round(a / control_dt)), int(round(b / control_dt))))
+  return out
+
+
+def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstrations:
+  """Run the training prosthesis on the amputee walker and return strides as Demonstrations.
+
+  Raises:
+    ValueError: on a bad config or if fewer than 2 clean strides came out.
+  """
+  if not isinstance(config, SimulateConfig):
+    raise ValueError(f"config: expected a SimulateConfig, got {type(config).__name__}")
+  params, meta = walker_lib.load_params(config.params)
+  if meta.get("model") != "amputee":
+    raise ValueError(f"params: set {config.params!r} was tuned on {meta.get('model')!r}, "
+                     "demonstrations need an amputee walker")
+  control_dt = float(meta.get("control_dt", 0.01))
+  tm = C.tuning_model(model_config_for(meta))
+  n = config.walkers
+  rng = np.random.default_rng(config.seed)
+  batched = walker_lib.WalkerParams(
+      np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
+      np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)))
+  states = C.initial_states(tm, batched, rng, n, joint_sd=0.02, speed_frac=0.05)
+  policy = C.StrideOffsetPolicy(quasi_passive=config.quasi_passive, random=config.random_offset,
+                                bounds=tm.model_config.offset_bounds, control_dt=control_dt,
+                                seed=config.seed + 1)
+  runner = C.BatchRunner(tm, C.RolloutConfig(duration=config.duration, control_dt=control_dt),
+                         nthread=config.threads)
+  res = runner.run(batched, states, offsets=policy, log=True)
+  trajs = []
+  channels = None
+  for w in range(n):
+    bounds = _stride_bounds(res.strike_times[w], res.time_alive[w], config, control_dt)
+    if not bounds:
+      continue
+    lo, hi = bounds[0][0], bounds[-1][1]
+    samples, channels = channel_samples(tm, res.log["state"][w, lo:hi + 1],
+                                        res.log["ctrl"][w, lo:hi + 1])
+    for a, b in bounds:
+      trajs.append(samples[a - lo:b - lo])
+  if len(trajs) < 2:
+    raise ValueError(
+        f"config: only {len(trajs)} clean strides from {n} walkers over {config.duration} s "
+        f"(time alive {np.round(res.time_alive, 1).tolist()}); the walker set "
+        f"{config.params!r} does not walk well enough for demonstrations")
+  schema = data_lib.Schema(tuple(data_lib.Channel(*c) for c in channels))
+  demos = data_lib.Demonstrations(schema, tuple(trajs), 1.0 / control_dt)
+  if config.out:
+    demos.save_npz(config.out)
+    with open(os.path.splitext(config.out)[0] + ".json", "w") as f:
+      json.dump(dict(config=dataclasses.asdict(config), walker=meta.get("name", config.params),
+                     walker_results=meta.get("results"), strides=len(trajs),
+                     time_alive=np.round(res.time_alive, 2).tolist(),
+                     correlation=offset_load_correlation(demos)), f, indent=1)
+  return demos
+
+
+def offset_load_correlation(demos: data_lib.Demonstrations, side: str = "r") -> dict:
+  """Across strides: Pearson correlation of the stride's mean offset with the loads in it.
+
+  Loads: peak vertical knee reaction of each knee, peak knee contact force, and the peak of the
+  summed six paper muscle groups on the prosthetic side. Returns {load name: r} and the count.
+  """
+  names = demos.schema.names
+  other = "l" if side == "r" else "r"
+  off = np.array([np.mean(a[:, names.index("prosthesis_offset")]) for a in demos.trajectories])
+  loads = {
+      f"knee_reaction_peak_{side}": f"knee_reaction_vertical_{side}",
+      f"knee_reaction_peak_{other}": f"knee_reaction_vertical_{other}",
+      f"knee_contact_peak_{side}": f"knee_contact_vertical_{side}",
+      f"knee_contact_peak_{other}": f"knee_contact_vertical_{other}",
+  }
+  out = {"strides": int(len(off)), "offset_sd": float(np.std(off))}
+  for key, ch in loads.items():
+    peak = np.array([np.max(a[:, names.index(ch)]) for a in demos.trajectories])
+    out[key] = float(np.corrcoef(off, peak)[0, 1]) if np.std(off) > 0 and np.std(peak) > 0 else None
+  groups = [i for i, nm in enumerate(names) if nm.startswith("group_") and nm.endswith(f"_{side}")]
+  if groups:
+    peak = np.array([np.max(a[:, groups].sum(1)) for a in demos.trajectories])
+    out[f"muscle_groups_peak_{side}"] = (float(np.corrcoef(off, peak)[0, 1])
+                                         if np.std(off) > 0 and np.std(peak) > 0 else None)
+  return out

@@ -1,0 +1,60 @@
+"""Tests of the training-data pipeline and its prosthesis policy."""
+
+import numpy as np
+import pytest
+
+from mpipjax import data as data_lib
+from mpipjax.sim import continuation as C
+from mpipjax.sim import demos as D
+
+
+def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
+  pol = C.StrideOffsetPolicy(quasi_passive=0.15, random=0.1, bounds=(-0.2, 0.2), seed=3)
+  pol.reset(3)
+  none = np.zeros(3, bool)
+  first = pol(0.0, none)
+  assert np.allclose(pol(0.05, none), first)          # no strike: the random part is held
+  vals = [first]
+  for k in range(1, 400):
+    strike = np.array([k % 110 == 0, False, k % 90 == 0])
+    vals.append(pol(k * 0.01, strike))
+  vals = np.array(vals)
+  assert vals.min() >= -0.2 and vals.max() <= 0.2
+  # Walker 1 never strikes: its offset never changes; walkers 0 and 2 see new offsets.
+  assert np.ptp(vals[:, 1]) == 0.0
+  assert np.ptp(vals[:, 0]) > 0.01 and np.ptp(vals[:, 2]) > 0.01
+  with pytest.raises(ValueError, match="random"):
+    C.StrideOffsetPolicy(random=-1.0)
+
+
+def test_simulate_config_rejects_bad_values():
+  with pytest.raises(ValueError, match="walkers"):
+    D.SimulateConfig(walkers=0)
+  with pytest.raises(ValueError, match="min_stride"):
+    D.SimulateConfig(min_stride=2.5)
+  with pytest.raises(ValueError, match="config"):
+    D.simulate("amputee")
+
+
+def test_simulate_writes_valid_demonstrations(tmp_path):
+  out = tmp_path / "demos.npz"
+  cfg = D.SimulateConfig(params="amputee", walkers=2, duration=9.0, threads=1, out=str(out),
+                         skip_strides=1, seed=1)
+  demos = D.simulate(cfg)
+  back = data_lib.Demonstrations.load_npz(out)
+  assert len(back) == len(demos) >= 2
+  assert back.schema == demos.schema
+  names = back.schema.names
+  for g in ("observed", "latent", "control"):
+    assert back.schema.group_indices(g)
+  assert back.sample_rate == 100.0
+  # Strides are 0.4-2 s, start at a prosthetic heel strike (the prosthetic foot loaded early on).
+  heel = names.index("heel_force_r")
+  toe = names.index("toe_force_r")
+  off = names.index("prosthesis_offset")
+  for a in back.trajectories:
+    assert 40 <= a.shape[0] <= 200
+    assert np.all(np.isfinite(a))
+    assert a[:5, heel].max() + a[:5, toe].max() > 50.0
+    assert np.all(np.abs(a[:, off]) <= 0.2 + 1e-9)
+  assert (tmp_path / "demos.json").exists()
