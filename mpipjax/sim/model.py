@@ -573,7 +573,10 @@ def _rotate_inv(quat: np.ndarray, v: np.ndarray) -> list[float]:
 
 def build_model(config: ModelConfig = ModelConfig()) -> mujoco.MjModel:
     """Compile :func:`build_spec` (``config``) into an ``MjModel``."""
-    return build_spec(config).compile()
+    spec = build_spec(config)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*empty prefix.*")
+        return spec.compile()
 
 
 def save_xml(config: ModelConfig, path: str) -> str:
@@ -582,8 +585,10 @@ def save_xml(config: ModelConfig, path: str) -> str:
     Mesh files are referenced by absolute path into the installed ``myo_sim`` package.
     """
     spec = build_spec(config)
-    spec.compile()
-    xml = _name_nested_defaults(spec.to_xml())
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*empty prefix.*")
+        spec.compile()
+        xml = _name_nested_defaults(spec.to_xml())
     with open(path, "w") as f:
         f.write(xml)
     return xml
