@@ -1,0 +1,22 @@
+"""Biomechanics: gait events, stride segmentation, Newton–Euler inverse dynamics."""
+
+from mpipjax.biomech import events, inverse_dynamics, strides
+from mpipjax.biomech.events import GaitEvents, detect, gait_events
+from mpipjax.biomech.inverse_dynamics import JointLoads, foot_shank, kinematics, segments
+from mpipjax.biomech.strides import Strides, resample, segment
+
+__all__ = [
+  "events",
+  "inverse_dynamics",
+  "strides",
+  "GaitEvents",
+  "detect",
+  "gait_events",
+  "JointLoads",
+  "foot_shank",
+  "kinematics",
+  "segments",
+  "Strides",
+  "resample",
+  "segment",
+]
