@@ -133,9 +133,19 @@ def evaluate(stage: Stage, xs: np.ndarray, args, gen_seed: int):
   if stage.offsets:
     # Odd rollouts see the training prosthesis, even ones the passive one (offset 0).
     offsets = MaskedPolicy(stage.offsets(gen_seed), (np.arange(P * K) % K) % 2 == 1)
-  r = stage.runner.run(params, states, offsets=offsets)
   T = args.duration
-  v = r.distance / np.maximum(r.time_alive, 0.5)
+  qx = 1 + stage.tm.layout.root_x_qpos
+  x_half = states[:, qx].copy()
+
+  def at_half(t, sd, state, ctrl, alive):
+    if abs(t - 0.5 * T) < 0.5 * args.control_dt:
+      x_half[:] = state[:, qx]
+
+  r = stage.runner.run(params, states, offsets=offsets, on_step=at_half)
+  # Speed: steady state (the second half) for walkers that survive, average before a fall
+  # otherwise, so the start-up momentum does not count.
+  v = np.where(r.time_alive >= T - 1e-6, (states[:, qx] + r.distance - x_half) / (0.5 * T),
+               r.distance / np.maximum(r.time_alive, 0.5))
   vc, w = 0.5 * (args.v_lo + args.v_hi), 0.5 * (args.v_hi - args.v_lo)
   strides_per_s = r.strikes / np.maximum(r.time_alive, 0.5)
   cost = (100 * (1 - r.time_alive / T) + 20 * (1 - np.clip(r.distance / (args.v_lo * T), 0, 1))

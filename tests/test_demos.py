@@ -9,7 +9,7 @@ from mpipjax.sim import demos as D
 
 
 def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
-  pol = C.StrideOffsetPolicy(quasi_passive=0.15, random=0.1, bounds=(-0.2, 0.2), seed=3)
+  pol = C.StrideOffsetPolicy(quasi_passive=0.0, random=0.1, bounds=(-0.2, 0.2), seed=3)
   pol.reset(3)
   none = np.zeros(3, bool)
   first = pol(0.0, none)
@@ -19,12 +19,24 @@ def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
     strike = np.array([k % 110 == 0, False, k % 90 == 0])
     vals.append(pol(k * 0.01, strike))
   vals = np.array(vals)
-  assert vals.min() >= -0.2 and vals.max() <= 0.2
-  # Walker 1 never strikes: its offset never changes; walkers 0 and 2 see new offsets.
+  assert vals.min() >= -0.1 and vals.max() <= 0.1
+  # Walker 1 never strikes: its offset never changes; walkers 0 and 2 get new offsets per stride.
   assert np.ptp(vals[:, 1]) == 0.0
-  assert np.ptp(vals[:, 0]) > 0.01 and np.ptp(vals[:, 2]) > 0.01
+  assert len(np.unique(vals[:, 0])) == 1 + 399 // 110
+  assert len(np.unique(vals[:, 2])) == 1 + 399 // 90
   with pytest.raises(ValueError, match="random"):
     C.StrideOffsetPolicy(random=-1.0)
+
+
+def test_quasi_passive_curve_pushes_off_in_late_stance():
+  pol = C.StrideOffsetPolicy(quasi_passive=0.15, random=0.0, bounds=(-0.2, 0.2), first_stride=1.0)
+  pol.reset(1)
+  pol(0.0, np.array([True]))
+  offs = np.array([pol(k * 0.01, np.array([False]))[0] for k in range(1, 100)])
+  # Plantarflexed offset (negative) peaking at half the stride, ~0 early in stance and in swing.
+  assert np.argmin(offs) + 1 == 50
+  assert offs.min() == pytest.approx(-0.15, abs=1e-3)
+  assert abs(offs[5]) < 1e-3 and abs(offs[90]) < 1e-3
 
 
 def test_simulate_config_rejects_bad_values():
