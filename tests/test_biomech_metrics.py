@@ -16,9 +16,9 @@ BW = MASS * 9.81
 
 def _strides(bounds, n_pad=0):
   start = [a for a, _ in bounds] + [0] * n_pad
-  end = [b for _, b in bounds] + [0] * n_pad
+  stop = [b for _, b in bounds] + [0] * n_pad
   valid = [True] * len(bounds) + [False] * n_pad
-  return mt.Strides(jnp.array(start), jnp.array(end), jnp.array(valid))
+  return mt.StrideWindows(jnp.array(start), jnp.array(stop), jnp.array(valid))
 
 
 def _triangle(n_time, i0, i1, i2, peak):
@@ -101,7 +101,7 @@ def test_speed_stance_time_and_symmetry(x64):
   grf[150:216, 0] = 700.0  # 66 of 110
   grf[95:145, 1] = 700.0  # left loaded 50 of 100
   grf[200:255, 1] = 700.0  # 55 of 110
-  st = np.asarray(mt.stance_time(grf, s, DT))
+  st = np.asarray(mt.stance_time(grf > 20.0, s, DT))
   np.testing.assert_allclose(st, [[0.6, 0.5], [0.66, 0.55]], rtol=1e-12)
   si = np.asarray(mt.symmetry_index(st[:, 0], st[:, 1]))
   np.testing.assert_allclose(si, [2 * 0.1 / 1.1, 2 * 0.11 / 1.21], rtol=1e-12)
@@ -120,7 +120,7 @@ def test_step_lengths_from_footfalls(x64):
   grf_l = np.zeros(n_time)
   grf_l[50:90] = 500.0
   s = _strides([(0, 100), (100, 200)])
-  ref, other, found = mt.step_lengths(xr, xl, grf_l, s)
+  ref, other, found = mt.step_lengths(xr, xl, grf_l > 20.0, s)
   np.testing.assert_allclose(ref, [0.7, 0.0], atol=1e-12)
   np.testing.assert_allclose(other, [0.6, 0.0], atol=1e-12)
   np.testing.assert_array_equal(found, [True, False])
@@ -136,11 +136,25 @@ def test_falls_and_fall_index():
   assert int(mt.first_fall_index(z, 0.1)) == -1
 
 
-def test_strides_from_heel_strikes():
-  s = mt.strides_from_heel_strikes(jnp.array([3, 110, 221, 999, 999]), 3)
+def test_windows_from_heel_strikes():
+  s = mt.windows_from_heel_strikes(jnp.array([3, 110, 221, 999, 999]), 3)
   np.testing.assert_array_equal(s.start[:2], [3, 110])
-  np.testing.assert_array_equal(s.end[:2], [110, 221])
+  np.testing.assert_array_equal(s.stop[:2], [110, 221])
   np.testing.assert_array_equal(s.valid, [True, True, False, False])
+
+
+def test_windows_from_events_mask_and_alive():
+  hs = np.zeros(400, bool)
+  hs[[5, 115, 228, 340]] = True
+  alive = np.arange(400) < 300  # fell at sample 300: the stride closing at 340 is excluded
+  w = jax.jit(mt.windows_from_events, static_argnames="max_strides")(
+    jnp.asarray(hs), max_strides=5, alive=jnp.asarray(alive))
+  np.testing.assert_array_equal(w.start[:3], [5, 115, 228])
+  np.testing.assert_array_equal(w.stop[:3], [115, 228, 340])
+  np.testing.assert_array_equal(w.valid, [True, True, False, False, False])
+  w2 = mt.windows_from_events(jnp.asarray(hs), max_strides=2)  # later strides dropped
+  np.testing.assert_array_equal(w2.valid, [True, True])
+  np.testing.assert_array_equal(w2.stop, [115, 228])
 
 
 # ------------------------------------------------------------------------------------------
@@ -221,6 +235,10 @@ def test_stride_metrics_match_the_single_metrics(x64):
   np.testing.assert_allclose(m.step_length_r[1:3], 0.65, atol=1e-12)
   np.testing.assert_allclose(m.step_length_l[1:3], 0.65, atol=1e-12)
   np.testing.assert_allclose(m.step_length_symmetry[1:3], 0.0, atol=1e-12)
+  # an explicit contact mask equal to the default threshold gives the same metrics
+  mc = mt.stride_metrics(sig, s, DT, MASS, contact=np.asarray(sig.grf_vertical) > 20.0)
+  jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b), mc, m)
+  np.testing.assert_allclose(m.stance_time_r[:3], m.stance_time_l[:3], atol=0.011)  # same duty
   # the left side as prosthesis swaps the roles
   ml = mt.stride_metrics(sig, s, DT, MASS, prosthesis_side="l")
   np.testing.assert_allclose(ml.prosthetic_grf_impulse,
@@ -254,7 +272,8 @@ def test_stride_metrics_jit_equals_nojit_and_vmap_equals_loop():
 def test_gait_signals_from_sensor_channel_names():
   groups = ("hamstrings", "bifemsh", "vasti", "rectfem", "iliopsoas", "glutmax")
   names = (["heel_force_r", "toe_force_r", "heel_force_l", "toe_force_l", "prosthesis_ankle_angle"]
-           + [f"{c}_{s}" for s in "rl" for c in ("knee_reaction_vertical", "grf_z", "cop_x")]
+           + [f"{c}_{s}" for s in "rl"
+              for c in ("knee_reaction_vertical", "knee_contact_vertical", "grf_z", "cop_x")]
            + ["prosthesis_torque"] + [f"group_{g}_{s}" for s in "rl" for g in groups]
            + ["pelvis_x", "pelvis_z"])
   values = np.arange(7 * len(names), dtype=float).reshape(7, len(names))
@@ -266,6 +285,8 @@ def test_gait_signals_from_sensor_channel_names():
   np.testing.assert_array_equal(sig.foot_x[:, 0], col("cop_x_r"))
   np.testing.assert_array_equal(sig.pelvis_x, col("pelvis_x"))
   assert sig.knee_adduction_moment is None
+  contact = mt.gait_signals(values, names, knee_force_channel="knee_contact_vertical")
+  np.testing.assert_array_equal(contact.knee_force_vertical[:, 0], col("knee_contact_vertical_r"))
   batched = mt.gait_signals(np.stack([values, values], 1), names)  # (T, B, C)
   assert batched.muscle_forces.shape == (7, 2, 2, 6)
   with pytest.raises(ValueError, match="grf_z_l"):

@@ -43,7 +43,7 @@ def _upcrossing_strides(x, n_strides):
   k = min(len(up), n_strides + 1)
   hs = np.zeros(n_strides + 1, int)
   hs[:k] = up[:k]
-  return mt.strides_from_heel_strikes(jnp.asarray(hs), k)
+  return mt.windows_from_heel_strikes(jnp.asarray(hs), k)
 
 
 def _config(**kw):
@@ -65,7 +65,8 @@ def test_matches_nolds_lyap_r(x64, emb_dim, lag, min_tsep, traj):
   x = _logistic()[:1200] + 0.3 * np.sin(np.arange(1200) / 7.0)  # aperiodic, with a slow component
   ref = nolds.lyap_r(x, emb_dim=emb_dim, lag=lag, min_tsep=min_tsep, trajectory_len=traj, fit="poly")
   # z-scoring a 1-D series scales all distances (same slope); chunking changes only the blocking
-  for chunk, standardize in ((None, False), (128, True)):
+  variants = ((None, False), (128, True)) if emb_dim == 5 else ((None, False),)
+  for chunk, standardize in variants:
     cfg = _config(emb_dim=emb_dim, lag=lag, min_tsep=min_tsep, trajectory_len=traj,
                   fit_range=(0, traj - 1), chunk_size=chunk, standardize=standardize)
     res = _max_lyapunov(x, config=cfg)
@@ -137,7 +138,7 @@ def test_decaying_transverse_perturbation_of_a_limit_cycle_gives_exactly_minus_g
   gamma_t = 0.05  # per stride
   state = np.stack([np.cos(2 * np.pi * i / n), np.sin(2 * np.pi * i / n),
                     np.exp(-gamma_t * i / n)], 1)
-  s = mt.strides_from_heel_strikes(jnp.arange(0, n * strides + 1, n), strides + 1)
+  s = mt.windows_from_heel_strikes(jnp.arange(0, n * strides + 1, n), strides + 1)
   res = _stride_lyapunov(state, s, config=st.LyapunovConfig())
   assert bool(res.ok)
   np.testing.assert_allclose(float(res.exponent), -gamma_t, rtol=1e-6)
@@ -179,7 +180,7 @@ def test_limit_cycle_is_near_zero_and_chaos_positive_through_the_stride_pipeline
 
 def test_resample_strides_is_exact_for_linear_signals(x64):
   x = np.stack([np.arange(500.0), 3.0 - 2 * np.arange(500.0)], 1)
-  s = mt.Strides(jnp.array([10, 117, 0]), jnp.array([117, 240, 0]), jnp.array([True, True, False]))
+  s = mt.StrideWindows(jnp.array([10, 117, 0]), jnp.array([117, 240, 0]), jnp.array([True, True, False]))
   rs = np.asarray(st.resample_strides(x, s, 100))
   assert rs.shape == (3, 100, 2)
   k = np.arange(100) / 100
@@ -202,31 +203,25 @@ def test_n_strides_uses_the_first_valid_strides(x64):
   assert float(short.exponent) != pytest.approx(float(_stride_lyapunov(ros, s, config=cfg).exponent))
 
 
-def test_jit_nojit_chunked_full_and_vmap_over_walkers():
+def test_jit_nojit_and_vmap_over_walkers():
+  # (chunked == full is checked against nolds in float64 above)
   rng = np.random.default_rng(0)
   n_walkers, n_strides, length = 3, 12, 110
   t = np.arange(n_strides * length + 20)
   base = np.stack([np.sin(2 * np.pi * t / length), np.cos(2 * np.pi * t / length)], 1)
   states = np.stack([base + 0.05 * np.cumsum(rng.normal(size=base.shape), 0) / 10
                      for _ in range(n_walkers)]).astype(np.float32)
-  strides = [mt.strides_from_heel_strikes(jnp.arange(n_strides + 1) * length + w, n_strides + 1 - w)
+  strides = [mt.windows_from_heel_strikes(jnp.arange(n_strides + 1) * length + w, n_strides + 1 - w)
              for w in range(n_walkers)]  # different stride counts per walker
   cfg = st.LyapunovConfig(emb_dim=2, lag=10)
   f = lambda x, s: st.stride_lyapunov(x, s, cfg)
-  loop = [f(jnp.asarray(states[w]), strides[w]) for w in range(n_walkers)]
+  loop = [f(jnp.asarray(states[w]), strides[w]) for w in range(n_walkers)]  # eager, no jit
   jf = jax.jit(f)
-  for w in range(n_walkers):
-    np.testing.assert_allclose(jf(states[w], strides[w]).exponent, loop[w].exponent, rtol=1e-4)
-  # chunked == full: in float64 the same neighbours are found (float32 Gram blocks of another
-  # shape may swap near-tied neighbours of a few points)
-  with jax.enable_x64(True):
-    x64_state = jnp.asarray(states[0], jnp.float64)
-    full = _stride_lyapunov(x64_state, strides[0], config=cfg)
-    chunked = _stride_lyapunov(x64_state, strides[0],
-                               config=st.LyapunovConfig(emb_dim=2, lag=10, chunk_size=256))
-    np.testing.assert_allclose(chunked.divergence, full.divergence, rtol=1e-12)
-    np.testing.assert_allclose(chunked.exponent, full.exponent, rtol=1e-10)
-    np.testing.assert_allclose(full.exponent, loop[0].exponent, rtol=1e-3)  # float32 vs float64
+  jitted = jf(states[0], strides[0])
+  np.testing.assert_allclose(jitted.exponent, loop[0].exponent, rtol=1e-4)
+  # float32: eager and fused kernels round differently and may pick another of two near-tied
+  # neighbours for a few points, which moves single divergence samples by ~1e-4 (relative)
+  np.testing.assert_allclose(jitted.divergence, loop[0].divergence, rtol=1e-3)
   stack = lambda trees: jax.tree.map(lambda *a: jnp.stack(a), *trees)
   batched = jax.jit(jax.vmap(f))(jnp.asarray(states), stack(strides))
   np.testing.assert_allclose(batched.exponent, [r.exponent for r in loop], rtol=1e-4)

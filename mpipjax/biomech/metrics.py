@@ -1,17 +1,17 @@
 """Per-stride gait metrics (DESIGN.md §6) as pure JAX functions, and their host-side summaries.
 
 Everything in the first part is a function of **one walker**: time-major arrays of a fixed-length
-recording sampled every ``dt`` seconds, and a :class:`Strides` of fixed length ``S`` that selects
+recording sampled every ``dt`` seconds, and a :class:`StrideWindows` of fixed length ``S`` that selects
 the strides by sample index (padded strides carry ``valid = False``). Batch over walkers with
 ``jax.vmap``; nothing recompiles as values change.
 
-A stride ``k`` spans the closed sample interval ``[start_k, end_k]`` (heel strike to the next heel
-strike of the same foot), ``t_k = (end_k - start_k) dt`` seconds. Integrals are trapezoidal::
+A stride ``k`` spans the closed sample interval ``[start_k, stop_k]`` (heel strike to the next heel
+strike of the same foot), ``t_k = (stop_k - start_k) dt`` seconds. Integrals are trapezoidal::
 
-    I_k[f] = dt * (sum_{t=start_k}^{end_k} f_t - (f_{start_k} + f_{end_k}) / 2)
+    I_k[f] = dt * (sum_{t=start_k}^{stop_k} f_t - (f_{start_k} + f_{stop_k}) / 2)
 
 which is exact for profiles that are linear between samples. Durations count the half-open
-``[start_k, end_k)`` samples. Entries of invalid strides are 0 (use ``valid``).
+``[start_k, stop_k)`` samples. Entries of invalid strides are 0 (use ``valid``).
 
 Metrics (SI units; sides ``r`` / ``l``; the prosthesis is on one side, ``prosthesis_side``):
 
@@ -26,16 +26,18 @@ Metrics (SI units; sides ``r`` / ``l``; the prosthesis is on one side, ``prosthe
   (hamstrings, biceps femoris short head, vasti, rectus femoris, iliopsoas, gluteus maximus).
 * prosthetic impulse: ``I[|tau|]`` of the prosthesis ankle torque (N·m·s), and ``I[max(F_z, 0)]``
   of the prosthetic foot's vertical ground reaction force (N·s).
-* peak heel / toe / knee force (body weights): ``max_{[start, end]} F / (m g)``.
+* peak heel / toe / knee force (body weights): ``max_{[start, stop]} F / (m g)``.
 * impact ankle angle (deg): the prosthesis ankle angle at the stride's opening heel strike
   (dorsiflexion positive, as the input).
-* walking speed (m/s): ``(x_pelvis[end] - x_pelvis[start]) / t_k``.
-* stance time (s): the time the foot is loaded (vertical GRF ``> contact_threshold``) within the
-  stride window (one gait cycle contains one stance of each foot).
+* walking speed (m/s): ``(x_pelvis[stop] - x_pelvis[start]) / t_k``.
+* stance time (s): the time the foot is in contact (by default vertical GRF ``> 20 N``) within the
+  stride window (one gait cycle holds one stance of each foot; in steady gait this equals the
+  stance duration, and it is defined for the contralateral foot whose stance straddles the
+  window's heel strikes).
 * step length (m): the forward distance between successive contralateral footfalls; the footfall
   position of a foot is its centre of pressure at its heel strike (first loaded sample).
-  ``step_ref = x_ref(end) - x_other(hs_other)``, ``step_other = x_other(hs_other) - x_ref(start)``
-  with ``hs_other`` the first contralateral heel strike in ``(start, end]``.
+  ``step_ref = x_ref(stop) - x_other(hs_other)``, ``step_other = x_other(hs_other) - x_ref(start)``
+  with ``hs_other`` the first contralateral heel strike in ``(start, stop]``.
 * symmetry index (dimensionless; x100 for percent): ``SI = 2 (R - L) / (R + L)``: 0 for a
   symmetric gait, positive when the right value is larger.
 * falls per 1000 strides: ``1000 * falls / strides``.
@@ -57,8 +59,9 @@ import numpy as np
 
 __all__ = [
   "SIDES",
-  "Strides",
-  "strides_from_heel_strikes",
+  "StrideWindows",
+  "windows_from_heel_strikes",
+  "windows_from_events",
   "MetricUnavailable",
   "PLANAR_MEDIAL_REASON",
   "stride_integral",
@@ -102,22 +105,25 @@ class MetricUnavailable(ValueError):
   """A metric the model cannot produce (e.g. the medial knee impulse of a planar model)."""
 
 
-class Strides(NamedTuple):
-  """Fixed-length stride windows of one recording (sample indices).
+class StrideWindows(NamedTuple):
+  """Fixed-length stride windows of one recording (sample indices; JAX, traced).
+
+  Unlike :class:`mpipjax.biomech.strides.Strides` (host-side, resampled cycles of the strides
+  that exist), these are ``S`` fixed slots of a padded recording, so metrics vmap over walkers.
 
   Attributes:
     start: Int[Array, "S"], sample of the heel strike opening each stride.
-    end: Int[Array, "S"], sample of the next heel strike of the same foot (closes the stride).
+    stop: Int[Array, "S"], sample of the next heel strike of the same foot (closes the stride).
     valid: Bool[Array, "S"], False for padding (and strides the caller excludes, e.g. a fall).
   """
 
   start: jnp.ndarray
-  end: jnp.ndarray
+  stop: jnp.ndarray
   valid: jnp.ndarray
 
 
-def strides_from_heel_strikes(heel_strikes, n_heel_strikes) -> Strides:
-  """Strides between consecutive heel strikes of one foot.
+def windows_from_heel_strikes(heel_strikes, n_heel_strikes) -> StrideWindows:
+  """Stride windows between consecutive heel strikes of one foot.
 
   Args:
     heel_strikes: Int[Array, "K"], heel-strike sample indices in time order; entries at and after
@@ -125,15 +131,37 @@ def strides_from_heel_strikes(heel_strikes, n_heel_strikes) -> Strides:
     n_heel_strikes: number of real heel strikes (may be traced).
 
   Returns:
-    ``K - 1`` strides; stride ``k`` is ``[hs_k, hs_{k+1}]``, valid iff ``k + 1 < n_heel_strikes``.
+    ``K - 1`` windows; window ``k`` is ``[hs_k, hs_{k+1}]``, valid iff ``k + 1 < n_heel_strikes``.
   """
   hs = jnp.asarray(heel_strikes)
   if hs.ndim != 1 or hs.shape[0] < 2:
     raise ValueError(f"heel_strikes: expected a (K,) index array with K >= 2, got {hs.shape}")
   valid = jnp.arange(hs.shape[0] - 1) + 1 < n_heel_strikes
   start = jnp.where(valid, hs[:-1], 0)
-  end = jnp.where(valid, hs[1:], 0)
-  return Strides(start.astype(jnp.int32), end.astype(jnp.int32), valid)
+  stop = jnp.where(valid, hs[1:], 0)
+  return StrideWindows(start.astype(jnp.int32), stop.astype(jnp.int32), valid)
+
+
+def windows_from_events(heel_strike, max_strides: int, alive=None) -> StrideWindows:
+  """Stride windows from a heel-strike mask (e.g. ``events.detect(...).heel_strike``), jittable.
+
+  Args:
+    heel_strike: Bool[Array, "T"], True at the heel strikes of the reference (prosthetic) foot.
+    max_strides: ``S``, the number of slots (static); later strides are dropped.
+    alive: optional Bool[Array, "T"] (``Recording.alive``): a stride is valid only if the walker
+      is alive at its closing heel strike (strides during or after a fall are excluded).
+
+  Returns:
+    :class:`StrideWindows` with ``S = max_strides`` slots.
+  """
+  hs_mask = jnp.asarray(heel_strike, bool)
+  if hs_mask.ndim != 1:
+    raise ValueError(f"heel_strike: expected a (T,) mask, got shape {hs_mask.shape}")
+  (idx,) = jnp.nonzero(hs_mask, size=max_strides + 1, fill_value=0)
+  w = windows_from_heel_strikes(idx, jnp.sum(hs_mask))
+  if alive is not None:
+    w = w._replace(valid=w.valid & jnp.asarray(alive, bool)[w.stop])
+  return w
 
 
 # ------------------------------------------------------------------------------------------
@@ -149,16 +177,17 @@ def _as_columns(name: str, x, n_time: int | None = None) -> jnp.ndarray:
   return x.reshape(x.shape[0], -1)
 
 
-def _check_strides(strides: Strides) -> Strides:
-  start, end, valid = (jnp.asarray(a) for a in strides)
-  if start.ndim != 1 or start.shape != end.shape or start.shape != valid.shape:
+def _check_strides(strides: StrideWindows) -> StrideWindows:
+  start, stop, valid = (jnp.asarray(a) for a in strides)
+  if start.ndim != 1 or start.shape != stop.shape or start.shape != valid.shape:
     raise ValueError(
-      f"strides: start, end and valid must be (S,) arrays of one shape, got "
-      f"{start.shape}, {end.shape}, {valid.shape}")
-  return Strides(start, end, valid.astype(bool))
+      f"strides: start, stop and valid must be (S,) arrays of one shape, got "
+      f"{start.shape}, {stop.shape}, {valid.shape}")
+  return StrideWindows(start, stop, valid.astype(bool))
 
 
-def _reduce(strides: Strides, dt, integrands=None, peaks=None, indicators=None):
+@jax.jit  # compiled once per shape even when called eagerly; inlined under an outer jit
+def _reduce(strides: StrideWindows, dt, integrands=None, peaks=None, indicators=None):
   """One pass over the strides: trapezoid integrals (S, Q), maxima (S, P), durations (S, R).
 
   Strides are processed one after another (``lax.map``) so memory stays O(T) per walker.
@@ -184,11 +213,11 @@ def _reduce(strides: Strides, dt, integrands=None, peaks=None, indicators=None):
       out.append(dt * (half_open @ indicators.astype(dtype)))
     return tuple(out)
 
-  res = jax.lax.map(one, (strides.start, strides.end))
+  res = jax.lax.map(one, (strides.start, strides.stop))
   return tuple(jnp.where(strides.valid[:, None], r, 0.0) for r in res)
 
 
-def stride_integral(signal, strides: Strides, dt) -> jnp.ndarray:
+def stride_integral(signal, strides: StrideWindows, dt) -> jnp.ndarray:
   """Trapezoidal integral of ``signal`` over each stride (units: signal unit × s).
 
   Args:
@@ -204,21 +233,21 @@ def stride_integral(signal, strides: Strides, dt) -> jnp.ndarray:
   return out[:, 0] if x.ndim == 1 else out
 
 
-def stride_peak(signal, strides: Strides) -> jnp.ndarray:
-  """Maximum of ``signal`` over each closed stride window ``[start, end]``; 0 for invalid strides."""
+def stride_peak(signal, strides: StrideWindows) -> jnp.ndarray:
+  """Maximum of ``signal`` over each closed stride window ``[start, stop]``; 0 for invalid strides."""
   x = jnp.asarray(signal)
   (out,) = _reduce(strides, 1.0, peaks=_as_columns("signal", x))
   return out[:, 0] if x.ndim == 1 else out
 
 
-def stride_duration(indicator, strides: Strides, dt) -> jnp.ndarray:
-  """Time (s) within each stride's ``[start, end)`` samples where ``indicator`` is true."""
+def stride_duration(indicator, strides: StrideWindows, dt) -> jnp.ndarray:
+  """Time (s) within each stride's ``[start, stop)`` samples where ``indicator`` is true."""
   x = jnp.asarray(indicator)
   (out,) = _reduce(strides, dt, indicators=_as_columns("indicator", x))
   return out[:, 0] if x.ndim == 1 else out
 
 
-def vertical_knee_impulse(knee_force_vertical, strides: Strides, dt) -> jnp.ndarray:
+def vertical_knee_impulse(knee_force_vertical, strides: StrideWindows, dt) -> jnp.ndarray:
   """Vertical knee impulse (N·s) per stride: ``∫ max(F, 0) dt``.
 
   Args:
@@ -231,7 +260,7 @@ def vertical_knee_impulse(knee_force_vertical, strides: Strides, dt) -> jnp.ndar
   return stride_integral(jnp.maximum(jnp.asarray(knee_force_vertical), 0.0), strides, dt)
 
 
-def medial_knee_impulse(knee_adduction_moment, strides: Strides, dt, *, planar: bool):
+def medial_knee_impulse(knee_adduction_moment, strides: StrideWindows, dt, *, planar: bool):
   """Medial (adduction) knee impulse (N·m·s) per stride: ``∫ max(M_add, 0) dt``.
 
   Args:
@@ -250,7 +279,7 @@ def medial_knee_impulse(knee_adduction_moment, strides: Strides, dt, *, planar: 
   return stride_integral(jnp.maximum(jnp.asarray(knee_adduction_moment), 0.0), strides, dt)
 
 
-def muscle_impulse(muscle_forces, strides: Strides, dt) -> jnp.ndarray:
+def muscle_impulse(muscle_forces, strides: StrideWindows, dt) -> jnp.ndarray:
   """Muscle impulse (N·s) per stride: ``∫ sum_g F_g dt``.
 
   Args:
@@ -264,23 +293,23 @@ def muscle_impulse(muscle_forces, strides: Strides, dt) -> jnp.ndarray:
   return stride_integral(jnp.sum(f, axis=1), strides, dt)
 
 
-def prosthetic_torque_impulse(ankle_torque, strides: Strides, dt) -> jnp.ndarray:
+def prosthetic_torque_impulse(ankle_torque, strides: StrideWindows, dt) -> jnp.ndarray:
   """Prosthetic torque impulse (N·m·s) per stride: ``∫ |tau| dt`` of the prosthesis ankle torque."""
   return stride_integral(jnp.abs(jnp.asarray(ankle_torque)), strides, dt)
 
 
-def prosthetic_grf_impulse(grf_vertical, strides: Strides, dt) -> jnp.ndarray:
+def prosthetic_grf_impulse(grf_vertical, strides: StrideWindows, dt) -> jnp.ndarray:
   """Prosthetic-foot vertical GRF impulse (N·s) per stride: ``∫ max(F_z, 0) dt`` (a contact
   force cannot pull; negative round-off contributes 0)."""
   return stride_integral(jnp.maximum(jnp.asarray(grf_vertical), 0.0), strides, dt)
 
 
-def peak_body_weights(force, strides: Strides, body_mass, gravity=GRAVITY) -> jnp.ndarray:
+def peak_body_weights(force, strides: StrideWindows, body_mass, gravity=GRAVITY) -> jnp.ndarray:
   """Peak force per stride in body weights: ``max F / (m g)`` (``force`` in N, mass in kg)."""
   return stride_peak(force, strides) / (jnp.asarray(body_mass) * gravity)
 
 
-def impact_ankle_angle(ankle_angle, strides: Strides) -> jnp.ndarray:
+def impact_ankle_angle(ankle_angle, strides: StrideWindows) -> jnp.ndarray:
   """Ankle angle (degrees) at each stride's opening heel strike; ``ankle_angle`` in rad
   (dorsiflexion positive). 0 for invalid strides."""
   strides = _check_strides(strides)
@@ -288,52 +317,54 @@ def impact_ankle_angle(ankle_angle, strides: Strides) -> jnp.ndarray:
   return jnp.where(strides.valid, jnp.rad2deg(a[strides.start]), 0.0)
 
 
-def walking_speed(pelvis_x, strides: Strides, dt) -> jnp.ndarray:
+def walking_speed(pelvis_x, strides: StrideWindows, dt) -> jnp.ndarray:
   """Mean forward speed (m/s) per stride from the pelvis's world ``x`` (m)."""
   strides = _check_strides(strides)
   x = jnp.asarray(pelvis_x)
-  duration = jnp.maximum(strides.end - strides.start, 1) * jnp.asarray(dt, x.dtype)
-  return jnp.where(strides.valid, (x[strides.end] - x[strides.start]) / duration, 0.0)
+  duration = jnp.maximum(strides.stop - strides.start, 1) * jnp.asarray(dt, x.dtype)
+  return jnp.where(strides.valid, (x[strides.stop] - x[strides.start]) / duration, 0.0)
 
 
-def stance_time(grf_vertical, strides: Strides, dt, contact_threshold=20.0) -> jnp.ndarray:
-  """Time (s) each foot is loaded (vertical GRF ``> contact_threshold`` N) within each stride.
+def stance_time(contact, strides: StrideWindows, dt) -> jnp.ndarray:
+  """Time (s) each foot is in contact within each stride's ``[start, stop)`` samples.
 
   Args:
-    grf_vertical: Float[Array, "T"] or Float[Array, "T 2"] (one column per foot), N.
+    contact: Bool[Array, "T"] or Bool[Array, "T 2"] (one column per foot), e.g.
+      ``grf_vertical > 20.0`` or ``events.detect(...).contact``.
+    strides: the stride windows.
+    dt: sample period (s).
   """
-  return stride_duration(jnp.asarray(grf_vertical) > contact_threshold, strides, dt)
+  return stride_duration(jnp.asarray(contact, bool), strides, dt)
 
 
-def step_lengths(foot_x_ref, foot_x_other, grf_other, strides: Strides, contact_threshold=20.0):
+def step_lengths(foot_x_ref, foot_x_other, contact_other, strides: StrideWindows):
   """Step lengths (m) of the reference foot (whose heel strikes bound the strides) and the other.
 
   The footfall position of a foot is ``foot_x`` at its heel strike (its centre of pressure at the
-  first loaded sample). ``hs_other`` is the first sample in ``(start, end]`` where the other foot
-  becomes loaded (vertical GRF crosses ``contact_threshold`` upward).
+  first contact sample). ``hs_other`` is the first sample in ``(start, stop]`` where the other foot
+  comes into contact (``contact_other`` rises).
 
   Args:
     foot_x_ref, foot_x_other: Float[Array, "T"], world ``x`` (m) of each foot's centre of pressure.
-    grf_other: Float[Array, "T"], the other foot's vertical GRF (N).
+    contact_other: Bool[Array, "T"], the other foot is in contact (e.g. ``grf > 20.0``).
     strides: the stride windows (reference-foot heel strikes).
-    contact_threshold: load (N) above which a foot is in contact.
 
   Returns:
-    ``(step_ref, step_other, found)``: ``(S,)`` each; ``step_ref = x_ref(end) - x_other(hs_other)``,
+    ``(step_ref, step_other, found)``: ``(S,)`` each; ``step_ref = x_ref(stop) - x_other(hs_other)``,
     ``step_other = x_other(hs_other) - x_ref(start)``; ``found`` is False (and the steps 0) where
     the stride is invalid or has no contralateral heel strike.
   """
   strides = _check_strides(strides)
   xr, xo = jnp.asarray(foot_x_ref), jnp.asarray(foot_x_other)
-  loaded = jnp.asarray(grf_other) > contact_threshold
+  loaded = jnp.asarray(contact_other, bool)
   rising = loaded & ~jnp.concatenate([loaded[:1], loaded[:-1]])
   n_time = loaded.shape[0]
   # next_rise[t]: first rising edge at or after t (n_time if none); O(T), no (S, T) mask
   next_rise = jax.lax.cummin(jnp.where(rising, jnp.arange(n_time), n_time), reverse=True)
   hs_other = next_rise[jnp.minimum(strides.start + 1, n_time - 1)]
-  found = strides.valid & (strides.start + 1 < n_time) & (hs_other <= strides.end)
+  found = strides.valid & (strides.start + 1 < n_time) & (hs_other <= strides.stop)
   hs_other = jnp.minimum(hs_other, n_time - 1)
-  step_ref = xr[strides.end] - xo[hs_other]
+  step_ref = xr[strides.stop] - xo[hs_other]
   step_other = xo[hs_other] - xr[strides.start]
   return jnp.where(found, step_ref, 0.0), jnp.where(found, step_other, 0.0), found
 
@@ -401,7 +432,8 @@ class GaitSignals(NamedTuple):
 
 
 def gait_signals(values, channel_names: Sequence[str], muscle_groups: Sequence[str] | None = None,
-                 knee_adduction_channels: Sequence[str] | None = None) -> GaitSignals:
+                 knee_adduction_channels: Sequence[str] | None = None,
+                 knee_force_channel: str = "knee_reaction_vertical") -> GaitSignals:
   """Pick :class:`GaitSignals` out of a recording with :mod:`mpipjax.sim.sensors` channel names.
 
   Args:
@@ -413,6 +445,10 @@ def gait_signals(values, channel_names: Sequence[str], muscle_groups: Sequence[s
     muscle_groups: group names (default: every ``group_<g>_r`` channel present, in order).
     knee_adduction_channels: ``(r, l)`` channel names of a 3D model's knee adduction moment;
       ``None`` for a planar model.
+    knee_force_channel: stem of the vertical knee force channels (``<stem>_r``, ``<stem>_l``):
+      ``"knee_reaction_vertical"`` (intersegmental, what inverse dynamics estimates) or
+      ``"knee_contact_vertical"`` (bone-on-bone, muscle pull included, as OpenSim's joint
+      reaction that the paper integrates).
 
   Raises:
     ValueError: naming any missing channel.
@@ -424,7 +460,7 @@ def gait_signals(values, channel_names: Sequence[str], muscle_groups: Sequence[s
     if not muscle_groups:
       raise ValueError(f"channel_names: no group_<g>_r muscle-group channels in {names}")
   wanted = {
-    "knee_force_vertical": [f"knee_reaction_vertical_{s}" for s in SIDES],
+    "knee_force_vertical": [f"{knee_force_channel}_{s}" for s in SIDES],
     "prosthesis_torque": ["prosthesis_torque"],
     "grf_vertical": [f"grf_z_{s}" for s in SIDES],
     "heel_force": [f"heel_force_{s}" for s in SIDES],
@@ -493,8 +529,8 @@ UNITS = {
 }
 
 
-def stride_metrics(signals: GaitSignals, strides: Strides, dt, body_mass, *,
-                   prosthesis_side: str = "r", contact_threshold=20.0,
+def stride_metrics(signals: GaitSignals, strides: StrideWindows, dt, body_mass, *,
+                   prosthesis_side: str = "r", contact=None, contact_threshold=20.0,
                    gravity=GRAVITY) -> StrideMetrics:
   """All per-stride metrics of one walker's recording.
 
@@ -504,7 +540,10 @@ def stride_metrics(signals: GaitSignals, strides: Strides, dt, body_mass, *,
     dt: sample period (s).
     body_mass: kg (for body weights).
     prosthesis_side: ``"r"`` or ``"l"`` (static).
-    contact_threshold: vertical GRF (N) above which a foot is loaded.
+    contact: optional Bool[Array, "T 2"] contact state per foot (e.g. from
+      :func:`mpipjax.biomech.events.detect`, ideally the same detector that gave the strides);
+      default ``grf_vertical > contact_threshold``.
+    contact_threshold: vertical GRF (N) above which a foot is in contact (if ``contact`` is None).
     gravity: m/s^2.
 
   Returns:
@@ -526,6 +565,12 @@ def stride_metrics(signals: GaitSignals, strides: Strides, dt, body_mass, *,
   toe = _as_columns("toe_force", s.toe_force, n_time)
   foot_x = _as_columns("foot_x", s.foot_x, n_time)
   planar = s.knee_adduction_moment is None
+  if contact is None:
+    in_contact = grf > contact_threshold
+  else:
+    in_contact = jnp.asarray(contact, bool)
+    if in_contact.shape != (n_time, 2):
+      raise ValueError(f"contact: expected a (T={n_time}, 2) mask, got {in_contact.shape}")
 
   integrands = [jnp.maximum(knee, 0.0), jnp.sum(muscles, axis=2),
                 jnp.abs(jnp.asarray(s.prosthesis_torque))[:, None], jnp.maximum(grf[:, p:p + 1], 0.0)]
@@ -536,15 +581,14 @@ def stride_metrics(signals: GaitSignals, strides: Strides, dt, body_mass, *,
     strides, dt,
     integrands=jnp.concatenate(integrands, axis=1),
     peaks=jnp.concatenate([heel, toe, knee], axis=1),
-    indicators=grf > contact_threshold)
+    indicators=in_contact)
   bw = jnp.asarray(body_mass) * gravity
   peak = peak / bw
 
-  step_p, step_o, found = step_lengths(foot_x[:, p], foot_x[:, o], grf[:, o], strides,
-                                       contact_threshold)
+  step_p, step_o, found = step_lengths(foot_x[:, p], foot_x[:, o], in_contact[:, o], strides)
   step = [None, None]
   step[p], step[o] = step_p, step_o
-  stride_time = jnp.where(strides.valid, (strides.end - strides.start) * jnp.asarray(dt, integ.dtype), 0.0)
+  stride_time = jnp.where(strides.valid, (strides.stop - strides.start) * jnp.asarray(dt, integ.dtype), 0.0)
   return StrideMetrics(
     vertical_knee_impulse_r=integ[:, 0],
     vertical_knee_impulse_l=integ[:, 1],

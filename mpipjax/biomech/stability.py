@@ -3,8 +3,8 @@
 Procedure (Rosenstein, Collins & De Luca 1993; the gait convention of Dingwell & Cusumano 2000 and
 Bruijn et al. 2013):
 
-1. Each stride ``[start, end]`` of a ``(T, D)`` multivariate state is linearly resampled to
-   ``n = samples_per_stride`` samples (``start + (end - start) k / n``, ``k = 0..n-1``; the closing
+1. Each stride ``[start, stop]`` of a ``(T, D)`` multivariate state is linearly resampled to
+   ``n = samples_per_stride`` samples (``start + (stop - start) k / n``, ``k = 0..n-1``; the closing
    heel strike is the next stride's first sample) and the strides are concatenated: ``N = S n``.
 2. Optional z-scoring of every variable (over the used samples), then a delay embedding with
    dimension ``m`` and lag ``L``: ``X_i = [x_i, x_{i+L}, ..., x_{i+(m-1)L}]`` (``m = 1``: the state
@@ -24,7 +24,13 @@ exclusion, neighbours only among the first ``n_traj`` points, zero distances dro
 
 Distances come from the Gram expansion ``|a|^2 + |b|^2 - 2 a.b`` of the centred points; the full
 ``M × M`` matrix by default (6000 points: 144 MB in float32), or ``chunk_size`` rows at a time
-(``lax.map``) to bound memory. Everything has fixed shapes, so results vmap over walkers.
+(``lax.map``) to bound memory. Everything has fixed shapes, so results vmap over walkers; under
+``vmap`` the full matrix exists once per walker, so batch with ``chunk_size`` (e.g. 500: 12 MB a
+walker for 6000 points).
+
+A reasonable gait state from :mod:`mpipjax.sim.sensors` is :data:`GAIT_STATE_CHANNELS` (thigh
+angles and velocities, prosthesis ankle angle and velocity, pelvis height and forward velocity),
+z-scored (``standardize=True``).
 """
 
 from __future__ import annotations
@@ -35,9 +41,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from mpipjax.biomech.metrics import Strides
+from mpipjax.biomech.metrics import StrideWindows
 
 __all__ = [
+  "GAIT_STATE_CHANNELS",
   "LyapunovConfig",
   "LyapunovResult",
   "resample_strides",
@@ -46,6 +53,13 @@ __all__ = [
   "max_lyapunov",
   "stride_lyapunov",
 ]
+
+
+#: A multivariate gait state (sensor channel names) for the exponent; 8 dimensions.
+GAIT_STATE_CHANNELS = (
+  "thigh_angle_r", "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l",
+  "prosthesis_ankle_angle", "prosthesis_ankle_velocity", "pelvis_z", "pelvis_vx",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,13 +139,14 @@ def _as_state(x) -> jnp.ndarray:
   return x
 
 
-def resample_strides(state, strides: Strides, samples_per_stride: int = 100) -> jnp.ndarray:
+def resample_strides(state, strides: StrideWindows, samples_per_stride: int = 100) -> jnp.ndarray:
   """Linear resampling of every stride to ``samples_per_stride`` samples.
 
   Args:
     state: Float[Array, "T D"] (or ``"T"``).
     strides: stride windows (heel strike to heel strike).
-    samples_per_stride: ``n``; sample ``k`` is at ``start + (end - start) k / n``.
+    samples_per_stride: ``n``; sample ``k`` is at ``start + (stop - start) k / n`` (the closing heel strike is
+      left to the next stride, unlike ``biomech.strides.resample``'s 0..100 % inclusive grid).
 
   Returns:
     Float[Array, "S n D"]; invalid strides are 0.
@@ -139,9 +154,9 @@ def resample_strides(state, strides: Strides, samples_per_stride: int = 100) -> 
   x = _as_state(state)
   n_time = x.shape[0]
   start = jnp.asarray(strides.start)
-  end = jnp.asarray(strides.end)
+  stop = jnp.asarray(strides.stop)
   frac = jnp.arange(samples_per_stride, dtype=x.dtype) / samples_per_stride
-  pos = start[:, None].astype(x.dtype) + (end - start)[:, None].astype(x.dtype) * frac[None, :]
+  pos = start[:, None].astype(x.dtype) + (stop - start)[:, None].astype(x.dtype) * frac[None, :]
   pos = jnp.clip(pos, 0, n_time - 1)
   i0 = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, n_time - 1)
   i1 = jnp.minimum(i0 + 1, n_time - 1)
@@ -282,7 +297,7 @@ def max_lyapunov(series, config: LyapunovConfig = LyapunovConfig(), n_valid=None
   return LyapunovResult(slope * config.samples_per_stride, slope, div, n_ref, ok)
 
 
-def stride_lyapunov(state, strides: Strides, config: LyapunovConfig = LyapunovConfig(),
+def stride_lyapunov(state, strides: StrideWindows, config: LyapunovConfig = LyapunovConfig(),
                     n_strides=None) -> LyapunovResult:
   """Local dynamic stability of one walker: resample its strides, concatenate, :func:`max_lyapunov`.
 
