@@ -1,0 +1,347 @@
+"""Closed-loop evaluation of prosthesis controllers on the simulated amputee walker.
+
+Engine: plain MuJoCo stepped in threads (``continuation.BatchRunner``: the reflex walker is the
+JAX step vmapped over walkers once per walker control step, 10 ms), the one the walker was tuned
+on. The prosthesis controller (any :class:`mpipjax.controllers.Controller`) is vmapped over the
+walkers and called every ``prosthesis_every`` walker control steps; between ticks the last command
+holds. At a tick it sees the observed channels of :mod:`mpipjax.sim.sensors` computed from each
+walker's current physics state (exactly the channels the demonstrations were made of), in the IP's
+channel order with NaN where a channel is not observed (latent and control channels).
+
+Every walker control step is recorded (100 Hz); after the run every channel of
+:mod:`mpipjax.sim.sensors` is computed from the recorded states for the metrics. Walkers, their
+perturbed initial states and seeds are the same for every controller evaluated with the same
+config, so strides can be paired across controllers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mpipjax import enkf
+from mpipjax.biomech import metrics as metrics_lib
+from mpipjax.controllers import Controller, FilterControllerState
+from mpipjax.primitives import IPModel
+from mpipjax.sim import continuation as C
+from mpipjax.sim import demos as demos_lib
+from mpipjax.sim import sensors as sensors_lib
+from mpipjax.sim import walker as walker_lib
+
+FORECAST_AHEAD = (0.1, 0.2, 0.3)
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopConfig:
+  """What one closed-loop evaluation runs.
+
+  Attributes:
+    walker: committed walker parameter set (``mpipjax/data/walker_<name>.json``).
+    walkers: walkers in parallel, each from a perturbed start (joint sd, pelvis speed fraction).
+    duration: simulated seconds per walker.
+    prosthesis_every: prosthesis-controller tick every this many walker control steps (10 ms).
+    joint_sd: sd of the initial joint-angle perturbation (rad).
+    speed_frac: half-width of the initial pelvis-speed perturbation (fraction).
+    seed: seed of the initial states (same seed = same walkers for every controller).
+    skip_strides: strides dropped at the start (start-up transient).
+    min_stride, max_stride: strides outside this duration (s) are not counted.
+    max_strides: stride slots per walker (static size of the metric arrays).
+    threads: MuJoCo threads (None: all cores).
+  """
+
+  walker: str = "amputee"
+  walkers: int = 8
+  duration: float = 20.0
+  prosthesis_every: int = 2
+  joint_sd: float = 0.02
+  speed_frac: float = 0.05
+  seed: int = 0
+  skip_strides: int = 2
+  min_stride: float = 0.6
+  max_stride: float = 2.0
+  max_strides: int = 64
+  threads: int | None = None
+
+  def __post_init__(self):
+    for name in ("walkers", "prosthesis_every", "max_strides"):
+      v = getattr(self, name)
+      if not (isinstance(v, (int, np.integer)) and v >= 1):
+        raise ValueError(f"{name}: expected an integer >= 1, got {v!r}")
+    if not self.duration > 0:
+      raise ValueError(f"duration: expected > 0 s, got {self.duration!r}")
+    if not 0 < self.min_stride < self.max_stride:
+      raise ValueError(f"min_stride, max_stride: need 0 < min < max, got {self.min_stride}, "
+                       f"{self.max_stride}")
+
+
+class ClosedLoopRun(NamedTuple):
+  """One controller's closed-loop run.
+
+  Attributes:
+    name: controller label.
+    channels: names of the recorded channels (:mod:`mpipjax.sim.sensors`).
+    values: (n, T, C) every channel at every walker control step.
+    dt: sample period of ``values`` (s).
+    strides: batched :class:`metrics.StrideWindows` (n, S), prosthetic heel strike to the next.
+    time_alive: (n,) seconds walked before falling (duration if it did not fall).
+    fell: (n,) bool.
+    commands: (n, T) the prosthesis offset commanded at every step (rad).
+    forecasts: dict latent channel -> (n, T, len(FORECAST_AHEAD)) filter forecast mean made at
+      each step for each look-ahead (phase), NaN where the controller has no filter.
+    forecast_phase_velocity: (n, T) filter phase velocity (phase per step) at each step.
+    body_mass: kg.
+    wall_s: wall time of the run (s).
+  """
+
+  name: str
+  channels: tuple[str, ...]
+  values: np.ndarray
+  dt: float
+  strides: metrics_lib.StrideWindows
+  time_alive: np.ndarray
+  fell: np.ndarray
+  commands: np.ndarray
+  forecasts: dict
+  forecast_phase_velocity: np.ndarray
+  body_mass: float
+  wall_s: float
+
+
+class Walkers(NamedTuple):
+  """The simulated population shared by every controller of an evaluation."""
+
+  tm: C.TuningModel
+  params: walker_lib.WalkerParams
+  states: np.ndarray
+  control_dt: float
+  slay: sensors_lib.SensorLayout
+
+
+def make_walkers(config: ClosedLoopConfig) -> Walkers:
+  params, meta = walker_lib.load_params(config.walker)
+  if meta.get("model") != "amputee":
+    raise ValueError(f"walker: set {config.walker!r} was tuned on {meta.get('model')!r}; "
+                     "closed-loop evaluation needs an amputee walker")
+  control_dt = float(meta.get("control_dt", 0.01))
+  tm = C.tuning_model(demos_lib.model_config_for(meta))
+  n = config.walkers
+  batched = walker_lib.WalkerParams(
+      np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
+      np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)))
+  states = C.initial_states(tm, batched, np.random.default_rng(config.seed), n,
+                            joint_sd=config.joint_sd, speed_frac=config.speed_frac)
+  return Walkers(tm, batched, states, control_dt, sensors_lib.sensor_layout(tm.model,
+                                                                            tm.model_config))
+
+
+class _ChannelReader:
+  """Sensor channels of many physics states (plain MuJoCo, one jitted channel program)."""
+
+  def __init__(self, walkers: Walkers):
+    self.m = walkers.tm.model
+    self.slay = walkers.slay
+    self.d = mujoco.MjData(self.m)
+    self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    slay = self.slay
+    self._observed = jax.jit(jax.vmap(lambda x: sensors_lib.compute_observed(x, slay)))
+    self._all = jax.jit(jax.vmap(lambda x: sensors_lib.compute(x, slay)))
+    self.names = tuple(c[0] for c in sensors_lib.channels(slay))
+    self.observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
+
+  def _inputs(self, states, ctrls):
+    out = []
+    for s, u in zip(states, ctrls):
+      mujoco.mj_setState(self.m, self.d, s, self.spec)
+      self.d.ctrl[:] = u
+      mujoco.mj_forward(self.m, self.d)
+      out.append(sensors_lib.inputs_from_mujoco(self.m, self.d, self.slay))
+    return jax.tree.map(lambda *x: jnp.asarray(np.stack(x), jnp.float32), *out)
+
+  def observed(self, states, ctrls) -> np.ndarray:
+    return np.asarray(self._observed(self._inputs(states, ctrls)), np.float64)
+
+  def all(self, states, ctrls, chunk: int = 512) -> np.ndarray:
+    parts = []
+    for i in range(0, len(states), chunk):
+      batch = self._inputs(states[i:i + chunk], ctrls[i:i + chunk])
+      n = len(states[i:i + chunk])
+      if n < chunk and len(states) > chunk:  # pad: one compiled shape
+        batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk - n, 0)]),
+                             batch)
+      parts.append(np.asarray(self._all(batch), np.float64)[:n])
+    return np.concatenate(parts, 0)
+
+
+class _ControllerPolicy:
+  """Adapts a vmapped :class:`Controller` to ``BatchRunner``'s offset-policy protocol."""
+
+  def __init__(self, controller: Controller, model: IPModel | None, reader: _ChannelReader,
+               walkers: Walkers, every: int, seed: int, latent: Sequence[str]):
+    self.reader, self.walkers, self.every, self.seed = reader, walkers, every, seed
+    self.model = model
+    names = model.layout.names if model is not None else reader.observed_names + (
+        "prosthesis_offset",)
+    groups = model.layout.groups if model is not None else ("observed",) * len(
+        reader.observed_names) + ("control",)
+    self.obs_index = np.array([reader.observed_names.index(n) if (g == "observed" and n in
+                                                                  reader.observed_names) else -1
+                               for n, g in zip(names, groups)])
+    self.obs_mask = self.obs_index >= 0
+    self._init = jax.jit(jax.vmap(controller.init))
+    self._step = jax.jit(jax.vmap(controller.step))
+    self.latent = tuple(latent)
+    self._forecast = None
+    if model is not None and self.latent:
+      idx = np.array([model.layout.index(n) for n in self.latent])
+      ahead = jnp.asarray(FORECAST_AHEAD, model.weight_mean.dtype)
+
+      def fc(state):
+        if not isinstance(state, FilterControllerState):
+          return None
+        mean, _ = enkf.forecast(model, state.filter, ahead)
+        return mean[:, idx].T, jnp.mean(state.filter.phase_velocity)
+
+      self._forecast = jax.jit(jax.vmap(fc))
+
+  def reset(self, n: int) -> None:
+    self.state = self._init(jax.random.split(jax.random.PRNGKey(self.seed), n))
+    self.phys = self.walkers.states.copy()
+    self.ctrl = np.zeros((n, self.walkers.tm.model.nu))
+    self.calls = 0
+    self.command = np.zeros(n)
+    self.commands, self.forecasts, self.velocity = [], [], []
+    self.controller_s = 0.0
+
+  def observe(self, t, sd, state, ctrl, alive) -> None:
+    self.phys, self.ctrl = state, ctrl
+
+  def __call__(self, t: float, strike) -> np.ndarray:
+    if self.calls % self.every == 0:
+      t0 = time.perf_counter()
+      observed = self.reader.observed(self.phys, self.ctrl)  # (n, n_observed)
+      obs = np.where(self.obs_mask, observed[:, np.maximum(self.obs_index, 0)], np.nan)
+      mask = np.broadcast_to(self.obs_mask, obs.shape)
+      self.state, cmd, _ = self._step(self.state, jnp.asarray(obs, jnp.float32), mask)
+      self.command = np.asarray(cmd, np.float64)[:, 0]
+      if self._forecast is not None and isinstance(self.state, FilterControllerState):
+        f, v = self._forecast(self.state)
+        self.last_forecast, self.last_velocity = np.asarray(f), np.asarray(v)
+      self.controller_s += time.perf_counter() - t0
+    self.calls += 1
+    self.commands.append(self.command.copy())
+    if self._forecast is not None and hasattr(self, "last_forecast"):
+      self.forecasts.append(self.last_forecast.copy())
+      self.velocity.append(self.last_velocity.copy())
+    return self.command
+
+
+def _stride_windows(strike_times, t_alive, config: ClosedLoopConfig, dt: float, n_samples: int):
+  cfg = demos_lib.SimulateConfig(skip_strides=config.skip_strides, min_stride=config.min_stride,
+                                 max_stride=config.max_stride)
+  bounds = demos_lib._stride_bounds(strike_times, t_alive, cfg, dt)
+  bounds = [(a, b) for a, b in bounds if b < n_samples][: config.max_strides]
+  s = config.max_strides
+  start = np.zeros(s, np.int32)
+  stop = np.zeros(s, np.int32)
+  valid = np.zeros(s, bool)
+  for k, (a, b) in enumerate(bounds):
+    start[k], stop[k], valid[k] = a, b, True
+  return start, stop, valid
+
+
+def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopConfig,
+        model: IPModel | None = None, latent: Sequence[str] = (), progress: bool = True
+        ) -> ClosedLoopRun:
+  """Run `controller` on every walker for `config.duration` seconds and record everything.
+
+  Args:
+    name: label of the controller (table row).
+    controller: a :class:`Controller` for one walker; it is vmapped over walkers.
+    walkers: from :func:`make_walkers` (the same for every controller of a comparison).
+    config: the evaluation settings.
+    model: the IP the controller's observations are ordered for (None: passive / FSM
+      controllers built on the sensors' observed + control channels).
+    latent: latent channels whose filter forecasts are logged (forecast quality).
+  """
+  reader = _ChannelReader(walkers)
+  policy = _ControllerPolicy(controller, model, reader, walkers, config.prosthesis_every,
+                             config.seed + 7, latent)
+  runner = C.BatchRunner(walkers.tm, C.RolloutConfig(duration=config.duration,
+                                                     control_dt=walkers.control_dt),
+                         nthread=config.threads)
+  steps = int(round(config.duration / walkers.control_dt))
+  t0 = time.perf_counter()
+  last = [t0]
+
+  def on_step(t, sd, state, ctrl, alive):
+    policy.observe(t, sd, state, ctrl, alive)
+    now = time.perf_counter()
+    if progress and (now - last[0] > 5.0 or t >= config.duration - 1e-9):
+      last[0] = now
+      k = int(round(t / walkers.control_dt))
+      bar = "#" * int(30 * k / steps)
+      print(f"\r  {name:<22s} [{bar:<30s}] {t:5.1f}/{config.duration:.0f} s sim, "
+            f"{int(alive.sum())}/{len(alive)} walking, {now - t0:5.0f} s", end="",
+            file=sys.stderr, flush=True)
+
+  res = runner.run(walkers.params, walkers.states, offsets=policy, log=True, on_step=on_step)
+  if progress:
+    print(file=sys.stderr)
+  states, ctrls = res.log["state"], res.log["ctrl"]  # (n, T, nstate), (n, T, nu)
+  n, t_len = states.shape[:2]
+  values = reader.all(states.reshape(n * t_len, -1), ctrls.reshape(n * t_len, -1))
+  values = values.reshape(n, t_len, -1)
+  windows = [_stride_windows(res.strike_times[w], res.time_alive[w], config, walkers.control_dt,
+                             t_len) for w in range(n)]
+  strides = metrics_lib.StrideWindows(*(np.stack([w[i] for w in windows]) for i in range(3)))
+  commands = np.stack(policy.commands, 1)[:, :t_len]
+  forecasts, velocity = {}, np.full((n, t_len), np.nan)
+  if policy.forecasts:
+    f = np.stack(policy.forecasts, 1)[:, :t_len]  # (n, T, n_latent, n_ahead)
+    velocity = np.stack(policy.velocity, 1)[:, :t_len]
+    forecasts = {c: f[:, :, i, :] for i, c in enumerate(latent)}
+  return ClosedLoopRun(name, reader.names, values, walkers.control_dt, strides,
+                       np.asarray(res.time_alive), np.asarray(res.fell), commands, forecasts,
+                       velocity, float(walkers.tm.sensors.total_weight / C.GRAVITY),
+                       time.perf_counter() - t0)
+
+
+def forecast_nrmse(run: ClosedLoopRun, steps_per_tick: float = 1.0, names=None,
+                   values=None) -> dict:
+  """Normalised RMSE of the filter's latent forecasts during closed-loop walking.
+
+  A forecast made at step `t` for `Δphi` ahead is compared with the channel's recorded value at
+  step `t + Δphi / phidot_t`, `phidot_t` the filter's phase velocity (phase per demonstration
+  sample; the recording has `steps_per_tick` demonstration samples per step). NRMSE = RMSE / sd of
+  the channel over the recorded strides. Only steps of walkers still walking at the target step
+  count.
+
+  Returns:
+    {channel: {look-ahead: nrmse}}.
+  """
+  out = {}
+  names = list(run.channels if names is None else names)
+  values = run.values if values is None else values
+  for ch, f in run.forecasts.items():
+    y = values[:, :, names.index(ch)]
+    n, t_len = y.shape
+    alive_until = np.minimum((run.time_alive / run.dt).astype(int), t_len) - 1
+    sd = float(np.std(np.concatenate([y[w, : max(alive_until[w], 1)] for w in range(n)])))
+    res = {}
+    for k, ahead in enumerate(FORECAST_AHEAD):
+      dsteps = ahead / np.maximum(run.forecast_phase_velocity * steps_per_tick, 1e-6)
+      target = np.arange(t_len)[None, :] + np.round(dsteps).astype(int)
+      ok = (target <= alive_until[:, None]) & np.isfinite(f[:, :, k]) & (
+          np.arange(t_len)[None, :] >= 100)  # skip the first second (filter warm-up)
+      tgt = np.clip(target, 0, t_len - 1)
+      err = f[:, :, k] - np.take_along_axis(y, tgt, axis=1)
+      res[ahead] = float(np.sqrt(np.mean(err[ok] ** 2)) / max(sd, 1e-9)) if ok.any() else None
+    out[ch] = res
+  return out

@@ -1,0 +1,514 @@
+"""The paper's simulation experiment (Table 1, Figs. 4-5) on the simulated transtibial amputee.
+
+1. Demonstrations: the reflex walker on the amputee model with the quasi-passive prosthesis plus
+   low-frequency random offsets, strides segmented at prosthetic heel strike
+   (:func:`mpipjax.sim.demos.simulate`).
+2. Fit the IP on the configured channels (observed sensors, latent knee forces and the summed
+   prosthetic-side muscle groups, the control).
+3. Evaluate passive, reactive IP, MPIP knee-force reduction, MPIP muscle-force reduction and the
+   impedance FSM on the same walkers (same perturbed starts) in closed loop
+   (:mod:`mpipjax.closed_loop`).
+4. Per-stride metrics, mean ± sd, paired differences against passive with 95% CIs, local dynamic
+   stability, forecast quality of the latent channels, figures; CSV + Markdown + JSON under
+   ``out_dir``.
+
+Knee force: the cost and the main "vertical knee impulse" use the channel named in
+``mpc.knee_channel`` (default ``knee_contact_vertical_r``: the bone-on-bone estimate, reaction
+plus the muscles crossing the knee, which is the paper's "sum of all external forces ...
+including ... muscle forces"); the metrics module's vertical knee impulse integrates the
+intersegmental reaction (``knee_reaction_vertical_*``); both are reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpipjax import closed_loop, controllers, enkf, mpc
+from mpipjax import config as config_lib
+from mpipjax.basis import BasisConfig
+from mpipjax.biomech import metrics as metrics_lib
+from mpipjax.biomech import stability
+from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION, CostConfig
+from mpipjax.data import Channel, Demonstrations, Schema
+from mpipjax.primitives import FitConfig, IPModel, fit, reconstruction_report
+
+PROSTHETIC_MUSCLES = "muscle_groups_r"
+DEFAULT_CHANNELS = (
+    "heel_force_r", "toe_force_r", "heel_force_l", "toe_force_l", "thigh_angle_r",
+    "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l", "prosthesis_ankle_angle",
+    "prosthesis_ankle_velocity", "knee_contact_vertical_r", "knee_contact_vertical_l",
+    PROSTHETIC_MUSCLES, "prosthesis_offset")
+CONTROLLERS = ("passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
+LDS_CHANNELS = ("thigh_angle_r", "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l",
+                "prosthesis_ankle_angle", "prosthesis_ankle_velocity")
+
+
+@dataclasses.dataclass(frozen=True)
+class DemosSection:
+  """Training walks: walkers, seconds each, quasi-passive amplitude, random offset (rad)."""
+
+  walkers: int = 8
+  duration: float = 30.0
+  quasi_passive: float = 0.1
+  random_offset: float = 0.05
+  seed: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class IPSection:
+  """Which channels the IP models and how it is fitted."""
+
+  channels: tuple[str, ...] = DEFAULT_CHANNELS
+  basis: str = "vonmises"
+  n_basis: int = 10
+  noise_factor: float = 1.0
+  shrinkage: float = 1e-4
+  update: str = "sqrt"
+  wrap_pull: float = 0.25
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSection:
+  """Closed-loop walks per controller (same walkers for every controller)."""
+
+  walkers: int = 8
+  duration: float = 20.0
+  prosthesis_every: int = 2
+  seed: int = 100
+  passive_offset: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCSection:
+  """MPC settings and the channels the knee / muscle costs target."""
+
+  knee_channel: str = "knee_contact_vertical_r"
+  muscle_channel: str = PROSTHETIC_MUSCLES
+  n_candidates: int = 16
+  iterations: int = 100
+  signal_horizon: float = 0.3
+  control_horizon: float = 0.3
+  control_change: float = 0.1
+  learning_rate: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
+class Table1Config:
+  """The whole experiment (``configs/table1_sim.toml``)."""
+
+  name: str = "table1_sim"
+  out_dir: str = "experiments/results/table1_sim"
+  walker: str = "amputee"
+  threads: int | None = None
+  controllers: tuple[str, ...] = CONTROLLERS
+  demos: DemosSection = DemosSection()
+  ip: IPSection = IPSection()
+  eval: EvalSection = EvalSection()
+  mpc: MPCSection = MPCSection()
+
+  def __post_init__(self):
+    bad = [c for c in self.controllers if c not in CONTROLLERS]
+    if bad:
+      raise ValueError(f"controllers: unknown {bad}; valid: {list(CONTROLLERS)}")
+    if "passive" not in self.controllers:
+      raise ValueError("controllers: 'passive' is the baseline of the paired differences")
+
+
+def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Table1Config:
+  return config_lib.load(path, overrides, cls=Table1Config)
+
+
+# ---- data and model -------------------------------------------------------------------------
+
+def ip_demonstrations(demos: Demonstrations, channels: Sequence[str]) -> Demonstrations:
+  """The IP's channels from simulated demonstrations, adding derived ones
+  (``muscle_groups_{s}``: the summed tensions of the paper's six groups on side `s`)."""
+  names = list(demos.schema.names)
+  extra, cols = [], []
+  for c in channels:
+    if c in names:
+      cols.append(demos.schema.channels[names.index(c)])
+    elif c.startswith("muscle_groups_"):
+      side = c[-1]
+      idx = [i for i, n in enumerate(names) if n.startswith("group_") and n.endswith(f"_{side}")]
+      if not idx:
+        raise ValueError(f"ip.channels: {c!r} needs group_*_{side} channels in the demonstrations")
+      extra.append((c, idx))
+      cols.append(Channel(c, "latent", "N"))
+    else:
+      raise ValueError(f"ip.channels: unknown channel {c!r}; valid: {names + ['muscle_groups_r', 'muscle_groups_l']}")
+  trajs = []
+  for a in demos.trajectories:
+    out = []
+    for ch in cols:
+      d = dict(extra).get(ch.name)
+      out.append(a[:, d].sum(1) if d is not None else a[:, names.index(ch.name)])
+    trajs.append(np.stack(out, 1))
+  return Demonstrations(Schema(tuple(cols)), tuple(trajs), demos.sample_rate)
+
+
+def derived_values(run: closed_loop.ClosedLoopRun) -> tuple[tuple[str, ...], np.ndarray]:
+  """The run's channels plus ``muscle_groups_{r,l}``."""
+  names = list(run.channels)
+  cols = [run.values]
+  for side in "rl":
+    idx = [i for i, n in enumerate(names) if n.startswith("group_") and n.endswith(f"_{side}")]
+    cols.append(run.values[..., idx].sum(-1, keepdims=True))
+    names.append(f"muscle_groups_{side}")
+  return tuple(names), np.concatenate(cols, -1)
+
+
+def build_controllers(model: IPModel, cfg: Table1Config, control_rate: float,
+                      body_weight: float = 800.0):
+  ctrl_cfg = controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=control_rate)
+  fcfg = enkf.FilterConfig(update=cfg.ip.update)
+  fparams = enkf.default_params(model, wrap_pull=cfg.ip.wrap_pull)
+  out = {}
+  for name in cfg.controllers:
+    if name == "passive":
+      out[name] = controllers.passive(model.layout, cfg.eval.passive_offset, ctrl_cfg, model)
+    elif name == "reactive_ip":
+      out[name] = controllers.reactive_ip(model, fcfg, fparams, ctrl_cfg)
+    elif name == "impedance":
+      fsm = controllers.ImpedanceConfig(load_channels=("heel_force_r", "toe_force_r"),
+                                        ankle_channel="prosthesis_ankle_angle",
+                                        ankle_velocity_channel="prosthesis_ankle_velocity")
+      out[name] = controllers.impedance(
+          model.layout, fsm, controllers.default_impedance_params(body_weight), ctrl_cfg, model)
+    else:
+      mcfg, mparams = mpc_setup(model, cfg, name)
+      out[name] = controllers.mpip(model, mcfg, mparams, fcfg, fparams,
+                                   dataclasses.replace(ctrl_cfg, control=None))
+  return out
+
+
+def mpc_setup(model: IPModel, cfg: Table1Config, name: str):
+  m = cfg.mpc
+  cost_cfg = CostConfig(knee_channels=(m.knee_channel,), muscle_channels=(m.muscle_channel,),
+                        prosthesis_ankle="prosthesis_ankle_angle", intact_ankle=None,
+                        control=("prosthesis_offset",))
+  mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=m.n_candidates, iterations=m.iterations)
+  term = KNEE_FORCE_REDUCTION if name == "mpip_knee" else MUSCLE_FORCE_REDUCTION
+  mparams = mpc.default_params(model, mcfg, {term: 1.0, CONTROL_CHANGE: m.control_change},
+                               signal_horizon=m.signal_horizon,
+                               control_horizon=m.control_horizon,
+                               learning_rate=m.learning_rate)
+  return mcfg, mparams
+
+
+# ---- metrics ----------------------------------------------------------------------------------
+
+def run_metrics(run: closed_loop.ClosedLoopRun):
+  names, values = derived_values(run)
+  signals = jax.vmap(lambda v: metrics_lib.gait_signals(v, names))(jnp.asarray(values))
+  per = jax.jit(jax.vmap(lambda s, w: metrics_lib.stride_metrics(s, w, run.dt, run.body_mass)))
+  return per(signals, jax.tree.map(jnp.asarray, run.strides)), names, values
+
+
+def stride_integral(values, names, channel, strides, dt, positive=True):
+  col = jnp.asarray(values[..., list(names).index(channel)])
+  col = jnp.maximum(col, 0.0) if positive else col
+  return np.asarray(jax.vmap(lambda x, w: metrics_lib.stride_integral(x, w, dt))(
+      col, jax.tree.map(jnp.asarray, strides)))
+
+
+def lyapunov(runs: dict, n_strides: np.ndarray) -> dict:
+  """Per controller: per-walker exponent (1/stride) on the same number of strides per walker."""
+  cfg = stability.LyapunovConfig()
+  out = {}
+  for name, (run, names, values) in runs.items():
+    idx = [list(names).index(c) for c in LDS_CHANNELS]
+    res = []
+    for w in range(values.shape[0]):
+      k = int(n_strides[w])
+      if k * cfg.samples_per_stride < cfg.min_points():
+        res.append(np.nan)
+        continue
+      strides = jax.tree.map(lambda x: jnp.asarray(x[w]), run.strides)
+      r = stability.stride_lyapunov(jnp.asarray(values[w][:, idx]), strides, cfg, k)
+      res.append(float(r.exponent) if bool(r.ok) else np.nan)
+    out[name] = np.array(res)
+  return out
+
+
+# ---- the experiment -----------------------------------------------------------------------------
+
+def _progress(msg):
+  print(msg, file=sys.stderr, flush=True)
+
+
+def run(cfg: Table1Config, demos: Demonstrations | None = None) -> dict:
+  """Run the whole experiment; write results under ``cfg.out_dir``; return the summary dict."""
+  from mpipjax.sim import demos as demos_lib
+  t_start = time.perf_counter()
+  os.makedirs(cfg.out_dir, exist_ok=True)
+  config_lib.save_resolved(cfg, os.path.join(cfg.out_dir, "config.json"))
+  if demos is None:
+    _progress(f"[1/4] demonstrations: {cfg.demos.walkers} walkers x {cfg.demos.duration:.0f} s")
+    demos = demos_lib.simulate(demos_lib.SimulateConfig(
+        params=cfg.walker, walkers=cfg.demos.walkers, duration=cfg.demos.duration,
+        quasi_passive=cfg.demos.quasi_passive, random_offset=cfg.demos.random_offset,
+        seed=cfg.demos.seed, threads=cfg.threads,
+        out=os.path.join(cfg.out_dir, "demos.npz")))
+  correlation = demos_lib.offset_load_correlation(demos)
+  ipd = ip_demonstrations(demos, cfg.ip.channels)
+  _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
+  model = fit(ipd, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis),
+                             noise_factor=cfg.ip.noise_factor, shrinkage=cfg.ip.shrinkage))
+  walkers = closed_loop.make_walkers(closed_loop.ClosedLoopConfig(
+      walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
+      prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads))
+  cl_cfg = closed_loop.ClosedLoopConfig(
+      walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
+      prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads)
+  control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
+  ctrls = build_controllers(model, cfg, control_rate, walkers.tm.sensors.total_weight)
+  latent = [c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
+  _progress(f"[3/4] closed loop: {len(ctrls)} controllers x {cfg.eval.walkers} walkers x "
+            f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz")
+  runs, metrics, forecast = {}, {}, {}
+  for name, ctrl in ctrls.items():
+    r = closed_loop.run(name, ctrl, walkers, cl_cfg, model=model, latent=latent)
+    m, names, values = run_metrics(r)
+    runs[name] = (r, names, values)
+    metrics[name] = m
+    if r.forecasts:
+      forecast[name] = closed_loop.forecast_nrmse(r, 1.0, names, values)
+  _progress("[4/4] metrics, table, figures")
+  summary = tabulate(cfg, model, runs, metrics, forecast, correlation)
+  summary["fit_rmse"] = reconstruction_report(model)
+  summary["wall_s"] = time.perf_counter() - t_start
+  with open(os.path.join(cfg.out_dir, "summary.json"), "w") as f:
+    json.dump(summary, f, indent=1, default=float)
+  try:
+    figures(cfg, model, runs)
+  except ImportError as e:  # matplotlib is a dependency; say so if an install lacks it
+    _progress(f"figures skipped: {e}")
+  _progress(f"done in {summary['wall_s']:.0f} s; results in {cfg.out_dir}")
+  return summary
+
+
+COLUMNS = (
+    ("medial_knee_impulse_r", "Medial knee impulse (N·m·s)"),
+    ("knee_cost_impulse", "Vertical knee impulse, cost knee {knee} (N·s)"),
+    ("vertical_knee_impulse_r", "Vertical knee reaction impulse r (N·s)"),
+    ("vertical_knee_impulse_l", "Vertical knee reaction impulse l (N·s)"),
+    ("knee_contact_impulse_l", "Vertical knee contact impulse l (N·s)"),
+    ("muscle_impulse_r", "Muscle impulse r, six groups (N·s)"),
+    ("prosthetic_torque_impulse", "Prosthetic impulse (N·m·s)"),
+    ("prosthetic_grf_impulse", "Prosthetic foot GRF impulse (N·s)"),
+    ("walking_speed", "Speed (m/s)"),
+    ("step_length_symmetry", "Step-length SI"),
+    ("stance_time_symmetry", "Stance-time SI"),
+)
+
+
+def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
+  base = "passive"
+  rows, table = [], {}
+  n = cfg.eval.walkers
+  n_strides = np.min(np.stack([np.asarray(m.valid).sum(1) for m in metrics.values()]), 0)
+  lds = lyapunov(runs, n_strides)
+  knee = cfg.mpc.knee_channel
+  extra = {}
+  for name, (r, names, values) in runs.items():
+    extra[name] = {
+        "knee_cost_impulse": stride_integral(values, names, knee, r.strides, r.dt),
+        "knee_contact_impulse_l": stride_integral(values, names, "knee_contact_vertical_l",
+                                                  r.strides, r.dt),
+    }
+  for name in runs:
+    m = metrics[name]
+    r = runs[name][0]
+    row = {"controller": name, "strides": int(np.asarray(m.valid).sum()),
+           "falls": int(np.asarray(r.fell).sum()), "walkers": n,
+           "falls_per_1000_strides": float(1000 * np.asarray(r.fell).sum() /
+                                           max(int(np.asarray(m.valid).sum()), 1))}
+    for key, _ in COLUMNS:
+      if key in extra[name]:
+        vals, valid = extra[name][key], np.asarray(m.valid)
+        bvals, bvalid = extra[base][key], np.asarray(metrics[base].valid)
+      else:
+        v = getattr(m, key)
+        vals = None if v is None else np.asarray(v)
+        mask = "steps_found" if key.startswith("step_length") else "valid"
+        valid = np.asarray(getattr(m, mask))
+        bv = getattr(metrics[base], key)
+        bvals = None if bv is None else np.asarray(bv)
+        bvalid = np.asarray(getattr(metrics[base], mask))
+      note = metrics_lib.PLANAR_MEDIAL_REASON if key.startswith("medial") else ""
+      s = metrics_lib.summarize(vals, valid, bvals if name != base else None, bvalid, note=note)
+      row[key] = s
+    row["lds"] = metrics_lib.summarize(lds[name], np.isfinite(lds[name]))
+    row["forecast_nrmse"] = forecast.get(name)
+    rows.append(row)
+    table[name] = row
+  # MPIP knee against reactive IP as well (paired).
+  vs_ip = {}
+  for name in ("mpip_knee", "mpip_muscle"):
+    if name in runs and "reactive_ip" in runs:
+      key = "knee_cost_impulse" if name == "mpip_knee" else "muscle_impulse_r"
+      a = extra[name].get(key) if key in extra[name] else np.asarray(getattr(metrics[name], key))
+      b = extra["reactive_ip"].get(key) if key in extra["reactive_ip"] else np.asarray(
+          getattr(metrics["reactive_ip"], key))
+      vs_ip[name] = metrics_lib.summarize(a, np.asarray(metrics[name].valid), b,
+                                          np.asarray(metrics["reactive_ip"].valid))
+  write_tables(cfg, rows, vs_ip, correlation)
+  return {"rows": [{k: (v._asdict() if hasattr(v, "_asdict") else v) for k, v in row.items()}
+                   for row in rows],
+          "vs_reactive_ip": {k: v._asdict() for k, v in vs_ip.items()},
+          "offset_load_correlation": correlation,
+          "lds_strides_per_walker": n_strides.tolist()}
+
+
+def _cell(s, digits=3):
+  return metrics_lib.format_cell(s, digits) if s is not None else ""
+
+
+def write_tables(cfg, rows, vs_ip, correlation):
+  knee = cfg.mpc.knee_channel
+  heads = [h.format(knee=knee) for _, h in COLUMNS]
+  md = [f"# {cfg.name}: closed-loop simulation (Table 1)", "",
+        f"Planar MyoLeg26 transtibial amputee (prosthesis right), reflex walker "
+        f"`{cfg.walker}`; {cfg.eval.walkers} walkers x {cfg.eval.duration:.0f} s per controller, "
+        "same starts; mean ± sd over strides (n); Δ vs passive: paired mean [95% CI] (%).", "",
+        "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
+        "|" + "---|" * (len(heads) + 4)]
+  csv = ["controller,metric,mean,sd,n,diff_mean,diff_ci_low,diff_ci_high,diff_percent"]
+  for row in rows:
+    cells = []
+    for key, _ in COLUMNS:
+      s = row[key]
+      c = _cell(s)
+      if s.difference is not None and s.available:
+        d = s.difference
+        c += f"<br>Δ {d.mean:.3g} [{d.ci_low:.3g}, {d.ci_high:.3g}] ({d.percent:+.1f}%)"
+      cells.append(c)
+      d = s.difference
+      csv.append(",".join(str(x) for x in [row["controller"], key, s.mean, s.sd, s.n,
+                                           *(d[:2] if False else ()),
+                                           d.mean if d else "", d.ci_low if d else "",
+                                           d.ci_high if d else "", d.percent if d else ""]))
+    csv.append(f"{row['controller']},lds,{row['lds'].mean},{row['lds'].sd},{row['lds'].n},,,,")
+    csv.append(f"{row['controller']},falls,{row['falls']},,{row['walkers']},,,,")
+    md.append(f"| {row['controller']} | {row['strides']} | {row['falls']}/{row['walkers']} | "
+              + " | ".join(cells) + f" | {_cell(row['lds'])} |")
+  md += ["", "Paired against reactive IP:", ""]
+  for name, s in vs_ip.items():
+    d = s.difference
+    md.append(f"- {name}: Δ {d.mean:.4g} [{d.ci_low:.4g}, {d.ci_high:.4g}] ({d.percent:+.1f}%), "
+              f"n = {d.n} pairs")
+  md += ["", "Paper (OpenSim, 60 strides): MPIP knee -18% vertical and -34% medial knee impulse; "
+         "MPIP muscle -11% muscle impulse, against passive.", "",
+         "Forecast quality of the latent channels in closed loop (NRMSE = RMSE / sd, at 0.1 / "
+         "0.2 / 0.3 phase ahead):", ""]
+  for row in rows:
+    if row.get("forecast_nrmse"):
+      parts = [f"{ch}: " + " / ".join("n/a" if v is None else f"{v:.2f}" for v in d.values())
+               for ch, d in row["forecast_nrmse"].items()]
+      md.append(f"- {row['controller']}: " + "; ".join(parts))
+  md += ["", "Training data: offset vs load correlation across strides: " +
+         ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
+                   for k, v in correlation.items())]
+  with open(os.path.join(cfg.out_dir, "table1.md"), "w") as f:
+    f.write("\n".join(md) + "\n")
+  with open(os.path.join(cfg.out_dir, "table1.csv"), "w") as f:
+    f.write("\n".join(csv) + "\n")
+  print("\n".join(md))
+
+
+def figures(cfg: Table1Config, model: IPModel, runs: dict) -> None:
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  knee = cfg.mpc.knee_channel
+  fig, ax = plt.subplots(figsize=(6, 4))
+  grid = np.linspace(0, 100, 101)
+  for name, (r, names, values) in runs.items():
+    col = list(names).index(knee)
+    curves = []
+    for w in range(values.shape[0]):
+      for a, b, ok in zip(*(np.asarray(x[w]) for x in r.strides)):
+        if ok:
+          y = values[w, a:b + 1, col]
+          curves.append(np.interp(grid, np.linspace(0, 100, len(y)), y))
+    if curves:
+      c = np.stack(curves) / (r.body_mass * 9.81)
+      ax.plot(grid, c.mean(0), label=f"{name} (n={len(c)})")
+      ax.fill_between(grid, c.mean(0) - c.std(0), c.mean(0) + c.std(0), alpha=0.15)
+  ax.set_xlabel("gait cycle (%) from prosthetic heel strike")
+  ax.set_ylabel(f"{knee} (body weights)")
+  ax.legend(fontsize=7)
+  ax.set_title("Knee force over the gait cycle (cf. paper Fig. 5)")
+  fig.tight_layout()
+  fig.savefig(os.path.join(cfg.out_dir, "fig5_knee_force.png"), dpi=120)
+  plt.close(fig)
+  if "mpip_knee" in runs:
+    figure_candidates(cfg, model, runs["mpip_knee"])
+
+
+def figure_candidates(cfg, model, run_tuple):
+  """Fig. 4: the MPC's candidates at one tick (filter replayed on walker 0's sensors)."""
+  import matplotlib.pyplot as plt
+  r, names, values = run_tuple
+  every = cfg.eval.prosthesis_every
+  obs_idx = [list(names).index(n) if g == "observed" else -1
+             for n, g in zip(model.layout.names, model.layout.groups)]
+  strides = np.asarray(r.strides.start[0])[np.asarray(r.strides.valid[0])]
+  if len(strides) < 2:
+    return
+  t_end = int(strides[1] + 0.15 * (strides[1] - strides[0]))  # early stance of a stride
+  seq = values[0, :t_end:every]
+  obs = np.stack([seq[:, i] if i >= 0 else np.full(len(seq), np.nan) for i in obs_idx], 1)
+  mcfg, mparams = mpc_setup(model, cfg, "mpip_knee")
+  fparams = enkf.default_params(model, wrap_pull=cfg.ip.wrap_pull)
+  s0 = enkf.init(model, enkf.FilterConfig(update=cfg.ip.update), fparams, jax.random.PRNGKey(0))
+  state, _ = enkf.filter(model, fparams, s0, jnp.asarray(obs, jnp.float32), None,
+                         jax.random.PRNGKey(1), method=cfg.ip.update, dt_steps=float(every))
+  res = mpc.solve(model, state, mcfg, mparams, jax.random.PRNGKey(2))
+  problem = mpc.prepare(model, state, mcfg, mparams)
+  k = model.layout.index(cfg.mpc.knee_channel)
+  grid = np.asarray(res.grid_phases)
+  traj = jax.vmap(lambda v: mpc.trajectories(model, problem, v, res.grid_phases))(
+      res.candidate_weights)
+  fig, ax = plt.subplots(figsize=(6, 4))
+  x = np.arange(len(grid)) / (len(grid) - 1) * float(mparams.signal_horizon)
+  for i in range(traj.shape[0]):
+    ax.plot(x, np.asarray(traj[i, :, k]), color="0.7", lw=0.8)
+  ax.plot(x, np.asarray(res.trajectories[:, k]), color="C3", lw=2, label="chosen (min cost)")
+  ip_traj = mpc.trajectories(model, problem, problem.control_mean, res.grid_phases)
+  ax.plot(x, np.asarray(ip_traj[:, k]), "k--", label="IP mean control")
+  ax.set_xlabel(f"phase ahead of {float(res.phase):.2f}")
+  ax.set_ylabel(f"predicted {cfg.mpc.knee_channel} (N)")
+  ax.set_title("MPC candidates (grey) and the chosen one (cf. paper Fig. 4)")
+  ax.legend(fontsize=7)
+  fig.tight_layout()
+  fig.savefig(os.path.join(cfg.out_dir, "fig4_mpc_candidates.png"), dpi=120)
+  plt.close(fig)
+
+
+def main(argv=None):
+  import argparse
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+  ap.add_argument("--config", default=None, help="TOML config (default: built-in CPU default)")
+  ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                  help="override a config value, e.g. --set eval.walkers=4")
+  ap.add_argument("--demos", default=None, help="reuse a demonstrations NPZ instead of simulating")
+  args = ap.parse_args(argv)
+  cfg = load_config(args.config, args.set)
+  demos = Demonstrations.load_npz(args.demos) if args.demos else None
+  run(cfg, demos)
+
+
+if __name__ == "__main__":
+  main()
