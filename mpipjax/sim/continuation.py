@@ -9,7 +9,7 @@ prosthesis' by ``a``. ``a = 0`` is the intact walker, ``a = 1`` has no ankle mus
 and prosthetic masses; the last stage moves to ``model.build_model(variant="amputee")``.
 
 Walker sensors are MuJoCo sensors added to the spec (``add_walker_sensors``): joint positions and
-velocities, ankle (talus / prosthetic foot) frame position and velocity, muscle forces, and
+velocities, the centre of mass position and velocity of the talus / prosthetic foot, muscle forces, and
 heel/toe touch sensors on sites around the contact spheres. After ``mj_step`` they hold the values
 of the step's forward pass (one physics step old), as any reading of ``data`` after a step does.
 """

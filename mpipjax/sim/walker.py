@@ -132,7 +132,8 @@ class WalkerSensors(NamedTuple):
   load: vertical foot load (heel + toe normal force) in body weights, Float[Array, "2"].
   hip, knee, ankle, mtp: MuJoCo joint angles (hip_flexion, knee_angle, ankle_angle, mtp_angle);
     hip_vel, knee_vel their rates. A prosthetic ankle reads its hinge angle; a missing mtp 0.
-  foot_x, foot_vx: forward position and velocity of each ankle (talus) (m, m/s).
+  foot_x, foot_vx: forward position and velocity of each foot's reference point (m, m/s): the
+    centre of mass of the talus, or of the prosthetic foot on the prosthetic side.
   muscle_force: F / F_max of ``FORCE_FEEDBACK`` per leg, tension positive, Float[Array, "2 6"].
   """
 
@@ -696,3 +697,90 @@ def save_params(path: str, params: WalkerParams, **meta) -> None:
   with open(path, "w") as f:
     json.dump(obj, f, indent=1)
     f.write("\n")
+
+
+# ---- adapters ------------------------------------------------------------------------------
+def sensors_from_mjx(d, model_layout, muscle_fmax, muscle_force_ids, foot_bodies, total_weight,
+                     foot_loads, root_body: int) -> WalkerSensors:
+  """WalkerSensors from an ``mjx.Data`` after forward dynamics (pure, jittable).
+
+  Args:
+    d: ``mjx.Data`` of one walker (or any object with qpos, qvel, xipos, cvel, subtree_com,
+      actuator_force).
+    model_layout: ``model.ModelLayout`` (planar model).
+    muscle_fmax: Float[Array, "2 6"] F_max of the ``FORCE_FEEDBACK`` muscles (1 where absent).
+    muscle_force_ids: Int[Array, "2 6"] their actuator ids (-1 where absent: reads 0).
+    foot_bodies: (2,) body ids whose centre of mass is the foot's reference point (talus, or the
+      prosthetic foot).
+    total_weight: body weight (N).
+    foot_loads: Float[Array, "2"] heel + toe normal force per foot (N), e.g. from the observed
+      channels ``heel_force_{r,l} + toe_force_{r,l}``.
+    root_body: ``model.body_rootid`` of the pelvis (origin of the com-based ``cvel``).
+  """
+  lay = model_layout
+  q = lambda adrs: jnp.stack([d.qpos[a] if a >= 0 else jnp.zeros(()) for a in adrs])
+  v = lambda adrs: jnp.stack([d.qvel[a] if a >= 0 else jnp.zeros(()) for a in adrs])
+  c = d.subtree_com[root_body]
+  feet = np.asarray(foot_bodies)
+  p = d.xipos[feet]  # the tuning's MuJoCo framepos/framelinvel sensors of a body read its COM
+  # cvel = [omega, v_c] about the subtree COM of the root: v_p = v_c + omega x (p - c).
+  vel = d.cvel[feet, 3:] + jnp.cross(d.cvel[feet, :3], p - c)
+  ids = np.asarray(muscle_force_ids)
+  f = jnp.where(ids >= 0, -d.actuator_force[np.maximum(ids, 0)], 0.0) / jnp.asarray(muscle_fmax)
+  return WalkerSensors(
+      trunk_pitch=-d.qpos[lay.root_pitch_qpos], trunk_pitch_vel=-d.qvel[lay.root_pitch_dof],
+      pelvis_x=d.qpos[lay.root_x_qpos], pelvis_vx=d.qvel[lay.root_x_dof],
+      load=jnp.asarray(foot_loads) / total_weight,
+      hip=q(lay.hip_qpos), hip_vel=v(lay.hip_dof), knee=q(lay.knee_qpos), knee_vel=v(lay.knee_dof),
+      ankle=q(lay.ankle_qpos), mtp=q(lay.mtp_qpos), foot_x=p[:, 0], foot_vx=vel[:, 0],
+      muscle_force=f)
+
+
+def make_rollout_human(model, model_config, control_dt: float = 0.01, delayed: bool = False):
+  """The walker as ``rollout.py``'s human controller (MJX rollouts).
+
+  Returns ``(init_fn, human_step)``: ``init_fn(params, data, observed) -> WalkerState`` and
+  ``human_step(params, state, StepInput) -> (state, excitation in layout.muscle_ctrl order)``.
+  Call it every ``control_dt / timestep`` physics steps (``RolloutConfig.human_every``).
+  Note: the CPU tuning read sensors one physics step old (``continuation``); MJX reads them at
+  the current state, a small difference that a marginally stable gait may feel.
+  """
+  import mujoco
+  from mpipjax.sim import model as model_lib
+  lay = model_lib.layout(model, model_config)
+  pros = model_config.prosthesis_side if model_config.amputee else None
+  wc = WalkerConfig(control_dt=control_dt, delayed=delayed, prosthesis_side=pros)
+  fmax = np.ones((2, len(FORCE_FEEDBACK)), np.float32)
+  ids = -np.ones((2, len(FORCE_FEEDBACK)), np.int64)
+  act_of = -np.ones((2, len(MUSCLES)), np.int64)
+  for i, side in enumerate(LEGS):
+    for j, m in enumerate(FORCE_FEEDBACK):
+      a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{MYOLEG_MUSCLES[m]}_{side}")
+      if a >= 0:
+        ids[i, j], fmax[i, j] = a, model.actuator_gainprm[a, 2]
+    for j, m in enumerate(MUSCLES):
+      act_of[i, j] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{MYOLEG_MUSCLES[m]}_{side}")
+  feet = np.array([lay.foot_body[i] if LEGS[i] == pros else lay.talus_body[i] for i in range(2)])
+  weight = float(np.sum(model.body_mass)) * 9.81
+  root = int(model.body_rootid[lay.pelvis_body])
+  order = {a: k for k, a in enumerate(lay.muscle_ctrl)}
+  # excitation (2, 11) -> muscle_ctrl order; muscles the walker does not drive (abd, add) get 0.01.
+  src = np.full(len(lay.muscle_ctrl), -1, np.int64)
+  for i in range(2):
+    for j in range(len(MUSCLES)):
+      if act_of[i, j] >= 0:
+        src[order[int(act_of[i, j])]] = i * len(MUSCLES) + j
+
+  def sense(data, observed):
+    loads = jnp.stack([observed[0] + observed[1], observed[2] + observed[3]])
+    return sensors_from_mjx(data, lay, fmax, ids, feet, weight, loads, root)
+
+  def init_fn(params, data, observed):
+    return init_state(params, sense(data, observed), wc)
+
+  def human_step(params, state, inputs):
+    state, exc = step(params, state, sense(inputs.data, inputs.observed), wc)
+    flat = exc.reshape(-1)
+    return state, jnp.where(src >= 0, flat[np.maximum(src, 0)], BASE_STIM)
+
+  return init_fn, human_step
