@@ -25,6 +25,10 @@ from mpipjax.basis import BasisConfig  # noqa: F401  (re-exported section type)
 from mpipjax.enkf import FilterConfig
 from mpipjax.primitives import FitConfig
 
+# Cost terms of `mpipjax.costs` (kept literal here so reading a config needs no JAX import).
+COST_TERMS = ("knee_force_reduction", "muscle_force_reduction", "knee_force_increase",
+              "ankle_symmetry", "control_change")
+
 
 def _positive(obj, *names):
   for n in names:
@@ -111,10 +115,98 @@ class FilterSection:
 
 
 @dataclasses.dataclass(frozen=True)
+class CostWeights:
+  """Weights `alpha_l` of the built-in cost terms (`mpipjax.costs`); 0 switches a term off.
+
+  Defaults are ``mpc.DEFAULT_COST``: knee-force reduction with a small control-change penalty.
+  """
+
+  knee_force_reduction: float = 1.0
+  muscle_force_reduction: float = 0.0
+  knee_force_increase: float = 0.0
+  ankle_symmetry: float = 0.0
+  control_change: float = 0.1
+
+  def as_dict(self) -> dict[str, float]:
+    """The non-zero weights (a zero-weight term needs no channels)."""
+    return {k: v for k, v in to_dict(self).items() if v != 0.0}
+
+
+@dataclasses.dataclass(frozen=True)
+class CostSection:
+  """The MPC cost: term weights (``[cost.weights]``) and the channels each term uses.
+
+  Attributes:
+    weights: term weights.
+    knee_channels, muscle_channels, prosthesis_ankle, intact_ankle, control, symmetry_shift:
+      see `costs.CostConfig`.
+  """
+
+  weights: CostWeights = CostWeights()
+  knee_channels: tuple[str, ...] = ("knee_force",)
+  muscle_channels: tuple[str, ...] = ("muscle_force",)
+  prosthesis_ankle: str | None = "ankle_angle"
+  intact_ankle: str | None = None
+  control: tuple[str, ...] = ("ankle_offset",)
+  symmetry_shift: float = 0.5
+
+  def cost_config(self):
+    from mpipjax import costs
+    return costs.CostConfig(knee_channels=self.knee_channels,
+                            muscle_channels=self.muscle_channels,
+                            prosthesis_ankle=self.prosthesis_ankle,
+                            intact_ankle=self.intact_ankle, control=self.control,
+                            symmetry_shift=self.symmetry_shift)
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCSection:
+  """MPC settings: the static `mpc.MPCConfig` fields and the traced `mpc.MPCParams` scalars.
+
+  Attributes:
+    prediction, n_candidates, iterations, optimizer, quadrature_order, quadrature_panels,
+      grid_size, unroll: see `mpc.MPCConfig` (its cost comes from ``[cost]``).
+    signal_horizon, control_horizon, learning_rate, final_learning_rate, shrinkage, ridge,
+      prior_blend: see `mpc.MPCParams` (cost weights from ``[cost.weights]``, term scales
+      from the model).
+  """
+
+  prediction: Literal["conditional", "paper"] = "conditional"
+  n_candidates: int = 32
+  iterations: int = 200
+  optimizer: str = "adam"
+  quadrature_order: int = 8
+  quadrature_panels: int = 4
+  grid_size: int = 50
+  unroll: int = 1
+  signal_horizon: float = 0.25
+  control_horizon: float = 0.25
+  learning_rate: float = 0.05
+  final_learning_rate: float = 1e-3
+  shrinkage: float = 0.1
+  ridge: float = 1e-6
+  prior_blend: float = 0.5
+
+  _PARAMS = ("signal_horizon", "control_horizon", "learning_rate", "final_learning_rate",
+             "shrinkage", "ridge", "prior_blend")
+
+  def mpc_config(self, cost: CostSection):
+    from mpipjax import mpc
+    static = {k: v for k, v in to_dict(self).items() if k not in self._PARAMS}
+    return mpc.MPCConfig(cost=cost.cost_config(), **static)
+
+  def param_overrides(self) -> dict[str, float]:
+    """Keyword overrides for `mpc.default_params`."""
+    return {k: getattr(self, k) for k in self._PARAMS}
+
+
+@dataclasses.dataclass(frozen=True)
 class EvalConfig:
   """Held-out evaluation (`mpipjax evaluate`).
 
   Attributes:
+    mode: "stream" (open loop on a held-out synthetic walk) or "closed_loop" (the simulated
+      closed-loop evaluation).
     n_cycles: strides of the held-out stream.
     seed: seed of the held-out stream (differs from the training seed by default).
     length: samples per stride of the stream.
@@ -125,6 +217,7 @@ class EvalConfig:
     observed: channels the device reads; empty means the model's "observed" group.
   """
 
+  mode: Literal["stream", "closed_loop"] = "stream"
   n_cycles: int = 5
   seed: int = 101
   length: int = 100
@@ -145,14 +238,32 @@ class EvalConfig:
 
 @dataclasses.dataclass(frozen=True)
 class ExportConfig:
-  """`mpipjax export`: what the frozen controller reads.
+  """`mpipjax export`: the frozen controller for the device (`export.freeze`).
 
   Attributes:
     observed: channels the device reads (`step(obs)` takes them in this order); empty means
       the model's "observed" group.
+    control_rate: control ticks per second on the device; `None` is the demonstrations' rate.
+    sensor_gate: values further than this many trained ranges outside the trained range are
+      treated as unobserved.
+    command_margin: the command range is the trained range widened by this fraction of it.
+    observe_command: feed the previous command to the filter as the control channel's
+      observation (as ``controllers.ControllerConfig.observe_command``).
   """
 
   observed: tuple[str, ...] = ()
+  control_rate: float | None = None
+  sensor_gate: float = 5.0
+  command_margin: float = 0.0
+  observe_command: bool = False
+
+  def __post_init__(self):
+    if self.control_rate is not None and not self.control_rate > 0:
+      raise ValueError(f"control_rate: expected a positive number of Hz, got "
+                       f"{self.control_rate!r}")
+    if not self.sensor_gate > 0:
+      raise ValueError(f"sensor_gate: expected a positive number, got {self.sensor_gate!r}")
+    _nonnegative(self, "command_margin")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -163,6 +274,7 @@ class Config:
     name: run name (results go to `out_dir/name` unless a command says otherwise).
     out_dir: root directory of results.
     seed: global seed.
+    x64: run JAX in float64 (the device runtime always computes in float64).
     sim: demonstrations.
     fit: IP fit (with `[fit.basis]`).
     filter: EnBIP filter.
@@ -175,9 +287,12 @@ class Config:
   name: str = "default"
   out_dir: str = "runs"
   seed: int = 0
+  x64: bool = True
   sim: SimConfig = SimConfig()
   fit: FitConfig = FitConfig()
   filter: FilterSection = FilterSection()
+  mpc: MPCSection = MPCSection()
+  cost: CostSection = CostSection()
   eval: EvalConfig = EvalConfig()
   export: ExportConfig = ExportConfig()
 

@@ -1,0 +1,433 @@
+"""The ``mpipjax`` command line.
+
+    mpipjax simulate --config configs/tiny.toml --synthetic --out runs/tiny/demos.npz
+    mpipjax train    --config configs/tiny.toml --demos runs/tiny/demos.npz --out runs/tiny/ckpt
+    mpipjax export   --config configs/tiny.toml --checkpoint runs/tiny/ckpt \\
+                     --out runs/tiny/controller.npz
+    mpipjax evaluate --config configs/tiny.toml --controller runs/tiny/controller.npz \\
+                     --out runs/tiny/eval
+    mpipjax bench runtime -- --ticks 2000
+    mpipjax sweep / reproduce ...     (experiments/sweep.py, experiments/table1_sim.py)
+
+Every subcommand takes ``--config FILE`` (TOML, or a resolved ``config.json``) and any number of
+``--set key.sub=value`` overrides (``mpipjax.config``), and writes the resolved config next to its
+results (``<result>.config.json``, or ``config.json`` inside a result folder).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+
+from mpipjax import config as config_lib
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+class Progress:
+  """Prints `label: i/n (p%)` to stderr about every 10 % (and at the end)."""
+
+  def __init__(self, label: str, total: int, stream=None, quiet: bool = False):
+    self.label, self.total = label, max(int(total), 1)
+    self.stream = stream or sys.stderr
+    self.quiet = quiet
+    self.t0 = time.perf_counter()
+    self._next = 0.1
+
+  def update(self, done: int) -> None:
+    frac = done / self.total
+    if self.quiet or (frac < self._next and done < self.total):
+      return
+    self._next = (int(frac * 10) + 1) / 10
+    dt = time.perf_counter() - self.t0
+    print(f"{self.label}: {done}/{self.total} ({100 * frac:.0f}%, {dt:.1f} s)", file=self.stream,
+          flush=True)
+
+
+def _default_out(cfg, *parts):
+  return os.path.join(cfg.out_dir, cfg.name, *parts)
+
+
+def _config_path_for(result: str) -> str:
+  """`runs/x/demos.npz` -> `runs/x/demos.config.json`; a folder gets `folder.config.json`."""
+  result = os.path.normpath(result)
+  stem = os.path.splitext(result)[0] if not os.path.isdir(result) else result
+  return stem + ".config.json"
+
+
+def _sha256_file(path: str) -> str:
+  h = hashlib.sha256()
+  with open(path, "rb") as f:
+    for chunk in iter(lambda: f.read(1 << 20), b""):
+      h.update(chunk)
+  return h.hexdigest()
+
+
+def _setup_jax(cfg) -> None:
+  import jax
+  jax.config.update("jax_enable_x64", bool(cfg.x64))
+
+
+def _write_json(path: str, obj) -> None:
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(obj, f, indent=2)
+    f.write("\n")
+
+
+def _experiment(name: str) -> str:
+  for base in (os.path.join(ROOT, "experiments"), os.path.join(os.getcwd(), "experiments")):
+    path = os.path.join(base, name)
+    if os.path.isfile(path):
+      return path
+  raise SystemExit(f"error: experiments/{name} is not available (looked in {ROOT} and the "
+                   f"current directory)")
+
+
+def _passthrough(args, script: str) -> int:
+  """Run an experiment script with the config, the overrides and any extra arguments."""
+  path = _experiment(script)
+  cmd = [sys.executable, path]
+  if args.config:
+    cmd += ["--config", args.config]
+  for s in args.set:
+    cmd += ["--set", s]
+  cmd += [a for a in args.rest if a != "--"]
+  print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
+  return subprocess.call(cmd)
+
+
+# ---- subcommands -----------------------------------------------------------------------------
+
+
+def cmd_simulate(args, cfg) -> int:
+  out = args.out or _default_out(cfg, "demos.npz")
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  backend = "synthetic" if args.synthetic else cfg.sim.backend
+  t0 = time.perf_counter()
+  if backend == "synthetic":
+    from mpipjax import synthetic
+    s = cfg.sim
+    demos = synthetic.cyclic_demos(s.n_demos, seed=s.seed, mean_length=s.mean_length,
+                                   offset=s.offset, noise=s.noise)
+    demos.save_npz(out)
+  else:
+    demos = simulate_mujoco(cfg, out)
+  config_lib.save_resolved(cfg, _config_path_for(out))
+  print(f"simulate ({backend}): {len(demos)} demonstrations, {len(demos.schema)} channels at "
+        f"{demos.sample_rate:g} Hz -> {out} ({time.perf_counter() - t0:.1f} s)")
+  return 0
+
+
+def simulate_mujoco(cfg, out: str):
+  """The MuJoCo walker backend (``mpipjax.sim.demos.simulate``), imported on use.
+
+  ``[sim]`` gives the seed; ``[sim.mujoco]``-style options are the fields of
+  ``mpipjax.sim.demos.SimulateConfig`` passed with ``--set sim.options...`` once the lead wires
+  them (today the defaults of that config are used, with the seed and the output path).
+  """
+  try:
+    from mpipjax.sim import demos as demos_lib
+  except ImportError as e:
+    raise SystemExit(f"error: the MuJoCo demonstrations backend (mpipjax.sim.demos) is not "
+                     f"available ({e}); use --synthetic or sim.backend='synthetic'") from None
+  sim_cfg = demos_lib.SimulateConfig(seed=cfg.sim.seed, out=out)
+  return demos_lib.simulate(sim_cfg)
+
+
+def cmd_train(args, cfg) -> int:
+  _setup_jax(cfg)
+  from mpipjax import checkpoint
+  from mpipjax.data import Demonstrations
+  from mpipjax.primitives import fit, reconstruction_report
+  demos_path = args.demos or _default_out(cfg, "demos.npz")
+  out = args.out or _default_out(cfg, "checkpoint")
+  demos = Demonstrations.load_npz(demos_path)
+  t0 = time.perf_counter()
+  print(f"train: fitting {cfg.fit.basis.kind} x {cfg.fit.basis.n_basis} basis to {len(demos)} "
+        f"demonstrations ...", file=sys.stderr, flush=True)
+  model = fit(demos, cfg.fit)
+  report = reconstruction_report(model)
+  meta = {"demos": os.path.abspath(demos_path), "demos_sha256": _sha256_file(demos_path),
+          "n_demos": len(demos), "lengths": demos.lengths.tolist(),
+          "reconstruction_rmse": report, "fit_seconds": time.perf_counter() - t0,
+          "command": sys.argv}
+  checkpoint.save_model(out, model, config=config_lib.to_dict(cfg), metadata=meta,
+                        overwrite=args.overwrite)
+  config_lib.save_resolved(cfg, _config_path_for(out))
+  print("train: RMS reconstruction error per channel")
+  for name, unit in zip(model.layout.names, model.layout.units):
+    print(f"  {name:24s} {report[name]:10.4g} {unit}")
+  print(f"train: checkpoint -> {out}")
+  return 0
+
+
+def build_controller(cfg, model, metadata=None):
+  """`export.freeze` of a model with the config's filter, MPC, cost and export settings."""
+  import jax
+  from mpipjax import enkf, mpc
+  from mpipjax.export import freeze
+  f = cfg.filter
+  filter_params = enkf.default_params(model, **f.param_overrides())
+  mpc_config = cfg.mpc.mpc_config(cfg.cost)
+  mpc_params = mpc.default_params(model, mpc_config, cfg.cost.weights.as_dict(),
+                                  **cfg.mpc.param_overrides())
+  e = cfg.export
+  return freeze(model, f.filter_config(), filter_params, mpc_config, mpc_params,
+                key=jax.random.PRNGKey(f.seed), observed=e.observed or None,
+                control_rate=e.control_rate, sensor_gate=e.sensor_gate,
+                command_margin=e.command_margin, observe_command=e.observe_command,
+                metadata=metadata)
+
+
+def cmd_export(args, cfg) -> int:
+  _setup_jax(cfg)
+  from mpipjax import checkpoint
+  ckpt_path = args.checkpoint or _default_out(cfg, "checkpoint")
+  out = args.out or _default_out(cfg, "controller.npz")
+  ck = checkpoint.load_model(ckpt_path)
+  meta = {"checkpoint": os.path.abspath(ckpt_path), "checkpoint_step": ck.step,
+          "training": ck.metadata, "config": config_lib.to_dict(cfg)}
+  frozen = build_controller(cfg, ck.model, meta)
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  frozen.save(out)
+  config_lib.save_resolved(cfg, _config_path_for(out))
+  h = frozen.header
+  print(f"export: {out} ({os.path.getsize(out) / 1024:.1f} KiB, sha256 {_sha256_file(out)[:16]})")
+  print(f"  reads   {h['observed']}")
+  print(f"  returns {h['control']} in [{h['bounds']['command_lo']}, {h['bounds']['command_hi']}] "
+        f"{h['bounds']['command_units']}")
+  print(f"  filter  {h['filter']['ensemble_size']} members, sqrt update; MPC "
+        f"{h['mpc']['n_candidates']} candidates x {h['mpc']['iterations']} "
+        f"{h['mpc']['optimizer']} iterations")
+  return 0
+
+
+def evaluate_stream(controller_path: str, cfg, quiet: bool = False) -> dict:
+  """Open-loop evaluation of a frozen controller on a held-out synthetic walk.
+
+  The NumPy runtime reads the stream's sensors (with the configured dropouts and NaN glitches)
+  tick by tick; its phase, its estimates of the latent channels and its commands are compared
+  with the stream's truth. The stream does not react to the commands (no closed loop): the
+  command statistics describe what the controller would send.
+  """
+  import numpy as np
+  from mpipjax import synthetic
+  from mpipjax.export.runtime import Controller
+  ctl = Controller.load(controller_path)
+  e = cfg.eval
+  obs, phase = synthetic.stream(e.n_cycles, seed=e.seed, length=e.length, offset=e.offset,
+                                noise=e.noise)
+  if obs.shape[1] != ctl.n_channels:
+    raise SystemExit(f"error: the synthetic stream has {obs.shape[1]} channels, the controller "
+                     f"{ctl.n_channels} ({list(ctl.names)}); evaluate it in its own world")
+  observed = list(e.observed) or list(ctl.observed)
+  for n in observed:
+    if n not in ctl.observed:
+      raise SystemExit(f"error: eval.observed: {n!r} is not read by this controller; it reads "
+                       f"{list(ctl.observed)}")
+  rng = np.random.default_rng(e.seed + 1)
+  t_count = obs.shape[0]
+  cols = [ctl.names.index(n) for n in ctl.observed]
+  sensors = obs[:, cols].copy()
+  mask = np.array([n in observed for n in ctl.observed])[None].repeat(t_count, 0)
+  mask &= rng.random(mask.shape) >= e.dropout
+  sensors[rng.random(sensors.shape) < e.nan_rate] = np.nan
+  ctl.reset()
+  commands = np.zeros((t_count, len(ctl.control)))
+  est_phase = np.zeros(t_count)
+  est = np.zeros((t_count, ctl.n_channels))
+  progress = Progress("evaluate", t_count, quiet=quiet)
+  t0 = time.perf_counter()
+  tick_times = np.zeros(t_count)
+  for t in range(t_count):
+    s = time.perf_counter()
+    commands[t] = ctl.step(sensors[t], mask[t])  # one sample per tick
+    tick_times[t] = time.perf_counter() - s
+    est_phase[t] = ctl.phase
+    est[t] = ctl.predicted_channels()
+    progress.update(t + 1)
+  wall = time.perf_counter() - t0
+  phase_err = (est_phase - phase + 0.5) % 1.0 - 0.5
+  skip = min(e.length // 2, t_count // 2)  # the first half stride: the filter locks on
+  out = {
+      "mode": "stream (open loop, synthetic)",
+      "controller": os.path.abspath(controller_path),
+      "ticks": t_count,
+      "phase_rmse": float(np.sqrt(np.mean(phase_err[skip:] ** 2))),
+      "channel_rmse": {},
+      "commands": {},
+      "counters": dict(ctl.counters),
+      "ticks_per_second": t_count / wall,
+      "tick_ms": {"mean": 1e3 * float(tick_times.mean()),
+                  "p99": 1e3 * float(np.percentile(tick_times, 99)),
+                  "max": 1e3 * float(tick_times.max())},
+  }
+  for d, (name, group, unit) in enumerate(zip(ctl.names, ctl.groups, ctl.units)):
+    err = est[skip:, d] - obs[skip:, d]
+    out["channel_rmse"][name] = {"group": group, "unit": unit,
+                                 "rmse": float(np.sqrt(np.mean(err**2))),
+                                 "signal_sd": float(obs[skip:, d].std())}
+  lo, hi = ctl.command_lo, ctl.command_hi
+  for j, name in enumerate(ctl.control):
+    c = commands[:, j]
+    human = obs[:, ctl.names.index(name)]
+    out["commands"][name] = {
+        "mean": float(c.mean()), "sd": float(c.std()), "min": float(c.min()),
+        "max": float(c.max()), "bounds": [float(lo[j]), float(hi[j])],
+        "in_bounds": bool(np.all((c >= lo[j]) & (c <= hi[j]))),
+        "finite": bool(np.all(np.isfinite(c))),
+        "mean_change_from_stream_control": float(np.mean(c - human)),
+        "mean_abs_step": float(np.mean(np.abs(np.diff(c)))),
+    }
+  return out
+
+
+def evaluate_closed_loop(cfg, controller_path: str, out_dir: str) -> dict:
+  """The closed-loop simulated evaluation (issue: closed-loop evaluation), imported on use.
+
+  Expects ``mpipjax.sim.evaluate.evaluate_controller(config, controller_path, out_dir) -> dict``.
+  """
+  try:
+    from mpipjax.sim import evaluate as evaluate_lib
+    fn = evaluate_lib.evaluate_controller
+  except (ImportError, AttributeError) as e:
+    raise SystemExit(f"error: the closed-loop evaluation (mpipjax.sim.evaluate."
+                     f"evaluate_controller) is not available yet ({e}); use eval.mode='stream'"
+                     ) from None
+  return fn(cfg, controller_path, out_dir)
+
+
+def cmd_evaluate(args, cfg) -> int:
+  controller = args.controller or _default_out(cfg, "controller.npz")
+  out_dir = args.out or _default_out(cfg, "evaluation")
+  os.makedirs(out_dir, exist_ok=True)
+  config_lib.save_resolved(cfg, os.path.join(out_dir, "config.json"))
+  if cfg.eval.mode == "closed_loop":
+    _setup_jax(cfg)
+    result = evaluate_closed_loop(cfg, controller, out_dir)
+  else:
+    result = evaluate_stream(controller, cfg, quiet=args.quiet)
+  _write_json(os.path.join(out_dir, "evaluation.json"), result)
+  if cfg.eval.mode != "closed_loop":
+    print(f"evaluate ({result['mode']}): {result['ticks']} ticks, phase RMSE "
+          f"{result['phase_rmse']:.4f}, {result['ticks_per_second']:.0f} ticks/s "
+          f"(p99 {result['tick_ms']['p99']:.2f} ms)")
+    for name, r in result["channel_rmse"].items():
+      print(f"  {name:24s} {r['group']:9s} RMSE {r['rmse']:10.4g} {r['unit']:5s} "
+            f"(signal sd {r['signal_sd']:.4g})")
+    for name, c in result["commands"].items():
+      print(f"  command {name}: mean {c['mean']:.4g} sd {c['sd']:.4g} range [{c['min']:.4g}, "
+            f"{c['max']:.4g}] within bounds {c['in_bounds']}")
+    print(f"  counters {result['counters']}")
+  print(f"evaluate: -> {os.path.join(out_dir, 'evaluation.json')}")
+  return 0
+
+
+def cmd_bench(args, cfg) -> int:
+  name = args.name
+  script = f"bench_{name}.py"
+  try:
+    _experiment(script)
+  except SystemExit:
+    found = sorted(p[6:-3] for p in os.listdir(os.path.join(ROOT, "experiments"))
+                   if p.startswith("bench_") and p.endswith(".py")) \
+        if os.path.isdir(os.path.join(ROOT, "experiments")) else []
+    raise SystemExit(f"error: no benchmark {name!r}; available: {found}") from None
+  path = _experiment(script)
+  cmd = [sys.executable, path] + [a for a in args.rest if a != "--"]
+  print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
+  return subprocess.call(cmd)
+
+
+def cmd_sweep(args, cfg) -> int:
+  return _passthrough(args, "sweep.py")
+
+
+def cmd_reproduce(args, cfg) -> int:
+  return _passthrough(args, "table1_sim.py")
+
+
+# ---- parser ----------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+  common = argparse.ArgumentParser(add_help=False)
+  common.add_argument("-c", "--config", help="TOML config (configs/*.toml) or a resolved "
+                      "config.json; default: the built-in defaults")
+  common.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                      help="override a config value, e.g. --set fit.basis.n_basis=12 "
+                      "(repeatable; later wins)")
+  ap = argparse.ArgumentParser(prog="mpipjax", description=__doc__,
+                               formatter_class=argparse.RawDescriptionHelpFormatter)
+  sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+  p = sub.add_parser("simulate", parents=[common], help="make demonstrations (NPZ)",
+                     description="Make training demonstrations: the MuJoCo amputee walker "
+                     "(sim.backend='mujoco') or synthetic gait-like strides.")
+  p.add_argument("--synthetic", action="store_true",
+                 help="synthetic strides (mpipjax.synthetic) whatever sim.backend says")
+  p.add_argument("--out", help="demonstrations NPZ (default OUT_DIR/NAME/demos.npz)")
+  p.set_defaults(fn=cmd_simulate)
+
+  p = sub.add_parser("train", parents=[common], help="fit an IP and checkpoint it",
+                     description="Fit an interaction primitive to a demonstrations NPZ "
+                     "([fit], [fit.basis]) and save it as an orbax checkpoint.")
+  p.add_argument("--demos", help="demonstrations NPZ (default OUT_DIR/NAME/demos.npz)")
+  p.add_argument("--out", help="checkpoint directory (default OUT_DIR/NAME/checkpoint)")
+  p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint step")
+  p.set_defaults(fn=cmd_train)
+
+  p = sub.add_parser("export", parents=[common], help="freeze a checkpoint for the device",
+                     description="Freeze a checkpoint with the [filter], [mpc], [cost] and "
+                     "[export] settings into a versioned controller .npz for the NumPy runtime.")
+  p.add_argument("--checkpoint", help="checkpoint directory (default OUT_DIR/NAME/checkpoint)")
+  p.add_argument("--out", help="controller file (default OUT_DIR/NAME/controller.npz)")
+  p.set_defaults(fn=cmd_export)
+
+  p = sub.add_parser("evaluate", parents=[common], help="evaluate an exported controller",
+                     description="Evaluate an exported controller: eval.mode='stream' runs it "
+                     "open loop on a held-out synthetic walk (phase, latent-channel estimates, "
+                     "command statistics, safety counters, tick times); 'closed_loop' runs the "
+                     "simulated closed-loop evaluation.")
+  p.add_argument("--controller", help="controller file (default OUT_DIR/NAME/controller.npz)")
+  p.add_argument("--out", help="result folder (default OUT_DIR/NAME/evaluation)")
+  p.add_argument("--quiet", action="store_true", help="no progress lines")
+  p.set_defaults(fn=cmd_evaluate)
+
+  for name, script, fn in (("sweep", "sweep.py", cmd_sweep),
+                           ("reproduce", "table1_sim.py", cmd_reproduce)):
+    p = sub.add_parser(name, parents=[common], help=f"run experiments/{script}",
+                       description=f"Run experiments/{script} with --config/--set and any "
+                       f"arguments after '--'.")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
+    p.set_defaults(fn=fn)
+
+  p = sub.add_parser("bench", help="run experiments/bench_NAME.py",
+                     description="Run a benchmark script experiments/bench_NAME.py; arguments "
+                     "after NAME go to the script.")
+  p.add_argument("name", help="benchmark name, e.g. runtime, enkf")
+  p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
+  p.set_defaults(fn=cmd_bench, config=None, set=[])
+  return ap
+
+
+def main(argv=None) -> int:
+  """Entry point of the ``mpipjax`` command. Returns the exit status."""
+  ap = build_parser()
+  args = ap.parse_args(argv)
+  try:
+    cfg = config_lib.load(args.config, args.set) if args.command != "bench" else None
+    return int(args.fn(args, cfg) or 0)
+  except ValueError as e:  # bad configs, files, checkpoints: one line, no traceback
+    print(f"mpipjax {args.command}: error: {e}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+  sys.exit(main())

@@ -1,0 +1,650 @@
+"""The frozen MPIP controller for the prosthesis computer: NumPy and the standard library only.
+
+This file is self-contained: copy it alone next to a controller file written by
+``mpipjax.export.freeze(...).save(path)`` and run
+
+    ctl = Controller.load("controller.npz")
+    ctl.reset()
+    command = ctl.step(sensors)          # every control tick; sensors in ctl.observed order
+
+Each tick is the deterministic (square-root) EnBIP filter step of ``mpipjax.enkf`` (predict
+without process noise, serial square-root update over the observed channels) followed by the
+fixed-iteration projected-gradient MPC of ``mpipjax.mpc``, with the same arithmetic, so it matches
+the JAX controller on the same inputs. The time per tick is bounded: no loop depends on the data
+(the update visits at most D channels, the MPC runs a fixed number of iterations for a fixed
+number of candidate starts).
+
+Safety (every event is counted in ``counters``):
+
+* a non-finite or masked-out sensor value is unobserved; so is a value outside the trained range
+  widened by the file's ``sensor_gate`` (a glitch, not a person);
+* a non-finite filter state resets the filter to its prior;
+* a non-finite MPC result falls back to the IP mean command (the prior's control at the current
+  phase);
+* the command is clipped to the trained command range and is never NaN.
+
+The file is a ``.npz`` (no pickle) with a JSON ``header`` (format, schema version, channels and
+units, rates, bounds, settings, SHA-256 of every array and of the header itself). ``load`` refuses
+a file whose format, version or checksums do not match, with the reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import zipfile
+
+import numpy as np
+
+FORMAT = "mpipjax.frozen_controller"
+SCHEMA_VERSION = 1
+HEADER_KEY = "header"
+
+
+class ControllerFileError(ValueError):
+  """A controller file that this runtime refuses (the message gives the reason)."""
+
+
+# ---- file format -----------------------------------------------------------------------------
+
+
+def array_sha256(a: np.ndarray) -> str:
+  """SHA-256 over an array's dtype, shape and C-order bytes."""
+  a = np.asarray(a, order="C")
+  h = hashlib.sha256()
+  h.update(a.dtype.str.encode())
+  h.update(repr(tuple(a.shape)).encode())
+  h.update(a.tobytes())
+  return h.hexdigest()
+
+
+def header_sha256(header: dict) -> str:
+  """SHA-256 of the canonical JSON of `header` without its own ``header_sha256`` entry."""
+  body = {k: v for k, v in header.items() if k != "header_sha256"}
+  return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"),
+                                   allow_nan=False).encode()).hexdigest()
+
+
+def write(path, header: dict, arrays: dict) -> None:
+  """Write a controller file: `arrays` plus the JSON header (checksums are filled in here)."""
+  if HEADER_KEY in arrays:
+    raise ValueError(f"arrays: the name {HEADER_KEY!r} is reserved")
+  arrays = {k: np.asarray(v, order="C") for k, v in arrays.items()}
+  for k, v in arrays.items():
+    if v.dtype == object:
+      raise ValueError(f"arrays: {k!r} has dtype object (would need pickle)")
+  header = dict(header, format=FORMAT, schema_version=SCHEMA_VERSION,
+                arrays={k: {"shape": list(v.shape), "dtype": v.dtype.str,
+                            "sha256": array_sha256(v)} for k, v in arrays.items()})
+  header["header_sha256"] = header_sha256(header)
+  blob = json.dumps(header, sort_keys=True, allow_nan=False).encode()
+  with open(path, "wb") as f:
+    np.savez(f, **{HEADER_KEY: np.frombuffer(blob, np.uint8)}, **arrays)
+
+
+def read(path) -> tuple[dict, dict]:
+  """Read and verify a controller file. Returns `(header, arrays)`.
+
+  Raises:
+    ControllerFileError: unreadable or corrupt file, wrong format or schema version, an edited
+      header, a missing or extra array, or an array whose SHA-256 does not match.
+  """
+  where = os.fspath(path)
+  try:
+    with np.load(path, allow_pickle=False) as f:
+      names = set(f.files)
+      if HEADER_KEY not in names:
+        raise ControllerFileError(f"{where}: not a controller file (no {HEADER_KEY!r} entry)")
+      raw = f[HEADER_KEY]
+      data = {k: f[k] for k in names - {HEADER_KEY}}
+  except ControllerFileError:
+    raise
+  except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
+    raise ControllerFileError(f"{where}: unreadable or corrupt file ({type(e).__name__}: {e})") \
+        from None
+  try:
+    header = json.loads(raw.tobytes().decode())
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise ControllerFileError(f"{where}: header is not valid JSON ({e})") from None
+  if not isinstance(header, dict):
+    raise ControllerFileError(f"{where}: header is not a JSON object")
+  if header.get("format") != FORMAT:
+    raise ControllerFileError(f"{where}: format {header.get('format')!r}, expected {FORMAT!r}")
+  if header.get("schema_version") != SCHEMA_VERSION:
+    raise ControllerFileError(f"{where}: schema version {header.get('schema_version')!r}, this "
+                              f"runtime reads version {SCHEMA_VERSION}")
+  if header.get("header_sha256") != header_sha256(header):
+    raise ControllerFileError(f"{where}: header checksum mismatch (the header was edited or "
+                              f"corrupted)")
+  specs = header.get("arrays")
+  if not isinstance(specs, dict):
+    raise ControllerFileError(f"{where}: header lists no arrays")
+  if set(specs) != set(data):
+    raise ControllerFileError(f"{where}: arrays {sorted(data)} differ from the header's "
+                              f"{sorted(specs)}")
+  for k, spec in specs.items():
+    a = data[k]
+    if a.dtype.str != spec.get("dtype") or list(a.shape) != spec.get("shape"):
+      raise ControllerFileError(f"{where}: array {k!r} is {a.dtype.str}{list(a.shape)}, the "
+                                f"header says {spec.get('dtype')}{spec.get('shape')}")
+    if array_sha256(a) != spec.get("sha256"):
+      raise ControllerFileError(f"{where}: checksum mismatch for array {k!r}")
+  return header, data
+
+
+# ---- basis -----------------------------------------------------------------------------------
+
+
+class _Basis:
+  """NumPy twin of ``mpipjax.basis.Basis`` (evaluate, Gram, horizon Gram)."""
+
+  def __init__(self, kind: str, centers, width, gl_x01, gl_w01, legendre):
+    self.kind = kind
+    self.centers = np.asarray(centers, np.float64)
+    self.width = float(width)
+    self.n = self.centers.shape[0]
+    self.periodic = kind == "vonmises"
+    self.gl_x01, self.gl_w01 = gl_x01, gl_w01
+    self.legendre = legendre
+    c = self.centers
+    if kind == "gaussian":
+      h = self.width
+      mid = 0.5 * (c[:, None] + c[None, :])
+      # erf is scalar (math.erf): evaluate it once per distinct midpoint.
+      self._mid, self._mid_index = np.unique(mid, return_inverse=True)
+      self._mid_index = self._mid_index.reshape(mid.shape)
+      self._gram_scale = np.exp(-((c[:, None] - c[None, :]) ** 2) / (4 * h**2)) * h \
+          * math.sqrt(math.pi) / 2
+      self._two_pi_c = None
+    if kind == "polynomial":
+      k = np.arange(2 * self.n - 1)
+      self._hankel = np.arange(self.n)[:, None] + np.arange(self.n)[None, :]
+      self._pow = k + 1
+
+  def evaluate(self, phi):
+    """`(..., B)` features at phases `phi`."""
+    phi = np.asarray(phi, np.float64)[..., None]
+    if self.kind == "gaussian":
+      return np.exp(-((phi - self.centers) ** 2) / (2 * self.width**2))
+    if self.kind == "vonmises":
+      return np.exp(self.width * (np.cos(2 * np.pi * (phi - self.centers)) - 1.0))
+    x = 2 * phi[..., 0] - 1
+    out = [np.ones_like(x)]
+    if self.n > 1:
+      out.append(x)
+    for k in range(1, self.n - 1):
+      out.append(((2 * k + 1) * x * out[k] - k * out[k - 1]) / (k + 1))
+    return np.stack(out, axis=-1)
+
+  def gram(self, a: float, b: float) -> np.ndarray:
+    if self.kind == "gaussian":
+      h = self.width
+      erf = math.erf
+      diff = np.array([erf((b - m) / h) - erf((a - m) / h) for m in self._mid.tolist()])
+      return self._gram_scale * diff[self._mid_index]
+    if self.kind == "vonmises":
+      x = a + (b - a) * self.gl_x01
+      w = (b - a) * self.gl_w01
+      f = self.evaluate(x)
+      return (f * w[:, None]).T @ f
+    mono = (b ** self._pow - a ** self._pow) / self._pow
+    return self.legendre @ mono[self._hankel] @ self.legendre.T
+
+  def horizon_gram(self, a: float, length: float, cyclic: bool) -> np.ndarray:
+    b = a + length
+    if not cyclic or self.periodic:
+      return self.gram(a, b if cyclic else min(b, 1.0))
+    return self.gram(a, min(b, 1.0)) + self.gram(0.0, max(b - 1.0, 0.0))
+
+
+# ---- the controller --------------------------------------------------------------------------
+
+
+# The clip ufunc itself (np.clip adds a Python-level wrapper that costs more than the work).
+_clip = getattr(getattr(np, "_core", None), "umath", None)
+_clip = getattr(_clip, "clip", None) or np.clip
+
+COUNTERS = ("steps", "unobserved_nonfinite", "unobserved_gated", "filter_resets",
+            "mpc_fallbacks", "commands_clipped")
+
+
+class Controller:
+  """The frozen MPIP controller (see the module docstring).
+
+  Attributes:
+    header: the file's JSON header (channels, units, rates, bounds, settings).
+    observed: names of the channels `step` reads, in order.
+    control: names of the control channels `step` returns, in order.
+    counters: event counts since construction (`reset` keeps them; `reset_counters` clears).
+  """
+
+  def __init__(self, header: dict, arrays: dict):
+    self.header = header
+    ch = header["channels"]
+    self.names = tuple(ch["names"])
+    self.groups = tuple(ch["groups"])
+    self.units = tuple(ch["units"])
+    self.n_channels = len(self.names)
+    a = {k: np.asarray(v, np.float64) if v.dtype.kind == "f" else np.asarray(v)
+         for k, v in arrays.items()}
+    self._a = a
+    self.n_basis = int(header["n_basis"])
+    self.cyclic = bool(header["cyclic"])
+    self.sample_rate = float(header["rates"]["sample_rate"])
+    self.control_rate = float(header["rates"]["control_rate"])
+    self.dt_steps = self.sample_rate / self.control_rate
+    self.basis = _Basis(header["basis_kind"], a["basis_centers"], a["basis_width"],
+                        a.get("gl_x01"), a.get("gl_w01"), a.get("legendre_coeffs"))
+    self.observed_index = np.asarray(a["observed_index"], np.int64)
+    self.observed = tuple(self.names[i] for i in self.observed_index)
+    self.control_index = np.asarray(a["control_index"], np.int64)
+    self.control = tuple(self.names[i] for i in self.control_index)
+    self.initial_ensemble = a["initial_ensemble"]
+    self.prior_weights = a["prior_weights"]
+    self.noise = a["observation_noise"]  # already times noise_scale
+    self.wrap_pull = float(header["filter"]["wrap_pull"])
+    self.sensor_lo, self.sensor_hi = a["sensor_lo"], a["sensor_hi"]
+    self.command_lo, self.command_hi = a["command_lo"], a["command_hi"]
+    self.mean_control_weights = a["mean_control_weights"]  # (C, B) IP prior mean
+    self.observe_command = bool(header["filter"].get("observe_command", False))
+    e, s = self.initial_ensemble.shape
+    self.n_members, self.n_state = e, s
+    self._sqrt_noise_ratio = None
+    self.counters = dict.fromkeys(COUNTERS, 0)
+    self._setup_mpc()
+    self.reset()
+
+  # -- construction ----------------------------------------------------------------------------
+
+  @classmethod
+  def load(cls, path) -> "Controller":
+    """Read, verify and prepare a controller file (raises ``ControllerFileError``)."""
+    header, arrays = read(path)
+    try:
+      return cls(header, arrays)
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+      raise ControllerFileError(f"{os.fspath(path)}: inconsistent controller file "
+                                f"({type(e).__name__}: {e})") from None
+
+  def reset(self) -> None:
+    """Back to the prior ensemble (start of a walk); counters are kept."""
+    self.ensemble = self.initial_ensemble.copy()
+    self.phase = float(self._phase_mean(self.ensemble[:, 0]))
+    self.last_command = np.clip(self._ip_command(self.ensemble), self.command_lo,
+                                self.command_hi)
+    self.last_control_weights = None
+    self.last_cost = math.nan
+
+  def predicted_channels(self) -> np.ndarray:
+    """`(D,)` the ensemble mean of every channel at the members' phases (after the last tick):
+    the filter's estimate of the sensors, the latent biomechanics and the control now."""
+    return self._observe(self.ensemble).mean(axis=0)
+
+  def reset_counters(self) -> None:
+    self.counters = dict.fromkeys(COUNTERS, 0)
+
+  # -- filter (enkf.predict / update(method="sqrt")) -----------------------------------------
+
+  def _wrap(self, phase):
+    return np.mod(phase, 1.0) if self.cyclic else np.clip(phase, 0.0, 1.0)
+
+  def _phase_mean(self, phase):
+    if not self.cyclic:
+      return phase.mean()
+    ang = 2 * np.pi * phase
+    return np.mod(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean()) / (2 * np.pi), 1.0)
+
+  def _observe(self, x):
+    feats = self.basis.evaluate(x[:, 0])  # (E, B)
+    w = x[:, 2:].reshape(x.shape[0], self.n_channels, self.n_basis)
+    return np.matmul(w, feats[:, :, None])[:, :, 0]  # (E, D)
+
+  def _predict(self, dt: float):
+    x = self.ensemble
+    phase = x[:, 0] + x[:, 1] * dt
+    if self.cyclic:
+      wrapped = phase >= 1.0
+      if wrapped.any():
+        w = x[:, 2:]
+        x[wrapped, 2:] = w[wrapped] + self.wrap_pull * (self.prior_weights[wrapped] - w[wrapped])
+    x[:, 0] = self._wrap(phase)
+
+  def _update(self, y, used):
+    x = self.ensemble
+    e, n = self.n_members, self.n_state
+    hx = self._observe(x)
+    mean = x.mean(axis=0)
+    a = x - mean
+    if self.cyclic:
+      pm = self._phase_mean(x[:, 0])
+      mean[0] = pm
+      a[:, 0] = np.mod(x[:, 0] - pm + 0.5, 1.0) - 0.5
+    hbar = hx.mean(axis=0)
+    z = np.concatenate([a, hx - hbar], axis=1)
+    zbar = np.concatenate([mean, hbar])
+    r = self.noise
+    for d in np.flatnonzero(used):  # at most D channels: bounded time
+      hd = z[:, n + d].copy()
+      s = hd @ hd / (e - 1) + r[d]
+      k = (z.T @ hd) / ((e - 1) * s)
+      zbar += k * (y[d] - zbar[n + d])
+      alpha = 1.0 / (1.0 + math.sqrt(r[d] / s))
+      z -= alpha * hd[:, None] * k[None, :]
+    x_new = zbar[:n] + z[:, :n]
+    x_new[:, 0] = self._wrap(x_new[:, 0])
+    self.ensemble = x_new
+
+  # -- the tick --------------------------------------------------------------------------------
+
+  def _full_observation(self, obs, mask):
+    """Map `obs` (observed channels, or all D channels) onto `(y (D,), used (D,) bool)`."""
+    obs = np.asarray(obs, np.float64).reshape(-1)
+    d = self.n_channels
+    if obs.shape[0] == len(self.observed_index):
+      y = np.zeros(d)
+      used = np.zeros(d, bool)
+      y[self.observed_index] = obs
+      m = np.ones(obs.shape[0], bool) if mask is None else \
+          np.asarray(mask, bool).reshape(-1)
+      if m.shape != obs.shape:
+        raise ValueError(f"mask: expected shape {obs.shape}, got {m.shape}")
+      used[self.observed_index] = m
+    elif obs.shape[0] == d:
+      y = obs.copy()
+      used = np.ones(d, bool) if mask is None else np.asarray(mask, bool).reshape(-1).copy()
+      if used.shape != (d,):
+        raise ValueError(f"mask: expected shape ({d},), got {used.shape}")
+    else:
+      raise ValueError(f"obs: expected {len(self.observed_index)} values (channels "
+                       f"{list(self.observed)}) or {d} (all channels {list(self.names)}), got "
+                       f"{obs.shape[0]}")
+    finite = np.isfinite(y)
+    bad = used & ~finite
+    self.counters["unobserved_nonfinite"] += int(bad.sum())
+    used &= finite
+    with np.errstate(invalid="ignore"):
+      gated = used & ((y < self.sensor_lo) | (y > self.sensor_hi))
+    self.counters["unobserved_gated"] += int(gated.sum())
+    used &= ~gated
+    y[~used] = 0.0
+    return y, used
+
+  def step(self, obs, mask=None, dt_steps: float | None = None) -> np.ndarray:
+    """One control tick: filter on `obs`, solve the MPC, return the command.
+
+    Args:
+      obs: sensor values, either one per observed channel (``self.observed`` order) or one per
+        model channel (``self.names``; unobserved ones may hold anything, e.g. NaN).
+      mask: bools of the same length, True where the value is valid; `None` = all (non-finite
+        values count as missing either way).
+      dt_steps: samples (at the demonstrations' rate) since the last tick; `None` uses
+        ``sample_rate / control_rate`` from the file.
+
+    Returns:
+      `(C,)` command of the control channels (``self.control``), finite and within
+      ``[command_lo, command_hi]``.
+    """
+    y, used = self._full_observation(obs, mask)
+    if self.observe_command:  # the device knows what it commanded last tick
+      y[self.control_index] = self.last_command
+      used[self.control_index] = True
+    dt = self.dt_steps if dt_steps is None else float(dt_steps)
+    if not math.isfinite(dt) or dt < 0:
+      dt = self.dt_steps
+    self.counters["steps"] += 1
+    with np.errstate(all="ignore"):
+      self._predict(dt)
+      self._update(y, used)
+      if not np.isfinite(self.ensemble).all():
+        self.counters["filter_resets"] += 1
+        self.reset()
+      x = self.ensemble
+      self.phase = float(self._phase_mean(x[:, 0]))
+      command = self._solve(x)
+      if command is None or not np.isfinite(command).all():
+        self.counters["mpc_fallbacks"] += 1
+        command = self._ip_command(x)
+        if not np.isfinite(command).all():
+          command = self._mean_command(self.phase)
+    clipped = np.clip(command, self.command_lo, self.command_hi)
+    if not np.array_equal(clipped, command):
+      self.counters["commands_clipped"] += 1
+    if not np.isfinite(clipped).all():  # unreachable unless the file's bounds are broken
+      clipped = np.where(np.isfinite(clipped), clipped, self.command_lo)
+    self.last_command = clipped
+    return clipped.copy()
+
+  def _ip_command(self, x) -> np.ndarray:
+    """The reactive IP's command: the members' mean control at their own phases (the fallback
+    when the MPC fails; ``controllers.reactive_ip``)."""
+    feats = self.basis.evaluate(x[:, 0])  # (E, B)
+    w = x[:, 2:].reshape(x.shape[0], self.n_channels, self.n_basis)[:, self.control_index]
+    return np.einsum("eb,ecb->c", feats, w) / x.shape[0]
+
+  def _mean_command(self, phase: float) -> np.ndarray:
+    """The IP prior's control at `phase` (the last resort)."""
+    if not math.isfinite(phase):
+      phase = 0.0
+    return self.mean_control_weights @ self.basis.evaluate(phase)
+
+  # -- MPC (mpipjax.mpc) -----------------------------------------------------------------------
+
+  def _setup_mpc(self):
+    """Everything of the MPC that does not depend on the observation."""
+    a, m = self._a, self.header["mpc"]
+    b = self.n_basis
+    self.prediction_form = m["prediction"]
+    self.n_candidates = int(m["n_candidates"])
+    self.iterations = int(m["iterations"])
+    self.optimizer = m["optimizer"]
+    self.shrinkage, self.ridge = float(m["shrinkage"]), float(m["ridge"])
+    self.prior_blend = float(m["prior_blend"])
+    self.prior_cov_blend = self.prior_blend * a["prior_weight_cov"]
+    self.signal_horizon = float(m["signal_horizon"])
+    self.control_horizon = float(m["control_horizon"])
+    self.tiny_sqrt = float(m["covariance_epsilon"])
+    self.iu = np.asarray(a["control_weight_index"], np.int64)
+    self.ix = np.asarray(a["other_weight_index"], np.int64)
+    n_u = self.iu.shape[0]
+    self.n_control_weights = n_u
+    self.lower, self.upper = a["control_lo"], a["control_hi"]
+    self.span = self.upper - self.lower
+    self.prior_control = a["prior_control_mean"]
+    self.random_starts = self.lower + self.span * a["random_unit_starts"]  # (K - S, U) or (0, U)
+    coef = a["cost_coefficients"]  # alpha_l / s_l per built-in term
+    names = tuple(self.header["cost"]["term_names"])
+    c = dict(zip(names, coef.tolist()))
+    self.coef_knee = c["knee_force_reduction"] - c["knee_force_increase"]
+    self.coef_muscle = c["muscle_force_reduction"]
+    self.coef_symmetry = c["ankle_symmetry"]
+    self.coef_change = c["control_change"]
+    ch = self.header["cost"]["channels"]
+    self.knee_ch = np.asarray(ch["knee"], np.int64)
+    self.muscle_ch = np.asarray(ch["muscle"], np.int64)
+    self.pros_ch, self.intact_ch = ch["prosthesis_ankle"], ch["intact_ankle"]
+    self.symmetry_shift = float(self.header["cost"]["symmetry_shift"])
+    if self.pros_ch is None or self.intact_ch is None:
+      self.coef_symmetry = 0.0
+    self.quad_x01, self.quad_w01 = a["quadrature_x01"], a["quadrature_w01"]
+    self.eye_control = np.eye(len(self.control_index))
+    # Per-iteration constants of the optimiser (learning rates computed by JAX at freeze time),
+    # as Python floats: scalar operands are the cheapest on tiny arrays.
+    rates = a["learning_rates"]
+    self._rates = rates.tolist()
+    if self.optimizer == "adam":
+      b1, b2 = float(m["adam_b1"]), float(m["adam_b2"])
+      self.adam_b1, self.adam_b2 = b1, b2
+      eps, eps_root = float(m["adam_eps"]), float(m["adam_eps_root"])
+      k = np.arange(1, self.iterations + 1, dtype=np.float64)
+      c1 = (1.0 - b1) / (1.0 - b1**k)
+      c2 = (1.0 - b2) / (1.0 - b2**k)
+      self._adam_a = (rates * c1 / np.sqrt(c2)).tolist()
+      self._adam_er = (eps_root / c2).tolist()
+      self._adam_eps_k = (eps / np.sqrt(c2)).tolist()
+    self._gain = np.zeros((self.n_state - 2, n_u))
+    self._gain[self.iu] = np.eye(n_u)
+
+  def _posterior(self, w):
+    """`mpc.shrunk_posterior`: sample mean and blended, shrunk covariance of the weights."""
+    e = w.shape[0]
+    mean = w.mean(axis=0)
+    a = w - mean
+    cov = a.T @ a / (e - 1)
+    if self.prior_blend != 0.0:
+      cov = (1 - self.prior_blend) * cov + self.prior_cov_blend
+    d = np.diag(cov).copy()
+    per_channel = np.repeat(d.reshape(-1, self.n_basis).mean(axis=1), self.n_basis)
+    cov = (1 - self.shrinkage) * cov
+    cov[np.diag_indices_from(cov)] += self.shrinkage * d + self.ridge * per_channel \
+        + self.tiny_sqrt
+    return mean, 0.5 * (cov + cov.T)
+
+  def _predictive_map(self, mean, cov):
+    iu, ix = self.iu, self.ix
+    s_xu = cov[np.ix_(ix, iu)]
+    if self.prediction_form == "conditional":
+      b_x = np.linalg.solve(cov[np.ix_(iu, iu)], s_xu.T).T
+      a_x = mean[ix] - b_x @ mean[iu]
+    else:
+      b_x, a_x = s_xu, np.zeros(ix.shape[0])
+    offset = np.zeros(mean.shape[0])
+    offset[ix] = a_x
+    gain = self._gain.copy()
+    gain[ix] = b_x
+    return offset, gain
+
+  def _horizon_nodes(self, phase):
+    b = phase + self.signal_horizon
+    end1 = min(b, 1.0)
+    end2 = max(b - 1.0, 0.0) if self.cyclic else 0.0
+    len1 = max(end1 - phase, 0.0)
+    nodes = np.concatenate([phase + len1 * self.quad_x01, end2 * self.quad_x01])
+    weights = np.concatenate([len1 * self.quad_w01, end2 * self.quad_w01])
+    return nodes, weights
+
+  def _quadratic(self, phase, offset, gain, mu_u):
+    """The weighted cost `v^T H v + 2 g^T v + c` (``costs.quadratic_terms`` summed)."""
+    d, b = self.n_channels, self.n_basis
+    n_u = gain.shape[1]
+    offs, gains = offset.reshape(d, b), gain.reshape(d, b, n_u)
+    h = np.zeros((n_u, n_u))
+    g = np.zeros(n_u)
+    c = 0.0
+    gram_x = None
+    if self.coef_knee != 0.0 or self.coef_muscle != 0.0:
+      gram_x = self.basis.horizon_gram(phase, self.signal_horizon, self.cyclic)
+      for coef, idx in ((self.coef_knee, self.knee_ch), (self.coef_muscle, self.muscle_ch)):
+        if coef == 0.0 or idx.shape[0] == 0:
+          continue
+        o, gn = offs[idx], gains[idx]
+        g_gain = np.einsum("ij,cju->ciu", gram_x, gn)
+        hess = np.einsum("ciu,civ->uv", gn, g_gain)
+        h += coef * 0.5 * (hess + hess.T)
+        g += coef * np.einsum("ci,ciu->u", o, g_gain)
+        c += coef * float(np.einsum("ci,ij,cj->", o, gram_x, o))
+    if self.coef_change != 0.0:
+      if gram_x is not None and self.control_horizon == self.signal_horizon:
+        gram_u = gram_x
+      else:
+        gram_u = self.basis.horizon_gram(phase, self.control_horizon, self.cyclic)
+      h_u = gram_u if self.eye_control.shape[0] == 1 else np.kron(self.eye_control, gram_u)
+      h += self.coef_change * h_u
+      g += self.coef_change * (-h_u @ mu_u)
+      c += self.coef_change * float(mu_u @ h_u @ mu_u)
+    if self.coef_symmetry != 0.0:
+      nodes, w = self._horizon_nodes(phase)
+      p = nodes + self.symmetry_shift
+      shifted = np.mod(p, 1.0) if self.cyclic else np.clip(p, 0.0, 1.0)
+      f_p, f_i = self.basis.evaluate(nodes), self.basis.evaluate(shifted)
+      dg = f_p @ gains[self.pros_ch] - f_i @ gains[self.intact_ch]
+      do = f_p @ offs[self.pros_ch] - f_i @ offs[self.intact_ch]
+      h += self.coef_symmetry * ((dg * w[:, None]).T @ dg)
+      g += self.coef_symmetry * ((w * do) @ dg)
+      c += self.coef_symmetry * float(np.sum(w * do**2))
+    return h, g, c
+
+  def _solve(self, x):
+    """`mpc.solve`: prepare the problem, projected gradient from K starts, best candidate."""
+    phase = self.phase
+    w = x[:, 2:]
+    mean, cov = self._posterior(w)
+    offset, gain = self._predictive_map(mean, cov)
+    mu_u = mean[self.iu]
+    h, g, c = self._quadratic(phase, offset, gain, mu_u)
+    lo, hi = self.lower, self.upper
+    starts = np.concatenate([mu_u[None], self.prior_control[None], w[:, self.iu],
+                             self.random_starts])[: self.n_candidates]
+    starts = np.minimum(np.maximum(starts, lo), hi)
+    v = self._iterate(starts, h, g)
+    costs = np.einsum("ku,uv,kv->k", v, h, v) + 2 * v @ g + c
+    finite = np.isfinite(costs)
+    if not finite.any():
+      return None
+    best = int(np.argmin(np.where(finite, costs, np.inf)))
+    v_best = v[best].reshape(len(self.control_index), self.n_basis)
+    f = self.basis.evaluate(phase)
+    command = v_best @ f
+    flo = f * lo.reshape(v_best.shape)
+    fhi = f * hi.reshape(v_best.shape)
+    self.last_control_weights = v[best]
+    self.last_cost = float(costs[best])
+    return np.clip(command, np.minimum(flo, fhi).sum(-1), np.maximum(flo, fhi).sum(-1))
+
+  def _iterate(self, v, h, g):
+    """Fixed-iteration projected gradient (optax Adam / SGD, then projection_box), all K at once.
+
+    Runs in the box-normalised coordinates `z = (v - lo) / (hi - lo)` the JAX solver takes its
+    steps in (`grad_z = span * grad_v`, the box becomes `[0, 1]`), with the algebra rearranged
+    so that each iteration is a dozen contiguous array operations:
+
+        m~ = g + b1 m~,  n~ = g^2 + b2 n~          (optax's moments over (1 - b))
+        z <- clip(z - a_k m~ / (sqrt(n~ + er_k) + eps_k), 0, 1)
+        a_k = rate_k c1_k / sqrt(c2_k),  er_k = eps_root / c2_k,  eps_k = eps / sqrt(c2_k)
+
+    with `c1_k = (1 - b1) / (1 - b1^k)`, `c2_k = (1 - b2) / (1 - b2^k)`: the same iterates as
+    optax up to rounding. The gradient's constant is carried by a column of ones appended to `z`
+    (its row of the augmented matrix is the constant, its column zero), so it costs no extra
+    operation and the ones column never moves.
+    """
+    lo, span = self.lower, self.span
+    k_count, n_u = v.shape
+    safe = np.where(span > 0, span, 1.0)
+    z = np.ones((k_count, n_u + 1))
+    z[:, :n_u] = np.where(span > 0, (v - lo) / safe, 0.0)
+    hz = np.zeros((n_u + 1, n_u + 1))
+    hz[:n_u, :n_u] = 2.0 * span[:, None] * h * span[None, :]
+    hz[n_u, :n_u] = 2.0 * span * (h @ lo + g)
+    grad = np.empty_like(z)
+    tmp = np.empty_like(z)
+    dot, add, mul, sub, div, sqrt = np.dot, np.add, np.multiply, np.subtract, np.divide, np.sqrt
+    clip = _clip
+    if self.optimizer == "adam":
+      m = np.zeros_like(z)
+      n = np.zeros_like(z)
+      b1 = np.full_like(z, self.adam_b1)
+      b2 = np.full_like(z, self.adam_b2)
+      a_k, er_k, eps_k = self._adam_a, self._adam_er, self._adam_eps_k
+      for k in range(self.iterations):
+        dot(z, hz, out=grad)
+        mul(m, b1, out=m)
+        add(m, grad, out=m)
+        mul(grad, grad, out=grad)
+        mul(n, b2, out=n)
+        add(n, grad, out=n)
+        add(n, er_k[k], out=tmp)
+        sqrt(tmp, out=tmp)
+        add(tmp, eps_k[k], out=tmp)
+        div(m, tmp, out=tmp)
+        mul(tmp, a_k[k], out=tmp)
+        sub(z, tmp, out=z)
+        clip(z, 0.0, 1.0, out=z)
+    else:
+      rates = self._rates
+      for k in range(self.iterations):
+        dot(z, hz, out=grad)
+        mul(grad, rates[k], out=grad)
+        sub(z, grad, out=z)
+        clip(z, 0.0, 1.0, out=z)
+    return lo + span * z[:, :n_u]

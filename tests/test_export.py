@@ -1,0 +1,382 @@
+"""Frozen controller: parity with the JAX MPIP controller, safety under garbage input, the file
+format's refusals, and the runtime running with JAX unimportable."""
+
+import functools
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+from mpipjax import controllers, enkf, mpc, synthetic
+from mpipjax.basis import BasisConfig
+from mpipjax.costs import CostConfig
+from mpipjax.export import freeze, keys, runtime
+from mpipjax.export.runtime import Controller, ControllerFileError
+from mpipjax.primitives import FitConfig, fit
+
+RUNTIME_FILE = os.path.abspath(runtime.__file__)
+LENGTH = 80  # samples per stride of the synthetic world
+# The symmetry term needs an "intact ankle": the thigh angle stands in for it here.
+COST = CostConfig(intact_ankle="thigh_angle")
+WEIGHTS = {"knee_force_reduction": 1.0, "muscle_force_reduction": 0.2, "ankle_symmetry": 0.3,
+           "control_change": 0.1}
+
+
+@functools.lru_cache(maxsize=None)
+def _model(x64: bool, kind: str = "vonmises"):
+  with jax.enable_x64(x64):
+    return fit(synthetic.cyclic_demos(16, seed=0, mean_length=LENGTH),
+               FitConfig(basis=BasisConfig(kind, 7)))
+
+
+def _settings(model, n_candidates=12, iterations=40):
+  cfg = mpc.MPCConfig(cost=COST, n_candidates=n_candidates, iterations=iterations)
+  return (enkf.FilterConfig(update="sqrt"), enkf.default_params(model, phase_process_noise=0.0),
+          cfg, mpc.default_params(model, cfg, WEIGHTS))
+
+
+def _closed_loop_recording(ctl: Controller, n_ticks: int, seed: int = 5):
+  """Sensors of a synthetic walker whose prosthesis control is the controller's command.
+
+  The stream's control channel follows the last command, and the ankle angle follows the
+  control, so the sensors depend on what the controller did. Returns `(obs (T, D), mask (T, D))`
+  with dropouts, NaN glitches and NaN in every unobserved channel, as the device would see.
+  """
+  rng = np.random.default_rng(seed)
+  amp = 1.0 + 0.1 * rng.standard_normal(4)
+  scale = np.abs(synthetic.profiles(np.linspace(0, 1, LENGTH), amp, 0.0)).max(axis=0)
+  obs = np.zeros((n_ticks, ctl.n_channels))
+  mask = np.zeros((n_ticks, ctl.n_channels), bool)
+  ctl.reset()
+  command = ctl.last_command
+  for t in range(n_ticks):
+    phi = (t / (LENGTH - 1)) % 1.0
+    base = 0.05 * np.sin(2 * np.pi * phi) - 0.02  # synthetic.profiles' control without offset
+    y = synthetic.profiles(phi, amp, float(command[0]) - base)
+    y = y + 0.01 * scale * rng.standard_normal(y.shape)
+    m = np.array([g == "observed" for g in ctl.groups]) & (rng.random(y.shape) > 0.1)
+    y[~np.array([g == "observed" for g in ctl.groups])] = np.nan
+    y[rng.random(y.shape) < 0.03] = np.nan
+    obs[t], mask[t] = y, m
+    command = ctl.step(y, m)
+  return obs, mask
+
+
+def _parity(x64: bool, kind: str, n_candidates: int, observe_command: bool = False):
+  with jax.enable_x64(x64):
+    model = _model(x64, kind)
+    fc, fp, cfg, mp = _settings(model, n_candidates)
+    key = jax.random.PRNGKey(3)
+    frozen = freeze(model, fc, fp, cfg, mp, key=key, observe_command=observe_command)
+    ctl = frozen.controller()
+    obs, mask = _closed_loop_recording(ctl, 2 * LENGTH)
+    ctl.reset()
+    commands = np.array([ctl.step(o, m) for o, m in zip(obs, mask)])
+    phases = []
+    ctl.reset()
+    for o, m in zip(obs, mask):
+      ctl.step(o, m)
+      phases.append(ctl.phase)
+    jax_ctl = controllers.mpip(model, cfg, mp, fc, fp,
+                               controllers.ControllerConfig(observe_command=observe_command))
+    _, ref, info = jax.jit(lambda o, m: controllers.run(jax_ctl, key, o, m))(obs, mask)
+    return commands, np.asarray(ref, np.float64), np.array(phases), \
+        np.asarray(info.phase, np.float64), ctl
+
+
+@pytest.mark.parametrize("kind, observe_command", [("vonmises", False), ("gaussian", True)])
+def test_runtime_equals_jax_mpip_controller_float64(kind, observe_command):
+  commands, ref, phases, ref_phases, ctl = _parity(True, kind, 12, observe_command)
+  assert ctl.header["mpc"]["random_starts"] == 0  # K <= 2 + E: no random starts
+  assert ctl.counters["unobserved_nonfinite"] > 0  # the NaN glitches were exercised
+  np.testing.assert_allclose(commands, ref, rtol=0, atol=1e-9)
+  np.testing.assert_allclose(phases, ref_phases, rtol=0, atol=1e-9)
+  assert np.ptp(ref) > 1e-3  # the commands move: the comparison is not vacuous
+
+
+def test_runtime_equals_jax_mpip_controller_float32():
+  commands, ref, phases, ref_phases, _ = _parity(False, "vonmises", 12)
+  assert ref.dtype == np.float64 and _model(False).weight_mean.dtype == jnp.float32
+  # Relative to the command scale (commands cross zero, so elementwise rtol is meaningless).
+  scale = np.abs(ref).max()
+  assert np.abs(commands - ref).max() <= 1e-4 * scale
+  np.testing.assert_allclose(phases, ref_phases, atol=1e-4)
+
+
+def test_runtime_equals_mpc_solve_with_random_starts(x64):
+  # K > 2 + E: the frozen random starts equal mpc.solve's with the MPC key of freeze.keys.
+  model = _model(True)
+  fc, fp, cfg, mp = _settings(model, n_candidates=24, iterations=40)
+  key = jax.random.PRNGKey(7)
+  frozen = freeze(model, fc, fp, cfg, mp, key=key)
+  assert frozen.header["mpc"]["random_starts"] == 24 - 2 - 16
+  ctl = frozen.controller()
+  init_key, mpc_key = keys(key)
+  state = enkf.init(model, fc, fp, init_key)
+  obs, phase = synthetic.stream(1, seed=9, length=LENGTH)
+  mask = np.array([g == "observed" for g in model.layout.groups])
+
+  @jax.jit
+  def tick(state, o):
+    state, _ = enkf.step(model, fp, state, o, mask, jax.random.PRNGKey(0), method="sqrt")
+    return state, mpc.solve(model, state, cfg, mp, mpc_key)
+
+  for o in obs[:40]:
+    state, res = tick(state, o)
+    command = ctl.step(o, mask)
+    ref = np.clip(np.asarray(res.command), ctl.command_lo, ctl.command_hi)
+    np.testing.assert_allclose(command, ref, atol=1e-9)
+    np.testing.assert_allclose(ctl.ensemble, state.ensemble, atol=1e-9)
+
+
+# ---- safety -----------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=None)
+def _fuzz_controller(gate: float):
+  with jax.enable_x64(True):
+    model = fit(synthetic.cyclic_demos(10, seed=1, mean_length=60),
+                FitConfig(basis=BasisConfig("vonmises", 6)))
+    fc, fp, cfg, mp = _settings(model, n_candidates=6, iterations=15)
+    return freeze(model, fc, fp, cfg, mp, sensor_gate=gate)
+
+
+_GARBAGE = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.sampled_from([np.nan, np.inf, -np.inf, 1e308, -1e308, 1e30, 0.0, 5e-324]),
+    st.floats(-2000.0, 2000.0))
+_STEPS = 200
+
+
+@settings(max_examples=50, deadline=None, derandomize=True)
+@given(obs=hnp.arrays(np.float64, (_STEPS, 4), elements=_GARBAGE),
+       mask=hnp.arrays(np.bool_, (_STEPS, 4)),
+       dt=st.sampled_from([None, 1.0, 0.0, np.nan, np.inf, 3.0]),
+       gate=st.sampled_from([5.0, np.inf]))
+def test_fuzz_never_nan_never_out_of_bounds(obs, mask, dt, gate):
+  # 50 examples x 200 steps = 10,000 steps of random, NaN, inf, huge and missing inputs.
+  ctl = _fuzz_controller(gate).controller()
+  lo, hi = ctl.command_lo, ctl.command_hi
+  for o, m in zip(obs, mask):
+    command = ctl.step(o, m, dt)
+    assert command.shape == (1,)
+    assert np.all(np.isfinite(command)), (o, m)
+    assert np.all(command >= lo) and np.all(command <= hi)
+    assert np.all(np.isfinite(ctl.ensemble))
+  c = ctl.counters
+  assert c["steps"] == _STEPS
+  bad = ~np.isfinite(obs) & mask
+  assert c["unobserved_nonfinite"] == int(bad.sum())
+
+
+def test_fallbacks_are_counted():
+  # Huge but finite sensors with the gate off blow the filter up: it resets, never NaNs.
+  ctl = _fuzz_controller(np.inf).controller()
+  for _ in range(5):
+    command = ctl.step(np.full(4, 1e300))
+    assert np.all(np.isfinite(command))
+  assert ctl.counters["filter_resets"] >= 1
+  # The same input with the gate on is ignored instead.
+  gated = _fuzz_controller(5.0).controller()
+  gated.step(np.full(4, 1e300))
+  assert gated.counters["unobserved_gated"] == 4 and gated.counters["filter_resets"] == 0
+  # A broken MPC (non-finite cost matrix) falls back to the reactive IP command.
+  ctl = _fuzz_controller(5.0).controller()
+  ctl.coef_knee = np.nan
+  command = ctl.step(np.zeros(4), np.zeros(4, bool))
+  assert ctl.counters["mpc_fallbacks"] == 1 and np.all(np.isfinite(command))
+  np.testing.assert_allclose(command, np.clip(ctl._ip_command(ctl.ensemble), ctl.command_lo,
+                                              ctl.command_hi))
+
+
+def test_reset_restores_the_prior():
+  ctl = _fuzz_controller(5.0).controller()
+  first = [ctl.step(np.full(4, 300.0)) for _ in range(10)]
+  ctl.reset()
+  np.testing.assert_array_equal(ctl.ensemble, ctl.initial_ensemble)
+  again = [ctl.step(np.full(4, 300.0)) for _ in range(10)]
+  np.testing.assert_array_equal(np.array(first), np.array(again))
+  assert ctl.counters["steps"] == 20  # reset keeps the counters
+  ctl.reset_counters()
+  assert ctl.counters["steps"] == 0
+
+
+def test_step_checks_shapes():
+  ctl = _fuzz_controller(5.0).controller()
+  with pytest.raises(ValueError, match=r"obs: expected 4 values \(channels \['heel_force'"):
+    ctl.step(np.zeros(3))
+  with pytest.raises(ValueError, match="mask: expected shape"):
+    ctl.step(np.zeros(4), np.ones(3, bool))
+  # The full channel vector works too (unobserved channels may hold anything).
+  full = np.full(7, np.nan)
+  full[:4] = 100.0
+  a = ctl.step(full, np.array([1, 1, 1, 1, 0, 0, 0], bool))
+  ctl.reset()
+  np.testing.assert_array_equal(a, ctl.step(np.full(4, 100.0)))
+
+
+# ---- file format --------------------------------------------------------------------------
+
+
+def _saved(tmp_path):
+  path = tmp_path / "controller.npz"
+  _fuzz_controller(5.0).save(path)
+  return path
+
+
+def _rewrite(path, out, edit_header=None, edit_arrays=None, raw_header=None):
+  with np.load(path, allow_pickle=False) as f:
+    arrays = {k: f[k] for k in f.files}
+  header = json.loads(arrays.pop("header").tobytes())
+  if edit_header:
+    edit_header(header)
+  if edit_arrays:
+    edit_arrays(arrays)
+  blob = raw_header if raw_header is not None else json.dumps(header).encode()
+  np.savez(out, header=np.frombuffer(blob, np.uint8), **arrays)
+
+
+def test_saved_file_loads_and_behaves_like_the_frozen_one(tmp_path):
+  path = _saved(tmp_path)
+  with zipfile.ZipFile(path) as z:
+    assert all(n.endswith(".npy") for n in z.namelist())
+  with np.load(path, allow_pickle=False) as f:  # no object arrays: loads without pickle
+    assert all(f[k].dtype != object for k in f.files)
+  header, _ = runtime.read(path)
+  assert header["format"] == runtime.FORMAT and header["schema_version"] == 1
+  assert header["channels"]["names"][:2] == ["heel_force", "toe_force"]
+  assert header["channels"]["units"][0] == "N" and header["rates"]["sample_rate"] == 100.0
+  assert all(len(s["sha256"]) == 64 for s in header["arrays"].values())
+  a, b = Controller.load(path), _fuzz_controller(5.0).controller()
+  for o in synthetic.stream(1, seed=2, length=60)[0][:30, :4]:
+    np.testing.assert_array_equal(a.step(o), b.step(o))
+
+
+def test_corrupted_files_are_refused_with_the_reason(tmp_path):
+  path = _saved(tmp_path)
+  raw = bytearray(path.read_bytes())
+  # A flipped byte in the array data: the zip CRC or our SHA-256 catches it.
+  with np.load(path) as f:
+    data = f["initial_ensemble"].tobytes()
+  at = bytes(raw).index(data[:64]) + 32
+  flipped = bytearray(raw)
+  flipped[at] ^= 0x01
+  (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
+  with pytest.raises(ControllerFileError, match="corrupt|checksum mismatch"):
+    Controller.load(tmp_path / "flipped.npz")
+  # An array changed and the zip rewritten consistently: only the SHA-256 catches it.
+  def bump(arrays):
+    arrays["command_hi"] = arrays["command_hi"] + 1.0
+  _rewrite(path, tmp_path / "bumped.npz", edit_arrays=bump)
+  with pytest.raises(ControllerFileError, match="checksum mismatch for array 'command_hi'"):
+    Controller.load(tmp_path / "bumped.npz")
+  # A changed version.
+  _rewrite(path, tmp_path / "v2.npz", edit_header=lambda h: h.update(schema_version=2))
+  with pytest.raises(ControllerFileError, match="schema version 2, this runtime reads version 1"):
+    Controller.load(tmp_path / "v2.npz")
+  # An edited setting in the header.
+  _rewrite(path, tmp_path / "edited.npz",
+           edit_header=lambda h: h["mpc"].update(iterations=1))
+  with pytest.raises(ControllerFileError, match="header checksum mismatch"):
+    Controller.load(tmp_path / "edited.npz")
+  # A missing array, a foreign format, a broken header, not a zip at all.
+  _rewrite(path, tmp_path / "missing.npz", edit_arrays=lambda a: a.pop("learning_rates"))
+  with pytest.raises(ControllerFileError, match="differ from the header"):
+    Controller.load(tmp_path / "missing.npz")
+  _rewrite(path, tmp_path / "foreign.npz", edit_header=lambda h: h.update(format="other"))
+  with pytest.raises(ControllerFileError, match="format 'other'"):
+    Controller.load(tmp_path / "foreign.npz")
+  _rewrite(path, tmp_path / "json.npz", raw_header=b"{not json")
+  with pytest.raises(ControllerFileError, match="not valid JSON"):
+    Controller.load(tmp_path / "json.npz")
+  (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 definitely not a controller")
+  with pytest.raises(ControllerFileError, match="unreadable or corrupt"):
+    Controller.load(tmp_path / "junk.npz")
+
+
+def test_freeze_refuses_what_the_runtime_cannot_reproduce(x64):
+  model = _model(True)
+  fc, fp, cfg, mp = _settings(model)
+  with pytest.raises(ValueError, match="filter_config.update: the device runtime uses"):
+    freeze(model, enkf.FilterConfig(update="stochastic"), fp, cfg, mp)
+  with pytest.raises(ValueError, match="phase_process_noise: the device runtime's predict"):
+    freeze(model, fc, enkf.default_params(model, phase_process_noise=1e-8), cfg, mp)
+  with pytest.raises(ValueError, match="optimizer: the runtime implements"):
+    freeze(model, fc, fp, mpc.MPCConfig(cost=COST, optimizer="lion"))
+  with pytest.raises(ValueError, match="unknown channel .nope.; valid channels"):
+    freeze(model, fc, fp, cfg, mp, observed=("heel_force", "nope"))
+
+
+def test_sgd_optimizer_matches_mpc_solve(x64):
+  model = _model(True)
+  fc, fp, _, _ = _settings(model)
+  cfg = mpc.MPCConfig(cost=COST, n_candidates=6, iterations=25, optimizer="sgd")
+  mp = mpc.default_params(model, cfg, WEIGHTS, learning_rate=0.01)
+  ctl = freeze(model, fc, fp, cfg, mp).controller()
+  state = enkf.init(model, fc, fp, jax.random.split(jax.random.PRNGKey(0))[0])
+  o = synthetic.stream(1, seed=3, length=LENGTH)[0][10]
+  mask = np.array([g == "observed" for g in model.layout.groups])
+  state, _ = enkf.step(model, fp, state, o, mask, jax.random.PRNGKey(0), method="sqrt")
+  res = mpc.solve(model, state, cfg, mp, jax.random.PRNGKey(0))
+  np.testing.assert_allclose(ctl.step(o, mask),
+                             np.clip(res.command, ctl.command_lo, ctl.command_hi), atol=1e-9)
+
+
+# ---- no JAX on the device -------------------------------------------------------------------
+
+
+_DEVICE_SCRIPT = textwrap.dedent("""
+    import sys
+    sys.modules["jax"] = None  # any "import jax" now raises ImportError
+    {import_line}
+    import numpy as np
+    ctl = Controller.load(sys.argv[1])
+    rng = np.random.default_rng(0)
+    out = [ctl.step(rng.normal(300.0, 100.0, 4))[0] for _ in range(50)]
+    assert all(np.isfinite(out))
+    assert "jax" not in [m.split(".")[0] for m, v in sys.modules.items() if v is not None]
+    print("ok", len(out), ctl.counters["steps"])
+""")
+
+
+@pytest.mark.parametrize("how", ["copied alone", "from the package"])
+def test_runtime_runs_with_jax_unimportable(tmp_path, how):
+  path = _saved(tmp_path)
+  env = dict(os.environ)
+  if how == "copied alone":
+    device = tmp_path / "device"
+    device.mkdir()
+    shutil.copy(RUNTIME_FILE, device / "mpip_runtime.py")
+    script = _DEVICE_SCRIPT.format(import_line="from mpip_runtime import Controller")
+    cwd, env["PYTHONPATH"] = device, str(device)
+  else:
+    script = _DEVICE_SCRIPT.format(import_line="from mpipjax.export.runtime import Controller")
+    cwd = os.path.dirname(os.path.dirname(RUNTIME_FILE))
+    env["PYTHONPATH"] = os.path.dirname(cwd)
+  out = subprocess.run([sys.executable, "-c", script, str(path)], cwd=cwd, env=env,
+                       capture_output=True, text=True, timeout=120)
+  assert out.returncode == 0, out.stderr
+  assert out.stdout.strip() == "ok 50 50"
+
+
+def test_runtime_source_imports_only_numpy_and_the_standard_library():
+  import ast
+  tree = ast.parse(open(RUNTIME_FILE).read())
+  names = set()
+  for node in ast.walk(tree):
+    if isinstance(node, ast.Import):
+      names |= {a.name.split(".")[0] for a in node.names}
+    elif isinstance(node, ast.ImportFrom):
+      names.add((node.module or "").split(".")[0])
+  stdlib = set(sys.stdlib_module_names)
+  assert names - stdlib == {"numpy"}, names - stdlib
