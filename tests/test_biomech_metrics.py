@@ -1,4 +1,4 @@
-"""Per-stride gait metrics against hand-computed profiles; n/a for planar; t quantiles; summaries."""
+"""Per-stride gait metrics against hand-computed profiles; planar n/a; t quantiles; summaries."""
 
 import math
 
@@ -168,7 +168,8 @@ def test_medial_knee_impulse_is_not_available_for_a_planar_model(x64):
     mt.medial_knee_impulse(moment, s, DT, planar=True)
   with pytest.raises(mt.MetricUnavailable):
     mt.medial_knee_impulse(None, s, DT, planar=False)
-  np.testing.assert_allclose(mt.medial_knee_impulse(moment, s, DT, planar=False), [40.0], rtol=1e-12)
+  np.testing.assert_allclose(mt.medial_knee_impulse(moment, s, DT, planar=False), [40.0],
+                             rtol=1e-12)
 
   sig = _gait(n_time=400, seed=0)
   m = mt.stride_metrics(sig, _strides([(20, 130), (130, 245)]), DT, MASS)
@@ -197,7 +198,8 @@ def _gait(n_time=600, seed=0, n_groups=6):
   load_r = np.maximum(800 * np.sin(phase), 0.0)
   load_l = np.maximum(800 * np.sin(phase + np.pi * 1.05), 0.0)
   return mt.GaitSignals(
-    knee_force_vertical=np.stack([load_r * 1.4 - 50, load_l * 1.3 - 50], 1) + rng.normal(0, 5, (n_time, 2)),
+    knee_force_vertical=(np.stack([load_r * 1.4 - 50, load_l * 1.3 - 50], 1)
+                         + rng.normal(0, 5, (n_time, 2))),
     muscle_forces=np.abs(rng.normal(200, 50, (n_time, 2, n_groups))),
     prosthesis_torque=60 * np.sin(phase + 0.3) + rng.normal(0, 1, n_time),
     grf_vertical=np.stack([load_r, load_l], 1),
@@ -215,7 +217,8 @@ def test_stride_metrics_match_the_single_metrics(x64):
   s = _strides([(0, 110), (110, 220), (220, 330)], n_pad=1)
   m = mt.stride_metrics(sig, s, DT, MASS)
   np.testing.assert_allclose(m.vertical_knee_impulse_l,
-                             mt.vertical_knee_impulse(sig.knee_force_vertical[:, 1], s, DT), rtol=1e-12)
+                             mt.vertical_knee_impulse(sig.knee_force_vertical[:, 1], s, DT),
+                             rtol=1e-12)
   np.testing.assert_allclose(m.muscle_impulse_r, mt.muscle_impulse(sig.muscle_forces[:, 0], s, DT),
                              rtol=1e-12)
   np.testing.assert_allclose(m.prosthetic_grf_impulse,
@@ -223,7 +226,8 @@ def test_stride_metrics_match_the_single_metrics(x64):
   np.testing.assert_allclose(m.prosthetic_torque_impulse,
                              mt.prosthetic_torque_impulse(sig.prosthesis_torque, s, DT), rtol=1e-12)
   np.testing.assert_allclose(m.peak_knee_force_r,
-                             mt.peak_body_weights(sig.knee_force_vertical[:, 0], s, MASS), rtol=1e-12)
+                             mt.peak_body_weights(sig.knee_force_vertical[:, 0], s, MASS),
+                             rtol=1e-12)
   np.testing.assert_allclose(m.peak_toe_force_l, mt.peak_body_weights(sig.toe_force[:, 1], s, MASS),
                              rtol=1e-12)
   np.testing.assert_allclose(m.walking_speed[:3], 1.2, rtol=2e-3)

@@ -34,7 +34,9 @@ def _rk4(f, v, dt, n):
 
 @functools.lru_cache(maxsize=None)
 def _lorenz(n, dt):
-  f = lambda v: np.array([10.0 * (v[1] - v[0]), v[0] * (28.0 - v[2]) - v[1], v[0] * v[1] - 8 / 3 * v[2]])
+  def f(v):
+    return np.array([10.0 * (v[1] - v[0]), v[0] * (28.0 - v[2]) - v[1], v[0] * v[1] - 8 / 3 * v[2]])
+
   return _rk4(f, np.array([1.0, 1.0, 1.0]), dt, n + 1000)[1000:]
 
 
@@ -59,11 +61,13 @@ _stride_lyapunov = jax.jit(st.stride_lyapunov, static_argnames=("config",))
 # against nolds.lyap_r (1-D series)
 
 
-@pytest.mark.parametrize("emb_dim,lag,min_tsep,traj", [(1, 1, 10, 10), (3, 2, 20, 15), (5, 3, 50, 51)])
+@pytest.mark.parametrize("emb_dim,lag,min_tsep,traj",
+                         [(1, 1, 10, 10), (3, 2, 20, 15), (5, 3, 50, 51)])
 def test_matches_nolds_lyap_r(x64, emb_dim, lag, min_tsep, traj):
   nolds = pytest.importorskip("nolds")
   x = _logistic()[:1200] + 0.3 * np.sin(np.arange(1200) / 7.0)  # aperiodic, with a slow component
-  ref = nolds.lyap_r(x, emb_dim=emb_dim, lag=lag, min_tsep=min_tsep, trajectory_len=traj, fit="poly")
+  ref = nolds.lyap_r(x, emb_dim=emb_dim, lag=lag, min_tsep=min_tsep, trajectory_len=traj,
+                     fit="poly")
   # z-scoring a 1-D series scales all distances (same slope); chunking changes only the blocking
   variants = ((None, False), (128, True)) if emb_dim == 5 else ((None, False),)
   for chunk, standardize in variants:
@@ -82,7 +86,8 @@ def test_matches_nolds_in_float32():
   x = _lorenz(1500, 0.02)[:, 0]
   ref = nolds.lyap_r(x, emb_dim=3, lag=5, min_tsep=50, trajectory_len=40, fit="poly")
   res = _max_lyapunov(jnp.asarray(x, jnp.float32),
-                       config=_config(emb_dim=3, lag=5, min_tsep=50, trajectory_len=40, fit_range=(0, 39)))
+                       config=_config(emb_dim=3, lag=5, min_tsep=50, trajectory_len=40,
+                                      fit_range=(0, 39)))
   # float32 Gram distances can swap near-tied neighbours of a few points; the mean slope moves
   # by far less than 1%.
   np.testing.assert_allclose(float(res.exponent), ref, rtol=1e-2)
@@ -180,7 +185,8 @@ def test_limit_cycle_is_near_zero_and_chaos_positive_through_the_stride_pipeline
 
 def test_resample_strides_is_exact_for_linear_signals(x64):
   x = np.stack([np.arange(500.0), 3.0 - 2 * np.arange(500.0)], 1)
-  s = mt.StrideWindows(jnp.array([10, 117, 0]), jnp.array([117, 240, 0]), jnp.array([True, True, False]))
+  s = mt.StrideWindows(jnp.array([10, 117, 0]), jnp.array([117, 240, 0]),
+                       jnp.array([True, True, False]))
   rs = np.asarray(st.resample_strides(x, s, 100))
   assert rs.shape == (3, 100, 2)
   k = np.arange(100) / 100
@@ -200,7 +206,8 @@ def test_n_strides_uses_the_first_valid_strides(x64):
   cut = s._replace(valid=s.valid & (jnp.arange(60) < 30))
   np.testing.assert_allclose(float(short.exponent),
                              float(_stride_lyapunov(ros, cut, config=cfg).exponent), rtol=1e-12)
-  assert float(short.exponent) != pytest.approx(float(_stride_lyapunov(ros, s, config=cfg).exponent))
+  full = float(_stride_lyapunov(ros, s, config=cfg).exponent)
+  assert float(short.exponent) != pytest.approx(full)  # the count did matter
 
 
 def test_jit_nojit_and_vmap_over_walkers():

@@ -1,9 +1,9 @@
 """Per-stride gait metrics (DESIGN.md §6) as pure JAX functions, and their host-side summaries.
 
 Everything in the first part is a function of **one walker**: time-major arrays of a fixed-length
-recording sampled every ``dt`` seconds, and a :class:`StrideWindows` of fixed length ``S`` that selects
-the strides by sample index (padded strides carry ``valid = False``). Batch over walkers with
-``jax.vmap``; nothing recompiles as values change.
+recording sampled every ``dt`` seconds, and a :class:`StrideWindows` of fixed length ``S`` that
+selects the strides by sample index (padded strides carry ``valid = False``). Batch over walkers
+with ``jax.vmap``; nothing recompiles as values change.
 
 A stride ``k`` spans the closed sample interval ``[start_k, stop_k]`` (heel strike to the next heel
 strike of the same foot), ``t_k = (stop_k - start_k) dt`` seconds. Integrals are trapezoidal::
@@ -15,15 +15,18 @@ which is exact for profiles that are linear between samples. Durations count the
 
 Metrics (SI units; sides ``r`` / ``l``; the prosthesis is on one side, ``prosthesis_side``):
 
-* vertical knee impulse (N·s): ``I[max(F_knee_z, 0)]`` of the knee reaction force's vertical
-  component, **compression positive** (``sensors.knee_reaction_vertical_*``); tensile parts
-  (``F < 0``) contribute 0.
+* vertical knee impulse (N·s): ``I[max(F_knee_z, 0)]`` of the knee force's vertical component,
+  **compression positive** (``sensors.knee_reaction_vertical_*``, or the bone-on-bone
+  ``knee_contact_vertical_*``); tensile samples (``F < 0``) contribute 0 (the clip is applied to
+  the samples, then the trapezoid).
 * medial knee impulse (N·m·s): ``I[max(M_add, 0)]`` of the external knee adduction moment. Only a
   3D model has it: for a planar model it is *not available*, never a number
   (:func:`medial_knee_impulse` raises :class:`MetricUnavailable`, :class:`StrideMetrics` holds
   ``None``, :func:`format_cell` prints ``n/a``).
 * muscle impulse (N·s): ``I[sum_g F_g]`` of the summed tensions of the paper's six groups
-  (hamstrings, biceps femoris short head, vasti, rectus femoris, iliopsoas, gluteus maximus).
+  (hamstrings, biceps femoris short head, vasti, rectus femoris, iliopsoas, gluteus maximus), per
+  leg; the paper sums the right leg, the amputated side of its model (all six groups are thigh and
+  hip muscles a transtibial amputee keeps), i.e. ``muscle_impulse_<prosthesis_side>``.
 * prosthetic impulse: ``I[|tau|]`` of the prosthesis ankle torque (N·m·s), and ``I[max(F_z, 0)]``
   of the prosthetic foot's vertical ground reaction force (N·s).
 * peak heel / toe / knee force (body weights): ``max_{[start, stop]} F / (m g)``.
@@ -83,6 +86,7 @@ __all__ = [
   "GaitSignals",
   "gait_signals",
   "StrideMetrics",
+  "UNITS",
   "stride_metrics",
   "t_quantile",
   "PairedDifference",
@@ -234,7 +238,8 @@ def stride_integral(signal, strides: StrideWindows, dt) -> jnp.ndarray:
 
 
 def stride_peak(signal, strides: StrideWindows) -> jnp.ndarray:
-  """Maximum of ``signal`` over each closed stride window ``[start, stop]``; 0 for invalid strides."""
+  """Maximum of ``signal`` over each closed stride window ``[start, stop]``; 0 for invalid
+  strides."""
   x = jnp.asarray(signal)
   (out,) = _reduce(strides, 1.0, peaks=_as_columns("signal", x))
   return out[:, 0] if x.ndim == 1 else out
@@ -294,7 +299,8 @@ def muscle_impulse(muscle_forces, strides: StrideWindows, dt) -> jnp.ndarray:
 
 
 def prosthetic_torque_impulse(ankle_torque, strides: StrideWindows, dt) -> jnp.ndarray:
-  """Prosthetic torque impulse (N·m·s) per stride: ``∫ |tau| dt`` of the prosthesis ankle torque."""
+  """Prosthetic torque impulse (N·m·s) per stride: ``∫ |tau| dt`` of the prosthesis ankle
+  torque (N·m)."""
   return stride_integral(jnp.abs(jnp.asarray(ankle_torque)), strides, dt)
 
 
@@ -350,9 +356,10 @@ def step_lengths(foot_x_ref, foot_x_other, contact_other, strides: StrideWindows
     strides: the stride windows (reference-foot heel strikes).
 
   Returns:
-    ``(step_ref, step_other, found)``: ``(S,)`` each; ``step_ref = x_ref(stop) - x_other(hs_other)``,
-    ``step_other = x_other(hs_other) - x_ref(start)``; ``found`` is False (and the steps 0) where
-    the stride is invalid or has no contralateral heel strike.
+    ``(step_ref, step_other, found)``: ``(S,)`` each;
+    ``step_ref = x_ref(stop) - x_other(hs_other)``, ``step_other = x_other(hs_other) - x_ref(start)``;
+    ``found`` is False (and the steps 0) where the stride is invalid or has no contralateral heel
+    strike.
   """
   strides = _check_strides(strides)
   xr, xo = jnp.asarray(foot_x_ref), jnp.asarray(foot_x_other)
@@ -407,7 +414,7 @@ class GaitSignals(NamedTuple):
   """The signals the metrics need, of one walker (time-major, SI units; side axis ``(r, l)``).
 
   Attributes:
-    knee_force_vertical: Float[Array, "T 2"], knee reaction force, vertical, compression positive (N).
+    knee_force_vertical: Float[Array, "T 2"], knee force, vertical, compression positive (N).
     muscle_forces: Float[Array, "T 2 G"], tensions of the paper's six groups per side (N).
     prosthesis_torque: Float[Array, "T"], prosthesis ankle torque (N·m).
     grf_vertical: Float[Array, "T 2"], vertical ground reaction force per foot (N).
@@ -456,7 +463,8 @@ def gait_signals(values, channel_names: Sequence[str], muscle_groups: Sequence[s
   names = list(channel_names)
   pos = {n: i for i, n in enumerate(names)}
   if muscle_groups is None:
-    muscle_groups = [n[len("group_"):-2] for n in names if n.startswith("group_") and n.endswith("_r")]
+    muscle_groups = [n[len("group_"):-2] for n in names
+                     if n.startswith("group_") and n.endswith("_r")]
     if not muscle_groups:
       raise ValueError(f"channel_names: no group_<g>_r muscle-group channels in {names}")
   wanted = {
@@ -573,7 +581,8 @@ def stride_metrics(signals: GaitSignals, strides: StrideWindows, dt, body_mass, 
       raise ValueError(f"contact: expected a (T={n_time}, 2) mask, got {in_contact.shape}")
 
   integrands = [jnp.maximum(knee, 0.0), jnp.sum(muscles, axis=2),
-                jnp.abs(jnp.asarray(s.prosthesis_torque))[:, None], jnp.maximum(grf[:, p:p + 1], 0.0)]
+                jnp.abs(jnp.asarray(s.prosthesis_torque))[:, None],
+                jnp.maximum(grf[:, p:p + 1], 0.0)]
   if not planar:
     integrands.append(jnp.maximum(_as_columns("knee_adduction_moment", s.knee_adduction_moment,
                                               n_time), 0.0))
@@ -588,7 +597,8 @@ def stride_metrics(signals: GaitSignals, strides: StrideWindows, dt, body_mass, 
   step_p, step_o, found = step_lengths(foot_x[:, p], foot_x[:, o], in_contact[:, o], strides)
   step = [None, None]
   step[p], step[o] = step_p, step_o
-  stride_time = jnp.where(strides.valid, (strides.stop - strides.start) * jnp.asarray(dt, integ.dtype), 0.0)
+  stride_time = jnp.where(strides.valid,
+                          (strides.stop - strides.start) * jnp.asarray(dt, integ.dtype), 0.0)
   return StrideMetrics(
     vertical_knee_impulse_r=integ[:, 0],
     vertical_knee_impulse_l=integ[:, 1],
@@ -793,7 +803,7 @@ def summarize_metrics(metrics: StrideMetrics, baseline: StrideMetrics | None = N
 
 
 def _fmt(x: float, digits: int) -> str:
-  """``x`` to ``digits`` significant figures in fixed notation (1114 -> "1114", 0.6172 -> "0.617")."""
+  """``x`` to ``digits`` significant figures, fixed notation (1114 -> "1114", 0.6172 -> "0.617")."""
   if not math.isfinite(x):
     return "nan"
   if x == 0:

@@ -100,7 +100,8 @@ class LyapunovConfig:
       raise ValueError(
         f"LyapunovConfig.fit_range: expected 0 <= first < last < trajectory_len="
         f"{self.trajectory_len}, got {self.fit_range!r}")
-    if self.chunk_size is not None and (not isinstance(self.chunk_size, int) or self.chunk_size < 1):
+    if self.chunk_size is not None and not (isinstance(self.chunk_size, int)
+                                            and self.chunk_size >= 1):
       raise ValueError(f"LyapunovConfig.chunk_size: expected None or a positive int, got "
                        f"{self.chunk_size!r}")
 
@@ -145,8 +146,9 @@ def resample_strides(state, strides: StrideWindows, samples_per_stride: int = 10
   Args:
     state: Float[Array, "T D"] (or ``"T"``).
     strides: stride windows (heel strike to heel strike).
-    samples_per_stride: ``n``; sample ``k`` is at ``start + (stop - start) k / n`` (the closing heel strike is
-      left to the next stride, unlike ``biomech.strides.resample``'s 0..100 % inclusive grid).
+    samples_per_stride: ``n``; sample ``k`` is at ``start + (stop - start) k / n`` (the closing
+      heel strike is left to the next stride, unlike ``biomech.strides.resample``'s inclusive
+      0..100 % grid, so concatenated strides repeat no sample).
 
   Returns:
     Float[Array, "S n D"]; invalid strides are 0.
@@ -277,7 +279,10 @@ def max_lyapunov(series, config: LyapunovConfig = LyapunovConfig(), n_valid=None
   else:
     c = config.chunk_size
     pad = -m_total % c
-    shape = lambda a: jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1)).reshape((-1, c) + a.shape[1:])
+
+    def shape(a):
+      return jnp.pad(a, ((0, pad),) + ((0, 0),) * (a.ndim - 1)).reshape((-1, c) + a.shape[1:])
+
     tot, cnt = jax.lax.map(lambda a: log_div(*a), (shape(ia), shape(ib), shape(ref)))
     total, pairs = jnp.sum(tot, axis=0), jnp.sum(cnt, axis=0)
   div = jnp.where(pairs > 0, total / jnp.maximum(pairs, 1), -jnp.inf)
