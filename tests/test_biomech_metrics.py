@@ -347,4 +347,5 @@ def test_format_cell_significant_figures():
   assert mt.format_cell(mt.Summary(1114.3, 209.2, 60)) == "1114 ± 209"
   assert mt.format_cell(mt.Summary(25.12, 4.013, 60)) == "25.1 ± 4.01"
   assert mt.format_cell(mt.Summary(-0.6172, 0.1, 60)) == "-0.617 ± 0.100"
+  assert mt.format_cell(mt.Summary(-6.79e-8, 1.0e-7, 60)) == "-6.79e-08 ± 1e-07"
   assert mt.format_cell(None) == "n/a"

@@ -808,6 +808,8 @@ def _fmt(x: float, digits: int) -> str:
     return "nan"
   if x == 0:
     return "0"
+  if abs(x) < 1e-3:
+    return f"{x:.{digits}g}"
   decimals = max(digits - 1 - math.floor(math.log10(abs(x))), 0)
   return f"{x:.{decimals}f}"
 
