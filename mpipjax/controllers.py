@@ -1,0 +1,485 @@
+"""Prosthesis controllers behind one pure step signature.
+
+Every controller is a pair of pure functions (the optax ``GradientTransformation`` pattern):
+
+    state = controller.init(key)
+    state, command, info = controller.step(state, obs, mask)
+
+with `obs` a `(D,)` vector in the model's channel order (NaN where a channel is unavailable),
+`mask` a `(D,)` bool (True where observed; NaN also counts as unobserved), `command` the `(C,)`
+spring offset(s) of the control channel(s) and `info` a ``StepInfo`` of the same structure for
+every controller. The PRNG key lives in the state, shapes never change, and ``step`` runs inside
+``jax.lax.scan`` and ``jax.vmap``. One step is one control tick; the filter advances
+`dt_steps = sample_rate / control_rate` demonstration samples per tick.
+
+Controllers:
+
+* ``passive``: a constant offset (a passive prosthesis).
+* ``reactive_ip``: the filter's mean control at the current phase (the paper's IP baseline):
+  `u = mean_j Phi(phi_j)^T w_{u, j}` (``enkf.forecast`` at zero look-ahead).
+* ``mpip``: filter step, then an MPC solve (``mpc.solve``); `u = Phi_u(phi)^T v*`.
+* ``impedance``: the Open Source Leg ankle's four-state impedance FSM (early stance, late stance,
+  swing flexion, swing extension). Our prosthesis is a fixed spring with an adjustable offset,
+  so each state only sets the spring's equilibrium angle (the offset); transitions fire on foot
+  load and ankle angle / velocity (an extra baseline the paper lacks).
+
+All commands are clipped to the offset bounds: ``ControllerConfig.command_lo/hi`` or, by default,
+the trained range of the control channel (min / max over the demonstrations' fitted
+trajectories, ``command_bounds``). ``StepInfo.clipped`` says when clipping changed a command.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpipjax import enkf
+from mpipjax import mpc as mpc_lib
+from mpipjax.primitives import ChannelLayout, IPModel
+
+
+class StepInfo(NamedTuple):
+  """Per-tick diagnostics (the same structure for every controller).
+
+  Attributes:
+    phase: `()` the controller's phase estimate (filter's circular mean; the FSM reports
+      `state / 4`; the passive controller 0).
+    raw_command: `(C,)` the command before clipping to the offset bounds.
+    clipped: `()` bool, clipping changed the command.
+    cost: `()` the MPC's optimal cost (0 for the other controllers).
+    status: `()` int32: MPC solver status (``mpc.STATUS_*``); the FSM's state index; else 0.
+  """
+
+  phase: jax.Array
+  raw_command: jax.Array
+  clipped: jax.Array
+  cost: jax.Array
+  status: jax.Array
+
+
+class Controller(NamedTuple):
+  """A prosthesis controller: ``init(key) -> state``; ``step(state, obs, mask) -> (state,
+  command, info)``. Both pure and jittable; `state` is a pytree holding the PRNG key."""
+
+  init: Callable[[jax.Array], Any]
+  step: Callable[[Any, jax.Array, jax.Array], tuple[Any, jax.Array, StepInfo]]
+
+
+@dataclasses.dataclass(frozen=True)
+class ControllerConfig:
+  """Static controller settings.
+
+  Attributes:
+    control: control channel name(s) the controller commands; `None` = every channel of the
+      control group (MPIP: the MPC config's control channels).
+    control_rate: control ticks per second; `None` = the demonstrations' sample rate (one
+      sample per tick). The filter advances `sample_rate / control_rate` samples per tick.
+    command_lo: per control channel lower offset bound (channel units); `None` = trained min.
+    command_hi: upper bound; `None` = trained max.
+    observe_command: feed the previous command into the filter as the control channel's
+      observation (the device knows what it commanded). Off by default: the IP infers the
+      control like any other channel.
+  """
+
+  control: tuple[str, ...] | None = None
+  control_rate: float | None = None
+  command_lo: tuple[float, ...] | None = None
+  command_hi: tuple[float, ...] | None = None
+  observe_command: bool = False
+
+  def __post_init__(self):
+    if isinstance(self.control, str):
+      object.__setattr__(self, "control", (self.control,))
+    if self.control is not None:
+      object.__setattr__(self, "control", tuple(self.control))
+      if not self.control:
+        raise ValueError("control: expected at least one channel name or None")
+    if self.control_rate is not None and not (np.isfinite(self.control_rate)
+                                              and self.control_rate > 0):
+      raise ValueError(f"control_rate: expected a positive rate in Hz or None, got "
+                       f"{self.control_rate!r}")
+    for name in ("command_lo", "command_hi"):
+      v = getattr(self, name)
+      if v is not None:
+        v = tuple(float(x) for x in np.atleast_1d(v))
+        if not all(np.isfinite(v)):
+          raise ValueError(f"{name}: expected finite numbers, got {v!r}")
+        object.__setattr__(self, name, v)
+
+  def dt_steps(self, sample_rate: float) -> float:
+    """Demonstration samples per control tick."""
+    return 1.0 if self.control_rate is None else float(sample_rate) / self.control_rate
+
+
+def _control_indices(layout: ChannelLayout, names: Sequence[str] | None) -> tuple[int, ...]:
+  valid = [layout.names[i] for i in layout.channels("control")]
+  if names is None:
+    return layout.channels("control")
+  out = []
+  for n in names:
+    if n not in layout.names:
+      raise ValueError(f"control: unknown channel {n!r}; control channels of this model: {valid}")
+    i = layout.names.index(n)
+    if layout.groups[i] != "control":
+      raise ValueError(f"control: channel {n!r} is in group {layout.groups[i]!r}; control "
+                       f"channels of this model: {valid}")
+    out.append(i)
+  return tuple(out)
+
+
+def command_bounds(model: IPModel, control: Sequence[int], grid: int = 200):
+  """Trained range of each control channel: min / max over demonstrations and a phase grid of
+  the fitted trajectories `Phi(phi)^T w_{n, c}`. Returns `(lo (C,), hi (C,))`."""
+  phi = jnp.linspace(0.0, 1.0, grid)
+  traj = jnp.einsum("gb,ncb->ngc", model.basis(phi),
+                    model.channel_weights(model.demo_weights)[:, list(control)])
+  return traj.min(axis=(0, 1)), traj.max(axis=(0, 1))
+
+
+def _bounds(config: ControllerConfig, control: tuple[int, ...], model: IPModel | None, dtype):
+  c = len(control)
+  lo = hi = None
+  if model is not None:
+    lo, hi = command_bounds(model, control)
+  for name, given in (("command_lo", config.command_lo), ("command_hi", config.command_hi)):
+    if given is not None and len(given) != c:
+      raise ValueError(f"{name}: expected {c} value(s) (one per control channel), got "
+                       f"{len(given)}")
+  if config.command_lo is not None:
+    lo = jnp.asarray(config.command_lo, dtype)
+  if config.command_hi is not None:
+    hi = jnp.asarray(config.command_hi, dtype)
+  if lo is None or hi is None:
+    raise ValueError("command_lo/command_hi: needed when there is no model to take the trained "
+                     "command range from")
+  lo, hi = jnp.asarray(lo, dtype), jnp.asarray(hi, dtype)
+  if np.any(np.asarray(lo) > np.asarray(hi)):
+    raise ValueError(f"command_lo/command_hi: lo > hi ({np.asarray(lo)} > {np.asarray(hi)})")
+  return lo, hi
+
+
+def _bounds_or_unbounded(config, control, model, dtype):
+  """Offset bounds from the config / model; unbounded when neither gives any."""
+  if model is None and config.command_lo is None and config.command_hi is None:
+    inf = jnp.full((len(control),), jnp.inf, dtype)
+    return -inf, inf
+  return _bounds(config, control, model, dtype)
+
+
+def _clip(raw, lo, hi):
+  cmd = jnp.clip(raw, lo, hi)
+  mid = jnp.where(jnp.isfinite(lo + hi), 0.5 * (lo + hi), 0.0)
+  cmd = jnp.where(jnp.isfinite(cmd), cmd, mid)  # never emit NaN
+  return cmd, jnp.any(cmd != raw)
+
+
+def _check_obs(layout: ChannelLayout, obs, mask):
+  d = layout.n_channels
+  if jnp.shape(obs) != (d,):
+    raise ValueError(f"obs: expected shape ({d},) in channel order {list(layout.names)}, got "
+                     f"{jnp.shape(obs)}")
+  if jnp.shape(mask) != (d,):
+    raise ValueError(f"mask: expected shape ({d},), got {jnp.shape(mask)}")
+
+
+# ---- passive ----------------------------------------------------------------------------
+
+class PassiveState(NamedTuple):
+  key: jax.Array
+
+
+def passive(layout: ChannelLayout, offset, config: ControllerConfig = ControllerConfig(),
+            model: IPModel | None = None) -> Controller:
+  """A constant spring offset `(C,)` (a scalar broadcasts), clipped to the offset bounds
+  (config bounds, else the model's trained range if `model` is given, else unbounded)."""
+  control = _control_indices(layout, config.control)
+  dtype = jnp.asarray(0.0).dtype if model is None else model.weight_mean.dtype
+  offset = jnp.broadcast_to(jnp.asarray(offset, dtype), (len(control),))
+  lo, hi = _bounds_or_unbounded(config, control, model, dtype)
+  zero = jnp.zeros((), dtype)
+
+  def init(key):
+    return PassiveState(key)
+
+  def step(state, obs, mask):
+    _check_obs(layout, obs, mask)
+    cmd, clipped = _clip(offset, lo, hi)
+    return state, cmd, StepInfo(zero, offset, clipped, zero, jnp.zeros((), jnp.int32))
+
+  return Controller(init, step)
+
+
+# ---- reactive IP and MPIP ---------------------------------------------------------------
+
+class FilterControllerState(NamedTuple):
+  """State of the IP / MPIP controllers: the filter ensemble, the key, the last command."""
+
+  filter: enkf.FilterState
+  key: jax.Array
+  command: jax.Array
+
+
+def _filter_tick(model, filter_config, filter_params, config, control, state, obs, mask):
+  _check_obs(model.layout, obs, mask)
+  key, k_filter, k_solve = jax.random.split(state.key, 3)
+  obs = jnp.asarray(obs, model.weight_mean.dtype)
+  mask = jnp.asarray(mask, bool)
+  if config.observe_command:
+    idx = jnp.asarray(control)
+    obs = obs.at[idx].set(state.command)
+    mask = mask.at[idx].set(True)
+  fstate, diag = enkf.step(model, filter_params, state.filter, obs, mask, k_filter,
+                           method=filter_config.update,
+                           dt_steps=config.dt_steps(model.layout.sample_rate))
+  return fstate, diag, key, k_solve
+
+
+def _ip_command(model, fstate, control):
+  mean, _ = enkf.forecast(model, fstate, jnp.zeros((1,), fstate.ensemble.dtype))
+  return mean[0, jnp.asarray(control)]
+
+
+def reactive_ip(model: IPModel, filter_config: enkf.FilterConfig = enkf.FilterConfig(),
+                filter_params: enkf.FilterParams | None = None,
+                config: ControllerConfig = ControllerConfig()) -> Controller:
+  """The paper's reactive IP: command = the filter's mean control at the current phase.
+
+      u = (1/E) sum_j Phi(phi_j)^T w_{u, j}
+  """
+  filter_params = enkf.default_params(model) if filter_params is None else filter_params
+  control = _control_indices(model.layout, config.control)
+  dtype = model.weight_mean.dtype
+  lo, hi = _bounds(config, control, model, dtype)
+  zero = jnp.zeros((), dtype)
+
+  def init(key):
+    k_init, key = jax.random.split(key)
+    fstate = enkf.init(model, filter_config, filter_params, k_init)
+    cmd, _ = _clip(_ip_command(model, fstate, control), lo, hi)
+    return FilterControllerState(fstate, key, cmd)
+
+  def step(state, obs, mask):
+    fstate, diag, key, _ = _filter_tick(model, filter_config, filter_params, config, control,
+                                        state, obs, mask)
+    raw = _ip_command(model, fstate, control)
+    cmd, clipped = _clip(raw, lo, hi)
+    info = StepInfo(diag.phase_mean, raw, clipped, zero, jnp.zeros((), jnp.int32))
+    return FilterControllerState(fstate, key, cmd), cmd, info
+
+  return Controller(init, step)
+
+
+def mpip(model: IPModel, mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
+         mpc_params: mpc_lib.MPCParams | None = None,
+         filter_config: enkf.FilterConfig = enkf.FilterConfig(),
+         filter_params: enkf.FilterParams | None = None,
+         config: ControllerConfig = ControllerConfig()) -> Controller:
+  """MPIP: filter step, then an MPC solve over the control weights; `u = Phi_u(phi)^T v*`.
+
+  If the solver finds no finite candidate (``mpc.STATUS_FALLBACK``) it returns the posterior
+  mean control weights, so the command falls back to the IP's.
+  """
+  mpc_lib.validate(model, mpc_config, mpc_params)
+  if config.control is not None and tuple(config.control) != mpc_config.cost.control:
+    raise ValueError(f"control: the controller commands {list(config.control)} but the MPC "
+                     f"optimises {list(mpc_config.cost.control)}; leave control=None")
+  control = _control_indices(model.layout, mpc_config.cost.control)
+  filter_params = enkf.default_params(model) if filter_params is None else filter_params
+  mpc_params = mpc_lib.default_params(model, mpc_config) if mpc_params is None else mpc_params
+  dtype = model.weight_mean.dtype
+  lo, hi = _bounds(config, control, model, dtype)
+
+  def init(key):
+    k_init, key = jax.random.split(key)
+    fstate = enkf.init(model, filter_config, filter_params, k_init)
+    cmd, _ = _clip(_ip_command(model, fstate, control), lo, hi)
+    return FilterControllerState(fstate, key, cmd)
+
+  def step(state, obs, mask):
+    fstate, diag, key, k_solve = _filter_tick(model, filter_config, filter_params, config,
+                                              control, state, obs, mask)
+    result = mpc_lib.solve(model, fstate, mpc_config, mpc_params, k_solve)
+    cmd, clipped = _clip(result.command, lo, hi)
+    info = StepInfo(result.phase, result.command, clipped, result.cost, result.stats.status)
+    return FilterControllerState(fstate, key, cmd), cmd, info
+
+  return Controller(init, step)
+
+
+# ---- finite-state impedance (Open Source Leg ankle) -------------------------------------
+
+EARLY_STANCE, LATE_STANCE, SWING_FLEXION, SWING_EXTENSION = 0, 1, 2, 3
+FSM_STATES = ("early_stance", "late_stance", "swing_flexion", "swing_extension")
+
+
+@dataclasses.dataclass(frozen=True)
+class ImpedanceConfig:
+  """Which channels the FSM reads.
+
+  Attributes:
+    load_channels: channels summed into the foot load (N), e.g. heel and toe force.
+    ankle_channel: prosthesis ankle angle (rad, dorsiflexion positive).
+    ankle_velocity_channel: ankle angular velocity (rad/s); `None` = finite difference of the
+      angle between ticks.
+  """
+
+  load_channels: tuple[str, ...] = ("heel_force", "toe_force")
+  ankle_channel: str = "ankle_angle"
+  ankle_velocity_channel: str | None = None
+
+  def __post_init__(self):
+    if isinstance(self.load_channels, str):
+      object.__setattr__(self, "load_channels", (self.load_channels,))
+    object.__setattr__(self, "load_channels", tuple(self.load_channels))
+    if not self.load_channels:
+      raise ValueError("load_channels: expected at least one channel name")
+
+
+class ImpedanceParams(NamedTuple):
+  """Traced FSM thresholds and per-state equilibrium angles (the spring offsets).
+
+  Defaults (``default_impedance_params``) follow the Open Source Leg ankle walking FSM
+  (opensourceleg examples), in radians and body-weight fractions.
+
+  Attributes:
+    body_weight: N.
+    equilibrium: `(4,)` offset per state: early stance, late stance, swing flexion, swing
+      extension (rad).
+    load_late_stance: early -> late stance when load > this x body weight ...
+    ankle_late_stance: ... and the ankle angle > this (rad).
+    load_swing: late stance -> swing flexion when load < this x body weight (toe off).
+    ankle_swing_extension: swing flexion -> extension when the angle > this (rad) ...
+    velocity_swing_extension: ... and the angular velocity < this (rad/s) ...
+    swing_flexion_timeout: ... or after this many seconds in swing flexion.
+    load_heel_strike: swing extension -> early stance when load > this x body weight.
+  """
+
+  body_weight: jax.Array
+  equilibrium: jax.Array
+  load_late_stance: jax.Array
+  ankle_late_stance: jax.Array
+  load_swing: jax.Array
+  ankle_swing_extension: jax.Array
+  velocity_swing_extension: jax.Array
+  swing_flexion_timeout: jax.Array
+  load_heel_strike: jax.Array
+
+
+def default_impedance_params(body_weight: float = 700.0, dtype=None,
+                             **overrides) -> ImpedanceParams:
+  """OSL ankle FSM defaults: equilibria -2, -20, 25, 15 deg; thresholds 0.25 BW and 6 deg
+  (early -> late stance), 0.15 BW (toe off), 15 deg and 3 rad/s or 0.25 s (swing), 0.4 BW
+  (heel strike)."""
+  dtype = dtype or jnp.asarray(0.0).dtype
+  base = dict(body_weight=body_weight, equilibrium=np.deg2rad([-2.0, -20.0, 25.0, 15.0]),
+              load_late_stance=0.25, ankle_late_stance=np.deg2rad(6.0), load_swing=0.15,
+              ankle_swing_extension=np.deg2rad(15.0), velocity_swing_extension=3.0,
+              swing_flexion_timeout=0.25, load_heel_strike=0.4)
+  unknown = set(overrides) - set(base)
+  if unknown:
+    raise ValueError(f"unknown impedance param(s) {sorted(unknown)}; valid: {sorted(base)}")
+  base.update(overrides)
+  params = ImpedanceParams(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
+  if params.equilibrium.shape != (4,):
+    raise ValueError(f"equilibrium: expected 4 angles {FSM_STATES}, got shape "
+                     f"{params.equilibrium.shape}")
+  return params
+
+
+class ImpedanceState(NamedTuple):
+  """FSM state index, seconds in that state, the previous ankle angle, the key."""
+
+  fsm: jax.Array
+  time_in_state: jax.Array
+  previous_angle: jax.Array
+  key: jax.Array
+
+
+def impedance(layout: ChannelLayout, fsm_config: ImpedanceConfig = ImpedanceConfig(),
+              params: ImpedanceParams | None = None,
+              config: ControllerConfig = ControllerConfig(),
+              model: IPModel | None = None) -> Controller:
+  """The OSL ankle's four-state FSM; each state commands its equilibrium angle as the offset.
+
+  Transitions (checked once per tick; an unavailable (NaN / masked) input never fires one):
+  early -> late stance: load > a BW and angle > theta_ls; late stance -> swing flexion:
+  load < b BW; swing flexion -> extension: (angle > theta_se and velocity < omega_se) or time in
+  state > t_max; swing extension -> early stance: load > c BW.
+  """
+  params = default_impedance_params() if params is None else params
+  names = list(layout.names)
+
+  def find(n, what):
+    if n not in layout.names:
+      raise ValueError(f"{what}: unknown channel {n!r}; valid channels: {names}")
+    return layout.names.index(n)
+
+  load_idx = np.asarray([find(n, "load_channels") for n in fsm_config.load_channels])
+  ankle_idx = find(fsm_config.ankle_channel, "ankle_channel")
+  vel_idx = None if fsm_config.ankle_velocity_channel is None else \
+      find(fsm_config.ankle_velocity_channel, "ankle_velocity_channel")
+  control = _control_indices(layout, config.control)
+  dtype = params.body_weight.dtype
+  lo, hi = _bounds_or_unbounded(config, control, model, dtype)
+  dt = 1.0 / (config.control_rate or layout.sample_rate)  # seconds per tick
+
+  def init(key):
+    return ImpedanceState(jnp.asarray(EARLY_STANCE, jnp.int32), jnp.zeros((), dtype),
+                          jnp.asarray(jnp.nan, dtype), key)
+
+  def step(state, obs, mask):
+    _check_obs(layout, obs, mask)
+    obs = jnp.asarray(obs, dtype)
+    ok = jnp.logical_and(jnp.asarray(mask, bool), jnp.isfinite(obs))
+    safe = jnp.where(ok, obs, 0.0)
+    load_ok = jnp.all(ok[load_idx])
+    load = jnp.sum(safe[load_idx])
+    angle_ok, angle = ok[ankle_idx], safe[ankle_idx]
+    if vel_idx is None:
+      vel_ok = angle_ok & jnp.isfinite(state.previous_angle)
+      velocity = jnp.where(vel_ok, (angle - jnp.nan_to_num(state.previous_angle)) / dt, 0.0)
+    else:
+      vel_ok, velocity = ok[vel_idx], safe[vel_idx]
+    bw = params.body_weight
+    s = state.fsm
+    es_ls = load_ok & angle_ok & (load > params.load_late_stance * bw) & \
+        (angle > params.ankle_late_stance)
+    ls_sf = load_ok & (load < params.load_swing * bw)
+    sf_se = (angle_ok & vel_ok & (angle > params.ankle_swing_extension) &
+             (velocity < params.velocity_swing_extension)) | \
+        (state.time_in_state + dt > params.swing_flexion_timeout)
+    se_es = load_ok & (load > params.load_heel_strike * bw)
+    fire = jnp.stack([es_ls, ls_sf, sf_se, se_es])[s]
+    nxt = jnp.where(fire, (s + 1) % 4, s).astype(jnp.int32)
+    time_in_state = jnp.where(fire, 0.0, state.time_in_state + dt)
+    raw = jnp.broadcast_to(params.equilibrium[nxt], (len(control),))
+    cmd, clipped = _clip(raw, lo, hi)
+    prev = jnp.where(angle_ok, angle, state.previous_angle)
+    info = StepInfo(nxt.astype(dtype) / 4, raw, clipped, jnp.zeros((), dtype), nxt)
+    return ImpedanceState(nxt, time_in_state, prev, state.key), cmd, info
+
+  return Controller(init, step)
+
+
+def run(controller: Controller, key: jax.Array, observations, masks):
+  """Run a controller over a `(T, D)` observation stream with ``lax.scan``.
+
+  Returns:
+    `(final_state, commands (T, C), infos)` with `(T, ...)` info leaves.
+  """
+  observations = jnp.asarray(observations)
+  masks = jnp.asarray(masks, bool)
+  if observations.ndim != 2 or masks.shape != observations.shape:
+    raise ValueError(f"observations/masks: expected equal (T, D) shapes, got "
+                     f"{observations.shape} and {masks.shape}")
+
+  def body(state, inp):
+    state, cmd, info = controller.step(state, *inp)
+    return state, (cmd, info)
+
+  state, (cmds, infos) = jax.lax.scan(body, controller.init(key), (observations, masks))
+  return state, cmds, infos

@@ -1,0 +1,633 @@
+"""Model-predictive control over the control basis weights (paper Sec. 3.3, made exact).
+
+From the filter's posterior ensemble take the sample mean `mu` and covariance `Sigma` of the
+stacked weights, blended toward the IP prior covariance `Sigma_0`, shrunk toward the diagonal and
+ridged (``shrunk_posterior``):
+
+    Sigma_b = (1 - lam) Sigma + lam Sigma_0,
+    Sigma_s = (1 - s) Sigma_b + s diag(Sigma_b) + r diag(sigma_ch^2) + eps I,
+
+with `sigma_ch^2` the mean diagonal of each weight's channel block. Why the prior blend (default
+`lam = 0.5`; `lam = 0` is the pure posterior): once the filter has seen a channel that reveals
+the control (the prosthesis ankle angle), the posterior's control variance collapses, and the
+regression `Sigma_xu Sigma_uu^{-1}` of the collapsed ensemble is fitted to residual noise. On the
+synthetic strides (knee force linear in the control, ``tests/test_mpc.py``) the pure posterior
+predicted ~500 N knee-force reductions whose true effect was ~40 N; with `lam >= 0.5` predicted
+and true effects agree within a few N (~130 N). The mean stays the posterior's. Split the weights into the
+control weights `u` (the configured control channels) and the rest `x`. The predicted weights of
+every non-control channel given candidate control weights `v` are (``predictive_map``)
+
+    "conditional" (default):  E[w_x | w_u = v] = mu_x + Sigma_xu Sigma_uu^{-1} (v - mu_u),
+    "paper":                  w_x = Sigma_xu v,
+
+the second being the authors' notebook form of the paper's `Cov(w_x, w_x) · w_u` (the raw
+cross-covariance, no mean; offered for fidelity runs only: its "forces" are not in force units).
+`Sigma_uu^{-1}` is applied by a Cholesky solve. Either way `w(v) = c + P v` is affine in `v`.
+
+The cost over the signal horizon `[phi, phi + H_x]` and the control horizon `[phi, phi + H_u]`
+(``phi`` = the filter's circular-mean phase; horizons past 1 wrap for cyclic models) is a
+weighted sum of named terms (``mpipjax.costs``):
+
+    J(v) = sum_l (alpha_l / s_l) T_l(v),   T_l(v) = v^T H_l v + 2 g_l^T v + c_l  (+ user terms),
+
+with the quadratic terms in closed form through Gram matrices `G = ∫ Phi Phi^T`, e.g.
+`∫ (Phi^T w_knee(v))^2 = (a + B v)^T G (a + B v)`, and anything else by Gauss–Legendre
+quadrature. Everything that does not depend on `v` is computed once, outside the solver loop
+(``prepare`` -> ``Problem``).
+
+Solver: projected gradient. An optax optimiser (default Adam) proposes a step in box-normalised
+coordinates `z = (v - lo) / (hi - lo)` (so the learning rate is a fraction of the box width per
+step and the same rate fits every channel's units), then ``optax.projections.projection_box``
+maps the iterate back into `[lo, hi]` (the per-weight min / max over the demonstrations):
+
+    v_{k+1} = Proj_[lo, hi](v_k + eta_k (hi - lo) * d_k),   d_k = opt((hi - lo) * grad J(v_k)),
+    eta_k = eta * f^(k / (T - 1))      (exponential decay from eta to f eta),
+
+for a fixed `T` iterations in ``lax.scan`` (differentiable and uniform under ``vmap``), from `K`
+candidate starts at once (``vmap``): the posterior mean, the IP prior mean, the ensemble members'
+control weights, then uniform random points in the box, truncated / filled to `K` in that order.
+The best finite candidate wins; the command is `Phi_u(phi)^T v*`.
+
+Static settings (shapes, iteration counts, optimiser, quadrature) live in ``MPCConfig``; traced
+numbers (cost weights, scales, horizons, learning rate, shrinkage) in ``MPCParams``, so sweeps and
+ablations are ``vmap``s and never recompile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, Mapping, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from optax.projections import projection_box
+
+from mpipjax import costs as costs_lib
+from mpipjax import enkf
+from mpipjax.costs import CostConfig, QuadraticTerms
+from mpipjax.primitives import IPModel
+
+PREDICTIONS = ("conditional", "paper")
+OPTIMIZERS = ("adam", "nadam", "amsgrad", "adabelief", "adamax", "yogi", "rmsprop", "sgd", "lion")
+# Under the square root of Adam-type second moments: keeps the unrolled gradient finite when a
+# coordinate's gradient is exactly zero (optax's documented use of eps_root for meta-gradients).
+_EPS_ROOT = 1e-20
+STATUS_OK = 0
+STATUS_FALLBACK = 1  # no candidate had a finite cost: the clipped posterior mean is returned
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig:
+  """Static (shape-fixing) MPC settings; hashable, so it can be a static argument of ``jit``.
+
+  Attributes:
+    cost: which channels each cost term uses, plus user terms.
+    prediction: "conditional" (Gaussian conditional, default) or "paper" (raw cross-covariance).
+    n_candidates: `K` candidate starts solved in parallel.
+    iterations: `T` projected-gradient iterations per candidate.
+    optimizer: name of an optax optimiser (one of ``OPTIMIZERS``), built with learning rate 1;
+      its updates are scaled by the traced schedule of ``MPCParams``.
+    quadrature_order: Gauss–Legendre nodes per panel (non-quadratic terms, symmetry).
+    quadrature_panels: panels per horizon piece; `Q = 2 panels order` nodes in all.
+    grid_size: phases of the predicted trajectories returned over the signal horizon.
+    unroll: ``lax.scan`` unroll of the solver loop (speed only).
+  """
+
+  cost: CostConfig = CostConfig()
+  prediction: Literal["conditional", "paper"] = "conditional"
+  n_candidates: int = 32
+  iterations: int = 200
+  optimizer: str = "adam"
+  quadrature_order: int = 8
+  quadrature_panels: int = 4
+  grid_size: int = 50
+  unroll: int = 1
+
+  def __post_init__(self):
+    if not isinstance(self.cost, CostConfig):
+      raise ValueError(f"cost: expected a CostConfig, got {type(self.cost).__name__}")
+    if self.prediction not in PREDICTIONS:
+      raise ValueError(f"prediction: expected one of {PREDICTIONS}, got {self.prediction!r}")
+    if self.optimizer not in OPTIMIZERS:
+      raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
+    for name in ("n_candidates", "iterations", "quadrature_order", "quadrature_panels",
+                 "grid_size", "unroll"):
+      v = getattr(self, name)
+      if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+        raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+
+
+class MPCParams(NamedTuple):
+  """Traced MPC numbers: changing them never recompiles (sweeps and ablations vmap over them).
+
+  Attributes:
+    cost_weights: `(L,)` `alpha_l`, in ``config.cost.term_names`` order (``costs.weight_vector``).
+    term_scales: `(L,)` `s_l > 0` dividing each term (``costs.term_scales``; ones for raw terms).
+    signal_horizon: `H_x` in phase units, in (0, 1].
+    control_horizon: `H_u` in phase units, in (0, 1].
+    learning_rate: `eta`, the first step as a fraction of the box width.
+    final_learning_rate: `f`, the last step's rate relative to `eta` (exponential decay).
+    shrinkage: `s` in [0, 1], shrinkage of the posterior covariance toward its diagonal.
+    ridge: `r >= 0`, ridge on the diagonal relative to each channel's mean weight variance.
+    prior_blend: `lam` in [0, 1], weight of the IP prior covariance in the covariance blend.
+  """
+
+  cost_weights: jax.Array
+  term_scales: jax.Array
+  signal_horizon: jax.Array
+  control_horizon: jax.Array
+  learning_rate: jax.Array
+  final_learning_rate: jax.Array
+  shrinkage: jax.Array
+  ridge: jax.Array
+  prior_blend: jax.Array
+
+
+DEFAULT_COST = {costs_lib.KNEE_FORCE_REDUCTION: 1.0, costs_lib.CONTROL_CHANGE: 0.1}
+
+
+def default_params(model: IPModel | None, config: MPCConfig = MPCConfig(),
+                   cost: Mapping[str, float] | None = None, **overrides) -> MPCParams:
+  """MPC params with checked values.
+
+  Args:
+    model: the fitted IP (for the default term scales); `None` gives unit scales.
+    config: the static config (term order).
+    cost: `{term name: weight}`; default ``DEFAULT_COST`` (knee-force reduction with a small
+      control-change penalty).
+    **overrides: any other ``MPCParams`` field by name.
+
+  Raises:
+    ValueError: unknown term or param names, horizons outside (0, 1], a non-positive learning
+      rate, shrinkage outside [0, 1], ...
+  """
+  dtype = model.weight_mean.dtype if model is not None else jnp.asarray(0.0).dtype
+  weights = costs_lib.weight_vector(config.cost, DEFAULT_COST if cost is None else cost, dtype)
+  scales = costs_lib.term_scales(model, config.cost) if model is not None else \
+      jnp.ones((config.cost.n_terms,), dtype)
+  base = dict(cost_weights=weights, term_scales=scales, signal_horizon=0.25,
+              control_horizon=0.25, learning_rate=0.1, final_learning_rate=1e-2,
+              shrinkage=0.1, ridge=1e-6, prior_blend=0.5)
+  unknown = set(overrides) - set(base)
+  if unknown:
+    raise ValueError(f"unknown MPC param(s) {sorted(unknown)}; valid: {sorted(base)}")
+  base.update(overrides)
+  params = MPCParams(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
+  check_params(params, config)
+  return params
+
+
+def _concrete(x) -> bool:
+  return not isinstance(x, jax.core.Tracer)
+
+
+def check_params(params: MPCParams, config: MPCConfig) -> None:
+  """ValueError naming the field for bad shapes (always) or bad values (when concrete)."""
+  n = config.cost.n_terms
+  for name in ("cost_weights", "term_scales"):
+    if jnp.shape(getattr(params, name)) != (n,):
+      raise ValueError(f"{name}: expected shape ({n},) for terms {list(config.cost.term_names)}, "
+                       f"got {jnp.shape(getattr(params, name))}")
+  for name in ("signal_horizon", "control_horizon", "learning_rate", "final_learning_rate",
+               "shrinkage", "ridge", "prior_blend"):
+    if jnp.shape(getattr(params, name)) != ():
+      raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(getattr(params, name))}")
+  checks = [
+      ("cost_weights", lambda x: np.all(np.isfinite(x)), "finite"),
+      ("term_scales", lambda x: np.all((x > 0) & np.isfinite(x)), "finite and > 0"),
+      ("signal_horizon", lambda x: 0 < x <= 1, "in (0, 1] (phase units)"),
+      ("control_horizon", lambda x: 0 < x <= 1, "in (0, 1] (phase units)"),
+      ("learning_rate", lambda x: np.isfinite(x) and x > 0, "> 0"),
+      ("final_learning_rate", lambda x: np.isfinite(x) and x > 0, "> 0"),
+      ("shrinkage", lambda x: 0 <= x <= 1, "in [0, 1]"),
+      ("ridge", lambda x: np.isfinite(x) and x >= 0, ">= 0"),
+      ("prior_blend", lambda x: 0 <= x <= 1, "in [0, 1]"),
+  ]
+  for name, ok, what in checks:
+    v = getattr(params, name)
+    if _concrete(v) and not ok(np.asarray(v)):
+      raise ValueError(f"{name}: expected {what}, got {np.asarray(v)}")
+
+
+def control_weight_indices(model: IPModel, config: MPCConfig) -> np.ndarray:
+  """Indices of the control weights `u` in the stacked weight vector (static)."""
+  ch = costs_lib.resolve(config.cost, model.layout)
+  return model.layout.weight_indices(ch.control)
+
+
+def validate(model: IPModel, config: MPCConfig, params: MPCParams | None = None) -> None:
+  """Structural checks (channels, shapes) and, for concrete arrays, value checks (bounds).
+
+  Raises:
+    ValueError: a configured channel is missing, a control channel is not in the control
+      group, the control weight bounds have `lo > hi` or are not finite, or bad params.
+  """
+  if not isinstance(config, MPCConfig):
+    raise ValueError(f"config: expected an MPCConfig, got {type(config).__name__}")
+  iu = control_weight_indices(model, config)
+  lo, hi = model.weight_lo, model.weight_hi
+  if _concrete(lo) and _concrete(hi):
+    lo, hi = np.asarray(lo)[iu], np.asarray(hi)[iu]
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+      raise ValueError("weight_lo/weight_hi: control weight bounds must be finite")
+    bad = np.nonzero(lo > hi)[0]
+    if bad.size:
+      raise ValueError(f"weight_lo/weight_hi: control weight bounds have lo > hi at "
+                       f"{bad.size} weight(s), first at control weight {int(bad[0])} "
+                       f"(lo={lo[bad[0]]:.4g} > hi={hi[bad[0]]:.4g})")
+  if params is not None:
+    check_params(params, config)
+
+
+# ---- posterior and prediction -----------------------------------------------------------
+
+def shrunk_posterior(model: IPModel, state: enkf.FilterState, shrinkage, ridge, prior_blend=0.0):
+  """Sample mean `(W,)` and shrunk covariance `(W, W)` of the ensemble's weights.
+
+      Sigma_b = (1 - lam) Sigma + lam Sigma_0
+      Sigma_s = (1 - s) Sigma_b + s diag(Sigma_b) + r diag(sigma_ch^2) + eps I
+
+  `Sigma` is the ensemble's sample covariance, `Sigma_0` the IP prior's (``model.weight_cov``),
+  `sigma_ch^2` the mean variance of the weights of each weight's channel (so the ridge is
+  relative to each channel's units), `eps` the square root of the dtype's smallest normal
+  number (keeps a fully collapsed ensemble factorisable).
+  """
+  mean, cov = enkf.weight_posterior(state)
+  cov = (1 - prior_blend) * cov + prior_blend * model.weight_cov
+  d = jnp.diag(cov)
+  b = model.layout.n_basis
+  per_channel = jnp.repeat(d.reshape(-1, b).mean(axis=1), b)
+  eps = jnp.sqrt(jnp.finfo(cov.dtype).tiny)
+  cov = (1 - shrinkage) * cov + jnp.diag(shrinkage * d + ridge * per_channel + eps)
+  return mean, 0.5 * (cov + cov.T)
+
+
+def predictive_map(mean, cov, control_index, prediction: str = "conditional"):
+  """The affine prediction `w(v) = c + P v` of all stacked weights from control weights `v`.
+
+  Args:
+    mean: `(W,)` weight mean `mu`.
+    cov: `(W, W)` weight covariance `Sigma` (positive definite on the control block).
+    control_index: `(U,)` static indices of the control weights.
+    prediction: "conditional": `w_x = mu_x + Sigma_xu Sigma_uu^{-1} (v - mu_u)` by Cholesky;
+      "paper": `w_x = Sigma_xu v`. Control weights are `v` itself in both.
+
+  Returns:
+    `(c (W,), P (W, U))`.
+  """
+  if prediction not in PREDICTIONS:
+    raise ValueError(f"prediction: expected one of {PREDICTIONS}, got {prediction!r}")
+  iu = np.asarray(control_index)
+  n = mean.shape[0]
+  ix = np.setdiff1d(np.arange(n), iu)
+  s_xu = cov[np.ix_(ix, iu)]
+  if prediction == "conditional":
+    chol = jnp.linalg.cholesky(cov[np.ix_(iu, iu)])
+    b_x = jax.scipy.linalg.cho_solve((chol, True), s_xu.T).T  # Sigma_xu Sigma_uu^{-1}
+    a_x = mean[ix] - b_x @ mean[iu]
+  else:
+    b_x, a_x = s_xu, jnp.zeros((ix.size,), mean.dtype)
+  offset = jnp.zeros((n,), mean.dtype).at[ix].set(a_x)
+  gain = jnp.zeros((n, iu.size), mean.dtype).at[ix].set(b_x).at[iu].set(
+      jnp.eye(iu.size, dtype=mean.dtype))
+  return offset, gain
+
+
+# ---- the problem ------------------------------------------------------------------------
+
+class Problem(NamedTuple):
+  """Everything the solver needs that does not depend on `v` (built once per control tick).
+
+  Attributes:
+    phase: `()` current phase `phi`.
+    lower: `(U,)` control weight lower bounds.
+    upper: `(U,)` upper bounds.
+    control_mean: `(U,)` posterior mean `mu_u` of the control weights.
+    starts: `(S, U)` deterministic candidate starts (posterior mean, prior mean, members).
+    terms: every term's quadratic form (``costs.QuadraticTerms``, `L` rows).
+    offset: `(W,)` `c` of the predicted weights `w(v) = c + P v`.
+    gain: `(W, U)` `P`.
+    nodes: `(Q,)` quadrature phases over the signal horizon.
+    node_weights: `(Q,)` quadrature weights.
+    node_offset: `(Q, D)` every channel at the nodes at `v = 0`.
+    node_gain: `(Q, D, U)` its derivative in `v` (trajectories at the nodes are affine in `v`).
+  """
+
+  phase: jax.Array
+  lower: jax.Array
+  upper: jax.Array
+  control_mean: jax.Array
+  starts: jax.Array
+  terms: QuadraticTerms
+  offset: jax.Array
+  gain: jax.Array
+  nodes: jax.Array
+  node_weights: jax.Array
+  node_offset: jax.Array
+  node_gain: jax.Array
+
+
+def prepare(model: IPModel, state: enkf.FilterState, config: MPCConfig,
+            params: MPCParams) -> Problem:
+  """Build the ``Problem`` of one control tick from a filter state (pure, jittable)."""
+  validate(model, config, params)
+  layout = model.layout
+  ch = costs_lib.resolve(config.cost, layout)
+  iu = layout.weight_indices(ch.control)
+  phase, _ = enkf.phase_stats(model, state)
+  mean, cov = shrunk_posterior(model, state, params.shrinkage, params.ridge,
+                               params.prior_blend)
+  offset, gain = predictive_map(mean, cov, iu, config.prediction)
+  mu_u = mean[iu]
+  nodes, node_w = costs_lib.horizon_nodes(phase, params.signal_horizon, layout.cyclic,
+                                          config.quadrature_order, config.quadrature_panels)
+  terms = costs_lib.quadratic_terms(model.basis, layout, config.cost, ch, offset, gain, mu_u,
+                                    phase, params.signal_horizon, params.control_horizon,
+                                    nodes, node_w)
+  feats = model.basis(nodes)  # (Q, B)
+  d, b = layout.n_channels, layout.n_basis
+  node_offset = jnp.einsum("qb,db->qd", feats, offset.reshape(d, b))
+  node_gain = jnp.einsum("qb,dbu->qdu", feats, gain.reshape(d, b, -1))
+  starts = jnp.concatenate([mu_u[None], model.weight_mean[iu][None], state.weights[:, iu]])
+  return Problem(phase, model.weight_lo[iu], model.weight_hi[iu], mu_u, starts, terms, offset,
+                 gain, nodes, node_w, node_offset, node_gain)
+
+
+def quadratic_problem(hessian, linear, constant, lower, upper, starts=None) -> Problem:
+  """A generic box QP `min v^T H v + 2 g^T v + c, lo <= v <= hi` as a one-term ``Problem``.
+
+  Used by the tests and the benchmark (random problems, exact references). Solve it with an
+  ``MPCConfig`` whose cost has no user terms and ``MPCParams`` with one cost weight and scale
+  (``qp_params``).
+  """
+  hessian, linear = jnp.asarray(hessian), jnp.asarray(linear)
+  u = linear.shape[-1]
+  dtype = hessian.dtype
+  lower, upper = jnp.asarray(lower, dtype), jnp.asarray(upper, dtype)
+  if starts is None:
+    starts = (0.5 * (lower + upper))[None]
+  terms = QuadraticTerms(0.5 * (hessian + hessian.T)[None], linear[None],
+                         jnp.asarray(constant, dtype)[None])
+  zq = jnp.zeros((0,), dtype)
+  return Problem(jnp.zeros((), dtype), lower, upper, jnp.asarray(starts)[0], jnp.asarray(starts),
+                 terms, jnp.zeros((u,), dtype), jnp.eye(u, dtype=dtype), zq, zq,
+                 jnp.zeros((0, 1), dtype), jnp.zeros((0, 1, u), dtype))
+
+
+def qp_params(dtype=None, **overrides) -> MPCParams:
+  """``MPCParams`` for a ``quadratic_problem`` (one term, weight 1, scale 1)."""
+  dtype = dtype or jnp.asarray(0.0).dtype
+  base = dict(cost_weights=jnp.ones((1,), dtype), term_scales=jnp.ones((1,), dtype),
+              signal_horizon=1.0, control_horizon=1.0, learning_rate=0.1,
+              final_learning_rate=1e-2, shrinkage=0.0, ridge=0.0, prior_blend=0.0)
+  base.update(overrides)
+  return MPCParams(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
+
+
+# ---- the solver -------------------------------------------------------------------------
+
+class SolverStats(NamedTuple):
+  """Diagnostics of one solve.
+
+  Attributes:
+    status: ``STATUS_OK`` or ``STATUS_FALLBACK`` (no finite candidate; posterior mean used).
+    best_index: which candidate won.
+    n_finite: how many candidates ended with a finite cost.
+    start_cost: the winning candidate's cost at its start.
+    projected_gradient_norm: `||Proj(z - grad_z J) - z||` at the solution, in box-normalised
+      coordinates (0 at a KKT point).
+  """
+
+  status: jax.Array
+  best_index: jax.Array
+  n_finite: jax.Array
+  start_cost: jax.Array
+  projected_gradient_norm: jax.Array
+
+
+class Solution(NamedTuple):
+  """A solved problem.
+
+  Attributes:
+    control_weights: `(U,)` best `v*`.
+    cost: `()` `J(v*)`.
+    term_values: `(L,)` raw term values `T_l(v*)` (integrals in channel units^2).
+    term_costs: `(L,)` weighted contributions `alpha_l T_l(v*) / s_l` (they sum to ``cost``).
+    candidate_starts: `(K, U)` where each candidate started.
+    candidate_weights: `(K, U)` where each ended.
+    candidate_costs: `(K,)` their final costs (inf where non-finite).
+    stats: ``SolverStats``.
+  """
+
+  control_weights: jax.Array
+  cost: jax.Array
+  term_values: jax.Array
+  term_costs: jax.Array
+  candidate_starts: jax.Array
+  candidate_weights: jax.Array
+  candidate_costs: jax.Array
+  stats: SolverStats
+
+
+def _optimizer(name: str) -> optax.GradientTransformation:
+  maker = getattr(optax, name)
+  if name in ("adam", "nadam", "amsgrad", "adabelief", "yogi"):
+    kwargs = dict(eps_root=_EPS_ROOT) if name != "yogi" else {}
+    return maker(learning_rate=1.0, **kwargs)
+  return maker(learning_rate=1.0)
+
+
+def candidate_starts(problem: Problem, n_candidates: int, key: jax.Array) -> jax.Array:
+  """`(K, U)` starts: the problem's own starts, then uniform points in the box; projected."""
+  lo, hi = problem.lower, problem.upper
+  s = problem.starts.shape[0]
+  n_rand = max(n_candidates - s, 0)
+  rand = lo + (hi - lo) * jax.random.uniform(key, (n_rand, lo.shape[0]), lo.dtype)
+  starts = jnp.concatenate([problem.starts, rand])[:n_candidates]
+  return projection_box(starts, lo, hi)
+
+
+def term_values(problem: Problem, config: MPCConfig, v) -> jax.Array:
+  """`(L,)` raw term values `T_l(v)` (quadratic forms plus quadrature of user terms)."""
+  vals = costs_lib.evaluate_quadratic(problem.terms, v)
+  if config.cost.user_terms:
+    traj = problem.node_offset + problem.node_gain @ v
+    vals = vals + costs_lib.user_term_values(config.cost, traj, problem.nodes,
+                                             problem.node_weights)
+  return vals
+
+
+def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
+                  key: jax.Array) -> Solution:
+  """Projected gradient from `K` starts (vmapped), `T` iterations each (``lax.scan``).
+
+  Args:
+    problem: from ``prepare`` (or ``quadratic_problem``).
+    config: static settings (K, T, optimiser).
+    params: traced numbers (cost weights and scales, learning-rate schedule).
+    key: PRNG key of the random starts.
+
+  Returns:
+    ``Solution`` (differentiable in ``params``: the scan is unrolled by autodiff).
+  """
+  n_terms = problem.terms.constant.shape[0]
+  if params.cost_weights.shape != (n_terms,) or params.term_scales.shape != (n_terms,):
+    raise ValueError(f"cost_weights/term_scales: expected shape ({n_terms},) (one per term), "
+                     f"got {params.cost_weights.shape} / {params.term_scales.shape}")
+  if config.cost.user_terms and n_terms != config.cost.n_terms:
+    raise ValueError(f"problem has {n_terms} terms but config.cost has {config.cost.n_terms}")
+  coef = params.cost_weights / params.term_scales
+  t = problem.terms
+  # The weighted quadratic, formed once outside the loop.
+  h = jnp.einsum("l,luv->uv", coef, t.hessian)
+  g = coef @ t.linear
+  c = coef @ t.constant
+  has_user = bool(config.cost.user_terms)
+
+  def objective(v):
+    j = v @ h @ v + 2 * g @ v + c
+    if has_user:
+      traj = problem.node_offset + problem.node_gain @ v
+      j = j + coef @ costs_lib.user_term_values(config.cost, traj, problem.nodes,
+                                                problem.node_weights)
+    return j
+
+  lo, hi = problem.lower, problem.upper
+  span = hi - lo
+  opt = _optimizer(config.optimizer)
+  n_iter = config.iterations
+  frac = jnp.arange(n_iter, dtype=lo.dtype) / max(n_iter - 1, 1)
+  rates = params.learning_rate * params.final_learning_rate ** frac
+  grad = jax.grad(objective)
+
+  def run(v0):
+    def body(carry, rate):
+      v, s = carry
+      d, s = opt.update(grad(v) * span, s, v)  # a step in z = (v - lo) / span
+      return (projection_box(v + rate * span * d, lo, hi), s), None
+
+    (v, _), _ = jax.lax.scan(body, (v0, opt.init(v0)), rates, unroll=config.unroll)
+    return v
+
+  starts = candidate_starts(problem, config.n_candidates, key)
+  finals = jax.vmap(run)(starts)
+  final_costs = jax.vmap(objective)(finals)
+  finite = jnp.isfinite(final_costs)
+  final_costs = jnp.where(finite, final_costs, jnp.inf)
+  best = jnp.argmin(final_costs)
+  ok = jnp.any(finite)
+  fallback = projection_box(problem.starts[0], lo, hi)
+  v_best = jnp.where(ok, finals[best], fallback)
+  vals = term_values(problem, config, v_best)
+  contrib = coef * vals
+  gz = grad(jax.lax.stop_gradient(v_best)) * span
+  z = jnp.where(span > 0, (v_best - lo) / jnp.where(span > 0, span, 1.0), 0.0)
+  pg = jnp.where(span > 0, jnp.clip(z - gz, 0.0, 1.0) - z, 0.0)
+  stats = SolverStats(
+      status=jnp.where(ok, STATUS_OK, STATUS_FALLBACK).astype(jnp.int32),
+      best_index=best.astype(jnp.int32),
+      n_finite=finite.sum().astype(jnp.int32),
+      start_cost=objective(starts[best]),
+      projected_gradient_norm=jax.lax.stop_gradient(jnp.linalg.norm(pg)))
+  return Solution(v_best, objective(v_best), vals, contrib, starts, finals, final_costs, stats)
+
+
+# ---- the full MPC step ------------------------------------------------------------------
+
+class MPCResult(NamedTuple):
+  """One MPC solve from a filter state.
+
+  Attributes:
+    control_weights: `(U,)` best control weights `v*` (control channels stacked).
+    command: `(C,)` `Phi_u(phi)^T v*` per control channel, clipped into the command range the
+      box implies at `phi`: `[sum_b min(Phi_b lo_b, Phi_b hi_b), sum_b max(...)]` (for the
+      non-negative Gaussian / von Mises bases that is `[Phi^T lo, Phi^T hi]`, so the clip only
+      removes rounding; controllers clip again to the trained command range).
+    cost: `()` `J(v*)`.
+    term_values: `(L,)` raw term values at `v*`.
+    term_costs: `(L,)` weighted contributions (sum = ``cost``).
+    phase: `()` the phase `phi` the horizons start at.
+    grid_phases: `(G,)` phases of ``trajectories`` over `[phi, phi + H_x]` (wrapped).
+    trajectories: `(G, D)` every channel predicted under `v*` (control channels are
+      `Phi^T v*` itself).
+    candidate_starts: `(K, U)`.
+    candidate_weights: `(K, U)` every candidate's final weights (the paper's Fig. 4).
+    candidate_costs: `(K,)` their costs.
+    stats: ``SolverStats``.
+  """
+
+  control_weights: jax.Array
+  command: jax.Array
+  cost: jax.Array
+  term_values: jax.Array
+  term_costs: jax.Array
+  phase: jax.Array
+  grid_phases: jax.Array
+  trajectories: jax.Array
+  candidate_starts: jax.Array
+  candidate_weights: jax.Array
+  candidate_costs: jax.Array
+  stats: SolverStats
+
+
+def predicted_weights(problem: Problem, control_weights) -> jax.Array:
+  """`(W,)` stacked weights of every channel predicted under control weights `v`."""
+  return problem.offset + problem.gain @ control_weights
+
+
+def trajectories(model: IPModel, problem: Problem, control_weights, phases) -> jax.Array:
+  """`(G, D)` every channel at absolute `phases` (wrapped / clipped) under control weights `v`
+  (vmap over `v` for the candidates of the paper's Fig. 4)."""
+  phases = costs_lib.shift_phase(jnp.asarray(phases), 0.0, model.layout.cyclic)
+  return model.trajectory(predicted_weights(problem, control_weights), phases)
+
+
+def command(model: IPModel, config: MPCConfig, control_weights, phase, lower=None, upper=None):
+  """`(C,)` `Phi_u(phi)^T v` per control channel, optionally clipped into the box-implied range.
+
+  With `lower` / `upper` (the control weight bounds), the command is clipped to
+  `[sum_b min(Phi_b lo_b, Phi_b hi_b), sum_b max(Phi_b lo_b, Phi_b hi_b)]`.
+  """
+  n_c = len(config.cost.control)
+  b = model.layout.n_basis
+  f = model.basis(phase)  # (B,)
+  v = control_weights.reshape(n_c, b)
+  out = v @ f
+  if lower is not None:
+    lo, hi = (f * lower.reshape(n_c, b)), (f * upper.reshape(n_c, b))
+    out = jnp.clip(out, jnp.minimum(lo, hi).sum(-1), jnp.maximum(lo, hi).sum(-1))
+  return out
+
+
+def solve(model: IPModel, state: enkf.FilterState, config: MPCConfig, params: MPCParams,
+          key: jax.Array) -> MPCResult:
+  """One receding-horizon MPC solve from the filter's posterior (pure, jittable, vmappable).
+
+  Args:
+    model: the fitted IP.
+    state: the filter state after the latest update.
+    config: static settings.
+    params: traced numbers.
+    key: PRNG key of the random candidate starts.
+
+  Returns:
+    ``MPCResult``.
+  """
+  problem = prepare(model, state, config, params)
+  sol = solve_problem(problem, config, params, key)
+  grid = costs_lib.shift_phase(
+      problem.phase + params.signal_horizon * jnp.linspace(0.0, 1.0, config.grid_size,
+                                                           dtype=problem.phase.dtype),
+      0.0, model.layout.cyclic)
+  traj = trajectories(model, problem, sol.control_weights, grid)
+  cmd = command(model, config, sol.control_weights, problem.phase, problem.lower, problem.upper)
+  return MPCResult(sol.control_weights, cmd, sol.cost, sol.term_values, sol.term_costs,
+                   problem.phase, grid, traj, sol.candidate_starts, sol.candidate_weights,
+                   sol.candidate_costs, sol.stats)
+
+
+def term_dict(config: MPCConfig, values) -> dict[str, jax.Array]:
+  """`{term name: value}` of a per-term array (``term_values`` / ``term_costs``)."""
+  return costs_lib.as_dict(config.cost, values)

@@ -1,0 +1,154 @@
+"""Controllers: one pure step signature under jit + scan (+ vmap), bounds, the reactive IP's
+command, control rates, the impedance FSM, input errors."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpipjax import controllers as ctl
+from mpipjax import enkf, mpc, synthetic
+from mpipjax.basis import BasisConfig
+from mpipjax.primitives import FitConfig, fit
+
+OBSERVED = [0, 1, 2, 3]
+CONTROL = 6
+
+
+@functools.lru_cache(maxsize=None)
+def _model():
+  return fit(synthetic.cyclic_demos(20, seed=0), FitConfig(basis=BasisConfig("vonmises", 8)))
+
+
+@functools.lru_cache(maxsize=None)
+def _stream(n=150, offset=0.02):
+  """Two strides of a held-out walk; the device sees the sensors only (NaN elsewhere)."""
+  obs, phase = synthetic.stream(2, seed=3, offset=offset)
+  mask = np.zeros(obs.shape, bool)
+  mask[:, OBSERVED] = True
+  return np.where(mask, obs, np.nan)[:n], mask[:n], obs[:n], phase[:n]
+
+
+def _check_commands(cmds, lo, hi):
+  cmds = np.asarray(cmds)
+  assert cmds.ndim == 2 and cmds.shape[1] == 1
+  assert np.all(np.isfinite(cmds))
+  assert np.all(cmds >= np.asarray(lo) - 1e-7) and np.all(cmds <= np.asarray(hi) + 1e-7)
+
+
+def test_every_controller_runs_under_jit_and_scan_within_bounds():
+  model = _model()
+  obs, mask, truth, _ = _stream()
+  lo, hi = ctl.command_bounds(model, (CONTROL,))
+  fcfg = enkf.FilterConfig(update="sqrt")
+  controllers = {
+      "passive": ctl.passive(model.layout, 0.5, model=model),  # asks for more than allowed
+      "reactive_ip": ctl.reactive_ip(model, fcfg),
+      "impedance": ctl.impedance(model.layout, model=model),
+  }
+  out = {}
+  for name, c in controllers.items():
+    _, cmds, info = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
+    _check_commands(cmds, lo, hi)
+    assert info.raw_command.shape == cmds.shape and info.clipped.shape == (len(obs),)
+    out[name] = (np.asarray(cmds), info)
+  # The passive command was clipped to the trained maximum at every tick.
+  np.testing.assert_allclose(out["passive"][0], float(hi[0]))
+  assert np.all(out["passive"][1].clipped)
+  # The reactive IP follows the walk's true control once the phase has locked on.
+  ip = out["reactive_ip"][0][30:, 0]
+  rmse = np.sqrt(np.mean((ip - truth[30:, CONTROL]) ** 2))
+  span = truth[:, CONTROL].max() - truth[:, CONTROL].min()
+  print(f"reactive IP control RMSE {rmse:.4f} rad (true control spans {span:.3f} rad)")
+  assert rmse < 0.15 * span
+  # MPIP: the same signature, batched over two walkers (vmap of the scan).
+  mp = ctl.mpip(model, filter_config=fcfg)
+  keys = jax.random.split(jax.random.PRNGKey(1), 2)
+  o2 = jnp.stack([obs, obs * 1.02])
+  _, cmds, info = jax.jit(jax.vmap(lambda k, o: ctl.run(mp, k, o, jnp.asarray(mask))))(keys, o2)
+  assert cmds.shape == (2, len(obs), 1)
+  for b in range(2):
+    _check_commands(cmds[b], lo, hi)
+  assert np.all(info.status == mpc.STATUS_OK) and np.all(np.isfinite(info.cost))
+  # Knee-force reduction (the default cost) commands less offset than the IP over the walk.
+  print("mean command: IP", ip.mean(), "MPIP", float(cmds[0, 30:, 0].mean()))
+  assert float(cmds[0, 30:, 0].mean()) < ip.mean()
+
+
+def test_reactive_ip_command_is_the_forecast_control_mean_and_respects_the_control_rate():
+  model = _model()
+  obs, mask, _, phase = _stream()
+  fcfg = enkf.FilterConfig(update="sqrt")
+  # 50 Hz control on 100 Hz demonstrations: the filter advances 2 samples per tick.
+  cfg = ctl.ControllerConfig(control_rate=50.0)
+  assert cfg.dt_steps(model.layout.sample_rate) == 2.0
+  c = ctl.reactive_ip(model, fcfg, config=cfg)
+  step = jax.jit(c.step)
+  state = c.init(jax.random.PRNGKey(0))
+  for t in range(0, 120, 2):
+    state, cmd, info = step(state, obs[t], mask[t])
+  mean, _ = enkf.forecast(model, state.filter, jnp.zeros(1))
+  np.testing.assert_allclose(cmd, mean[0, CONTROL:CONTROL + 1], rtol=1e-6)
+  np.testing.assert_allclose(info.raw_command, mean[0, CONTROL:CONTROL + 1], rtol=1e-6)
+  err = (float(info.phase) - phase[118] + 0.5) % 1 - 0.5
+  assert abs(err) < 0.03, err
+  # The same walk at 100 Hz with dt_steps = 1 ends at the same phase.
+  c1 = ctl.reactive_ip(model, fcfg)
+  _, _, infos = jax.jit(lambda k, o, m: ctl.run(c1, k, o, m))(jax.random.PRNGKey(0), obs[:119],
+                                                               mask[:119])
+  assert abs(float(infos.phase[-1]) - float(info.phase)) < 0.03
+
+
+def test_impedance_fsm_walks_through_its_four_states_and_holds_on_missing_load():
+  model = _model()
+  obs, mask, _, _ = _stream(200)
+  params = ctl.default_impedance_params(body_weight=700.0)
+  c = ctl.impedance(model.layout, params=params, model=model)
+  _, cmds, info = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
+  states = np.asarray(info.status)
+  changes = states[np.flatnonzero(np.diff(states)) + 1]
+  print("FSM state sequence:", changes)
+  assert set(changes) == {0, 1, 2, 3}
+  # Only forward transitions, in order: each change moves to the next state (mod 4).
+  prev = np.concatenate([[0], changes[:-1]])
+  np.testing.assert_array_equal(changes, (prev + 1) % 4)
+  lo, hi = ctl.command_bounds(model, (CONTROL,))
+  np.testing.assert_allclose(np.asarray(cmds)[:, 0],
+                             np.clip(np.asarray(params.equilibrium)[states], lo[0], hi[0]))
+  # Foot load unavailable (NaN): no load-driven transition fires.
+  step = jax.jit(c.step)
+  s = c.init(jax.random.PRNGKey(0))
+  s = s._replace(fsm=jnp.asarray(ctl.LATE_STANCE, jnp.int32))
+  y = np.array(obs[60])
+  y[0] = y[1] = 0.0  # toe off: would leave late stance ...
+  s_off, _, _ = step(s, y, mask[60])
+  assert int(s_off.fsm) == ctl.SWING_FLEXION
+  y[0] = np.nan  # ... unless the load is unknown
+  s_hold, _, _ = step(s, y, mask[60])
+  assert int(s_hold.fsm) == ctl.LATE_STANCE
+
+
+def test_bad_inputs():
+  model = _model()
+  with pytest.raises(ValueError, match=r"obs: expected shape \(7,\)"):
+    ctl.passive(model.layout, 0.0).step(ctl.PassiveState(jax.random.PRNGKey(0)), jnp.zeros(5),
+                                        jnp.ones(7, bool))
+  with pytest.raises(ValueError, match="control: unknown channel 'offset'"):
+    ctl.passive(model.layout, 0.0, ctl.ControllerConfig(control="offset"))
+  with pytest.raises(ValueError, match="control: channel 'knee_force' is in group 'latent'"):
+    ctl.reactive_ip(model, config=ctl.ControllerConfig(control="knee_force"))
+  with pytest.raises(ValueError, match="control_rate"):
+    ctl.ControllerConfig(control_rate=0.0)
+  with pytest.raises(ValueError, match="command_lo/command_hi: lo > hi"):
+    ctl.reactive_ip(model, config=ctl.ControllerConfig(command_lo=(0.1,), command_hi=(0.0,)))
+  with pytest.raises(ValueError, match=r"command_lo: expected 1 value\(s\)"):
+    ctl.reactive_ip(model, config=ctl.ControllerConfig(command_lo=(0.1, 0.2)))
+  with pytest.raises(ValueError, match="load_channels: unknown channel 'foot_load'"):
+    ctl.impedance(model.layout, ctl.ImpedanceConfig(load_channels=("foot_load",)))
+  with pytest.raises(ValueError, match="unknown impedance param"):
+    ctl.default_impedance_params(stiffness=1.0)
+  with pytest.raises(ValueError, match="signal_horizon"):
+    ctl.mpip(model, mpc_params=mpc.default_params(model)._replace(
+        signal_horizon=jnp.asarray(-1.0)))

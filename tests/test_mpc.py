@@ -1,0 +1,377 @@
+"""MPC: exact box-QP references, Gram vs quadrature, dense conditionals, control direction,
+vmap over cost weights, no recompiles, gradients through the solver, input errors."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from mpipjax import costs, enkf, mpc, synthetic
+from mpipjax.basis import BasisConfig
+from mpipjax.primitives import FitConfig, fit
+
+KNEE, MUSCLE, ANKLE, CONTROL = 4, 5, 3, 6
+OBSERVED = [0, 1, 2, 3]
+
+
+@functools.lru_cache(maxsize=None)
+def _model(x64: bool, kind: str = "vonmises", cyclic: bool = True):
+  with jax.enable_x64(x64):
+    return fit(synthetic.cyclic_demos(20, seed=0),
+               FitConfig(basis=BasisConfig(kind, 8), cyclic=cyclic))
+
+
+@functools.lru_cache(maxsize=None)
+def _state(x64: bool, start: int = 0, offset: float = 0.02):
+  """The filter state after 25 samples from sample `start` of a held-out walk with control
+  offset `offset` (sensors only; one compiled filter for every start)."""
+  model = _model(x64)
+  with jax.enable_x64(x64):
+    params = enkf.default_params(model)
+    state = enkf.init(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
+    obs, _ = synthetic.stream(1, seed=3, offset=offset)
+    mask = np.zeros(obs.shape, bool)
+    mask[:, OBSERVED] = True
+    run = _filter(x64)
+    return run(state, jnp.asarray(obs[start:start + 25]), jnp.asarray(mask[start:start + 25]))
+
+
+@functools.lru_cache(maxsize=None)
+def _filter(x64: bool):
+  model = _model(x64)
+  params = enkf.default_params(model)
+  return jax.jit(lambda s, o, m: enkf.filter(model, params, s, o, m, method="sqrt")[0])
+
+
+TRACES = []
+
+
+@functools.lru_cache(maxsize=None)
+def _solver(x64: bool):
+  """One jitted `mpc.solve` (default config) shared by the tests; counts its traces."""
+  model = _model(x64)
+  cfg = mpc.MPCConfig()
+
+  def run(state, params, key):
+    TRACES.append(1)
+    return mpc.solve(model, state, cfg, params, key)
+
+  return jax.jit(run)
+
+
+def _prior_state(model, phase):
+  """Members = the demonstrations' weights, all at `phase` (no filtering needed)."""
+  e = model.demo_weights.shape[0]
+  ens = jnp.concatenate([jnp.full((e, 1), phase), jnp.full((e, 1), 0.01), model.demo_weights],
+                        axis=1)
+  return enkf.FilterState(ens, model.demo_weights)
+
+
+def _exact_box_qp(h, g, c, lo, hi):
+  """Exact `min v^T H v + 2 g^T v + c` on `[lo, hi]` (H positive definite): bounded-variable
+  least squares (an active-set method) on `||L^T v + L^{-1} g||^2`, `H = L L^T`, with the
+  coordinates where `lo == hi` eliminated first."""
+  fixed = lo == hi
+  v = np.where(fixed, lo, 0.0)
+  free = ~fixed
+  hf = h[np.ix_(free, free)]
+  gf = g[free] + h[np.ix_(free, fixed)] @ v[fixed]
+  chol = np.linalg.cholesky(hf)
+  ref = lsq_linear(chol.T, -np.linalg.solve(chol, gf), bounds=(lo[free], hi[free]),
+                   method="bvls", tol=1e-15, lsq_solver="exact")
+  v[free] = ref.x
+  at_bound = np.isclose(v, lo, rtol=0, atol=1e-9) | np.isclose(v, hi, rtol=0, atol=1e-9)
+  return v, v @ h @ v + 2 * g @ v + c, int(np.sum(at_bound & free))
+
+
+def _random_box_qp(rng, u=8, x=16, b=8):
+  """An MPC-shaped box QP: random PSD Gram matrices, a random covariance and its conditional.
+
+  Cost `(a + B v)^T G_x (a + B v) + beta (v - mu_u)^T G_u (v - mu_u)`, `B = S_xu S_uu^{-1}`;
+  box `mu_u +- k sd_u` with random `k` (wide boxes leave the optimum interior).
+  """
+  m = rng.normal(size=(b, b))
+  gram = m @ m.T / b
+  mu = rng.normal(size=u + x)
+  a_ = rng.normal(size=(u + x, u + x))
+  cov = a_ @ a_.T / (u + x) + 0.1 * np.eye(u + x)
+  gain = cov[:x, x:] @ np.linalg.inv(cov[x:, x:])
+  a = mu[:x] - gain @ mu[x:]
+  gx = np.kron(np.eye(x // b), gram)
+  mg = rng.normal(size=(u, u))
+  gu = mg @ mg.T / u
+  beta = 10 ** rng.uniform(-2, 0)
+  hess = gain.T @ gx @ gain + beta * gu
+  lin = gain.T @ gx @ a - beta * gu @ mu[x:]
+  const = a @ gx @ a + beta * mu[x:] @ gu @ mu[x:]
+  half = np.sqrt(np.diag(cov[x:, x:])) * rng.uniform(0.2, 3.0, u)
+  return hess, lin, const, mu[x:] - half, mu[x:] + half
+
+
+def test_projected_gradient_matches_exact_box_qp_optimum():
+  rng = np.random.default_rng(0)
+  probs = [_random_box_qp(rng) for _ in range(48)]
+  h, g, c, lo, hi = probs[0]  # plus one with a degenerate box (lo == hi in one coordinate)
+  lo, hi = lo.copy(), hi.copy()
+  lo[3] = hi[3] = 0.5 * (lo[3] + hi[3])
+  probs.append((h, g, c, lo, hi))
+  refs = [_exact_box_qp(*p) for p in probs]
+  stack = lambda i: jnp.asarray(np.stack([p[i] for p in probs]), jnp.float32)
+  cfg = mpc.MPCConfig()
+  params = mpc.qp_params()
+  solve = jax.jit(jax.vmap(lambda h, g, c, lo, hi, k: mpc.solve_problem(
+      mpc.quadratic_problem(h, g, c, lo, hi), cfg, params, k)))
+  keys = jax.random.split(jax.random.PRNGKey(0), len(probs))
+  sol = solve(stack(0), stack(1), stack(2), stack(3), stack(4), keys)
+  v = np.asarray(sol.control_weights, np.float64)
+  ours = np.array([x @ p[0] @ x + 2 * p[1] @ x + p[2] for x, p in zip(v, probs)])
+  exact = np.array([r[1] for r in refs])
+  active = np.array([r[2] for r in refs])
+  rel = (ours - exact) / np.abs(exact)
+  print("active bounds per problem:", np.bincount(active), "max relative gap", rel.max())
+  assert (active == 0).any() and (active >= 3).any()  # interior and bound-constrained optima
+  assert np.all(v >= np.stack([p[3] for p in probs]) - 1e-6)
+  assert np.all(v <= np.stack([p[4] for p in probs]) + 1e-6)
+  assert np.all(rel < 1e-4), rel
+  assert np.all(rel > -1e-5)  # nobody beats the exact optimum (float32 rounding aside)
+  np.testing.assert_allclose(v[-1, 3], probs[-1][3][3], rtol=1e-6)  # the fixed coordinate
+  # The solver's own accounting: best candidate is the reported one, costs sum over terms.
+  np.testing.assert_allclose(sol.cost, sol.candidate_costs.min(axis=1), rtol=1e-5)
+  np.testing.assert_allclose(sol.cost, sol.term_costs.sum(axis=1), rtol=1e-5)
+  assert np.all(sol.stats.status == mpc.STATUS_OK)
+
+
+def test_gram_cost_equals_quadrature_cost_including_wrap(x64):
+  # A user term that integrates the knee force squared by quadrature must equal the closed
+  # form Gram term; von Mises / Gaussian, cyclic (wrap past phase 1) and non-cyclic (clip).
+  knee_sq = costs.UserTerm("knee_sq_quadrature", lambda traj, phases: traj[:, KNEE] ** 2)
+  change_sq = costs.UserTerm("control_sq", lambda traj, phases: traj[:, CONTROL] ** 2)
+  cfg = mpc.MPCConfig(cost=costs.CostConfig(user_terms=(knee_sq, change_sq)),
+                      quadrature_order=16, quadrature_panels=4)
+  rng = np.random.default_rng(1)
+  for kind, cyclic in (("vonmises", True), ("gaussian", True), ("gaussian", False)):
+    model = _model(True, kind, cyclic)
+
+    @jax.jit
+    def evaluate(state, params, v, grid):
+      prob = mpc.prepare(model, state, cfg, params)
+      return (mpc.term_values(prob, cfg, v), mpc.term_values(prob, cfg, v - prob.control_mean),
+              mpc.trajectories(model, prob, v, grid))
+
+    iu = mpc.control_weight_indices(model, cfg)
+    lo, hi = np.asarray(model.weight_lo)[iu], np.asarray(model.weight_hi)[iu]
+    for phase, horizon in ((0.2, 0.3), (0.85, 0.4), (0.6, 1.0)):
+      params = mpc.default_params(model, cfg, signal_horizon=horizon, control_horizon=horizon)
+      # Dense reference grid, split at phase 1 (a Gaussian basis jumps there when wrapped).
+      end = phase + horizon if cyclic else min(phase + horizon, 1.0)
+      first = np.linspace(phase, min(end, 1.0 - 1e-12), 10001)
+      second = np.linspace(1.0, max(end, 1.0), 10001)
+      grid = np.concatenate([first, second])
+      v = lo + (hi - lo) * rng.uniform(size=len(iu))
+      vals, vals0, traj = evaluate(_prior_state(model, phase), params, v, grid)
+      d, d0 = mpc.term_dict(cfg, vals), mpc.term_dict(cfg, vals0)
+      np.testing.assert_allclose(d["knee_sq_quadrature"], d["knee_force_reduction"], rtol=1e-9)
+      np.testing.assert_allclose(d["knee_force_increase"], -d["knee_force_reduction"])
+      # Control change = ∫ (Phi^T (v - mu_u))^2: the control channel at v - mu_u, squared.
+      np.testing.assert_allclose(d0["control_sq"], d["control_change"], rtol=1e-9)
+      # An independent dense reference: trapezoid over a fine phase grid.
+      sq = np.asarray(traj)[:, KNEE] ** 2
+      ref = np.trapezoid(sq[:10001], first) + np.trapezoid(sq[10001:], second)
+      np.testing.assert_allclose(d["knee_force_reduction"], ref, rtol=1e-6)
+
+
+def test_conditional_prediction_equals_dense_gaussian_conditional(x64):
+  model = _model(True)
+  state = _state(True)
+  cfg = mpc.MPCConfig()
+  iu = mpc.control_weight_indices(model, cfg)
+  w = np.asarray(state.weights)
+  for s, r, lam in ((0.0, 0.0, 0.0), (0.1, 1e-6, 0.5), (0.3, 1e-3, 1.0)):
+    mean, cov = mpc.shrunk_posterior(model, state, s, r, lam)
+    # Dense float64 reference of the shrinkage.
+    c = (1 - lam) * np.cov(w, rowvar=False) + lam * np.asarray(model.weight_cov)
+    d = np.diag(c)
+    ch = np.repeat(d.reshape(7, 8).mean(1), 8)
+    c_ref = (1 - s) * c + np.diag(s * d + r * ch)
+    np.testing.assert_allclose(cov, c_ref, rtol=1e-10, atol=1e-12 * np.abs(c_ref).max())
+    np.testing.assert_allclose(mean, w.mean(0), rtol=1e-12)
+    if s == 0.0 and lam == 0.0:
+      c_ref = c_ref + 1e-6 * np.diag(ch)  # the raw ensemble covariance is rank deficient
+      mean, cov = jnp.asarray(w.mean(0)), jnp.asarray(c_ref)
+    offset, gain = mpc.predictive_map(mean, cov, iu, "conditional")
+    c_np, m_np = np.asarray(cov), np.asarray(mean)
+    ix = np.setdiff1d(np.arange(56), iu)
+    v = np.asarray(model.weight_lo)[iu] + 0.3 * np.asarray(model.weight_hi - model.weight_lo)[iu]
+    ref = m_np[ix] + c_np[np.ix_(ix, iu)] @ np.linalg.inv(c_np[np.ix_(iu, iu)]) @ (v - m_np[iu])
+    pred = np.asarray(offset + gain @ v)
+    np.testing.assert_allclose(pred[ix], ref, rtol=1e-7, atol=1e-9 * np.abs(ref).max())
+    np.testing.assert_allclose(pred[iu], v, rtol=1e-12)
+    paper_off, paper_gain = mpc.predictive_map(mean, cov, iu, "paper")
+    paper = np.asarray(paper_off + paper_gain @ v)
+    np.testing.assert_allclose(paper[ix], c_np[np.ix_(ix, iu)] @ v, rtol=1e-10)
+
+
+def test_knee_reduction_lowers_and_increase_raises_the_command_and_predicted_knee():
+  # synthetic: knee = ... + 3000 * effect(phi) * control(phi), effect > 0: lower control,
+  # lower knee force. The MPC must find that from the learned model alone.
+  model = _model(False)
+  cfg = mpc.MPCConfig()
+  solve = _solver(False)
+
+  @jax.jit
+  def reactive(state, params, grid):  # what the IP alone predicts (v = posterior mean)
+    prob = mpc.prepare(model, state, cfg, params)
+    return (mpc.trajectories(model, prob, prob.control_mean, grid),
+            mpc.command(model, cfg, prob.control_mean, prob.phase), prob.lower, prob.upper)
+
+  for start, offset in ((0, 0.02), (10, -0.02)):  # from phases ~0.24 and ~0.37: large effect
+    state = _state(False, start, offset)
+    down, up = (solve(state, mpc.default_params(model, cfg, {name: 1.0, "control_change": 0.1}),
+                      jax.random.PRNGKey(0))
+                for name in ("knee_force_reduction", "knee_force_increase"))
+    grid = down.grid_phases
+    ip, ip_command, lo, hi = reactive(state, mpc.default_params(model, cfg), grid)
+    ip, ip_command = np.asarray(ip), float(ip_command[0])
+    knee_ip = np.trapezoid(ip[:, KNEE] ** 2, grid)
+    knee_down = np.trapezoid(np.asarray(down.trajectories[:, KNEE]) ** 2, grid)
+    knee_up = np.trapezoid(np.asarray(up.trajectories[:, KNEE]) ** 2, grid)
+    print(f"start={start}: command down {float(down.command[0]):.4f} < IP {ip_command:.4f} < "
+          f"up {float(up.command[0]):.4f}; ∫knee² {knee_down:.4g} < {knee_ip:.4g} < {knee_up:.4g}")
+    assert float(down.command[0]) < ip_command - 1e-3 < float(up.command[0]) - 2e-3
+    assert knee_down < 0.95 * knee_ip and knee_up > 1.05 * knee_ip
+    # The mean control over the horizon moves the same way (not only at the current phase).
+    assert np.mean(down.trajectories[:, CONTROL]) < np.mean(ip[:, CONTROL]) < \
+        np.mean(up.trajectories[:, CONTROL])
+    # The control channel of the predicted trajectories is the command at the first phase.
+    np.testing.assert_allclose(down.trajectories[0, CONTROL], down.command[0], rtol=1e-5)
+    # Knee-force increase is concave: its optimum sits on the box.
+    v = np.asarray(up.control_weights)
+    at_bound = np.isclose(v, lo, atol=1e-6) | np.isclose(v, hi, atol=1e-6)
+    assert at_bound.mean() > 0.5
+    for r in (down, up):
+      assert int(r.stats.status) == mpc.STATUS_OK
+      np.testing.assert_allclose(r.cost, r.term_costs.sum(), rtol=1e-5, atol=1e-7)
+      np.testing.assert_allclose(r.cost, r.candidate_costs.min(), rtol=1e-5, atol=1e-7)
+      assert r.candidate_weights.shape == (cfg.n_candidates, 8)
+
+
+def test_vmap_over_16_cost_weight_vectors_equals_loop_and_params_never_recompile():
+  model = _model(False)
+  state = _state(False)
+  cfg = mpc.MPCConfig()
+  base = mpc.default_params(model, cfg)
+  single = _solver(False)
+  key = jax.random.PRNGKey(0)
+  rng = np.random.default_rng(0)
+  weights = np.zeros((16, cfg.cost.n_terms), np.float32)
+  weights[:, :3] = rng.uniform(0, 1, (16, 3)) * (rng.uniform(size=(16, 3)) < 0.7)
+  weights[:, 4] = rng.uniform(0.01, 1.0, 16)  # ablations: zeros switch terms off
+  weights = jnp.asarray(weights)
+  batched = jax.jit(jax.vmap(lambda w: mpc.solve(model, state, cfg, base._replace(
+      cost_weights=w), key)))(weights)
+  looped = [single(state, base._replace(cost_weights=w), key) for w in weights]
+  np.testing.assert_allclose(batched.cost, [r.cost for r in looped], rtol=1e-5, atol=1e-7)
+  # float32: vmapped and single matmuls round differently over 200 iterations; 2e-5 rad.
+  np.testing.assert_allclose(batched.command, np.stack([r.command for r in looped]),
+                             rtol=0, atol=2e-5)
+  np.testing.assert_allclose(batched.term_costs, np.stack([r.term_costs for r in looped]),
+                             rtol=1e-4, atol=1e-5 * float(np.abs(batched.cost).max()))
+  n = len(TRACES)
+  # Every traced number changes; none recompiles.
+  for over in (dict(signal_horizon=0.4, control_horizon=0.1), dict(learning_rate=0.05),
+               dict(shrinkage=0.3, ridge=1e-4, prior_blend=0.9), dict(final_learning_rate=0.1),
+               dict(term_scales=np.ones(5))):
+    out = single(state, mpc.default_params(model, cfg, **over), jax.random.PRNGKey(1))
+    assert np.isfinite(float(out.cost))
+  assert len(TRACES) == n, "changing MPCParams recompiled"
+
+
+def test_grad_of_optimal_cost_wrt_cost_weight_matches_finite_differences(x64):
+  model = _model(True)
+  state = _state(True)
+  cfg = mpc.MPCConfig()
+  params = mpc.default_params(model, cfg, {"knee_force_reduction": 1.0, "control_change": 0.1})
+  i = cfg.cost.term_names.index("control_change")
+  solve = _solver(True)
+  with_weight = lambda w: params._replace(cost_weights=params.cost_weights.at[i].set(w))
+  optimal_cost = lambda w: solve(state, with_weight(w), jax.random.PRNGKey(0)).cost
+  g = float(jax.jit(jax.grad(optimal_cost))(0.1))
+  h = 1e-4
+  fd = (float(optimal_cost(0.1 + h)) - float(optimal_cost(0.1 - h))) / (2 * h)
+  assert np.isfinite(g) and g > 0
+  np.testing.assert_allclose(g, fd, rtol=1e-5)
+  # Envelope theorem: dJ*/d alpha_l = T_l(v*) / s_l.
+  r = solve(state, params, jax.random.PRNGKey(0))
+  np.testing.assert_allclose(g, r.term_values[i] / params.term_scales[i], rtol=1e-5)
+
+
+def test_command_clipped_into_box_implied_range_and_fallback_on_nan():
+  model = _model(False)
+  state = _state(False)
+  cfg = mpc.MPCConfig()
+  params = mpc.default_params(model, cfg)
+  iu = mpc.control_weight_indices(model, cfg)
+  lo, hi = model.weight_lo[iu], model.weight_hi[iu]
+  phase = 0.3
+  np.testing.assert_allclose(mpc.command(model, cfg, hi + 1.0, phase, lo, hi),
+                             mpc.command(model, cfg, hi, phase), rtol=1e-6)
+  np.testing.assert_allclose(mpc.command(model, cfg, lo - 1.0, phase, lo, hi),
+                             mpc.command(model, cfg, lo, phase), rtol=1e-6)
+  # A NaN cost weight makes every candidate non-finite: the clipped posterior mean is returned.
+  bad = params._replace(cost_weights=params.cost_weights.at[0].set(jnp.nan))
+  r = _solver(False)(state, bad, jax.random.PRNGKey(0))
+  assert int(r.stats.status) == mpc.STATUS_FALLBACK and int(r.stats.n_finite) == 0
+  mean, _ = enkf.weight_posterior(state)
+  np.testing.assert_allclose(r.control_weights, np.clip(mean[iu], lo, hi), rtol=1e-6)
+  assert np.all(np.isfinite(r.command))
+
+
+def test_bad_inputs_raise_before_jit():
+  model = _model(False)
+  state = _state(False)
+  cfg = mpc.MPCConfig()
+  with pytest.raises(ValueError, match=r"unknown term\(s\) \['knee'\]; valid terms: "
+                                       r"\['knee_force_reduction'"):
+    mpc.default_params(model, cfg, {"knee": 1.0})
+  with pytest.raises(ValueError, match="ankle_symmetry.*unavailable"):
+    mpc.default_params(model, cfg, {"ankle_symmetry": 1.0})
+  with pytest.raises(ValueError, match="control: unknown channel 'prosthesis_offset'"):
+    mpc.validate(model, mpc.MPCConfig(cost=costs.CostConfig(control="prosthesis_offset")))
+  with pytest.raises(ValueError, match="control: channel 'knee_force' is in group 'latent'"):
+    mpc.validate(model, mpc.MPCConfig(cost=costs.CostConfig(control="knee_force")))
+  with pytest.raises(ValueError, match="knee_channels: unknown channel 'knee_l'"):
+    mpc.default_params(model, mpc.MPCConfig(cost=costs.CostConfig(knee_channels=("knee_l",))))
+  for bad in (0.0, -0.1, 1.5):
+    with pytest.raises(ValueError, match=r"signal_horizon: expected in \(0, 1\]"):
+      mpc.default_params(model, cfg, signal_horizon=bad)
+  with pytest.raises(ValueError, match="control_horizon"):
+    mpc.default_params(model, cfg, control_horizon=0.0)
+  with pytest.raises(ValueError, match="learning_rate"):
+    mpc.default_params(model, cfg, learning_rate=-1.0)
+  with pytest.raises(ValueError, match="shrinkage"):
+    mpc.default_params(model, cfg, shrinkage=2.0)
+  with pytest.raises(ValueError, match="unknown MPC param"):
+    mpc.default_params(model, cfg, horizon=0.3)
+  with pytest.raises(ValueError, match="optimizer"):
+    mpc.MPCConfig(optimizer="bfgs")
+  with pytest.raises(ValueError, match="prediction"):
+    mpc.MPCConfig(prediction="exact")
+  with pytest.raises(ValueError, match="n_candidates"):
+    mpc.MPCConfig(n_candidates=0)
+  # Bounds with lo > hi: raised when the function is traced, before anything compiles.
+  iu = mpc.control_weight_indices(model, cfg)
+  swapped = model._replace(weight_lo=model.weight_lo.at[iu[2]].set(model.weight_hi[iu[2]] + 1))
+  params = mpc.default_params(model, cfg)
+  with pytest.raises(ValueError, match="lo > hi at 1 weight"):
+    jax.jit(lambda s: mpc.solve(swapped, s, cfg, params, jax.random.PRNGKey(0)))(state)
+  wrong = costs.UserTerm("bad", lambda traj, phases: traj)
+  cfg_bad = mpc.MPCConfig(cost=costs.CostConfig(user_terms=(wrong,)))
+  with pytest.raises(ValueError, match="user term 'bad': fn must return shape"):
+    jax.eval_shape(lambda s: mpc.solve(model, s, cfg_bad, mpc.default_params(model, cfg_bad),
+                                       jax.random.PRNGKey(0)), state)
+  with pytest.raises(ValueError, match="cost_weights: expected shape"):
+    jax.eval_shape(lambda s: mpc.solve(model, s, cfg, params._replace(
+        cost_weights=jnp.ones(3)), jax.random.PRNGKey(0)), state)
