@@ -75,6 +75,8 @@ class IPSection:
   shrinkage: float = 1e-4
   update: str = "sqrt"
   wrap_pull: float = 0.25
+  initial_phase_std: float = 0.25
+  phase_process_noise: float = 1e-9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,7 +174,7 @@ def build_controllers(model: IPModel, cfg: Table1Config, control_rate: float,
                       body_weight: float = 800.0):
   ctrl_cfg = controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=control_rate)
   fcfg = enkf.FilterConfig(update=cfg.ip.update)
-  fparams = enkf.default_params(model, wrap_pull=cfg.ip.wrap_pull)
+  fparams = filter_params(model, cfg)
   out = {}
   for name in cfg.controllers:
     if name == "passive":
@@ -190,6 +192,13 @@ def build_controllers(model: IPModel, cfg: Table1Config, control_rate: float,
       out[name] = controllers.mpip(model, mcfg, mparams, fcfg, fparams,
                                    dataclasses.replace(ctrl_cfg, control=None))
   return out
+
+
+def filter_params(model: IPModel, cfg: Table1Config) -> enkf.FilterParams:
+  # The walkers start mid-gait at an unknown phase: the members' phases start spread out.
+  return enkf.default_params(model, wrap_pull=cfg.ip.wrap_pull,
+                             initial_phase_std=cfg.ip.initial_phase_std,
+                             phase_process_noise=cfg.ip.phase_process_noise)
 
 
 def mpc_setup(model: IPModel, cfg: Table1Config, name: str):
@@ -471,7 +480,7 @@ def figure_candidates(cfg, model, run_tuple):
   seq = values[0, :t_end:every]
   obs = np.stack([seq[:, i] if i >= 0 else np.full(len(seq), np.nan) for i in obs_idx], 1)
   mcfg, mparams = mpc_setup(model, cfg, "mpip_knee")
-  fparams = enkf.default_params(model, wrap_pull=cfg.ip.wrap_pull)
+  fparams = filter_params(model, cfg)
   s0 = enkf.init(model, enkf.FilterConfig(update=cfg.ip.update), fparams, jax.random.PRNGKey(0))
   state, _ = enkf.filter(model, fparams, s0, jnp.asarray(obs, jnp.float32), None,
                          jax.random.PRNGKey(1), method=cfg.ip.update, dt_steps=float(every))

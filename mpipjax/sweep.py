@@ -1,0 +1,317 @@
+"""Sweeps over filter and MPC settings, evaluated on held-out strides (offline replay).
+
+Each held-out stride is replayed through the filter from its heel strike: the observed channels
+of its first ``observe_fraction`` are fed in (later samples are unobserved), then
+
+* ``phase_error``: |filter phase - true phase| at the last observed sample (true phase
+  `t / (T - 1)`),
+* ``nrmse_<channel>_<ahead>``: forecast error of each latent channel `ahead` phase later,
+  over the channel's sd in the held-out strides,
+* ``mpc_relative_cost``: the MPC's optimal predicted cost over the cost of the IP's own (mean)
+  control weights (below 1: the planner finds a better command than the reactive IP),
+* ``mpc_command_change``: |MPIP command - reactive IP command| (rad).
+
+Settings that keep shapes (noise scale, phase process noise, wrap pull, horizons, cost weights)
+are batched in one jitted ``vmap``; shape-changing ones (basis count and width, ensemble size,
+control decimation) loop with a progress bar. After each shape group the results are
+checkpointed (orbax); a rerun with the same config resumes without redoing finished groups.
+Results: one tidy CSV (one row per setting and metric) and a summary plot.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import itertools
+import json
+import os
+import sys
+import time
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpipjax import checkpoint, enkf, mpc
+from mpipjax import config as config_lib
+from mpipjax.basis import BasisConfig
+from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION, CostConfig
+from mpipjax.data import Demonstrations
+from mpipjax.primitives import FitConfig, IPModel, fit
+
+AHEAD = (0.1, 0.2, 0.3)
+SHAPE_KEYS = ("n_basis", "width_scale", "ensemble_size", "control_every")
+TRACED_KEYS = ("noise_scale", "phase_process_noise", "wrap_pull", "signal_horizon",
+               "knee_weight", "muscle_weight", "control_change")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+  """A sweep: the data, the IP channels, and the values of every swept setting.
+
+  Attributes:
+    demos: demonstrations NPZ (``mpipjax simulate``); ``""``: synthetic strides.
+    channels: IP channels (empty: all); the cost channels must be among them.
+    knee_channel, muscle_channel, control_channel: what the MPC cost and command use.
+    holdout: fraction of strides (the last ones) held out for evaluation.
+    observe_fraction: fraction of each held-out stride observed before forecasting.
+    basis: basis kind.
+    n_basis, width_scale, ensemble_size (0: one member per demo), control_every: shape-changing.
+    noise_scale, phase_process_noise, wrap_pull, signal_horizon, knee_weight, muscle_weight,
+      control_change: traced (vmapped).
+    initial_phase_std: filter's initial phase spread.
+    n_candidates, iterations: MPC solver size.
+    out_dir: results and checkpoint directory.
+  """
+
+  demos: str = ""
+  channels: tuple[str, ...] = ()
+  knee_channel: str = "knee_force"
+  muscle_channel: str = "muscle_force"
+  control_channel: str = "ankle_offset"
+  holdout: float = 0.25
+  observe_fraction: float = 0.4
+  basis: str = "vonmises"
+  n_basis: tuple[int, ...] = (8, 12)
+  width_scale: tuple[float, ...] = (1.0,)
+  ensemble_size: tuple[int, ...] = (0,)
+  control_every: tuple[int, ...] = (1, 2)
+  noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0)
+  phase_process_noise: tuple[float, ...] = (1e-10,)
+  wrap_pull: tuple[float, ...] = (0.25,)
+  signal_horizon: tuple[float, ...] = (0.2, 0.3)
+  knee_weight: tuple[float, ...] = (1.0,)
+  muscle_weight: tuple[float, ...] = (0.0,)
+  control_change: tuple[float, ...] = (0.1,)
+  initial_phase_std: float = 0.05
+  n_candidates: int = 8
+  iterations: int = 60
+  out_dir: str = "experiments/results/sweep"
+
+  def __post_init__(self):
+    for k in SHAPE_KEYS + TRACED_KEYS:
+      v = tuple(getattr(self, k))
+      if not v:
+        raise ValueError(f"{k}: needs at least one value")
+      object.__setattr__(self, k, v)
+    if not 0 < self.holdout < 1:
+      raise ValueError(f"holdout: expected a fraction in (0, 1), got {self.holdout}")
+    if not 0 < self.observe_fraction < 1:
+      raise ValueError(f"observe_fraction: expected a fraction in (0, 1), got "
+                       f"{self.observe_fraction}")
+    if any(int(v) < 1 for v in self.control_every):
+      raise ValueError("control_every: values must be integers >= 1")
+    if any(not 0 < h <= 1 for h in self.signal_horizon):
+      raise ValueError("signal_horizon: values must lie in (0, 1]")
+
+
+def load_config(path=None, overrides: Sequence[str] = ()) -> SweepConfig:
+  return config_lib.load(path, overrides, cls=SweepConfig)
+
+
+def shape_groups(cfg: SweepConfig):
+  return list(itertools.product(*(getattr(cfg, k) for k in SHAPE_KEYS)))
+
+
+def traced_grid(cfg: SweepConfig):
+  return list(itertools.product(*(getattr(cfg, k) for k in TRACED_KEYS)))
+
+
+def metric_names(latent: Sequence[str]) -> tuple[str, ...]:
+  return ("phase_error",) + tuple(f"nrmse_{c}_{a}" for c in latent for a in AHEAD) + (
+      "mpc_relative_cost", "mpc_command_change")
+
+
+def _load_demos(cfg: SweepConfig) -> Demonstrations:
+  if cfg.demos:
+    d = Demonstrations.load_npz(cfg.demos)
+  else:
+    from mpipjax import synthetic
+    d = synthetic.cyclic_demos(40, seed=0)
+  if cfg.channels:
+    from mpipjax.table1 import ip_demonstrations
+    d = ip_demonstrations(d, cfg.channels)
+  return d
+
+
+def _test_arrays(model: IPModel, strides: Sequence[np.ndarray], observe_fraction, every: int):
+  """Padded held-out strides, decimated by `every`: observations, masks, and the truth."""
+  d = model.layout.n_channels
+  observed = np.array([g == "observed" for g in model.layout.groups])
+  t_max = max(len(s) for s in strides)
+  n_obs = [int(observe_fraction * (len(s) - 1)) for s in strides]
+  t_steps = max(n // every + 1 for n in n_obs)
+  obs = np.full((len(strides), t_steps, d), np.nan)
+  for i, s in enumerate(strides):
+    seq = s[: n_obs[i] + 1: every]
+    obs[i, : len(seq)] = seq
+  mask = np.isfinite(obs) & observed
+  last = np.array([(n // every) * every for n in n_obs])  # sample index of the last observation
+  true_phase = last / np.array([len(s) - 1 for s in strides])
+  # truth at the look-ahead phases, by linear interpolation in each stride
+  truth = np.full((len(strides), len(AHEAD), d), np.nan)
+  for i, s in enumerate(strides):
+    ph = np.linspace(0, 1, len(s))
+    for k, a in enumerate(AHEAD):
+      p = true_phase[i] + a
+      if p <= 1.0:
+        truth[i, k] = [np.interp(p, ph, s[:, j]) for j in range(d)]
+  return obs, mask, true_phase, truth
+
+
+def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced):
+  """All traced settings of one shape group: `(len(traced), n_metrics)` results."""
+  n_basis, width_scale, ensemble_size, every = group
+  n = len(demos)
+  n_test = max(1, int(round(cfg.holdout * n)))
+  train = Demonstrations(demos.schema, demos.trajectories[: n - n_test], demos.sample_rate)
+  test = demos.trajectories[n - n_test:]
+  bcfg = BasisConfig(cfg.basis, int(n_basis))
+  from mpipjax.basis import make_basis
+  width = float(make_basis(bcfg).width) * float(width_scale)
+  model = fit(train, FitConfig(basis=BasisConfig(cfg.basis, int(n_basis), width)))
+  layout = model.layout
+  latent = [c for c, g in zip(layout.names, layout.groups) if g == "latent"]
+  lat_idx = np.array([layout.index(c) for c in latent])
+  obs, mask, true_phase, truth = _test_arrays(model, test, cfg.observe_fraction, int(every))
+  sd = np.array([np.std(np.concatenate([s[:, j] for s in test])) for j in lat_idx])
+  fcfg = enkf.FilterConfig(ensemble_size=int(ensemble_size) or None,
+                           init="prior" if int(ensemble_size) else "demos", update="sqrt")
+  cost_cfg = CostConfig(knee_channels=(cfg.knee_channel,), muscle_channels=(cfg.muscle_channel,),
+                        prosthesis_ankle=None, control=(cfg.control_channel,))
+  mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=cfg.n_candidates, iterations=cfg.iterations)
+  base_params = enkf.default_params(model, initial_phase_std=cfg.initial_phase_std)
+  base_mpc = mpc.default_params(model, mcfg)
+  ctrl = layout.index(cfg.control_channel)
+  iu = layout.weight_indices((ctrl,))
+  names = mpc.term_dict(mcfg, jnp.zeros(cost_cfg.n_terms))
+
+  def one(setting, o, m, tp, tr, key):
+    noise, q, pull, horizon, wk, wm, wc = setting
+    fp = base_params._replace(noise_scale=noise, phase_process_noise=q, wrap_pull=pull)
+    s0 = enkf.init(model, fcfg, fp, key)
+    state, diag = enkf.filter(model, fp, s0, o, m, key, method="sqrt", dt_steps=float(every))
+    k_last = jnp.sum(jnp.any(m, axis=1)) - 1
+    phase = diag.phase_mean[k_last]
+    phase_err = jnp.abs(jnp.mod(phase - tp + 0.5, 1.0) - 0.5)
+    # The state after the (short) unobserved padding tail has only been predicted; forecast
+    # from it at offsets shifted back to the last observation.
+    cur, _ = enkf.phase_stats(model, state)
+    back = jnp.mod(cur - phase + 0.5, 1.0) - 0.5
+    mean, _ = enkf.forecast(model, state, jnp.asarray(AHEAD, state.ensemble.dtype) - back)
+    err = (mean[:, lat_idx] - tr[:, lat_idx]) / sd
+    weights = jnp.zeros(cost_cfg.n_terms, state.ensemble.dtype)
+    weights = weights.at[list(names).index(KNEE_FORCE_REDUCTION)].set(wk)
+    weights = weights.at[list(names).index(MUSCLE_FORCE_REDUCTION)].set(wm)
+    weights = weights.at[list(names).index(CONTROL_CHANGE)].set(wc)
+    mp = base_mpc._replace(cost_weights=weights, signal_horizon=horizon, control_horizon=horizon)
+    res = mpc.solve(model, state, mcfg, mp, key)
+    problem = mpc.prepare(model, state, mcfg, mp)
+    # Cost of the reactive IP's control weights (the posterior mean) under the same objective.
+    ip_cost = jnp.sum(mp.cost_weights / mp.term_scales *
+                      mpc.term_values(problem, mcfg, problem.control_mean))
+    ip_cmd = mpc.command(model, mcfg, problem.control_mean, problem.phase)
+    return (phase_err, err.T, res.cost / jnp.maximum(ip_cost, 1e-12),
+            jnp.abs(res.command[0] - ip_cmd[0]))
+
+  batch = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0)),
+                           in_axes=(0, None, None, None, None, None)))
+  settings = jnp.asarray(np.array(traced, dtype=np.float64), model.weight_mean.dtype)
+  keys = jax.random.split(jax.random.PRNGKey(0), obs.shape[0])
+  pe, err, rel, dcmd = batch(settings.T.reshape(len(TRACED_KEYS), -1).T, jnp.asarray(obs),
+                             jnp.asarray(mask), jnp.asarray(true_phase), jnp.asarray(truth), keys)
+  err = np.asarray(err)  # (S, N, L, A)
+  rows = [np.nanmean(np.asarray(pe), axis=1)]
+  for j in range(len(latent)):
+    for k in range(len(AHEAD)):
+      rows.append(np.sqrt(np.nanmean(err[:, :, j, k] ** 2, axis=1)))
+  rows += [np.nanmean(np.asarray(rel), axis=1), np.nanmean(np.asarray(dcmd), axis=1)]
+  return np.stack(rows, 1), latent
+
+
+def run(cfg: SweepConfig, progress: bool = True) -> str:
+  """Run (or resume) the sweep; returns the path of the tidy CSV."""
+  os.makedirs(cfg.out_dir, exist_ok=True)
+  config_lib.save_resolved(cfg, os.path.join(cfg.out_dir, "config.json"))
+  demos = _load_demos(cfg)
+  groups, traced = shape_groups(cfg), traced_grid(cfg)
+  latent = [c.name for c in demos.schema.channels if c.group == "latent"]
+  names = metric_names(latent)
+  ckpt = os.path.join(os.path.abspath(cfg.out_dir), "checkpoint")
+  like = {"done": np.zeros(len(groups), bool),
+          "results": np.full((len(groups), len(traced), len(names)), np.nan)}
+  saved = checkpoint.restore_state(ckpt, like)
+  state = like if saved is None else jax.tree.map(np.asarray, saved.state)
+  if saved is not None and saved.metadata.get("config") != config_lib.to_dict(cfg):
+    raise ValueError(f"{ckpt}: checkpoint of a different sweep config; use another out_dir")
+  t0 = time.perf_counter()
+  for gi, group in enumerate(groups):
+    label = ", ".join(f"{k}={v}" for k, v in zip(SHAPE_KEYS, group))
+    if state["done"][gi]:
+      if progress:
+        print(f"  [{gi + 1}/{len(groups)}] {label}: done earlier, skipped", file=sys.stderr)
+      continue
+    res, _ = evaluate_group(cfg, demos, group, traced)
+    state["results"][gi] = res
+    state["done"][gi] = True
+    checkpoint.save_state(ckpt, int(state["done"].sum()), state,
+                          metadata={"config": config_lib.to_dict(cfg)})
+    if progress:
+      bar = "#" * int(30 * (gi + 1) / len(groups))
+      print(f"  [{bar:<30s}] {gi + 1}/{len(groups)} {label}: {len(traced)} settings vmapped, "
+            f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+  path = os.path.join(cfg.out_dir, "sweep.csv")
+  with open(path, "w", newline="") as f:
+    w = csv.writer(f)
+    w.writerow(["setting"] + list(SHAPE_KEYS) + list(TRACED_KEYS) + ["metric", "value"])
+    k = 0
+    for gi, group in enumerate(groups):
+      for ti, tr in enumerate(traced):
+        for mi, m in enumerate(names):
+          w.writerow([k] + list(group) + list(tr) + [m, state["results"][gi, ti, mi]])
+        k += 1
+  try:
+    plot(cfg, groups, traced, names, state["results"])
+  except ImportError as e:
+    print(f"plot skipped: {e}", file=sys.stderr)
+  return path
+
+
+def plot(cfg, groups, traced, names, results):
+  import matplotlib
+  matplotlib.use("Agg")
+  import matplotlib.pyplot as plt
+  keys = [k for k in SHAPE_KEYS + TRACED_KEYS if len(getattr(cfg, k)) > 1]
+  shown = [m for m in names if m == "phase_error" or m.endswith("_0.2") or m.startswith("mpc_")]
+  fig, axes = plt.subplots(len(shown), max(len(keys), 1), figsize=(3 * max(len(keys), 1),
+                                                                   2.2 * len(shown)),
+                           squeeze=False)
+  flat = [(g, t) for g in groups for t in traced]
+  res = results.reshape(len(flat), len(names))
+  for c, key in enumerate(keys):
+    vals = [dict(zip(SHAPE_KEYS + TRACED_KEYS, g + t))[key] for g, t in flat]
+    uniq = sorted(set(vals))
+    for r, m in enumerate(shown):
+      j = names.index(m)
+      ys = [np.nanmean([res[i, j] for i in range(len(flat)) if vals[i] == u]) for u in uniq]
+      axes[r, c].plot([str(u) for u in uniq], ys, "o-")
+      axes[r, c].set_xlabel(key, fontsize=7)
+      axes[r, c].set_ylabel(m, fontsize=6)
+      axes[r, c].tick_params(labelsize=6)
+  fig.tight_layout()
+  fig.savefig(os.path.join(cfg.out_dir, "sweep_summary.png"), dpi=110)
+  plt.close(fig)
+
+
+def main(argv=None):
+  import argparse
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+  ap.add_argument("--config", default=None, help="TOML config (default: built-in synthetic sweep)")
+  ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+  args = ap.parse_args(argv)
+  print("wrote", run(load_config(args.config, args.set)))
+
+
+if __name__ == "__main__":
+  main()
