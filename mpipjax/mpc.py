@@ -482,6 +482,7 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
   t = problem.terms
   # The weighted quadratic, formed once outside the loop.
   h = jnp.einsum("l,luv->uv", coef, t.hessian)
+  h = 0.5 * (h + h.T)
   g = coef @ t.linear
   c = coef @ t.constant
   has_user = bool(config.cost.user_terms)
@@ -500,7 +501,10 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
   n_iter = config.iterations
   frac = jnp.arange(n_iter, dtype=lo.dtype) / max(n_iter - 1, 1)
   rates = params.learning_rate * params.final_learning_rate ** frac
-  grad = jax.grad(objective)
+  if has_user:
+    grad = jax.grad(objective)
+  else:  # the quadratic's gradient in closed form: one matvec per iteration (h symmetric)
+    grad = lambda v: 2 * (h @ v + g)
 
   def run(v0):
     def body(carry, rate):
