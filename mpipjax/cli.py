@@ -7,7 +7,8 @@
     mpipjax evaluate --config configs/tiny.toml --controller runs/tiny/controller.npz \\
                      --out runs/tiny/eval
     mpipjax bench runtime -- --ticks 2000
-    mpipjax sweep / reproduce ...     (experiments/sweep.py, experiments/table1_sim.py)
+    mpipjax reproduce                 (the paper's Table 1: mpipjax.table1)
+    mpipjax sweep --config configs/sweep.toml    (mpipjax.sweep)
 
 Every subcommand takes ``--config FILE`` (TOML, or a resolved ``config.json``) and any number of
 ``--set key.sub=value`` overrides (``mpipjax.config``), and writes the resolved config next to its
@@ -87,19 +88,6 @@ def _experiment(name: str) -> str:
       return path
   raise SystemExit(f"error: experiments/{name} is not available (looked in {ROOT} and the "
                    f"current directory)")
-
-
-def _passthrough(args, script: str) -> int:
-  """Run an experiment script with the config, the overrides and any extra arguments."""
-  path = _experiment(script)
-  cmd = [sys.executable, path]
-  if args.config:
-    cmd += ["--config", args.config]
-  for s in args.set:
-    cmd += ["--set", s]
-  cmd += [a for a in args.rest if a != "--"]
-  print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
-  return subprocess.call(cmd)
 
 
 # ---- subcommands -----------------------------------------------------------------------------
@@ -346,11 +334,34 @@ def cmd_bench(args, cfg) -> int:
 
 
 def cmd_sweep(args, cfg) -> int:
-  return _passthrough(args, "sweep.py")
+  """Resumable sweeps of filter / MPC settings: ``mpipjax.sweep`` (its own config class)."""
+  try:
+    from mpipjax import sweep
+  except ImportError as e:
+    raise SystemExit(f"error: the sweep (mpipjax.sweep) is not available ({e})") from None
+  argv = (["--config", args.config] if args.config else []) + \
+      sum((["--set", s] for s in args.set), []) + [a for a in args.rest if a != "--"]
+  print(f"sweep: mpipjax.sweep {' '.join(argv)}", file=sys.stderr, flush=True)
+  sweep.main(argv)
+  return 0
 
 
 def cmd_reproduce(args, cfg) -> int:
-  return _passthrough(args, "table1_sim.py")
+  """The paper's simulation experiment: ``mpipjax.table1`` (Table 1, Figs. 4-5)."""
+  try:
+    from mpipjax import table1
+  except ImportError as e:
+    raise SystemExit(f"error: the Table 1 experiment (mpipjax.table1) is not available ({e})"
+                     ) from None
+  config = args.config
+  default = os.path.join(ROOT, "configs", "table1_sim.toml")
+  if config is None and os.path.isfile(default):
+    config = default
+  argv = (["--config", config] if config else []) + sum((["--set", s] for s in args.set), []) \
+      + [a for a in args.rest if a != "--"]
+  print(f"reproduce: mpipjax.table1 {' '.join(argv)}", file=sys.stderr, flush=True)
+  table1.main(argv)
+  return 0
 
 
 # ---- parser ----------------------------------------------------------------------------------
@@ -400,13 +411,21 @@ def build_parser() -> argparse.ArgumentParser:
   p.add_argument("--quiet", action="store_true", help="no progress lines")
   p.set_defaults(fn=cmd_evaluate)
 
-  for name, script, fn in (("sweep", "sweep.py", cmd_sweep),
-                           ("reproduce", "table1_sim.py", cmd_reproduce)):
-    p = sub.add_parser(name, parents=[common], help=f"run experiments/{script}",
-                       description=f"Run experiments/{script} with --config/--set and any "
-                       f"arguments after '--'.")
-    p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
-    p.set_defaults(fn=fn)
+  p = sub.add_parser("sweep", parents=[common], help="sweep filter / MPC settings",
+                     description="Sweep filter and MPC settings on held-out strides "
+                     "(mpipjax.sweep; resumable from its orbax checkpoint). --config takes "
+                     "configs/sweep.toml-style files (mpipjax.sweep's keys).")
+  p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
+  p.set_defaults(fn=cmd_sweep)
+
+  p = sub.add_parser("reproduce", parents=[common], help="the paper's Table 1 experiment",
+                     description="Run the paper's simulation experiment (mpipjax.table1: "
+                     "demonstrations, fit, closed-loop evaluation of every controller, Table 1, "
+                     "Figs. 4-5). --config defaults to configs/table1_sim.toml when present "
+                     "(its keys are mpipjax.table1.Table1Config's); arguments after '--' go to "
+                     "it (e.g. -- --demos demos.npz).")
+  p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for mpipjax.table1")
+  p.set_defaults(fn=cmd_reproduce, config_cls="table1")
 
   p = sub.add_parser("bench", help="run experiments/bench_NAME.py",
                      description="Run a benchmark script experiments/bench_NAME.py; arguments "
@@ -422,7 +441,9 @@ def main(argv=None) -> int:
   ap = build_parser()
   args = ap.parse_args(argv)
   try:
-    cfg = config_lib.load(args.config, args.set) if args.command != "bench" else None
+    # bench, sweep and reproduce read their own configs (mpipjax.sweep, mpipjax.table1).
+    cfg = None if args.command in ("bench", "sweep", "reproduce") else \
+        config_lib.load(args.config, args.set)
     return int(args.fn(args, cfg) or 0)
   except ValueError as e:  # bad configs, files, checkpoints: one line, no traceback
     print(f"mpipjax {args.command}: error: {e}", file=sys.stderr)

@@ -181,8 +181,8 @@ class MPCSection:
   unroll: int = 1
   signal_horizon: float = 0.25
   control_horizon: float = 0.25
-  learning_rate: float = 0.05
-  final_learning_rate: float = 1e-3
+  learning_rate: float = 0.1
+  final_learning_rate: float = 1e-2
   shrinkage: float = 0.1
   ridge: float = 1e-6
   prior_blend: float = 0.5

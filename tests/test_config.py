@@ -81,6 +81,24 @@ def test_resolved_config_round_trips(tmp_path):
   assert config.load(path, ["seed=6"]).seed == 6
 
 
-@pytest.mark.parametrize("path", sorted(glob.glob(os.path.join(ROOT, "configs", "*.toml"))))
-def test_every_committed_config_loads(path):
+# configs/table1_sim*.toml and sweep.toml map onto mpipjax.table1 / mpipjax.sweep's classes.
+MINE = [p for p in sorted(glob.glob(os.path.join(ROOT, "configs", "*.toml")))
+        if not os.path.basename(p).startswith(("table1_sim", "sweep"))]
+
+
+@pytest.mark.parametrize("path", MINE, ids=os.path.basename)
+def test_committed_configs_load(path):
   assert isinstance(config.load(path), config.Config)
+
+
+def test_mpc_section_defaults_are_the_library_defaults():
+  from mpipjax import mpc
+  m, lib = config.MPCSection(), mpc.MPCConfig()
+  for f in ("prediction", "n_candidates", "iterations", "optimizer", "quadrature_order",
+            "quadrature_panels", "grid_size", "unroll"):
+    assert getattr(m, f) == getattr(lib, f), f
+  params = mpc.default_params(None, lib)
+  for f in m._PARAMS:
+    assert getattr(m, f) == pytest.approx(float(getattr(params, f)), rel=1e-6), f
+  assert config.CostWeights().as_dict() == mpc.DEFAULT_COST
+  assert config.COST_TERMS == __import__("mpipjax.costs", fromlist=["x"]).BUILTIN_TERMS

@@ -326,8 +326,13 @@ def test_sgd_optimizer_matches_mpc_solve(x64):
   state = enkf.init(model, fc, fp, jax.random.split(jax.random.PRNGKey(0))[0])
   o = synthetic.stream(1, seed=3, length=LENGTH)[0][10]
   mask = np.array([g == "observed" for g in model.layout.groups])
-  state, _ = enkf.step(model, fp, state, o, mask, jax.random.PRNGKey(0), method="sqrt")
-  res = mpc.solve(model, state, cfg, mp, jax.random.PRNGKey(0))
+
+  @jax.jit
+  def tick(state):
+    state, _ = enkf.step(model, fp, state, o, mask, jax.random.PRNGKey(0), method="sqrt")
+    return mpc.solve(model, state, cfg, mp, jax.random.PRNGKey(0))
+
+  res = tick(state)
   np.testing.assert_allclose(ctl.step(o, mask),
                              np.clip(res.command, ctl.command_lo, ctl.command_hi), atol=1e-9)
 

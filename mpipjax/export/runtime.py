@@ -244,6 +244,7 @@ class Controller:
     self.initial_ensemble = a["initial_ensemble"]
     self.prior_weights = a["prior_weights"]
     self.noise = a["observation_noise"]  # already times noise_scale
+    self._noise_list = self.noise.tolist()
     self.wrap_pull = float(header["filter"]["wrap_pull"])
     self.sensor_lo, self.sensor_hi = a["sensor_lo"], a["sensor_hi"]
     self.command_lo, self.command_hi = a["command_lo"], a["command_hi"]
@@ -291,10 +292,12 @@ class Controller:
     return np.mod(phase, 1.0) if self.cyclic else np.clip(phase, 0.0, 1.0)
 
   def _phase_mean(self, phase):
+    e = phase.shape[0]
     if not self.cyclic:
-      return phase.mean()
+      return np.add.reduce(phase) / e
     ang = 2 * np.pi * phase
-    return np.mod(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean()) / (2 * np.pi), 1.0)
+    return np.mod(math.atan2(np.add.reduce(np.sin(ang)) / e, np.add.reduce(np.cos(ang)) / e)
+                  / (2 * np.pi), 1.0)
 
   def _observe(self, x):
     feats = self.basis.evaluate(x[:, 0])  # (E, B)
@@ -313,28 +316,32 @@ class Controller:
 
   def _update(self, y, used):
     x = self.ensemble
-    e, n = self.n_members, self.n_state
+    e, n, d_count = self.n_members, self.n_state, self.n_channels
     hx = self._observe(x)
-    mean = x.mean(axis=0)
-    a = x - mean
+    mean = np.add.reduce(x, axis=0) / e
+    z = np.empty((e, n + d_count))
+    np.subtract(x, mean, out=z[:, :n])
     if self.cyclic:
       pm = self._phase_mean(x[:, 0])
       mean[0] = pm
-      a[:, 0] = np.mod(x[:, 0] - pm + 0.5, 1.0) - 0.5
-    hbar = hx.mean(axis=0)
-    z = np.concatenate([a, hx - hbar], axis=1)
+      z[:, 0] = np.mod(x[:, 0] - pm + 0.5, 1.0) - 0.5
+    hbar = np.add.reduce(hx, axis=0) / e
+    np.subtract(hx, hbar, out=z[:, n:])
     zbar = np.concatenate([mean, hbar])
-    r = self.noise
-    for d in np.flatnonzero(used):  # at most D channels: bounded time
+    r = self._noise_list
+    em1 = e - 1
+    for d in np.flatnonzero(used).tolist():  # at most D channels: bounded time
       hd = z[:, n + d].copy()
-      s = hd @ hd / (e - 1) + r[d]
-      k = (z.T @ hd) / ((e - 1) * s)
-      zbar += k * (y[d] - zbar[n + d])
+      s = float(hd @ hd) / em1 + r[d]
+      k = np.dot(hd, z)
+      k /= em1 * s
+      zbar += k * (float(y[d]) - zbar[n + d])
       alpha = 1.0 / (1.0 + math.sqrt(r[d] / s))
-      z -= alpha * hd[:, None] * k[None, :]
-    x_new = zbar[:n] + z[:, :n]
+      z -= np.multiply.outer(alpha * hd, k)
+    x_new = z[:, :n]
+    x_new += zbar[:n]
     x_new[:, 0] = self._wrap(x_new[:, 0])
-    self.ensemble = x_new
+    self.ensemble = np.ascontiguousarray(x_new)
 
   # -- the tick --------------------------------------------------------------------------------
 
@@ -451,6 +458,8 @@ class Controller:
     self.n_control_weights = n_u
     self.lower, self.upper = a["control_lo"], a["control_hi"]
     self.span = self.upper - self.lower
+    # z = (v - lo) / span; a weight with lo == hi stays at lo (z = 0), as in the JAX solver.
+    self._inv_span = np.where(self.span > 0, 1.0 / np.where(self.span > 0, self.span, 1.0), 0.0)
     self.prior_control = a["prior_control_mean"]
     self.random_starts = self.lower + self.span * a["random_unit_starts"]  # (K - S, U) or (0, U)
     coef = a["cost_coefficients"]  # alpha_l / s_l per built-in term
@@ -485,23 +494,42 @@ class Controller:
       self._adam_eps_k = (eps / np.sqrt(c2)).tolist()
     self._gain = np.zeros((self.n_state - 2, n_u))
     self._gain[self.iu] = np.eye(n_u)
+    self._eye_u = np.eye(n_u)
+    contiguous = n_u > 0 and np.array_equal(self.iu, np.arange(self.iu[0], self.iu[0] + n_u))
+    self._iu_slice = (int(self.iu[0]), int(self.iu[0]) + n_u) if contiguous else None
 
   def _posterior(self, w):
     """`mpc.shrunk_posterior`: sample mean and blended, shrunk covariance of the weights."""
-    e = w.shape[0]
-    mean = w.mean(axis=0)
+    e, n_w = w.shape
+    mean = np.add.reduce(w, axis=0) / e
     a = w - mean
-    cov = a.T @ a / (e - 1)
+    cov = np.dot(a.T, a)
+    cov /= e - 1
     if self.prior_blend != 0.0:
-      cov = (1 - self.prior_blend) * cov + self.prior_cov_blend
-    d = np.diag(cov).copy()
-    per_channel = np.repeat(d.reshape(-1, self.n_basis).mean(axis=1), self.n_basis)
-    cov = (1 - self.shrinkage) * cov
-    cov[np.diag_indices_from(cov)] += self.shrinkage * d + self.ridge * per_channel \
-        + self.tiny_sqrt
-    return mean, 0.5 * (cov + cov.T)
+      cov *= 1 - self.prior_blend
+      cov += self.prior_cov_blend
+    d = cov.diagonal().copy()
+    per_channel = np.repeat(np.add.reduce(d.reshape(-1, self.n_basis), axis=1) / self.n_basis,
+                            self.n_basis)
+    cov *= 1 - self.shrinkage
+    cov.flat[::n_w + 1] += self.shrinkage * d + self.ridge * per_channel + self.tiny_sqrt
+    cov += cov.T
+    cov *= 0.5
+    return mean, cov
 
   def _predictive_map(self, mean, cov):
+    """`mpc.predictive_map`: `w(v) = offset + gain v`."""
+    if self._iu_slice is not None:  # one contiguous block of control weights: plain slices
+      lo, hi = self._iu_slice
+      s_all = cov[:, lo:hi]
+      if self.prediction_form == "conditional":
+        gain = np.linalg.solve(cov[lo:hi, lo:hi], s_all.T).T.copy()
+        offset = mean - gain @ mean[lo:hi]
+      else:
+        gain, offset = s_all.copy(), np.zeros(mean.shape[0])
+      offset[lo:hi] = 0.0
+      gain[lo:hi] = self._eye_u
+      return offset, gain
     iu, ix = self.iu, self.ix
     s_xu = cov[np.ix_(ix, iu)]
     if self.prediction_form == "conditional":
@@ -538,12 +566,14 @@ class Controller:
       for coef, idx in ((self.coef_knee, self.knee_ch), (self.coef_muscle, self.muscle_ch)):
         if coef == 0.0 or idx.shape[0] == 0:
           continue
-        o, gn = offs[idx], gains[idx]
-        g_gain = np.einsum("ij,cju->ciu", gram_x, gn)
-        hess = np.einsum("ciu,civ->uv", gn, g_gain)
+        hess = np.zeros((n_u, n_u))
+        for ch in idx.tolist():  # sum_c (a_c + B_c v)^T G (a_c + B_c v)
+          o, gn = offs[ch], gains[ch]
+          g_gain = gram_x @ gn  # (B, U)
+          hess += gn.T @ g_gain
+          g += coef * (o @ g_gain)
+          c += coef * float(o @ gram_x @ o)
         h += coef * 0.5 * (hess + hess.T)
-        g += coef * np.einsum("ci,ciu->u", o, g_gain)
-        c += coef * float(np.einsum("ci,ij,cj->", o, gram_x, o))
     if self.coef_change != 0.0:
       if gram_x is not None and self.control_horizon == self.signal_horizon:
         gram_u = gram_x
@@ -578,7 +608,7 @@ class Controller:
                              self.random_starts])[: self.n_candidates]
     starts = np.minimum(np.maximum(starts, lo), hi)
     v = self._iterate(starts, h, g)
-    costs = np.einsum("ku,uv,kv->k", v, h, v) + 2 * v @ g + c
+    costs = np.add.reduce((v @ h) * v, axis=1) + 2 * (v @ g) + c
     finite = np.isfinite(costs)
     if not finite.any():
       return None
@@ -610,29 +640,28 @@ class Controller:
     """
     lo, span = self.lower, self.span
     k_count, n_u = v.shape
-    safe = np.where(span > 0, span, 1.0)
     z = np.ones((k_count, n_u + 1))
-    z[:, :n_u] = np.where(span > 0, (v - lo) / safe, 0.0)
+    z[:, :n_u] = (v - lo) * self._inv_span
     hz = np.zeros((n_u + 1, n_u + 1))
     hz[:n_u, :n_u] = 2.0 * span[:, None] * h * span[None, :]
     hz[n_u, :n_u] = 2.0 * span * (h @ lo + g)
-    grad = np.empty_like(z)
-    tmp = np.empty_like(z)
     dot, add, mul, sub, div, sqrt = np.dot, np.add, np.multiply, np.subtract, np.divide, np.sqrt
     clip = _clip
     if self.optimizer == "adam":
-      m = np.zeros_like(z)
-      n = np.zeros_like(z)
-      b1 = np.full_like(z, self.adam_b1)
-      b2 = np.full_like(z, self.adam_b2)
+      # Both moments in one array: rows [m~; n~], updated with rows [g; g^2] in two operations.
+      moments = np.zeros((2 * k_count, n_u + 1))
+      grads = np.empty_like(moments)
+      decay = np.empty_like(moments)
+      decay[:k_count], decay[k_count:] = self.adam_b1, self.adam_b2
+      m, n = moments[:k_count], moments[k_count:]
+      grad, grad2 = grads[:k_count], grads[k_count:]
+      tmp = np.empty_like(z)
       a_k, er_k, eps_k = self._adam_a, self._adam_er, self._adam_eps_k
       for k in range(self.iterations):
         dot(z, hz, out=grad)
-        mul(m, b1, out=m)
-        add(m, grad, out=m)
-        mul(grad, grad, out=grad)
-        mul(n, b2, out=n)
-        add(n, grad, out=n)
+        mul(grad, grad, out=grad2)
+        mul(moments, decay, out=moments)
+        add(moments, grads, out=moments)
         add(n, er_k[k], out=tmp)
         sqrt(tmp, out=tmp)
         add(tmp, eps_k[k], out=tmp)
@@ -641,6 +670,7 @@ class Controller:
         sub(z, tmp, out=z)
         clip(z, 0.0, 1.0, out=z)
     else:
+      grad = np.empty_like(z)
       rates = self._rates
       for k in range(self.iterations):
         dot(z, hz, out=grad)

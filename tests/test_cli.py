@@ -1,0 +1,110 @@
+"""The `mpipjax` command: simulate -> train -> export -> evaluate on the tiny config, --help,
+errors that name the key."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from mpipjax import checkpoint, cli, config
+from mpipjax.export import Controller
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = os.path.join(ROOT, "configs", "tiny.toml")
+
+
+@pytest.fixture
+def restore_x64():
+  """The CLI sets jax_enable_x64 from the config; put it back for the other tests."""
+  before = jax.config.jax_enable_x64
+  yield
+  jax.config.update("jax_enable_x64", before)
+
+
+def _run(*argv):
+  return cli.main([str(a) for a in argv])
+
+
+def test_simulate_train_export_evaluate_end_to_end(tmp_path, restore_x64, capsys):
+  base = ["-c", TINY, "--set", f"out_dir={tmp_path}"]
+  run = tmp_path / "tiny"
+  assert _run("simulate", "--synthetic", *base) == 0
+  assert (run / "demos.npz").is_file() and (run / "demos.config.json").is_file()
+
+  assert _run("train", *base) == 0
+  ck = checkpoint.load_model(run / "checkpoint")
+  assert ck.model.layout.n_basis == 6 and ck.model.basis.kind == "vonmises"  # from tiny.toml
+  assert ck.config["fit"]["basis"]["n_basis"] == 6
+  assert ck.metadata["n_demos"] == 12 and len(ck.metadata["demos_sha256"]) == 64
+  assert "knee_force" in capsys.readouterr().out  # the reconstruction report
+  with pytest.raises(ValueError, match="already has step 0"):  # no silent overwrite ...
+    checkpoint.save_model(run / "checkpoint", ck.model)
+  assert _run("train", *base, "--overwrite") == 0  # ... unless asked
+
+  assert _run("export", *base) == 0
+  ctl = Controller.load(run / "controller.npz")
+  assert ctl.header["mpc"]["iterations"] == 30 and ctl.header["mpc"]["n_candidates"] == 8
+  assert ctl.header["metadata"]["checkpoint_step"] == 0
+  assert ctl.observed == ("heel_force", "toe_force", "thigh_angle", "ankle_angle")
+
+  assert _run("evaluate", *base) == 0
+  result = json.loads((run / "evaluation" / "evaluation.json").read_text())
+  assert result["ticks"] == 2 * 80
+  assert result["phase_rmse"] < 0.05  # the filter tracks the held-out walk
+  cmd = result["commands"]["ankle_offset"]
+  assert cmd["finite"] and cmd["in_bounds"]
+  assert result["counters"]["unobserved_nonfinite"] > 0  # eval.nan_rate glitches were seen
+  knee = result["channel_rmse"]["knee_force"]
+  assert knee["group"] == "latent" and knee["rmse"] < knee["signal_sd"]  # better than a constant
+  # Every run wrote its resolved config, and it reads back to the same config.
+  resolved = config.load(run / "evaluation" / "config.json")
+  assert resolved == config.load(TINY, [f"out_dir={tmp_path}"])
+  for f in ("demos.config.json", "checkpoint.config.json", "controller.config.json"):
+    assert config.load(run / f) == resolved
+
+
+def test_overrides_reach_the_run_and_bad_ones_name_the_key(tmp_path, restore_x64, capsys):
+  out = tmp_path / "d.npz"
+  assert _run("simulate", "--synthetic", "-c", TINY, "--set", "sim.n_demos=3", "--out", out) == 0
+  from mpipjax.data import Demonstrations
+  assert len(Demonstrations.load_npz(out)) == 3
+  capsys.readouterr()
+  assert _run("train", "-c", TINY, "--set", "fit.basis.nbasis=4") == 2
+  err = capsys.readouterr().err
+  assert "unknown config key 'fit.basis.nbasis'" in err and "['kind', 'n_basis', 'width']" in err
+  assert _run("train", "-c", TINY, "--set", "fit.ridge=lots") == 2
+  assert "fit.ridge: expected float, got 'lots'" in capsys.readouterr().err
+  assert _run("export", "-c", TINY, "--checkpoint", tmp_path / "nowhere") == 2
+  assert "no such directory" in capsys.readouterr().err
+  assert _run("evaluate", "-c", TINY, "--controller", out) == 2  # a demos file is no controller
+  assert "format 'mpipjax.demonstrations', expected 'mpipjax.frozen_controller'" in \
+      capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", ["simulate", "train", "export", "evaluate", "sweep", "bench",
+                                     "reproduce"])
+def test_every_subcommand_has_help(command, capsys):
+  with pytest.raises(SystemExit) as e:
+    cli.main([command, "--help"])
+  assert e.value.code == 0
+  out = capsys.readouterr().out
+  assert out.startswith(f"usage: mpipjax {command}")
+  if command not in ("bench",):
+    assert "--set KEY=VALUE" in out and "--config" in out
+
+
+def test_bench_names_the_available_benchmarks(capsys):
+  with pytest.raises(SystemExit, match=r"no benchmark 'nope'; available: \[.*'runtime'"):
+    cli.main(["bench", "nope"])
+
+
+def test_entry_point_runs_as_a_module():
+  out = subprocess.run([sys.executable, "-m", "mpipjax.cli", "--help"], capture_output=True,
+                       text=True, timeout=120, cwd=ROOT)
+  assert out.returncode == 0, out.stderr
+  for command in ("simulate", "train", "export", "evaluate", "sweep", "bench", "reproduce"):
+    assert command in out.stdout
