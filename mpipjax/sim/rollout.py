@@ -161,11 +161,13 @@ class Recording(NamedTuple):
 
 class Rollout(NamedTuple):
   """A compiled rollout: ``chunk(params, state) -> (state, Recording)`` (places the inputs on the
-  walker sharding and calls ``chunk_jit``, the jitted chunk; records the state at every
+  walker sharding with ``place(params, state) -> (params, state)`` and calls ``chunk_jit``, the
+  jitted chunk returning ``(state, (values, time, alive))``; records the state at every
   ``record_every``-th step of the chunk) and its settings."""
 
   chunk: Callable
   chunk_jit: Any
+  place: Callable
   model: Any
   slay: _sensors.SensorLayout
   config: RolloutConfig
@@ -318,7 +320,7 @@ def make_rollout(
   batched = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("walkers"))
   replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
-  def chunk_recording(params, state: RolloutState):
+  def place(params, state: RolloutState):
     B = state.walkers.fallen.shape[0]
     if B % len(devices):
       raise ValueError(f"state: the number of walkers ({B}) must be a multiple of the number of "
@@ -328,10 +330,13 @@ def make_rollout(
         raise ValueError(f"params: every leaf needs a leading walker axis of {B}, got {np.shape(leaf)}")
     params = jax.device_put(params, batched)
     state = RolloutState(jax.device_put(state.walkers, batched), jax.device_put(state.step, replicated))
-    state, (vals, t, alive) = jitted(params, state)
+    return params, state
+
+  def chunk_recording(params, state: RolloutState):
+    state, (vals, t, alive) = jitted(*place(params, state))
     return state, Recording(vals, t, alive, names)
 
-  return Rollout(chunk_recording, jitted, mx, slay, config, model_config, names)
+  return Rollout(chunk_recording, jitted, place, mx, slay, config, model_config, names)
 
 
 def init_state(
