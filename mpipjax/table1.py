@@ -373,11 +373,19 @@ def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
       vs_ip[name] = metrics_lib.summarize(a, np.asarray(metrics[name].valid), b,
                                           np.asarray(metrics["reactive_ip"].valid))
   write_tables(cfg, rows, vs_ip, correlation)
-  return {"rows": [{k: (v._asdict() if hasattr(v, "_asdict") else v) for k, v in row.items()}
-                   for row in rows],
-          "vs_reactive_ip": {k: v._asdict() for k, v in vs_ip.items()},
+  return {"rows": [_plain(row) for row in rows],
+          "vs_reactive_ip": _plain(vs_ip),
           "offset_load_correlation": correlation,
           "lds_strides_per_walker": n_strides.tolist()}
+
+
+def _plain(obj):
+  """NamedTuples (Summary, PairedDifference) to dicts, recursively (for JSON)."""
+  if hasattr(obj, "_asdict"):
+    return {k: _plain(v) for k, v in obj._asdict().items()}
+  if isinstance(obj, dict):
+    return {k: _plain(v) for k, v in obj.items()}
+  return obj
 
 
 def _cell(s, digits=3):

@@ -1,0 +1,63 @@
+"""Sweep: traced settings vmapped, shape groups looped, resume skips finished groups."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from mpipjax import sweep
+
+
+def _cfg(tmp_path, **kw):
+  base = dict(out_dir=str(tmp_path / "sw"), n_basis=(6,), control_every=(1, 2),
+              noise_scale=(0.5, 2.0), signal_horizon=(0.2,), n_candidates=2, iterations=5)
+  base.update(kw)
+  return sweep.SweepConfig(**base)
+
+
+def test_sweep_resumes_without_redoing_finished_groups(tmp_path, monkeypatch):
+  cfg = _cfg(tmp_path)
+  real = sweep.evaluate_group
+  calls = []
+
+  def interrupted(c, d, group, traced):
+    calls.append(group)
+    if len(calls) == 2:
+      raise KeyboardInterrupt  # the sweep is killed during the second shape group
+    return real(c, d, group, traced)
+
+  monkeypatch.setattr(sweep, "evaluate_group", interrupted)
+  with pytest.raises(KeyboardInterrupt):
+    sweep.run(cfg, progress=False)
+  calls.clear()
+  monkeypatch.setattr(sweep, "evaluate_group", lambda *a: (calls.append(a[2]), real(*a))[1])
+  path = sweep.run(cfg, progress=False)
+  assert calls == [(6, 1.0, 0, 2)]  # only the unfinished group ran
+  rows = list(csv.DictReader(open(path)))
+  metrics = sweep.metric_names(["knee_force", "muscle_force"])
+  assert len(rows) == 2 * 2 * len(metrics)  # 2 shape groups x 2 traced settings x metrics
+  vals = {(r["control_every"], r["noise_scale"], r["metric"]): float(r["value"]) for r in rows}
+  assert all(np.isfinite(v) for v in vals.values())
+  # Sensible numbers: the phase is tracked and the latent forecast beats the channel's spread.
+  assert vals[("1", "0.5", "phase_error")] < 0.05
+  assert vals[("1", "0.5", "nrmse_knee_force_0.2")] < 0.5
+  # A different config in the same directory is refused, not silently mixed.
+  with pytest.raises(ValueError, match="different sweep config"):
+    sweep.run(_cfg(tmp_path, noise_scale=(1.0, 3.0)), progress=False)
+
+
+def test_vmapped_settings_equal_one_at_a_time(tmp_path):
+  cfg = _cfg(tmp_path, control_every=(1,))
+  demos = sweep._load_demos(cfg)
+  group = sweep.shape_groups(cfg)[0]
+  traced = sweep.traced_grid(cfg)
+  both, _ = sweep.evaluate_group(cfg, demos, group, traced)
+  single, _ = sweep.evaluate_group(cfg, demos, group, traced[1:])
+  np.testing.assert_allclose(both[1], single[0], rtol=1e-4, atol=1e-6)
+
+
+def test_bad_sweep_config():
+  with pytest.raises(ValueError, match="noise_scale: needs at least one value"):
+    sweep.SweepConfig(noise_scale=())
+  with pytest.raises(ValueError, match="signal_horizon"):
+    sweep.SweepConfig(signal_horizon=(1.5,))
