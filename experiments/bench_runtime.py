@@ -9,7 +9,12 @@ MPC settings: "device" (8 candidates x 40 Adam iterations, configs/device.toml),
 
 Single core: BLAS/OpenMP threads are set to 1 before NumPy loads, the process is pinned to one
 core, and XLA's CPU client is limited to one thread. Each figure is the median over repeated
-blocks of ticks (the machine is shared; the spread is reported).
+blocks of ticks, as wall time and as CPU time of the process (on a shared machine the wall time
+also counts other processes' turns on the core; the CPU time counts only this work).
+
+With more candidates than `2 + E` starts the MPC adds random starts: the frozen runtime draws
+them once (at freeze time), the JAX controller every tick, so their commands then differ by
+the solver's tolerance (the "default" rows); otherwise they agree to rounding.
 
     python experiments/bench_runtime.py                  # all models x settings, 1000 ticks
     python experiments/bench_runtime.py --ticks 300 --settings device
@@ -85,17 +90,20 @@ def stream_for(model, ticks: int):
 
 
 def blocks(fn, n_ticks: int, n_blocks: int):
-  """Seconds per tick of `n_blocks` blocks of `n_ticks // n_blocks` calls of `fn(t)`."""
+  """Wall and CPU seconds per tick of `n_blocks` blocks of `n_ticks // n_blocks` calls of
+  `fn(t)`. CPU time is the process's (all its threads): on a shared machine it counts the work
+  done, not the time other processes held the core."""
   per = max(n_ticks // n_blocks, 1)
-  out = []
+  wall, cpu = [], []
   t = 0
   for _ in range(n_blocks):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(per):
       fn(t)
       t += 1
-    out.append((time.perf_counter() - t0) / per)
-  return np.array(out)
+    wall.append((time.perf_counter() - t0) / per)
+    cpu.append((time.process_time() - c0) / per)
+  return np.array(wall), np.array(cpu)
 
 
 def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
@@ -112,7 +120,7 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
   for t in range(20):  # warm up
     ctl.step(obs[t], mask[t])
   ctl.reset()
-  np_times = blocks(lambda t: ctl.step(obs[t], mask[t]), ticks, n_blocks)
+  np_times, np_cpu = blocks(lambda t: ctl.step(obs[t], mask[t]), ticks, n_blocks)
   np_commands = []
   ctl.reset()
   for t in range(min(ticks, 200)):
@@ -136,11 +144,13 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
   for t in range(min(ticks, 200)):
     jax_commands.append(np.asarray(jax_tick(t)))
   box[0] = jctl.init(key)
-  jax_times = blocks(jax_tick, min(ticks, 400), max(n_blocks // 2, 2))
+  jax_times, jax_cpu = blocks(jax_tick, min(ticks, 400), max(n_blocks // 2, 2))
   diff = float(np.abs(np.array(np_commands) - np.array(jax_commands)).max())
 
   np_hz = 1.0 / float(np.median(np_times))
   jax_hz = 1.0 / float(np.median(jax_times))
+  np_cpu_hz = 1.0 / float(np.median(np_cpu))
+  jax_cpu_hz = 1.0 / float(np.median(jax_cpu))
   return {
       "model": model_name, "setting": setting,
       "ensemble": int(ctl.n_members), "weights": int(ctl.n_state - 2),
@@ -151,11 +161,15 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
       "jax_ticks_per_s": jax_hz,
       "jax_ms_per_tick": {"median": 1e3 / jax_hz, "min": 1e3 * float(jax_times.min()),
                           "max": 1e3 * float(jax_times.max())},
+      "numpy_ticks_per_cpu_s": np_cpu_hz,
+      "jax_ticks_per_cpu_s": jax_cpu_hz,
+      "numpy_vs_jax_cpu": np_cpu_hz / jax_cpu_hz,
       "jax_compile_s": compile_s,
       "numpy_vs_paper_15hz": np_hz / PAPER_HZ,
       "numpy_vs_jax": np_hz / jax_hz,
       "max_abs_command_difference": diff,
-      "meets_1khz": np_hz >= 1000.0,
+      "meets_1khz_wall": np_hz >= 1000.0,
+      "meets_1khz_cpu": np_cpu_hz >= 1000.0,
   }
 
 
@@ -180,9 +194,11 @@ def main(argv=None):
       rows.append(r)
       print(f"{m:9s} {s:7s} E={r['ensemble']:3d} W={r['weights']:3d} K={r['candidates']:3d} "
             f"T={r['iterations']:3d} | NumPy {r['numpy_ticks_per_s']:7.0f} ticks/s "
-            f"({r['numpy_ms_per_tick']['median']:.3f} ms) | JAX jit per tick "
-            f"{r['jax_ticks_per_s']:6.0f} ticks/s | NumPy/paper {r['numpy_vs_paper_15hz']:6.0f}x "
-            f"| NumPy/JAX {r['numpy_vs_jax']:5.2f}x | max |cmd diff| "
+            f"({r['numpy_ms_per_tick']['median']:.3f} ms), {r['numpy_ticks_per_cpu_s']:7.0f} "
+            f"per CPU-s | JAX jit per tick {r['jax_ticks_per_s']:6.0f} ticks/s, "
+            f"{r['jax_ticks_per_cpu_s']:6.0f} per CPU-s | NumPy/paper "
+            f"{r['numpy_vs_paper_15hz']:5.0f}x | NumPy/JAX {r['numpy_vs_jax']:4.2f}x wall, "
+            f"{r['numpy_vs_jax_cpu']:4.2f}x CPU | max |cmd diff| "
             f"{r['max_abs_command_difference']:.1e}", flush=True)
   load = os.getloadavg() if hasattr(os, "getloadavg") else None
   out = {

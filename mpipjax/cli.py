@@ -113,19 +113,36 @@ def cmd_simulate(args, cfg) -> int:
 
 
 def simulate_mujoco(cfg, out: str):
-  """The MuJoCo walker backend (``mpipjax.sim.demos.simulate``), imported on use.
-
-  ``[sim]`` gives the seed; ``[sim.mujoco]``-style options are the fields of
-  ``mpipjax.sim.demos.SimulateConfig`` passed with ``--set sim.options...`` once the lead wires
-  them (today the defaults of that config are used, with the seed and the output path).
-  """
+  """The MuJoCo walker backend (``mpipjax.sim.demos.simulate``), imported on use: ``[sim]``'s
+  walker, walkers, duration, quasi_passive, offset (the per-stride random offset) and seed."""
   try:
     from mpipjax.sim import demos as demos_lib
   except ImportError as e:
     raise SystemExit(f"error: the MuJoCo demonstrations backend (mpipjax.sim.demos) is not "
                      f"available ({e}); use --synthetic or sim.backend='synthetic'") from None
-  sim_cfg = demos_lib.SimulateConfig(seed=cfg.sim.seed, out=out)
+  s = cfg.sim
+  sim_cfg = demos_lib.SimulateConfig(params=s.walker, walkers=s.walkers, duration=s.duration,
+                                     quasi_passive=s.quasi_passive, random_offset=s.offset,
+                                     seed=s.seed, out=out)
+  print(f"simulate (mujoco): {s.walkers} walkers x {s.duration:g} s ...", file=sys.stderr,
+        flush=True)
   return demos_lib.simulate(sim_cfg)
+
+
+def select_channels(demos, names):
+  """The demonstrations restricted to `names` (all when empty); derived channels such as
+  ``muscle_groups_r`` come from ``mpipjax.table1.ip_demonstrations``."""
+  if not names:
+    return demos
+  if all(n in demos.schema.names for n in names):
+    return demos.select(names)
+  try:
+    from mpipjax.table1 import ip_demonstrations
+  except ImportError:
+    missing = [n for n in names if n not in demos.schema.names]
+    raise ValueError(f"data.channels: {missing} are not in the demonstrations; valid: "
+                     f"{list(demos.schema.names)}") from None
+  return ip_demonstrations(demos, names)
 
 
 def cmd_train(args, cfg) -> int:
@@ -135,7 +152,7 @@ def cmd_train(args, cfg) -> int:
   from mpipjax.primitives import fit, reconstruction_report
   demos_path = args.demos or _default_out(cfg, "demos.npz")
   out = args.out or _default_out(cfg, "checkpoint")
-  demos = Demonstrations.load_npz(demos_path)
+  demos = select_channels(Demonstrations.load_npz(demos_path), cfg.data.channels)
   t0 = time.perf_counter()
   print(f"train: fitting {cfg.fit.basis.kind} x {cfg.fit.basis.n_basis} basis to {len(demos)} "
         f"demonstrations ...", file=sys.stderr, flush=True)
@@ -276,19 +293,54 @@ def evaluate_stream(controller_path: str, cfg, quiet: bool = False) -> dict:
   return out
 
 
-def evaluate_closed_loop(cfg, controller_path: str, out_dir: str) -> dict:
-  """The closed-loop simulated evaluation (issue: closed-loop evaluation), imported on use.
+def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = False) -> dict:
+  """Closed loop on the simulated amputee walkers (``mpipjax.closed_loop``), imported on use.
 
-  Expects ``mpipjax.sim.evaluate.evaluate_controller(config, controller_path, out_dir) -> dict``.
+  The walkers are driven by the JAX twin of the exported controller: ``controllers.mpip`` built
+  from the checkpoint with the config's filter, MPC and cost settings (the frozen NumPy runtime
+  reproduces it; tests/test_export.py), at the walkers' prosthesis rate.
   """
+  import numpy as np
   try:
-    from mpipjax.sim import evaluate as evaluate_lib
-    fn = evaluate_lib.evaluate_controller
-  except (ImportError, AttributeError) as e:
-    raise SystemExit(f"error: the closed-loop evaluation (mpipjax.sim.evaluate."
-                     f"evaluate_controller) is not available yet ({e}); use eval.mode='stream'"
-                     ) from None
-  return fn(cfg, controller_path, out_dir)
+    from mpipjax import closed_loop
+  except ImportError as e:
+    raise SystemExit(f"error: the closed-loop evaluation (mpipjax.closed_loop) is not available "
+                     f"({e}); use eval.mode='stream'") from None
+  from mpipjax import checkpoint, controllers, enkf, mpc
+  model = checkpoint.load_model(checkpoint_path).model
+  e = cfg.eval
+  cl = closed_loop.ClosedLoopConfig(walker=e.walker, walkers=e.walkers, duration=e.duration,
+                                    prosthesis_every=e.prosthesis_every, seed=e.seed)
+  walkers = closed_loop.make_walkers(cl)
+  rate = 1.0 / (walkers.control_dt * e.prosthesis_every)
+  mpc_config = cfg.mpc.mpc_config(cfg.cost)
+  mpc_params = mpc.default_params(model, mpc_config, cfg.cost.weights.as_dict(),
+                                  **cfg.mpc.param_overrides())
+  ctl = controllers.mpip(model, mpc_config, mpc_params, cfg.filter.filter_config(),
+                         enkf.default_params(model, **cfg.filter.param_overrides()),
+                         controllers.ControllerConfig(control_rate=rate,
+                                                      observe_command=cfg.export.observe_command))
+  latent = [n for n, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
+  run = closed_loop.run("mpip", ctl, walkers, cl, model=model, latent=latent,
+                        progress=not quiet)
+  commands = run.commands[np.isfinite(run.commands)]
+  try:  # derived channels (muscle_groups_r) as the Table 1 experiment computes them
+    from mpipjax.table1 import derived_values
+    names, values = derived_values(run)
+  except ImportError:
+    names, values = run.channels, run.values
+  return {
+      "mode": "closed loop (simulated amputee walkers, JAX twin of the exported controller)",
+      "checkpoint": os.path.abspath(checkpoint_path),
+      "walkers": int(e.walkers), "duration_s": float(e.duration), "control_rate_hz": rate,
+      "time_alive_s": np.asarray(run.time_alive).tolist(),
+      "falls": int(np.sum(run.fell)),
+      "strides": int(np.sum(np.asarray(run.strides.valid))),
+      "commands": {"mean": float(commands.mean()), "sd": float(commands.std()),
+                   "min": float(commands.min()), "max": float(commands.max())},
+      "forecast_nrmse": closed_loop.forecast_nrmse(run, 1.0, names, values),
+      "wall_s": float(run.wall_s),
+  }
 
 
 def cmd_evaluate(args, cfg) -> int:
@@ -298,11 +350,15 @@ def cmd_evaluate(args, cfg) -> int:
   config_lib.save_resolved(cfg, os.path.join(out_dir, "config.json"))
   if cfg.eval.mode == "closed_loop":
     _setup_jax(cfg)
-    result = evaluate_closed_loop(cfg, controller, out_dir)
+    result = evaluate_closed_loop(cfg, args.checkpoint or _default_out(cfg, "checkpoint"),
+                                  out_dir, quiet=args.quiet)
   else:
     result = evaluate_stream(controller, cfg, quiet=args.quiet)
   _write_json(os.path.join(out_dir, "evaluation.json"), result)
-  if cfg.eval.mode != "closed_loop":
+  if cfg.eval.mode == "closed_loop":
+    print(f"evaluate ({result['mode']}): {result['strides']} strides, {result['falls']} falls, "
+          f"commands {result['commands']}, forecast NRMSE {result['forecast_nrmse']}")
+  else:
     print(f"evaluate ({result['mode']}): {result['ticks']} ticks, phase RMSE "
           f"{result['phase_rmse']:.4f}, {result['ticks_per_second']:.0f} ticks/s "
           f"(p99 {result['tick_ms']['p99']:.2f} ms)")
@@ -404,9 +460,13 @@ def build_parser() -> argparse.ArgumentParser:
   p = sub.add_parser("evaluate", parents=[common], help="evaluate an exported controller",
                      description="Evaluate an exported controller: eval.mode='stream' runs it "
                      "open loop on a held-out synthetic walk (phase, latent-channel estimates, "
-                     "command statistics, safety counters, tick times); 'closed_loop' runs the "
-                     "simulated closed-loop evaluation.")
-  p.add_argument("--controller", help="controller file (default OUT_DIR/NAME/controller.npz)")
+                     "command statistics, safety counters, tick times); 'closed_loop' drives the "
+                     "simulated amputee walkers (mpipjax.closed_loop) with the JAX twin of the "
+                     "exported controller built from --checkpoint.")
+  p.add_argument("--controller", help="controller file (stream mode; default "
+                 "OUT_DIR/NAME/controller.npz)")
+  p.add_argument("--checkpoint", help="checkpoint (closed-loop mode; default "
+                 "OUT_DIR/NAME/checkpoint)")
   p.add_argument("--out", help="result folder (default OUT_DIR/NAME/evaluation)")
   p.add_argument("--quiet", action="store_true", help="no progress lines")
   p.set_defaults(fn=cmd_evaluate)

@@ -56,8 +56,13 @@ class SimConfig:
     n_demos: number of demonstrations (strides).
     seed: random seed of the demonstrations.
     mean_length: mean stride length in samples (synthetic).
-    offset: half-range of the random control offsets of the training prosthesis.
+    offset: half-range of the random control offsets of the training prosthesis (rad for the
+      walker: its per-stride random offset).
     noise: sensor noise relative to each channel's peak (synthetic).
+    walker: committed reflex-walker set (mujoco; ``mpipjax/data/walker_<name>.json``).
+    walkers: walkers in parallel (mujoco).
+    duration: simulated seconds per walker (mujoco).
+    quasi_passive: amplitude of the training prosthesis' push-off offset curve, rad (mujoco).
   """
 
   backend: Literal["synthetic", "mujoco"] = "synthetic"
@@ -66,10 +71,27 @@ class SimConfig:
   mean_length: int = 100
   offset: float = 0.05
   noise: float = 0.01
+  walker: str = "amputee"
+  walkers: int = 8
+  duration: float = 30.0
+  quasi_passive: float = 0.1
 
   def __post_init__(self):
-    _positive(self, "n_demos", "mean_length")
-    _nonnegative(self, "offset", "noise")
+    _positive(self, "n_demos", "mean_length", "walkers", "duration")
+    _nonnegative(self, "offset", "noise", "quasi_passive")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+  """Which demonstration channels `mpipjax train` fits.
+
+  Attributes:
+    channels: channel names to keep, in this order (empty: every channel of the file). Names
+      the file lacks but `mpipjax.table1.ip_demonstrations` derives (``muscle_groups_r``) are
+      derived.
+  """
+
+  channels: tuple[str, ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,6 +237,10 @@ class EvalConfig:
     dropout: probability that an observed channel is missing at a tick.
     nan_rate: probability that an observed value is NaN at a tick (a sensor glitch).
     observed: channels the device reads; empty means the model's "observed" group.
+    walker: closed loop: the committed reflex-walker set (``mpipjax/data/walker_<name>.json``).
+    walkers: closed loop: walkers in parallel (perturbed starts from ``seed``).
+    duration: closed loop: simulated seconds per walker.
+    prosthesis_every: closed loop: a prosthesis tick every this many walker steps (10 ms).
   """
 
   mode: Literal["stream", "closed_loop"] = "stream"
@@ -226,9 +252,13 @@ class EvalConfig:
   dropout: float = 0.0
   nan_rate: float = 0.0
   observed: tuple[str, ...] = ()
+  walker: str = "amputee"
+  walkers: int = 4
+  duration: float = 10.0
+  prosthesis_every: int = 2
 
   def __post_init__(self):
-    _positive(self, "n_cycles", "length")
+    _positive(self, "n_cycles", "length", "walkers", "duration", "prosthesis_every")
     _nonnegative(self, "noise")
     for name in ("dropout", "nan_rate"):
       v = getattr(self, name)
@@ -276,6 +306,7 @@ class Config:
     seed: global seed.
     x64: run JAX in float64 (the device runtime always computes in float64).
     sim: demonstrations.
+    data: which demonstration channels are fitted.
     fit: IP fit (with `[fit.basis]`).
     filter: EnBIP filter.
     mpc: model-predictive control (see `mpipjax.mpc`).
@@ -289,6 +320,7 @@ class Config:
   seed: int = 0
   x64: bool = True
   sim: SimConfig = SimConfig()
+  data: DataConfig = DataConfig()
   fit: FitConfig = FitConfig()
   filter: FilterSection = FilterSection()
   mpc: MPCSection = MPCSection()

@@ -415,8 +415,8 @@ class Controller:
         command = self._ip_command(x)
         if not np.isfinite(command).all():
           command = self._mean_command(self.phase)
-    clipped = np.clip(command, self.command_lo, self.command_hi)
-    if not np.array_equal(clipped, command):
+    clipped = _clip(command, self.command_lo, self.command_hi)
+    if (clipped != command).any():
       self.counters["commands_clipped"] += 1
     if not np.isfinite(clipped).all():  # unreachable unless the file's bounds are broken
       clipped = np.where(np.isfinite(clipped), clipped, self.command_lo)
@@ -620,7 +620,7 @@ class Controller:
     fhi = f * hi.reshape(v_best.shape)
     self.last_control_weights = v[best]
     self.last_cost = float(costs[best])
-    return np.clip(command, np.minimum(flo, fhi).sum(-1), np.maximum(flo, fhi).sum(-1))
+    return _clip(command, np.minimum(flo, fhi).sum(-1), np.maximum(flo, fhi).sum(-1))
 
   def _iterate(self, v, h, g):
     """Fixed-iteration projected gradient (optax Adam / SGD, then projection_box), all K at once.
