@@ -299,6 +299,12 @@ def test_corrupted_files_are_refused_with_the_reason(tmp_path):
   _rewrite(path, tmp_path / "json.npz", raw_header=b"{not json")
   with pytest.raises(ControllerFileError, match="not valid JSON"):
     Controller.load(tmp_path / "json.npz")
+  # A consistent file (checksums recomputed) with settings this runtime does not implement.
+  header, arrays = runtime.read(path)
+  header["mpc"]["optimizer"] = "lion"
+  runtime.write(tmp_path / "lion.npz", header, arrays)
+  with pytest.raises(ControllerFileError, match="inconsistent controller file.*optimizer 'lion'"):
+    Controller.load(tmp_path / "lion.npz")
   (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 definitely not a controller")
   with pytest.raises(ControllerFileError, match="unreadable or corrupt"):
     Controller.load(tmp_path / "junk.npz")

@@ -157,7 +157,6 @@ class _Basis:
       self._mid_index = self._mid_index.reshape(mid.shape)
       self._gram_scale = np.exp(-((c[:, None] - c[None, :]) ** 2) / (4 * h**2)) * h \
           * math.sqrt(math.pi) / 2
-      self._two_pi_c = None
     if kind == "polynomial":
       k = np.arange(2 * self.n - 1)
       self._hankel = np.arange(self.n)[:, None] + np.arange(self.n)[None, :]
@@ -215,9 +214,16 @@ class Controller:
 
   Attributes:
     header: the file's JSON header (channels, units, rates, bounds, settings).
+    names, groups, units: every model channel.
     observed: names of the channels `step` reads, in order.
     control: names of the control channels `step` returns, in order.
-    counters: event counts since construction (`reset` keeps them; `reset_counters` clears).
+    command_lo, command_hi: `(C,)` the trained command range every command is clipped to.
+    ensemble: `(E, 2 + W)` the filter state `[phase, phase velocity, weights]` per member.
+    phase: the members' circular-mean phase after the last tick.
+    last_command: `(C,)` the last command returned.
+    counters: event counts since construction (`reset` keeps them; `reset_counters` clears):
+      steps, unobserved_nonfinite / unobserved_gated (sensor values ignored), filter_resets,
+      mpc_fallbacks, commands_clipped.
   """
 
   def __init__(self, header: dict, arrays: dict):
@@ -252,7 +258,12 @@ class Controller:
     self.observe_command = bool(header["filter"].get("observe_command", False))
     e, s = self.initial_ensemble.shape
     self.n_members, self.n_state = e, s
-    self._sqrt_noise_ratio = None
+    if s != 2 + self.n_channels * self.n_basis or self.prior_weights.shape != (e, s - 2):
+      raise ValueError(f"initial_ensemble {self.initial_ensemble.shape} / prior_weights "
+                       f"{self.prior_weights.shape} do not fit {self.n_channels} channels x "
+                       f"{self.n_basis} basis functions")
+    if self.basis.kind not in ("gaussian", "vonmises", "polynomial"):
+      raise ValueError(f"basis_kind {self.basis.kind!r} is unknown to this runtime")
     self.counters = dict.fromkeys(COUNTERS, 0)
     self._setup_mpc()
     self.reset()
@@ -443,6 +454,10 @@ class Controller:
     a, m = self._a, self.header["mpc"]
     b = self.n_basis
     self.prediction_form = m["prediction"]
+    if self.prediction_form not in ("conditional", "paper"):
+      raise ValueError(f"mpc.prediction {self.prediction_form!r} is unknown to this runtime")
+    if m["optimizer"] not in ("adam", "sgd"):
+      raise ValueError(f"mpc.optimizer {m['optimizer']!r}: this runtime implements adam, sgd")
     self.n_candidates = int(m["n_candidates"])
     self.iterations = int(m["iterations"])
     self.optimizer = m["optimizer"]
