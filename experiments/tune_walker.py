@@ -327,46 +327,40 @@ def main(argv=None):
 
 # ---- evaluation against the issue's bars -----------------------------------------------------
 class GaitRecorder:
-  """Per-walker heel strikes, toe-offs and foot positions of both legs, from walker sensors."""
+  """Per-walker foot loads and foot positions of both legs at every control step; heel strikes
+  (load > 0.1 BW held for 0.1 s, >= 0.3 s apart: no toe taps or chatter) and toe-offs after."""
 
-  def __init__(self, tm: C.TuningModel, n: int):
-    self.idx = tm.sensors
-    self.n = n
-    self.prev = None
-    self.min_stride = 0.3
-    self.hs = [[[] for _ in range(n)] for _ in range(2)]   # (time, foot_x[this], foot_x[other])
-    self.to = [[[] for _ in range(n)] for _ in range(2)]
+  def __init__(self, tm: C.TuningModel, n: int, control_dt: float):
+    self.idx, self.n, self.dt = tm.sensors, n, control_dt
+    self.load, self.fx = [], []
 
   def __call__(self, t, sd, state, ctrl, alive):
     idx = self.idx
-    load = np.stack([(sd[:, idx.heel[i]] + sd[:, idx.toe[i]]) / idx.total_weight for i in range(2)], 1)
-    contact = load > W.CONTACT_LOAD
-    fx = np.stack([sd[:, idx.foot_x[i]] for i in range(2)], 1)
-    if self.prev is not None:
-      for i in range(2):
-        for w in np.nonzero(contact[:, i] & ~self.prev[:, i] & alive)[0]:
-          if self.hs[i][w] and t - self.hs[i][w][-1][0] < self.min_stride:
-            continue  # contact chatter, not a new step
-          self.hs[i][w].append((t, fx[w, i], fx[w, 1 - i]))
-        for w in np.nonzero(~contact[:, i] & self.prev[:, i] & alive)[0]:
-          self.to[i][w].append(t)
-    self.prev = contact
+    self.load.append(np.stack([(sd[:, idx.heel[i]] + sd[:, idx.toe[i]]) / idx.total_weight
+                               for i in range(2)], 1))
+    self.fx.append(np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1))  # heel sphere x
 
-  def metrics(self, w: int, skip: int = 3):
-    """Stride time per leg, stance fraction per leg, step lengths per leg for walker w."""
+  def strikes(self, w: int, leg: int, t_alive: float) -> np.ndarray:
+    from mpipjax.sim import demos as D
+    load = np.array(self.load)[:int(t_alive / self.dt), w, leg]
+    return D.heel_strikes(load, hold=int(round(0.1 / self.dt)), min_gap=int(round(0.3 / self.dt)))
+
+  def metrics(self, w: int, t_alive: float, skip: int = 3):
+    """Stride time, stance fraction and step length per leg for walker w."""
+    load = np.array(self.load)[:, w]
+    fx = np.array(self.fx)[:, w]
     out = {}
     for i in range(2):
-      hs = np.array([h[0] for h in self.hs[i][w]])[skip:]
-      to = np.array(self.to[i][w])
-      stride = np.diff(hs)
+      hs = self.strikes(w, i, t_alive)[skip:]
+      on = load[:, i] > W.CONTACT_LOAD
       stance = []
       for a, b in zip(hs[:-1], hs[1:]):
-        t_off = to[(to > a) & (to < b)]
-        if len(t_off):
-          stance.append((t_off[0] - a) / (b - a))
-      out[f"stride_{i}"] = stride
+        off = np.nonzero(~on[a:b])[0]
+        if len(off):
+          stance.append(off[0] / (b - a))
+      out[f"stride_{i}"] = np.diff(hs) * self.dt
       out[f"stance_{i}"] = np.array(stance)
-      out[f"step_{i}"] = np.array([h[1] - h[2] for h in self.hs[i][w]])[skip:]
+      out[f"step_{i}"] = fx[hs, i] - fx[hs, 1 - i]
     return out
 
 
@@ -379,15 +373,14 @@ def evaluate_bar(tm: C.TuningModel, params: W.WalkerParams, n: int, strides: int
   batched = W.WalkerParams(np.broadcast_to(np.asarray(params.reflex), (n, 2, W.N_REFLEX)),
                            np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)))
   runner = C.BatchRunner(tm, C.RolloutConfig(duration=duration, control_dt=control_dt), nthread=threads)
-  rec = GaitRecorder(tm, n)
+  rec = GaitRecorder(tm, n, control_dt)
   t0 = time.time()
   r = runner.run(batched, states, offsets=offsets, on_step=rec)
   wall = time.time() - t0
   leg = tm.spring_side if tm.spring_side >= 0 else 0
-  n_strides = np.array([max(len(rec.hs[leg][w]) - 1, 0) for w in range(n)])
-  walked = (n_strides >= strides) | ((~r.fell) & (n_strides >= strides))
+  n_strides = np.array([max(len(rec.strikes(w, leg, r.time_alive[w])) - 1, 0) for w in range(n)])
   walked_ok = n_strides >= strides
-  ms = [rec.metrics(w) for w in range(n)]
+  ms = [rec.metrics(w, r.time_alive[w]) for w in range(n)]
   cat = lambda k: np.concatenate([m[k] for m in ms if len(m[k])]) if any(len(m[k]) for m in ms) else np.zeros(0)
   speed = r.distance / np.maximum(r.time_alive, 1e-3)
   step_p, step_o = cat(f"step_{leg}"), cat(f"step_{1 - leg}")
@@ -420,10 +413,11 @@ def evaluate_bar(tm: C.TuningModel, params: W.WalkerParams, n: int, strides: int
       ch, chans = D.channel_samples(tm, rk.log["state"][w, :T], rk.log["ctrl"][w, :T])
       names = [c[0] for c in chans]
       kr = np.stack([ch[:, names.index(f"knee_reaction_vertical_{s}")] for s in M.SIDES], 1)
-      strikes = []
-      for t in rk.strike_times[w]:
-        if not strikes or t - strikes[-1] * control_dt >= 0.3:  # debounce contact chatter
-          strikes.append(int(round(t / control_dt)))
+      idx = tm.sensors
+      load = (rk.log["sensordata"][w, :T, idx.heel[leg]] + rk.log["sensordata"][w, :T, idx.toe[leg]]
+              ) / idx.total_weight
+      strikes = list(D.heel_strikes(load, hold=int(round(0.1 / control_dt)),
+                                    min_gap=int(round(0.3 / control_dt))))
       for a, b in zip(strikes[1:-1], strikes[2:]):
         for s in range(2):
           peaks[s].append(kr[a:b, s].max() / bw)

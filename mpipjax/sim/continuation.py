@@ -52,6 +52,7 @@ class SensorIndex(NamedTuple):
   foot_vx: tuple
   heel: tuple
   toe: tuple
+  heel_x: tuple
   muscle: tuple  # per leg, per FORCE_FEEDBACK muscle: (adr, F_max) or (-1, 1)
   total_weight: float
 
@@ -81,6 +82,8 @@ def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> No
     foot = f"pros_foot_{side}" if side == pros else f"talus_{side}"
     sensor(f"ws_footpos_{side}", S.mjSENS_FRAMEPOS, O.mjOBJ_BODY, foot)
     sensor(f"ws_footvel_{side}", S.mjSENS_FRAMELINVEL, O.mjOBJ_BODY, foot)
+    # Heel sphere position: the common landmark for step lengths (metrics only).
+    sensor(f"ws_heelpos_{side}", S.mjSENS_FRAMEPOS, O.mjOBJ_GEOM, f"heel_{side}")
     for part in ("heel", "toe"):
       g = spec.geom(f"{part}_{side}")
       site = g.parent.add_site()
@@ -122,7 +125,8 @@ def sensor_index(model: mujoco.MjModel) -> SensorIndex:
       knee=legs("ws_pos_knee_angle_{}"), knee_vel=legs("ws_vel_knee_angle_{}"),
       ankle=legs("ws_pos_ankle_angle_{}"), ankle_vel=legs("ws_vel_ankle_angle_{}"),
       mtp=legs("ws_pos_mtp_angle_{}"), foot_x=legs("ws_footpos_{}"), foot_vx=legs("ws_footvel_{}"),
-      heel=legs("ws_touch_heel_{}"), toe=legs("ws_touch_toe_{}"), muscle=tuple(muscle),
+      heel=legs("ws_touch_heel_{}"), toe=legs("ws_touch_toe_{}"), heel_x=legs("ws_heelpos_{}"),
+      muscle=tuple(muscle),
       total_weight=float(np.sum(model.body_mass)) * GRAVITY)
 
 

@@ -103,18 +103,28 @@ def channel_samples(tm: C.TuningModel, states: np.ndarray, ctrls: np.ndarray) ->
   return np.asarray(out, np.float64), sensors_lib.channels(slay)
 
 
-def _stride_bounds(strike_times, t_end, cfg: SimulateConfig, control_dt: float):
-  """(start, stop) sample indices of clean strides from one walker's prosthetic heel strikes."""
-  strikes = []
-  for t in strike_times:
-    if not strikes or t - strikes[-1] >= 0.3:  # debounce contact chatter
-      strikes.append(t)
+def heel_strikes(load: np.ndarray, threshold: float = walker_lib.CONTACT_LOAD,
+                 hold: int = 10, min_gap: int = 30) -> np.ndarray:
+  """Sample indices where a foot's load (body weights) rises above ``threshold`` and stays
+  there for ``hold`` samples (a toe tap in swing is no strike), at least ``min_gap`` samples
+  after the previous strike."""
+  on = np.asarray(load) > threshold
+  out = []
+  for i in np.nonzero(on[1:] & ~on[:-1])[0] + 1:
+    if i + hold <= len(on) and on[i:i + hold].all() and (not out or i - out[-1] >= min_gap):
+      out.append(int(i))
+  return np.array(out, np.int64)
+
+
+def _stride_bounds(load, t_alive, cfg: SimulateConfig, control_dt: float):
+  """(start, stop) sample indices of clean strides from one walker's prosthetic-foot load."""
+  n_ok = int(t_alive / control_dt) - int(0.5 / control_dt)
+  strikes = heel_strikes(load[:max(n_ok, 0)], hold=int(round(0.1 / control_dt)),
+                         min_gap=int(round(0.3 / control_dt)))
   out = []
   for a, b in zip(strikes[cfg.skip_strides:], strikes[cfg.skip_strides + 1:]):
-    if b > t_end - 0.5:
-      break
-    if cfg.min_stride <= b - a <= cfg.max_stride:
-      out.append((int(round(a / control_dt)), int(round(b / control_dt))))
+    if cfg.min_stride <= (b - a) * control_dt <= cfg.max_stride:
+      out.append((int(a), int(b)))
   return out
 
 
@@ -147,7 +157,11 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
   trajs = []
   channels = None
   for w in range(n):
-    bounds = _stride_bounds(res.strike_times[w], res.time_alive[w], config, control_dt)
+    idx = tm.sensors
+    side = tm.spring_side
+    load = (res.log["sensordata"][w, :, idx.heel[side]] + res.log["sensordata"][w, :, idx.toe[side]]
+            ) / idx.total_weight
+    bounds = _stride_bounds(load, res.time_alive[w], config, control_dt)
     if not bounds:
       continue
     lo, hi = bounds[0][0], bounds[-1][1]
