@@ -115,7 +115,8 @@ class CostConfig:
       if v is not None and not (isinstance(v, str) and v):
         raise ValueError(f"{what}: expected a channel name or None, got {v!r}")
     if not np.isfinite(self.symmetry_shift):
-      raise ValueError(f"symmetry_shift: expected a finite phase shift, got {self.symmetry_shift!r}")
+      raise ValueError(f"symmetry_shift: expected a finite phase shift, got "
+                       f"{self.symmetry_shift!r}")
     terms = tuple(UserTerm(*t) for t in self.user_terms)
     seen = set(BUILTIN_TERMS)
     for t in terms:

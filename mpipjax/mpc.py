@@ -9,13 +9,19 @@ ridged (``shrunk_posterior``):
 
 with `sigma_ch^2` the mean diagonal of each weight's channel block. Why the prior blend (default
 `lam = 0.5`; `lam = 0` is the pure posterior): once the filter has seen a channel that reveals
-the control (the prosthesis ankle angle), the posterior's control variance collapses, and the
+the control (the prosthesis ankle angle), the posterior's control variance collapses and the
 regression `Sigma_xu Sigma_uu^{-1}` of the collapsed ensemble is fitted to residual noise. On the
-synthetic strides (knee force linear in the control, ``tests/test_mpc.py``) the pure posterior
-predicted ~500 N knee-force reductions whose true effect was ~40 N; with `lam >= 0.5` predicted
-and true effects agree within a few N (~130 N). The mean stays the posterior's. Split the weights into the
-control weights `u` (the configured control channels) and the rest `x`. The predicted weights of
-every non-control channel given candidate control weights `v` are (``predictive_map``)
+synthetic strides (knee force linear in the control; ``tests/test_mpc.py``) the knee-reduction
+optimum of the pure posterior promised -530 N where the true change was -80 N; with `lam = 0.5`
+it predicts -135 N for a true -138 N. The mean stays the posterior's. A limit no covariance
+choice removes: the box (per-weight min / max over the demonstrations) admits control *shapes*
+the demonstrations never varied, and along those the conditional extrapolates; with a
+control-change penalty the optimum moves partly along them and the prediction is optimistic
+(-100 N predicted for a true -33 N: the right direction, three times too large).
+
+Split the weights into the control weights `u` (the configured control channels) and the rest
+`x`. The predicted weights of every non-control channel given candidate control weights `v` are
+(``predictive_map``)
 
     "conditional" (default):  E[w_x | w_u = v] = mu_x + Sigma_xu Sigma_uu^{-1} (v - mu_u),
     "paper":                  w_x = Sigma_xu v,

@@ -239,12 +239,36 @@ def test_knee_reduction_lowers_and_increase_raises_the_command_and_predicted_kne
     knee_down = np.trapezoid(np.asarray(down.trajectories[:, KNEE]) ** 2, grid)
     knee_up = np.trapezoid(np.asarray(up.trajectories[:, KNEE]) ** 2, grid)
     print(f"start={start}: command down {float(down.command[0]):.4f} < IP {ip_command:.4f} < "
-          f"up {float(up.command[0]):.4f}; ∫knee² {knee_down:.4g} < {knee_ip:.4g} < {knee_up:.4g}")
+          f"up {float(up.command[0]):.4f}; ∫knee² {knee_down:.4g} < {knee_ip:.4g} < "
+          f"{knee_up:.4g}")
     assert float(down.command[0]) < ip_command - 1e-3 < float(up.command[0]) - 2e-3
     assert knee_down < 0.95 * knee_ip and knee_up > 1.05 * knee_ip
     # The mean control over the horizon moves the same way (not only at the current phase).
     assert np.mean(down.trajectories[:, CONTROL]) < np.mean(ip[:, CONTROL]) < \
         np.mean(up.trajectories[:, CONTROL])
+    # Against the synthetic world's truth, d knee / d u = profiles(u = 1) - profiles(u = 0)
+    # (linear): the knee force really drops. With the knee term alone the optimum is the box
+    # edge along the demonstrated (constant-offset) direction and the predicted change matches
+    # the true one; the pure posterior (prior_blend = 0) over-promises several times (the
+    # reason for the default blend; see mpc.py).
+    at = lambda u: synthetic.profiles(np.asarray(grid), np.ones(4), u)[:, KNEE]
+    slope = at(1.0) - at(0.0)
+
+    def change(r):
+      predicted = np.mean(np.asarray(r.trajectories[:, KNEE]) - ip[:, KNEE])
+      true = np.mean(slope * (np.asarray(r.trajectories[:, CONTROL]) - ip[:, CONTROL]))
+      return predicted, true
+
+    knee_only = {lam: solve(state, mpc.default_params(model, cfg, {"knee_force_reduction": 1.0},
+                                                      prior_blend=lam), jax.random.PRNGKey(0))
+                 for lam in (0.5, 0.0)}
+    (p_d, t_d), (p_b, t_b), (p_p, t_p) = change(down), change(knee_only[0.5]), \
+        change(knee_only[0.0])
+    print(f"  knee change predicted / true (N): with control change {p_d:.0f} / {t_d:.0f}; "
+          f"knee only {p_b:.0f} / {t_b:.0f}; pure posterior {p_p:.0f} / {t_p:.0f}")
+    assert t_d < -10 and t_b < -50
+    assert abs(p_b - t_b) < 0.15 * abs(t_b)
+    assert abs(p_p) > 3 * abs(t_p)
     # The control channel of the predicted trajectories is the command at the first phase.
     np.testing.assert_allclose(down.trajectories[0, CONTROL], down.command[0], rtol=1e-5)
     # Knee-force increase is concave: its optimum sits on the box.
