@@ -101,6 +101,22 @@ def test_reactive_ip_command_is_the_forecast_control_mean_and_respects_the_contr
   assert abs(float(infos.phase[-1]) - float(info.phase)) < 0.03
 
 
+def test_observe_command_feeds_the_last_command_to_the_filter():
+  model = _model()
+  obs, mask, _, _ = _stream(40)
+  fcfg = enkf.FilterConfig(update="sqrt")
+  runs = {}
+  for flag in (False, True):
+    c = ctl.reactive_ip(model, fcfg, config=ctl.ControllerConfig(observe_command=flag))
+    runs[flag] = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
+  (s0, c0, _), (s1, c1, _) = runs[False], runs[True]
+  # Observing its own command changes the filter and pins the control channel.
+  assert not np.allclose(s0.filter.ensemble, s1.filter.ensemble)
+  spread = lambda st: float(np.std(np.asarray(st.filter.weights)[:, 48:56]))
+  assert spread(s1) < spread(s0)  # the control weights are observed, hence less uncertain
+  assert np.all(np.isfinite(np.asarray(c1)))
+
+
 def test_impedance_fsm_walks_through_its_four_states_and_holds_on_missing_load():
   model = _model()
   obs, mask, _, _ = _stream(200)
