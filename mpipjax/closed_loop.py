@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 
 from mpipjax import enkf
+from mpipjax.biomech import events as events_lib
 from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.controllers import Controller, FilterControllerState
 from mpipjax.primitives import IPModel
@@ -242,15 +243,23 @@ class _ControllerPolicy:
     return self.command
 
 
-def _stride_windows(strike_times, t_alive, config: ClosedLoopConfig, dt: float, n_samples: int):
-  cfg = demos_lib.SimulateConfig(skip_strides=config.skip_strides, min_stride=config.min_stride,
-                                 max_stride=config.max_stride)
-  bounds = demos_lib._stride_bounds(strike_times, t_alive, cfg, dt)
-  bounds = [(a, b) for a, b in bounds if b < n_samples][: config.max_strides]
+def _stride_windows(foot_force, t_alive, config: ClosedLoopConfig, dt: float, body_weight: float):
+  """Fixed-size stride windows of one walker: prosthetic heel strike to the next.
+
+  Heel strikes come from :func:`mpipjax.biomech.events.detect` on the prosthetic foot's normal
+  force (on above 0.1 body weight, off below 0.05, stance and swing at least 0.1 s). The first
+  ``skip_strides`` strides, strides outside ``[min_stride, max_stride]`` s and strides ending
+  within 0.5 s of a fall are not counted.
+  """
+  n_ok = int(t_alive / dt) - (int(0.5 / dt) if t_alive < config.duration else 0)
+  ev = events_lib.detect(np.asarray(foot_force[:max(n_ok, 0)]), 0.1 * body_weight,
+                         0.05 * body_weight, int(round(0.1 / dt)), int(round(0.1 / dt)))
+  hs = events_lib.event_indices(ev.heel_strike)
+  hs = hs[hs > 0]  # a stance at t = 0 is no heel strike
+  bounds = [(int(a), int(b)) for a, b in zip(hs[config.skip_strides:], hs[config.skip_strides + 1:])
+            if config.min_stride <= (b - a) * dt <= config.max_stride][: config.max_strides]
   s = config.max_strides
-  start = np.zeros(s, np.int32)
-  stop = np.zeros(s, np.int32)
-  valid = np.zeros(s, bool)
+  start, stop, valid = np.zeros(s, np.int32), np.zeros(s, np.int32), np.zeros(s, bool)
   for k, (a, b) in enumerate(bounds):
     start[k], stop[k], valid[k] = a, b, True
   return start, stop, valid
@@ -298,8 +307,22 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
   n, t_len = states.shape[:2]
   values = reader.all(states.reshape(n * t_len, -1), ctrls.reshape(n * t_len, -1))
   values = values.reshape(n, t_len, -1)
-  windows = [_stride_windows(res.strike_times[w], res.time_alive[w], config, walkers.control_dt,
-                             t_len) for w in range(n)]
+  # A fallen walker's samples from its fall on (a frozen, possibly non-finite state) hold the
+  # last sample before the fall: no stride is counted there, and no NaN reaches any metric.
+  for w in range(n):
+    if res.fell[w]:
+      k = int(np.clip(np.floor(res.time_alive[w] / walkers.control_dt) - 1, 1, t_len))
+      good = np.isfinite(values[w, :k]).all(axis=1)
+      last = int(np.nonzero(good)[0][-1]) if good.any() else 0
+      values[w, last + 1:] = values[w, last]
+  values = np.where(np.isfinite(values), values, 0.0)
+  names = list(reader.names)
+  side = "l" if walkers.tm.model_config.prosthesis_side == "l" else "r"
+  foot = values[:, :, names.index(f"heel_force_{side}")] + values[:, :, names.index(
+      f"toe_force_{side}")]
+  weight = float(walkers.tm.sensors.total_weight)
+  windows = [_stride_windows(foot[w], res.time_alive[w], config, walkers.control_dt, weight)
+             for w in range(n)]
   strides = metrics_lib.StrideWindows(*(np.stack([w[i] for w in windows]) for i in range(3)))
   commands = np.stack(policy.commands, 1)[:, :t_len]
   forecasts, velocity = {}, np.full((n, t_len), np.nan)

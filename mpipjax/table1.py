@@ -481,10 +481,12 @@ def figure_candidates(cfg, model, run_tuple):
   every = cfg.eval.prosthesis_every
   obs_idx = [list(names).index(n) if g == "observed" else -1
              for n, g in zip(model.layout.names, model.layout.groups)]
-  strides = np.asarray(r.strides.start[0])[np.asarray(r.strides.valid[0])]
-  if len(strides) < 2:
+  valid = np.asarray(r.strides.valid[0])
+  if not valid.any():
+    _progress("fig4 skipped: walker 0 has no counted stride")
     return
-  t_end = int(strides[1] + 0.15 * (strides[1] - strides[0]))  # early stance of a stride
+  a, b = int(np.asarray(r.strides.start[0])[valid][0]), int(np.asarray(r.strides.stop[0])[valid][0])
+  t_end = int(a + 0.15 * (b - a))  # early stance of the first counted stride
   seq = values[0, :t_end:every]
   obs = np.stack([seq[:, i] if i >= 0 else np.full(len(seq), np.nan) for i in obs_idx], 1)
   mcfg, mparams = mpc_setup(model, cfg, "mpip_knee")
