@@ -231,6 +231,15 @@ def stride_integral(values, names, channel, strides, dt, positive=True):
       col, jax.tree.map(jnp.asarray, strides)))
 
 
+def stride_mean(signal, strides, dt):
+  """Per-stride time average of a (n, T) signal."""
+  s = jnp.asarray(signal)
+  integral = jax.vmap(lambda x, w: metrics_lib.stride_integral(x, w, dt))(
+      s, jax.tree.map(jnp.asarray, strides))
+  duration = (np.asarray(strides.stop) - np.asarray(strides.start)) * dt
+  return np.where(np.asarray(strides.valid), np.asarray(integral) / np.maximum(duration, dt), 0.0)
+
+
 def lyapunov(runs: dict, n_strides: np.ndarray) -> dict:
   """Per controller: per-walker exponent (1/stride) on the same number of strides per walker."""
   cfg = stability.LyapunovConfig()
@@ -316,6 +325,7 @@ COLUMNS = (
     ("muscle_impulse_r", "Muscle impulse r, six groups (N·s)"),
     ("prosthetic_torque_impulse", "Prosthetic impulse (N·m·s)"),
     ("prosthetic_grf_impulse", "Prosthetic foot GRF impulse (N·s)"),
+    ("offset_command", "Offset command, stride mean (rad)"),
     ("walking_speed", "Speed (m/s)"),
     ("step_length_symmetry", "Step-length SI"),
     ("stance_time_symmetry", "Stance-time SI"),
@@ -335,6 +345,7 @@ def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
         "knee_cost_impulse": stride_integral(values, names, knee, r.strides, r.dt),
         "knee_contact_impulse_l": stride_integral(values, names, "knee_contact_vertical_l",
                                                   r.strides, r.dt),
+        "offset_command": stride_mean(r.commands, r.strides, r.dt),
     }
   for name in runs:
     m = metrics[name]
