@@ -31,6 +31,20 @@ def _stream(n=150, offset=0.02):
   return np.where(mask, obs, np.nan)[:n], mask[:n], obs[:n], phase[:n]
 
 
+@functools.lru_cache(maxsize=None)
+def _run(name: str, observe_command: bool = False):
+  """One jitted `controllers.run` per controller, shared by the tests (fewer compiles)."""
+  model = _model()
+  fcfg = enkf.FilterConfig(update="sqrt")
+  c = {
+      "passive": lambda: ctl.passive(model.layout, 0.5, model=model),  # more than allowed
+      "reactive_ip": lambda: ctl.reactive_ip(
+          model, fcfg, config=ctl.ControllerConfig(observe_command=observe_command)),
+      "impedance": lambda: ctl.impedance(model.layout, model=model),
+  }[name]()
+  return jax.jit(lambda k, o, m: ctl.run(c, k, o, m))
+
+
 def _check_commands(cmds, lo, hi):
   cmds = np.asarray(cmds)
   assert cmds.ndim == 2 and cmds.shape[1] == 1
@@ -43,14 +57,9 @@ def test_every_controller_runs_under_jit_and_scan_within_bounds():
   obs, mask, truth, _ = _stream()
   lo, hi = ctl.command_bounds(model, (CONTROL,))
   fcfg = enkf.FilterConfig(update="sqrt")
-  controllers = {
-      "passive": ctl.passive(model.layout, 0.5, model=model),  # asks for more than allowed
-      "reactive_ip": ctl.reactive_ip(model, fcfg),
-      "impedance": ctl.impedance(model.layout, model=model),
-  }
   out = {}
-  for name, c in controllers.items():
-    _, cmds, info = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
+  for name in ("passive", "reactive_ip", "impedance"):
+    _, cmds, info = _run(name)(jax.random.PRNGKey(0), obs, mask)
     _check_commands(cmds, lo, hi)
     assert info.raw_command.shape == cmds.shape and info.clipped.shape == (len(obs),)
     out[name] = (np.asarray(cmds), info)
@@ -95,20 +104,14 @@ def test_reactive_ip_command_is_the_forecast_control_mean_and_respects_the_contr
   err = (float(info.phase) - phase[118] + 0.5) % 1 - 0.5
   assert abs(err) < 0.03, err
   # The same walk at 100 Hz with dt_steps = 1 ends at the same phase.
-  c1 = ctl.reactive_ip(model, fcfg)
-  _, _, infos = jax.jit(lambda k, o, m: ctl.run(c1, k, o, m))(jax.random.PRNGKey(0), obs[:119],
-                                                               mask[:119])
-  assert abs(float(infos.phase[-1]) - float(info.phase)) < 0.03
+  _, _, infos = _run("reactive_ip")(jax.random.PRNGKey(0), obs, mask)
+  assert abs(float(infos.phase[118]) - float(info.phase)) < 0.03
 
 
 def test_observe_command_feeds_the_last_command_to_the_filter():
-  model = _model()
-  obs, mask, _, _ = _stream(40)
-  fcfg = enkf.FilterConfig(update="sqrt")
-  runs = {}
-  for flag in (False, True):
-    c = ctl.reactive_ip(model, fcfg, config=ctl.ControllerConfig(observe_command=flag))
-    runs[flag] = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
+  obs, mask, _, _ = _stream()
+  runs = {flag: _run("reactive_ip", flag)(jax.random.PRNGKey(0), obs, mask)
+          for flag in (False, True)}
   (s0, c0, _), (s1, c1, _) = runs[False], runs[True]
   # Observing its own command changes the filter and pins the control channel.
   assert not np.allclose(s0.filter.ensemble, s1.filter.ensemble)
@@ -119,10 +122,10 @@ def test_observe_command_feeds_the_last_command_to_the_filter():
 
 def test_impedance_fsm_walks_through_its_four_states_and_holds_on_missing_load():
   model = _model()
-  obs, mask, _, _ = _stream(200)
+  obs, mask, _, _ = _stream()
   params = ctl.default_impedance_params(body_weight=700.0)
   c = ctl.impedance(model.layout, params=params, model=model)
-  _, cmds, info = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
+  _, cmds, info = _run("impedance")(jax.random.PRNGKey(0), obs, mask)  # the same defaults
   states = np.asarray(info.status)
   changes = states[np.flatnonzero(np.diff(states)) + 1]
   print("FSM state sequence:", changes)
