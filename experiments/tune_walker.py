@@ -407,22 +407,26 @@ def evaluate_bar(tm: C.TuningModel, params: W.WalkerParams, n: int, strides: int
     rk = runner_k.run(sub, states[:k], offsets=offsets, log=True)
     from mpipjax.sim import demos as D
     bw = tm.sensors.total_weight
-    peaks = {0: [], 1: []}
+    peaks = {0: [], 1: [], 2: [], 3: []}
     for w in range(k):
       T = int(rk.time_alive[w] / control_dt)
       ch, chans = D.channel_samples(tm, rk.log["state"][w, :T], rk.log["ctrl"][w, :T])
       names = [c[0] for c in chans]
-      kr = np.stack([ch[:, names.index(f"knee_reaction_vertical_{s}")] for s in M.SIDES], 1)
+      kr = np.stack([ch[:, names.index(f"knee_reaction_vertical_{s}")] for s in M.SIDES] +
+                    [ch[:, names.index(f"knee_contact_vertical_{s}")] for s in M.SIDES], 1)
       idx = tm.sensors
       load = (rk.log["sensordata"][w, :T, idx.heel[leg]] + rk.log["sensordata"][w, :T, idx.toe[leg]]
               ) / idx.total_weight
       strikes = list(D.heel_strikes(load, hold=int(round(0.1 / control_dt)),
                                     min_gap=int(round(0.3 / control_dt))))
       for a, b in zip(strikes[1:-1], strikes[2:]):
-        for s in range(2):
+        for s in range(4):
           peaks[s].append(kr[a:b, s].max() / bw)
     res["knee_reaction_peak_bw"] = [float(np.mean(peaks[0])) if peaks[0] else None,
                                     float(np.mean(peaks[1])) if peaks[1] else None]
+    res["knee_contact_peak_bw"] = [float(np.mean(peaks[2])) if peaks[2] else None,
+                                   float(np.mean(peaks[3])) if peaks[3] else None]
+    res["knee_peak_strides"] = len(peaks[0])
     res["knee_reaction_legs"] = "[r, l]"
   return res
 
