@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpipjax import checkpoint, enkf, mpc
+from mpipjax import checkpoint, enkf, mpc, parallel
 from mpipjax import config as config_lib
 from mpipjax.basis import BasisConfig
 from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION, CostConfig
@@ -160,7 +160,7 @@ def _test_arrays(model: IPModel, strides: Sequence[np.ndarray], observe_fraction
   return obs, mask, true_phase, truth
 
 
-def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced):
+def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced, mesh=None):
   """All traced settings of one shape group: `(len(traced), n_metrics)` results."""
   n_basis, width_scale, ensemble_size, every = group
   n = len(demos)
@@ -215,12 +215,13 @@ def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced):
     return (phase_err, err.T, res.cost / jnp.maximum(ip_cost, 1e-12),
             jnp.abs(res.command[0] - ip_cmd[0]))
 
-  batch = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0)),
-                           in_axes=(0, None, None, None, None, None)))
+  # Traced settings are the batch: split over every visible device (parallel.sharded_vmap).
+  per_setting = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))
+  batch = parallel.sharded_vmap(per_setting, mesh, in_axes=(0, None, None, None, None, None))
   settings = jnp.asarray(np.array(traced, dtype=np.float64), model.weight_mean.dtype)
   keys = jax.random.split(jax.random.PRNGKey(0), obs.shape[0])
-  pe, err, rel, dcmd = batch(settings.T.reshape(len(TRACED_KEYS), -1).T, jnp.asarray(obs),
-                             jnp.asarray(mask), jnp.asarray(true_phase), jnp.asarray(truth), keys)
+  pe, err, rel, dcmd = batch(settings, jnp.asarray(obs), jnp.asarray(mask),
+                             jnp.asarray(true_phase), jnp.asarray(truth), keys)
   err = np.asarray(err)  # (S, N, L, A)
   rows = [np.nanmean(np.asarray(pe), axis=1)]
   for j in range(len(latent)):
