@@ -283,12 +283,10 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None) -> dict:
   _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
   model = fit(ipd, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis),
                              noise_factor=cfg.ip.noise_factor, shrinkage=cfg.ip.shrinkage))
-  walkers = closed_loop.make_walkers(closed_loop.ClosedLoopConfig(
-      walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
-      prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads))
   cl_cfg = closed_loop.ClosedLoopConfig(
       walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
       prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads)
+  walkers = closed_loop.make_walkers(cl_cfg)
   control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
   ctrls = build_controllers(model, cfg, control_rate, walkers.tm.sensors.total_weight)
   latent = [c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
@@ -424,7 +422,6 @@ def write_tables(cfg, rows, vs_ip, correlation):
       cells.append(c)
       d = s.difference
       csv.append(",".join(str(x) for x in [row["controller"], key, s.mean, s.sd, s.n,
-                                           *(d[:2] if False else ()),
                                            d.mean if d else "", d.ci_low if d else "",
                                            d.ci_high if d else "", d.percent if d else ""]))
     csv.append(f"{row['controller']},lds,{row['lds'].mean},{row['lds'].sd},{row['lds'].n},,,,")
