@@ -418,7 +418,8 @@ def write_tables(cfg, rows, vs_ip, correlation):
       c = _cell(s)
       if s.difference is not None and s.available:
         d = s.difference
-        c += f"<br>Δ {d.mean:.3g} [{d.ci_low:.3g}, {d.ci_high:.3g}] ({d.percent:+.1f}%)"
+        pct = f" ({d.percent:+.1f}%)" if math.isfinite(d.percent) else ""  # baseline mean 0
+        c += f"<br>Δ {d.mean:.3g} [{d.ci_low:.3g}, {d.ci_high:.3g}]{pct}"
       cells.append(c)
       d = s.difference
       csv.append(",".join(str(x) for x in [row["controller"], key, s.mean, s.sd, s.n,
