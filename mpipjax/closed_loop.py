@@ -17,7 +17,6 @@ config, so strides can be paired across controllers.
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 from typing import NamedTuple, Sequence
 
@@ -285,24 +284,15 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
   runner = C.BatchRunner(walkers.tm, C.RolloutConfig(duration=config.duration,
                                                      control_dt=walkers.control_dt),
                          nthread=config.threads)
-  steps = int(round(config.duration / walkers.control_dt))
   t0 = time.perf_counter()
-  last = [t0]
+  show = C.progress_printer(name, config.duration) if progress else None
 
   def on_step(t, sd, state, ctrl, alive):
     policy.observe(t, sd, state, ctrl, alive)
-    now = time.perf_counter()
-    if progress and (now - last[0] > 5.0 or t >= config.duration - 1e-9):
-      last[0] = now
-      k = int(round(t / walkers.control_dt))
-      bar = "#" * int(30 * k / steps)
-      print(f"\r  {name:<22s} [{bar:<30s}] {t:5.1f}/{config.duration:.0f} s sim, "
-            f"{int(alive.sum())}/{len(alive)} walking, {now - t0:5.0f} s", end="",
-            file=sys.stderr, flush=True)
+    if show is not None:
+      show(t, sd, state, ctrl, alive)
 
   res = runner.run(walkers.params, walkers.states, offsets=policy, log=True, on_step=on_step)
-  if progress:
-    print(file=sys.stderr)
   states, ctrls = res.log["state"], res.log["ctrl"]  # (n, T, nstate), (n, T, nu)
   n, t_len = states.shape[:2]
   values = reader.all(states.reshape(n * t_len, -1), ctrls.reshape(n * t_len, -1))

@@ -467,3 +467,25 @@ class StrideOffsetPolicy:
     phi = self.phase(t)
     curve = -np.exp(-((phi - 0.5) / 0.07) ** 2)
     return np.clip(self.qp * curve + self.r, *self.bounds)
+
+
+def progress_printer(label: str, duration: float, every_s: float = 5.0):
+  """An ``on_step`` callback for :meth:`BatchRunner.run` that prints a progress bar to stderr
+  every ``every_s`` wall seconds (and at the end): simulated time and walkers still walking."""
+  import sys
+  t0 = time.perf_counter()
+  last = [t0]
+
+  def on_step(t, sd, state, ctrl, alive):
+    now = time.perf_counter()
+    done = t >= duration - 1e-9
+    if now - last[0] > every_s or done:
+      last[0] = now
+      bar = "#" * int(30 * min(t / duration, 1.0))
+      print(f"\r  {label:<22s} [{bar:<30s}] {t:5.1f}/{duration:.0f} s sim, "
+            f"{int(np.sum(alive))}/{len(alive)} walking, {now - t0:5.0f} s", end="",
+            file=sys.stderr, flush=True)
+      if done:
+        print(file=sys.stderr)
+
+  return on_step

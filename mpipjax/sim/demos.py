@@ -153,7 +153,8 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
                                 seed=config.seed + 1)
   runner = C.BatchRunner(tm, C.RolloutConfig(duration=config.duration, control_dt=control_dt),
                          nthread=config.threads)
-  res = runner.run(batched, states, offsets=policy, log=True)
+  res = runner.run(batched, states, offsets=policy, log=True,
+                   on_step=C.progress_printer("demonstrations", config.duration))
   trajs = []
   channels = None
   for w in range(n):
