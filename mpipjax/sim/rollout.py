@@ -24,6 +24,13 @@ is shared, so the controller ticks are ``lax.cond``s with an unbatched predicate
 under ``vmap``, not a select). A chunk of ``chunk_steps`` physics steps is one jitted ``lax.scan``;
 :func:`run` loops over chunks on the host, printing progress, with no recompilation between chunks.
 
+Known issue (CPU): on this 2-core machine with jax 0.10.2 / mujoco-mjx 3.17, XLA CPU executions
+of batched MJX programs of 64 walkers intermittently never return (every thread waits on a
+futex); 16 and 32 walkers ran reliably. A plain ``jit(vmap(mjx.step))`` over 64 walkers hung
+reproducibly with asynchronous CPU dispatch and ran with ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``;
+the rollout chunk still hung once at 64 with it. Keep CPU batches <= 32 (GPU not affected as far
+as known).
+
 Falls: a walker whose pelvis height drops below ``fall_height`` or whose state becomes non-finite
 is marked fallen at that time; from then on its state (simulator and controllers) is frozen at the
 last finite state before the fall, so it never produces NaN, and its samples are masked out
