@@ -85,9 +85,12 @@ def bench_mjx(walkers: list[int], chunk_steps: int, chunks: int, timeout_s: floa
   rc = R.RolloutConfig(chunk_steps=chunk_steps, record_every=5, human_every=5, prosthesis_every=5)
   ro = R.make_rollout(m, cfg, R.constant_human, R.constant_prosthesis, rc)
   out = []
+  deadline = time.perf_counter() + timeout_s
   for B in walkers:
-    # watchdog: a batch size that does not finish in time ends the run with what is measured
-    timer = threading.Timer(timeout_s, _give_up, args=(B, timeout_s))
+    # watchdog: the MJX part gets timeout_s in all; a batch size still running at the deadline
+    # ends the run with what was measured (a hung XLA execution cannot be interrupted otherwise)
+    left = max(deadline - time.perf_counter(), 1.0)
+    timer = threading.Timer(left, _give_up, args=(B, left))
     timer.daemon = True
     timer.start()
     params = jnp.full((B, len(lay.muscle_ctrl)), 0.1)
@@ -121,8 +124,9 @@ def main(argv=None):
   ap.add_argument("--mujoco-seconds", type=float, default=5.0)
   ap.add_argument("--chunk-steps", type=int, default=None)
   ap.add_argument("--chunks", type=int, default=None)
-  ap.add_argument("--timeout-per-size", type=float, default=None,
-                  help="give up (writing partial results) if one batch size takes longer (s)")
+  ap.add_argument("--timeout", type=float, default=None,
+                  help="seconds for the whole MJX part (default 215 on GPU, so that --gpu ends in "
+                       "< 4 min); at the deadline partial results are written and the run exits")
   args = ap.parse_args(argv)
   if not args.gpu:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -134,7 +138,7 @@ def main(argv=None):
     sys.exit(f"--gpu: JAX backend is {backend!r}, no GPU found")
   # CPU: 64 walkers intermittently deadlocked in XLA CPU here (see sim.rollout's docstring)
   walkers = args.walkers or ([1024, 4096, 16384] if args.gpu else [16, 32])
-  timeout_s = args.timeout_per_size or (75.0 if args.gpu else 600.0)
+  timeout_s = args.timeout or (215.0 if args.gpu else 1200.0)
   chunk_steps = args.chunk_steps or (250 if args.gpu else 100)
   chunks = args.chunks or (2 if args.gpu else 1)
   device = jax.devices()[0].device_kind
