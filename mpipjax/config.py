@@ -21,6 +21,7 @@ import types
 import typing
 from typing import Any, Literal, Sequence
 
+from mpipjax import mpc as _mpc
 from mpipjax.basis import BasisConfig  # noqa: F401  (re-exported section type)
 from mpipjax.enkf import FilterConfig
 from mpipjax.primitives import FitConfig
@@ -193,29 +194,29 @@ class MPCSection:
       from the model).
   """
 
-  prediction: Literal["conditional", "paper"] = "conditional"
-  n_candidates: int = 32
-  iterations: int = 200
-  optimizer: str = "adam"
-  quadrature_order: int = 8
-  quadrature_panels: int = 4
-  grid_size: int = 50
-  unroll: int = 1
-  signal_horizon: float = 0.25
-  control_horizon: float = 0.25
-  learning_rate: float = 0.1
-  final_learning_rate: float = 1e-2
-  shrinkage: float = 0.1
-  ridge: float = 1e-6
-  prior_blend: float = 0.5
+  # Defaults come from the library (one copy): mpc.MPCConfig's fields, mpc.PARAM_DEFAULTS.
+  prediction: Literal["conditional", "paper"] = _mpc.MPCConfig.prediction
+  n_candidates: int = _mpc.MPCConfig.n_candidates
+  iterations: int = _mpc.MPCConfig.iterations
+  optimizer: str = _mpc.MPCConfig.optimizer
+  quadrature_order: int = _mpc.MPCConfig.quadrature_order
+  quadrature_panels: int = _mpc.MPCConfig.quadrature_panels
+  grid_size: int = _mpc.MPCConfig.grid_size
+  unroll: int = _mpc.MPCConfig.unroll
+  signal_horizon: float = _mpc.PARAM_DEFAULTS["signal_horizon"]
+  control_horizon: float = _mpc.PARAM_DEFAULTS["control_horizon"]
+  learning_rate: float = _mpc.PARAM_DEFAULTS["learning_rate"]
+  final_learning_rate: float = _mpc.PARAM_DEFAULTS["final_learning_rate"]
+  shrinkage: float = _mpc.PARAM_DEFAULTS["shrinkage"]
+  ridge: float = _mpc.PARAM_DEFAULTS["ridge"]
+  prior_blend: float = _mpc.PARAM_DEFAULTS["prior_blend"]
 
   _PARAMS = ("signal_horizon", "control_horizon", "learning_rate", "final_learning_rate",
              "shrinkage", "ridge", "prior_blend")
 
   def mpc_config(self, cost: CostSection):
-    from mpipjax import mpc
     static = {k: v for k, v in to_dict(self).items() if k not in self._PARAMS}
-    return mpc.MPCConfig(cost=cost.cost_config(), **static)
+    return _mpc.MPCConfig(cost=cost.cost_config(), **static)
 
   def param_overrides(self) -> dict[str, float]:
     """Keyword overrides for `mpc.default_params`."""

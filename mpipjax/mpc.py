@@ -152,6 +152,10 @@ class MPCParams(NamedTuple):
 
 
 DEFAULT_COST = {costs_lib.KNEE_FORCE_REDUCTION: 1.0, costs_lib.CONTROL_CHANGE: 0.1}
+# Defaults of the traced scalars of ``MPCParams`` (the one place they are written; the
+# ``[mpc]`` section of ``mpipjax.config`` reads them from here).
+PARAM_DEFAULTS = dict(signal_horizon=0.25, control_horizon=0.25, learning_rate=0.1,
+                      final_learning_rate=1e-2, shrinkage=0.1, ridge=1e-6, prior_blend=0.5)
 
 
 def default_params(model: IPModel | None, config: MPCConfig = MPCConfig(),
@@ -173,9 +177,7 @@ def default_params(model: IPModel | None, config: MPCConfig = MPCConfig(),
   weights = costs_lib.weight_vector(config.cost, DEFAULT_COST if cost is None else cost, dtype)
   scales = costs_lib.term_scales(model, config.cost) if model is not None else \
       jnp.ones((config.cost.n_terms,), dtype)
-  base = dict(cost_weights=weights, term_scales=scales, signal_horizon=0.25,
-              control_horizon=0.25, learning_rate=0.1, final_learning_rate=1e-2,
-              shrinkage=0.1, ridge=1e-6, prior_blend=0.5)
+  base = dict(cost_weights=weights, term_scales=scales, **PARAM_DEFAULTS)
   unknown = set(overrides) - set(base)
   if unknown:
     raise ValueError(f"unknown MPC param(s) {sorted(unknown)}; valid: {sorted(base)}")
