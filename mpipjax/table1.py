@@ -217,11 +217,15 @@ def mpc_setup(model: IPModel, cfg: Table1Config, name: str):
 
 # ---- metrics ----------------------------------------------------------------------------------
 
+# One compiled program for every controller's run (dt and body mass are traced, not baked in).
+_batched_stride_metrics = jax.jit(jax.vmap(metrics_lib.stride_metrics, in_axes=(0, 0, None, None)))
+
+
 def run_metrics(run: closed_loop.ClosedLoopRun):
   names, values = derived_values(run)
   signals = jax.vmap(lambda v: metrics_lib.gait_signals(v, names))(jnp.asarray(values))
-  per = jax.jit(jax.vmap(lambda s, w: metrics_lib.stride_metrics(s, w, run.dt, run.body_mass)))
-  return per(signals, jax.tree.map(jnp.asarray, run.strides)), names, values
+  strides = jax.tree.map(jnp.asarray, run.strides)
+  return _batched_stride_metrics(signals, strides, run.dt, run.body_mass), names, values
 
 
 def stride_integral(values, names, channel, strides, dt, positive=True):
