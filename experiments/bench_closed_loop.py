@@ -3,17 +3,23 @@
 Side by side in one run, on the simulated amputee (``mpipjax.closed_loop``, the committed walker):
 
 * baseline: one walker, plain MuJoCo on one CPU thread, the MPIP controller called per tick;
-* batched: `--walkers` walkers, MuJoCo stepped in `--threads` threads, the controller vmapped.
+* batched: `--walkers` walkers, MuJoCo stepped in `--threads` threads, the controller vmapped;
+* MJX (`--mjx-walkers B ...`): the ``"mjx"`` engine, physics + walker + controller in one float64
+  jitted program per chunk on the default JAX backend (a GPU where there is one), for the
+  passive prosthesis and for MPIP. Rates are steady state: the chunks after the first (which
+  compiles) are timed; compile + first chunk is reported apart.
 
 Counts only strides the metrics count (after the start-up strides). Writes
 experiments/results/bench_closed_loop_<backend>.json.
 
     python experiments/bench_closed_loop.py --walkers 8 --threads 2 --duration 10
+    python experiments/bench_closed_loop.py --walkers 16 --mjx-walkers 2048 --duration 6   # GPU
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 
@@ -30,6 +36,10 @@ def main(argv=None):
   ap.add_argument("--walkers", type=int, default=8)
   ap.add_argument("--threads", type=int, default=None)
   ap.add_argument("--duration", type=float, default=10.0)
+  ap.add_argument("--mjx-walkers", type=int, nargs="*", default=[])
+  ap.add_argument("--mjx-controllers", nargs="*", default=["passive", "mpip_knee"])
+  ap.add_argument("--chunk-seconds", type=float, default=2.0)
+  ap.add_argument("--skip-cpu", action="store_true", help="only the MJX rows")
   ap.add_argument("--out", default=None)
   args = ap.parse_args(argv)
   cfg = table1.load_config("configs/table1_sim.toml" if os.path.exists("configs/table1_sim.toml")
@@ -39,8 +49,10 @@ def main(argv=None):
   from mpipjax.basis import BasisConfig
   model = fit(demos, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis)))
   rows = {}
-  for label, n, threads in (("one walker, 1 MuJoCo thread", 1, 1),
-                            (f"{args.walkers} walkers, batched", args.walkers, args.threads)):
+  cpu_rows = () if args.skip_cpu else (("one walker, 1 MuJoCo thread", 1, 1),
+                                       (f"{args.walkers} walkers, batched", args.walkers,
+                                        args.threads))
+  for label, n, threads in cpu_rows:
     cl = closed_loop.ClosedLoopConfig(walkers=n, duration=args.duration, threads=threads,
                                       prosthesis_every=cfg.eval.prosthesis_every, seed=1)
     walkers = closed_loop.make_walkers(cl)
@@ -54,17 +66,39 @@ def main(argv=None):
     rows[label] = dict(walkers=n, threads=threads, strides=strides, wall_s=r.wall_s,
                        strides_per_s=strides / r.wall_s,
                        sim_seconds_per_s=n * args.duration / r.wall_s)
-  base = rows["one walker, 1 MuJoCo thread"]["strides_per_s"]
-  print(f"backend {jax.default_backend()}; MPIP knee controller at {rate:.0f} Hz, "
-        f"{args.duration:.0f} s per walker")
+  for n in args.mjx_walkers:
+    cl = closed_loop.ClosedLoopConfig(walkers=n, duration=args.duration, engine="mjx",
+                                      chunk_seconds=args.chunk_seconds,
+                                      prosthesis_every=cfg.eval.prosthesis_every, seed=1)
+    walkers = closed_loop.make_walkers(cl)
+    rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
+    built = table1.build_controllers(model, dataclasses.replace(
+        cfg, controllers=tuple(["passive"] + [c for c in args.mjx_controllers if c != "passive"])),
+        rate, walkers.tm.sensors.total_weight)
+    for name in args.mjx_controllers:
+      r = closed_loop.run(name, built[name], walkers, cl, model=model, progress=True)
+      strides = int(np.asarray(r.strides.valid).sum())
+      steady = float(sum(r.chunk_s[1:]))
+      sim_s = n * args.chunk_seconds * (len(r.chunk_s) - 1)
+      per_sim_s = strides / (n * args.duration)  # counted strides per walker-second
+      rows[f"MJX {n} walkers, {name}"] = dict(
+          walkers=n, engine="mjx", controller=name, strides=strides, wall_s=r.wall_s,
+          compile_and_first_chunk_s=float(r.chunk_s[0]), steady_s=steady,
+          sim_seconds_per_s=sim_s / steady, strides_per_s=per_sim_s * sim_s / steady,
+          physics_steps_per_s=sim_s / steady / 0.002, falls=int(np.sum(r.fell)),
+          seconds_for_10k_strides=10_000 / (per_sim_s * sim_s / steady) if strides else None)
+  base = rows.get("one walker, 1 MuJoCo thread", {}).get("strides_per_s", float("nan"))
+  print(f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}); MPIP knee "
+        f"controller at {rate:.0f} Hz, {args.duration:.0f} s per walker")
   for label, r in rows.items():
     print(f"  {label:30s}: {r['strides_per_s']:6.2f} strides/s ({r['strides']} strides in "
           f"{r['wall_s']:.1f} s; {r['sim_seconds_per_s']:.2f} sim-s/s) "
-          f"{r['strides_per_s'] / base:5.1f}x")
+          f"{r['strides_per_s'] / base:5.1f}x vs 1 walker/1 thread")
   out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                  f"bench_closed_loop_{jax.default_backend()}.json")
   with open(out, "w") as f:
-    json.dump(dict(backend=jax.default_backend(), rows=rows), f, indent=1)
+    json.dump(dict(backend=jax.default_backend(), device=jax.devices()[0].device_kind,
+                   cpu_count=os.cpu_count(), rows=rows), f, indent=1)
   print("wrote", out)
 
 

@@ -2,6 +2,11 @@
 
     python experiments/bench_sim.py            # (a) MuJoCo 1 thread + (b) MJX on this CPU
     python experiments/bench_sim.py --gpu      # (a) + (c) MJX on the GPU at 1024/4096/16384
+    python experiments/bench_sim.py --gpu --x64 --walkers 1024 4096   # float64 MJX physics
+
+The reflex walker needs float64 MJX physics (it falls within seconds in float32: see
+``walker.make_rollout_human``), so ``--x64`` measures the precision the closed-loop ``"mjx"``
+engine runs at; its results go to ``bench_sim_<backend>_x64.*``.
 
 Each MJX measurement is the full closed-loop rollout of ``mpipjax.sim.rollout`` (amputee planar
 model, 2 ms steps, a constant-excitation stand-in human and a passive prosthesis, sensors, fall
@@ -122,6 +127,7 @@ def main(argv=None):
   ap.add_argument("--gpu", action="store_true", help="run (c) on the GPU instead of (b) on the CPU")
   ap.add_argument("--walkers", type=int, nargs="*", help="override the batch sizes")
   ap.add_argument("--mujoco-seconds", type=float, default=5.0)
+  ap.add_argument("--x64", action="store_true", help="float64 MJX physics (jax_enable_x64)")
   ap.add_argument("--chunk-steps", type=int, default=None)
   ap.add_argument("--chunks", type=int, default=None)
   ap.add_argument("--timeout", type=float, default=None,
@@ -133,6 +139,8 @@ def main(argv=None):
   import jax
   import mujoco
 
+  if args.x64:
+    jax.config.update("jax_enable_x64", True)
   backend = jax.default_backend()
   if args.gpu and backend != "gpu":
     sys.exit(f"--gpu: JAX backend is {backend!r}, no GPU found")
@@ -151,6 +159,7 @@ def main(argv=None):
   print(f"({'c' if args.gpu else 'b'}) MJX rollouts on {backend}", flush=True)
   meta = dict(backend=backend, device=device, cpu_count=os.cpu_count(), platform=platform.platform(),
               jax=jax.__version__, mujoco=mujoco.__version__, timestep=0.002, model="amputee planar",
+              mjx_dtype="float64" if args.x64 else "float32",
               argv=sys.argv[1:], time=time.strftime("%Y-%m-%d %H:%M:%S"))
   global _WRITE
   _WRITE = lambda mjx_res: write(res + mjx_res, base, meta)
@@ -170,7 +179,7 @@ def write(res, base, meta):
   print(f"goal (5.5M steps < 60 s): {'met' if best >= GOAL_STEPS_PER_S else 'not met'} "
         f"(best {best:,.0f} steps/s, need {GOAL_STEPS_PER_S:,.0f})")
   RESULTS.mkdir(parents=True, exist_ok=True)
-  stem = RESULTS / f"bench_sim_{meta['backend']}"
+  stem = RESULTS / f"bench_sim_{meta['backend']}{'_x64' if meta['mjx_dtype'] == 'float64' else ''}"
   stem.with_suffix(".json").write_text(json.dumps(dict(meta=meta, results=res), indent=2))
   with open(stem.with_suffix(".csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=sorted({k for r in res for k in r}))

@@ -1,8 +1,19 @@
 """Closed-loop evaluation of prosthesis controllers on the simulated amputee walker.
 
-Engine: plain MuJoCo stepped in threads (``continuation.BatchRunner``: the reflex walker is the
-JAX step vmapped over walkers once per walker control step, 10 ms), the one the walker was tuned
-on. The prosthesis controller (any :class:`mpipjax.controllers.Controller`) is vmapped over the
+Two engines (``ClosedLoopConfig.engine``):
+
+* ``"mujoco"`` (default): plain MuJoCo stepped in threads (``continuation.BatchRunner``: the
+  reflex walker is the JAX step vmapped over walkers once per walker control step, 10 ms), the
+  one the walker was tuned on. Suits CPUs.
+* ``"mjx"``: the whole loop (physics, walker, prosthesis controller, every channel) is one
+  jitted MJX program per chunk (:mod:`mpipjax.sim.rollout`), batched over walkers and sharded
+  over every visible device: thousands of walkers on a GPU. It runs in float64 (inside
+  ``jax.enable_x64``): in float32 MJX the tuned walker falls within seconds (see
+  ``walker.make_rollout_human``). Differences from the MuJoCo engine: the walker senses the
+  current physics state instead of one physics step old, a fall is a pelvis below 0.6 m or a
+  diverged state (no trunk-pitch criterion), and samples are the state at the tick.
+
+The prosthesis controller (any :class:`mpipjax.controllers.Controller`) is vmapped over the
 walkers and called every ``prosthesis_every`` walker control steps; between ticks the last command
 holds. At a tick it sees the observed channels of :mod:`mpipjax.sim.sensors` computed from each
 walker's current physics state (exactly the channels the demonstrations were made of), in the IP's
@@ -36,6 +47,7 @@ from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import walker as walker_lib
 
 FORECAST_AHEAD = (0.1, 0.2, 0.3)
+ENGINES = ("mujoco", "mjx")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,7 +65,9 @@ class ClosedLoopConfig:
     skip_strides: strides dropped at the start (start-up transient).
     min_stride, max_stride: strides outside this duration (s) are not counted.
     max_strides: stride slots per walker (static size of the metric arrays).
-    threads: MuJoCo threads (None: all cores).
+    threads: MuJoCo threads (None: all cores; ``"mujoco"`` engine).
+    engine: ``"mujoco"`` (plain MuJoCo threads) or ``"mjx"`` (one batched MJX program, GPU).
+    chunk_seconds: simulated seconds per jitted chunk (``"mjx"``: host progress granularity).
   """
 
   walker: str = "amputee"
@@ -68,8 +82,14 @@ class ClosedLoopConfig:
   max_stride: float = 2.0
   max_strides: int = 64
   threads: int | None = None
+  engine: str = "mujoco"
+  chunk_seconds: float = 1.0
 
   def __post_init__(self):
+    if self.engine not in ENGINES:
+      raise ValueError(f"engine: expected one of {ENGINES}, got {self.engine!r}")
+    if not self.chunk_seconds > 0:
+      raise ValueError(f"chunk_seconds: expected > 0 s, got {self.chunk_seconds!r}")
     for name in ("walkers", "prosthesis_every", "max_strides"):
       v = getattr(self, name)
       if not (isinstance(v, (int, np.integer)) and v >= 1):
@@ -98,6 +118,8 @@ class ClosedLoopRun(NamedTuple):
     forecast_phase_velocity: (n, T) filter phase velocity (phase per step) at each step.
     body_mass: kg.
     wall_s: wall time of the run (s).
+    chunk_s: ``"mjx"`` engine: wall seconds of each jitted chunk (the first includes the
+      compilation); empty for ``"mujoco"``.
   """
 
   name: str
@@ -112,6 +134,7 @@ class ClosedLoopRun(NamedTuple):
   forecast_phase_velocity: np.ndarray
   body_mass: float
   wall_s: float
+  chunk_s: tuple = ()
 
 
 class Walkers(NamedTuple):
@@ -186,29 +209,12 @@ class _ControllerPolicy:
                walkers: Walkers, every: int, seed: int, latent: Sequence[str]):
     self.reader, self.walkers, self.every, self.seed = reader, walkers, every, seed
     self.model = model
-    names = model.layout.names if model is not None else reader.observed_names + (
-        "prosthesis_offset",)
-    groups = model.layout.groups if model is not None else ("observed",) * len(
-        reader.observed_names) + ("control",)
-    self.obs_index = np.array([reader.observed_names.index(n) if (g == "observed" and n in
-                                                                  reader.observed_names) else -1
-                               for n, g in zip(names, groups)])
-    self.obs_mask = self.obs_index >= 0
+    self.obs_index, self.obs_mask = _observation_map(model)
     self._init = jax.jit(jax.vmap(controller.init))
     self._step = jax.jit(jax.vmap(controller.step))
     self.latent = tuple(latent)
-    self._forecast = None
-    if model is not None and self.latent:
-      idx = np.array([model.layout.index(n) for n in self.latent])
-      ahead = jnp.asarray(FORECAST_AHEAD, model.weight_mean.dtype)
-
-      def fc(state):
-        if not isinstance(state, FilterControllerState):
-          return None
-        mean, _ = enkf.forecast(model, state.filter, ahead)
-        return mean[:, idx].T, jnp.mean(state.filter.phase_velocity)
-
-      self._forecast = jax.jit(jax.vmap(fc))
+    fc = _forecast_fn(model, self.latent)
+    self._forecast = None if fc is None else jax.jit(jax.vmap(fc))
 
   def reset(self, n: int) -> None:
     self.state = self._init(jax.random.split(jax.random.PRNGKey(self.seed), n))
@@ -264,6 +270,34 @@ def _stride_windows(foot_force, t_alive, config: ClosedLoopConfig, dt: float, bo
   return start, stop, valid
 
 
+def _observation_map(model: IPModel | None) -> tuple[np.ndarray, np.ndarray]:
+  """For each of the controller's channels, its position in :data:`sensors.OBSERVED` (-1 where
+  it is not observed: latent and control channels), and the observation mask."""
+  observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
+  names = model.layout.names if model is not None else observed_names + ("prosthesis_offset",)
+  groups = model.layout.groups if model is not None else ("observed",) * len(
+      observed_names) + ("control",)
+  index = np.array([observed_names.index(n) if (g == "observed" and n in observed_names) else -1
+                    for n, g in zip(names, groups)])
+  return index, index >= 0
+
+
+def _forecast_fn(model: IPModel | None, latent: Sequence[str]):
+  """``controller state -> (forecast (n_latent, n_ahead), phase velocity)`` or None."""
+  if model is None or not latent:
+    return None
+  idx = np.array([model.layout.index(n) for n in latent])
+  ahead = jnp.asarray(FORECAST_AHEAD, model.weight_mean.dtype)
+
+  def fc(state):
+    if not isinstance(state, FilterControllerState):
+      return None
+    mean, _ = enkf.forecast(model, state.filter, ahead)
+    return mean[:, idx].T, jnp.mean(state.filter.phase_velocity)
+
+  return fc
+
+
 def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopConfig,
         model: IPModel | None = None, latent: Sequence[str] = (), progress: bool = True
         ) -> ClosedLoopRun:
@@ -273,18 +307,54 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
     name: label of the controller (table row).
     controller: a :class:`Controller` for one walker; it is vmapped over walkers.
     walkers: from :func:`make_walkers` (the same for every controller of a comparison).
-    config: the evaluation settings.
+    config: the evaluation settings (``config.engine`` picks the simulator).
     model: the IP the controller's observations are ordered for (None: passive / FSM
       controllers built on the sensors' observed + control channels).
     latent: latent channels whose filter forecasts are logged (forecast quality).
   """
+  t0 = time.perf_counter()
+  record = _record_mjx if config.engine == "mjx" else _record_mujoco
+  chunk_s = []
+  names, values, time_alive, fell, commands, forecasts, velocity = record(
+      name, controller, walkers, config, model, latent, progress, chunk_s)
+  n, t_len = values.shape[:2]
+  # A fallen walker's samples from its fall on (a frozen, possibly non-finite state) hold the
+  # last sample before the fall: no stride is counted there, and no NaN reaches any metric.
+  for w in range(n):
+    if fell[w]:
+      k = int(np.clip(np.floor(time_alive[w] / walkers.control_dt) - 1, 1, t_len))
+      good = np.isfinite(values[w, :k]).all(axis=1)
+      last = int(np.nonzero(good)[0][-1]) if good.any() else 0
+      values[w, last + 1:] = values[w, last]
+  values = np.where(np.isfinite(values), values, 0.0)
+  names = list(names)
+  side = "l" if walkers.tm.model_config.prosthesis_side == "l" else "r"
+  foot = values[:, :, names.index(f"heel_force_{side}")] + values[:, :, names.index(
+      f"toe_force_{side}")]
+  weight = float(walkers.tm.sensors.total_weight)
+  windows = [_stride_windows(foot[w], time_alive[w], config, walkers.control_dt, weight)
+             for w in range(n)]
+  strides = metrics_lib.StrideWindows(*(np.stack([w[i] for w in windows]) for i in range(3)))
+  fc = {}
+  if forecasts is not None:
+    fc = {c: forecasts[:, :, i, :] for i, c in enumerate(latent)}
+  else:
+    velocity = np.full((n, t_len), np.nan)
+  return ClosedLoopRun(name, tuple(names), values, walkers.control_dt, strides,
+                       np.asarray(time_alive), np.asarray(fell), commands, fc, velocity,
+                       float(walkers.tm.sensors.total_weight / C.GRAVITY),
+                       time.perf_counter() - t0, tuple(chunk_s))
+
+
+def _record_mujoco(name, controller, walkers, config, model, latent, progress, chunk_s):
+  """The plain-MuJoCo engine: (names, values (n, T, C), time_alive, fell, commands (n, T),
+  forecasts (n, T, L, A) or None, phase velocity (n, T))."""
   reader = _ChannelReader(walkers)
   policy = _ControllerPolicy(controller, model, reader, walkers, config.prosthesis_every,
                              config.seed + 7, latent)
   runner = C.BatchRunner(walkers.tm, C.RolloutConfig(duration=config.duration,
                                                      control_dt=walkers.control_dt),
                          nthread=config.threads)
-  t0 = time.perf_counter()
   show = C.progress_printer(name, config.duration) if progress else None
 
   def on_step(t, sd, state, ctrl, alive):
@@ -297,33 +367,107 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
   n, t_len = states.shape[:2]
   values = reader.all(states.reshape(n * t_len, -1), ctrls.reshape(n * t_len, -1))
   values = values.reshape(n, t_len, -1)
-  # A fallen walker's samples from its fall on (a frozen, possibly non-finite state) hold the
-  # last sample before the fall: no stride is counted there, and no NaN reaches any metric.
-  for w in range(n):
-    if res.fell[w]:
-      k = int(np.clip(np.floor(res.time_alive[w] / walkers.control_dt) - 1, 1, t_len))
-      good = np.isfinite(values[w, :k]).all(axis=1)
-      last = int(np.nonzero(good)[0][-1]) if good.any() else 0
-      values[w, last + 1:] = values[w, last]
-  values = np.where(np.isfinite(values), values, 0.0)
-  names = list(reader.names)
-  side = "l" if walkers.tm.model_config.prosthesis_side == "l" else "r"
-  foot = values[:, :, names.index(f"heel_force_{side}")] + values[:, :, names.index(
-      f"toe_force_{side}")]
-  weight = float(walkers.tm.sensors.total_weight)
-  windows = [_stride_windows(foot[w], res.time_alive[w], config, walkers.control_dt, weight)
-             for w in range(n)]
-  strides = metrics_lib.StrideWindows(*(np.stack([w[i] for w in windows]) for i in range(3)))
   commands = np.stack(policy.commands, 1)[:, :t_len]
-  forecasts, velocity = {}, np.full((n, t_len), np.nan)
+  forecasts, velocity = None, None
   if policy.forecasts:
-    f = np.stack(policy.forecasts, 1)[:, :t_len]  # (n, T, n_latent, n_ahead)
+    forecasts = np.stack(policy.forecasts, 1)[:, :t_len]  # (n, T, n_latent, n_ahead)
     velocity = np.stack(policy.velocity, 1)[:, :t_len]
-    forecasts = {c: f[:, :, i, :] for i, c in enumerate(latent)}
-  return ClosedLoopRun(name, reader.names, values, walkers.control_dt, strides,
-                       np.asarray(res.time_alive), np.asarray(res.fell), commands, forecasts,
-                       velocity, float(walkers.tm.sensors.total_weight / C.GRAVITY),
-                       time.perf_counter() - t0)
+  return reader.names, values, res.time_alive, res.fell, commands, forecasts, velocity
+
+
+_MJX_CACHE: dict = {}
+
+
+def _mjx_walkers(walkers: Walkers):
+  """The MJX model of `walkers` and their initial qpos, qvel, act (cached per population)."""
+  key = id(walkers.states)
+  if key not in _MJX_CACHE:
+    from mpipjax.sim import model as model_lib
+    cfg = walkers.tm.model_config
+    m = model_lib.build_model(cfg)  # the tuning model without the walker's MuJoCo sensors
+    tm = walkers.tm.model
+    if (m.nq, m.nv, m.na, m.nu) != (tm.nq, tm.nv, tm.na, tm.nu):
+      raise ValueError("walkers: the simulation model and the tuning model differ in size")
+    d = mujoco.MjData(tm)
+    q, v, a = [], [], []
+    for st in walkers.states:
+      mujoco.mj_setState(tm, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+      q.append(d.qpos.copy())
+      v.append(d.qvel.copy())
+      a.append(d.act.copy())
+    _MJX_CACHE.clear()
+    _MJX_CACHE[key] = (m, np.array(q), np.array(v), np.array(a))
+  return _MJX_CACHE[key]
+
+
+def _record_mjx(name, controller, walkers, config, model, latent, progress, chunk_s):
+  """The MJX engine (float64): the same outputs as :func:`_record_mujoco`."""
+  from mujoco import mjx
+
+  from mpipjax.sim import rollout as rollout_lib
+  with jax.enable_x64(True):
+    m, qpos, qvel, act = _mjx_walkers(walkers)
+    cfg = walkers.tm.model_config
+    dt = float(m.opt.timestep)
+    per_tick = int(round(walkers.control_dt / dt))
+    if abs(per_tick * dt - walkers.control_dt) > 1e-9:
+      raise ValueError(f"walkers: control_dt {walkers.control_dt} is not a multiple of the "
+                       f"physics step {dt}")
+    chunk = max(per_tick, int(round(config.chunk_seconds / walkers.control_dt)) * per_tick)
+    obs_index, obs_mask = _observation_map(model)
+    take, mask = jnp.asarray(np.maximum(obs_index, 0)), jnp.asarray(obs_mask)
+    fc = _forecast_fn(model, latent)
+    n = len(walkers.states)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed + 7), n)
+    c_state = jax.vmap(controller.init)(keys)
+    dtype = model.weight_mean.dtype if model is not None else jnp.float32
+
+    def prosthesis_step(c, inputs):
+      obs = jnp.where(mask, inputs.observed[take], jnp.nan).astype(dtype)
+      c, cmd, _ = controller.step(c, obs, mask)
+      return c, cmd[0]
+
+    record_fn = None
+    if fc is not None and isinstance(c_state, FilterControllerState):
+      def record_fn(c):
+        f, v = fc(c)
+        return jnp.concatenate([f.reshape(-1), v.reshape(1)])
+
+    init_fn, human_step = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
+    rc = rollout_lib.RolloutConfig(chunk_steps=chunk, record_every=per_tick, human_every=per_tick,
+                                   prosthesis_every=per_tick * config.prosthesis_every)
+    ro = rollout_lib.make_rollout(m, cfg, human_step, prosthesis_step, rc,
+                                  prosthesis_record=record_fn)
+    params = walker_lib.WalkerParams(jnp.asarray(walkers.params.reflex, jnp.float32),
+                                     jnp.asarray(walkers.params.init, jnp.float32))
+    d0 = mjx.make_data(ro.model, impl="jax")
+
+    def human_init(p, q, v, a):
+      d = mjx.forward(ro.model, d0.replace(qpos=q, qvel=v, act=a))
+      return init_fn(p, d, sensors_lib.observed_mjx(ro.model, d, ro.slay))
+
+    h_state = jax.jit(jax.vmap(human_init))(params, jnp.asarray(qpos), jnp.asarray(qvel),
+                                            jnp.asarray(act))
+    state = rollout_lib.init_state(ro, m, qpos, qvel, h_state, c_state, act=act, theta_ref=0.0)
+    t_len = int(round(config.duration / walkers.control_dt))
+    state, rec = rollout_lib.run(ro, params, state, t_len * per_tick, progress=progress,
+                                 chunk_seconds=chunk_s)
+    if progress:
+      print(f"[{name}] {n} walkers x {config.duration:.0f} s on {jax.default_backend()}",
+            flush=True)
+  values = np.swapaxes(np.asarray(rec.values, np.float64), 0, 1)[:, :t_len]  # (n, T, C)
+  fall_time = np.asarray(state.walkers.fall_time, np.float64)
+  fell = np.asarray(state.walkers.fallen) & (fall_time <= config.duration)
+  time_alive = np.where(fell, fall_time, config.duration)
+  names = list(rec.channel_names)
+  commands = values[:, :, names.index("prosthesis_offset")].copy()
+  forecasts = velocity = None
+  if rec.extra is not None:
+    extra = np.swapaxes(np.asarray(rec.extra, np.float64), 0, 1)[:, :t_len]
+    n_l, n_a = len(latent), len(FORECAST_AHEAD)
+    forecasts = extra[:, :, :n_l * n_a].reshape(n, t_len, n_l, n_a)
+    velocity = extra[:, :, -1]
+  return tuple(names), values, time_alive, fell, commands, forecasts, velocity
 
 
 def forecast_nrmse(run: ClosedLoopRun, steps_per_tick: float = 1.0, names=None,

@@ -81,13 +81,17 @@ class IPSection:
 
 @dataclasses.dataclass(frozen=True)
 class EvalSection:
-  """Closed-loop walks per controller (same walkers for every controller)."""
+  """Closed-loop walks per controller (same walkers for every controller); ``engine`` is
+  ``"mujoco"`` (plain MuJoCo threads, CPU) or ``"mjx"`` (one batched float64 MJX program per
+  chunk, for GPUs; see :mod:`mpipjax.closed_loop`)."""
 
   walkers: int = 8
   duration: float = 20.0
   prosthesis_every: int = 2
   seed: int = 100
   passive_offset: float = 0.0
+  engine: str = "mujoco"
+  chunk_seconds: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -289,7 +293,8 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None) -> dict:
                              noise_factor=cfg.ip.noise_factor, shrinkage=cfg.ip.shrinkage))
   cl_cfg = closed_loop.ClosedLoopConfig(
       walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
-      prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads)
+      prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads,
+      engine=cfg.eval.engine, chunk_seconds=cfg.eval.chunk_seconds)
   walkers = closed_loop.make_walkers(cl_cfg)
   control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
   ctrls = build_controllers(model, cfg, control_rate, walkers.tm.sensors.total_weight)

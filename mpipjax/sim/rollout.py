@@ -158,12 +158,15 @@ class Recording(NamedTuple):
     time: ``(T,)`` simulation time of each sample (s).
     alive: ``(T, B)`` bool, False once a walker has fallen (its values are then frozen).
     channel_names: the recorded channel names.
+    extra: ``(T, B, P)`` values of ``make_rollout``'s ``prosthesis_record`` (the prosthesis
+      controller's state at each sample, e.g. its forecasts), or ``None``.
   """
 
   values: Any
   time: Any
   alive: Any
   channel_names: tuple[str, ...]
+  extra: Any = None
 
 
 class Rollout(NamedTuple):
@@ -206,6 +209,7 @@ def make_rollout(
   prosthesis_step: ProsthesisStep,
   config: RolloutConfig = RolloutConfig(),
   mx=None,
+  prosthesis_record: Callable[[Any], jnp.ndarray] | None = None,
 ) -> Rollout:
   """Build the jitted chunk function for a batch of walkers.
 
@@ -220,6 +224,8 @@ def make_rollout(
       intact model.
     config: rollout settings.
     mx: an ``mjx.Model`` of ``mj_model`` to reuse (default: ``mjx.put_model(mj_model)``).
+    prosthesis_record: optional ``ctrl_state -> (P,)`` for one walker, recorded with the
+      channels at every sample (``Recording.extra``): what the prosthesis controller believed.
 
   Returns:
     A :class:`Rollout`; call ``rollout.chunk(params, state)`` (jitted) or :func:`run`.
@@ -275,7 +281,7 @@ def make_rollout(
   def physics_step(params, carry, k):
     # k: step index within the chunk (unbatched). The carried Data holds the state at t (its
     # derived fields are stale); forward -> controller ticks -> record -> integrate.
-    state, buf, tbuf, abuf = carry
+    state, buf, tbuf, abuf, xbuf = carry
     w0, step = state.walkers, state.step
     w = w0._replace(data=jax.vmap(lambda d: mjx.forward(mx, d))(w0.data))
     obs = jax.vmap(observed)(w.data)
@@ -286,13 +292,15 @@ def make_rollout(
                        lambda w: prosthesis_tick(w, obs), lambda w: w, w)
 
     def write(bufs):
-      buf, tbuf, abuf = bufs
+      buf, tbuf, abuf, xbuf = bufs
       r = k // config.record_every
+      if prosthesis_record is not None:
+        xbuf = xbuf.at[r].set(jax.vmap(prosthesis_record)(w.prosthesis).astype(xbuf.dtype))
       return (buf.at[r].set(jax.vmap(record)(w.data).astype(buf.dtype)),
               tbuf.at[r].set(w.data.time[0].astype(tbuf.dtype)),
-              abuf.at[r].set(~w0.fallen))
-    buf, tbuf, abuf = jax.lax.cond(k % config.record_every == 0, write, lambda b: b,
-                                   (buf, tbuf, abuf))
+              abuf.at[r].set(~w0.fallen), xbuf)
+    buf, tbuf, abuf, xbuf = jax.lax.cond(k % config.record_every == 0, write, lambda b: b,
+                                         (buf, tbuf, abuf, xbuf))
     d1 = jax.vmap(lambda d: _integrate(mx, d))(w.data)
     ok = jax.vmap(lambda d: jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.act))
                   & jnp.all(jnp.abs(d.qvel) < max_qvel))(d1)  # NaN fails the comparison too
@@ -306,17 +314,21 @@ def make_rollout(
       human=_where_tree(keep, w.human, w0.human),
       prosthesis=_where_tree(keep, w.prosthesis, w0.prosthesis),
       fallen=fallen, fall_time=fall_time)
-    return (RolloutState(w_out, step + 1), buf, tbuf, abuf), None
+    return (RolloutState(w_out, step + 1), buf, tbuf, abuf, xbuf), None
 
   def chunk(params, state: RolloutState):
     B = state.walkers.fallen.shape[0]
     dtype = state.walkers.data.qpos.dtype
+    n_extra = 0
+    if prosthesis_record is not None:
+      one = jax.tree_util.tree_map(lambda x: x[0], state.walkers.prosthesis)
+      n_extra = int(np.prod(jax.eval_shape(prosthesis_record, one).shape))
     bufs = (jnp.zeros((n_records, B, len(idx)), dtype), jnp.zeros((n_records,), dtype),
-            jnp.zeros((n_records, B), bool))
-    (state, buf, tbuf, abuf), _ = jax.lax.scan(
+            jnp.zeros((n_records, B), bool), jnp.zeros((n_records, B, n_extra), dtype))
+    (state, buf, tbuf, abuf, xbuf), _ = jax.lax.scan(
       lambda c, k: physics_step(params, c, k), (state,) + bufs,
       jnp.arange(config.chunk_steps, dtype=jnp.int32))
-    return state, (buf, tbuf, abuf)
+    return state, (buf, tbuf, abuf, xbuf)
 
   jitted = jax.jit(chunk)
   names = tuple(names)
@@ -340,8 +352,8 @@ def make_rollout(
     return params, state
 
   def chunk_recording(params, state: RolloutState):
-    state, (vals, t, alive) = jitted(*place(params, state))
-    return state, Recording(vals, t, alive, names)
+    state, (vals, t, alive, extra) = jitted(*place(params, state))
+    return state, Recording(vals, t, alive, names, extra if prosthesis_record is not None else None)
 
   return Rollout(chunk_recording, jitted, place, mx, slay, config, model_config, names)
 
@@ -398,6 +410,10 @@ def init_state(
       raise ValueError(f"theta_ref: must lie in offset_bounds {rollout.model_config.offset_bounds}, got {ref}")
     ctrl[:, pa] = ref
   d0 = mjx.make_data(rollout.model, impl="jax")
+  # With jax_enable_x64 mjx.forward returns some int fields as int64 where make_data has int32;
+  # cast to forward's output types so the scan carry keeps one type.
+  shapes = jax.eval_shape(lambda d: mjx.forward(rollout.model, d), d0)
+  d0 = jax.tree_util.tree_map(lambda x, s: jnp.asarray(x, s.dtype), d0, shapes)
   dtype = d0.qpos.dtype
   data = jax.vmap(lambda q, v, a, c: d0.replace(qpos=q, qvel=v, act=a, ctrl=c))(
     jnp.asarray(qpos, dtype), jnp.asarray(qvel, dtype), jnp.asarray(act, dtype), jnp.asarray(ctrl, dtype))
@@ -405,7 +421,8 @@ def init_state(
   return RolloutState(walkers, jnp.zeros((), jnp.int32))
 
 
-def run(rollout: Rollout, params, state: RolloutState, n_steps: int, progress: bool = True):
+def run(rollout: Rollout, params, state: RolloutState, n_steps: int, progress: bool = True,
+        chunk_seconds: list | None = None):
   """Advance ``state`` by at least ``n_steps`` physics steps, in whole chunks, on the host.
 
   Args:
@@ -414,6 +431,8 @@ def run(rollout: Rollout, params, state: RolloutState, n_steps: int, progress: b
     state: from :func:`init_state` or a previous :func:`run`.
     n_steps: physics steps (rounded up to a multiple of ``chunk_steps``).
     progress: print one line per chunk (to stderr).
+    chunk_seconds: if a list, the wall seconds of each chunk are appended to it (the first
+      includes compilation).
 
   Returns:
     ``(state, Recording)`` with NumPy arrays concatenated over chunks.
@@ -421,19 +440,25 @@ def run(rollout: Rollout, params, state: RolloutState, n_steps: int, progress: b
   if not (isinstance(n_steps, (int, np.integer)) and n_steps >= 1):
     raise ValueError(f"n_steps must be an int >= 1, got {n_steps!r}")
   n_chunks = math.ceil(n_steps / rollout.config.chunk_steps)
-  vals, ts, alive = [], [], []
+  vals, ts, alive, extra = [], [], [], []
   t0 = _time.perf_counter()
   for k in range(n_chunks):
+    t_chunk = _time.perf_counter()
     state, rec = rollout.chunk(params, state)
     vals.append(np.asarray(rec.values))
     ts.append(np.asarray(rec.time))
     alive.append(np.asarray(rec.alive))
+    if rec.extra is not None:
+      extra.append(np.asarray(rec.extra))
+    if chunk_seconds is not None:
+      chunk_seconds.append(_time.perf_counter() - t_chunk)
     if progress:
       el = _time.perf_counter() - t0
       n_alive = int(np.sum(~np.asarray(state.walkers.fallen)))
       print(f"[rollout] chunk {k + 1}/{n_chunks}  t={float(ts[-1][-1]):.2f}s  "
             f"alive {n_alive}/{alive[-1].shape[1]}  wall {el:.1f}s", file=sys.stderr, flush=True)
-  rec = Recording(np.concatenate(vals), np.concatenate(ts), np.concatenate(alive), rollout.channel_names)
+  rec = Recording(np.concatenate(vals), np.concatenate(ts), np.concatenate(alive), rollout.channel_names,
+                  np.concatenate(extra) if extra else None)
   return state, rec
 
 

@@ -744,6 +744,10 @@ def make_rollout_human(model, model_config, control_dt: float = 0.01, delayed: b
   Call it every ``control_dt / timestep`` physics steps (``RolloutConfig.human_every``).
   Note: the CPU tuning read sensors one physics step old (``continuation``); MJX reads them at
   the current state, a small difference that a marginally stable gait may feel.
+
+  Precision: run it with float64 physics (``jax.enable_x64``). In float32 MJX the committed
+  amputee set fell in 7 of 8 perturbed starts within 4 s, where plain MuJoCo (float64) and float64
+  MJX from the same starts walked the same 7 of 8 for 6 s with distances within 0.2 m.
   """
   import mujoco
   from mpipjax.sim import model as model_lib
@@ -764,7 +768,8 @@ def make_rollout_human(model, model_config, control_dt: float = 0.01, delayed: b
   weight = float(np.sum(model.body_mass)) * 9.81
   root = int(model.body_rootid[lay.pelvis_body])
   order = {a: k for k, a in enumerate(lay.muscle_ctrl)}
-  # excitation (2, 11) -> muscle_ctrl order; muscles the walker does not drive (abd, add) get 0.01.
+  # excitation (2, 11) -> muscle_ctrl order; muscles the walker does not drive (abd, add) get 0,
+  # as in the tuning runner (continuation.BatchRunner), so both engines drive the same muscles.
   src = np.full(len(lay.muscle_ctrl), -1, np.int64)
   for i in range(2):
     for j in range(len(MUSCLES)):
@@ -781,6 +786,6 @@ def make_rollout_human(model, model_config, control_dt: float = 0.01, delayed: b
   def human_step(params, state, inputs):
     state, exc = step(params, state, sense(inputs.data, inputs.observed), wc)
     flat = exc.reshape(-1)
-    return state, jnp.where(src >= 0, flat[np.maximum(src, 0)], BASE_STIM)
+    return state, jnp.where(src >= 0, flat[np.maximum(src, 0)], 0.0)
 
   return init_fn, human_step
