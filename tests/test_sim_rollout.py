@@ -134,3 +134,54 @@ def test_observed_only_recording_and_bad_inputs(world):
     R.init_state(ro, m, np.full(m.nq, np.nan), world["v"], jnp.zeros(3), jnp.zeros(3))
   with pytest.raises(ValueError, match="params"):
     ro.chunk(jnp.zeros((2, len(world["lay"].muscle_ctrl))), world["st0"])
+
+
+SHARDED_SCRIPT = """
+import os
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+import jax, jax.numpy as jnp, numpy as np
+jax.config.update("jax_enable_x64", True)  # float64: equal beyond float32 rounding
+from mpipjax.sim import model as M
+from mpipjax.sim import rollout as R
+assert len(jax.devices()) == 2, jax.devices()
+def human(params, state, inputs):
+  return state + 1.0, params
+def prosthesis(state, inputs):
+  return state, state
+cfg = M.ModelConfig()
+m = M.build_model(cfg)
+lay = M.layout(m, cfg)
+ro = R.make_rollout(m, cfg, human, prosthesis, R.RolloutConfig(chunk_steps=8, record_every=2))
+q, v = M.initial_state(m, cfg)
+q[lay.root_z_qpos] -= 0.002
+B = 4
+vs = np.tile(v, (B, 1))
+vs[:, lay.root_x_dof] += np.linspace(-0.2, 0.2, B)   # four different walkers
+params = jnp.full((B, len(lay.muscle_ctrl)), 0.1) * jnp.linspace(0.5, 1.5, B)[:, None]
+st0 = R.init_state(ro, m, np.tile(q, (B, 1)), vs, jnp.zeros(B), jnp.full(B, 0.05))
+st, rec = ro.chunk(params, st0)                       # sharded: 2 walkers per device
+assert len(rec.values.sharding.device_set) == 2, rec.values.sharding
+ref = [ro.chunk_jit(jax.tree_util.tree_map(lambda x: x[i:i + 1], params),
+                    R.RolloutState(jax.tree_util.tree_map(lambda x: x[i:i + 1], st0.walkers),
+                                   st0.step)) for i in range(B)]   # one walker at a time
+vals = np.asarray(rec.values)
+for i, (s1, (v1, t1, a1, x1)) in enumerate(ref):
+  np.testing.assert_allclose(vals[:, i], np.asarray(v1)[:, 0], rtol=1e-9, atol=1e-9)
+  np.testing.assert_allclose(np.asarray(st.walkers.data.qpos[i]), np.asarray(s1.walkers.data.qpos[0]),
+                             rtol=1e-9, atol=1e-12)
+assert np.ptp(vals[-1, :, ro.channel_names.index("pelvis_x")]) > 1e-4  # the walkers differ
+print("SHARDED_ROLLOUT_OK")
+"""
+
+
+def test_rollout_sharded_over_two_devices_equals_one_walker_at_a_time():
+  """Walkers sharded over 2 forced host devices give each walker's own unsharded rollout."""
+  import os
+  import subprocess
+  import sys
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+             JAX_PLATFORMS="cpu")
+  res = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True,
+                       env=env, timeout=600)
+  assert res.returncode == 0, res.stderr[-3000:]
+  assert "SHARDED_ROLLOUT_OK" in res.stdout
