@@ -493,19 +493,22 @@ def figures(cfg: Table1Config, model: IPModel, runs: dict) -> None:
 
 
 def figure_candidates(cfg, model, run_tuple):
-  """Fig. 4: the MPC's candidates at one tick (filter replayed on walker 0's sensors)."""
+  """Fig. 4: the MPC's candidates at one tick (filter replayed on the sensors of the first
+  walker with a counted stride)."""
   import matplotlib.pyplot as plt
   r, names, values = run_tuple
   every = cfg.eval.prosthesis_every
   obs_idx = [list(names).index(n) if g == "observed" else -1
              for n, g in zip(model.layout.names, model.layout.groups)]
-  valid = np.asarray(r.strides.valid[0])
-  if not valid.any():
-    _progress("fig4 skipped: walker 0 has no counted stride")
+  with_stride = np.nonzero(np.asarray(r.strides.valid).any(1))[0]
+  if not len(with_stride):
+    _progress("fig4 skipped: no walker has a counted stride")
     return
-  a, b = int(np.asarray(r.strides.start[0])[valid][0]), int(np.asarray(r.strides.stop[0])[valid][0])
+  w = int(with_stride[0])
+  valid = np.asarray(r.strides.valid[w])
+  a, b = int(np.asarray(r.strides.start[w])[valid][0]), int(np.asarray(r.strides.stop[w])[valid][0])
   t_end = int(a + 0.15 * (b - a))  # early stance of the first counted stride
-  seq = values[0, :t_end:every]
+  seq = values[w, :t_end:every]
   obs = np.stack([seq[:, i] if i >= 0 else np.full(len(seq), np.nan) for i in obs_idx], 1)
   mcfg, mparams = mpc_setup(model, cfg, "mpip_knee")
   fparams = filter_params(model, cfg)
