@@ -21,13 +21,15 @@ python3 -c "import jax; print(jax.__version__, jax.devices())" | tee -a "$OUT/gp
 quiet() { grep -v -i -e warn -e "spec.compile" -e "^$"; }
 case $mode in
 sim)
-  timeout 170 python3 experiments/bench_sim.py --gpu --timeout 150 2>&1 | quiet | tee "$OUT/bench_sim.log"
-  timeout 130 python3 experiments/bench_sim.py --gpu --x64 --walkers 1024 4096 --timeout 110 \
-    2>&1 | quiet | tee "$OUT/bench_sim_x64.log"
-  cp experiments/results/bench_sim_gpu*.json "$OUT/" 2>/dev/null
+  # most telling first: the real walker in closed loop on MJX (float64), then physics alone
   timeout 240 python3 experiments/bench_closed_loop.py --walkers 16 --threads 16 \
     --mjx-walkers 2048 --duration 6 --chunk-seconds 2 --out "$OUT/bench_closed_loop_gpu.json" \
     2>&1 | quiet | tee "$OUT/bench_closed_loop.log"
+  timeout 160 python3 experiments/bench_sim.py --gpu --timeout 140 2>&1 | quiet | tee "$OUT/bench_sim.log"
+  cp experiments/results/bench_sim_gpu*.json "$OUT/" 2>/dev/null
+  timeout 130 python3 experiments/bench_sim.py --gpu --x64 --walkers 1024 4096 --timeout 110 \
+    2>&1 | quiet | tee "$OUT/bench_sim_x64.log"
+  cp experiments/results/bench_sim_gpu*.json "$OUT/" 2>/dev/null
   ;;
 filter)
   timeout 150 python3 experiments/bench_enkf.py --batch 1024 16384 \

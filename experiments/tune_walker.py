@@ -15,10 +15,29 @@ others from starts with joint angles +- N(0, 0.02 rad) and pelvis speed +-5 %):
 
     J = 100 (1 - t_alive / T) + 20 (1 - min(1, x / (v_lo T))) + 10 ((|v - v_c| - w)_+ / 0.2)^2
         + 10 effort + 5 (strides/s - 1.05)_+
+        + w_k sum_legs (q(L) - L_t)_+ + w_g sum_legs (q(G) - G_t)_+ + w_a (|A| - A_t)_+
+        + w_s sum_legs (S - S_t)_+
 
 with v = x / t_alive, the target band [v_lo, v_hi] = v_c -+ w and effort the mean squared
-excitation. A stage ends when its best candidate's rollouts all survive T at v >= v_lo
-(or after ``--max-generations``); ``--min-generations`` forces refinement.
+excitation. The last four are realism terms, off by default (weights 0: the cost above):
+q(.) is the ``--load-percentile`` (98th: a per-stride-peak-like value) of a per-control-step
+signal over the second half of the rollout (all of it after 1 s for a walker that falls before
+the half); L = sum of the tensions of the leg's knee-crossing muscles (HAM, RF, VAS, BFSH, GAS;
+``continuation.knee_muscle_load``) in body weights, the muscle part of the bone-on-bone knee
+load, ``--knee-weight`` w_k per BW over ``--knee-target`` L_t; G = that foot's load (heel + toe
+touch sensors) in body weights, which the intersegmental knee reaction follows,
+``--grf-weight`` w_g over ``--grf-target`` G_t; A = 2 (s_p - s_o) / (s_p + s_o) the step-length
+asymmetry, s_p / s_o the mean step length at prosthesis-side (right) / other heel strikes in the
+second half (heel-sphere x distance, as the bar evaluation measures it), ``--asym-weight`` w_a
+over ``--asym-target`` A_t; S = the sd of the leg's stride times (s, heel strike to heel strike
+in the second half), a gait that wanders from stride to stride being one that falls later than
+T, ``--stride-sd-weight`` w_s per second over ``--stride-sd-target`` S_t.
+
+A stage ends when its best candidate's rollouts all survive T at v >= v_lo (or after
+``--max-generations``); ``--min-generations`` forces refinement. ``--keep-ok`` ranks a candidate
+whose rollouts all pass above any that does not (for the stage's best and the final re-score),
+so that the realism terms cannot buy a late fall. ``--start-scale`` scales named reflex
+multipliers of the start set (a hand-made first step, e.g. ``1_VAS_FG=0.6``).
 
 Resumable: the CMA-ES state, stage index and best solution are saved with orbax every
 ``--checkpoint-every`` generations under ``OUT/ckpt``; rerun with the same OUT to resume.
@@ -56,6 +75,17 @@ def load_start(path: str) -> W.WalkerParams:
   p = np.loadtxt(path)[:W.N_REFLEX + W.N_INIT]
   return W.WalkerParams(np.tile(p[:W.N_REFLEX], (2, 1)).astype(np.float32),
                         p[W.N_REFLEX:].astype(np.float32))
+
+
+def scale_start(params: W.WalkerParams, spec: str) -> W.WalkerParams:
+  """``spec`` "NAME=F,..." multiplies the named reflex multipliers of both legs by F."""
+  reflex = np.array(params.reflex, np.float32)
+  for item in filter(None, spec.split(",")):
+    name, _, f = item.partition("=")
+    if name not in W.REFLEX_NAMES:
+      raise ValueError(f"--start-scale: unknown reflex parameter {name!r}; see walker.REFLEX_NAMES")
+    reflex[..., W.REFLEX_NAMES.index(name)] *= float(f)
+  return W.WalkerParams(reflex, params.init)
 
 
 def encode(params: W.WalkerParams, symmetric: bool) -> np.ndarray:
@@ -117,6 +147,82 @@ class MaskedPolicy:
     return np.where(self.mask, self.policy(t, strike), 0.0)
 
 
+class LoadRecorder:
+  """An ``on_step`` callback for ``evaluate``: per control step, each walker's knee-crossing
+  muscle load and foot load per leg (BW, NaN once fallen or before 1 s), and the step length at
+  every heel strike of either leg in the second half (as ``GaitRecorder``: foot load rising above
+  ``CONTACT_LOAD`` and held for 0.1 s, >= 0.3 s after that leg's last strike)."""
+
+  def __init__(self, tm: C.TuningModel, n: int, t_half: float):
+    self.idx, self.t_half = tm.sensors, t_half
+    self.t, self.knee, self.grf = [], [], []
+    self.prev = np.ones((n, 2), bool)
+    self.last = np.full((n, 2), -1.0)
+    self.pending_t = np.full((n, 2), np.nan)   # a strike waiting for its 0.1 s hold
+    self.pending_step = np.zeros((n, 2))
+    self.step_sum = np.zeros((n, 2))
+    self.step_n = np.zeros((n, 2))
+    self.stride = np.zeros((3, n, 2))  # count, sum, sum of squares of second-half stride times
+
+  def __call__(self, t, sd, state, ctrl, alive):
+    idx = self.idx
+    load = np.stack([sd[:, idx.heel[i]] + sd[:, idx.toe[i]] for i in range(2)], 1) / idx.total_weight
+    if t >= 1.0:
+      keep = alive[:, None]
+      self.t.append(t)
+      self.knee.append(np.where(keep, C.knee_muscle_load(sd, idx), np.nan))
+      self.grf.append(np.where(keep, load, np.nan))
+    contact = load > W.CONTACT_LOAD
+    pending = np.isfinite(self.pending_t)
+    self.pending_t[pending & ~contact] = np.nan  # lifted before the hold: a toe tap
+    done = pending & contact & (t - self.pending_t >= 0.1 - 1e-9)
+    if done.any():
+      use = done & (self.last >= self.t_half) & alive[:, None]
+      dt = np.where(use, self.pending_t - self.last, 0.0)
+      self.stride += np.stack([use, dt, dt ** 2])
+      self.last = np.where(done, self.pending_t, self.last)
+      late = done & (self.pending_t >= self.t_half) & alive[:, None]
+      self.step_sum += np.where(late, self.pending_step, 0.0)
+      self.step_n += late
+      self.pending_t[done] = np.nan
+    rise = contact & ~self.prev & (t - self.last >= 0.3) & alive[:, None] & ~np.isfinite(self.pending_t)
+    if rise.any():
+      hx = np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1)
+      self.pending_t = np.where(rise, t, self.pending_t)
+      self.pending_step = np.where(rise, hx - hx[:, ::-1], self.pending_step)
+    self.prev = contact
+
+  def percentiles(self, q: float):
+    """(n, 2) ``q``-th percentiles of the knee-muscle and foot loads: over the second half, or
+    over everything after 1 s for walkers with fewer than 20 samples there (0 without any)."""
+    t = np.asarray(self.t)
+    out = []
+    for x in (np.asarray(self.knee), np.asarray(self.grf)):
+      if x.size == 0:
+        out.append(np.zeros(self.step_n.shape))
+        continue
+      late = np.where((t >= self.t_half)[:, None, None], x, np.nan)
+      few = (np.sum(np.isfinite(late[..., 0]), 0) < 20)[None, :, None]
+      x = np.where(few, x, late)
+      ok = np.isfinite(x).any(0)
+      with np.errstate(all="ignore"):
+        p = np.nanpercentile(np.where(ok[None], x, 0.0), q, axis=0)
+      out.append(np.where(ok, p, 0.0))
+    return out[0], out[1]
+
+  def stride_sd(self) -> np.ndarray:
+    """(n, 2) sd of each leg's stride times (s) in the second half; 0 with < 3 strides."""
+    k, s1, s2 = self.stride
+    var = s2 / np.maximum(k, 1) - (s1 / np.maximum(k, 1)) ** 2
+    return np.where(k >= 3, np.sqrt(np.maximum(var, 0.0)), 0.0)
+
+  def asymmetry(self) -> np.ndarray:
+    """(n,) step-length asymmetry 2 (s_r - s_l) / (s_r + s_l); 0 with < 2 strikes of a leg."""
+    s = self.step_sum / np.maximum(self.step_n, 1)
+    ok = (self.step_n >= 2).all(1) & (np.abs(s.sum(1)) > 1e-3)
+    return np.where(ok, 2 * (s[:, 0] - s[:, 1]) / np.where(ok, s.sum(1), 1.0), 0.0)
+
+
 def evaluate(stage: Stage, xs: np.ndarray, args, gen_seed: int):
   """Cost of each candidate (P, D) over ``args.rollouts`` starts; returns (cost, info)."""
   P, K = xs.shape[0], args.rollouts
@@ -137,9 +243,12 @@ def evaluate(stage: Stage, xs: np.ndarray, args, gen_seed: int):
   qx = 1 + stage.tm.layout.root_x_qpos
   x_half = states[:, qx].copy()
 
+  loads = LoadRecorder(stage.tm, P * K, 0.5 * T)
+
   def at_half(t, sd, state, ctrl, alive):
     if abs(t - 0.5 * T) < 0.5 * args.control_dt:
       x_half[:] = state[:, qx]
+    loads(t, sd, state, ctrl, alive)
 
   r = stage.runner.run(params, states, offsets=offsets, on_step=at_half)
   # Speed: steady state (the second half) for walkers that survive, average before a fall
@@ -151,12 +260,31 @@ def evaluate(stage: Stage, xs: np.ndarray, args, gen_seed: int):
   cost = (100 * (1 - r.time_alive / T) + 20 * (1 - np.clip(r.distance / (args.v_lo * T), 0, 1))
           + 10 * (np.maximum(np.abs(v - vc) - w, 0) / 0.2) ** 2 + 10 * r.effort
           + 5 * np.maximum(strides_per_s - 1.05, 0))
+  knee, grf = loads.percentiles(args.load_percentile)
+  asym = loads.asymmetry()
+  stride_sd = loads.stride_sd()
+  cost = (cost + args.knee_weight * np.sum(np.maximum(knee - args.knee_target, 0), 1)
+          + args.grf_weight * np.sum(np.maximum(grf - args.grf_target, 0), 1)
+          + args.asym_weight * np.maximum(np.abs(asym) - args.asym_target, 0)
+          + args.stride_sd_weight * np.sum(np.maximum(stride_sd - args.stride_sd_target, 0), 1))
   cost = cost.reshape(P, K)
   ok = ((r.time_alive >= T - 1e-6) & (v >= args.v_lo - 0.1)).reshape(P, K)
   info = dict(alive=r.time_alive.reshape(P, K), speed=v.reshape(P, K), ok=ok,
               strides=r.strikes.reshape(P, K), effort=r.effort.reshape(P, K),
+              knee_load=knee.reshape(P, K, 2), grf=grf.reshape(P, K, 2), asym=asym.reshape(P, K),
+              stride_sd=stride_sd.reshape(P, K, 2),
               steps=float(np.sum(r.time_alive)) / stage.tm.model.opt.timestep)
   return cost.mean(1), info
+
+
+def _rank(cost, ok, keep_ok: bool):
+  """Sort key of a candidate: with ``keep_ok``, candidates whose rollouts all pass come first."""
+  return (0 if (not keep_ok or bool(np.all(ok))) else 1, float(cost))
+
+
+def _pick(cost, ok, keep_ok: bool) -> int:
+  """Index of the best candidate of (P,) costs with (P, K) rollout passes under ``_rank``."""
+  return min(range(len(cost)), key=lambda i: _rank(cost[i], ok[i], keep_ok))
 
 
 def provenance(args, stage_name, seed, extra):
@@ -171,6 +299,9 @@ def provenance(args, stage_name, seed, extra):
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   ap.add_argument("--start", required=True, help="initial multipliers (.json or MyoAssist .txt)")
+  ap.add_argument("--start-scale", default="",
+                  help="NAME=F[,NAME=F...]: multiply these reflex multipliers (both legs) of --start "
+                       "by F before the first stage, e.g. 1_VAS_FG=0.6")
   ap.add_argument("--stages", default="intact,cont:0.25,cont:0.5,cont:0.75,cont:1.0,amputee")
   ap.add_argument("--out", required=True)
   ap.add_argument("--popsize", type=int, default=32)
@@ -190,6 +321,23 @@ def main(argv=None):
   ap.add_argument("--speed-frac", type=float, default=0.05)
   ap.add_argument("--qp-amplitude", type=float, default=0.1)
   ap.add_argument("--random-offset", type=float, default=0.05)
+  ap.add_argument("--knee-weight", type=float, default=0.0,
+                  help="w_k: cost per BW of knee-crossing muscle load above --knee-target per leg")
+  ap.add_argument("--knee-target", type=float, default=4.0, help="L_t (BW)")
+  ap.add_argument("--grf-weight", type=float, default=0.0,
+                  help="w_g: cost per BW of foot load above --grf-target per leg")
+  ap.add_argument("--grf-target", type=float, default=1.3, help="G_t (BW)")
+  ap.add_argument("--load-percentile", type=float, default=98.0,
+                  help="percentile of the per-step loads over the second half of a rollout")
+  ap.add_argument("--asym-weight", type=float, default=0.0,
+                  help="w_a: cost per unit of |step-length asymmetry| above --asym-target")
+  ap.add_argument("--asym-target", type=float, default=0.2, help="A_t (fraction, 0.2 = 20 %%)")
+  ap.add_argument("--stride-sd-weight", type=float, default=0.0,
+                  help="w_s: cost per second of stride-time sd above --stride-sd-target per leg")
+  ap.add_argument("--stride-sd-target", type=float, default=0.01, help="S_t (s)")
+  ap.add_argument("--keep-ok", action="store_true",
+                  help="the stage's best (and the final re-score's pick) only among candidates whose "
+                       "rollouts all pass, when any does (a load cost can otherwise favour a late fall)")
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--checkpoint-every", type=int, default=5)
   ap.add_argument("--final-rollouts", type=int, default=8,
@@ -206,7 +354,7 @@ def main(argv=None):
   os.makedirs(args.out, exist_ok=True)
   t_start = time.time()
   stages = args.stages.split(",")
-  best = load_start(args.start)
+  best = scale_start(load_start(args.start), args.start_scale)
   ckpt_dir = os.path.abspath(os.path.join(args.out, "ckpt"))
   mgr = ocp.CheckpointManager(ckpt_dir, options=ocp.CheckpointManagerOptions(max_to_keep=2))
   resume = None
@@ -219,7 +367,7 @@ def main(argv=None):
     print(f"resuming at stage {resume['stage']} generation {resume['generation']}", flush=True)
   log = open(os.path.join(args.out, "progress.tsv"), "a")
   log.write("stage\tgen\tbest_cost\tmean_cost\tok_frac_best\tspeed_best\tsigma\tevals_per_s"
-            "\tsteps_per_s\twall\n")
+            "\tsteps_per_s\twall\tknee_load_r_best\tknee_load_l_best\tasym_best\n")
   summary = []
   gen_total = 0
   for si, name in enumerate(stages):
@@ -241,7 +389,10 @@ def main(argv=None):
     c0, i0 = evaluate(stage, x0[None], args, gen_seed=10_000 * si)
     best_x, best_c, best_info = x0, float(c0[0]), {k: (v[0] if np.ndim(v) else v) for k, v in i0.items()}
     print(f"[{name}] start cost {best_c:.2f} alive {best_info['alive']} speed "
-          f"{np.round(best_info['speed'], 2)}", flush=True)
+          f"{np.round(best_info['speed'], 2)} knee load {np.round(np.mean(best_info['knee_load'], 0), 2)} "
+          f"BW foot load {np.round(np.mean(best_info['grf'], 0), 2)} BW asym "
+          f"{float(np.mean(best_info['asym'])):.2f} stride sd "
+          f"{np.round(np.mean(best_info['stride_sd'], 0), 3)} s", flush=True)
     t_stage = time.time()
     done = bool(np.all(best_info["ok"])) and args.min_generations <= 0
     g = gen0
@@ -256,19 +407,24 @@ def main(argv=None):
       cost, info = evaluate(stage, xs_np, args, gen_seed=10_000 * si + g)
       state, _ = tell(key, xs, jnp.asarray(cost, jnp.float32), state, es_params)
       j = int(np.argmin(cost))
-      if cost[j] < best_c:
-        best_c, best_x = float(cost[j]), xs_np[j]
-        best_info = {k: (v[j] if np.ndim(v) else v) for k, v in info.items()}
+      jb = _pick(cost, info["ok"], args.keep_ok)
+      if _rank(cost[jb], info["ok"][jb], args.keep_ok) < _rank(best_c, best_info["ok"], args.keep_ok):
+        best_c, best_x = float(cost[jb]), xs_np[jb]
+        best_info = {k: (v[jb] if np.ndim(v) else v) for k, v in info.items()}
       dt = time.time() - t0
       evals = xs_np.shape[0] * args.rollouts
       sigma = float(state.std)
+      kl = np.mean(best_info["knee_load"], 0)
       log.write(f"{name}\t{g}\t{best_c:.3f}\t{float(np.mean(cost)):.3f}\t"
                 f"{float(np.mean(best_info['ok'])):.2f}\t{float(np.mean(best_info['speed'])):.3f}\t"
-                f"{sigma:.4f}\t{evals / dt:.1f}\t{info['steps'] / dt:.0f}\t{time.time() - t_start:.1f}\n")
+                f"{sigma:.4f}\t{evals / dt:.1f}\t{info['steps'] / dt:.0f}\t{time.time() - t_start:.1f}\t"
+                f"{kl[0]:.2f}\t{kl[1]:.2f}\t{float(np.mean(best_info['asym'])):.3f}\n")
       log.flush()
       print(f"[{name}] gen {g} best {best_c:.2f} (gen min {cost[j]:.2f}, mean {np.mean(cost):.1f}) "
             f"ok {np.sum(best_info['ok'])}/{args.rollouts} speed {np.round(best_info['speed'], 2)} "
-            f"alive {np.round(best_info['alive'], 1)} sigma {sigma:.3f} {evals / dt:.1f} evals/s "
+            f"alive {np.round(best_info['alive'], 1)} knee load {np.round(kl, 2)} BW asym "
+            f"{float(np.mean(best_info['asym'])):.2f} stride sd "
+            f"{np.round(np.mean(best_info['stride_sd'], 0), 3)} sigma {sigma:.3f} {evals / dt:.1f} evals/s "
             f"{info['steps'] / dt / 1e3:.0f}k steps/s", flush=True)
       gens_run += 1
       if (g + 1) % args.checkpoint_every == 0:
@@ -291,7 +447,7 @@ def main(argv=None):
       a2.rollouts = args.final_rollouts
       cand = np.stack([best_x, np.asarray(state.mean)])
       cf, inf = evaluate(stage, cand, a2, gen_seed=10_000 * si + 9_999)
-      j = int(np.argmin(cf))
+      j = _pick(cf, inf["ok"], args.keep_ok)
       print(f"[{name}] final re-score on {a2.rollouts} fresh starts: best sample {cf[0]:.2f} "
             f"(ok {int(inf['ok'][0].sum())}), CMA mean {cf[1]:.2f} (ok {int(inf['ok'][1].sum())}); "
             f"keeping the {'mean' if j else 'best sample'}", flush=True)
@@ -303,8 +459,18 @@ def main(argv=None):
     wall = time.time() - t_stage
     rec = dict(stage=name, generations=gens_run, best_cost=best_c, reached=reached, rescore=rescore,
                speed=np.asarray(best_info["speed"]).round(3).tolist(),
-               alive=np.asarray(best_info["alive"]).round(2).tolist(), wall_s=round(wall, 1),
-               popsize=args.popsize, rollouts=args.rollouts, duration=args.duration)
+               alive=np.asarray(best_info["alive"]).round(2).tolist(),
+               knee_load_bw=np.mean(best_info["knee_load"], 0).round(2).tolist(),
+               foot_load_bw=np.mean(best_info["grf"], 0).round(2).tolist(),
+               step_asymmetry=round(float(np.mean(best_info["asym"])), 3),
+               stride_sd_s=np.mean(best_info["stride_sd"], 0).round(4).tolist(), wall_s=round(wall, 1),
+               popsize=args.popsize, rollouts=args.rollouts, duration=args.duration,
+               evaluations=gens_run * args.popsize * args.rollouts,
+               load_cost=dict(knee_weight=args.knee_weight, knee_target=args.knee_target,
+                              grf_weight=args.grf_weight, grf_target=args.grf_target,
+                              percentile=args.load_percentile, asym_weight=args.asym_weight,
+                              asym_target=args.asym_target, stride_sd_weight=args.stride_sd_weight,
+                              stride_sd_target=args.stride_sd_target))
     summary.append(rec)
     print(f"[{name}] done: {json.dumps(rec)}", flush=True)
     W.save_params(os.path.join(args.out, f"walker_{name.replace(':', '_')}.json"), best,

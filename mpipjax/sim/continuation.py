@@ -10,8 +10,10 @@ and prosthetic masses; the last stage moves to ``model.build_model(variant="ampu
 
 Walker sensors are MuJoCo sensors added to the spec (``add_walker_sensors``): joint positions and
 velocities, the centre of mass position and velocity of the talus / prosthetic foot, muscle forces, and
-heel/toe touch sensors on sites around the contact spheres. After ``mj_step`` they hold the values
-of the step's forward pass (one physics step old), as any reading of ``data`` after a step does.
+heel/toe touch sensors on sites around the contact spheres; last, the forces of the knee-crossing
+muscles the walker does not feed back (``KNEE_MUSCLES``, for the tuning's knee-load cost). After
+``mj_step`` they hold the values of the step's forward pass (one physics step old), as any reading
+of ``data`` after a step does.
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from mpipjax.sim import model as model_lib
 from mpipjax.sim import walker as walker_lib
 
 GRAVITY = 9.81
+# Muscle groups crossing the knee (the bone-on-bone estimate of ``sensors.py`` adds their pull).
+KNEE_MUSCLES = ("HAM", "RF", "VAS", "BFSH", "GAS")
 
 
 class SensorIndex(NamedTuple):
@@ -55,6 +59,7 @@ class SensorIndex(NamedTuple):
   heel_x: tuple
   muscle: tuple  # per leg, per FORCE_FEEDBACK muscle: (adr, F_max) or (-1, 1)
   total_weight: float
+  knee_muscle: tuple = ()  # per leg, per KNEE_MUSCLES muscle: (adr, F_max) or (-1, 1)
 
 
 def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> None:
@@ -96,6 +101,12 @@ def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> No
       name = f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
       if any(a.name == name for a in spec.actuators):
         sensor(f"ws_frc_{name}", S.mjSENS_ACTUATORFRC, O.mjOBJ_ACTUATOR, name)
+  # After every sensor above, so that their addresses do not depend on these.
+  for side in model_lib.SIDES:
+    for m in KNEE_MUSCLES:
+      name = f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
+      if m not in walker_lib.FORCE_FEEDBACK and any(a.name == name for a in spec.actuators):
+        sensor(f"ws_frc_{name}", S.mjSENS_ACTUATORFRC, O.mjOBJ_ACTUATOR, name)
 
 
 def sensor_index(model: mujoco.MjModel) -> SensorIndex:
@@ -106,18 +117,22 @@ def sensor_index(model: mujoco.MjModel) -> SensorIndex:
     return int(model.sensor_adr[i]) if i >= 0 else -1
 
   legs = lambda fmt: tuple(adr(fmt.format(s)) for s in model_lib.SIDES)
-  muscle = []
-  for side in model_lib.SIDES:
-    row = []
-    for m in walker_lib.FORCE_FEEDBACK:
-      name = f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
-      a = adr(f"ws_frc_{name}")
-      fmax = 1.0
-      if a >= 0:
-        act = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
-        fmax = float(model.actuator_gainprm[act, 2])
-      row.append((a, fmax))
-    muscle.append(tuple(row))
+
+  def forces(muscles):
+    out = []
+    for side in model_lib.SIDES:
+      row = []
+      for m in muscles:
+        name = f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
+        a = adr(f"ws_frc_{name}")
+        fmax = 1.0
+        if a >= 0:
+          act = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
+          fmax = float(model.actuator_gainprm[act, 2])
+        row.append((a, fmax))
+      out.append(tuple(row))
+    return tuple(out)
+
   return SensorIndex(
       root_x=adr("ws_pos_root_x"), root_z=adr("ws_pos_root_z"), root_pitch=adr("ws_pos_root_pitch"),
       root_vx=adr("ws_vel_root_x"), root_pitch_vel=adr("ws_vel_root_pitch"),
@@ -126,8 +141,9 @@ def sensor_index(model: mujoco.MjModel) -> SensorIndex:
       ankle=legs("ws_pos_ankle_angle_{}"), ankle_vel=legs("ws_vel_ankle_angle_{}"),
       mtp=legs("ws_pos_mtp_angle_{}"), foot_x=legs("ws_footpos_{}"), foot_vx=legs("ws_footvel_{}"),
       heel=legs("ws_touch_heel_{}"), toe=legs("ws_touch_toe_{}"), heel_x=legs("ws_heelpos_{}"),
-      muscle=tuple(muscle),
-      total_weight=float(np.sum(model.body_mass)) * GRAVITY)
+      muscle=forces(walker_lib.FORCE_FEEDBACK),
+      total_weight=float(np.sum(model.body_mass)) * GRAVITY,
+      knee_muscle=forces(KNEE_MUSCLES))
 
 
 def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
@@ -145,6 +161,16 @@ def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
       knee_vel=legs(idx.knee_vel), ankle=legs(idx.ankle), mtp=legs(idx.mtp),
       foot_x=legs(tuple(a if a < 0 else a for a in idx.foot_x)),
       foot_vx=legs(idx.foot_vx), muscle_force=force)
+
+
+def knee_muscle_load(sd, idx: SensorIndex, xp=np):
+  """Summed tension of the knee-crossing muscles (``KNEE_MUSCLES``) per leg in body weights,
+  (..., nsensordata) -> (..., 2): the muscle part of the knee's bone-on-bone load (its pull on
+  the shank, before projection onto the contact direction)."""
+  sd = xp.asarray(sd)
+  zero = xp.zeros(sd.shape[:-1], sd.dtype)
+  return xp.stack([sum((-sd[..., a] if a >= 0 else zero) for a, _ in idx.knee_muscle[i])
+                   / idx.total_weight for i in range(2)], axis=-1)
 
 
 # ---- models -------------------------------------------------------------------------------
