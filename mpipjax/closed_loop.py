@@ -10,8 +10,8 @@ Two engines (``ClosedLoopConfig.engine``):
   over every visible device: thousands of walkers on a GPU. It runs in float64 (inside
   ``jax.enable_x64``): in float32 MJX the tuned walker falls within seconds (see
   ``walker.make_rollout_human``). Differences from the MuJoCo engine: the walker senses the
-  current physics state instead of one physics step old, a fall is a pelvis below 0.6 m or a
-  diverged state (no trunk-pitch criterion), and samples are the state at the tick.
+  current physics state instead of one physics step old, and samples are the state at the tick;
+  falls are judged alike (pelvis below 0.6 m or pitched beyond 1 rad, or a diverged state).
 
 The prosthesis controller (any :class:`mpipjax.controllers.Controller`) is vmapped over the
 walkers and called every ``prosthesis_every`` walker control steps; between ticks the last command
@@ -434,8 +434,11 @@ def _record_mjx(name, controller, walkers, config, model, latent, progress, chun
         return jnp.concatenate([f.reshape(-1), v.reshape(1)])
 
     init_fn, human_step = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
+    walker_rc = C.RolloutConfig()  # the MuJoCo engine's fall criteria
     rc = rollout_lib.RolloutConfig(chunk_steps=chunk, record_every=per_tick, human_every=per_tick,
-                                   prosthesis_every=per_tick * config.prosthesis_every)
+                                   prosthesis_every=per_tick * config.prosthesis_every,
+                                   fall_height=walker_rc.min_pelvis_height,
+                                   max_pitch=walker_rc.max_pitch)
     ro = rollout_lib.make_rollout(m, cfg, human_step, prosthesis_step, rc,
                                   prosthesis_record=record_fn)
     params = walker_lib.WalkerParams(jnp.asarray(walkers.params.reflex, jnp.float32),

@@ -126,6 +126,8 @@ def test_observed_only_recording_and_bad_inputs(world):
     R.RolloutConfig(chunk_steps=10, record_every=3)
   with pytest.raises(ValueError, match="fall_height"):
     R.RolloutConfig(fall_height=-1.0)
+  with pytest.raises(ValueError, match="max_pitch"):
+    R.RolloutConfig(max_pitch=0.0)
   with pytest.raises(ValueError, match="leading walker axis"):
     R.init_state(ro, m, world["q"], world["v"], jnp.zeros(3), jnp.zeros(2))
   with pytest.raises(ValueError, match="qpos"):

@@ -83,6 +83,8 @@ class RolloutConfig:
     fall_height: pelvis-origin height (m) below which a walker has fallen (standing: ~0.92 m).
     max_qvel: a walker whose any joint speed exceeds this (rad/s or m/s) has diverged and is
       treated as fallen (explicit integration blow-ups stay finite for a few steps).
+    max_pitch: a walker whose pelvis pitch exceeds this (rad) in magnitude has fallen (``None``:
+      no pitch criterion; the walker tuning uses 1.0).
     channels: names of the recorded channels (``None``: all of ``sensors.channels``).
   """
 
@@ -92,6 +94,7 @@ class RolloutConfig:
   prosthesis_every: int = 5
   fall_height: float = 0.6
   max_qvel: float = 500.0
+  max_pitch: float | None = None
   channels: tuple[str, ...] | None = None
 
   def __post_init__(self):
@@ -107,6 +110,8 @@ class RolloutConfig:
       raise ValueError(f"RolloutConfig.fall_height must be in (0, 2) m, got {self.fall_height!r}")
     if not (np.isfinite(self.max_qvel) and self.max_qvel > 0):
       raise ValueError(f"RolloutConfig.max_qvel must be a finite number > 0, got {self.max_qvel!r}")
+    if self.max_pitch is not None and not (np.isfinite(self.max_pitch) and self.max_pitch > 0):
+      raise ValueError(f"RolloutConfig.max_pitch must be None or a number > 0, got {self.max_pitch!r}")
     if self.channels is not None:
       if isinstance(self.channels, str) or not all(isinstance(c, str) for c in self.channels):
         raise ValueError(f"RolloutConfig.channels must be a tuple of names or None, got {self.channels!r}")
@@ -241,6 +246,8 @@ def make_rollout(
                                           int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)):
     raise ValueError("mj_model: rollouts support the Euler and implicitfast integrators only")
   slay = _sensors.sensor_layout(mj_model, model_config)
+  if config.max_pitch is not None and slay.base.root_pitch_qpos < 0:
+    raise ValueError("config.max_pitch: needs a planar model (the 3D root has no pitch joint)")
   names = slay.channel_names if config.channels is None else config.channels
   idx = _sensors.channel_index(slay, names)
   only_observed = bool(np.all(idx < slay.n_observed))
@@ -305,6 +312,8 @@ def make_rollout(
     ok = jax.vmap(lambda d: jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.act))
                   & jnp.all(jnp.abs(d.qvel) < max_qvel))(d1)  # NaN fails the comparison too
     ok = ok & (d1.qpos[:, zq] >= fall_h)
+    if config.max_pitch is not None:
+      ok = ok & (jnp.abs(d1.qpos[:, lay.root_pitch_qpos]) <= config.max_pitch)
     new_fall = (~w0.fallen) & (~ok)
     fallen = w0.fallen | new_fall
     fall_time = jnp.where(new_fall, w0.data.time + dt, w0.fall_time)
@@ -545,6 +554,8 @@ def rollout_mujoco(
     else:
       mujoco.mj_implicit(mj_model, d)
     bad = not (np.all(np.isfinite(d.qpos)) and np.all(np.abs(d.qvel) < config.max_qvel))
+    if config.max_pitch is not None and abs(d.qpos[lay.root_pitch_qpos]) > config.max_pitch:
+      bad = True
     if bad or d.qpos[lay.root_z_qpos] < config.fall_height:
       d.qpos[:], d.qvel[:], d.act[:], d.time = saved
       fall_time = saved[3] + float(mj_model.opt.timestep)
