@@ -149,9 +149,9 @@ class MaskedPolicy:
 
 class LoadRecorder:
   """An ``on_step`` callback for ``evaluate``: per control step, each walker's knee-crossing
-  muscle load and foot load per leg (BW, NaN once fallen or before 1 s), and the step length at
-  every heel strike of either leg in the second half (as ``GaitRecorder``: foot load rising above
-  ``CONTACT_LOAD`` and held for 0.1 s, >= 0.3 s after that leg's last strike)."""
+  muscle load and foot load per leg (BW, NaN once fallen or before 1 s), and the step length and
+  stride time at every heel strike of either leg in the second half (as ``GaitRecorder``: foot
+  load rising above ``CONTACT_LOAD`` and held for 0.1 s, >= 0.3 s after that leg's last strike)."""
 
   def __init__(self, tm: C.TuningModel, n: int, t_half: float):
     self.idx, self.t_half = tm.sensors, t_half
@@ -166,7 +166,8 @@ class LoadRecorder:
 
   def __call__(self, t, sd, state, ctrl, alive):
     idx = self.idx
-    load = np.stack([sd[:, idx.heel[i]] + sd[:, idx.toe[i]] for i in range(2)], 1) / idx.total_weight
+    load = np.stack([sd[:, idx.heel[i]] + sd[:, idx.toe[i]] for i in range(2)], 1)
+    load = load / idx.total_weight
     if t >= 1.0:
       keep = alive[:, None]
       self.t.append(t)
@@ -185,7 +186,8 @@ class LoadRecorder:
       self.step_sum += np.where(late, self.pending_step, 0.0)
       self.step_n += late
       self.pending_t[done] = np.nan
-    rise = contact & ~self.prev & (t - self.last >= 0.3) & alive[:, None] & ~np.isfinite(self.pending_t)
+    rise = (contact & ~self.prev & (t - self.last >= 0.3) & alive[:, None]
+            & ~np.isfinite(self.pending_t))
     if rise.any():
       hx = np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1)
       self.pending_t = np.where(rise, t, self.pending_t)
@@ -389,8 +391,9 @@ def main(argv=None):
     c0, i0 = evaluate(stage, x0[None], args, gen_seed=10_000 * si)
     best_x, best_c, best_info = x0, float(c0[0]), {k: (v[0] if np.ndim(v) else v) for k, v in i0.items()}
     print(f"[{name}] start cost {best_c:.2f} alive {best_info['alive']} speed "
-          f"{np.round(best_info['speed'], 2)} knee load {np.round(np.mean(best_info['knee_load'], 0), 2)} "
-          f"BW foot load {np.round(np.mean(best_info['grf'], 0), 2)} BW asym "
+          f"{np.round(best_info['speed'], 2)} knee load "
+          f"{np.round(np.mean(best_info['knee_load'], 0), 2)} BW foot load "
+          f"{np.round(np.mean(best_info['grf'], 0), 2)} BW asym "
           f"{float(np.mean(best_info['asym'])):.2f} stride sd "
           f"{np.round(np.mean(best_info['stride_sd'], 0), 3)} s", flush=True)
     t_stage = time.time()
@@ -424,7 +427,8 @@ def main(argv=None):
             f"ok {np.sum(best_info['ok'])}/{args.rollouts} speed {np.round(best_info['speed'], 2)} "
             f"alive {np.round(best_info['alive'], 1)} knee load {np.round(kl, 2)} BW asym "
             f"{float(np.mean(best_info['asym'])):.2f} stride sd "
-            f"{np.round(np.mean(best_info['stride_sd'], 0), 3)} sigma {sigma:.3f} {evals / dt:.1f} evals/s "
+            f"{np.round(np.mean(best_info['stride_sd'], 0), 3)} sigma {sigma:.3f} "
+            f"{evals / dt:.1f} evals/s "
             f"{info['steps'] / dt / 1e3:.0f}k steps/s", flush=True)
       gens_run += 1
       if (g + 1) % args.checkpoint_every == 0:
@@ -463,7 +467,8 @@ def main(argv=None):
                knee_load_bw=np.mean(best_info["knee_load"], 0).round(2).tolist(),
                foot_load_bw=np.mean(best_info["grf"], 0).round(2).tolist(),
                step_asymmetry=round(float(np.mean(best_info["asym"])), 3),
-               stride_sd_s=np.mean(best_info["stride_sd"], 0).round(4).tolist(), wall_s=round(wall, 1),
+               stride_sd_s=np.mean(best_info["stride_sd"], 0).round(4).tolist(),
+               wall_s=round(wall, 1),
                popsize=args.popsize, rollouts=args.rollouts, duration=args.duration,
                evaluations=gens_run * args.popsize * args.rollouts,
                load_cost=dict(knee_weight=args.knee_weight, knee_target=args.knee_target,
