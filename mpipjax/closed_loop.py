@@ -380,8 +380,8 @@ _MJX_CACHE: dict = {}
 
 def _mjx_walkers(walkers: Walkers):
   """The MJX model of `walkers` and their initial qpos, qvel, act (cached per population)."""
-  key = id(walkers.states)
-  if key not in _MJX_CACHE:
+  cached = _MJX_CACHE.get("states")
+  if cached is not walkers.states:  # the cache holds the array, so its identity is not reused
     from mpipjax.sim import model as model_lib
     cfg = walkers.tm.model_config
     m = model_lib.build_model(cfg)  # the tuning model without the walker's MuJoCo sensors
@@ -395,9 +395,8 @@ def _mjx_walkers(walkers: Walkers):
       q.append(d.qpos.copy())
       v.append(d.qvel.copy())
       a.append(d.act.copy())
-    _MJX_CACHE.clear()
-    _MJX_CACHE[key] = (m, np.array(q), np.array(v), np.array(a))
-  return _MJX_CACHE[key]
+    _MJX_CACHE.update(states=walkers.states, value=(m, np.array(q), np.array(v), np.array(a)))
+  return _MJX_CACHE["value"]
 
 
 def _record_mjx(name, controller, walkers, config, model, latent, progress, chunk_s):
