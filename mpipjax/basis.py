@@ -105,6 +105,18 @@ class Basis:
   # -- integrals ---------------------------------------------------------------------------
 
   def integral(self, a, b) -> jax.Array:
+    """`∫_a^b Phi(phi) dphi`, shape `(B,)`, in the basis's dtype."""
+    return self._integral(a, b).astype(self.centers.dtype)
+
+  def gram(self, a, b) -> jax.Array:
+    """`∫_a^b Phi(phi) Phi(phi)^T dphi`, shape `(B, B)`, symmetric PSD, in the basis's dtype.
+
+    (The quadrature nodes and Legendre coefficients are NumPy float64 constants: under
+    ``jax_enable_x64`` they would otherwise turn a float32 basis's integrals into float64.)
+    """
+    return self._gram(a, b).astype(self.centers.dtype)
+
+  def _integral(self, a, b) -> jax.Array:
     """`∫_a^b Phi(phi) dphi`, shape `(B,)`."""
     c, h = self.centers, self.width
     if self.kind == "gaussian":
@@ -118,8 +130,7 @@ class Basis:
     mono = (b ** (k + 1) - a ** (k + 1)) / (k + 1)
     return coeffs @ mono
 
-  def gram(self, a, b) -> jax.Array:
-    """`∫_a^b Phi(phi) Phi(phi)^T dphi`, shape `(B, B)`, symmetric PSD."""
+  def _gram(self, a, b) -> jax.Array:
     c, h = self.centers, self.width
     if self.kind == "gaussian":
       ci, cj = c[:, None], c[None, :]

@@ -312,10 +312,8 @@ def quadratic_terms(basis: Basis, layout: ChannelLayout, config: CostConfig,
   u = gain.shape[-1]
   dtype = gain.dtype
   offs, gains = _channel_maps(layout, offset, gain)
-  # The basis keeps NumPy float64 constants: under jax_enable_x64 its Grams come out float64
-  # for a float32 model; the terms keep the model's dtype.
-  gram_x = basis.horizon_gram(phase, signal_horizon, layout.cyclic).astype(dtype)
-  gram_u = basis.horizon_gram(phase, control_horizon, layout.cyclic).astype(dtype)
+  gram_x = basis.horizon_gram(phase, signal_horizon, layout.cyclic)
+  gram_u = basis.horizon_gram(phase, control_horizon, layout.cyclic)
   knee_i = np.asarray(channels.knee, np.int32)
   muscle_i = np.asarray(channels.muscle, np.int32)
   knee = _gram_quadratic(gram_x, offs[knee_i], gains[knee_i])
