@@ -3,10 +3,12 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh sim", carry=[".whl"])     # ~9 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh filter", carry=[".whl"])  # ~4 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh table", carry=[".whl"])   # <= 10 min
+#   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
 # sim:    bench_sim float32 (1024/4096/16384) and float64 (1024/4096) MJX physics, and
 #         bench_closed_loop (CPU baselines on 16 threads + the MJX engine at 2048 walkers);
 # filter: bench_enkf (1024/16384) and bench_mpc --quick;
-# table:  configs/table1_sim_large.toml with the MJX engine.
+# table:  configs/table1_sim_large.toml with the MJX engine;
+# tune:   bench_tune_walker (walker-tuning evaluations/s, MJX vs MuJoCo threads).
 # Logs and result files land in $OUT (copied back into experiments/results/ by hand).
 set -u
 mode=${1:-sim}
@@ -44,5 +46,14 @@ table)
     --set out_dir=\"$OUT/t1\" --set "controllers=$ctrls" 2>&1 | quiet | tee "$OUT/table1_large.log"
   rm -f "$OUT"/t1/demos.npz "$OUT"/t1/demos.json  # at most 8 files come back
   ;;
-*) echo "mode: sim, filter or table, got $mode"; exit 2 ;;
+tune)
+  # walker-tuning candidate evaluations/s: MJX on the GPU vs MuJoCo threads on the host
+  timeout 420 python3 experiments/bench_tune_walker.py --stage robust --popsize 512 \
+    --cpu-popsize 16 --rollouts 4 --duration 5 --threads 16 \
+    --out "$OUT/bench_tune_walker_gpu.json" 2>&1 | quiet | tee "$OUT/bench_tune_walker.log"
+  timeout 150 python3 experiments/bench_tune_walker.py --stage robust --popsize 2048 \
+    --skip-cpu --rollouts 4 --duration 5 --out "$OUT/bench_tune_walker_gpu_8192.json" 2>&1 \
+    | quiet | tee -a "$OUT/bench_tune_walker.log"
+  ;;
+*) echo "mode: sim, filter, table or tune, got $mode"; exit 2 ;;
 esac

@@ -39,6 +39,12 @@ whose rollouts all pass above any that does not (for the stage's best and the fi
 so that the realism terms cannot buy a late fall. ``--start-scale`` scales named reflex
 multipliers of the start set (a hand-made first step, e.g. ``1_VAS_FG=0.6``).
 
+Engines (``--engine``): ``mujoco`` steps every candidate's rollouts as plain-MuJoCo ``MjData``
+in threads with the JAX walker vmapped once per control step (``continuation.BatchRunner``, CPU);
+``mjx`` runs them as one batched float64 MJX program (``continuation.MjxBatchRunner``, for a GPU;
+the same cost, the random training offsets drawn by ``jax.random``). ``bench_tune_walker.py``
+measures both side by side.
+
 Resumable: the CMA-ES state, stage index and best solution are saved with orbax every
 ``--checkpoint-every`` generations under ``OUT/ckpt``; rerun with the same OUT to resume.
 Best parameters per stage go to ``OUT/walker_<stage>.json`` (with command, seed, MuJoCo version).
@@ -124,27 +130,19 @@ class Stage:
                                              timestep=args.timestep, ankle_stiffness=args.stiffness))
       self.symmetric = False
       if name == "robust":
-        self.offsets = lambda seed: C.StrideOffsetPolicy(
+        self.offsets = lambda seed, mask: C.StrideOffsetPolicy(
             quasi_passive=args.qp_amplitude, random=args.random_offset, seed=seed,
-            control_dt=args.control_dt)
+            control_dt=args.control_dt, mask=mask)
     else:
       raise ValueError(f"--stages: unknown stage {name!r}")
-    self.runner = C.BatchRunner(self.tm, C.RolloutConfig(duration=args.duration,
-                                                        control_dt=args.control_dt),
-                                nthread=args.threads)
-
-
-class MaskedPolicy:
-  """A prosthesis policy applied to some walkers; the others get offset 0 (passive)."""
-
-  def __init__(self, policy, mask):
-    self.policy, self.mask = policy, np.asarray(mask, bool)
-
-  def reset(self, n):
-    self.policy.reset(n)
-
-  def __call__(self, t, strike):
-    return np.where(self.mask, self.policy(t, strike), 0.0)
+    rc = C.RolloutConfig(duration=args.duration, control_dt=args.control_dt)
+    if args.engine == "mjx":  # after set_continuation: the MJX model copies the blended one
+      # one compiled program for the generations, the start and the re-score
+      batch = max(args.popsize * args.rollouts, 2 * args.final_rollouts)
+      self.runner = C.MjxBatchRunner(self.tm, rc, chunk_seconds=args.chunk_seconds,
+                                     batch_size=batch)
+    else:
+      self.runner = C.BatchRunner(self.tm, rc, nthread=args.threads)
 
 
 class LoadRecorder:
@@ -240,7 +238,7 @@ def evaluate(stage: Stage, xs: np.ndarray, args, gen_seed: int):
   offsets = None
   if stage.offsets:
     # Odd rollouts see the training prosthesis, even ones the passive one (offset 0).
-    offsets = MaskedPolicy(stage.offsets(gen_seed), (np.arange(P * K) % K) % 2 == 1)
+    offsets = stage.offsets(gen_seed, (np.arange(P * K) % K) % 2 == 1)
   T = args.duration
   qx = 1 + stage.tm.layout.root_x_qpos
   x_half = states[:, qx].copy()
@@ -298,7 +296,7 @@ def provenance(args, stage_name, seed, extra):
       prosthesis_side="r", **extra)
 
 
-def main(argv=None):
+def parser() -> argparse.ArgumentParser:
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   ap.add_argument("--start", required=True, help="initial multipliers (.json or MyoAssist .txt)")
   ap.add_argument("--start-scale", default="",
@@ -314,6 +312,10 @@ def main(argv=None):
   ap.add_argument("--min-generations", type=int, default=1)
   ap.add_argument("--time-budget", type=float, default=1e9, help="stop cleanly after this (s)")
   ap.add_argument("--threads", type=int, default=None)
+  ap.add_argument("--engine", choices=("mujoco", "mjx"), default="mujoco",
+                  help="candidate rollouts: plain MuJoCo threads (CPU) or one MJX program (GPU)")
+  ap.add_argument("--chunk-seconds", type=float, default=2.0,
+                  help="--engine mjx: simulated seconds per jitted chunk")
   ap.add_argument("--timestep", type=float, default=0.002)
   ap.add_argument("--control-dt", type=float, default=0.01)
   ap.add_argument("--stiffness", type=float, default=225.0)
@@ -344,12 +346,17 @@ def main(argv=None):
   ap.add_argument("--checkpoint-every", type=int, default=5)
   ap.add_argument("--final-rollouts", type=int, default=8,
                   help="fresh starts to re-score the best sample and the CMA-ES mean at stage end")
-  args = ap.parse_args(argv)
+  return ap
+
+
+def main(argv=None):
+  args = parser().parse_args(argv)
   if args.popsize < 4:
     raise ValueError(f"--popsize: needs >= 4, got {args.popsize}")
   if args.rollouts < 1:
     raise ValueError(f"--rollouts: needs >= 1, got {args.rollouts}")
-  jax.config.update("jax_platforms", "cpu")
+  if args.engine == "mujoco":
+    jax.config.update("jax_platforms", "cpu")
   from evosax.algorithms import CMA_ES
   import orbax.checkpoint as ocp
 
@@ -470,6 +477,7 @@ def main(argv=None):
                stride_sd_s=np.mean(best_info["stride_sd"], 0).round(4).tolist(),
                wall_s=round(wall, 1),
                popsize=args.popsize, rollouts=args.rollouts, duration=args.duration,
+               engine=args.engine, backend=jax.default_backend(),
                evaluations=gens_run * args.popsize * args.rollouts,
                load_cost=dict(knee_weight=args.knee_weight, knee_target=args.knee_target,
                               grf_weight=args.grf_weight, grf_target=args.grf_target,
@@ -536,14 +544,16 @@ class GaitRecorder:
 
 
 def evaluate_bar(tm: C.TuningModel, params: W.WalkerParams, n: int, strides: int, duration: float,
-                 offsets, seed: int, threads, control_dt: float, knee_walkers: int = 4):
+                 offsets, seed: int, threads, control_dt: float, knee_walkers: int = 4,
+                 engine: str = "mujoco"):
   """``n`` walkers from perturbed starts (joint angles sd 0.02 rad, pelvis speed +-5 %): how many
   walk ``strides`` strides (spring-side / right heel strikes) without falling, and gait metrics."""
   rng = np.random.default_rng(seed)
   states = C.initial_states(tm, params, rng, n, joint_sd=0.02, speed_frac=0.05)
   batched = W.WalkerParams(np.broadcast_to(np.asarray(params.reflex), (n, 2, W.N_REFLEX)),
                            np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)))
-  runner = C.BatchRunner(tm, C.RolloutConfig(duration=duration, control_dt=control_dt), nthread=threads)
+  rc = C.RolloutConfig(duration=duration, control_dt=control_dt)
+  runner = (C.MjxBatchRunner(tm, rc) if engine == "mjx" else C.BatchRunner(tm, rc, nthread=threads))
   rec = GaitRecorder(tm, n, control_dt)
   t0 = time.time()
   r = runner.run(batched, states, offsets=offsets, on_step=rec)
@@ -622,9 +632,12 @@ def evaluate_main(argv):
   ap.add_argument("--random-offset", type=float, default=0.05)
   ap.add_argument("--knee-walkers", type=int, default=4)
   ap.add_argument("--seed", type=int, default=123)
+  ap.add_argument("--engine", choices=("mujoco", "mjx"), default="mujoco",
+                  help="the bar's rollouts (the knee peaks of --knee-walkers use MuJoCo logs)")
   ap.add_argument("--out", default=None)
   args = ap.parse_args(argv)
-  jax.config.update("jax_platforms", "cpu")
+  if args.engine == "mujoco":
+    jax.config.update("jax_platforms", "cpu")
   params = load_start(args.params)
   tm = C.tuning_model(M.ModelConfig(variant=args.model, visual_meshes=False, timestep=args.timestep,
                                     ankle_stiffness=args.stiffness))
@@ -633,8 +646,9 @@ def evaluate_main(argv):
     offsets = C.StrideOffsetPolicy(quasi_passive=args.qp_amplitude, random=args.random_offset,
                                    seed=args.seed, control_dt=args.control_dt)
   res = evaluate_bar(tm, params, args.walkers, args.strides, args.duration, offsets, args.seed,
-                     args.threads, args.control_dt, args.knee_walkers)
+                     args.threads, args.control_dt, args.knee_walkers, engine=args.engine)
   res.update(params=args.params, model=args.model, offsets=args.offsets, mujoco=mujoco.__version__,
+             engine=args.engine, backend=jax.default_backend(),
              command=" ".join(shlex.quote(a) for a in sys.argv))
   print(json.dumps(res), flush=True)
   if args.out:

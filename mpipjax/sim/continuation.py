@@ -462,17 +462,23 @@ class StrideOffsetPolicy:
 
   phi is the fraction of the previous stride's duration elapsed since the last prosthetic heel
   strike (a push-off bump in late stance, intact-ankle-like); r_k ~ U(-A_r, A_r) per stride k.
+
+  ``mask`` (n,) bool, if given, applies the policy to those walkers only; the others get offset
+  0 (the passive prosthesis), e.g. to score one candidate with and without offsets.
   """
 
   def __init__(self, quasi_passive: float = 0.0, random: float = 0.0,
                bounds: tuple[float, float] = (-0.2, 0.2), control_dt: float = 0.01,
-               seed: int = 0, first_stride: float = 1.1):
+               seed: int = 0, first_stride: float = 1.1, mask=None):
     if not (quasi_passive >= 0 and random >= 0):
       raise ValueError(f"quasi_passive, random: amplitudes must be >= 0, got {quasi_passive}, {random}")
     self.qp, self.amp, self.bounds, self.dt = quasi_passive, random, bounds, control_dt
     self.seed, self.first_stride = seed, first_stride
+    self.mask = None if mask is None else np.asarray(mask, bool)
 
   def reset(self, n: int) -> None:
+    if self.mask is not None and self.mask.shape != (n,):
+      raise ValueError(f"mask: expected shape ({n},) for {n} walkers, got {self.mask.shape}")
     self.rng = np.random.default_rng(self.seed)
     self.n = n
     self.t_strike = np.zeros(n)
@@ -492,7 +498,261 @@ class StrideOffsetPolicy:
       self.r[strike] = self.rng.uniform(-self.amp, self.amp, int(strike.sum()))
     phi = self.phase(t)
     curve = -np.exp(-((phi - 0.5) / 0.07) ** 2)
-    return np.clip(self.qp * curve + self.r, *self.bounds)
+    out = np.clip(self.qp * curve + self.r, *self.bounds)
+    return out if self.mask is None else np.where(self.mask, out, 0.0)
+
+
+class MjxBatchRunner:
+  """:class:`BatchRunner`'s rollouts as one batched MJX program, for a GPU.
+
+  The same model (walker sensors included: MJX computes them), the same per-control-step order
+  (walker step from the sensors of the last physics step, then ``control_dt / timestep`` physics
+  steps with that ctrl, then the fall check, distance, effort and spring-side heel strike) and
+  the same :class:`RolloutResult`. Physics runs in float64 (``jax.enable_x64``; in float32 MJX the
+  committed walkers fall), the walker in float32 as in :class:`BatchRunner`. A chunk of
+  ``chunk_seconds`` of control steps is one jitted ``lax.scan`` over walkers ``vmap``-ped and
+  placed on one device; the host loops over chunks and stops once every walker has fallen.
+
+  ``offsets``: None, constant offsets (n,), or a :class:`StrideOffsetPolicy` (its curve and
+  per-stride random offsets run inside the program; the random offsets are drawn by
+  ``jax.random`` from the policy's seed, so they differ from :class:`BatchRunner`'s NumPy draws
+  but not in distribution). ``on_step(t, sensordata, state, ctrl, alive)`` is called for every
+  control step after each chunk, with ``state`` holding ``[time, qpos]`` only. ``log`` is not
+  supported (demonstrations are made by :class:`BatchRunner`).
+
+  ``batch_size``: pad every batch to this many walkers (copies of the first; their results are
+  dropped) so that batches of different sizes (a CMA-ES generation, its start and its re-score)
+  share one compiled program; ``None`` compiles one per batch size.
+  """
+
+  def __init__(self, tm: TuningModel, rollout_config: RolloutConfig = RolloutConfig(),
+               chunk_seconds: float = 2.0, nthread: int | None = None,
+               batch_size: int | None = None):
+    del nthread  # the BatchRunner signature; MJX uses the device
+    if batch_size is not None and not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
+      raise ValueError(f"batch_size: must be None or an int >= 1, got {batch_size!r}")
+    self.batch_size = batch_size
+    from mujoco import mjx
+    self.tm, self.rc = tm, rollout_config
+    m = tm.model
+    nsub = rollout_config.control_dt / m.opt.timestep
+    if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
+      raise ValueError(
+          f"rollout_config.control_dt: must be a multiple of the physics step "
+          f"{m.opt.timestep}, got {rollout_config.control_dt}")
+    if not (chunk_seconds > 0 and math.isfinite(chunk_seconds)):
+      raise ValueError(f"chunk_seconds: must be a finite number > 0, got {chunk_seconds!r}")
+    self.nsub = int(round(nsub))
+    self.steps = int(round(rollout_config.duration / rollout_config.control_dt))
+    want = max(1, int(round(chunk_seconds / rollout_config.control_dt)))
+    # the largest chunk <= chunk_seconds that divides the rollout (one compiled program)
+    self.chunk = max(c for c in range(1, min(want, self.steps) + 1) if self.steps % c == 0)
+    self.wc = walker_lib.WalkerConfig(
+        control_dt=rollout_config.control_dt, delayed=rollout_config.delayed,
+        prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None)
+    with jax.enable_x64(True):
+      self.mx = mjx.put_model(m, impl="jax")
+      d0 = mjx.make_data(self.mx, impl="jax")
+      # Under x64 mjx.step returns some int fields as int64 where make_data has int32: cast to
+      # the step's output types so that the scan carry keeps one type.
+      shapes = jax.eval_shape(lambda d: mjx.step(self.mx, d), d0)
+      self._d0 = jax.tree_util.tree_map(lambda x, s: jnp.asarray(x, s.dtype), d0, shapes)
+    self._chunk = jax.jit(self._make_chunk(), static_argnames=("policy",))
+    self._init = None
+
+  def _make_chunk(self):
+    from mujoco import mjx
+    tm, rc, wc, mx = self.tm, self.rc, self.wc, self.mx
+    idx, nu, nsub, dt = tm.sensors, tm.model.nu, self.nsub, rc.control_dt
+    mm = jnp.asarray(np.where(tm.muscle_map >= 0, tm.muscle_map, nu))
+    spring = tm.spring_actuator
+    leg = tm.spring_side if tm.spring_side >= 0 else 0
+    qx, qz, qp = tm.layout.root_x_qpos, tm.layout.root_z_qpos, tm.layout.root_pitch_qpos
+
+    def walker_step(params, wstate, sd, offset):
+      s = walker_sensors(sd, idx)
+      new, exc = walker_lib.step(params, wstate, s, wc)
+      new = jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype), new, wstate)
+      ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
+      if spring >= 0:
+        ctrl = ctrl.at[spring].set(offset)
+      return new, ctrl, jnp.mean(exc ** 2)
+
+    def physics(d, ctrl):
+      d = d.replace(ctrl=ctrl)
+      return jax.lax.fori_loop(0, nsub, lambda _, d: mjx.step(mx, d), d)
+
+    def offsets(pol, carry, t, hs):
+      # StrideOffsetPolicy.__call__ in JAX; pol = (qp, amp, lo, hi, key, mask) or None.
+      if pol is None:
+        return carry["const"], carry
+      qp_, amp, lo, hi, key, mask = pol
+      dur = t - carry["t_strike"]
+      period = jnp.where(hs & (dur > 0.6) & (dur < 2.0), dur, carry["period"])
+      t_strike = jnp.where(hs, t, carry["t_strike"])
+      count = carry["count"] + hs
+      n = hs.shape[0]
+      keys = jax.vmap(lambda i, c: jax.random.fold_in(jax.random.fold_in(key, i), c))(
+          jnp.arange(n), count)
+      draw = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64, -1.0, 1.0))(keys) * amp
+      r = jnp.where(hs, draw, carry["r"])
+      phi = jnp.clip((t - t_strike) / period, 0.0, 1.0)
+      out = jnp.clip(qp_ * -jnp.exp(-((phi - 0.5) / 0.07) ** 2) + r, lo, hi)
+      carry = dict(carry, t_strike=t_strike, period=period, count=count, r=r)
+      return jnp.where(mask, out, 0.0), carry
+
+    def chunk(params, carry, k0, pol_values, policy):
+      pol = pol_values if policy else None
+
+      def body(c, k):
+        t = k * dt
+        off, c = offsets(pol, c, t, c["hs"])
+        wstate, ctrl, eff = jax.vmap(walker_step)(params, c["wstate"], c["sd"].astype(jnp.float32),
+                                                  off.astype(jnp.float32))
+        ctrl = ctrl.astype(jnp.float64)
+        d1 = jax.vmap(physics)(c["d"], ctrl)
+        alive = c["alive"]
+        keep = lambda new, old: jnp.where(
+            jnp.reshape(alive, (-1,) + (1,) * (jnp.ndim(new) - 1)), new, old)
+        sd = keep(d1.sensordata, c["sd"])
+        finite = (jnp.all(jnp.isfinite(d1.qpos), 1) & jnp.all(jnp.isfinite(d1.qvel), 1)
+                  & jnp.all(jnp.isfinite(d1.act), 1))
+        bad = ~finite | (d1.qpos[:, qz] < rc.min_pelvis_height) | (
+            jnp.abs(d1.qpos[:, qp]) > rc.max_pitch)
+        newly = alive & bad
+        t_alive = jnp.where(newly, t + dt, c["t_alive"])
+        alive = alive & ~bad
+        # A fallen walker is stepped on from its (benign) start, not from the fall, whose contacts
+        # would keep the batch's constraint solver at its iteration limit; its readings freeze.
+        d = _where_walkers(alive, d1, c["d_start"])
+        q = jnp.where(alive[:, None], d1.qpos, c["q"])
+        dist = jnp.where(alive, q[:, qx] - c["x0"], c["dist"])
+        effort = c["effort"] + jnp.where(alive, eff, 0.0)
+        load = (sd[:, idx.heel[leg]] + sd[:, idx.toe[leg]]) / idx.total_weight
+        contact = load > walker_lib.CONTACT_LOAD
+        hs = contact & ~c["prev"] & alive & (t + dt - c["last"] >= 0.3)
+        c = dict(c, d=d, q=q, sd=sd, wstate=wstate, alive=alive, t_alive=t_alive, dist=dist,
+                 effort=effort, strikes=c["strikes"] + hs, hs=hs, prev=contact,
+                 last=jnp.where(hs, t + dt, c["last"]),
+                 time=jnp.where(alive, d1.time, c["time"]))
+        state = jnp.concatenate([c["time"][:, None], q], 1)
+        return c, (sd, state, ctrl, alive, hs)
+
+      return jax.lax.scan(body, carry, k0 + jnp.arange(self.chunk))
+
+    return chunk
+
+  def run(self, params: walker_lib.WalkerParams, states: np.ndarray, offsets=None,
+          log: bool = False, on_step=None) -> RolloutResult:
+    """As :meth:`BatchRunner.run` (``log`` unsupported; ``state`` in ``on_step`` is
+    ``[time, qpos]``)."""
+    if log:
+      raise ValueError("log: MjxBatchRunner does not keep logs; use BatchRunner for demonstrations")
+    m = self.tm.model
+    states = np.asarray(states, np.float64)
+    n = states.shape[0]
+    if states.ndim != 2 or states.shape[1] != mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS):
+      raise ValueError(f"states: expected (n, {mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)}) "
+                       f"full-physics states, got {states.shape}")
+    if not np.all(np.isfinite(states)):
+      raise ValueError("states: must be finite")
+    if self.batch_size is not None and n > self.batch_size:
+      raise ValueError(f"states: {n} walkers exceed the runner's batch_size {self.batch_size}")
+    if self.batch_size is not None and n < self.batch_size:
+      return self._run_padded(params, states, offsets, on_step)
+    d = mujoco.MjData(m)
+    q, v, a, t0, sd0 = [], [], [], [], []
+    for st in states:
+      mujoco.mj_setState(m, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+      mujoco.mj_forward(m, d)
+      q.append(d.qpos.copy()); v.append(d.qvel.copy()); a.append(d.act.copy())
+      t0.append(d.time); sd0.append(d.sensordata.copy())
+    policy = isinstance(offsets, StrideOffsetPolicy)
+    if offsets is not None and not policy:
+      if hasattr(offsets, "reset"):
+        raise ValueError("offsets: MjxBatchRunner takes None, constant offsets (n,) or a "
+                         f"StrideOffsetPolicy, got {type(offsets).__name__}")
+      const = np.broadcast_to(np.asarray(offsets, np.float64), (n,))
+      if not np.all(np.isfinite(const)):
+        raise ValueError("offsets: must be finite")
+    else:
+      const = np.zeros(n)
+    params = walker_lib.WalkerParams(jnp.asarray(params.reflex, jnp.float32),
+                                     jnp.asarray(params.init, jnp.float32))
+    if self._init is None:
+      wc = self.wc
+      idx = self.tm.sensors
+      self._init = jax.jit(jax.vmap(lambda p, s: walker_lib.init_state(p, walker_sensors(s, idx), wc)))
+    wstate = self._init(params, jnp.asarray(np.array(sd0), jnp.float32))
+    leg = self.tm.spring_side if self.tm.spring_side >= 0 else 0
+    t_axis = np.arange(1, self.steps + 1) * self.rc.control_dt
+    with jax.enable_x64(True):
+      dx = jax.vmap(lambda q_, v_, a_, t_: self._d0.replace(qpos=q_, qvel=v_, act=a_, time=t_))(
+          jnp.asarray(np.array(q)), jnp.asarray(np.array(v)), jnp.asarray(np.array(a)),
+          jnp.asarray(np.array(t0)))
+      carry = dict(
+          d=dx, d_start=dx, q=dx.qpos, time=dx.time, sd=jnp.asarray(np.array(sd0)), wstate=wstate, alive=jnp.ones(n, bool),
+          t_alive=jnp.full(n, self.rc.duration), x0=jnp.asarray(states[:, 1 + self.tm.layout.root_x_qpos]),
+          dist=jnp.zeros(n), effort=jnp.zeros(n), strikes=jnp.zeros(n, jnp.int32),
+          hs=jnp.zeros(n, bool), prev=jnp.full(n, leg == 1), last=jnp.full(n, -1.0),
+          const=jnp.asarray(const))
+      pol_values = None
+      if policy:
+        p = offsets
+        if p.mask is not None and p.mask.shape != (n,):
+          raise ValueError(f"offsets.mask: expected shape ({n},), got {p.mask.shape}")
+        mask = np.ones(n, bool) if p.mask is None else p.mask
+        pol_values = (jnp.float64(p.qp), jnp.float64(p.amp), jnp.float64(p.bounds[0]),
+                      jnp.float64(p.bounds[1]), jax.random.PRNGKey(p.seed), jnp.asarray(mask))
+        carry.update(t_strike=jnp.zeros(n), period=jnp.full(n, float(p.first_stride)),
+                     count=jnp.zeros(n, jnp.int32),
+                     r=jax.random.uniform(jax.random.PRNGKey(p.seed + 1), (n,), jnp.float64,
+                                          -1.0, 1.0) * p.amp)
+      strike_times = [[] for _ in range(n)]
+      for k0 in range(0, self.steps, self.chunk):
+        carry, (sd, st, ctrl, alive, hs) = self._chunk(params, carry, k0, pol_values, policy=policy)
+        hs = np.asarray(hs)
+        for k, w in zip(*np.nonzero(hs)):
+          strike_times[w].append(float(t_axis[k0 + k]))
+        if on_step is not None:
+          sd, st, ctrl, alive = (np.asarray(x) for x in (sd, st, ctrl, alive))
+          for k in range(self.chunk):
+            on_step(float(t_axis[k0 + k]), sd[k], st[k], ctrl[k], alive[k])
+        if not bool(np.any(carry["alive"])):
+          break
+      out = {k: np.asarray(carry[k]) for k in ("t_alive", "dist", "effort", "strikes", "alive")}
+    steps_alive = np.maximum(out["t_alive"] / self.rc.control_dt, 1)
+    return RolloutResult(out["t_alive"], out["dist"], ~out["alive"], out["effort"] / steps_alive,
+                         out["strikes"].astype(np.int64), strike_times, None)
+
+  def _run_padded(self, params, states, offsets, on_step):
+    n, pad = states.shape[0], self.batch_size - states.shape[0]
+    grow = lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[:1], pad, 0)])
+    params = walker_lib.WalkerParams(grow(np.broadcast_to(params.reflex, (n,) + np.shape(params.reflex)[-2:])),
+                                     grow(np.broadcast_to(params.init, (n,) + np.shape(params.init)[-1:])))
+    if isinstance(offsets, StrideOffsetPolicy):
+      mask = np.ones(n, bool) if offsets.mask is None else offsets.mask
+      if mask.shape != (n,):
+        raise ValueError(f"offsets.mask: expected shape ({n},), got {mask.shape}")
+      offsets = _copy_policy(offsets, np.concatenate([mask, np.zeros(pad, bool)]))
+    elif offsets is not None and not hasattr(offsets, "reset"):
+      offsets = grow(np.broadcast_to(np.asarray(offsets, np.float64), (n,)))
+    cut = None if on_step is None else (
+        lambda t, sd, st, c, a: on_step(t, sd[:n], st[:n], c[:n], a[:n]))
+    r = self.run(params, grow(states), offsets, on_step=cut)
+    return RolloutResult(r.time_alive[:n], r.distance[:n], r.fell[:n], r.effort[:n],
+                         r.strikes[:n], r.strike_times[:n], None)
+
+
+def _where_walkers(pred, a, b):
+  """Leafwise ``where(pred[walker], a, b)`` over batched pytrees."""
+  return jax.tree_util.tree_map(
+      lambda x, y: jnp.where(jnp.reshape(pred, (-1,) + (1,) * (jnp.ndim(x) - 1)), x, y), a, b)
+
+
+def _copy_policy(p: StrideOffsetPolicy, mask) -> StrideOffsetPolicy:
+  return StrideOffsetPolicy(quasi_passive=p.qp, random=p.amp, bounds=p.bounds, control_dt=p.dt,
+                            seed=p.seed, first_stride=p.first_stride, mask=mask)
 
 
 def progress_printer(label: str, duration: float, every_s: float = 5.0):
