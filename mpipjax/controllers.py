@@ -18,6 +18,10 @@ Controllers:
 * ``reactive_ip``: the filter's mean control at the current phase (the paper's IP baseline):
   `u = mean_j Phi(phi_j)^T w_{u, j}` (``enkf.forecast`` at zero look-ahead).
 * ``mpip``: filter step, then an MPC solve (``mpc.solve``); `u = Phi_u(phi)^T v*`.
+* ``quasi_passive``: the training prosthesis without its random offsets (the paper's "passive
+  prosthesis", the controller the IP clones): a push-off curve over the stride,
+  `u = -A exp(-((phi - 0.5) / 0.07)^2)`, with `phi` the time since the last prosthetic heel
+  strike over the previous stride's duration (heel strikes from the foot-load channels).
 * ``impedance``: the Open Source Leg ankle's four-state impedance FSM (early stance, late stance,
   swing flexion, swing extension). Our prosthesis is a fixed spring with an adjustable offset,
   so each state only sets the spring's equilibrium angle (the offset); transitions fire on foot
@@ -209,6 +213,109 @@ def passive(layout: ChannelLayout, offset, config: ControllerConfig = Controller
     _check_obs(layout, obs, mask)
     cmd, clipped = _clip(offset, lo, hi)
     return state, cmd, StepInfo(zero, offset, clipped, zero, jnp.zeros((), jnp.int32))
+
+  return Controller(init, step)
+
+
+# ---- quasi-passive (the training prosthesis) ----------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class QuasiPassiveConfig:
+  """The quasi-passive curve and its heel-strike detection (``continuation.StrideOffsetPolicy``
+  with no random offsets, made causal from the sensors).
+
+  Attributes:
+    amplitude: A (rad), the depth of the push-off bump (the demonstrations' ``quasi_passive``).
+    center, width: the bump's centre and width in stride phase.
+    load_channels: channels summed into the prosthetic foot load (N).
+    contact_load: a heel strike is the load rising above this x body weight ...
+    min_stride: ... at least this many seconds after the previous strike.
+    stride_range: a stride duration outside (lo, hi) s keeps the previous period.
+    first_stride: the period assumed before the first full stride (s).
+  """
+
+  amplitude: float = 0.1
+  center: float = 0.5
+  width: float = 0.07
+  load_channels: tuple[str, ...] = ("heel_force_r", "toe_force_r")
+  contact_load: float = 0.1
+  min_stride: float = 0.3
+  stride_range: tuple[float, float] = (0.6, 2.0)
+  first_stride: float = 1.1
+
+  def __post_init__(self):
+    if isinstance(self.load_channels, str):
+      object.__setattr__(self, "load_channels", (self.load_channels,))
+    object.__setattr__(self, "load_channels", tuple(self.load_channels))
+    if not self.load_channels:
+      raise ValueError("load_channels: expected at least one channel name")
+    for name in ("amplitude", "center", "width", "contact_load", "min_stride", "first_stride"):
+      v = getattr(self, name)
+      if not np.isfinite(v) or v < 0 or (name in ("width", "first_stride") and v == 0):
+        raise ValueError(f"{name}: expected a finite number >= 0 (> 0 for width, first_stride), "
+                         f"got {v!r}")
+    lo, hi = self.stride_range
+    if not (0 < lo < hi and np.isfinite(hi)):
+      raise ValueError(f"stride_range: expected 0 < lo < hi (s), got {self.stride_range!r}")
+
+
+class QuasiPassiveState(NamedTuple):
+  """Seconds since the last heel strike, the stride period (s), foot loaded at the last tick,
+  the key."""
+
+  since_strike: jax.Array
+  period: jax.Array
+  loaded: jax.Array
+  key: jax.Array
+
+
+def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPassiveConfig(),
+                  body_weight: float = 700.0, config: ControllerConfig = ControllerConfig(),
+                  model: IPModel | None = None) -> Controller:
+  """The paper's training prosthesis without its random offsets, from the foot-load sensors.
+
+  Each tick: the load is the sum of ``load_channels``; a heel strike is the load crossing
+  ``contact_load x body_weight`` upwards at least ``min_stride`` s after the last strike (an
+  unavailable load never fires one); a strike resets the stride clock and, if the stride lasted
+  within ``stride_range``, sets the period; `phi = clip(since_strike / period, 0, 1)`;
+  `u = -A exp(-((phi - center) / width)^2)`, clipped to the offset bounds. The clock starts at
+  0 (as the training policy's), so the first stride is timed from the start.
+  """
+  names = list(layout.names)
+  for n in qp_config.load_channels:
+    if n not in layout.names:
+      raise ValueError(f"load_channels: unknown channel {n!r}; valid channels: {names}")
+  if not (np.isfinite(body_weight) and body_weight > 0):
+    raise ValueError(f"body_weight: expected a positive weight in N, got {body_weight!r}")
+  load_idx = np.asarray([layout.names.index(n) for n in qp_config.load_channels])
+  control = _control_indices(layout, config.control)
+  dtype = jnp.asarray(0.0).dtype if model is None else model.weight_mean.dtype
+  lo, hi = _bounds_or_unbounded(config, control, model, dtype)
+  dt = 1.0 / (config.control_rate or layout.sample_rate)
+  q = qp_config
+  threshold = q.contact_load * body_weight
+  zero = jnp.zeros((), dtype)
+
+  def init(key):
+    return QuasiPassiveState(zero, jnp.asarray(q.first_stride, dtype), jnp.zeros((), bool), key)
+
+  def step(state, obs, mask):
+    _check_obs(layout, obs, mask)
+    obs = jnp.asarray(obs, dtype)
+    ok = jnp.asarray(mask, bool) & jnp.isfinite(obs)
+    load_ok = jnp.all(ok[load_idx])
+    load = jnp.sum(jnp.where(ok, obs, 0.0)[load_idx])
+    loaded = jnp.where(load_ok, load > threshold, state.loaded)
+    strike = load_ok & loaded & ~state.loaded & (state.since_strike >= q.min_stride)
+    in_range = (state.since_strike > q.stride_range[0]) & (state.since_strike < q.stride_range[1])
+    period = jnp.where(strike & in_range, state.since_strike, state.period)
+    since = jnp.where(strike, 0.0, state.since_strike)
+    phi = jnp.clip(since / period, 0.0, 1.0)
+    raw = jnp.broadcast_to(-q.amplitude * jnp.exp(-((phi - q.center) / q.width) ** 2),
+                           (len(control),)).astype(dtype)
+    cmd, clipped = _clip(raw, lo, hi)
+    info = StepInfo(phi, raw, clipped, zero, jnp.zeros((), jnp.int32))
+    return QuasiPassiveState(since + dt, period, loaded, state.key), cmd, info
 
   return Controller(init, step)
 

@@ -48,7 +48,10 @@ DEFAULT_CHANNELS = (
     "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l", "prosthesis_ankle_angle",
     "prosthesis_ankle_velocity", "knee_contact_vertical_r", "knee_contact_vertical_l",
     PROSTHETIC_MUSCLES, "prosthesis_offset")
-CONTROLLERS = ("passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
+CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
+# Second baselines the MPIP rows are also paired against: the IP's clone of the training
+# prosthesis, and the training prosthesis itself (its curve without the random offsets).
+SECOND_BASELINES = ("reactive_ip", "quasi_passive")
 LDS_CHANNELS = ("thigh_angle_r", "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l",
                 "prosthesis_ankle_angle", "prosthesis_ankle_velocity")
 
@@ -183,6 +186,10 @@ def build_controllers(model: IPModel, cfg: Table1Config, control_rate: float,
   for name in cfg.controllers:
     if name == "passive":
       out[name] = controllers.passive(model.layout, cfg.eval.passive_offset, ctrl_cfg, model)
+    elif name == "quasi_passive":
+      qp = controllers.QuasiPassiveConfig(amplitude=cfg.demos.quasi_passive,
+                                          load_channels=("heel_force_r", "toe_force_r"))
+      out[name] = controllers.quasi_passive(model.layout, qp, body_weight, ctrl_cfg, model)
     elif name == "reactive_ip":
       out[name] = controllers.reactive_ip(model, fcfg, fparams, ctrl_cfg)
     elif name == "impedance":
@@ -380,19 +387,22 @@ def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
     row["forecast_nrmse"] = forecast.get(name)
     rows.append(row)
     table[name] = row
-  # MPIP knee against reactive IP as well (paired).
-  vs_ip = {}
-  for name in ("mpip_knee", "mpip_muscle"):
-    if name in runs and "reactive_ip" in runs:
-      key = "knee_cost_impulse" if name == "mpip_knee" else "muscle_impulse_r"
-      a = extra[name].get(key) if key in extra[name] else np.asarray(getattr(metrics[name], key))
-      b = extra["reactive_ip"].get(key) if key in extra["reactive_ip"] else np.asarray(
-          getattr(metrics["reactive_ip"], key))
-      vs_ip[name] = metrics_lib.summarize(a, np.asarray(metrics[name].valid), b,
-                                          np.asarray(metrics["reactive_ip"].valid))
-  write_tables(cfg, rows, vs_ip, correlation)
+  # The MPIP rows against the second baselines as well (paired, on the cost's own measure).
+  def measure(name, key):
+    return extra[name][key] if key in extra[name] else np.asarray(getattr(metrics[name], key))
+
+  vs = {}
+  for second in SECOND_BASELINES:
+    vs[second] = {}
+    for name in ("mpip_knee", "mpip_muscle"):
+      if name in runs and second in runs:
+        key = "knee_cost_impulse" if name == "mpip_knee" else "muscle_impulse_r"
+        vs[second][name] = metrics_lib.summarize(
+            measure(name, key), np.asarray(metrics[name].valid), measure(second, key),
+            np.asarray(metrics[second].valid))
+  write_tables(cfg, rows, vs, correlation)
   return {"rows": [_plain(row) for row in rows],
-          "vs_reactive_ip": _plain(vs_ip),
+          **{f"vs_{second}": _plain(vs[second]) for second in SECOND_BASELINES},
           "offset_load_correlation": correlation,
           "lds_strides_per_walker": n_strides.tolist()}
 
@@ -410,7 +420,14 @@ def _cell(s, digits=3):
   return metrics_lib.format_cell(s, digits) if s is not None else ""
 
 
-def write_tables(cfg, rows, vs_ip, correlation):
+SECOND_BASELINE_TITLES = {
+    "reactive_ip": "Paired against reactive IP (the IP's clone of the training prosthesis):",
+    "quasi_passive": "Paired against quasi-passive (the training prosthesis's curve without its "
+                     "random offsets, which the paper calls the passive prosthesis):",
+}
+
+
+def write_tables(cfg, rows, vs, correlation):
   knee = cfg.mpc.knee_channel
   heads = [h.format(knee=knee) for _, h in COLUMNS]
   md = [f"# {cfg.name}: closed-loop simulation (Table 1)", "",
@@ -438,11 +455,14 @@ def write_tables(cfg, rows, vs_ip, correlation):
     csv.append(f"{row['controller']},falls,{row['falls']},,{row['walkers']},,,,")
     md.append(f"| {row['controller']} | {row['strides']} | {row['falls']}/{row['walkers']} | "
               + " | ".join(cells) + f" | {_cell(row['lds'])} |")
-  md += ["", "Paired against reactive IP:", ""]
-  for name, s in vs_ip.items():
-    d = s.difference
-    md.append(f"- {name}: Δ {d.mean:.4g} [{d.ci_low:.4g}, {d.ci_high:.4g}] ({d.percent:+.1f}%), "
-              f"n = {d.n} pairs")
+  for second, pairs in vs.items():
+    if not pairs:
+      continue
+    md += ["", SECOND_BASELINE_TITLES[second], ""]
+    for name, s in pairs.items():
+      d = s.difference
+      md.append(f"- {name}: Δ {d.mean:.4g} [{d.ci_low:.4g}, {d.ci_high:.4g}] ({d.percent:+.1f}%), "
+                f"n = {d.n} pairs")
   md += ["", "Paper (OpenSim, 60 strides): MPIP knee -18% vertical and -34% medial knee impulse; "
          "MPIP muscle -11% muscle impulse, against passive.", "",
          "Forecast quality of the latent channels in closed loop (NRMSE = RMSE / sd, at 0.1 / "

@@ -171,3 +171,61 @@ def test_bad_inputs():
   with pytest.raises(ValueError, match="signal_horizon"):
     ctl.mpip(model, mpc_params=mpc.default_params(model)._replace(
         signal_horizon=jnp.asarray(-1.0)))
+
+
+def _load_stream(dt, strikes, stance=0.6, n=None, bw=700.0):
+  """Heel and toe force (N) of a foot striking at `strikes` (s) and loaded for `stance` s."""
+  n = n or int(round((strikes[-1] + 1.0) / dt))
+  t = np.arange(n) * dt
+  on = np.zeros(n, bool)
+  for s in strikes:
+    on |= (t >= s - 1e-9) & (t < s + stance - 1e-9)
+  return t, np.stack([0.6 * bw * on, 0.4 * bw * on], 1)
+
+
+def test_quasi_passive_matches_the_training_policy():
+  from mpipjax.sim.continuation import StrideOffsetPolicy
+  model = _model()
+  dt, bw = 1.0 / model.layout.sample_rate, 700.0
+  strikes = [0.45, 1.45, 2.55, 3.45, 4.40, 4.55, 5.45]  # 4.55: chatter inside 0.3 s, ignored
+  t, load = _load_stream(dt, strikes, bw=bw)
+  obs = np.full((len(t), model.layout.n_channels), np.nan)
+  obs[:, :2] = load
+  mask = np.zeros(obs.shape, bool)
+  mask[:, :2] = True
+  c = ctl.quasi_passive(model.layout, ctl.QuasiPassiveConfig(
+      amplitude=0.1, load_channels=("heel_force", "toe_force")), body_weight=bw)
+  _, cmds, info = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
+  # The reference: the NumPy training policy fed the strikes as the tuning runner detects them.
+  pol = StrideOffsetPolicy(quasi_passive=0.1, random=0.0, bounds=(-1.0, 1.0), control_dt=dt)
+  pol.reset(1)
+  prev, last, ref = False, -1.0, []
+  for k, tk in enumerate(t):
+    contact = load[k].sum() / bw > 0.1
+    hs = contact and not prev and tk - last >= 0.3 - 1e-9
+    last = tk if hs else last
+    prev = contact
+    ref.append(pol(tk, np.array([hs]))[0])
+  np.testing.assert_allclose(np.asarray(cmds)[:, 0], ref, atol=1e-6)
+  assert np.min(cmds) < -0.099 and np.max(cmds) <= 0.0
+  # stride phase: 0 at every heel strike, then rising
+  k = int(round(2.55 / dt))
+  assert float(info.phase[k]) == 0.0 and 0.0 < float(info.phase[k + 10]) < 0.2
+  # One step: jit == eager; an unavailable load fires no strike (the stride clock runs on).
+  s = c.init(jax.random.PRNGKey(0))._replace(since_strike=jnp.asarray(0.8))
+  y = obs[int(round(0.5 / dt))]
+  a = c.step(s, y, mask[0])
+  b = jax.jit(c.step)(s, y, mask[0])
+  np.testing.assert_allclose(np.asarray(a[1]), np.asarray(b[1]))
+  assert float(a[0].since_strike) == pytest.approx(dt)  # loaded: a strike
+  y2 = np.array(y)
+  y2[0] = np.nan
+  held = c.step(s, y2, mask[0])
+  assert float(held[0].since_strike) == pytest.approx(0.8 + dt) and not bool(held[0].loaded)
+  with pytest.raises(ValueError, match="load_channels: unknown channel 'foot'"):
+    ctl.quasi_passive(model.layout, ctl.QuasiPassiveConfig(load_channels=("foot",)))
+  with pytest.raises(ValueError, match="width"):
+    ctl.QuasiPassiveConfig(width=0.0)
+  with pytest.raises(ValueError, match="body_weight"):
+    ctl.quasi_passive(model.layout, ctl.QuasiPassiveConfig(load_channels=("heel_force",)),
+                      body_weight=-1.0)
