@@ -28,6 +28,35 @@ def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
     C.StrideOffsetPolicy(random=-1.0)
 
 
+def test_stride_offset_policy_knots_vary_within_the_stride_and_stay_continuous():
+  K = 4
+  pol = C.StrideOffsetPolicy(quasi_passive=0.0, random=0.1, bounds=(-0.2, 0.2), seed=1,
+                             first_stride=1.0, knots=K)
+  pol.reset(2)
+  vals = []
+  for k in range(300):
+    strike = np.array([k in (100, 200), False])
+    vals.append(pol(k * 0.01, strike))
+  vals = np.array(vals)
+  assert vals.min() >= -0.1 and vals.max() <= 0.1
+  # Within a stride: piecewise linear through K + 1 knots (phase 1/K = 25 samples here).
+  seg = vals[100:126, 0]
+  np.testing.assert_allclose(np.diff(seg, 2), 0.0, atol=1e-12)  # one segment: a straight line
+  assert np.ptp(vals[100:200, 0]) > 0.02                      # the shape varies in a stride
+  # Continuous across heel strikes: the new stride starts where the old one ended.
+  assert abs(vals[200, 0] - vals[199, 0]) < 0.1 / 25 * 1.01 + 1e-12
+  # Walker 1 never strikes: after its first stride (phase 1) its offset holds the last knot.
+  assert np.ptp(vals[101:, 1]) == 0.0
+  # knots = 0 draws exactly the per-stride constants of before (same random stream).
+  a, b = C.StrideOffsetPolicy(random=0.1, seed=4), C.StrideOffsetPolicy(random=0.1, seed=4, knots=0)
+  a.reset(3), b.reset(3)
+  np.testing.assert_array_equal(a(0.0, np.ones(3, bool)), b(0.0, np.ones(3, bool)))
+  with pytest.raises(ValueError, match="knots"):
+    C.StrideOffsetPolicy(knots=-1)
+  with pytest.raises(ValueError, match="random_knots"):
+    D.SimulateConfig(random_knots=1.5)
+
+
 def test_quasi_passive_curve_pushes_off_in_late_stance():
   pol = C.StrideOffsetPolicy(quasi_passive=0.15, random=0.0, bounds=(-0.2, 0.2), first_stride=1.0)
   pol.reset(1)

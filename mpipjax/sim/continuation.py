@@ -463,15 +463,24 @@ class StrideOffsetPolicy:
   phi is the fraction of the previous stride's duration elapsed since the last prosthetic heel
   strike (a push-off bump in late stance, intact-ankle-like); r_k ~ U(-A_r, A_r) per stride k.
 
+  ``knots`` K >= 1 makes the random part vary within the stride as well: a continuous
+  piecewise-linear offset through K + 1 knots at phases 0, 1/K, ..., 1, the first equal to the
+  last knot of the previous stride and the others ~ U(-A_r, A_r) drawn at the heel strike. With
+  K = 0 (default) it is the constant r_k, which excites only a uniform shift of the control: an
+  IP fitted on such strides sees almost no variation of the offset's shape within a stride.
+
   ``mask`` (n,) bool, if given, applies the policy to those walkers only; the others get offset
   0 (the passive prosthesis), e.g. to score one candidate with and without offsets.
   """
 
   def __init__(self, quasi_passive: float = 0.0, random: float = 0.0,
                bounds: tuple[float, float] = (-0.2, 0.2), control_dt: float = 0.01,
-               seed: int = 0, first_stride: float = 1.1, mask=None):
+               seed: int = 0, first_stride: float = 1.1, mask=None, knots: int = 0):
     if not (quasi_passive >= 0 and random >= 0):
       raise ValueError(f"quasi_passive, random: amplitudes must be >= 0, got {quasi_passive}, {random}")
+    if not (isinstance(knots, (int, np.integer)) and knots >= 0):
+      raise ValueError(f"knots: must be an int >= 0, got {knots!r}")
+    self.knots = int(knots)
     self.qp, self.amp, self.bounds, self.dt = quasi_passive, random, bounds, control_dt
     self.seed, self.first_stride = seed, first_stride
     self.mask = None if mask is None else np.asarray(mask, bool)
@@ -484,6 +493,8 @@ class StrideOffsetPolicy:
     self.t_strike = np.zeros(n)
     self.period = np.full(n, self.first_stride)
     self.r = self.rng.uniform(-self.amp, self.amp, n)
+    if self.knots:
+      self.k = self.rng.uniform(-self.amp, self.amp, (n, self.knots + 1))
     self.t = 0.0
 
   def phase(self, t: float) -> np.ndarray:
@@ -496,9 +507,20 @@ class StrideOffsetPolicy:
       self.period[strike] = np.where((dur > 0.6) & (dur < 2.0), dur, self.period[strike])
       self.t_strike[strike] = t
       self.r[strike] = self.rng.uniform(-self.amp, self.amp, int(strike.sum()))
+      if self.knots:
+        new = self.rng.uniform(-self.amp, self.amp, (int(strike.sum()), self.knots + 1))
+        new[:, 0] = self.k[strike, -1]  # continuous across the heel strike
+        self.k[strike] = new
     phi = self.phase(t)
     curve = -np.exp(-((phi - 0.5) / 0.07) ** 2)
-    out = np.clip(self.qp * curve + self.r, *self.bounds)
+    r = self.r
+    if self.knots:
+      x = phi * self.knots
+      i = np.minimum(np.floor(x).astype(int), self.knots - 1)
+      f = x - i
+      rows = np.arange(self.n)
+      r = (1 - f) * self.k[rows, i] + f * self.k[rows, i + 1]
+    out = np.clip(self.qp * curve + r, *self.bounds)
     return out if self.mask is None else np.where(self.mask, out, 0.0)
 
 
@@ -668,6 +690,9 @@ class MjxBatchRunner:
       q.append(d.qpos.copy()); v.append(d.qvel.copy()); a.append(d.act.copy())
       t0.append(d.time); sd0.append(d.sensordata.copy())
     policy = isinstance(offsets, StrideOffsetPolicy)
+    if policy and offsets.knots:
+      raise ValueError("offsets: MjxBatchRunner runs StrideOffsetPolicy with knots = 0 only "
+                       f"(got knots = {offsets.knots}); use BatchRunner")
     if offsets is not None and not policy:
       if hasattr(offsets, "reset"):
         raise ValueError("offsets: MjxBatchRunner takes None, constant offsets (n,) or a "
@@ -752,7 +777,7 @@ def _where_walkers(pred, a, b):
 
 def _copy_policy(p: StrideOffsetPolicy, mask) -> StrideOffsetPolicy:
   return StrideOffsetPolicy(quasi_passive=p.qp, random=p.amp, bounds=p.bounds, control_dt=p.dt,
-                            seed=p.seed, first_stride=p.first_stride, mask=mask)
+                            seed=p.seed, first_stride=p.first_stride, mask=mask, knots=p.knots)
 
 
 def progress_printer(label: str, duration: float, every_s: float = 5.0):

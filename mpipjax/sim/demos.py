@@ -43,6 +43,9 @@ class SimulateConfig:
   duration: simulated seconds per walker.
   quasi_passive: amplitude A_qp of the push-off offset curve (rad).
   random_offset: half-width A_r of the per-stride random offset (rad).
+  random_knots: 0: one constant random offset per stride; K >= 1: a continuous piecewise-linear
+    random offset with K segments per stride (``continuation.StrideOffsetPolicy``), which also
+    varies the offset's shape within the stride.
   skip_strides: strides dropped at the start of each walker (start-up transient).
   min_stride, max_stride: strides outside this duration (s) are dropped (contact chatter, stumbles).
   seed: random seed (starts and offsets).
@@ -55,6 +58,7 @@ class SimulateConfig:
   duration: float = 30.0
   quasi_passive: float = 0.1
   random_offset: float = 0.05
+  random_knots: int = 0
   skip_strides: int = 2
   min_stride: float = 0.4
   max_stride: float = 2.0
@@ -74,6 +78,8 @@ class SimulateConfig:
       raise ValueError(
           f"min_stride, max_stride: need 0 < min_stride < max_stride, got "
           f"{self.min_stride!r}, {self.max_stride!r}")
+    if not (isinstance(self.random_knots, int) and self.random_knots >= 0):
+      raise ValueError(f"random_knots: must be an int >= 0, got {self.random_knots!r}")
     if self.skip_strides < 0:
       raise ValueError(f"skip_strides: must be >= 0, got {self.skip_strides!r}")
 
@@ -150,7 +156,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
   states = C.initial_states(tm, batched, rng, n, joint_sd=0.02, speed_frac=0.05)
   policy = C.StrideOffsetPolicy(quasi_passive=config.quasi_passive, random=config.random_offset,
                                 bounds=tm.model_config.offset_bounds, control_dt=control_dt,
-                                seed=config.seed + 1)
+                                seed=config.seed + 1, knots=config.random_knots)
   runner = C.BatchRunner(tm, C.RolloutConfig(duration=config.duration, control_dt=control_dt),
                          nthread=config.threads)
   res = runner.run(batched, states, offsets=policy, log=True,
