@@ -41,7 +41,7 @@ filter)
   ;;
 table)
   # optional $2: controllers as a TOML list, e.g. '["passive","reactive_ip","mpip_knee"]'
-  ctrls=${2:-'["passive","reactive_ip","mpip_knee","mpip_muscle","impedance"]'}
+  ctrls=${2:-'["passive","quasi_passive","reactive_ip","mpip_knee","mpip_muscle","impedance"]'}
   timeout 570 python3 -m mpipjax.cli reproduce --config configs/table1_sim_large.toml \
     --set out_dir=\"$OUT/t1\" --set "controllers=$ctrls" 2>&1 | quiet | tee "$OUT/table1_large.log"
   rm -f "$OUT"/t1/demos.npz "$OUT"/t1/demos.json  # at most 8 files come back

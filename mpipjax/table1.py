@@ -58,12 +58,14 @@ LDS_CHANNELS = ("thigh_angle_r", "thigh_angle_l", "thigh_velocity_r", "thigh_vel
 
 @dataclasses.dataclass(frozen=True)
 class DemosSection:
-  """Training walks: walkers, seconds each, quasi-passive amplitude, random offset (rad)."""
+  """Training walks: walkers, seconds each, quasi-passive amplitude, random offset (rad), random
+  offset knots per stride (0: a constant per stride; see ``demos.SimulateConfig``)."""
 
-  walkers: int = 8
+  walkers: int = 64
   duration: float = 30.0
   quasi_passive: float = 0.1
   random_offset: float = 0.05
+  random_knots: int = 0
   seed: int = 0
 
 
@@ -291,7 +293,7 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None) -> dict:
     demos = demos_lib.simulate(demos_lib.SimulateConfig(
         params=cfg.walker, walkers=cfg.demos.walkers, duration=cfg.demos.duration,
         quasi_passive=cfg.demos.quasi_passive, random_offset=cfg.demos.random_offset,
-        seed=cfg.demos.seed, threads=cfg.threads,
+        random_knots=cfg.demos.random_knots, seed=cfg.demos.seed, threads=cfg.threads,
         out=os.path.join(cfg.out_dir, "demos.npz")))
   correlation = demos_lib.offset_load_correlation(demos)
   ipd = ip_demonstrations(demos, cfg.ip.channels)
