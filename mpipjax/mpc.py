@@ -54,6 +54,15 @@ candidate starts at once (``vmap``): the posterior mean, the IP prior mean, the 
 control weights, then uniform random points in the box, truncated / filled to `K` in that order.
 The best finite candidate wins; the command is `Phi_u(phi)^T v*`.
 
+Control subspace (``MPCConfig.control_subspace = r >= 1``): the MPC moves the control weights
+only along the `r` principal directions `B` of the IP prior's control-weight covariance, through
+the posterior mean, `v = mu_u + B z`: the control shapes the demonstrations actually varied.
+Every step is projected onto that subspace and every iterate is made feasible by alternating
+projections onto the subspace and the box, ending in the box (so a bound may pull an iterate
+slightly off the subspace; the command never leaves the box). On the simulated amputee 96% of
+the prior control-weight variance lies along one (uniform-shift) direction, and the conditional's
+gains along the others are fitted to tiny, confounded variation.
+
 Static settings (shapes, iteration counts, optimiser, quadrature) live in ``MPCConfig``; traced
 numbers (cost weights, scales, horizons, learning rate, shrinkage) in ``MPCParams``, so sweeps and
 ablations are ``vmap``s and never recompile.
@@ -99,6 +108,8 @@ class MPCConfig:
     quadrature_panels: panels per horizon piece; `Q = 2 panels order` nodes in all.
     grid_size: phases of the predicted trajectories returned over the signal horizon.
     unroll: ``lax.scan`` unroll of the solver loop (speed only).
+    control_subspace: 0: the control weights move freely in their box; `r >= 1`: only along
+      the `r` principal directions of the IP prior's control-weight covariance (see above).
   """
 
   cost: CostConfig = CostConfig()
@@ -110,6 +121,7 @@ class MPCConfig:
   quadrature_panels: int = 4
   grid_size: int = 50
   unroll: int = 1
+  control_subspace: int = 0
 
   def __post_init__(self):
     if not isinstance(self.cost, CostConfig):
@@ -123,6 +135,9 @@ class MPCConfig:
       v = getattr(self, name)
       if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
         raise ValueError(f"{name}: expected a positive integer, got {v!r}")
+    v = self.control_subspace
+    if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
+      raise ValueError(f"control_subspace: expected an integer >= 0 (0 = no subspace), got {v!r}")
 
 
 class MPCParams(NamedTuple):
@@ -235,6 +250,9 @@ def validate(model: IPModel, config: MPCConfig, params: MPCParams | None = None)
   if not isinstance(config, MPCConfig):
     raise ValueError(f"config: expected an MPCConfig, got {type(config).__name__}")
   iu = control_weight_indices(model, config)
+  if config.control_subspace > iu.size:
+    raise ValueError(f"control_subspace: at most the {iu.size} control weights, got "
+                     f"{config.control_subspace}")
   lo, hi = model.weight_lo, model.weight_hi
   if _concrete(lo) and _concrete(hi):
     lo, hi = np.asarray(lo)[iu], np.asarray(hi)[iu]
@@ -321,6 +339,8 @@ class Problem(NamedTuple):
     node_weights: `(Q,)` quadrature weights.
     node_offset: `(Q, D)` every channel at the nodes at `v = 0`.
     node_gain: `(Q, D, U)` its derivative in `v` (trajectories at the nodes are affine in `v`).
+    directions: `(U, r)` orthonormal directions the control weights may move along (through
+      ``control_mean``), or ``None``: every direction (``MPCConfig.control_subspace``).
   """
 
   phase: jax.Array
@@ -335,6 +355,15 @@ class Problem(NamedTuple):
   node_weights: jax.Array
   node_offset: jax.Array
   node_gain: jax.Array
+  directions: jax.Array | None = None
+
+
+def principal_control_directions(model: IPModel, control_index, r: int) -> jax.Array:
+  """`(U, r)` top-`r` eigenvectors of the prior covariance of the control weights."""
+  iu = np.asarray(control_index)
+  cov = model.weight_cov[iu][:, iu]
+  _, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))  # ascending eigenvalues
+  return vecs[:, ::-1][:, :r]
 
 
 def prepare(model: IPModel, state: enkf.FilterState, config: MPCConfig,
@@ -359,8 +388,10 @@ def prepare(model: IPModel, state: enkf.FilterState, config: MPCConfig,
   node_offset = jnp.einsum("qb,db->qd", feats, offset.reshape(d, b))
   node_gain = jnp.einsum("qb,dbu->qdu", feats, gain.reshape(d, b, -1))
   starts = jnp.concatenate([mu_u[None], model.weight_mean[iu][None], state.weights[:, iu]])
+  directions = (principal_control_directions(model, iu, config.control_subspace)
+                if config.control_subspace else None)
   return Problem(phase, model.weight_lo[iu], model.weight_hi[iu], mu_u, starts, terms, offset,
-                 gain, nodes, node_w, node_offset, node_gain)
+                 gain, nodes, node_w, node_offset, node_gain, directions)
 
 
 def quadratic_problem(hessian, linear, constant, lower, upper, starts=None) -> Problem:
@@ -447,14 +478,32 @@ def _optimizer(name: str) -> optax.GradientTransformation:
   return maker(learning_rate=1.0)
 
 
+_SUBSPACE_ROUNDS = 4  # alternating projections subspace -> box per feasibility step
+
+
+def _feasible(problem: Problem, v):
+  """``v`` (..., U) into the box; with ``problem.directions``, first alternately onto the
+  subspace through ``control_mean`` and the box, ending in the box."""
+  lo, hi = problem.lower, problem.upper
+  b = problem.directions
+  if b is None:
+    return projection_box(v, lo, hi)
+  a = problem.control_mean
+  for _ in range(_SUBSPACE_ROUNDS):
+    v = a + (v - a) @ b @ b.T
+    v = jnp.clip(v, lo, hi)
+  return v
+
+
 def candidate_starts(problem: Problem, n_candidates: int, key: jax.Array) -> jax.Array:
-  """`(K, U)` starts: the problem's own starts, then uniform points in the box; projected."""
+  """`(K, U)` starts: the problem's own starts, then uniform points in the box; projected
+  (onto the control subspace too, where there is one)."""
   lo, hi = problem.lower, problem.upper
   s = problem.starts.shape[0]
   n_rand = max(n_candidates - s, 0)
   rand = lo + (hi - lo) * jax.random.uniform(key, (n_rand, lo.shape[0]), lo.dtype)
   starts = jnp.concatenate([problem.starts, rand])[:n_candidates]
-  return projection_box(starts, lo, hi)
+  return _feasible(problem, starts)
 
 
 def term_values(problem: Problem, config: MPCConfig, v) -> jax.Array:
@@ -514,6 +563,8 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
   else:  # the quadratic's gradient in closed form: one matvec per iteration (h symmetric)
     grad = lambda v: 2 * (h @ v + g)
 
+  b = problem.directions
+
   def run(v0):
     def body(carry, rate):
       v, s = carry
@@ -523,6 +574,21 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
     (v, _), _ = jax.lax.scan(body, (v0, opt.init(v0)), rates, unroll=config.unroll)
     return v
 
+  if b is not None:  # the optimiser runs in the subspace's coordinates y = B^T (v - mu_u)
+    anchor = problem.control_mean
+    yspan = jnp.sqrt(jnp.sum((b * span[:, None]) ** 2, axis=0))  # the box's width along B
+
+    def run(v0):  # noqa: F811
+      def body(carry, rate):
+        v, s = carry
+        y = (v - anchor) @ b
+        d, s = opt.update((grad(v) @ b) * yspan, s, y)
+        return (_feasible(problem, anchor + (y + rate * yspan * d) @ b.T), s), None
+
+      y0 = (v0 - anchor) @ b
+      (v, _), _ = jax.lax.scan(body, (v0, opt.init(y0)), rates, unroll=config.unroll)
+      return v
+
   starts = candidate_starts(problem, config.n_candidates, key)
   finals = jax.vmap(run)(starts)
   final_costs = jax.vmap(objective)(finals)
@@ -530,11 +596,14 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
   final_costs = jnp.where(finite, final_costs, jnp.inf)
   best = jnp.argmin(final_costs)
   ok = jnp.any(finite)
-  fallback = projection_box(problem.starts[0], lo, hi)
+  fallback = _feasible(problem, problem.starts[0])
   v_best = jnp.where(ok, finals[best], fallback)
   vals = term_values(problem, config, v_best)
   contrib = coef * vals
-  gz = grad(jax.lax.stop_gradient(v_best)) * span
+  gv = grad(jax.lax.stop_gradient(v_best))
+  if b is not None:  # stationarity within the subspace
+    gv = gv @ b @ b.T
+  gz = gv * span
   z = jnp.where(span > 0, (v_best - lo) / jnp.where(span > 0, span, 1.0), 0.0)
   pg = jnp.where(span > 0, jnp.clip(z - gz, 0.0, 1.0) - z, 0.0)
   stats = SolverStats(

@@ -111,6 +111,7 @@ class MPCSection:
   control_horizon: float = 0.3
   control_change: float = 0.1
   learning_rate: float = 0.1
+  control_subspace: int = 0    # 0: free control weights; r: the prior's r principal directions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,7 +220,8 @@ def mpc_setup(model: IPModel, cfg: Table1Config, name: str):
   cost_cfg = CostConfig(knee_channels=(m.knee_channel,), muscle_channels=(m.muscle_channel,),
                         prosthesis_ankle="prosthesis_ankle_angle", intact_ankle=None,
                         control=("prosthesis_offset",))
-  mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=m.n_candidates, iterations=m.iterations)
+  mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=m.n_candidates, iterations=m.iterations,
+                       control_subspace=m.control_subspace)
   term = KNEE_FORCE_REDUCTION if name == "mpip_knee" else MUSCLE_FORCE_REDUCTION
   mparams = mpc.default_params(model, mcfg, {term: 1.0, CONTROL_CHANGE: m.control_change},
                                signal_horizon=m.signal_horizon,

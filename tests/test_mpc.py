@@ -399,3 +399,70 @@ def test_bad_inputs_raise_before_jit():
   with pytest.raises(ValueError, match="cost_weights: expected shape"):
     jax.eval_shape(lambda s: mpc.solve(model, s, cfg, params._replace(
         cost_weights=jnp.ones(3)), jax.random.PRNGKey(0)), state)
+
+
+def test_control_subspace_solves_the_reduced_qp_exactly():
+  rng = np.random.default_rng(7)
+  cfg = mpc.MPCConfig(n_candidates=8, iterations=300)
+  params = mpc.qp_params()
+  solve = jax.jit(lambda p, k: mpc.solve_problem(p, cfg, params, k))
+  for r, widen in ((2, 100.0), (1, 0.0), (1, 0.0), (1, 0.0)):
+    h, g, c, lo, hi = _random_box_qp(rng)
+    lo, hi = lo - widen, hi + widen
+    u = lo.size
+    b = np.linalg.qr(rng.normal(size=(u, r)))[0]
+    a = 0.5 * (lo + hi) + 0.1 * (hi - lo) * rng.uniform(-1, 1, u)  # the subspace's anchor
+    prob = mpc.quadratic_problem(h, g, c, lo, hi, starts=a[None])._replace(
+        directions=jnp.asarray(b, jnp.float32))
+    sol = solve(prob, jax.random.PRNGKey(r))
+    v = np.asarray(sol.control_weights, np.float64)
+    # the reference: min over z of J(a + B z), on the interval the box leaves (r = 1)
+    hz, gz = b.T @ h @ b, b.T @ (h @ a + g)
+    z = -np.linalg.solve(hz, gz)
+    if r == 1:
+      with np.errstate(divide="ignore"):
+        ends = np.stack([(lo - a) / b[:, 0], (hi - a) / b[:, 0]])
+      zlo, zhi = np.max(np.min(ends, 0)), np.min(np.max(ends, 0))
+      z = np.clip(z, zlo, zhi)
+    ref = a + b @ z
+    j = lambda x: x @ h @ x + 2 * g @ x + c
+    print(f"r={r}: J ours {j(v):.6g}, reduced optimum {j(ref):.6g}, "
+          f"off-subspace {np.linalg.norm(v - a - b @ (b.T @ (v - a))):.2e}")
+    assert np.all(v >= lo - 1e-5) and np.all(v <= hi + 1e-5)
+    assert abs(j(v) - j(ref)) <= 1e-3 * abs(j(ref)) + 1e-4
+    np.testing.assert_allclose(v, ref, atol=2e-3 * np.max(hi - lo))
+  # r = all control weights: the same optimum as the free solver
+  h, g, c, lo, hi = _random_box_qp(rng)
+  full = mpc.quadratic_problem(h, g, c, lo, hi)
+  free = solve(full, jax.random.PRNGKey(0))
+  sub = solve(full._replace(directions=jnp.eye(lo.size, dtype=jnp.float32)), jax.random.PRNGKey(0))
+  np.testing.assert_allclose(sub.cost, free.cost, rtol=1e-4)
+
+
+def test_control_subspace_from_the_prior_and_its_errors():
+  model = _model(False)
+  state = _state(False)
+  cfg = mpc.MPCConfig(control_subspace=1, n_candidates=4, iterations=20)
+  params = mpc.default_params(model, cfg)
+  prob = mpc.prepare(model, state, cfg, params)
+  iu = mpc.control_weight_indices(model, cfg)
+  cov = np.asarray(model.weight_cov)[np.ix_(iu, iu)]
+  top = np.linalg.eigh(cov)[1][:, -1]
+  assert prob.directions.shape == (iu.size, 1)
+  assert abs(abs(float(np.asarray(prob.directions)[:, 0] @ top)) - 1.0) < 1e-4
+  res = mpc.solve(model, state, cfg, params, jax.random.PRNGKey(0))
+  v = np.asarray(res.control_weights)
+  mu = np.asarray(prob.control_mean)
+  lo, hi = np.asarray(prob.lower), np.asarray(prob.upper)
+  assert np.all(v >= lo - 1e-6) and np.all(v <= hi + 1e-6) and np.all(np.isfinite(res.command))
+  inside = (v > lo + 1e-6) & (v < hi - 1e-6)
+  if inside.all():  # no bound active: exactly on the line through the posterior mean
+    resid = (v - mu) - top * (top @ (v - mu))
+    assert np.linalg.norm(resid) < 1e-4 * max(np.linalg.norm(v - mu), 1e-3)
+  with pytest.raises(ValueError, match="control_subspace"):
+    mpc.MPCConfig(control_subspace=-1)
+  with pytest.raises(ValueError, match="control_subspace: at most"):
+    mpc.validate(model, mpc.MPCConfig(control_subspace=iu.size + 1))
+  from mpipjax.export import freeze
+  with pytest.raises(ValueError, match="control_subspace"):
+    freeze(model, mpc_config=cfg)

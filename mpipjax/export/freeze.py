@@ -138,6 +138,9 @@ def freeze(model: IPModel,
   if mpc_config.optimizer not in RUNTIME_OPTIMIZERS:
     raise ValueError(f"mpc_config.optimizer: the runtime implements {RUNTIME_OPTIMIZERS}, got "
                      f"{mpc_config.optimizer!r}")
+  if mpc_config.control_subspace:
+    raise ValueError(f"mpc_config.control_subspace: the device runtime moves the control weights "
+                     f"freely in their box (0); got {mpc_config.control_subspace}")
   if mpc_params is None:
     mpc_params = mpc_lib.default_params(model, mpc_config, cost)
   mpc_lib.validate(model, mpc_config, mpc_params)
