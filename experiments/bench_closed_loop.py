@@ -32,7 +32,9 @@ from mpipjax.data import Demonstrations
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-  ap.add_argument("--demos", default="experiments/results/table1_sim/demos.npz")
+  ap.add_argument("--demos", default="experiments/results/table1_sim/demos.npz",
+                  help="training strides for the IP; simulated as configs/table1_sim.toml's "
+                       "[demos] (and written there) when the file is missing")
   ap.add_argument("--walkers", type=int, default=8)
   ap.add_argument("--threads", type=int, default=None)
   ap.add_argument("--duration", type=float, default=10.0)
@@ -44,7 +46,19 @@ def main(argv=None):
   args = ap.parse_args(argv)
   cfg = table1.load_config("configs/table1_sim.toml" if os.path.exists("configs/table1_sim.toml")
                            else None)
-  demos = table1.ip_demonstrations(Demonstrations.load_npz(args.demos), cfg.ip.channels)
+  if os.path.exists(args.demos):
+    raw = Demonstrations.load_npz(args.demos)
+  else:  # e.g. a fresh GPU machine: the demonstrations are generated, not carried
+    from mpipjax.sim import demos as demos_lib
+    print(f"{args.demos} missing: simulating {cfg.demos.walkers} walkers x "
+          f"{cfg.demos.duration:g} s of training strides", flush=True)
+    os.makedirs(os.path.dirname(os.path.abspath(args.demos)), exist_ok=True)
+    raw = demos_lib.simulate(demos_lib.SimulateConfig(
+        params=cfg.walker, walkers=cfg.demos.walkers, duration=cfg.demos.duration,
+        quasi_passive=cfg.demos.quasi_passive, random_offset=cfg.demos.random_offset,
+        random_knots=cfg.demos.random_knots, seed=cfg.demos.seed, threads=args.threads,
+        out=args.demos))
+  demos = table1.ip_demonstrations(raw, cfg.ip.channels)
   from mpipjax.primitives import FitConfig, fit
   from mpipjax.basis import BasisConfig
   model = fit(demos, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis)))
@@ -93,7 +107,8 @@ def main(argv=None):
   for label, r in rows.items():
     print(f"  {label:30s}: {r['strides_per_s']:6.2f} strides/s ({r['strides']} strides in "
           f"{r['wall_s']:.1f} s; {r['sim_seconds_per_s']:.2f} sim-s/s) "
-          f"{r['strides_per_s'] / base:5.1f}x vs 1 walker/1 thread")
+          + (f"{r['strides_per_s'] / base:5.1f}x vs 1 walker/1 thread" if base > 0 else
+             "(no baseline stride counted: run longer)"))
   out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                  f"bench_closed_loop_{jax.default_backend()}.json")
   with open(out, "w") as f:

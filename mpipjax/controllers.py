@@ -261,11 +261,12 @@ class QuasiPassiveConfig:
 
 class QuasiPassiveState(NamedTuple):
   """Seconds since the last heel strike, the stride period (s), foot loaded at the last tick,
-  the key."""
+  whether a heel strike has been seen, the key."""
 
   since_strike: jax.Array
   period: jax.Array
   loaded: jax.Array
+  struck: jax.Array
   key: jax.Array
 
 
@@ -279,7 +280,8 @@ def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPa
   unavailable load never fires one); a strike resets the stride clock and, if the stride lasted
   within ``stride_range``, sets the period; `phi = clip(since_strike / period, 0, 1)`;
   `u = -A exp(-((phi - center) / width)^2)`, clipped to the offset bounds. The clock starts at
-  0 (as the training policy's), so the first stride is timed from the start.
+  0 (as the training policy's), so the first stride is timed from the start, and the first
+  heel strike may come at any time.
   """
   names = list(layout.names)
   for n in qp_config.load_channels:
@@ -297,7 +299,8 @@ def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPa
   zero = jnp.zeros((), dtype)
 
   def init(key):
-    return QuasiPassiveState(zero, jnp.asarray(q.first_stride, dtype), jnp.zeros((), bool), key)
+    return QuasiPassiveState(zero, jnp.asarray(q.first_stride, dtype), jnp.zeros((), bool),
+                             jnp.zeros((), bool), key)
 
   def step(state, obs, mask):
     _check_obs(layout, obs, mask)
@@ -306,7 +309,8 @@ def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPa
     load_ok = jnp.all(ok[load_idx])
     load = jnp.sum(jnp.where(ok, obs, 0.0)[load_idx])
     loaded = jnp.where(load_ok, load > threshold, state.loaded)
-    strike = load_ok & loaded & ~state.loaded & (state.since_strike >= q.min_stride)
+    strike = load_ok & loaded & ~state.loaded & (
+        (state.since_strike >= q.min_stride) | ~state.struck)
     in_range = (state.since_strike > q.stride_range[0]) & (state.since_strike < q.stride_range[1])
     period = jnp.where(strike & in_range, state.since_strike, state.period)
     since = jnp.where(strike, 0.0, state.since_strike)
@@ -315,7 +319,7 @@ def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPa
                            (len(control),)).astype(dtype)
     cmd, clipped = _clip(raw, lo, hi)
     info = StepInfo(phi, raw, clipped, zero, jnp.zeros((), jnp.int32))
-    return QuasiPassiveState(since + dt, period, loaded, state.key), cmd, info
+    return QuasiPassiveState(since + dt, period, loaded, state.struck | strike, state.key), cmd, info
 
   return Controller(init, step)
 

@@ -187,7 +187,8 @@ def test_quasi_passive_matches_the_training_policy():
   from mpipjax.sim.continuation import StrideOffsetPolicy
   model = _model()
   dt, bw = 1.0 / model.layout.sample_rate, 700.0
-  strikes = [0.45, 1.45, 2.55, 3.45, 4.40, 4.55, 5.45]  # 4.55: chatter inside 0.3 s, ignored
+  # 0.1: the first strike may come at once; 4.55: chatter inside 0.3 s, ignored
+  strikes = [0.1, 1.05, 2.15, 3.05, 4.40, 4.55, 5.45]
   t, load = _load_stream(dt, strikes, bw=bw)
   obs = np.full((len(t), model.layout.n_channels), np.nan)
   obs[:, :2] = load
@@ -209,10 +210,11 @@ def test_quasi_passive_matches_the_training_policy():
   np.testing.assert_allclose(np.asarray(cmds)[:, 0], ref, atol=1e-6)
   assert np.min(cmds) < -0.099 and np.max(cmds) <= 0.0
   # stride phase: 0 at every heel strike, then rising
-  k = int(round(2.55 / dt))
+  k = int(round(2.15 / dt))
   assert float(info.phase[k]) == 0.0 and 0.0 < float(info.phase[k + 10]) < 0.2
   # One step: jit == eager; an unavailable load fires no strike (the stride clock runs on).
-  s = c.init(jax.random.PRNGKey(0))._replace(since_strike=jnp.asarray(0.8))
+  s = c.init(jax.random.PRNGKey(0))._replace(since_strike=jnp.asarray(0.8),
+                                            struck=jnp.asarray(True))
   y = obs[int(round(0.5 / dt))]
   a = c.step(s, y, mask[0])
   b = jax.jit(c.step)(s, y, mask[0])
