@@ -219,6 +219,15 @@ def passive(layout: ChannelLayout, offset, config: ControllerConfig = Controller
 
 # ---- quasi-passive (the training prosthesis) ----------------------------------------------
 
+def _set_load_channels(config) -> None:
+  """A frozen config's ``load_channels`` as a non-empty tuple of names (a string is one name)."""
+  names = config.load_channels
+  names = (names,) if isinstance(names, str) else tuple(names)
+  if not names:
+    raise ValueError("load_channels: expected at least one channel name")
+  object.__setattr__(config, "load_channels", names)
+
+
 @dataclasses.dataclass(frozen=True)
 class QuasiPassiveConfig:
   """The quasi-passive curve and its heel-strike detection (``continuation.StrideOffsetPolicy``
@@ -244,11 +253,7 @@ class QuasiPassiveConfig:
   first_stride: float = 1.1
 
   def __post_init__(self):
-    if isinstance(self.load_channels, str):
-      object.__setattr__(self, "load_channels", (self.load_channels,))
-    object.__setattr__(self, "load_channels", tuple(self.load_channels))
-    if not self.load_channels:
-      raise ValueError("load_channels: expected at least one channel name")
+    _set_load_channels(self)
     for name in ("amplitude", "center", "width", "contact_load", "min_stride", "first_stride"):
       v = getattr(self, name)
       if not np.isfinite(v) or v < 0 or (name in ("width", "first_stride") and v == 0):
@@ -443,11 +448,7 @@ class ImpedanceConfig:
   ankle_velocity_channel: str | None = None
 
   def __post_init__(self):
-    if isinstance(self.load_channels, str):
-      object.__setattr__(self, "load_channels", (self.load_channels,))
-    object.__setattr__(self, "load_channels", tuple(self.load_channels))
-    if not self.load_channels:
-      raise ValueError("load_channels: expected at least one channel name")
+    _set_load_channels(self)
 
 
 class ImpedanceParams(NamedTuple):

@@ -322,6 +322,31 @@ class RolloutResult(NamedTuple):
   log: dict | None
 
 
+def _walker_init(tm: TuningModel, wc: walker_lib.WalkerConfig):
+  """``(params, sensordata) -> walker state`` for one walker."""
+  idx = tm.sensors
+  return lambda params, sd: walker_lib.init_state(params, walker_sensors(sd, idx), wc)
+
+
+def _walker_step(tm: TuningModel, wc: walker_lib.WalkerConfig):
+  """One control step of one walker, ``(params, state, sensordata, offset) -> (state, ctrl,
+  mean squared excitation)``: the reflex step, its excitations scattered into ``ctrl`` (float32,
+  undriven actuators 0) and the spring offset set. The new state keeps the old one's dtypes."""
+  idx, nu = tm.sensors, tm.model.nu
+  mm = jnp.asarray(np.where(tm.muscle_map >= 0, tm.muscle_map, nu))
+  spring = tm.spring_actuator
+
+  def step(params, wstate, sd, offset):
+    new, exc = walker_lib.step(params, wstate, walker_sensors(sd, idx), wc)
+    new = jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype), new, wstate)
+    ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
+    if spring >= 0:
+      ctrl = ctrl.at[spring].set(offset)
+    return new, ctrl, jnp.mean(exc ** 2)
+
+  return step
+
+
 class BatchRunner:
   """Closed-loop rollouts of many walkers: plain MuJoCo in threads + the vmapped JAX walker."""
 
@@ -340,24 +365,8 @@ class BatchRunner:
     self.wc = walker_lib.WalkerConfig(
         control_dt=rollout_config.control_dt, delayed=rollout_config.delayed,
         prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None)
-    idx = tm.sensors
-    wc = self.wc
-    mm = jnp.asarray(np.where(tm.muscle_map >= 0, tm.muscle_map, tm.model.nu))
-    nu = tm.model.nu
-
-    def init_fn(params, sd):
-      return walker_lib.init_state(params, walker_sensors(sd, idx), wc)
-
-    def step_fn(params, wstate, sd, offset):
-      s = walker_sensors(sd, idx)
-      wstate, exc = walker_lib.step(params, wstate, s, wc)
-      ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
-      if tm.spring_actuator >= 0:
-        ctrl = ctrl.at[tm.spring_actuator].set(offset)
-      return wstate, ctrl, jnp.mean(exc ** 2)
-
-    self._init = jax.jit(jax.vmap(init_fn))
-    self._step = jax.jit(jax.vmap(step_fn))
+    self._init = jax.jit(jax.vmap(_walker_init(tm, self.wc)))
+    self._step = jax.jit(jax.vmap(_walker_step(tm, self.wc)))
     self._rollout = None
 
   def run(self, params: walker_lib.WalkerParams, states: np.ndarray, offsets=None,
@@ -585,20 +594,10 @@ class MjxBatchRunner:
   def _make_chunk(self):
     from mujoco import mjx
     tm, rc, wc, mx = self.tm, self.rc, self.wc, self.mx
-    idx, nu, nsub, dt = tm.sensors, tm.model.nu, self.nsub, rc.control_dt
-    mm = jnp.asarray(np.where(tm.muscle_map >= 0, tm.muscle_map, nu))
-    spring = tm.spring_actuator
+    idx, nsub, dt = tm.sensors, self.nsub, rc.control_dt
     leg = tm.spring_side if tm.spring_side >= 0 else 0
     qx, qz, qp = tm.layout.root_x_qpos, tm.layout.root_z_qpos, tm.layout.root_pitch_qpos
-
-    def walker_step(params, wstate, sd, offset):
-      s = walker_sensors(sd, idx)
-      new, exc = walker_lib.step(params, wstate, s, wc)
-      new = jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype), new, wstate)
-      ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
-      if spring >= 0:
-        ctrl = ctrl.at[spring].set(offset)
-      return new, ctrl, jnp.mean(exc ** 2)
+    walker_step = _walker_step(tm, wc)
 
     def physics(d, ctrl):
       d = d.replace(ctrl=ctrl)
@@ -705,9 +704,7 @@ class MjxBatchRunner:
     params = walker_lib.WalkerParams(jnp.asarray(params.reflex, jnp.float32),
                                      jnp.asarray(params.init, jnp.float32))
     if self._init is None:
-      wc = self.wc
-      idx = self.tm.sensors
-      self._init = jax.jit(jax.vmap(lambda p, s: walker_lib.init_state(p, walker_sensors(s, idx), wc)))
+      self._init = jax.jit(jax.vmap(_walker_init(self.tm, self.wc)))
     wstate = self._init(params, jnp.asarray(np.array(sd0), jnp.float32))
     leg = self.tm.spring_side if self.tm.spring_side >= 0 else 0
     t_axis = np.arange(1, self.steps + 1) * self.rc.control_dt
