@@ -80,6 +80,7 @@ def main(argv=None):
     rows[label] = dict(walkers=n, threads=threads, strides=strides, wall_s=r.wall_s,
                        strides_per_s=strides / r.wall_s,
                        sim_seconds_per_s=n * args.duration / r.wall_s)
+    _report(rows, args, rate)
   for n in args.mjx_walkers:
     cl = closed_loop.ClosedLoopConfig(walkers=n, duration=args.duration, engine="mjx",
                                       chunk_seconds=args.chunk_seconds,
@@ -101,6 +102,12 @@ def main(argv=None):
           sim_seconds_per_s=sim_s / steady, strides_per_s=per_sim_s * sim_s / steady,
           physics_steps_per_s=sim_s / steady / 0.002, falls=int(np.sum(r.fell)),
           seconds_for_10k_strides=10_000 / (per_sim_s * sim_s / steady) if strides else None)
+      _report(rows, args, rate)
+
+
+def _report(rows, args, rate):
+  """Prints the rows measured so far and (re)writes the result file, so a run cut short by a
+  time limit still leaves what it measured."""
   base = rows.get("one walker, 1 MuJoCo thread", {}).get("strides_per_s", float("nan"))
   print(f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}); MPIP knee "
         f"controller at {rate:.0f} Hz, {args.duration:.0f} s per walker")
@@ -108,13 +115,13 @@ def main(argv=None):
     print(f"  {label:30s}: {r['strides_per_s']:6.2f} strides/s ({r['strides']} strides in "
           f"{r['wall_s']:.1f} s; {r['sim_seconds_per_s']:.2f} sim-s/s) "
           + (f"{r['strides_per_s'] / base:5.1f}x vs 1 walker/1 thread" if base > 0 else
-             "(no baseline stride counted: run longer)"))
+             "(no baseline stride counted: run longer)"), flush=True)
   out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
                                  f"bench_closed_loop_{jax.default_backend()}.json")
   with open(out, "w") as f:
     json.dump(dict(backend=jax.default_backend(), device=jax.devices()[0].device_kind,
                    cpu_count=os.cpu_count(), rows=rows), f, indent=1)
-  print("wrote", out)
+  print("wrote", out, flush=True)
 
 
 if __name__ == "__main__":
