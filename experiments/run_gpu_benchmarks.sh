@@ -3,20 +3,23 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh sim", carry=[".whl"])     # <= 9 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh loop", carry=[".whl"])    # <= 10 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh filter", carry=[".whl"])  # ~4 min
-#   run(command="bash experiments/run_gpu_benchmarks.sh table", carry=[".whl"])   # <= 10 min
+#   run(command="bash experiments/run_gpu_benchmarks.sh table", carry=[...])  # 9.5 min, again until done (carry: see table)
 #   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
 # filter: bench_enkf (1024/16384) and bench_mpc --quick;
-# table:  configs/table1_sim_large.toml with the MJX engine;
+# table:  configs/table1_sim_large.toml with the MJX engine, resumable over calls;
 # tune:   bench_tune_walker (walker-tuning evaluations/s, MJX vs MuJoCo threads); optional $2:
 #         a time limit (s) for its first measurement only.
 # Logs and result files land in $OUT (copied back into experiments/results/ by hand).
 set -u
 mode=${1:-sim}
+# every wheel carried (the table mode carries only the five it imports, to leave room for its parts)
+for w in mujoco mujoco_mjx myo_sim trimesh glfw; do
+  ls .whl/$w-*.whl >/dev/null 2>&1 || { echo "missing .whl/$w-*.whl: carry .whl"; exit 1; }
+done
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-  --target /tmp/site .whl/mujoco-*.whl .whl/mujoco_mjx-*.whl .whl/myo_sim-*.whl \
-  .whl/trimesh-*.whl .whl/glfw-*.whl .whl/pyopengl-*.whl || exit 1
+  --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MPLBACKEND=Agg
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -41,11 +44,41 @@ filter)
     | quiet | tee "$OUT/bench_mpc.log"
   ;;
 table)
-  # optional $2: controllers as a TOML list, e.g. '["passive","reactive_ip","mpip_knee"]'
-  ctrls=${2:-'["passive","quasi_passive","reactive_ip","mpip_knee","mpip_muscle","impedance"]'}
-  timeout 570 python3 -m mpipjax.cli reproduce --config configs/table1_sim_large.toml \
-    --set out_dir=\"$OUT/t1\" --set "controllers=$ctrls" 2>&1 | quiet | tee "$OUT/table1_large.log"
-  rm -f "$OUT"/t1/demos.npz "$OUT"/t1/demos.json  # at most 8 files come back
+  # configs/table1_sim_large.toml over as many calls as it takes (about two on an H100): each
+  # call resumes from the parts of the last and walks the controllers still missing until its
+  # time limit; optional $2: that limit in s. At most 8 files come back, so the parts travel
+  # as one tar: copy the call's t1_parts.tar to experiments/results/table1_sim_large/ (git
+  # ignores it) and carry it in the next call. The tar of six controllers at 1024 walkers is
+  # ~12 MB, too much beside all of .whl (54 MB) within 64 MiB: carry the five wheels it uses:
+  #   carry=[".whl/mujoco-3.17.0-cp312-cp312-manylinux_2_27_x86_64.manylinux_2_28_x86_64.whl",
+  #          ".whl/mujoco_mjx-3.17.0-py3-none-any.whl", ".whl/myo_sim-0.2.4-py3-none-any.whl",
+  #          ".whl/trimesh-5.2.5-py3-none-any.whl",
+  #          ".whl/glfw-2.11.1-py2.py3-none-manylinux_2_28_x86_64.whl",
+  #          "experiments/results/table1_sim_large/t1_parts.tar"]
+  # The last call's table is the table; or, with every part back here, build it on this CPU:
+  #   tar xf t1_parts.tar -C experiments/results/table1_sim_large && mpipjax reproduce \
+  #     --config configs/table1_sim_large.toml --resume
+  mkdir -p /tmp/t1/parts
+  # a warm machine keeps /tmp/t1: only this call's table may come back
+  rm -f /tmp/t1/table1.md /tmp/t1/table1.csv /tmp/t1/summary.json /tmp/t1/fig4_mpc_candidates.png \
+    /tmp/t1/fig5_knee_force.png
+  prev=experiments/results/table1_sim_large/t1_parts.tar
+  [ -f "$prev" ] && tar xf "$prev" -C /tmp/t1 && echo "resuming from $prev: $(ls /tmp/t1/parts)"
+  # the limit counts from the script's start (install, imports), leaving ~30 s to pack up
+  limit=$(( ${2:-570} - SECONDS ))
+  timeout -k 10 "$limit" python3 -m mpipjax.cli reproduce --config configs/table1_sim_large.toml \
+    --set out_dir=\"/tmp/t1\" --resume 2>&1 | quiet | tee "$OUT/table1_large.log"
+  rc=${PIPESTATUS[0]}
+  tar cf "$OUT/t1_parts.tar" -C /tmp/t1 parts config.json
+  for f in table1.md table1.csv summary.json fig4_mpc_candidates.png fig5_knee_force.png; do
+    [ -f "/tmp/t1/$f" ] && cp "/tmp/t1/$f" "$OUT/"
+  done
+  rm -f "$OUT/gpu.txt"  # in the log instead: 8 files at most
+  if [ "$rc" != 0 ]; then
+    echo "table incomplete (rc=$rc; parts: $(ls /tmp/t1/parts | tr '\n' ' ')): copy t1_parts.tar" \
+      "to experiments/results/table1_sim_large/ and call again" | tee -a "$OUT/table1_large.log"
+  fi
+  exit "$rc"
   ;;
 tune)
   # walker-tuning candidate evaluations/s: MJX on the GPU vs MuJoCo threads on the host

@@ -414,7 +414,7 @@ def cmd_reproduce(args, cfg) -> int:
   if config is None and os.path.isfile(default):
     config = default
   argv = (["--config", config] if config else []) + sum((["--set", s] for s in args.set), []) \
-      + [a for a in args.rest if a != "--"]
+      + (["--resume"] if args.resume else []) + [a for a in args.rest if a != "--"]
   print(f"reproduce: mpipjax.table1 {' '.join(argv)}", file=sys.stderr, flush=True)
   table1.main(argv)
   return 0
@@ -484,6 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
                      "Figs. 4-5). --config defaults to configs/table1_sim.toml when present "
                      "(its keys are mpipjax.table1.Table1Config's); arguments after '--' go to "
                      "it (e.g. -- --demos demos.npz).")
+  p.add_argument("--resume", action="store_true",
+                 help="reuse the IP and the finished controllers in <out_dir>/parts/ (same "
+                      "config only); walk only the missing controllers")
   p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for mpipjax.table1")
   p.set_defaults(fn=cmd_reproduce, config_cls="table1")
 

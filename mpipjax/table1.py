@@ -22,6 +22,7 @@ intersegmental reaction (``knee_reaction_vertical_*``); both are reported.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -34,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpipjax import closed_loop, controllers, enkf, mpc
+from mpipjax import table1_store as store
 from mpipjax import config as config_lib
 from mpipjax.basis import BasisConfig
 from mpipjax.biomech import metrics as metrics_lib
@@ -41,6 +43,7 @@ from mpipjax.biomech import stability
 from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION, CostConfig
 from mpipjax.data import Channel, Demonstrations, Schema
 from mpipjax.primitives import FitConfig, IPModel, fit, reconstruction_report
+from mpipjax.table1_store import ControllerResult
 
 PROSTHETIC_MUSCLES = "muscle_groups_r"
 DEFAULT_CHANNELS = (
@@ -88,7 +91,8 @@ class IPSection:
 class EvalSection:
   """Closed-loop walks per controller (same walkers for every controller); ``engine`` is
   ``"mujoco"`` (plain MuJoCo threads, CPU) or ``"mjx"`` (one batched float64 MJX program per
-  chunk, for GPUs; see :mod:`mpipjax.closed_loop`)."""
+  chunk, for GPUs; see :mod:`mpipjax.closed_loop`). Local dynamic stability is computed per
+  walker over its first ``lds_strides`` counted strides (walkers with fewer are left out)."""
 
   walkers: int = 8
   duration: float = 20.0
@@ -97,6 +101,7 @@ class EvalSection:
   passive_offset: float = 0.0
   engine: str = "mujoco"
   chunk_seconds: float = 1.0
+  lds_strides: int = 12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -134,6 +139,12 @@ class Table1Config:
       raise ValueError(f"controllers: unknown {bad}; valid: {list(CONTROLLERS)}")
     if "passive" not in self.controllers:
       raise ValueError("controllers: 'passive' is the baseline of the paired differences")
+    lc = stability.LyapunovConfig()
+    if self.eval.lds_strides * lc.samples_per_stride < lc.min_points():
+      need = -(-lc.min_points() // lc.samples_per_stride)
+      raise ValueError(f"eval.lds_strides: the Lyapunov exponent needs >= {need} strides "
+                       f"({lc.min_points()} samples at {lc.samples_per_stride} per stride), got "
+                       f"{self.eval.lds_strides}")
 
 
 def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Table1Config:
@@ -259,23 +270,93 @@ def stride_mean(signal, strides, dt):
   return np.where(np.asarray(strides.valid), np.asarray(integral) / np.maximum(duration, dt), 0.0)
 
 
-def lyapunov(runs: dict, n_strides: np.ndarray) -> dict:
-  """Per controller: per-walker exponent (1/stride) on the same number of strides per walker."""
+@functools.partial(jax.jit, static_argnames=("k",))
+def _lyapunov_walkers(state, strides, k: int):
   cfg = stability.LyapunovConfig()
-  out = {}
-  for name, (run, names, values) in runs.items():
-    idx = [list(names).index(c) for c in LDS_CHANNELS]
-    res = []
-    for w in range(values.shape[0]):
-      k = int(n_strides[w])
-      if k * cfg.samples_per_stride < cfg.min_points():
-        res.append(np.nan)
-        continue
-      strides = jax.tree.map(lambda x: jnp.asarray(x[w]), run.strides)
-      r = stability.stride_lyapunov(jnp.asarray(values[w][:, idx]), strides, cfg, k)
-      res.append(float(r.exponent) if bool(r.ok) else np.nan)
-    out[name] = np.array(res)
-  return out
+
+  def one(args):
+    x, w = args
+    r = stability.stride_lyapunov(x, w, cfg, k)
+    return jnp.where(r.ok & (jnp.sum(w.valid) >= k), r.exponent, jnp.nan)
+
+  return jax.lax.map(one, (state, strides), batch_size=32)  # each walker: a (k*100)^2 matrix
+
+
+def lyapunov(values, names, strides, k: int) -> np.ndarray:
+  """Per-walker exponent (1/stride) of the ``LDS_CHANNELS`` state over the first `k` counted
+  strides; NaN for a walker with fewer (one compiled program for every controller)."""
+  n = values.shape[0]
+  lc = stability.LyapunovConfig()
+  valid = np.asarray(strides.valid)
+  if k * lc.samples_per_stride < lc.min_points() or valid.shape[1] < k:
+    return np.full(n, np.nan)
+  # each walker's first k counted strides only: a (k*100)^2 distance matrix, not (S*100)^2
+  first = np.argsort(~valid, axis=1, kind="stable")[:, :k]
+  sub = type(strides)(*(jnp.asarray(np.take_along_axis(np.asarray(x), first, 1))
+                        for x in strides))
+  idx = [list(names).index(c) for c in LDS_CHANNELS]
+  return np.asarray(_lyapunov_walkers(jnp.asarray(values[..., idx]), sub, k), np.float64)
+
+
+KNEE_CURVE_POINTS = 101
+
+
+def knee_curve(values, names, strides, channel, body_mass) -> tuple[np.ndarray, int]:
+  """Mean and sd ``(2, 101)`` of `channel` (body weights) over the gait cycle of the counted
+  strides (the paper's Fig. 5), and how many strides."""
+  col = list(names).index(channel)
+  grid = np.linspace(0, 100, KNEE_CURVE_POINTS)
+  curves = []
+  for w in range(values.shape[0]):
+    for a, b, ok in zip(*(np.asarray(x[w]) for x in strides)):
+      if ok:
+        y = values[w, a:b + 1, col]
+        curves.append(np.interp(grid, np.linspace(0, 100, len(y)), y))
+  if not curves:
+    return np.full((2, KNEE_CURVE_POINTS), np.nan), 0
+  c = np.stack(curves) / (body_mass * 9.81)
+  return np.stack([c.mean(0), c.std(0)]), len(c)
+
+
+def fig4_observations(cfg: Table1Config, model: IPModel, run: closed_loop.ClosedLoopRun,
+                      names, values) -> np.ndarray | None:
+  """The filter's observations (NaN: not observed) of the first walker with a counted stride,
+  up to early stance of that stride: the tick Fig. 4 shows. None without a counted stride."""
+  every = cfg.eval.prosthesis_every
+  obs_idx = [list(names).index(n) if g == "observed" else -1
+             for n, g in zip(model.layout.names, model.layout.groups)]
+  with_stride = np.nonzero(np.asarray(run.strides.valid).any(1))[0]
+  if not len(with_stride):
+    return None
+  w = int(with_stride[0])
+  valid = np.asarray(run.strides.valid[w])
+  a = int(np.asarray(run.strides.start[w])[valid][0])
+  b = int(np.asarray(run.strides.stop[w])[valid][0])
+  seq = values[w, :int(a + 0.15 * (b - a)):every]
+  return np.stack([seq[:, i] if i >= 0 else np.full(len(seq), np.nan) for i in obs_idx], 1)
+
+
+def controller_result(cfg: Table1Config, model: IPModel, name: str,
+                      run: closed_loop.ClosedLoopRun) -> ControllerResult:
+  """The stride-level numbers of one controller's run (what the table and figures use)."""
+  m, names, values = run_metrics(run)
+  knee = cfg.mpc.knee_channel
+  extra = {
+      "knee_cost_impulse": stride_integral(values, names, knee, run.strides, run.dt),
+      "knee_contact_impulse_l": stride_integral(values, names, "knee_contact_vertical_l",
+                                                run.strides, run.dt),
+      "offset_command": stride_mean(run.commands, run.strides, run.dt),
+  }
+  curve, count = knee_curve(values, names, run.strides, knee, run.body_mass)
+  return ControllerResult(
+      name=name, metrics=jax.tree.map(np.asarray, m), extra=extra,
+      fell=np.asarray(run.fell, bool),
+      lds=lyapunov(values, names, run.strides, cfg.eval.lds_strides),
+      forecast=closed_loop.forecast_nrmse(run, 1.0, names, values) if run.forecasts else None,
+      knee_curve=curve, knee_strides=count,
+      fig4_observations=fig4_observations(cfg, model, run, names, values)
+      if name == "mpip_knee" else None,
+      body_mass=float(run.body_mass))
 
 
 # ---- the experiment -----------------------------------------------------------------------------
@@ -284,50 +365,77 @@ def _progress(msg):
   print(msg, file=sys.stderr, flush=True)
 
 
-def run(cfg: Table1Config, demos: Demonstrations | None = None) -> dict:
-  """Run the whole experiment; write results under ``cfg.out_dir``; return the summary dict."""
+def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = False) -> dict:
+  """Run the whole experiment; write results under ``cfg.out_dir``; return the summary dict.
+
+  Each controller's stride-level result is written to ``<out_dir>/parts/<controller>.npz`` as
+  soon as its walk ends, and the fitted IP to ``parts/ip.npz`` (:mod:`mpipjax.table1_store`).
+  With `resume`, the parts already there are reused (their fingerprint must match this run's)
+  and only the missing controllers walk: a run cut short resumes, and one table can be built
+  over several calls.
+  """
   from mpipjax.sim import demos as demos_lib
   t_start = time.perf_counter()
   os.makedirs(cfg.out_dir, exist_ok=True)
   config_lib.save_resolved(cfg, os.path.join(cfg.out_dir, "config.json"))
-  if demos is None:
-    _progress(f"[1/4] demonstrations: {cfg.demos.walkers} walkers x {cfg.demos.duration:.0f} s")
-    demos = demos_lib.simulate(demos_lib.SimulateConfig(
-        params=cfg.walker, walkers=cfg.demos.walkers, duration=cfg.demos.duration,
-        quasi_passive=cfg.demos.quasi_passive, random_offset=cfg.demos.random_offset,
-        random_knots=cfg.demos.random_knots, seed=cfg.demos.seed, threads=cfg.threads,
-        out=os.path.join(cfg.out_dir, "demos.npz")))
-  correlation = demos_lib.offset_load_correlation(demos)
-  ipd = ip_demonstrations(demos, cfg.ip.channels)
-  _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
-  model = fit(ipd, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis),
-                             noise_factor=cfg.ip.noise_factor, shrinkage=cfg.ip.shrinkage))
-  cl_cfg = closed_loop.ClosedLoopConfig(
-      walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
-      prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads,
-      engine=cfg.eval.engine, chunk_seconds=cfg.eval.chunk_seconds)
-  walkers = closed_loop.make_walkers(cl_cfg)
-  control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-  ctrls = build_controllers(model, cfg, control_rate, walkers.tm.sensors.total_weight)
-  latent = [c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
-  _progress(f"[3/4] closed loop: {len(ctrls)} controllers x {cfg.eval.walkers} walkers x "
-            f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz")
-  runs, metrics, forecast = {}, {}, {}
-  for name, ctrl in ctrls.items():
-    r = closed_loop.run(name, ctrl, walkers, cl_cfg, model=model, latent=latent)
-    m, names, values = run_metrics(r)
-    runs[name] = (r, names, values)
-    metrics[name] = m
-    if r.forecasts:
-      forecast[name] = closed_loop.forecast_nrmse(r, 1.0, names, values)
+  parts = os.path.join(cfg.out_dir, "parts")
+  ip_path, ip_fp = os.path.join(parts, "ip.npz"), store.ip_fingerprint(cfg, demos)
+  if resume and os.path.exists(ip_path):
+    model, correlation = store.load_ip(ip_path, ip_fp)
+    _progress(f"[1-2/4] resumed the IP from {ip_path}")
+  else:
+    if demos is None:
+      _progress(f"[1/4] demonstrations: {cfg.demos.walkers} walkers x {cfg.demos.duration:.0f} s")
+      demos = demos_lib.simulate(demos_lib.SimulateConfig(
+          params=cfg.walker, walkers=cfg.demos.walkers, duration=cfg.demos.duration,
+          quasi_passive=cfg.demos.quasi_passive, random_offset=cfg.demos.random_offset,
+          random_knots=cfg.demos.random_knots, seed=cfg.demos.seed, threads=cfg.threads,
+          out=os.path.join(cfg.out_dir, "demos.npz")))
+    correlation = demos_lib.offset_load_correlation(demos)
+    ipd = ip_demonstrations(demos, cfg.ip.channels)
+    _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
+    model = fit(ipd, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis),
+                               noise_factor=cfg.ip.noise_factor, shrinkage=cfg.ip.shrinkage))
+    store.save_ip(ip_path, model, correlation, ip_fp)
+  results, todo = {}, []
+  for name in cfg.controllers:
+    path, fp = os.path.join(parts, f"{name}.npz"), store.result_fingerprint(cfg, model, name)
+    if resume and os.path.exists(path):
+      results[name] = store.load_result(path, fp)
+    else:
+      todo.append((name, path, fp))
+  if resume:
+    _progress(f"resume: {len(results)} controllers from {parts} "
+              f"({', '.join(results) or 'none'}), {len(todo)} to walk")
+  if todo:
+    cl_cfg = closed_loop.ClosedLoopConfig(
+        walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
+        prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads,
+        engine=cfg.eval.engine, chunk_seconds=cfg.eval.chunk_seconds)
+    walkers = closed_loop.make_walkers(cl_cfg)
+    control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
+    names = [name for name, _, _ in todo]
+    # passive is built too: the table's baseline, and cheap
+    ctrls = build_controllers(model, dataclasses.replace(
+        cfg, controllers=tuple(dict.fromkeys(["passive"] + names))), control_rate,
+        walkers.tm.sensors.total_weight)
+    latent = [c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
+    _progress(f"[3/4] closed loop: {len(todo)} controllers x {cfg.eval.walkers} walkers x "
+              f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz")
+    for name, path, fp in todo:
+      r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
+      results[name] = controller_result(cfg, model, name, r)
+      store.save_result(path, results[name], fp)
+      del r  # the full recording is large; the part keeps what the table needs
+  results = {name: results[name] for name in cfg.controllers}
   _progress("[4/4] metrics, table, figures")
-  summary = tabulate(cfg, model, runs, metrics, forecast, correlation)
+  summary = tabulate(cfg, results, correlation)
   summary["fit_rmse"] = reconstruction_report(model)
   summary["wall_s"] = time.perf_counter() - t_start
   with open(os.path.join(cfg.out_dir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1, default=float)
   try:
-    figures(cfg, model, runs)
+    figures(cfg, model, results)
   except ImportError as e:  # matplotlib is a dependency; say so if an install lacks it
     _progress(f"figures skipped: {e}")
   _progress(f"done in {summary['wall_s']:.0f} s; results in {cfg.out_dir}")
@@ -350,27 +458,18 @@ COLUMNS = (
 )
 
 
-def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
+def tabulate(cfg: Table1Config, results: dict, correlation) -> dict:
+  """Table 1 from the controllers' :class:`ControllerResult` (``"passive"`` among them)."""
   base = "passive"
   rows, table = [], {}
   n = cfg.eval.walkers
-  n_strides = np.min(np.stack([np.asarray(m.valid).sum(1) for m in metrics.values()]), 0)
-  lds = lyapunov(runs, n_strides)
-  knee = cfg.mpc.knee_channel
-  extra = {}
-  for name, (r, names, values) in runs.items():
-    extra[name] = {
-        "knee_cost_impulse": stride_integral(values, names, knee, r.strides, r.dt),
-        "knee_contact_impulse_l": stride_integral(values, names, "knee_contact_vertical_l",
-                                                  r.strides, r.dt),
-        "offset_command": stride_mean(r.commands, r.strides, r.dt),
-    }
-  for name in runs:
+  metrics = {name: res.metrics for name, res in results.items()}
+  extra = {name: res.extra for name, res in results.items()}
+  for name, res in results.items():
     m = metrics[name]
-    r = runs[name][0]
     row = {"controller": name, "strides": int(np.asarray(m.valid).sum()),
-           "falls": int(np.asarray(r.fell).sum()), "walkers": n,
-           "falls_per_1000_strides": float(1000 * np.asarray(r.fell).sum() /
+           "falls": int(np.asarray(res.fell).sum()), "walkers": n,
+           "falls_per_1000_strides": float(1000 * np.asarray(res.fell).sum() /
                                            max(int(np.asarray(m.valid).sum()), 1))}
     for key, _ in COLUMNS:
       if key in extra[name]:
@@ -387,8 +486,8 @@ def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
       note = metrics_lib.PLANAR_MEDIAL_REASON if key.startswith("medial") else ""
       s = metrics_lib.summarize(vals, valid, bvals if name != base else None, bvalid, note=note)
       row[key] = s
-    row["lds"] = metrics_lib.summarize(lds[name], np.isfinite(lds[name]))
-    row["forecast_nrmse"] = forecast.get(name)
+    row["lds"] = metrics_lib.summarize(res.lds, np.isfinite(res.lds))
+    row["forecast_nrmse"] = res.forecast
     rows.append(row)
     table[name] = row
   # The MPIP rows against the second baselines as well (paired, on the cost's own measure).
@@ -399,7 +498,7 @@ def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
   for second in SECOND_BASELINES:
     vs[second] = {}
     for name in ("mpip_knee", "mpip_muscle"):
-      if name in runs and second in runs:
+      if name in results and second in results:
         key = "knee_cost_impulse" if name == "mpip_knee" else "muscle_impulse_r"
         vs[second][name] = metrics_lib.summarize(
             measure(name, key), np.asarray(metrics[name].valid), measure(second, key),
@@ -408,7 +507,7 @@ def tabulate(cfg, model, runs, metrics, forecast, correlation) -> dict:
   return {"rows": [_plain(row) for row in rows],
           **{f"vs_{second}": _plain(vs[second]) for second in SECOND_BASELINES},
           "offset_load_correlation": correlation,
-          "lds_strides_per_walker": n_strides.tolist()}
+          "lds_strides": cfg.eval.lds_strides}
 
 
 def _plain(obj):
@@ -486,25 +585,18 @@ def write_tables(cfg, rows, vs, correlation):
   print("\n".join(md))
 
 
-def figures(cfg: Table1Config, model: IPModel, runs: dict) -> None:
+def figures(cfg: Table1Config, model: IPModel, results: dict) -> None:
   import matplotlib
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
   knee = cfg.mpc.knee_channel
   fig, ax = plt.subplots(figsize=(6, 4))
-  grid = np.linspace(0, 100, 101)
-  for name, (r, names, values) in runs.items():
-    col = list(names).index(knee)
-    curves = []
-    for w in range(values.shape[0]):
-      for a, b, ok in zip(*(np.asarray(x[w]) for x in r.strides)):
-        if ok:
-          y = values[w, a:b + 1, col]
-          curves.append(np.interp(grid, np.linspace(0, 100, len(y)), y))
-    if curves:
-      c = np.stack(curves) / (r.body_mass * 9.81)
-      ax.plot(grid, c.mean(0), label=f"{name} (n={len(c)})")
-      ax.fill_between(grid, c.mean(0) - c.std(0), c.mean(0) + c.std(0), alpha=0.15)
+  grid = np.linspace(0, 100, KNEE_CURVE_POINTS)
+  for name, res in results.items():
+    if res.knee_strides:
+      mean, sd = res.knee_curve
+      ax.plot(grid, mean, label=f"{name} (n={res.knee_strides})")
+      ax.fill_between(grid, mean - sd, mean + sd, alpha=0.15)
   ax.set_xlabel("gait cycle (%) from prosthetic heel strike")
   ax.set_ylabel(f"{knee} (body weights)")
   ax.legend(fontsize=7)
@@ -512,28 +604,18 @@ def figures(cfg: Table1Config, model: IPModel, runs: dict) -> None:
   fig.tight_layout()
   fig.savefig(os.path.join(cfg.out_dir, "fig5_knee_force.png"), dpi=120)
   plt.close(fig)
-  if "mpip_knee" in runs:
-    figure_candidates(cfg, model, runs["mpip_knee"])
+  if "mpip_knee" in results:
+    if results["mpip_knee"].fig4_observations is None:
+      _progress("fig4 skipped: no walker has a counted stride")
+    else:
+      figure_candidates(cfg, model, results["mpip_knee"].fig4_observations)
 
 
-def figure_candidates(cfg, model, run_tuple):
-  """Fig. 4: the MPC's candidates at one tick (filter replayed on the sensors of the first
-  walker with a counted stride)."""
+def figure_candidates(cfg, model, obs):
+  """Fig. 4: the MPC's candidates at one tick (the filter replayed on `obs`, the sensors of
+  the first walker with a counted stride up to its early stance)."""
   import matplotlib.pyplot as plt
-  r, names, values = run_tuple
   every = cfg.eval.prosthesis_every
-  obs_idx = [list(names).index(n) if g == "observed" else -1
-             for n, g in zip(model.layout.names, model.layout.groups)]
-  with_stride = np.nonzero(np.asarray(r.strides.valid).any(1))[0]
-  if not len(with_stride):
-    _progress("fig4 skipped: no walker has a counted stride")
-    return
-  w = int(with_stride[0])
-  valid = np.asarray(r.strides.valid[w])
-  a, b = int(np.asarray(r.strides.start[w])[valid][0]), int(np.asarray(r.strides.stop[w])[valid][0])
-  t_end = int(a + 0.15 * (b - a))  # early stance of the first counted stride
-  seq = values[w, :t_end:every]
-  obs = np.stack([seq[:, i] if i >= 0 else np.full(len(seq), np.nan) for i in obs_idx], 1)
   mcfg, mparams = mpc_setup(model, cfg, "mpip_knee")
   fparams = filter_params(model, cfg)
   s0 = enkf.init(model, enkf.FilterConfig(update=cfg.ip.update), fparams, jax.random.PRNGKey(0))
@@ -568,10 +650,13 @@ def main(argv=None):
   ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                   help="override a config value, e.g. --set eval.walkers=4")
   ap.add_argument("--demos", default=None, help="reuse a demonstrations NPZ instead of simulating")
+  ap.add_argument("--resume", action="store_true",
+                  help="reuse the IP and the controllers' results in <out_dir>/parts/ (their "
+                       "fingerprints must match this run's); walk only the missing controllers")
   args = ap.parse_args(argv)
   cfg = load_config(args.config, args.set)
   demos = Demonstrations.load_npz(args.demos) if args.demos else None
-  run(cfg, demos)
+  run(cfg, demos, resume=args.resume)
 
 
 if __name__ == "__main__":

@@ -97,6 +97,14 @@ def test_every_subcommand_has_help(command, capsys):
     assert "--set KEY=VALUE" in out and "--config" in out
 
 
+def test_reproduce_forwards_resume_to_the_table(monkeypatch):
+  from mpipjax import table1
+  seen = []
+  monkeypatch.setattr(table1, "main", seen.append)
+  assert cli.main(["reproduce", "--set", "eval.walkers=2", "--resume"]) == 0
+  assert "--resume" in seen[0] and seen[0][seen[0].index("--set") + 1] == "eval.walkers=2"
+
+
 def test_bench_names_the_available_benchmarks(capsys):
   with pytest.raises(SystemExit, match=r"no benchmark 'nope'; available: \[.*'runtime'"):
     cli.main(["bench", "nope"])

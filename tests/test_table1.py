@@ -1,8 +1,12 @@
 """A short run of the paper's simulation experiment end to end on CPU (real walker, real MPC)."""
 
+import dataclasses
 import json
 import os
+import shutil
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -66,3 +70,123 @@ def test_bad_table_config():
     table1.Table1Config(controllers=("passive", "pid"))
   with pytest.raises(ValueError, match="baseline"):
     table1.Table1Config(controllers=("mpip_knee",))
+  with pytest.raises(ValueError, match=r"eval.lds_strides: .* needs >= 2 strides"):
+    table1.load_config(None, ["eval.lds_strides=1"])
+
+
+# ---- resuming from the per-controller parts ----------------------------------------------------
+
+def _rows(summary):
+  return json.dumps(summary["rows"], sort_keys=True, default=float)
+
+
+def test_resume_reuses_every_part(result, monkeypatch):
+  cfg, summary, out = result
+  for name in ("ip", *cfg.controllers):
+    assert os.path.getsize(out / "parts" / f"{name}.npz") > 0, name
+
+  def refuse(*a, **k):
+    raise AssertionError("a resumed run with every part present must not simulate")
+
+  monkeypatch.setattr(table1.closed_loop, "run", refuse)
+  monkeypatch.setattr(table1, "fit", refuse)
+  from mpipjax.sim import demos as demos_lib
+  monkeypatch.setattr(demos_lib, "simulate", refuse)
+  again = table1.run(cfg, resume=True)
+  assert _rows(again) == _rows(summary)
+  # not only their JSON: the forecast tables keep their float keys through the files
+  assert [r["forecast_nrmse"] for r in again["rows"]] == \
+      [r["forecast_nrmse"] for r in summary["rows"]]
+  for second in table1.SECOND_BASELINES:
+    assert again[f"vs_{second}"] == summary[f"vs_{second}"]
+
+
+def test_resume_walks_only_the_missing_controller(result, monkeypatch, tmp_path):
+  cfg, summary, out = result
+  shutil.copytree(out / "parts", tmp_path / "parts")
+  os.remove(tmp_path / "parts" / "quasi_passive.npz")
+  walked, real = [], table1.closed_loop.run
+  monkeypatch.setattr(table1.closed_loop, "run",
+                      lambda name, *a, **k: walked.append(name) or real(name, *a, **k))
+  again = table1.run(dataclasses.replace(cfg, out_dir=str(tmp_path)), resume=True)
+  assert walked == ["quasi_passive"]
+  assert (tmp_path / "parts" / "quasi_passive.npz").exists()
+  # the same walkers from the same starts: the recomputed row equals the first run's
+  assert _rows(again) == _rows(summary)
+
+
+def test_resume_refuses_parts_of_another_config(result, tmp_path):
+  cfg, _, out = result
+  shutil.copytree(out / "parts", tmp_path / "parts")
+  other = dataclasses.replace(cfg, out_dir=str(tmp_path),
+                              eval=dataclasses.replace(cfg.eval, seed=cfg.eval.seed + 1))
+  with pytest.raises(ValueError, match="passive.npz: made with another configuration"):
+    table1.run(other, resume=True)
+  # the IP is fingerprinted by the demonstrations and the fit settings
+  other = dataclasses.replace(cfg, out_dir=str(tmp_path),
+                              ip=dataclasses.replace(cfg.ip, shrinkage=1e-3))
+  with pytest.raises(ValueError, match="ip.npz: made with another configuration"):
+    table1.run(other, resume=True)
+
+
+def test_part_files_roundtrip_and_bad_files(result, tmp_path):
+  cfg, _, out = result
+  from mpipjax import table1_store as store
+  model, correlation = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
+  fp = store.result_fingerprint(cfg, model, "mpip_knee")
+  res = store.load_result(str(out / "parts" / "mpip_knee.npz"), fp)
+  assert res.name == "mpip_knee" and res.metrics.medial_knee_impulse_r is None
+  assert res.fig4_observations is not None and res.forecast is not None
+  assert res.metrics.valid.shape == (cfg.eval.walkers, 64)  # padded back to the stride slots
+  with np.load(out / "parts" / "mpip_knee.npz") as z:  # stored up to the last slot in use
+    used = z["metrics/valid"].shape[1]
+  assert used < 64 and res.metrics.valid[:, used:].sum() == 0
+  assert all(isinstance(k, float) for d in res.forecast.values() for k in d)
+  store.save_result(str(tmp_path / "copy.npz"), res, fp)
+  back = store.load_result(str(tmp_path / "copy.npz"), fp)
+  for a, b in zip(jax.tree.leaves(res), jax.tree.leaves(back)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert back.forecast == res.forecast and back.body_mass == res.body_mass
+  with pytest.raises(ValueError, match="holds a 'controller result', expected a 'ip'"):
+    store.load_ip(str(tmp_path / "copy.npz"), fp)
+  np.savez(tmp_path / "old.npz", format=np.asarray(99), kind=np.asarray("ip"),
+           fingerprint=np.asarray(fp))
+  with pytest.raises(ValueError, match="file format 99"):
+    store.load_ip(str(tmp_path / "old.npz"), fp)
+  np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
+  with pytest.raises(ValueError, match="not an mpipjax Table 1 ip file"):
+    store.load_ip(str(tmp_path / "foreign.npz"), fp)
+  with pytest.raises(FileNotFoundError, match="no such controller result file"):
+    store.load_result(str(tmp_path / "missing.npz"), fp)
+
+
+def test_lyapunov_batched_equals_per_walker_reference():
+  """The jitted, walker-mapped exponent equals stability.stride_lyapunov walker by walker;
+  a walker with fewer counted strides than asked is left out (NaN)."""
+  from mpipjax.biomech import stability
+  from mpipjax.biomech.metrics import StrideWindows
+  rng = np.random.default_rng(0)
+  per, n_str, slots, k = 100, 14, 16, 10
+  t = np.arange(per * n_str + 1) / per
+  names = ("other",) + table1.LDS_CHANNELS[::-1]  # the state is picked by name, not position
+  values = np.stack([np.stack([np.sin(2 * np.pi * (t + 0.1 * j)) + 0.05 * rng.standard_normal(t.size)
+                               for j in range(len(names))], 1) for _ in range(2)])
+  start = np.zeros((2, slots), np.int32)
+  stop = np.zeros((2, slots), np.int32)
+  valid = np.zeros((2, slots), bool)
+  start[:, :n_str] = np.arange(n_str) * per
+  stop[:, :n_str] = start[:, :n_str] + per
+  valid[0, :n_str] = True
+  valid[1, :k - 2] = True  # too few
+  strides = StrideWindows(start, stop, valid)
+  got = table1.lyapunov(values, names, strides, k)
+  ref = stability.stride_lyapunov(jnp.asarray(values[0][:, [names.index(c) for c in
+                                                            table1.LDS_CHANNELS]]),
+                                  StrideWindows(*(jnp.asarray(x[0]) for x in strides)),
+                                  stability.LyapunovConfig(), k)
+  assert bool(ref.ok)
+  # float32: jit and eager may pick a different nearest neighbour now and then (~1e-4 here)
+  np.testing.assert_allclose(got[0], float(ref.exponent), rtol=5e-3)
+  assert np.isnan(got[1])
+  # more strides than the walker has: every walker left out, nothing else
+  assert np.isnan(table1.lyapunov(values, names, strides, n_str + 1)).all()

@@ -1,0 +1,244 @@
+"""Per-controller results of the Table 1 experiment, small enough to keep, and their files.
+
+A closed-loop run records every channel at every step (``(walkers, T, C)``: gigabytes at the
+large config's 1024 walkers); the table and the figures need only stride-level numbers. A
+:class:`ControllerResult` holds those. :mod:`mpipjax.table1` writes one file per controller
+under ``<out_dir>/parts/`` as soon as that controller's walk is done, plus the fitted IP. With
+``--resume`` a later run reuses the parts whose fingerprint matches and computes only the rest.
+An experiment cut short by a time limit then loses at most the controller in progress, and the
+controllers of one table can be walked in separate calls (e.g. a GPU lent 10 minutes at a time).
+
+Files are NPZ without pickles (``np.load(allow_pickle=False)``), versioned (``FORMAT``), and
+stamped with a SHA-256 fingerprint of everything that decides their numbers:
+- the resolved config, except names, paths, threads and the controller list;
+- the walker's committed parameters (the file the config's ``walker`` names) and the MuJoCo
+  version;
+- the IP's arrays;
+- the controller's name.
+Reusing a part with another fingerprint is an error, never a silent mix. Code changes are not in
+the fingerprint: after changing the simulator or a controller, run without ``--resume``.
+Per-stride arrays are stored up to the last stride slot any walker uses and padded back on load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import zipfile
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from mpipjax import checkpoint
+from mpipjax import config as config_lib
+from mpipjax.biomech import metrics as metrics_lib
+from mpipjax.data import Demonstrations
+from mpipjax.primitives import IPModel
+
+FORMAT = 1
+# Settings that do not change a number of the table.
+_NOT_FINGERPRINTED = ("name", "out_dir", "threads", "controllers")
+
+
+class ControllerResult(NamedTuple):
+  """What Table 1 and Figs. 4-5 need from one controller's closed-loop run.
+
+  Attributes:
+    name: the controller.
+    metrics: :class:`metrics.StrideMetrics` as NumPy ``(walkers, S)`` arrays (``None`` fields:
+      not defined for this model, e.g. the planar model's medial impulse).
+    extra: further per-stride measures ``(walkers, S)`` by name (cost knee impulse, ...).
+    fell: ``(walkers,)`` bool.
+    lds: ``(walkers,)`` local dynamic stability (1/stride) over each walker's first
+      ``eval.lds_strides`` counted strides; NaN for a walker with fewer.
+    forecast: latent channel -> {phase ahead: NRMSE or None}; None without a filter.
+    knee_curve: ``(2, G)`` mean and sd of the cost knee channel (body weights) over the gait
+      cycle, on a uniform grid of G points from 0 to 100%.
+    knee_strides: how many strides the curve averages.
+    fig4_observations: for MPIP knee, the filter's observations (NaN: not observed) up to the
+      tick Fig. 4 shows; None otherwise.
+    body_mass: kg.
+  """
+
+  name: str
+  metrics: metrics_lib.StrideMetrics
+  extra: Mapping[str, np.ndarray]
+  fell: np.ndarray
+  lds: np.ndarray
+  forecast: Mapping[str, Any] | None
+  knee_curve: np.ndarray
+  knee_strides: int
+  fig4_observations: np.ndarray | None
+  body_mass: float
+
+
+# ---- fingerprints ---------------------------------------------------------------------------
+
+def _sha(*parts: str) -> str:
+  h = hashlib.sha256()
+  for p in parts:
+    h.update(p.encode())
+    h.update(b"\0")
+  return h.hexdigest()
+
+
+def walker_digest(name: str) -> str:
+  """SHA-256 of a committed walker parameter set (parameters and metadata) and the MuJoCo
+  version: a re-tuned walker under the same name is another walker."""
+  import mujoco
+  from mpipjax.sim import walker as walker_lib
+  params, meta = walker_lib.load_params(name)
+  h = hashlib.sha256(json.dumps([mujoco.__version__, meta], sort_keys=True, default=str).encode())
+  for a in (params.reflex, params.init):
+    h.update(np.ascontiguousarray(np.asarray(a, np.float32)).tobytes())
+  return h.hexdigest()
+
+
+def _config_json(cfg, sections=None) -> str:
+  d = config_lib.to_dict(cfg)
+  keep = {k: v for k, v in d.items() if k not in _NOT_FINGERPRINTED
+          and (sections is None or k in sections)}
+  if "walker" in keep:
+    keep["walker_digest"] = walker_digest(cfg.walker)
+  return json.dumps(keep, sort_keys=True)
+
+
+def demos_digest(demos: Demonstrations) -> str:
+  """SHA-256 of demonstrations' channels (name, group, unit), sample rate and samples."""
+  chans = [[c.name, c.group, c.unit] for c in demos.schema.channels]
+  h = hashlib.sha256(json.dumps([chans, demos.sample_rate]).encode())
+  for a in demos.trajectories:
+    a = np.ascontiguousarray(a, np.float64)
+    h.update(np.asarray(a.shape, np.int64).tobytes())
+    h.update(a.tobytes())
+  return h.hexdigest()
+
+
+def ip_fingerprint(cfg, demos: Demonstrations | None = None) -> str:
+  """What decides the IP: the walker, the demonstrations (their settings, or their digest
+  when given) and the fit settings."""
+  source = "simulated:" + _config_json(cfg, ("walker", "demos")) if demos is None \
+      else "given:" + demos_digest(demos)
+  return _sha(f"ip/{FORMAT}", source, _config_json(cfg, ("ip",)))
+
+
+def model_digest(model: IPModel) -> str:
+  arrays = checkpoint.model_arrays(model)
+  h = hashlib.sha256(model.basis.kind.encode())
+  for k in sorted(arrays):
+    a = np.ascontiguousarray(arrays[k])
+    h.update(k.encode() + str(a.dtype).encode() + np.asarray(a.shape, np.int64).tobytes())
+    h.update(a.tobytes())
+  return h.hexdigest()
+
+
+def result_fingerprint(cfg, model: IPModel, name: str) -> str:
+  """What decides one controller's result: the config, the IP and the controller's name."""
+  return _sha(f"result/{FORMAT}", _config_json(cfg), model_digest(model), name)
+
+
+# ---- files ----------------------------------------------------------------------------------
+
+def _write(path: str, arrays: dict) -> None:
+  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+  tmp = path + ".tmp.npz"
+  np.savez_compressed(tmp, **arrays)
+  os.replace(tmp, path)  # a run killed mid-write leaves no half file under the real name
+
+
+def _open(path: str, kind: str, fingerprint: str) -> dict:
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{path}: no such {kind} file")
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      data = {k: z[k] for k in z.files}
+  except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+    raise ValueError(f"{path}: cannot read it as a Table 1 {kind} file ({e})") from None
+  for key in ("format", "kind", "fingerprint"):
+    if key not in data:
+      raise ValueError(f"{path}: not an mpipjax Table 1 {kind} file (no {key!r} entry)")
+  if int(data["format"]) != FORMAT:
+    raise ValueError(f"{path}: file format {int(data['format'])}, this mpipjax reads format "
+                     f"{FORMAT}; run without --resume to recompute it")
+  if str(data["kind"]) != kind:
+    raise ValueError(f"{path}: holds a {str(data['kind'])!r}, expected a {kind!r}")
+  if str(data["fingerprint"]) != fingerprint:
+    raise ValueError(
+        f"{path}: made with another configuration or IP than this run's (fingerprint "
+        f"{str(data['fingerprint'])[:12]} vs {fingerprint[:12]}); run without --resume, or "
+        f"remove {os.path.dirname(path)}")
+  return data
+
+
+def _header(kind: str, fingerprint: str) -> dict:
+  return {"format": np.asarray(FORMAT), "kind": np.asarray(kind),
+          "fingerprint": np.asarray(fingerprint)}
+
+
+def save_ip(path: str, model: IPModel, correlation: Mapping, fingerprint: str) -> None:
+  """The fitted IP and the training data's offset-load correlation (the table reports it)."""
+  arrays = {f"model/{k}": v for k, v in checkpoint.model_arrays(model).items()}
+  meta = {"layout": checkpoint.layout_to_json(model.layout), "basis_kind": model.basis.kind,
+          "correlation": dict(correlation)}
+  _write(path, {**_header("ip", fingerprint), **arrays,
+                "meta": np.asarray(json.dumps(meta, default=float))})
+
+
+def load_ip(path: str, fingerprint: str) -> tuple[IPModel, dict]:
+  data = _open(path, "ip", fingerprint)
+  try:
+    meta = json.loads(str(data["meta"]))
+    arrays = {k[len("model/"):]: v for k, v in data.items() if k.startswith("model/")}
+    model = checkpoint.model_from_arrays(checkpoint.layout_from_json(meta["layout"]),
+                                         meta["basis_kind"], arrays,
+                                         dtype=arrays["weight_mean"].dtype)
+    return model, meta["correlation"]
+  except (KeyError, ValueError, TypeError) as e:
+    raise ValueError(f"{path}: malformed ip file ({e})") from None
+
+
+def save_result(path: str, result: ControllerResult, fingerprint: str) -> None:
+  valid = np.asarray(result.metrics.valid)
+  slots = valid.shape[1]
+  used = int(np.nonzero(valid.any(0))[0].max()) + 1 if valid.any() else 0
+  arrays = {f"metrics/{f}": np.asarray(v)[:, :used] for f, v in result.metrics._asdict().items()
+            if v is not None}
+  arrays.update({f"extra/{k}": np.asarray(v)[:, :used] for k, v in result.extra.items()})
+  if result.fig4_observations is not None:
+    arrays["fig4_observations"] = np.asarray(result.fig4_observations)
+  forecast = None if result.forecast is None else {
+      ch: [[float(k), v] for k, v in d.items()] for ch, d in result.forecast.items()}
+  meta = {"name": result.name, "forecast": forecast, "knee_strides": result.knee_strides,
+          "body_mass": result.body_mass, "stride_slots": slots}
+  _write(path, {**_header("controller result", fingerprint), **arrays,
+                "fell": np.asarray(result.fell, bool), "lds": np.asarray(result.lds),
+                "knee_curve": np.asarray(result.knee_curve),
+                "meta": np.asarray(json.dumps(meta, default=float))})
+
+
+def _pad(a: np.ndarray, slots: int) -> np.ndarray:
+  """Per-stride ``(walkers, used)`` back to ``(walkers, slots)`` (zeros; ``valid`` False)."""
+  out = np.zeros((a.shape[0], slots), a.dtype)
+  out[:, :a.shape[1]] = a
+  return out
+
+
+def load_result(path: str, fingerprint: str) -> ControllerResult:
+  data = _open(path, "controller result", fingerprint)
+  try:
+    meta = json.loads(str(data["meta"]))
+    slots = int(meta["stride_slots"])
+    fields = metrics_lib.StrideMetrics._fields
+    metrics = metrics_lib.StrideMetrics(**{
+        f: _pad(data[f"metrics/{f}"], slots) if f"metrics/{f}" in data else None for f in fields})
+    extra = {k[len("extra/"):]: _pad(v, slots) for k, v in data.items() if k.startswith("extra/")}
+    forecast = None if meta["forecast"] is None else {
+        ch: {float(k): v for k, v in pairs} for ch, pairs in meta["forecast"].items()}
+    return ControllerResult(
+        name=meta["name"], metrics=metrics, extra=extra, fell=data["fell"], lds=data["lds"],
+        forecast=forecast, knee_curve=data["knee_curve"],
+        knee_strides=int(meta["knee_strides"]), fig4_observations=data.get("fig4_observations"),
+        body_mass=float(meta["body_mass"]))
+  except (KeyError, ValueError, TypeError) as e:
+    raise ValueError(f"{path}: malformed controller result file ({e})") from None
