@@ -486,7 +486,10 @@ def tabulate(cfg: Table1Config, results: dict, correlation) -> dict:
       note = metrics_lib.PLANAR_MEDIAL_REASON if key.startswith("medial") else ""
       s = metrics_lib.summarize(vals, valid, bvals if name != base else None, bvalid, note=note)
       row[key] = s
-    row["lds"] = metrics_lib.summarize(res.lds, np.isfinite(res.lds))
+    finite = np.isfinite(res.lds)
+    row["lds"] = metrics_lib.summarize(
+        res.lds, finite) if finite.any() else metrics_lib.summarize(
+            None, note=f"no walker has {cfg.eval.lds_strides} counted strides (eval.lds_strides)")
     row["forecast_nrmse"] = res.forecast
     rows.append(row)
     table[name] = row

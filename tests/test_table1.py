@@ -40,6 +40,11 @@ def test_table_files_and_rows(result):
   assert rows["mpip_knee"]["knee_cost_impulse"]["difference"]["n"] >= 1
   # A planar model never reports a medial knee impulse.
   assert rows["passive"]["medial_knee_impulse_r"]["available"] is False
+  # 5-s walks have fewer counted strides than the exponent asks: n/a with the reason, no NaN
+  assert rows["passive"]["lds"]["available"] is False
+  assert "eval.lds_strides" in rows["passive"]["lds"]["note"]
+  lines = [l for l in (out / "table1.md").read_text().splitlines() if l.startswith("| passive ")]
+  assert lines and lines[0].endswith("| n/a |")
   md = (out / "table1.md").read_text()
   assert "n/a" in md and "mpip_knee" in md
   # MPIP is paired against both second baselines too, on the same strides.
