@@ -193,5 +193,5 @@ def test_lyapunov_batched_equals_per_walker_reference():
   # float32: jit and eager may pick a different nearest neighbour now and then (~1e-4 here)
   np.testing.assert_allclose(got[0], float(ref.exponent), rtol=5e-3)
   assert np.isnan(got[1])
-  # more strides than the walker has: every walker left out, nothing else
-  assert np.isnan(table1.lyapunov(values, names, strides, n_str + 1)).all()
+  # more strides than there are stride slots: every walker left out (no compile needed)
+  assert np.isnan(table1.lyapunov(values, names, strides, slots + 1)).all()
