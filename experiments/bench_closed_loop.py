@@ -19,7 +19,6 @@ experiments/results/bench_closed_loop_<backend>.json.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 
@@ -71,7 +70,8 @@ def main(argv=None):
                                       prosthesis_every=cfg.eval.prosthesis_every, seed=1)
     walkers = closed_loop.make_walkers(cl)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-    ctrl = table1.build_controllers(model, cfg, rate, walkers.tm.sensors.total_weight)["mpip_knee"]
+    ctrl = table1.build_controllers(model, cfg, rate, walkers.tm.sensors.total_weight,
+                                    names=["mpip_knee"])["mpip_knee"]
     closed_loop.run("warm-up", ctrl, walkers, closed_loop.ClosedLoopConfig(
         walkers=n, duration=0.5, threads=threads, prosthesis_every=cfg.eval.prosthesis_every),
                     model=model, progress=False)
@@ -87,9 +87,8 @@ def main(argv=None):
                                       prosthesis_every=cfg.eval.prosthesis_every, seed=1)
     walkers = closed_loop.make_walkers(cl)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-    built = table1.build_controllers(model, dataclasses.replace(
-        cfg, controllers=tuple(["passive"] + [c for c in args.mjx_controllers if c != "passive"])),
-        rate, walkers.tm.sensors.total_weight)
+    built = table1.build_controllers(model, cfg, rate, walkers.tm.sensors.total_weight,
+                                     names=args.mjx_controllers)
     for name in args.mjx_controllers:
       r = closed_loop.run(name, built[name], walkers, cl, model=model, progress=True)
       strides = int(np.asarray(r.strides.valid).sum())

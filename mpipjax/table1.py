@@ -192,12 +192,17 @@ def derived_values(run: closed_loop.ClosedLoopRun) -> tuple[tuple[str, ...], np.
 
 
 def build_controllers(model: IPModel, cfg: Table1Config, control_rate: float,
-                      body_weight: float = 800.0):
+                      body_weight: float = 800.0, names: Sequence[str] | None = None):
+  """The controllers `names` (default: ``cfg.controllers``) by name, each for one walker."""
+  names = tuple(cfg.controllers if names is None else names)
+  bad = [c for c in names if c not in CONTROLLERS]
+  if bad:
+    raise ValueError(f"names: unknown controllers {bad}; valid: {list(CONTROLLERS)}")
   ctrl_cfg = controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=control_rate)
   fcfg = enkf.FilterConfig(update=cfg.ip.update)
   fparams = filter_params(model, cfg)
   out = {}
-  for name in cfg.controllers:
+  for name in names:
     if name == "passive":
       out[name] = controllers.passive(model.layout, cfg.eval.passive_offset, ctrl_cfg, model)
     elif name == "quasi_passive":
@@ -414,11 +419,8 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
         engine=cfg.eval.engine, chunk_seconds=cfg.eval.chunk_seconds)
     walkers = closed_loop.make_walkers(cl_cfg)
     control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-    names = [name for name, _, _ in todo]
-    # passive is built too: the table's baseline, and cheap
-    ctrls = build_controllers(model, dataclasses.replace(
-        cfg, controllers=tuple(dict.fromkeys(["passive"] + names))), control_rate,
-        walkers.tm.sensors.total_weight)
+    ctrls = build_controllers(model, cfg, control_rate, walkers.tm.sensors.total_weight,
+                              names=[name for name, _, _ in todo])
     latent = [c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
     _progress(f"[3/4] closed loop: {len(todo)} controllers x {cfg.eval.walkers} walkers x "
               f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz")

@@ -75,6 +75,8 @@ def test_bad_table_config():
     table1.Table1Config(controllers=("passive", "pid"))
   with pytest.raises(ValueError, match="baseline"):
     table1.Table1Config(controllers=("mpip_knee",))
+  with pytest.raises(ValueError, match=r"names: unknown controllers \['pid'\]"):
+    table1.build_controllers(None, table1.Table1Config(), 25.0, names=["passive", "pid"])
   with pytest.raises(ValueError, match=r"eval.lds_strides: .* needs >= 2 strides"):
     table1.load_config(None, ["eval.lds_strides=1"])
 
