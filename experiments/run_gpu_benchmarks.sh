@@ -4,6 +4,7 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh loop", carry=[".whl"])    # <= 10 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh filter", carry=[".whl"])  # ~4 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh table", carry=[...])  # 9.5 min, again until done (carry: see table)
+#   run(command="bash experiments/run_gpu_benchmarks.sh table 400 sim16k", carry=[...])  # then 16384 walkers
 #   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
@@ -77,6 +78,14 @@ table)
   if [ "$rc" != 0 ]; then
     echo "table incomplete (rc=$rc; parts: $(ls /tmp/t1/parts | tr '\n' ' ')): copy t1_parts.tar" \
       "to experiments/results/table1_sim_large/ and call again" | tee -a "$OUT/table1_large.log"
+  fi
+  # optional $3 = sim16k: then bench_sim's 16384-walker float32 row in the time left (~150 s
+  # needed), its log appended to table1_large.log, as 8 files at most come back
+  left=$(( 590 - SECONDS ))
+  if [ "${3:-}" = sim16k ] && [ "$left" -gt 150 ]; then
+    timeout -k 5 "$left" python3 experiments/bench_sim.py --gpu --walkers 16384 \
+      --timeout $(( left - 30 )) 2>&1 | quiet | tee -a "$OUT/table1_large.log"
+    cp experiments/results/bench_sim_gpu.json "$OUT/bench_sim_gpu_16384.json"
   fi
   exit "$rc"
   ;;
