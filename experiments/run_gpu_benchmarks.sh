@@ -67,8 +67,13 @@ table)
   [ -f "$prev" ] && tar xf "$prev" -C /tmp/t1 && echo "resuming from $prev: $(ls /tmp/t1/parts)"
   # the limit counts from the script's start (install, imports), leaving ~30 s to pack up
   limit=$(( ${2:-570} - SECONDS ))
+  # optional $4: the order to walk the controllers in, comma-separated (e.g. the paper's central
+  # comparisons first, should no second call come); the last call, in the config's order, gives
+  # the table its row order
+  order=()
+  [ -n "${4:-}" ] && order=(--set "controllers=[\"${4//,/\",\"}\"]")
   timeout -k 10 "$limit" python3 -m mpipjax.cli reproduce --config configs/table1_sim_large.toml \
-    --set out_dir=\"/tmp/t1\" --resume 2>&1 | quiet | tee "$OUT/table1_large.log"
+    --set out_dir=\"/tmp/t1\" "${order[@]}" --resume 2>&1 | quiet | tee "$OUT/table1_large.log"
   rc=${PIPESTATUS[0]}
   tar cf "$OUT/t1_parts.tar" -C /tmp/t1 parts config.json
   for f in table1.md table1.csv summary.json fig4_mpc_candidates.png fig5_knee_force.png; do
