@@ -86,7 +86,7 @@ table)
   fi
   # optional $3 = sim16k: then bench_sim's 16384-walker float32 row in the time left (~150 s
   # needed), its log appended to table1_large.log, as 8 files at most come back
-  left=$(( 560 - SECONDS ))
+  left=$(( ${5:-560} - SECONDS ))  # optional $5: when to end (s)
   if [ "${3:-}" = sim16k ] && [ "$left" -gt 150 ]; then
     timeout -k 5 "$left" python3 experiments/bench_sim.py --gpu --walkers 16384 \
       --timeout $(( left - 30 )) 2>&1 | quiet | tee -a "$OUT/table1_large.log"
