@@ -2,6 +2,7 @@
 # Every GPU number in few device calls (the device has JAX but not MuJoCo: carry .whl).
 #   run(command="bash experiments/run_gpu_benchmarks.sh sim", carry=[".whl"])     # <= 9 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh loop", carry=[".whl"])    # <= 10 min
+#   run(command="bash experiments/run_gpu_benchmarks.sh sim16k", carry=[".whl"])  # ~3.5 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh filter", carry=[".whl"])  # ~4 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh table", carry=[...])  # 9.5 min, again until done (carry: see table)
 #   run(command="bash experiments/run_gpu_benchmarks.sh table 400 sim16k", carry=[...])  # then 16384 walkers
@@ -37,6 +38,12 @@ sim)
   timeout 300 python3 experiments/bench_sim.py --gpu --x64 --walkers 16384 1024 4096 --timeout 280 \
     2>&1 | quiet | tee "$OUT/bench_sim_x64.log"
   cp experiments/results/bench_sim_gpu*.json "$OUT/" 2>/dev/null
+  ;;
+sim16k)
+  # the 16384-walker float32 row alone (with bench_sim's MuJoCo 1-thread baseline), ~3.5 min
+  timeout 210 python3 experiments/bench_sim.py --gpu --walkers 16384 --timeout 170 \
+    2>&1 | quiet | tee "$OUT/bench_sim_16384.log"
+  cp experiments/results/bench_sim_gpu.json "$OUT/bench_sim_gpu_16384.json"
   ;;
 filter)
   timeout 150 python3 experiments/bench_enkf.py --batch 1024 16384 \
@@ -112,5 +119,5 @@ loop)
     --mjx-walkers ${3:-1024} --duration 8 --chunk-seconds 2 --out "$OUT/bench_closed_loop_gpu.json" \
     2>&1 | quiet | tee "$OUT/bench_closed_loop.log"
   ;;
-*) echo "mode: sim, filter, table, tune or loop, got $mode"; exit 2 ;;
+*) echo "mode: sim, sim16k, filter, table, tune or loop, got $mode"; exit 2 ;;
 esac
