@@ -10,7 +10,9 @@ controllers of one table can be walked in separate calls (e.g. a GPU lent 10 min
 
 Files are NPZ without pickles (``np.load(allow_pickle=False)``), versioned (``FORMAT``), and
 stamped with a SHA-256 fingerprint of everything that decides their numbers:
-- the resolved config, except names, paths, threads and the controller list;
+- the resolved config, except names, paths, threads and the controller list (and, for the
+  controllers that run no MPC, the ``[mpc]`` settings other than ``knee_channel``: an MPC
+  ablation started from a copy of a table's ``parts/`` walks only the MPIP rows);
 - the walker's committed parameters (the file the config's ``walker`` names) and the MuJoCo
   version;
 - the IP's arrays;
@@ -39,6 +41,8 @@ from mpipjax.primitives import IPModel
 FORMAT = 1
 # Settings that do not change a number of the table.
 _NOT_FINGERPRINTED = ("name", "out_dir", "threads", "controllers")
+# controllers that never run the MPC: their parts serve every MPC ablation of the same table
+MPC_FREE = ("passive", "quasi_passive", "reactive_ip", "impedance")
 
 
 class ControllerResult(NamedTuple):
@@ -95,10 +99,12 @@ def walker_digest(name: str) -> str:
   return h.hexdigest()
 
 
-def _config_json(cfg, sections=None) -> str:
+def _config_json(cfg, sections=None, mpc_free=False) -> str:
   d = config_lib.to_dict(cfg)
   keep = {k: v for k, v in d.items() if k not in _NOT_FINGERPRINTED
           and (sections is None or k in sections)}
+  if mpc_free and "mpc" in keep:  # of the MPC settings, such a controller sees only this one
+    keep["mpc"] = {"knee_channel": keep["mpc"]["knee_channel"]}
   if "walker" in keep:
     keep["walker_digest"] = walker_digest(cfg.walker)
   return json.dumps(keep, sort_keys=True)
@@ -134,8 +140,11 @@ def model_digest(model: IPModel) -> str:
 
 
 def result_fingerprint(cfg, model: IPModel, name: str) -> str:
-  """What decides one controller's result: the config, the IP and the controller's name."""
-  return _sha(f"result/{FORMAT}", _config_json(cfg), model_digest(model), name)
+  """What decides one controller's result: the config, the IP and the controller's name. For
+  the controllers in :data:`MPC_FREE` the ``[mpc]`` settings other than ``knee_channel`` (their
+  knee-cost column and Fig. 5 curve) are left out."""
+  return _sha(f"result/{FORMAT}", _config_json(cfg, mpc_free=name in MPC_FREE),
+              model_digest(model), name)
 
 
 # ---- files ----------------------------------------------------------------------------------

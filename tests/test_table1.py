@@ -136,6 +136,27 @@ def test_resume_refuses_parts_of_another_config(result, tmp_path):
     table1.run(other, resume=True)
 
 
+def test_mpc_ablation_reuses_the_baselines_parts(result, tmp_path):
+  cfg, _, out = result
+  from mpipjax import table1_store as store
+  model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
+  ablation = dataclasses.replace(cfg, out_dir=str(tmp_path),
+                                 mpc=dataclasses.replace(cfg.mpc, control_change=0.0))
+  knee = dataclasses.replace(
+      cfg, mpc=dataclasses.replace(cfg.mpc, knee_channel="knee_contact_vertical_l"))
+  for name in cfg.controllers:
+    fp = store.result_fingerprint(cfg, model, name)
+    same = store.result_fingerprint(ablation, model, name) == fp
+    assert same == (name in store.MPC_FREE), name
+    # the knee channel names the knee-cost column of every row
+    assert store.result_fingerprint(knee, model, name) != fp
+  # resumed from a copy of the table's parts: the baselines (walked first) load, and the first
+  # part refused is the MPIP one
+  shutil.copytree(out / "parts", tmp_path / "parts")
+  with pytest.raises(ValueError, match="mpip_knee.npz: made with another configuration"):
+    table1.run(ablation, resume=True)
+
+
 def test_part_files_roundtrip_and_bad_files(result, tmp_path):
   cfg, _, out = result
   from mpipjax import table1_store as store
