@@ -5,7 +5,8 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh sim16k", carry=[".whl"])  # ~3.5 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh filter", carry=[".whl"])  # ~4 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh table", carry=[...])  # 9.5 min, again until done (carry: see table)
-#   run(command="bash experiments/run_gpu_benchmarks.sh table 400 sim16k", carry=[...])  # then 16384 walkers
+#   run(command="bash experiments/run_gpu_benchmarks.sh table LIMIT sim16k ORDER END", carry=[...])
+#                                                   # the table until LIMIT s, then 16384 walkers until END s
 #   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
@@ -28,6 +29,12 @@ mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv | tee "$OUT/gpu.txt"
 python3 -c "import jax; print(jax.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
 quiet() { grep -v -i -e warn -e "spec.compile" -e "^$"; }
+# bench_sim's 16384-walker float32 row (with its MuJoCo 1-thread baseline) within $1 s, log to $2
+bench_16k() {
+  timeout -k 5 "$1" python3 experiments/bench_sim.py --gpu --walkers 16384 --timeout $(( $1 - 40 )) \
+    2>&1 | quiet | tee -a "$2"
+  cp experiments/results/bench_sim_gpu.json "$OUT/bench_sim_gpu_16384.json"
+}
 case $mode in
 sim)
   # physics alone (the stand-in human of bench_sim), float32 then float64; 16384 first, as it
@@ -40,10 +47,7 @@ sim)
   cp experiments/results/bench_sim_gpu*.json "$OUT/" 2>/dev/null
   ;;
 sim16k)
-  # the 16384-walker float32 row alone (with bench_sim's MuJoCo 1-thread baseline), ~3.5 min
-  timeout 210 python3 experiments/bench_sim.py --gpu --walkers 16384 --timeout 170 \
-    2>&1 | quiet | tee "$OUT/bench_sim_16384.log"
-  cp experiments/results/bench_sim_gpu.json "$OUT/bench_sim_gpu_16384.json"
+  bench_16k 210 "$OUT/bench_sim_16384.log"  # the 16384-walker row alone, ~3.5 min
   ;;
 filter)
   timeout 150 python3 experiments/bench_enkf.py --batch 1024 16384 \
@@ -95,9 +99,7 @@ table)
   # needed), its log appended to table1_large.log, as 8 files at most come back
   left=$(( ${5:-560} - SECONDS ))  # optional $5: when to end (s)
   if [ "${3:-}" = sim16k ] && [ "$left" -gt 150 ]; then
-    timeout -k 5 "$left" python3 experiments/bench_sim.py --gpu --walkers 16384 \
-      --timeout $(( left - 30 )) 2>&1 | quiet | tee -a "$OUT/table1_large.log"
-    cp experiments/results/bench_sim_gpu.json "$OUT/bench_sim_gpu_16384.json"
+    bench_16k "$left" "$OUT/table1_large.log"
   fi
   exit "$rc"
   ;;
