@@ -378,34 +378,62 @@ def _record_mujoco(name, controller, walkers, config, model, latent, progress, c
 _MJX_CACHE: dict = {}
 
 
-def _mjx_walkers(walkers: Walkers):
-  """The MJX model of `walkers` and their initial qpos, qvel, act (cached per population)."""
-  cached = _MJX_CACHE.get("states")
-  if cached is not walkers.states:  # the cache holds the array, so its identity is not reused
-    from mpipjax.sim import model as model_lib
-    cfg = walkers.tm.model_config
-    m = model_lib.build_model(cfg)  # the tuning model without the walker's MuJoCo sensors
-    tm = walkers.tm.model
-    if (m.nq, m.nv, m.na, m.nu) != (tm.nq, tm.nv, tm.na, tm.nu):
-      raise ValueError("walkers: the simulation model and the tuning model differ in size")
-    d = mujoco.MjData(tm)
-    q, v, a = [], [], []
-    for st in walkers.states:
-      mujoco.mj_setState(tm, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-      q.append(d.qpos.copy())
-      v.append(d.qvel.copy())
-      a.append(d.act.copy())
-    _MJX_CACHE.update(states=walkers.states, value=(m, np.array(q), np.array(v), np.array(a)))
+def _mjx_start(walkers: Walkers):
+  """The MJX model of `walkers`, their initial physics and their initial human state.
+
+  Every controller of a comparison starts from the same physics and walker (human) state, so
+  these are built once per population (cached; call inside ``jax.enable_x64``): the walkers'
+  ``mjx.forward`` and initial reflex state are one ~25 s program to trace and compile on CPU,
+  which each controller's run repeated before.
+
+  Returns:
+    ``(m, mx, human_params, qpos, qvel, act, human_state)``; ``_MJX_CACHE["state"]`` then holds
+    the first run's initial :class:`~mpipjax.sim.rollout.RolloutState` (for the next runs to
+    reuse with their own prosthesis state), None until then.
+  """
+  from mujoco import mjx
+
+  from mpipjax.sim import model as model_lib
+  key = (walkers.control_dt,)
+  # the cache holds the states array, so its identity is not reused while cached
+  if _MJX_CACHE.get("states") is walkers.states and _MJX_CACHE.get("key") == key:
+    return _MJX_CACHE["value"]
+  cfg = walkers.tm.model_config
+  m = model_lib.build_model(cfg)  # the tuning model without the walker's MuJoCo sensors
+  tm = walkers.tm.model
+  if (m.nq, m.nv, m.na, m.nu) != (tm.nq, tm.nv, tm.na, tm.nu):
+    raise ValueError("walkers: the simulation model and the tuning model differ in size")
+  d = mujoco.MjData(tm)
+  q, v, a = [], [], []
+  for st in walkers.states:
+    mujoco.mj_setState(tm, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    q.append(d.qpos.copy())
+    v.append(d.qvel.copy())
+    a.append(d.act.copy())
+  qpos, qvel, act = np.array(q), np.array(v), np.array(a)
+  mx = mjx.put_model(m, impl="jax")
+  slay = sensors_lib.sensor_layout(m, cfg)
+  init_fn, _ = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
+  params = walker_lib.WalkerParams(jnp.asarray(walkers.params.reflex, jnp.float32),
+                                   jnp.asarray(walkers.params.init, jnp.float32))
+  d0 = mjx.make_data(mx, impl="jax")
+
+  def human_init(p, q, v, a):
+    d = mjx.forward(mx, d0.replace(qpos=q, qvel=v, act=a))
+    return init_fn(p, d, sensors_lib.observed_mjx(mx, d, slay))
+
+  h_state = jax.jit(jax.vmap(human_init))(params, jnp.asarray(qpos), jnp.asarray(qvel),
+                                          jnp.asarray(act))
+  _MJX_CACHE.update(states=walkers.states, key=key, state=None,
+                    value=(m, mx, params, qpos, qvel, act, h_state))
   return _MJX_CACHE["value"]
 
 
 def _record_mjx(name, controller, walkers, config, model, latent, progress, chunk_s):
   """The MJX engine (float64): the same outputs as :func:`_record_mujoco`."""
-  from mujoco import mjx
-
   from mpipjax.sim import rollout as rollout_lib
   with jax.enable_x64(True):
-    m, qpos, qvel, act = _mjx_walkers(walkers)
+    m, mx, params, qpos, qvel, act, h_state = _mjx_start(walkers)
     cfg = walkers.tm.model_config
     dt = float(m.opt.timestep)
     per_tick = int(round(walkers.control_dt / dt))
@@ -432,25 +460,19 @@ def _record_mjx(name, controller, walkers, config, model, latent, progress, chun
         f, v = fc(c)
         return jnp.concatenate([f.reshape(-1), v.reshape(1)])
 
-    init_fn, human_step = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
+    _, human_step = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
     walker_rc = C.RolloutConfig()  # the MuJoCo engine's fall criteria
     rc = rollout_lib.RolloutConfig(chunk_steps=chunk, record_every=per_tick, human_every=per_tick,
                                    prosthesis_every=per_tick * config.prosthesis_every,
                                    fall_height=walker_rc.min_pelvis_height,
                                    max_pitch=walker_rc.max_pitch)
-    ro = rollout_lib.make_rollout(m, cfg, human_step, prosthesis_step, rc,
+    ro = rollout_lib.make_rollout(m, cfg, human_step, prosthesis_step, rc, mx=mx,
                                   prosthesis_record=record_fn)
-    params = walker_lib.WalkerParams(jnp.asarray(walkers.params.reflex, jnp.float32),
-                                     jnp.asarray(walkers.params.init, jnp.float32))
-    d0 = mjx.make_data(ro.model, impl="jax")
-
-    def human_init(p, q, v, a):
-      d = mjx.forward(ro.model, d0.replace(qpos=q, qvel=v, act=a))
-      return init_fn(p, d, sensors_lib.observed_mjx(ro.model, d, ro.slay))
-
-    h_state = jax.jit(jax.vmap(human_init))(params, jnp.asarray(qpos), jnp.asarray(qvel),
-                                            jnp.asarray(act))
-    state = rollout_lib.init_state(ro, m, qpos, qvel, h_state, c_state, act=act, theta_ref=0.0)
+    start = _MJX_CACHE["state"]
+    if start is None:
+      start = rollout_lib.init_state(ro, m, qpos, qvel, h_state, c_state, act=act, theta_ref=0.0)
+      _MJX_CACHE["state"] = start
+    state = start._replace(walkers=start.walkers._replace(prosthesis=c_state))
     t_len = int(round(config.duration / walkers.control_dt))
     state, rec = rollout_lib.run(ro, params, state, t_len * per_tick, progress=progress,
                                  chunk_seconds=chunk_s)

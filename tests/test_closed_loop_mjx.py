@@ -1,6 +1,8 @@
 """The MJX closed-loop engine (float64 MJX physics + reflex walker + a filter controller, one
 jitted program per chunk) against the plain-MuJoCo engine the walker was tuned on."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -18,7 +20,7 @@ def runs():
   channels = ("heel_force_r", "toe_force_r", "heel_force_l", "toe_force_l", "thigh_angle_r",
               "thigh_angle_l", "prosthesis_ankle_angle") + LATENT + ("prosthesis_offset",)
   model = fit(table1.ip_demonstrations(demos, channels), FitConfig(basis=BasisConfig("vonmises", 8)))
-  out = {}
+  out = {"model": model}
   for engine in ("mujoco", "mjx"):
     cfg = closed_loop.ClosedLoopConfig(walkers=2, duration=4.0, prosthesis_every=2, threads=2,
                                        seed=5, engine=engine, chunk_seconds=2.0, skip_strides=1)
@@ -30,6 +32,7 @@ def runs():
         controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=rate))
     out[engine] = closed_loop.run("reactive_ip", ctrl, walkers, cfg, model=model, latent=LATENT,
                                   progress=False)
+    out["parts"] = (ctrl, walkers, cfg)
   return out
 
 
@@ -64,6 +67,21 @@ def test_mjx_engine_records_commands_and_forecasts(runs):
   nrmse = closed_loop.forecast_nrmse(b)
   for ch in LATENT:
     assert all(v is not None and 0 < v < 3 for v in nrmse[ch].values()), nrmse
+
+
+def test_mjx_engine_reuses_the_walkers_start_for_the_next_controller(runs):
+  # A comparison's controllers share one population: its MJX model and initial human state are
+  # built once (the human init is a program as slow to compile as a chunk), and the next run
+  # starts from the very same state, so it repeats the first run's samples exactly.
+  ctrl, walkers, cfg = runs["parts"]
+  start, value = closed_loop._MJX_CACHE["state"], closed_loop._MJX_CACHE["value"]
+  assert start is not None
+  short = dataclasses.replace(cfg, duration=2.0)
+  again = closed_loop.run("reactive_ip", ctrl, walkers, short, model=runs["model"],
+                          latent=LATENT, progress=False)
+  # a rebuild would have replaced both (the state with the next run's)
+  assert closed_loop._MJX_CACHE["state"] is start and closed_loop._MJX_CACHE["value"] is value
+  np.testing.assert_array_equal(again.values, runs["mjx"].values[:, :again.values.shape[1]])
 
 
 def test_bad_engine():
