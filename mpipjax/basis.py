@@ -40,7 +40,6 @@ KINDS = ("gaussian", "vonmises", "polynomial")
 # Composite Gauss-Legendre rule for the von Mises partial integrals.
 _GL_PANELS = 32
 _GL_ORDER = 8
-_GL_X, _GL_W = np.polynomial.legendre.leggauss(_GL_ORDER)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,11 +189,19 @@ def min_samples(config: BasisConfig) -> int:
 
 
 def _gl_nodes(a, b):
-  """Composite Gauss–Legendre nodes and weights on [a, b] (traced a, b)."""
-  edges = jnp.linspace(0.0, 1.0, _GL_PANELS + 1)
-  lo, hi = edges[:-1], edges[1:]
-  x01 = (lo[:, None] + (hi - lo)[:, None] * (jnp.asarray(_GL_X) + 1) / 2).reshape(-1)
-  w01 = ((hi - lo)[:, None] * jnp.asarray(_GL_W) / 2).reshape(-1)
+  """Composite Gauss–Legendre nodes and weights on [a, b] (traced a, b).
+
+  The rule is made in NumPy float64 and cast to the dtype of `a` and `b` here. JAX 0.10.2 keeps
+  the conversion of a NumPy array made inside a trace: a module-level rule converted without a
+  dtype in a float32 trace stayed float32 in a later ``jax.enable_x64`` program (which then
+  lost 1e-8 relative accuracy).
+  """
+  dtype = jnp.result_type(a, b, float)
+  x, w = np.polynomial.legendre.leggauss(_GL_ORDER)
+  edges = np.linspace(0.0, 1.0, _GL_PANELS + 1)
+  lo, hi = edges[:-1, None], edges[1:, None]
+  x01 = jnp.asarray((lo + (hi - lo) * (x + 1) / 2).reshape(-1), dtype)
+  w01 = jnp.asarray(((hi - lo) * w / 2).reshape(-1), dtype)
   return a + (b - a) * x01, (b - a) * w01
 
 
