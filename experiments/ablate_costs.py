@@ -6,7 +6,8 @@ computed once; then the MPC is solved for a batch of cost-weight vectors in one 
 [0, pi/2], plus the control-change term and a knee-force *increase* point). The predicted loads
 under each solution, relative to the IP's own (mean) control, trace the Pareto front between knee
 and muscle load. Optionally (--closed-loop N) N points of the front are also walked in closed loop
-on the simulated amputee, which measures what the prediction promised.
+on the simulated amputee, which measures what the prediction promised: all N points in one
+run (the cost weights are per-walker MPC state), on the same starts.
 
     python experiments/ablate_costs.py --demos experiments/results/table1_sim/demos.npz
     python experiments/ablate_costs.py                  # synthetic strides (no simulator)
@@ -37,6 +38,9 @@ def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   ap.add_argument("--demos", default="", help="demonstrations NPZ (default: synthetic strides)")
   ap.add_argument("--points", type=int, default=16, help="weight vectors on the front")
+  ap.add_argument("--test-strides", type=int, default=32,
+                  help="held-out strides the front is predicted on (each solved at every --at; "
+                       "the whole quarter of the CPU table's ~1600 strides did not compile in 24 GB)")
   ap.add_argument("--control-change", type=float, default=0.1)
   ap.add_argument("--horizon", type=float, default=0.3)
   ap.add_argument("--at", type=float, nargs="+", default=[0.05, 0.15, 0.3, 0.45],
@@ -44,6 +48,10 @@ def main(argv=None):
   ap.add_argument("--out", default="experiments/results/ablate_costs")
   ap.add_argument("--closed-loop", type=int, default=0,
                   help="also walk this many front points in closed loop (simulated amputee)")
+  ap.add_argument("--walkers", type=int, default=0,
+                  help="closed loop: walkers per point (default: the CPU table's eval.walkers)")
+  ap.add_argument("--duration", type=float, default=0.0,
+                  help="closed loop: seconds walked (default: the CPU table's eval.duration)")
   args = ap.parse_args(argv)
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "config.json"), "w") as f:
@@ -55,9 +63,9 @@ def main(argv=None):
   else:
     demos = synthetic.cyclic_demos(40, seed=0)
     knee, muscle, control = "knee_force", "muscle_force", "ankle_offset"
-  n_test = max(2, len(demos) // 4)
+  n_test = max(2, len(demos) // 4)  # the last quarter is held out ...
   train = Demonstrations(demos.schema, demos.trajectories[:-n_test], demos.sample_rate)
-  test = demos.trajectories[-n_test:]
+  test = demos.trajectories[-n_test:][:args.test_strides]  # ... and up to --test-strides solved
   model = fit(train, FitConfig(basis=BasisConfig("vonmises", 10)))
   cost_cfg = costs.CostConfig(knee_channels=(knee,), muscle_channels=(muscle,),
                               prosthesis_ankle=None, control=(control,))
@@ -136,26 +144,36 @@ def main(argv=None):
 
   if args.closed_loop and args.demos:
     from mpipjax import closed_loop, controllers
-    from mpipjax.biomech import metrics as metrics_lib
     from mpipjax import table1
     cfg = table1.load_config("configs/table1_sim.toml")
-    walkers = closed_loop.make_walkers(closed_loop.ClosedLoopConfig(walkers=cfg.eval.walkers,
-                                                                    duration=cfg.eval.duration))
-    cl_cfg = closed_loop.ClosedLoopConfig(walkers=cfg.eval.walkers, duration=cfg.eval.duration,
-                                          prosthesis_every=cfg.eval.prosthesis_every)
+    n_w = args.walkers or cfg.eval.walkers
+    cl_cfg = closed_loop.ClosedLoopConfig(
+        walker=cfg.walker, walkers=n_w, duration=args.duration or cfg.eval.duration,
+        prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads)
+    walkers = closed_loop.make_walkers(cl_cfg)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
+    # Every front point walks the same starts, all in one run of one program: the cost weights
+    # are per-walker state (walker i + j W walks point j from start i).
+    points = np.linspace(0, args.points - 1, args.closed_loop).round().astype(int)
+    per_walker = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x)[None], n_w * len(points), 0),
+                              base)
+    per_walker = per_walker._replace(cost_weights=jnp.asarray(
+        np.repeat(weights[points], n_w, 0), base.cost_weights.dtype))
+    ctrl = controllers.mpip(model, mcfg, base, enkf.FilterConfig(update="sqrt"),
+                            table1.filter_params(model, cfg),
+                            controllers.ControllerConfig(control_rate=rate))
+    r = closed_loop.run(f"{len(points)} front points", ctrl,
+                        closed_loop.tile_walkers(walkers, len(points)), cl_cfg, model=model,
+                        mpc_params=per_walker)
+    m, nm, vals = table1.run_metrics(r)
+    kn = table1.stride_integral(vals, nm, knee, r.strides, r.dt)
+    valid, muscle_imp = np.asarray(m.valid), np.asarray(m.muscle_impulse_r)
     out = []
-    for i in np.linspace(0, args.points - 1, args.closed_loop).round().astype(int):
-      p = base._replace(cost_weights=jnp.asarray(weights[i], base.cost_weights.dtype))
-      ctrl = controllers.mpip(model, mcfg, p, enkf.FilterConfig(update="sqrt"),
-                              table1.filter_params(model, cfg),
-                              controllers.ControllerConfig(control_rate=rate))
-      r = closed_loop.run(f"theta={theta[i]:.2f}", ctrl, walkers, cl_cfg, model=model)
-      m, nm, vals = table1.run_metrics(r)
-      kn = table1.stride_integral(vals, nm, knee, r.strides, r.dt)
-      valid = np.asarray(m.valid)
-      out.append((float(theta[i]), float(kn[valid].mean()),
-                  float(np.asarray(m.muscle_impulse_r)[valid].mean()), int(valid.sum())))
+    for j, i in enumerate(points):
+      rows = slice(j * n_w, (j + 1) * n_w)
+      ok = valid[rows]
+      out.append((float(theta[i]), float(kn[rows][ok].mean()),
+                  float(muscle_imp[rows][ok].mean()), int(ok.sum())))
       print(f"closed loop theta={theta[i]:.2f}: knee impulse {out[-1][1]:.0f} N·s, muscle "
             f"impulse {out[-1][2]:.0f} N·s over {out[-1][3]} strides")
     with open(os.path.join(args.out, "closed_loop.csv"), "w") as f:

@@ -39,6 +39,7 @@ import numpy as np
 from mpipjax import enkf
 from mpipjax.biomech import events as events_lib
 from mpipjax.biomech import metrics as metrics_lib
+from mpipjax import controllers as controllers_lib
 from mpipjax.controllers import Controller, FilterControllerState
 from mpipjax.primitives import IPModel
 from mpipjax.sim import continuation as C
@@ -206,9 +207,9 @@ class _ControllerPolicy:
   """Adapts a vmapped :class:`Controller` to ``BatchRunner``'s offset-policy protocol."""
 
   def __init__(self, controller: Controller, model: IPModel | None, reader: _ChannelReader,
-               walkers: Walkers, every: int, seed: int, latent: Sequence[str]):
+               walkers: Walkers, every: int, seed: int, latent: Sequence[str], mpc_params=None):
     self.reader, self.walkers, self.every, self.seed = reader, walkers, every, seed
-    self.model = model
+    self.model, self.mpc_params = model, mpc_params
     self.obs_index, self.obs_mask = _observation_map(model)
     self._init = jax.jit(jax.vmap(controller.init))
     self._step = jax.jit(jax.vmap(controller.step))
@@ -217,7 +218,8 @@ class _ControllerPolicy:
     self._forecast = None if fc is None else jax.jit(jax.vmap(fc))
 
   def reset(self, n: int) -> None:
-    self.state = self._init(jax.random.split(jax.random.PRNGKey(self.seed), n))
+    self.state = _with_params(self._init(jax.random.split(jax.random.PRNGKey(self.seed), n)),
+                              self.mpc_params)
     self.phys = self.walkers.states.copy()
     self.ctrl = np.zeros((n, self.walkers.tm.model.nu))
     self.calls = 0
@@ -298,9 +300,23 @@ def _forecast_fn(model: IPModel | None, latent: Sequence[str]):
   return fc
 
 
+def _with_params(state, mpc_params):
+  return state if mpc_params is None else controllers_lib.with_mpc_params(state, mpc_params)
+
+
+def tile_walkers(walkers: Walkers, k: int) -> Walkers:
+  """`k` copies of the population, one after another (walker ``i + j n`` starts as walker `i`):
+  `k` settings walked in one run on the same starts (``run(..., mpc_params=...)``)."""
+  if not (isinstance(k, (int, np.integer)) and k >= 1):
+    raise ValueError(f"k: expected a positive number of copies, got {k!r}")
+  tile = lambda x: np.concatenate([np.asarray(x)] * k, 0)
+  return walkers._replace(params=walker_lib.WalkerParams(*map(tile, walkers.params)),
+                          states=tile(walkers.states))
+
+
 def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopConfig,
-        model: IPModel | None = None, latent: Sequence[str] = (), progress: bool = True
-        ) -> ClosedLoopRun:
+        model: IPModel | None = None, latent: Sequence[str] = (), progress: bool = True,
+        mpc_params=None) -> ClosedLoopRun:
   """Run `controller` on every walker for `config.duration` seconds and record everything.
 
   Args:
@@ -311,12 +327,21 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
     model: the IP the controller's observations are ordered for (None: passive / FSM
       controllers built on the sensors' observed + control channels).
     latent: latent channels whose filter forecasts are logged (forecast quality).
+    mpc_params: per-walker MPC numbers of an ``mpip`` controller (``mpc.MPCParams`` whose leaves
+      have a leading walker axis; see ``controllers.with_mpc_params``): the walkers walk
+      different settings, e.g. cost weights, in one program. None: the controller's own.
   """
+  if mpc_params is not None:  # checked before any walking, on the states' shapes
+    keys = jax.random.split(jax.random.PRNGKey(0), len(walkers.states))
+    shapes = jax.eval_shape(jax.vmap(controller.init), keys)
+    if not isinstance(shapes, FilterControllerState) or shapes.mpc is None:
+      raise ValueError(f"mpc_params: controller {name!r} is not an mpip controller")
+    controllers_lib.with_mpc_params(shapes, mpc_params)
   t0 = time.perf_counter()
   record = _record_mjx if config.engine == "mjx" else _record_mujoco
   chunk_s = []
   names, values, time_alive, fell, commands, forecasts, velocity = record(
-      name, controller, walkers, config, model, latent, progress, chunk_s)
+      name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params)
   n, t_len = values.shape[:2]
   # A fallen walker's samples from its fall on (a frozen, possibly non-finite state) hold the
   # last sample before the fall: no stride is counted there, and no NaN reaches any metric.
@@ -346,12 +371,13 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
                        time.perf_counter() - t0, tuple(chunk_s))
 
 
-def _record_mujoco(name, controller, walkers, config, model, latent, progress, chunk_s):
+def _record_mujoco(name, controller, walkers, config, model, latent, progress, chunk_s,
+                   mpc_params=None):
   """The plain-MuJoCo engine: (names, values (n, T, C), time_alive, fell, commands (n, T),
   forecasts (n, T, L, A) or None, phase velocity (n, T))."""
   reader = _ChannelReader(walkers)
   policy = _ControllerPolicy(controller, model, reader, walkers, config.prosthesis_every,
-                             config.seed + 7, latent)
+                             config.seed + 7, latent, mpc_params)
   runner = C.BatchRunner(walkers.tm, C.RolloutConfig(duration=config.duration,
                                                      control_dt=walkers.control_dt),
                          nthread=config.threads)
@@ -429,7 +455,8 @@ def _mjx_start(walkers: Walkers):
   return _MJX_CACHE["value"]
 
 
-def _record_mjx(name, controller, walkers, config, model, latent, progress, chunk_s):
+def _record_mjx(name, controller, walkers, config, model, latent, progress, chunk_s,
+                mpc_params=None):
   """The MJX engine (float64): the same outputs as :func:`_record_mujoco`."""
   from mpipjax.sim import rollout as rollout_lib
   with jax.enable_x64(True):
@@ -446,7 +473,7 @@ def _record_mjx(name, controller, walkers, config, model, latent, progress, chun
     fc = _forecast_fn(model, latent)
     n = len(walkers.states)
     keys = jax.random.split(jax.random.PRNGKey(config.seed + 7), n)
-    c_state = jax.vmap(controller.init)(keys)
+    c_state = _with_params(jax.vmap(controller.init)(keys), mpc_params)
     dtype = model.weight_mean.dtype if model is not None else jnp.float32
 
     def prosthesis_step(c, inputs):

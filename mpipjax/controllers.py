@@ -332,11 +332,18 @@ def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPa
 # ---- reactive IP and MPIP ---------------------------------------------------------------
 
 class FilterControllerState(NamedTuple):
-  """State of the IP / MPIP controllers: the filter ensemble, the key, the last command."""
+  """State of the IP / MPIP controllers: the filter ensemble, the key, the last command and,
+  for MPIP, the MPC's numbers.
+
+  `mpc` is state rather than a constant of the step so that MPIP controllers that differ only in
+  their numbers (cost weights, horizons, learning rate) are one program, and a batch of walkers
+  can walk a batch of cost weights in one call (``with_mpc_params``). None for the reactive IP.
+  """
 
   filter: enkf.FilterState
   key: jax.Array
   command: jax.Array
+  mpc: mpc_lib.MPCParams | None = None
 
 
 def _filter_tick(model, filter_config, filter_params, config, control, state, obs, mask):
@@ -409,21 +416,54 @@ def mpip(model: IPModel, mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
   dtype = model.weight_mean.dtype
   lo, hi = _bounds(config, control, model, dtype)
 
+  mpc_params = jax.tree.map(jnp.asarray, mpc_params)
+
   def init(key):
     k_init, key = jax.random.split(key)
     fstate = enkf.init(model, filter_config, filter_params, k_init)
     cmd, _ = _clip(_ip_command(model, fstate, control), lo, hi)
-    return FilterControllerState(fstate, key, cmd)
+    return FilterControllerState(fstate, key, cmd, mpc_params)
 
   def step(state, obs, mask):
     fstate, diag, key, k_solve = _filter_tick(model, filter_config, filter_params, config,
                                               control, state, obs, mask)
-    result = mpc_lib.solve(model, fstate, mpc_config, mpc_params, k_solve)
+    result = mpc_lib.solve(model, fstate, mpc_config, state.mpc, k_solve)
     cmd, clipped = _clip(result.command, lo, hi)
     info = StepInfo(result.phase, result.command, clipped, result.cost, result.stats.status)
-    return FilterControllerState(fstate, key, cmd), cmd, info
+    return FilterControllerState(fstate, key, cmd, state.mpc), cmd, info
 
   return Controller(init, step)
+
+
+def with_mpc_params(state: FilterControllerState,
+                    params: mpc_lib.MPCParams) -> FilterControllerState:
+  """An MPIP state (one walker's or a batch's) with its MPC numbers replaced by `params`.
+
+  A batch of walkers then walks a batch of settings (cost weights, horizons, ...) in one call of
+  one program: stack the settings' ``MPCParams`` along the batch axis of `state`.
+
+  Args:
+    state: from an ``mpip`` controller's ``init`` (vmapped for a batch).
+    params: ``MPCParams`` whose every leaf has the shape of the same leaf of ``state.mpc`` (so
+      a leading walker axis for a batched state); cast to the state's dtypes.
+
+  Raises:
+    ValueError: `state` is not an MPIP state, or a leaf of `params` has another shape, or a
+      value is out of its range (``mpc.check_values``).
+  """
+  if not isinstance(state, FilterControllerState) or state.mpc is None:
+    raise ValueError("state: expected the state of an mpip controller (it carries MPC params)")
+  if not isinstance(params, mpc_lib.MPCParams):
+    raise ValueError(f"params: expected mpc.MPCParams, got {type(params).__name__}")
+  for name in mpc_lib.MPCParams._fields:
+    new, old = np.shape(getattr(params, name)), np.shape(getattr(state.mpc, name))
+    if new != old:
+      raise ValueError(f"params.{name}: expected shape {old} (the state's; a batched state has "
+                       f"a leading walker axis), got {new}")
+  mpc_lib.check_values(params)
+  params = jax.tree.map(lambda x, like: jnp.asarray(x, like.dtype), params, state.mpc)
+  return state._replace(mpc=params)
+
 
 
 # ---- finite-state impedance (Open Source Leg ankle) -------------------------------------

@@ -217,21 +217,31 @@ def check_params(params: MPCParams, config: MPCConfig) -> None:
                "shrinkage", "ridge", "prior_blend"):
     if jnp.shape(getattr(params, name)) != ():
       raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(getattr(params, name))}")
+  check_values(params)
+
+
+def check_values(params: MPCParams) -> None:
+  """ValueError naming the field for values out of range (concrete fields only; any shape, so a
+  batch of settings is checked element by element)."""
   checks = [
-      ("cost_weights", lambda x: np.all(np.isfinite(x)), "finite"),
-      ("term_scales", lambda x: np.all((x > 0) & np.isfinite(x)), "finite and > 0"),
-      ("signal_horizon", lambda x: 0 < x <= 1, "in (0, 1] (phase units)"),
-      ("control_horizon", lambda x: 0 < x <= 1, "in (0, 1] (phase units)"),
-      ("learning_rate", lambda x: np.isfinite(x) and x > 0, "> 0"),
-      ("final_learning_rate", lambda x: np.isfinite(x) and x > 0, "> 0"),
-      ("shrinkage", lambda x: 0 <= x <= 1, "in [0, 1]"),
-      ("ridge", lambda x: np.isfinite(x) and x >= 0, ">= 0"),
-      ("prior_blend", lambda x: 0 <= x <= 1, "in [0, 1]"),
+      ("cost_weights", np.isfinite, "finite"),
+      ("term_scales", lambda x: (x > 0) & np.isfinite(x), "finite and > 0"),
+      ("signal_horizon", lambda x: (0 < x) & (x <= 1), "in (0, 1] (phase units)"),
+      ("control_horizon", lambda x: (0 < x) & (x <= 1), "in (0, 1] (phase units)"),
+      ("learning_rate", lambda x: np.isfinite(x) & (x > 0), "> 0"),
+      ("final_learning_rate", lambda x: np.isfinite(x) & (x > 0), "> 0"),
+      ("shrinkage", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
+      ("ridge", lambda x: np.isfinite(x) & (x >= 0), ">= 0"),
+      ("prior_blend", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
   ]
   for name, ok, what in checks:
     v = getattr(params, name)
-    if _concrete(v) and not ok(np.asarray(v)):
-      raise ValueError(f"{name}: expected {what}, got {np.asarray(v)}")
+    if _concrete(v):
+      v = np.asarray(v)
+      bad = ~ok(v)
+      if np.any(bad):
+        shown = v if v.ndim <= 1 and v.size <= 16 else v[bad].ravel()[:4]
+        raise ValueError(f"{name}: expected {what}, got {shown}")
 
 
 def control_weight_indices(model: IPModel, config: MPCConfig) -> np.ndarray:

@@ -86,6 +86,51 @@ def test_every_controller_runs_under_jit_and_scan_within_bounds():
   assert float(cmds[0, 30:, 0].mean()) < ip.mean()
 
 
+def _scan_from(controller, state, obs, mask):
+  def body(st, inp):
+    st, cmd, _ = controller.step(st, *inp)
+    return st, cmd
+  return jax.lax.scan(body, state, (obs, mask))[1]
+
+
+def test_mpc_params_in_the_state_let_walkers_walk_different_cost_weights_in_one_program():
+  model = _model()
+  obs, mask, _, _ = _stream(n=40)
+  obs, mask = jnp.asarray(obs), jnp.asarray(mask)
+  fcfg = enkf.FilterConfig(update="sqrt")
+  knee = mpc.default_params(model)
+  muscle = mpc.default_params(model, cost={"muscle_force_reduction": 1.0, "control_change": 0.1})
+  keys = jnp.stack([jax.random.PRNGKey(4)] * 2)  # the same filter draws: only the cost differs
+  # Reference: two controllers, each built with its own numbers, walked one at a time.
+  walk = jax.jit(_scan_from, static_argnums=0)
+  ref = []
+  for params, key in zip((knee, muscle), keys):
+    c = ctl.mpip(model, mpc_params=params, filter_config=fcfg)
+    ref.append(np.asarray(walk(c, c.init(key), obs, mask)))
+  assert np.max(np.abs(ref[0] - ref[1])) > 1e-3  # the two costs command differently
+  # One controller, one batch: walker 0 walks the knee cost, walker 1 the muscle cost.
+  c = ctl.mpip(model, mpc_params=knee, filter_config=fcfg)
+  batch = jax.jit(jax.vmap(functools.partial(_scan_from, c), in_axes=(0, None, None)))
+  stacked = lambda *p: jax.tree.map(lambda *x: jnp.stack(x), *p)
+  state = ctl.with_mpc_params(jax.vmap(c.init)(keys), stacked(knee, muscle))
+  cmds = np.asarray(batch(state, obs, mask))
+  np.testing.assert_allclose(cmds[0], ref[0], atol=2e-5)  # float32: vmapped vs one at a time
+  np.testing.assert_allclose(cmds[1], ref[1], atol=2e-5)
+  # Other numbers, the same program: no recompilation.
+  swapped = np.asarray(batch(ctl.with_mpc_params(state, stacked(muscle, knee)), obs, mask))
+  assert batch._cache_size() == 1
+  np.testing.assert_allclose(swapped, cmds[::-1], rtol=1e-6, atol=1e-7)
+  # Bad numbers are refused before walking, naming the field.
+  with pytest.raises(ValueError, match=r"params.cost_weights: expected shape \(2, "):
+    ctl.with_mpc_params(state, knee)
+  bad = stacked(knee, muscle._replace(signal_horizon=jnp.asarray(1.5)))
+  with pytest.raises(ValueError, match=r"signal_horizon: expected in \(0, 1\]"):
+    ctl.with_mpc_params(state, bad)
+  ip = ctl.reactive_ip(model, fcfg)
+  with pytest.raises(ValueError, match="state: expected the state of an mpip controller"):
+    ctl.with_mpc_params(ip.init(keys[0]), knee)
+
+
 def test_reactive_ip_command_is_the_forecast_control_mean_and_respects_the_control_rate():
   model = _model()
   obs, mask, _, phase = _stream()

@@ -218,3 +218,38 @@ def test_lyapunov_batched_equals_per_walker_reference():
   assert np.isnan(got[1])
   # more strides than there are stride slots: every walker left out (no compile needed)
   assert np.isnan(table1.lyapunov(values, names, strides, slots + 1)).all()
+
+
+def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
+  # Three copies of one walker: the knee cost, the knee cost again, the muscle cost (one program).
+  cfg, _, out = result
+  from mpipjax import closed_loop, controllers
+  from mpipjax import table1_store as store
+  model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
+  cl_cfg = closed_loop.ClosedLoopConfig(walkers=1, duration=2.0, prosthesis_every=4, threads=2,
+                                        seed=cfg.eval.seed)
+  walkers = closed_loop.make_walkers(cl_cfg)
+  rate = 1.0 / (walkers.control_dt * cl_cfg.prosthesis_every)
+  ctrl = table1.build_controllers(model, cfg, rate, names=["mpip_knee"])["mpip_knee"]
+  knee = table1.mpc_setup(model, cfg, "mpip_knee")[1]
+  muscle = table1.mpc_setup(model, cfg, "mpip_muscle")[1]
+  three = closed_loop.tile_walkers(walkers, 3)
+  np.testing.assert_array_equal(three.states[2], walkers.states[0])
+  stacked = jax.tree.map(lambda *x: jnp.stack(x), knee, knee, muscle)
+  r = closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, mpc_params=stacked,
+                      progress=False)
+  own = closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, progress=False)  # all knee
+  assert not r.fell.any()
+  # the copies given the controller's own numbers walk as without mpc_params; the muscle copy
+  # (the same start and filter draws as in `own`) commands otherwise
+  np.testing.assert_allclose(r.commands[:2], own.commands[:2], atol=1e-6)
+  np.testing.assert_allclose(r.values[:2], own.values[:2], atol=1e-6)
+  assert np.max(np.abs(r.commands[2] - own.commands[2])) > 1e-3
+  with pytest.raises(ValueError, match=r"params.cost_weights: expected shape \(3, "):
+    closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, mpc_params=knee, progress=False)
+  passive = table1.build_controllers(model, cfg, rate, names=["passive"])["passive"]
+  with pytest.raises(ValueError, match="mpc_params: controller 'passive' is not an mpip"):
+    closed_loop.run("passive", passive, three, cl_cfg, model=model, mpc_params=stacked,
+                    progress=False)
+  with pytest.raises(ValueError, match="k: expected a positive number of copies"):
+    closed_loop.tile_walkers(walkers, 0)
