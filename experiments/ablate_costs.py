@@ -7,7 +7,7 @@ computed once; then the MPC is solved for a batch of cost-weight vectors in one 
 under each solution, relative to the IP's own (mean) control, trace the Pareto front between knee
 and muscle load. Optionally (--closed-loop N) N points of the front are also walked in closed loop
 on the simulated amputee, which measures what the prediction promised: all N points in one
-run (the cost weights are per-walker MPC state), on the same starts.
+run (the cost weights are per-walker MPC state), on the same starts and filter draws.
 
     python experiments/ablate_costs.py --demos experiments/results/table1_sim/demos.npz
     python experiments/ablate_costs.py                  # synthetic strides (no simulator)
@@ -53,6 +53,9 @@ def main(argv=None):
   ap.add_argument("--duration", type=float, default=0.0,
                   help="closed loop: seconds walked (default: the CPU table's eval.duration)")
   args = ap.parse_args(argv)
+  for name in ("points", "test_strides"):
+    if getattr(args, name) < 1:
+      ap.error(f"--{name.replace('_', '-')}: expected at least 1, got {getattr(args, name)}")
   os.makedirs(args.out, exist_ok=True)
   with open(os.path.join(args.out, "config.json"), "w") as f:
     json.dump(vars(args), f, indent=1)
@@ -152,8 +155,8 @@ def main(argv=None):
         prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads)
     walkers = closed_loop.make_walkers(cl_cfg)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-    # Every front point walks the same starts, all in one run of one program: the cost weights
-    # are per-walker state (walker i + j W walks point j from start i).
+    # Every front point walks the same starts with the same filter draws, all in one run of one
+    # program: the cost weights are per-walker state (walker i + j W walks point j as walker i).
     points = np.linspace(0, args.points - 1, args.closed_loop).round().astype(int)
     per_walker = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x)[None], n_w * len(points), 0),
                               base)

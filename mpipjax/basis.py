@@ -192,9 +192,9 @@ def _gl_nodes(a, b):
   """Composite Gauss–Legendre nodes and weights on [a, b] (traced a, b).
 
   The rule is made in NumPy float64 and cast to the dtype of `a` and `b` here. JAX 0.10.2 keeps
-  the conversion of a NumPy array made inside a trace: a module-level rule converted without a
-  dtype in a float32 trace stayed float32 in a later ``jax.enable_x64`` program (which then
-  lost 1e-8 relative accuracy).
+  the conversion of a NumPy array once a trace has converted it: a module-level rule converted
+  without a dtype in a float32 trace stayed float32 in a later ``jax.enable_x64`` program
+  (which then lost 1e-8 relative accuracy), and in eager ``jnp.asarray`` calls too.
   """
   dtype = jnp.result_type(a, b, float)
   x, w = np.polynomial.legendre.leggauss(_GL_ORDER)

@@ -139,13 +139,22 @@ class ClosedLoopRun(NamedTuple):
 
 
 class Walkers(NamedTuple):
-  """The simulated population shared by every controller of an evaluation."""
+  """The simulated population shared by every controller of an evaluation (`copies` > 1: that
+  many copies of a population of ``len(states) // copies``, from ``tile_walkers``)."""
 
   tm: C.TuningModel
   params: walker_lib.WalkerParams
   states: np.ndarray
   control_dt: float
   slay: sensors_lib.SensorLayout
+  copies: int = 1
+
+
+def controller_keys(walkers: Walkers, seed: int) -> jax.Array:
+  """The controllers' PRNG keys, one per walker; the copies of ``tile_walkers`` share them, so
+  copies that walk different settings differ only in the setting (common random numbers)."""
+  n = len(walkers.states) // walkers.copies
+  return jnp.tile(jax.random.split(jax.random.PRNGKey(seed), n), (walkers.copies, 1))
 
 
 def make_walkers(config: ClosedLoopConfig) -> Walkers:
@@ -218,7 +227,7 @@ class _ControllerPolicy:
     self._forecast = None if fc is None else jax.jit(jax.vmap(fc))
 
   def reset(self, n: int) -> None:
-    self.state = _with_params(self._init(jax.random.split(jax.random.PRNGKey(self.seed), n)),
+    self.state = _with_params(self._init(controller_keys(self.walkers, self.seed)),
                               self.mpc_params)
     self.phys = self.walkers.states.copy()
     self.ctrl = np.zeros((n, self.walkers.tm.model.nu))
@@ -305,13 +314,14 @@ def _with_params(state, mpc_params):
 
 
 def tile_walkers(walkers: Walkers, k: int) -> Walkers:
-  """`k` copies of the population, one after another (walker ``i + j n`` starts as walker `i`):
-  `k` settings walked in one run on the same starts (``run(..., mpc_params=...)``)."""
+  """`k` copies of the population, one after another (walker ``i + j n`` starts as walker `i`
+  and draws its controller's random numbers as walker `i` does): `k` settings walked in one run
+  on the same starts and draws (``run(..., mpc_params=...)``)."""
   if not (isinstance(k, (int, np.integer)) and k >= 1):
     raise ValueError(f"k: expected a positive number of copies, got {k!r}")
   tile = lambda x: np.concatenate([np.asarray(x)] * k, 0)
   return walkers._replace(params=walker_lib.WalkerParams(*map(tile, walkers.params)),
-                          states=tile(walkers.states))
+                          states=tile(walkers.states), copies=walkers.copies * int(k))
 
 
 def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopConfig,
@@ -472,7 +482,7 @@ def _record_mjx(name, controller, walkers, config, model, latent, progress, chun
     take, mask = jnp.asarray(np.maximum(obs_index, 0)), jnp.asarray(obs_mask)
     fc = _forecast_fn(model, latent)
     n = len(walkers.states)
-    keys = jax.random.split(jax.random.PRNGKey(config.seed + 7), n)
+    keys = controller_keys(walkers, config.seed + 7)
     c_state = _with_params(jax.vmap(controller.init)(keys), mpc_params)
     dtype = model.weight_mean.dtype if model is not None else jnp.float32
 

@@ -416,7 +416,8 @@ def mpip(model: IPModel, mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
   dtype = model.weight_mean.dtype
   lo, hi = _bounds(config, control, model, dtype)
 
-  mpc_params = jax.tree.map(jnp.asarray, mpc_params)
+  # the model's dtype, strongly typed: states with other numbers are then the same program's input
+  mpc_params = jax.tree.map(lambda x: jnp.asarray(x, dtype), mpc_params)
 
   def init(key):
     k_init, key = jax.random.split(key)
@@ -460,8 +461,8 @@ def with_mpc_params(state: FilterControllerState,
     if new != old:
       raise ValueError(f"params.{name}: expected shape {old} (the state's; a batched state has "
                        f"a leading walker axis), got {new}")
-  mpc_lib.check_values(params)
   params = jax.tree.map(lambda x, like: jnp.asarray(x, like.dtype), params, state.mpc)
+  mpc_lib.check_values(params)  # after the cast (a horizon may underflow in float32)
   return state._replace(mpc=params)
 
 

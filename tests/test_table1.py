@@ -240,8 +240,10 @@ def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
                       progress=False)
   own = closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, progress=False)  # all knee
   assert not r.fell.any()
+  # the copies share starts and filter draws: with the same numbers they walk alike
+  np.testing.assert_allclose(own.commands[1:], own.commands[:2], atol=1e-6)
   # the copies given the controller's own numbers walk as without mpc_params; the muscle copy
-  # (the same start and filter draws as in `own`) commands otherwise
+  # commands otherwise
   np.testing.assert_allclose(r.commands[:2], own.commands[:2], atol=1e-6)
   np.testing.assert_allclose(r.values[:2], own.values[:2], atol=1e-6)
   assert np.max(np.abs(r.commands[2] - own.commands[2])) > 1e-3
