@@ -83,9 +83,17 @@ table)
   # the table its row order
   order=()
   [ -n "${4:-}" ] && order=(--set "controllers=[\"${4//,/\",\"}\"]")
+  # the parts so far, packed every 15 s: should the device end the call first, they come back
+  ( while sleep 15; do
+      tar cf /tmp/t1_parts.tar -C /tmp/t1 parts config.json 2>/dev/null \
+        && cp /tmp/t1_parts.tar "$OUT/t1_parts.tar.part" && mv "$OUT/t1_parts.tar.part" "$OUT/t1_parts.tar"
+    done ) &
+  packer=$!
   timeout -k 10 "$limit" python3 -m mpipjax.cli reproduce --config configs/table1_sim_large.toml \
     --set out_dir=\"/tmp/t1\" "${order[@]}" --resume 2>&1 | quiet | tee "$OUT/table1_large.log"
   rc=${PIPESTATUS[0]}
+  kill "$packer" 2>/dev/null; wait "$packer" 2>/dev/null
+  rm -f "$OUT/t1_parts.tar.part"
   tar cf "$OUT/t1_parts.tar" -C /tmp/t1 parts config.json
   for f in table1.md table1.csv summary.json fig4_mpc_candidates.png fig5_knee_force.png; do
     [ -f "/tmp/t1/$f" ] && cp "/tmp/t1/$f" "$OUT/"
