@@ -188,6 +188,16 @@ def min_samples(config: BasisConfig) -> int:
   return max(config.n_basis, 2)
 
 
+def composite_gauss_legendre(order: int, panels: int) -> tuple[np.ndarray, np.ndarray]:
+  """Nodes and weights `(panels order,)` on [0, 1] of the composite Gauss–Legendre rule with
+  `panels` equal panels of `order` nodes (NumPy float64; the one rule of the basis integrals,
+  the MPC horizon and the export)."""
+  x, w = np.polynomial.legendre.leggauss(order)
+  edges = np.linspace(0.0, 1.0, panels + 1)
+  lo, width = edges[:-1, None], np.diff(edges)[:, None]
+  return (lo + width * (x + 1) / 2).reshape(-1), (width * w / 2).reshape(-1)
+
+
 def _gl_nodes(a, b):
   """Composite Gauss–Legendre nodes and weights on [a, b] (traced a, b).
 
@@ -197,11 +207,7 @@ def _gl_nodes(a, b):
   (which then lost 1e-8 relative accuracy), and in eager ``jnp.asarray`` calls too.
   """
   dtype = jnp.result_type(a, b, float)
-  x, w = np.polynomial.legendre.leggauss(_GL_ORDER)
-  edges = np.linspace(0.0, 1.0, _GL_PANELS + 1)
-  lo, hi = edges[:-1, None], edges[1:, None]
-  x01 = jnp.asarray((lo + (hi - lo) * (x + 1) / 2).reshape(-1), dtype)
-  w01 = jnp.asarray(((hi - lo) * w / 2).reshape(-1), dtype)
+  x01, w01 = (jnp.asarray(v, dtype) for v in composite_gauss_legendre(_GL_ORDER, _GL_PANELS))
   return a + (b - a) * x01, (b - a) * w01
 
 

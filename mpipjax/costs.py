@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpipjax.basis import Basis
+from mpipjax.basis import Basis, composite_gauss_legendre
 from mpipjax.primitives import ChannelLayout, IPModel
 
 KNEE_FORCE_REDUCTION = "knee_force_reduction"
@@ -231,12 +231,8 @@ def horizon_nodes(phase, length, cyclic: bool, order: int, panels: int):
     `(phases (Q,), weights (Q,))`; phases wrapped into [0, 1] and `sum(weights) ∫`-exact for
     polynomials of degree `2 order - 1` per panel.
   """
-  x, w = np.polynomial.legendre.leggauss(order)
-  edges = np.linspace(0.0, 1.0, panels + 1)
-  x01 = ((edges[:-1, None] + np.diff(edges)[:, None] * (x + 1) / 2)).reshape(-1)
-  w01 = (np.diff(edges)[:, None] * w / 2).reshape(-1)
   dtype = jnp.result_type(phase, length, float)
-  x01, w01 = jnp.asarray(x01, dtype), jnp.asarray(w01, dtype)
+  x01, w01 = (jnp.asarray(v, dtype) for v in composite_gauss_legendre(order, panels))
   b = phase + length
   end1 = jnp.minimum(b, 1.0)
   end2 = jnp.maximum(b - 1.0, 0.0) if cyclic else jnp.zeros_like(b)

@@ -181,9 +181,10 @@ def freeze(model: IPModel,
   frac = jnp.arange(n_iter, dtype=dtype) / max(n_iter - 1, 1)
   rates = mpc_params.learning_rate * mpc_params.final_learning_rate ** frac
 
-  quad_x, quad_w = _composite_gauss_legendre(mpc_config.quadrature_order,
-                                             mpc_config.quadrature_panels)  # costs.horizon_nodes
-  gl_x, gl_w = _composite_gauss_legendre(basis_lib._GL_ORDER, basis_lib._GL_PANELS)  # von Mises
+  quad_x, quad_w = basis_lib.composite_gauss_legendre(  # costs.horizon_nodes
+      mpc_config.quadrature_order, mpc_config.quadrature_panels)
+  gl_x, gl_w = basis_lib.composite_gauss_legendre(  # the von Mises integrals
+      basis_lib._GL_ORDER, basis_lib._GL_PANELS)
 
   ch_lo, ch_hi = channel_ranges(model)
   span = ch_hi - ch_lo
@@ -280,14 +281,6 @@ def freeze(model: IPModel,
       "metadata": dict(metadata or {}),
   }
   return FrozenController(header, arrays)
-
-
-def _composite_gauss_legendre(order: int, panels: int):
-  """Nodes and weights on [0, 1] of the composite rule (float64; as costs and basis build it)."""
-  x, w = np.polynomial.legendre.leggauss(order)
-  edges = np.linspace(0.0, 1.0, panels + 1)
-  lo, width = edges[:-1, None], np.diff(edges)[:, None]
-  return (lo + width * (x + 1) / 2).reshape(-1), (width * w / 2).reshape(-1)
 
 
 def _version(dist: str) -> str:
