@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+import mpipjax  # noqa: F401  (its XLA flags must be set before JAX starts: mpipjax.xla_flags)
+
 RESULTS = Path(__file__).resolve().parent / "results"
 GOAL_STEPS_PER_S = 5.5e6 / 60.0
 

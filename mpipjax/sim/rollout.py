@@ -24,12 +24,13 @@ is shared, so the controller ticks are ``lax.cond``s with an unbatched predicate
 under ``vmap``, not a select). A chunk of ``chunk_steps`` physics steps is one jitted ``lax.scan``;
 :func:`run` loops over chunks on the host, printing progress, with no recompilation between chunks.
 
-Known issue (CPU): on this 2-core machine with jax 0.10.2 / mujoco-mjx 3.17, XLA CPU executions
-of batched MJX programs of 64 walkers intermittently never return (every thread waits on a
-futex); 16 and 32 walkers ran reliably. A plain ``jit(vmap(mjx.step))`` over 64 walkers hung
-reproducibly with asynchronous CPU dispatch and ran with ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``;
-the rollout chunk still hung once at 64 with it. Keep CPU batches <= 32 (GPU not affected as far
-as known).
+XLA CPU: batched MJX programs of 32 or more walkers never returned on a 2-core machine (jax
+0.10.2, mujoco-mjx 3.17; float64 from 32 walkers on, float32 intermittently at 64: every thread
+parked on a futex, the host waiting for a result no worker computed). XLA CPU's
+concurrency-optimized scheduler is what hangs: with it off the same programs run (2026-12-15:
+10 of 10 float64 runs at 32 or 64 walkers hung with it on; 6 of 6 ran with it off, up to 128
+walkers). Importing :mod:`mpipjax` turns it off (:mod:`mpipjax.xla_flags`); :func:`make_rollout`
+warns on CPU when JAX had started with it on.
 
 Falls: a walker whose pelvis height drops below ``fall_height`` or whose state becomes non-finite
 is marked fallen at that time; from then on its state (simulator and controllers) is frozen at the
@@ -43,6 +44,7 @@ import dataclasses
 import math
 import sys
 import time as _time
+import warnings
 from dataclasses import dataclass
 from typing import Any, Callable, NamedTuple
 
@@ -52,6 +54,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from mpipjax import xla_flags
 from mpipjax.sim import sensors as _sensors
 from mpipjax.sim.model import ModelConfig
 
@@ -245,6 +248,12 @@ def make_rollout(
   if int(mj_model.opt.integrator) not in (int(mujoco.mjtIntegrator.mjINT_EULER),
                                           int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)):
     raise ValueError("mj_model: rollouts support the Euler and implicitfast integrators only")
+  if jax.default_backend() == "cpu" and not xla_flags.SCHEDULER_OFF:
+    warnings.warn(
+        "XLA CPU's concurrency-optimized scheduler is on (JAX started before mpipjax was "
+        "imported, or XLA_FLAGS turns it on): batched MJX rollouts of 32 or more walkers can "
+        f"hang; import mpipjax before using JAX, or start Python with "
+        f"XLA_FLAGS={xla_flags.CPU_SCHEDULER_FLAG}=false", RuntimeWarning, stacklevel=2)
   slay = _sensors.sensor_layout(mj_model, model_config)
   if config.max_pitch is not None and slay.base.root_pitch_qpos < 0:
     raise ValueError("config.max_pitch: needs a planar model (the 3D root has no pitch joint)")
