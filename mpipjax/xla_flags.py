@@ -21,22 +21,27 @@ import os
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 
 
+def _setting(flags: str) -> bool | None:
+  """The scheduler flag's value in ``flags`` (an ``XLA_FLAGS`` string; the last setting wins,
+  as in XLA; a bare flag means true), or None where it is not set."""
+  value = None
+  for token in flags.split():
+    name, eq, v = token.partition("=")
+    if name == CPU_SCHEDULER_FLAG:
+      value = not eq or v.strip().lower() not in ("false", "0")
+  return value
+
+
 def with_cpu_scheduler_off(flags: str) -> str:
-  """``flags`` (an ``XLA_FLAGS`` string) with the CPU scheduler flag set to false, unless
-  ``flags`` already sets it."""
-  if CPU_SCHEDULER_FLAG in flags:
+  """``flags`` with the CPU scheduler flag set to false, unless ``flags`` already sets it."""
+  if _setting(flags) is not None:
     return flags
   return f"{flags.strip()} {CPU_SCHEDULER_FLAG}=false".strip()
 
 
 def scheduler_off(flags: str) -> bool:
-  """Whether ``flags`` turns the CPU scheduler off (its last setting wins, as in XLA)."""
-  value = None
-  for token in flags.split():
-    name, _, v = token.partition("=")
-    if name == CPU_SCHEDULER_FLAG:
-      value = v.strip().lower() in ("false", "0")
-  return bool(value)
+  """Whether ``flags`` turns the CPU scheduler off."""
+  return _setting(flags) is False
 
 
 def _backend_started() -> bool:
@@ -52,7 +57,7 @@ def configure() -> bool:
   is off, and JAX had not started a backend or ``XLA_FLAGS`` already held the flag (set before
   the process started, as a user does in the shell)."""
   flags = os.environ.get("XLA_FLAGS", "")
-  given = CPU_SCHEDULER_FLAG in flags
+  given = _setting(flags) is not None
   started = _backend_started()
   os.environ["XLA_FLAGS"] = with_cpu_scheduler_off(flags)
   return scheduler_off(os.environ["XLA_FLAGS"]) and (given or not started)

@@ -15,12 +15,15 @@ def test_flag_added_to_other_flags_and_user_setting_kept():
   assert xla_flags.with_cpu_scheduler_off(" --xla_force_host_platform_device_count=2 ") == \
       f"--xla_force_host_platform_device_count=2 {FLAG}=false"
   assert xla_flags.with_cpu_scheduler_off(f"{FLAG}=true") == f"{FLAG}=true"  # the user decides
+  assert xla_flags.with_cpu_scheduler_off(FLAG) == FLAG
+  assert xla_flags.with_cpu_scheduler_off(f"{FLAG}_x=1") == f"{FLAG}_x=1 {FLAG}=false"  # another flag
 
 
 def test_scheduler_off_reads_the_last_setting():
   assert xla_flags.scheduler_off(f"{FLAG}=false")
   assert not xla_flags.scheduler_off("")
   assert not xla_flags.scheduler_off(f"{FLAG}=true")
+  assert not xla_flags.scheduler_off(FLAG)  # a bare boolean flag means true
   assert not xla_flags.scheduler_off(f"{FLAG}=false --xla_cpu_use_xnnpack=true {FLAG}=true")
   assert xla_flags.scheduler_off(f"{FLAG}=true {FLAG}=0")
 
