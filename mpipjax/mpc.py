@@ -222,7 +222,8 @@ def check_params(params: MPCParams, config: MPCConfig) -> None:
 
 def check_values(params: MPCParams) -> None:
   """ValueError naming the field for values out of range (concrete fields only; any shape, so a
-  batch of settings is checked element by element)."""
+  batch of settings is checked element by element, and the message names the index of each of
+  the first bad entries: for a batch of walkers, the leading index is the walker's)."""
   checks = [
       ("cost_weights", np.isfinite, "finite"),
       ("term_scales", lambda x: (x > 0) & np.isfinite(x), "finite and > 0"),
@@ -240,8 +241,12 @@ def check_values(params: MPCParams) -> None:
       v = np.asarray(v)
       bad = ~ok(v)
       if np.any(bad):
-        shown = v if v.ndim <= 1 and v.size <= 16 else v[bad].ravel()[:4]
-        raise ValueError(f"{name}: expected {what}, got {shown}")
+        if v.ndim == 0:
+          raise ValueError(f"{name}: expected {what}, got {v}")
+        where = [tuple(int(k) for k in i) for i in np.argwhere(bad)[:4]]
+        listed = ", ".join(f"{v[i]} at index {i[0] if len(i) == 1 else i}" for i in where)
+        more = f" ({int(bad.sum())} bad entries in all)" if bad.sum() > len(where) else ""
+        raise ValueError(f"{name}: expected {what}, got {listed}{more}")
 
 
 def control_weight_indices(model: IPModel, config: MPCConfig) -> np.ndarray:

@@ -124,7 +124,11 @@ def test_mpc_params_in_the_state_let_walkers_walk_different_cost_weights_in_one_
   with pytest.raises(ValueError, match=r"params.cost_weights: expected shape \(2, "):
     ctl.with_mpc_params(state, knee)
   bad = stacked(knee, muscle._replace(signal_horizon=jnp.asarray(1.5)))
-  with pytest.raises(ValueError, match=r"signal_horizon: expected in \(0, 1\]"):
+  with pytest.raises(ValueError, match=r"signal_horizon: expected in \(0, 1\] \(phase units\), "
+                     r"got 1.5 at index 1$"):  # walker 1's
+    ctl.with_mpc_params(state, bad)
+  bad = stacked(knee._replace(cost_weights=knee.cost_weights.at[2].set(jnp.nan)), muscle)
+  with pytest.raises(ValueError, match=r"cost_weights: expected finite, got nan at index \(0, 2\)$"):
     ctl.with_mpc_params(state, bad)
   ip = ctl.reactive_ip(model, fcfg)
   with pytest.raises(ValueError, match="state: expected the state of an mpip controller"):
