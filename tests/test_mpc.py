@@ -375,6 +375,10 @@ def test_bad_inputs_raise_before_jit():
     mpc.default_params(model, cfg, control_horizon=0.0)
   with pytest.raises(ValueError, match="learning_rate"):
     mpc.default_params(model, cfg, learning_rate=-1.0)
+  six = mpc.default_params(model, cfg)._replace(learning_rate=-jnp.arange(1.0, 7.0))
+  with pytest.raises(ValueError, match=r"learning_rate: expected > 0, got -1.0 at index 0, .*"
+                                       r"-4.0 at index 3 \(6 bad entries in all\)$"):
+    mpc.check_values(six)  # a batch of six settings: the first four bad ones are named
   with pytest.raises(ValueError, match="shrinkage"):
     mpc.default_params(model, cfg, shrinkage=2.0)
   with pytest.raises(ValueError, match="unknown MPC param"):
