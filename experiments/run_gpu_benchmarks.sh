@@ -8,10 +8,13 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh table LIMIT sim16k ORDER END", carry=[...])
 #                                                   # the table until LIMIT s, then 16384 walkers until END s
 #   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
+#   run(command="bash experiments/run_gpu_benchmarks.sh mpip4096", carry=[".whl"]) # ~5 min
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
 # filter: bench_enkf (1024/16384) and bench_mpc --quick;
 # table:  configs/table1_sim_large.toml with the MJX engine, resumable over calls;
+# mpip4096: bench_closed_loop's MJX MPIP-knee row at 4096 walkers alone (the row the loop mode's
+#         time limit cut twice; the IP's demonstrations are simulated on the host first);
 # tune:   bench_tune_walker (walker-tuning evaluations/s, MJX vs MuJoCo threads); optional $2:
 #         a time limit (s) for its first measurement only.
 # Logs and result files land in $OUT (copied back into experiments/results/ by hand).
@@ -129,5 +132,10 @@ loop)
     --mjx-walkers ${3:-1024} --duration 8 --chunk-seconds 2 --out "$OUT/bench_closed_loop_gpu.json" \
     2>&1 | quiet | tee "$OUT/bench_closed_loop.log"
   ;;
-*) echo "mode: sim, sim16k, filter, table, tune or loop, got $mode"; exit 2 ;;
+mpip4096)
+  timeout "${2:-540}" python3 experiments/bench_closed_loop.py --skip-cpu --threads 16 \
+    --mjx-walkers 4096 --mjx-controllers mpip_knee --duration 8 --chunk-seconds 2 \
+    --out "$OUT/bench_closed_loop_gpu_4096.json" 2>&1 | quiet | tee "$OUT/bench_closed_loop_4096.log"
+  ;;
+*) echo "mode: sim, sim16k, filter, table, tune, loop or mpip4096, got $mode"; exit 2 ;;
 esac
