@@ -38,20 +38,41 @@ def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   ap.add_argument("--demos", default="", help="demonstrations NPZ (default: synthetic strides)")
   ap.add_argument("--points", type=int, default=16, help="weight vectors on the front")
-  ap.add_argument("--test-strides", type=int, default=32,
-                  help="held-out strides the front is predicted on (each solved at every --at; "
-                       "the whole quarter of the CPU table's ~1600 strides did not compile in 24 GB)")
+  ap.add_argument(
+    "--test-strides",
+    type=int,
+    default=32,
+    help="held-out strides the front is predicted on (each solved at every --at; "
+    "the whole quarter of the CPU table's ~1600 strides did not compile in 24 GB)",
+  )
   ap.add_argument("--control-change", type=float, default=0.1)
   ap.add_argument("--horizon", type=float, default=0.3)
-  ap.add_argument("--at", type=float, nargs="+", default=[0.05, 0.15, 0.3, 0.45],
-                  help="stride fractions observed before each solve")
+  ap.add_argument(
+    "--at",
+    type=float,
+    nargs="+",
+    default=[0.05, 0.15, 0.3, 0.45],
+    help="stride fractions observed before each solve",
+  )
   ap.add_argument("--out", default="experiments/results/ablate_costs")
-  ap.add_argument("--closed-loop", type=int, default=0,
-                  help="also walk this many front points in closed loop (simulated amputee)")
-  ap.add_argument("--walkers", type=int, default=0,
-                  help="closed loop: walkers per point (default: the CPU table's eval.walkers)")
-  ap.add_argument("--duration", type=float, default=0.0,
-                  help="closed loop: seconds walked (default: the CPU table's eval.duration)")
+  ap.add_argument(
+    "--closed-loop",
+    type=int,
+    default=0,
+    help="also walk this many front points in closed loop (simulated amputee)",
+  )
+  ap.add_argument(
+    "--walkers",
+    type=int,
+    default=0,
+    help="closed loop: walkers per point (default: the CPU table's eval.walkers)",
+  )
+  ap.add_argument(
+    "--duration",
+    type=float,
+    default=0.0,
+    help="closed loop: seconds walked (default: the CPU table's eval.duration)",
+  )
   args = ap.parse_args(argv)
   for name in ("points", "test_strides"):
     if getattr(args, name) < 1:
@@ -68,10 +89,11 @@ def main(argv=None):
     knee, muscle, control = "knee_force", "muscle_force", "ankle_offset"
   n_test = max(2, len(demos) // 4)  # the last quarter is held out ...
   train = Demonstrations(demos.schema, demos.trajectories[:-n_test], demos.sample_rate)
-  test = demos.trajectories[-n_test:][:args.test_strides]  # ... and up to --test-strides solved
+  test = demos.trajectories[-n_test:][: args.test_strides]  # ... and up to --test-strides solved
   model = fit(train, FitConfig(basis=BasisConfig("vonmises", 10)))
-  cost_cfg = costs.CostConfig(knee_channels=(knee,), muscle_channels=(muscle,),
-                              prosthesis_ankle=None, control=(control,))
+  cost_cfg = costs.CostConfig(
+    knee_channels=(knee,), muscle_channels=(muscle,), prosthesis_ankle=None, control=(control,)
+  )
   mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=8, iterations=60)
   names = cost_cfg.term_names
   theta = np.linspace(0, np.pi / 2, args.points)
@@ -80,8 +102,7 @@ def main(argv=None):
   weights[:-1, names.index(costs.MUSCLE_FORCE_REDUCTION)] = np.sin(theta)
   weights[-1, names.index(costs.KNEE_FORCE_INCREASE)] = 1.0  # the paper's "MPIP increase"
   weights[:, names.index(costs.CONTROL_CHANGE)] = args.control_change
-  base = mpc.default_params(model, mcfg, signal_horizon=args.horizon,
-                            control_horizon=args.horizon)
+  base = mpc.default_params(model, mcfg, signal_horizon=args.horizon, control_horizon=args.horizon)
   fparams = enkf.default_params(model)
   observed = np.array([g == "observed" for g in model.layout.groups])
 
@@ -95,8 +116,10 @@ def main(argv=None):
       st, _ = enkf.filter(model, fparams, s0, jnp.asarray(obs, jnp.float32), None, method="sqrt")
       states.append(st)
   states = jax.tree.map(lambda *x: jnp.stack(x), *states)
-  k_term, m_term = names.index(costs.KNEE_FORCE_REDUCTION), names.index(
-      costs.MUSCLE_FORCE_REDUCTION)
+  k_term, m_term = (
+    names.index(costs.KNEE_FORCE_REDUCTION),
+    names.index(costs.MUSCLE_FORCE_REDUCTION),
+  )
 
   def one(w, state):
     p = base._replace(cost_weights=jnp.asarray(w, base.cost_weights.dtype))
@@ -109,12 +132,16 @@ def main(argv=None):
   knee_rel, muscle_rel = (np.asarray(x) for x in batch(jnp.asarray(weights), states))
   rows = []
   for i, w in enumerate(weights):
-    rows.append({**{f"w_{n}": float(w[j]) for j, n in enumerate(names)},
-                 "predicted_knee_rel": float(knee_rel[i].mean()),
-                 "predicted_knee_rel_sd": float(knee_rel[i].std()),
-                 "predicted_muscle_rel": float(muscle_rel[i].mean()),
-                 "predicted_muscle_rel_sd": float(muscle_rel[i].std()),
-                 "n_states": int(knee_rel.shape[1])})
+    rows.append(
+      {
+        **{f"w_{n}": float(w[j]) for j, n in enumerate(names)},
+        "predicted_knee_rel": float(knee_rel[i].mean()),
+        "predicted_knee_rel_sd": float(knee_rel[i].std()),
+        "predicted_muscle_rel": float(muscle_rel[i].mean()),
+        "predicted_muscle_rel_sd": float(muscle_rel[i].std()),
+        "n_states": int(knee_rel.shape[1]),
+      }
+    )
   path = os.path.join(args.out, "ablation.csv")
   with open(path, "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -123,18 +150,30 @@ def main(argv=None):
   print("predicted load under the MPC solution / under the IP mean control (∫F² over the horizon)")
   print(" w_knee  w_muscle  w_increase | knee    muscle")
   for r in rows:
-    print(f" {r['w_knee_force_reduction']:6.2f}  {r['w_muscle_force_reduction']:8.2f}  "
-          f"{r['w_knee_force_increase']:10.2f} | {r['predicted_knee_rel']:.3f}  "
-          f"{r['predicted_muscle_rel']:.3f}")
+    print(
+      f" {r['w_knee_force_reduction']:6.2f}  {r['w_muscle_force_reduction']:8.2f}  "
+      f"{r['w_knee_force_increase']:10.2f} | {r['predicted_knee_rel']:.3f}  "
+      f"{r['predicted_muscle_rel']:.3f}"
+    )
   try:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(figsize=(4.5, 4))
-    ax.plot([r["predicted_knee_rel"] for r in rows[:-1]],
-            [r["predicted_muscle_rel"] for r in rows[:-1]], "o-", label="knee/muscle weights")
-    ax.plot([rows[-1]["predicted_knee_rel"]], [rows[-1]["predicted_muscle_rel"]], "s",
-            label="knee increase")
+    ax.plot(
+      [r["predicted_knee_rel"] for r in rows[:-1]],
+      [r["predicted_muscle_rel"] for r in rows[:-1]],
+      "o-",
+      label="knee/muscle weights",
+    )
+    ax.plot(
+      [rows[-1]["predicted_knee_rel"]],
+      [rows[-1]["predicted_muscle_rel"]],
+      "s",
+      label="knee increase",
+    )
     ax.axvline(1, color="0.7", lw=0.8)
     ax.axhline(1, color="0.7", lw=0.8)
     ax.set_xlabel("predicted knee load / IP mean control")
@@ -146,28 +185,45 @@ def main(argv=None):
     print("plot skipped:", e, file=sys.stderr)
 
   if args.closed_loop and args.demos:
-    from mpipjax import closed_loop, controllers
-    from mpipjax import table1
+    from mpipjax import closed_loop, controllers, table1
+
     cfg = table1.load_config("configs/table1_sim.toml")
     n_w = args.walkers or cfg.eval.walkers
     cl_cfg = closed_loop.ClosedLoopConfig(
-        walker=cfg.walker, walkers=n_w, duration=args.duration or cfg.eval.duration,
-        prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads)
+      walker=cfg.walker,
+      walkers=n_w,
+      duration=args.duration or cfg.eval.duration,
+      prosthesis_every=cfg.eval.prosthesis_every,
+      seed=cfg.eval.seed,
+      threads=cfg.threads,
+    )
     walkers = closed_loop.make_walkers(cl_cfg)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
     # Every front point walks the same starts with the same filter draws, all in one run of one
     # program: the cost weights are per-walker state (walker i + j W walks point j as walker i).
     points = np.linspace(0, args.points - 1, args.closed_loop).round().astype(int)
-    per_walker = jax.tree.map(lambda x: jnp.repeat(jnp.asarray(x)[None], n_w * len(points), 0),
-                              base)
-    per_walker = per_walker._replace(cost_weights=jnp.asarray(
-        np.repeat(weights[points], n_w, 0), base.cost_weights.dtype))
-    ctrl = controllers.mpip(model, mcfg, base, enkf.FilterConfig(update="sqrt"),
-                            table1.filter_params(model, cfg),
-                            controllers.ControllerConfig(control_rate=rate))
-    r = closed_loop.run(f"{len(points)} front points", ctrl,
-                        closed_loop.tile_walkers(walkers, len(points)), cl_cfg, model=model,
-                        mpc_params=per_walker)
+    per_walker = jax.tree.map(
+      lambda x: jnp.repeat(jnp.asarray(x)[None], n_w * len(points), 0), base
+    )
+    per_walker = per_walker._replace(
+      cost_weights=jnp.asarray(np.repeat(weights[points], n_w, 0), base.cost_weights.dtype)
+    )
+    ctrl = controllers.mpip(
+      model,
+      mcfg,
+      base,
+      enkf.FilterConfig(update="sqrt"),
+      table1.filter_params(model, cfg),
+      controllers.ControllerConfig(control_rate=rate),
+    )
+    r = closed_loop.run(
+      f"{len(points)} front points",
+      ctrl,
+      closed_loop.tile_walkers(walkers, len(points)),
+      cl_cfg,
+      model=model,
+      mpc_params=per_walker,
+    )
     m, nm, vals = table1.run_metrics(r)
     kn = table1.stride_integral(vals, nm, knee, r.strides, r.dt)
     valid, muscle_imp = np.asarray(m.valid), np.asarray(m.muscle_impulse_r)
@@ -175,10 +231,18 @@ def main(argv=None):
     for j, i in enumerate(points):
       rows = slice(j * n_w, (j + 1) * n_w)
       ok = valid[rows]
-      out.append((float(theta[i]), float(kn[rows][ok].mean()),
-                  float(muscle_imp[rows][ok].mean()), int(ok.sum())))
-      print(f"closed loop theta={theta[i]:.2f}: knee impulse {out[-1][1]:.0f} N·s, muscle "
-            f"impulse {out[-1][2]:.0f} N·s over {out[-1][3]} strides")
+      out.append(
+        (
+          float(theta[i]),
+          float(kn[rows][ok].mean()),
+          float(muscle_imp[rows][ok].mean()),
+          int(ok.sum()),
+        )
+      )
+      print(
+        f"closed loop theta={theta[i]:.2f}: knee impulse {out[-1][1]:.0f} N·s, muscle "
+        f"impulse {out[-1][2]:.0f} N·s over {out[-1][3]} strides"
+      )
     with open(os.path.join(args.out, "closed_loop.csv"), "w") as f:
       f.write("theta,knee_impulse,muscle_impulse,strides\n")
       f.writelines(",".join(map(str, o)) + "\n" for o in out)

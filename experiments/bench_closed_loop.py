@@ -31,9 +31,12 @@ from mpipjax.data import Demonstrations
 
 def main(argv=None):
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-  ap.add_argument("--demos", default="experiments/results/table1_sim/demos.npz",
-                  help="training strides for the IP; simulated as configs/table1_sim.toml's "
-                       "[demos] (and written there) when the file is missing")
+  ap.add_argument(
+    "--demos",
+    default="experiments/results/table1_sim/demos.npz",
+    help="training strides for the IP; simulated as configs/table1_sim.toml's "
+    "[demos] (and written there) when the file is missing",
+  )
   ap.add_argument("--walkers", type=int, default=8)
   ap.add_argument("--threads", type=int, default=None)
   ap.add_argument("--duration", type=float, default=10.0)
@@ -43,52 +46,95 @@ def main(argv=None):
   ap.add_argument("--skip-cpu", action="store_true", help="only the MJX rows")
   ap.add_argument("--out", default=None)
   args = ap.parse_args(argv)
-  cfg = table1.load_config("configs/table1_sim.toml" if os.path.exists("configs/table1_sim.toml")
-                           else None)
+  cfg = table1.load_config(
+    "configs/table1_sim.toml" if os.path.exists("configs/table1_sim.toml") else None
+  )
   if os.path.exists(args.demos):
     raw = Demonstrations.load_npz(args.demos)
   else:  # e.g. a fresh GPU machine: the demonstrations are generated, not carried
     from mpipjax.sim import demos as demos_lib
-    print(f"{args.demos} missing: simulating {cfg.demos.walkers} walkers x "
-          f"{cfg.demos.duration:g} s of training strides", flush=True)
+
+    print(
+      f"{args.demos} missing: simulating {cfg.demos.walkers} walkers x "
+      f"{cfg.demos.duration:g} s of training strides",
+      flush=True,
+    )
     os.makedirs(os.path.dirname(os.path.abspath(args.demos)), exist_ok=True)
-    raw = demos_lib.simulate(demos_lib.SimulateConfig(
-        params=cfg.walker, walkers=cfg.demos.walkers, duration=cfg.demos.duration,
-        quasi_passive=cfg.demos.quasi_passive, random_offset=cfg.demos.random_offset,
-        random_knots=cfg.demos.random_knots, seed=cfg.demos.seed, threads=args.threads,
-        out=args.demos))
+    raw = demos_lib.simulate(
+      demos_lib.SimulateConfig(
+        params=cfg.walker,
+        walkers=cfg.demos.walkers,
+        duration=cfg.demos.duration,
+        quasi_passive=cfg.demos.quasi_passive,
+        random_offset=cfg.demos.random_offset,
+        random_knots=cfg.demos.random_knots,
+        seed=cfg.demos.seed,
+        threads=args.threads,
+        out=args.demos,
+      )
+    )
   demos = table1.ip_demonstrations(raw, cfg.ip.channels)
-  from mpipjax.primitives import FitConfig, fit
   from mpipjax.basis import BasisConfig
+  from mpipjax.primitives import FitConfig, fit
+
   model = fit(demos, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis)))
   rows = {}
-  cpu_rows = () if args.skip_cpu else (("one walker, 1 MuJoCo thread", 1, 1),
-                                       (f"{args.walkers} walkers, batched", args.walkers,
-                                        args.threads))
+  cpu_rows = (
+    ()
+    if args.skip_cpu
+    else (
+      ("one walker, 1 MuJoCo thread", 1, 1),
+      (f"{args.walkers} walkers, batched", args.walkers, args.threads),
+    )
+  )
   for label, n, threads in cpu_rows:
-    cl = closed_loop.ClosedLoopConfig(walkers=n, duration=args.duration, threads=threads,
-                                      prosthesis_every=cfg.eval.prosthesis_every, seed=1)
+    cl = closed_loop.ClosedLoopConfig(
+      walkers=n,
+      duration=args.duration,
+      threads=threads,
+      prosthesis_every=cfg.eval.prosthesis_every,
+      seed=1,
+    )
     walkers = closed_loop.make_walkers(cl)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-    ctrl = table1.build_controllers(model, cfg, rate, walkers.tm.sensors.total_weight,
-                                    names=["mpip_knee"])["mpip_knee"]
-    closed_loop.run("warm-up", ctrl, walkers, closed_loop.ClosedLoopConfig(
-        walkers=n, duration=0.5, threads=threads, prosthesis_every=cfg.eval.prosthesis_every),
-                    model=model, progress=False)
+    ctrl = table1.build_controllers(
+      model, cfg, rate, walkers.tm.sensors.total_weight, names=["mpip_knee"]
+    )["mpip_knee"]
+    closed_loop.run(
+      "warm-up",
+      ctrl,
+      walkers,
+      closed_loop.ClosedLoopConfig(
+        walkers=n, duration=0.5, threads=threads, prosthesis_every=cfg.eval.prosthesis_every
+      ),
+      model=model,
+      progress=False,
+    )
     r = closed_loop.run(label, ctrl, walkers, cl, model=model, progress=False)
     strides = int(np.asarray(r.strides.valid).sum())
-    rows[label] = dict(walkers=n, threads=threads, strides=strides, wall_s=r.wall_s,
-                       strides_per_s=strides / r.wall_s,
-                       sim_seconds_per_s=n * args.duration / r.wall_s)
+    rows[label] = dict(
+      walkers=n,
+      threads=threads,
+      strides=strides,
+      wall_s=r.wall_s,
+      strides_per_s=strides / r.wall_s,
+      sim_seconds_per_s=n * args.duration / r.wall_s,
+    )
     _report(rows, args, rate)
   for n in args.mjx_walkers:
-    cl = closed_loop.ClosedLoopConfig(walkers=n, duration=args.duration, engine="mjx",
-                                      chunk_seconds=args.chunk_seconds,
-                                      prosthesis_every=cfg.eval.prosthesis_every, seed=1)
+    cl = closed_loop.ClosedLoopConfig(
+      walkers=n,
+      duration=args.duration,
+      engine="mjx",
+      chunk_seconds=args.chunk_seconds,
+      prosthesis_every=cfg.eval.prosthesis_every,
+      seed=1,
+    )
     walkers = closed_loop.make_walkers(cl)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-    built = table1.build_controllers(model, cfg, rate, walkers.tm.sensors.total_weight,
-                                     names=args.mjx_controllers)
+    built = table1.build_controllers(
+      model, cfg, rate, walkers.tm.sensors.total_weight, names=args.mjx_controllers
+    )
     for name in args.mjx_controllers:
       r = closed_loop.run(name, built[name], walkers, cl, model=model, progress=True)
       strides = int(np.asarray(r.strides.valid).sum())
@@ -96,11 +142,19 @@ def main(argv=None):
       sim_s = n * args.chunk_seconds * (len(r.chunk_s) - 1)
       per_sim_s = strides / (n * args.duration)  # counted strides per walker-second
       rows[f"MJX {n} walkers, {name}"] = dict(
-          walkers=n, engine="mjx", controller=name, strides=strides, wall_s=r.wall_s,
-          compile_and_first_chunk_s=float(r.chunk_s[0]), steady_s=steady,
-          sim_seconds_per_s=sim_s / steady, strides_per_s=per_sim_s * sim_s / steady,
-          physics_steps_per_s=sim_s / steady / 0.002, falls=int(np.sum(r.fell)),
-          seconds_for_10k_strides=10_000 / (per_sim_s * sim_s / steady) if strides else None)
+        walkers=n,
+        engine="mjx",
+        controller=name,
+        strides=strides,
+        wall_s=r.wall_s,
+        compile_and_first_chunk_s=float(r.chunk_s[0]),
+        steady_s=steady,
+        sim_seconds_per_s=sim_s / steady,
+        strides_per_s=per_sim_s * sim_s / steady,
+        physics_steps_per_s=sim_s / steady / 0.002,
+        falls=int(np.sum(r.fell)),
+        seconds_for_10k_strides=10_000 / (per_sim_s * sim_s / steady) if strides else None,
+      )
       _report(rows, args, rate)
 
 
@@ -108,18 +162,37 @@ def _report(rows, args, rate):
   """Prints the rows measured so far and (re)writes the result file, so a run cut short by a
   time limit still leaves what it measured."""
   base = rows.get("one walker, 1 MuJoCo thread", {}).get("strides_per_s", float("nan"))
-  print(f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}); MPIP knee "
-        f"controller at {rate:.0f} Hz, {args.duration:.0f} s per walker")
+  print(
+    f"backend {jax.default_backend()} ({jax.devices()[0].device_kind}); MPIP knee "
+    f"controller at {rate:.0f} Hz, {args.duration:.0f} s per walker"
+  )
   for label, r in rows.items():
-    print(f"  {label:30s}: {r['strides_per_s']:6.2f} strides/s ({r['strides']} strides in "
-          f"{r['wall_s']:.1f} s; {r['sim_seconds_per_s']:.2f} sim-s/s) "
-          + (f"{r['strides_per_s'] / base:5.1f}x vs 1 walker/1 thread" if base > 0 else
-             "(no baseline stride counted: run longer)"), flush=True)
-  out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                 f"bench_closed_loop_{jax.default_backend()}.json")
+    print(
+      f"  {label:30s}: {r['strides_per_s']:6.2f} strides/s ({r['strides']} strides in "
+      f"{r['wall_s']:.1f} s; {r['sim_seconds_per_s']:.2f} sim-s/s) "
+      + (
+        f"{r['strides_per_s'] / base:5.1f}x vs 1 walker/1 thread"
+        if base > 0
+        else "(no baseline stride counted: run longer)"
+      ),
+      flush=True,
+    )
+  out = args.out or os.path.join(
+    os.path.dirname(os.path.abspath(__file__)),
+    "results",
+    f"bench_closed_loop_{jax.default_backend()}.json",
+  )
   with open(out, "w") as f:
-    json.dump(dict(backend=jax.default_backend(), device=jax.devices()[0].device_kind,
-                   cpu_count=os.cpu_count(), rows=rows), f, indent=1)
+    json.dump(
+      dict(
+        backend=jax.default_backend(),
+        device=jax.devices()[0].device_kind,
+        cpu_count=os.cpu_count(),
+        rows=rows,
+      ),
+      f,
+      indent=1,
+    )
   print("wrote", out, flush=True)
 
 

@@ -32,10 +32,13 @@ def make_model():
   base = synthetic.cyclic_demos(E, seed=0)
   schema = Schema(base.schema.channels + (Channel("knee_force_l", "latent", "N"),))
   rng = np.random.default_rng(1)
-  trajs = tuple(np.concatenate([t, t[:, 4:5] * 0.8 + rng.normal(0, 5, (len(t), 1))], 1)
-                for t in base.trajectories)
-  return fit(Demonstrations(schema, trajs, base.sample_rate),
-             FitConfig(basis=BasisConfig("gaussian", NB)))
+  trajs = tuple(
+    np.concatenate([t, t[:, 4:5] * 0.8 + rng.normal(0, 5, (len(t), 1))], 1)
+    for t in base.trajectories
+  )
+  return fit(
+    Demonstrations(schema, trajs, base.sample_rate), FitConfig(basis=BasisConfig("gaussian", NB))
+  )
 
 
 class NumpyEnBIP:
@@ -46,8 +49,9 @@ class NumpyEnBIP:
     self.width = float(model.basis.width)
     self.r = np.diag(np.asarray(model.observation_noise, np.float64))
     w = np.asarray(model.demo_weights, np.float64)
-    self.x = np.concatenate([np.zeros((E, 1)), np.full((E, 1), float(model.phase_velocity_mean)),
-                             w], axis=1)
+    self.x = np.concatenate(
+      [np.zeros((E, 1)), np.full((E, 1), float(model.phase_velocity_mean)), w], axis=1
+    )
     self.rng = rng
     self.q = 1e-10
 
@@ -56,7 +60,7 @@ class NumpyEnBIP:
 
   def h(self, x):
     f = self.basis(x[0])
-    return np.array([f @ x[2 + d * NB: 2 + (d + 1) * NB] for d in range(D)])
+    return np.array([f @ x[2 + d * NB : 2 + (d + 1) * NB] for d in range(D)])
 
   def step(self, y):
     for j in range(E):  # predict each member
@@ -101,8 +105,16 @@ def main():
   mask = np.isfinite(obs)
   backend = jax.default_backend()
   device = str(jax.devices()[0].device_kind)
-  results = dict(backend=backend, device=device, E=E, D=D, n_basis=NB, steps=args.steps,
-                 cpu=platform.processor() or platform.machine(), jax=jax.__version__)
+  results = dict(
+    backend=backend,
+    device=device,
+    E=E,
+    D=D,
+    n_basis=NB,
+    steps=args.steps,
+    cpu=platform.processor() or platform.machine(),
+    jax=jax.__version__,
+  )
 
   # (a) NumPy, loop over members.
   ref = NumpyEnBIP(model, np.random.default_rng(0))
@@ -137,8 +149,7 @@ def main():
   for b in args.batch:
     r = results[f"batch{b}_steps_per_s"]
     print(f"(c) vmapped batch of {b:<6d} : {r:12.0f} filter steps/s {r / numpy_rate:6.1f}x")
-  out = args.out or os.path.join(os.path.dirname(__file__), "results",
-                                 f"bench_enkf_{backend}.json")
+  out = args.out or os.path.join(os.path.dirname(__file__), "results", f"bench_enkf_{backend}.json")
   os.makedirs(os.path.dirname(out), exist_ok=True)
   with open(out, "w") as f:
     json.dump(results, f, indent=1)

@@ -46,10 +46,9 @@ from mpipjax.primitives import FitConfig, fit
 
 OBSERVED = [0, 1, 2, 3]
 COSTS = (
-    {costs.KNEE_FORCE_REDUCTION: 1.0, costs.CONTROL_CHANGE: 0.1},
-    {costs.MUSCLE_FORCE_REDUCTION: 1.0, costs.CONTROL_CHANGE: 0.1},
-    {costs.KNEE_FORCE_REDUCTION: 1.0, costs.MUSCLE_FORCE_REDUCTION: 0.5,
-     costs.CONTROL_CHANGE: 1.0},
+  {costs.KNEE_FORCE_REDUCTION: 1.0, costs.CONTROL_CHANGE: 0.1},
+  {costs.MUSCLE_FORCE_REDUCTION: 1.0, costs.CONTROL_CHANGE: 0.1},
+  {costs.KNEE_FORCE_REDUCTION: 1.0, costs.MUSCLE_FORCE_REDUCTION: 0.5, costs.CONTROL_CHANGE: 1.0},
 )
 
 
@@ -67,6 +66,7 @@ def mpc_problems(model, n: int, cfg: mpc.MPCConfig):
     def body(s, inp):
       s, _ = enkf.step(model, fparams, s, inp[0], inp[1], jax.random.PRNGKey(0), method="sqrt")
       return s, s.ensemble
+
     return jax.lax.scan(body, state0, (obs, mask))[1]
 
   ens = []
@@ -77,17 +77,25 @@ def mpc_problems(model, n: int, cfg: mpc.MPCConfig):
     ens.append(np.asarray(ensembles(jnp.asarray(obs), jnp.asarray(mask))))
   ens = np.concatenate(ens)[:n]
   params = mpc.default_params(model, cfg)
-  weights = np.stack([np.asarray(costs.weight_vector(cfg.cost, COSTS[i % len(COSTS)]))
-                      for i in range(n)])
+  weights = np.stack(
+    [np.asarray(costs.weight_vector(cfg.cost, COSTS[i % len(COSTS)])) for i in range(n)]
+  )
 
   @jax.jit
   def build(e, w):
-    prob = mpc.prepare(model, enkf.FilterState(e, state0.prior_weights), cfg,
-                       params._replace(cost_weights=w))
+    prob = mpc.prepare(
+      model, enkf.FilterState(e, state0.prior_weights), cfg, params._replace(cost_weights=w)
+    )
     coef = w / params.term_scales
     t = prob.terms
-    return (jnp.einsum("l,luv->uv", coef, t.hessian), coef @ t.linear, coef @ t.constant,
-            prob.lower, prob.upper, prob.starts)
+    return (
+      jnp.einsum("l,luv->uv", coef, t.hessian),
+      coef @ t.linear,
+      coef @ t.constant,
+      prob.lower,
+      prob.upper,
+      prob.starts,
+    )
 
   out = jax.vmap(build)(jnp.asarray(ens), jnp.asarray(weights))
   return [np.asarray(x, np.float64) for x in out]
@@ -131,8 +139,14 @@ def exact(h, g, c, lo, hi):
   hf = hf + 1e-12 * max(np.trace(hf) / max(free.sum(), 1), 1e-300) * np.eye(free.sum())
   gf = g[free] + h[np.ix_(free, fixed)] @ v[fixed]
   chol = np.linalg.cholesky(hf)
-  res = lsq_linear(chol.T, -np.linalg.solve(chol, gf), bounds=(lo[free], hi[free]),
-                   method="bvls", tol=1e-15, lsq_solver="exact")
+  res = lsq_linear(
+    chol.T,
+    -np.linalg.solve(chol, gf),
+    bounds=(lo[free], hi[free]),
+    method="bvls",
+    tol=1e-15,
+    lsq_solver="exact",
+  )
   v[free] = res.x
   return v
 
@@ -141,8 +155,14 @@ def slsqp(h, g, c, lo, hi, x0, analytic: bool):
   fun = lambda v: cost(h, g, c, v)
   jac = (lambda v: 2 * (h @ v + g)) if analytic else None
   t0 = time.perf_counter()
-  res = minimize(fun, np.clip(x0, lo, hi), jac=jac, method="SLSQP",
-                 bounds=list(zip(lo, hi)), options=dict(maxiter=200, ftol=1e-10))
+  res = minimize(
+    fun,
+    np.clip(x0, lo, hi),
+    jac=jac,
+    method="SLSQP",
+    bounds=list(zip(lo, hi)),
+    options=dict(maxiter=200, ftol=1e-10),
+  )
   return res.x, time.perf_counter() - t0
 
 
@@ -155,9 +175,12 @@ def gaps(h, g, c, v, v_star):
 
 def summarize(gap):
   rel, diff = gap
-  return dict(gap_median=float(np.median(rel)), gap_max=float(np.max(rel)),
-              gap_abs_max=float(np.max(diff)),
-              **{"frac_gap_le_1e-4": float(np.mean(rel <= 1e-4))})
+  return dict(
+    gap_median=float(np.median(rel)),
+    gap_max=float(np.max(rel)),
+    gap_abs_max=float(np.max(diff)),
+    **{"frac_gap_le_1e-4": float(np.mean(rel <= 1e-4))},
+  )
 
 
 def bench_family(name, probs, args, cfg, params):
@@ -166,8 +189,11 @@ def bench_family(name, probs, args, cfg, params):
   print(f"\n[{name}] {n} problems, U = {h.shape[1]}; exact optimum by BVLS ...", flush=True)
   v_star = np.stack([exact(h[i], g[i], c[i], lo[i], hi[i]) for i in range(n)])
   at_bound = (np.isclose(v_star, lo, atol=1e-9) | np.isclose(v_star, hi, atol=1e-9)).sum(1)
-  out = dict(n_problems=n, active_bounds_mean=float(at_bound.mean()),
-             frac_interior=float(np.mean(at_bound == 0)))
+  out = dict(
+    n_problems=n,
+    active_bounds_mean=float(at_bound.mean()),
+    frac_interior=float(np.mean(at_bound == 0)),
+  )
 
   n_sl = min(args.slsqp, n)
   for analytic in (True, False):
@@ -178,12 +204,19 @@ def bench_family(name, probs, args, cfg, params):
       vs.append(v)
       ts.append(t)
     rel = gaps(h[:n_sl], g[:n_sl], c[:n_sl], np.stack(vs), v_star[:n_sl])
-    out[key] = dict(n=n_sl, time_per_solve_s=float(np.mean(ts)),
-                    time_median_s=float(np.median(ts)), **summarize(rel))
+    out[key] = dict(
+      n=n_sl,
+      time_per_solve_s=float(np.mean(ts)),
+      time_median_s=float(np.median(ts)),
+      **summarize(rel),
+    )
 
   dtype = np.dtype(jnp.asarray(0.0).dtype)
-  solve = jax.jit(lambda h, g, c, lo, hi, s, k: mpc.solve_problem(
-      mpc.quadratic_problem(h, g, c, lo, hi, s), cfg, params, k).control_weights)
+  solve = jax.jit(
+    lambda h, g, c, lo, hi, s, k: (
+      mpc.solve_problem(mpc.quadratic_problem(h, g, c, lo, hi, s), cfg, params, k).control_weights
+    )
+  )
   host = [x.astype(dtype) for x in (h, g, c, lo, hi, starts)]
   keys = jax.random.split(jax.random.PRNGKey(0), n)
   n_single = min(args.single, n)
@@ -197,19 +230,35 @@ def bench_family(name, probs, args, cfg, params):
     ts.append(time.perf_counter() - t0)
     vs.append(np.asarray(v, np.float64))
   rel = gaps(h[:n_single], g[:n_single], c[:n_single], np.stack(vs), v_star[:n_single])
-  out["ours_single"] = dict(n=n_single, K=cfg.n_candidates, iterations=cfg.iterations,
-                            time_per_solve_s=float(np.mean(ts)),
-                            time_median_s=float(np.median(ts)), **summarize(rel))
+  out["ours_single"] = dict(
+    n=n_single,
+    K=cfg.n_candidates,
+    iterations=cfg.iterations,
+    time_per_solve_s=float(np.mean(ts)),
+    time_median_s=float(np.median(ts)),
+    **summarize(rel),
+  )
 
   batch = min(args.batch, n)
   inp = jax.device_put([x[:batch] for x in host] + [keys[:batch]])
   # K = 32 as in the controller; K = 1 (from the posterior mean only) shows the cost of one
   # candidate: for the convex costs here every candidate converges to the same optimum.
-  for name, k_cfg in (("ours_vmapped", cfg), ("ours_vmapped_k1",
-                                              dataclasses.replace(cfg, n_candidates=1))):
-    batched = jax.jit(jax.vmap(lambda h, g, c, lo, hi, s, k: mpc.solve_problem(
-        mpc.quadratic_problem(h, g, c, lo, hi, s[:1] if k_cfg.n_candidates == 1 else s),
-        k_cfg, params, k).control_weights))
+  for name, k_cfg in (
+    ("ours_vmapped", cfg),
+    ("ours_vmapped_k1", dataclasses.replace(cfg, n_candidates=1)),
+  ):
+    batched = jax.jit(
+      jax.vmap(
+        lambda h, g, c, lo, hi, s, k: (
+          mpc.solve_problem(
+            mpc.quadratic_problem(h, g, c, lo, hi, s[:1] if k_cfg.n_candidates == 1 else s),
+            k_cfg,
+            params,
+            k,
+          ).control_weights
+        )
+      )
+    )
     t0 = time.perf_counter()
     jax.block_until_ready(batched(*inp))
     compile_s = time.perf_counter() - t0
@@ -219,14 +268,21 @@ def bench_family(name, probs, args, cfg, params):
       v = jax.block_until_ready(batched(*inp))
       best = min(best, time.perf_counter() - t0)
     rel = gaps(h[:batch], g[:batch], c[:batch], np.asarray(v, np.float64), v_star[:batch])
-    out[name] = dict(n=batch, K=k_cfg.n_candidates, iterations=cfg.iterations,
-                     batch_time_s=best, time_per_solve_s=best / batch, compile_s=compile_s,
-                     **summarize(rel))
+    out[name] = dict(
+      n=batch,
+      K=k_cfg.n_candidates,
+      iterations=cfg.iterations,
+      batch_time_s=best,
+      time_per_solve_s=best / batch,
+      compile_s=compile_s,
+      **summarize(rel),
+    )
   sl = out["slsqp_analytic_grad"]["time_per_solve_s"]
   out["speedup_single_vs_slsqp"] = sl / out["ours_single"]["time_per_solve_s"]
   out["speedup_vmapped_vs_slsqp"] = sl / out["ours_vmapped"]["time_per_solve_s"]
-  out["speedup_vmapped_vs_slsqp_fd"] = (out["slsqp_fd_grad"]["time_per_solve_s"] /
-                                       out["ours_vmapped"]["time_per_solve_s"])
+  out["speedup_vmapped_vs_slsqp_fd"] = (
+    out["slsqp_fd_grad"]["time_per_solve_s"] / out["ours_vmapped"]["time_per_solve_s"]
+  )
   out["speedup_vmapped_k1_vs_slsqp"] = sl / out["ours_vmapped_k1"]["time_per_solve_s"]
   return out
 
@@ -238,8 +294,10 @@ def bench_tick(model, ticks: int):
   mask[:, OBSERVED] = True
   obs = np.where(mask, obs, np.nan)
   out = {}
-  for name, ctrl in (("reactive_ip", controllers.reactive_ip(model)),
-                     ("mpip", controllers.mpip(model))):
+  for name, ctrl in (
+    ("reactive_ip", controllers.reactive_ip(model)),
+    ("mpip", controllers.mpip(model)),
+  ):
     step = jax.jit(ctrl.step)
     state = ctrl.init(jax.random.PRNGKey(0))
     o, m = jnp.asarray(obs), jnp.asarray(mask)
@@ -254,9 +312,14 @@ def bench_tick(model, ticks: int):
     t0 = time.perf_counter()
     jax.block_until_ready(run(jax.random.PRNGKey(0), o[:ticks], m[:ticks]))
     scan_s = (time.perf_counter() - t0) / ticks
-    out[name] = dict(ticks=ticks, time_per_tick_s=float(np.mean(ts)),
-                     time_median_s=float(np.median(ts)), time_p99_s=float(np.quantile(ts, 0.99)),
-                     rate_hz=1.0 / float(np.mean(ts)), scan_time_per_tick_s=scan_s)
+    out[name] = dict(
+      ticks=ticks,
+      time_per_tick_s=float(np.mean(ts)),
+      time_median_s=float(np.median(ts)),
+      time_p99_s=float(np.quantile(ts, 0.99)),
+      rate_hz=1.0 / float(np.mean(ts)),
+      scan_time_per_tick_s=scan_s,
+    )
   out["mpip"]["ratio_vs_paper_15hz"] = out["mpip"]["rate_hz"] / 15.0
   return out
 
@@ -275,20 +338,32 @@ def main():
     args.problems, args.batch, args.slsqp, args.single, args.ticks = 256, 256, 64, 64, 60
 
   load = os.getloadavg()
-  print(f"backend {jax.default_backend()}, {os.cpu_count()} CPU cores visible, load average "
-        f"{load[0]:.1f} (shared machine: timings include contention)", flush=True)
+  print(
+    f"backend {jax.default_backend()}, {os.cpu_count()} CPU cores visible, load average "
+    f"{load[0]:.1f} (shared machine: timings include contention)",
+    flush=True,
+  )
   t_start = time.perf_counter()
   model = make_model()
   cfg = mpc.MPCConfig()
   params = mpc.qp_params()
   results = dict(
-      backend=jax.default_backend(), device=str(jax.devices()[0].device_kind),
-      cpu=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
-      load_average_start=load, jax=jax.__version__, dtype=str(jnp.asarray(0.0).dtype),
-      quick=args.quick, solver=dict(K=cfg.n_candidates, iterations=cfg.iterations,
-                                    optimizer=cfg.optimizer,
-                                    learning_rate=float(params.learning_rate),
-                                    final_learning_rate=float(params.final_learning_rate)))
+    backend=jax.default_backend(),
+    device=str(jax.devices()[0].device_kind),
+    cpu=platform.processor() or platform.machine(),
+    cpu_count=os.cpu_count(),
+    load_average_start=load,
+    jax=jax.__version__,
+    dtype=str(jnp.asarray(0.0).dtype),
+    quick=args.quick,
+    solver=dict(
+      K=cfg.n_candidates,
+      iterations=cfg.iterations,
+      optimizer=cfg.optimizer,
+      learning_rate=float(params.learning_rate),
+      final_learning_rate=float(params.final_learning_rate),
+    ),
+  )
   results["mpc"] = bench_family("mpc", mpc_problems(model, args.problems, cfg), args, cfg, params)
   results["random"] = bench_family("random", random_problems(args.problems), args, cfg, params)
   print("\n[tick] full control ticks ...", flush=True)
@@ -297,41 +372,61 @@ def main():
   results["wall_s"] = time.perf_counter() - t_start
 
   rows = []
-  print(f"\nshared CPU ({os.cpu_count()} cores, load {load[0]:.1f} -> "
-        f"{results['load_average_end'][0]:.1f}: other jobs ran alongside); dtype "
-        f"{results['dtype']}; times are means per solve (x = speed-up over SLSQP with the "
-        f"analytic gradient); cost gap (J - J*) / |J*| to the exact optimum")
+  print(
+    f"\nshared CPU ({os.cpu_count()} cores, load {load[0]:.1f} -> "
+    f"{results['load_average_end'][0]:.1f}: other jobs ran alongside); dtype "
+    f"{results['dtype']}; times are means per solve (x = speed-up over SLSQP with the "
+    f"analytic gradient); cost gap (J - J*) / |J*| to the exact optimum"
+  )
   for fam in ("mpc", "random"):
     r = results[fam]
-    print(f"[{fam}] {r['n_problems']} problems, mean active bounds {r['active_bounds_mean']:.1f}"
-          f"/8, interior optima {100 * r['frac_interior']:.0f}%")
+    print(
+      f"[{fam}] {r['n_problems']} problems, mean active bounds {r['active_bounds_mean']:.1f}"
+      f"/8, interior optima {100 * r['frac_interior']:.0f}%"
+    )
     sl = r["slsqp_analytic_grad"]["time_per_solve_s"]
-    for key, label in (("slsqp_fd_grad", "SLSQP, finite-diff gradient"),
-                       ("slsqp_analytic_grad", "SLSQP, analytic gradient"),
-                       ("ours_single", f"ours, one problem, K={cfg.n_candidates}"),
-                       ("ours_vmapped", f"ours, vmapped x{r['ours_vmapped']['n']}, K=32"),
-                       ("ours_vmapped_k1", f"ours, vmapped x{r['ours_vmapped']['n']}, K=1")):
+    for key, label in (
+      ("slsqp_fd_grad", "SLSQP, finite-diff gradient"),
+      ("slsqp_analytic_grad", "SLSQP, analytic gradient"),
+      ("ours_single", f"ours, one problem, K={cfg.n_candidates}"),
+      ("ours_vmapped", f"ours, vmapped x{r['ours_vmapped']['n']}, K=32"),
+      ("ours_vmapped_k1", f"ours, vmapped x{r['ours_vmapped']['n']}, K=1"),
+    ):
       s = r[key]
       ratio = sl / s["time_per_solve_s"]
       med = f"(median {1e3 * s['time_median_s']:.3f})" if "time_median_s" in s else " " * 15
-      print(f"  {label:32s} {1e3 * s['time_per_solve_s']:7.3f} ms/solve {med} {ratio:6.1f}x  "
-            f"gap median {s['gap_median']:.0e} max {s['gap_max']:.0e} (abs "
-            f"{s['gap_abs_max']:.0e})  <=1e-4: {100 * s['frac_gap_le_1e-4']:.1f}%")
-      rows.append(dict(family=fam, solver=key, n=s["n"],
-                       time_per_solve_ms=1e3 * s["time_per_solve_s"],
-                       speedup_vs_slsqp_analytic=ratio, gap_median=s["gap_median"],
-                       gap_max=s["gap_max"], gap_abs_max=s["gap_abs_max"],
-                       frac_gap_le_1e4=s["frac_gap_le_1e-4"]))
+      print(
+        f"  {label:32s} {1e3 * s['time_per_solve_s']:7.3f} ms/solve {med} {ratio:6.1f}x  "
+        f"gap median {s['gap_median']:.0e} max {s['gap_max']:.0e} (abs "
+        f"{s['gap_abs_max']:.0e})  <=1e-4: {100 * s['frac_gap_le_1e-4']:.1f}%"
+      )
+      rows.append(
+        dict(
+          family=fam,
+          solver=key,
+          n=s["n"],
+          time_per_solve_ms=1e3 * s["time_per_solve_s"],
+          speedup_vs_slsqp_analytic=ratio,
+          gap_median=s["gap_median"],
+          gap_max=s["gap_max"],
+          gap_abs_max=s["gap_abs_max"],
+          frac_gap_le_1e4=s["frac_gap_le_1e-4"],
+        )
+      )
   for name in ("reactive_ip", "mpip"):
     s = results["tick"][name]
-    print(f"[tick] {name:12s} {1e3 * s['time_per_tick_s']:7.3f} ms/tick (p99 "
-          f"{1e3 * s['time_p99_s']:.3f} ms) = {s['rate_hz']:8.0f} Hz"
-          + (f"  = {s['ratio_vs_paper_15hz']:.0f}x the paper's ~15 Hz" if name == "mpip" else ""))
-    rows.append(dict(family="tick", solver=name, n=s["ticks"],
-                     time_per_solve_ms=1e3 * s["time_per_tick_s"]))
+    print(
+      f"[tick] {name:12s} {1e3 * s['time_per_tick_s']:7.3f} ms/tick (p99 "
+      f"{1e3 * s['time_p99_s']:.3f} ms) = {s['rate_hz']:8.0f} Hz"
+      + (f"  = {s['ratio_vs_paper_15hz']:.0f}x the paper's ~15 Hz" if name == "mpip" else "")
+    )
+    rows.append(
+      dict(family="tick", solver=name, n=s["ticks"], time_per_solve_ms=1e3 * s["time_per_tick_s"])
+    )
 
-  out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                 "bench_mpc.json")
+  out = args.out or os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), "results", "bench_mpc.json"
+  )
   os.makedirs(os.path.dirname(out), exist_ok=True)
   with open(out, "w") as f:
     json.dump(results, f, indent=1)

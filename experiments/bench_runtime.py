@@ -27,8 +27,9 @@ import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
   os.environ.setdefault(_var, "1")
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false "
-                      "intra_op_parallelism_threads=1")
+os.environ.setdefault(
+  "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+)
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import argparse  # noqa: E402
@@ -62,19 +63,28 @@ def make_model(name: str):
   # 14 channels like the Table 1 IP: the synthetic ones plus noisy, scaled copies
   # (left-side forces and thighs, velocities, a second knee).
   base = synthetic.cyclic_demos(40, seed=0)
-  extra = [("heel_force_l", "observed", "N", 0), ("toe_force_l", "observed", "N", 1),
-           ("thigh_angle_l", "observed", "rad", 2), ("thigh_velocity_r", "observed", "rad/s", 2),
-           ("thigh_velocity_l", "observed", "rad/s", 2), ("ankle_velocity", "observed", "rad/s", 3),
-           ("knee_force_l", "latent", "N", 4)]
+  extra = [
+    ("heel_force_l", "observed", "N", 0),
+    ("toe_force_l", "observed", "N", 1),
+    ("thigh_angle_l", "observed", "rad", 2),
+    ("thigh_velocity_r", "observed", "rad/s", 2),
+    ("thigh_velocity_l", "observed", "rad/s", 2),
+    ("ankle_velocity", "observed", "rad/s", 3),
+    ("knee_force_l", "latent", "N", 4),
+  ]
   schema = Schema(base.schema.channels + tuple(Channel(n, g, u) for n, g, u, _ in extra))
   rng = np.random.default_rng(1)
   trajs = []
   for t in base.trajectories:
-    cols = [np.roll(t[:, j], len(t) // 2) * 0.9 + rng.normal(0, 0.01 * np.abs(t[:, j]).max(),
-                                                              len(t)) for *_, j in extra]
+    cols = [
+      np.roll(t[:, j], len(t) // 2) * 0.9 + rng.normal(0, 0.01 * np.abs(t[:, j]).max(), len(t))
+      for *_, j in extra
+    ]
     trajs.append(np.concatenate([t, np.stack(cols, 1)], 1))
-  return fit(Demonstrations(schema, tuple(trajs), base.sample_rate),
-             FitConfig(basis=BasisConfig("vonmises", 10)))
+  return fit(
+    Demonstrations(schema, tuple(trajs), base.sample_rate),
+    FitConfig(basis=BasisConfig("vonmises", 10)),
+  )
 
 
 def stream_for(model, ticks: int):
@@ -82,7 +92,7 @@ def stream_for(model, ticks: int):
   obs = obs[:ticks]
   d = model.layout.n_channels
   full = np.full((ticks, d), np.nan)
-  full[:, :obs.shape[1]] = obs
+  full[:, : obs.shape[1]] = obs
   for j in range(obs.shape[1], d):  # the extra channels: copies as in make_model
     full[:, j] = obs[:, [0, 1, 2, 2, 2, 3, 4][j - obs.shape[1]]]
   mask = np.array([g == "observed" for g in model.layout.groups])
@@ -152,24 +162,34 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
   np_cpu_hz = 1.0 / float(np.median(np_cpu))
   jax_cpu_hz = 1.0 / float(np.median(jax_cpu))
   return {
-      "model": model_name, "setting": setting,
-      "ensemble": int(ctl.n_members), "weights": int(ctl.n_state - 2),
-      "channels": int(ctl.n_channels), "candidates": k, "iterations": iters,
-      "numpy_ticks_per_s": np_hz,
-      "numpy_ms_per_tick": {"median": 1e3 / np_hz, "min": 1e3 * float(np_times.min()),
-                            "max": 1e3 * float(np_times.max())},
-      "jax_ticks_per_s": jax_hz,
-      "jax_ms_per_tick": {"median": 1e3 / jax_hz, "min": 1e3 * float(jax_times.min()),
-                          "max": 1e3 * float(jax_times.max())},
-      "numpy_ticks_per_cpu_s": np_cpu_hz,
-      "jax_ticks_per_cpu_s": jax_cpu_hz,
-      "numpy_vs_jax_cpu": np_cpu_hz / jax_cpu_hz,
-      "jax_compile_s": compile_s,
-      "numpy_vs_paper_15hz": np_hz / PAPER_HZ,
-      "numpy_vs_jax": np_hz / jax_hz,
-      "max_abs_command_difference": diff,
-      "meets_1khz_wall": np_hz >= 1000.0,
-      "meets_1khz_cpu": np_cpu_hz >= 1000.0,
+    "model": model_name,
+    "setting": setting,
+    "ensemble": int(ctl.n_members),
+    "weights": int(ctl.n_state - 2),
+    "channels": int(ctl.n_channels),
+    "candidates": k,
+    "iterations": iters,
+    "numpy_ticks_per_s": np_hz,
+    "numpy_ms_per_tick": {
+      "median": 1e3 / np_hz,
+      "min": 1e3 * float(np_times.min()),
+      "max": 1e3 * float(np_times.max()),
+    },
+    "jax_ticks_per_s": jax_hz,
+    "jax_ms_per_tick": {
+      "median": 1e3 / jax_hz,
+      "min": 1e3 * float(jax_times.min()),
+      "max": 1e3 * float(jax_times.max()),
+    },
+    "numpy_ticks_per_cpu_s": np_cpu_hz,
+    "jax_ticks_per_cpu_s": jax_cpu_hz,
+    "numpy_vs_jax_cpu": np_cpu_hz / jax_cpu_hz,
+    "jax_compile_s": compile_s,
+    "numpy_vs_paper_15hz": np_hz / PAPER_HZ,
+    "numpy_vs_jax": np_hz / jax_hz,
+    "max_abs_command_difference": diff,
+    "meets_1khz_wall": np_hz >= 1000.0,
+    "meets_1khz_cpu": np_cpu_hz >= 1000.0,
   }
 
 
@@ -179,10 +199,15 @@ def main(argv=None):
   ap.add_argument("--blocks", type=int, default=10)
   ap.add_argument("--models", default="synthetic,table1")
   ap.add_argument("--settings", default="device,table1,default")
-  ap.add_argument("--core", type=int, default=None, help="CPU core to pin to (default: the "
-                  "first allowed)")
-  ap.add_argument("--out", default=os.path.join(os.path.dirname(os.path.abspath(__file__)),
-                                                "results", "bench_runtime.json"))
+  ap.add_argument(
+    "--core", type=int, default=None, help="CPU core to pin to (default: the first allowed)"
+  )
+  ap.add_argument(
+    "--out",
+    default=os.path.join(
+      os.path.dirname(os.path.abspath(__file__)), "results", "bench_runtime.json"
+    ),
+  )
   args = ap.parse_args(argv)
   if hasattr(os, "sched_setaffinity"):
     core = args.core if args.core is not None else min(os.sched_getaffinity(0))
@@ -192,27 +217,36 @@ def main(argv=None):
     for s in args.settings.split(","):
       r = bench(m, s, args.ticks, args.blocks)
       rows.append(r)
-      print(f"{m:9s} {s:7s} E={r['ensemble']:3d} W={r['weights']:3d} K={r['candidates']:3d} "
-            f"T={r['iterations']:3d} | NumPy {r['numpy_ticks_per_s']:7.0f} ticks/s "
-            f"({r['numpy_ms_per_tick']['median']:.3f} ms), {r['numpy_ticks_per_cpu_s']:7.0f} "
-            f"per CPU-s | JAX jit per tick {r['jax_ticks_per_s']:6.0f} ticks/s, "
-            f"{r['jax_ticks_per_cpu_s']:6.0f} per CPU-s | NumPy/paper "
-            f"{r['numpy_vs_paper_15hz']:5.0f}x | NumPy/JAX {r['numpy_vs_jax']:4.2f}x wall, "
-            f"{r['numpy_vs_jax_cpu']:4.2f}x CPU | max |cmd diff| "
-            f"{r['max_abs_command_difference']:.1e}", flush=True)
+      print(
+        f"{m:9s} {s:7s} E={r['ensemble']:3d} W={r['weights']:3d} K={r['candidates']:3d} "
+        f"T={r['iterations']:3d} | NumPy {r['numpy_ticks_per_s']:7.0f} ticks/s "
+        f"({r['numpy_ms_per_tick']['median']:.3f} ms), {r['numpy_ticks_per_cpu_s']:7.0f} "
+        f"per CPU-s | JAX jit per tick {r['jax_ticks_per_s']:6.0f} ticks/s, "
+        f"{r['jax_ticks_per_cpu_s']:6.0f} per CPU-s | NumPy/paper "
+        f"{r['numpy_vs_paper_15hz']:5.0f}x | NumPy/JAX {r['numpy_vs_jax']:4.2f}x wall, "
+        f"{r['numpy_vs_jax_cpu']:4.2f}x CPU | max |cmd diff| "
+        f"{r['max_abs_command_difference']:.1e}",
+        flush=True,
+      )
   load = os.getloadavg() if hasattr(os, "getloadavg") else None
   out = {
-      "what": "control ticks per second, one CPU core: frozen NumPy runtime vs jitted JAX "
-              "MPIP controller called one tick at a time (float64, identical settings)",
-      "paper_hz": PAPER_HZ,
-      "goal_hz": 1000.0,
-      "machine": {"platform": platform.platform(), "processor": platform.processor(),
-                  "python": platform.python_version(), "numpy": np.__version__,
-                  "jax": jax.__version__, "cpu_count": os.cpu_count(),
-                  "load_average_at_end": load},
-      "ticks": args.ticks, "blocks": args.blocks,
-      "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
-      "rows": rows,
+    "what": "control ticks per second, one CPU core: frozen NumPy runtime vs jitted JAX "
+    "MPIP controller called one tick at a time (float64, identical settings)",
+    "paper_hz": PAPER_HZ,
+    "goal_hz": 1000.0,
+    "machine": {
+      "platform": platform.platform(),
+      "processor": platform.processor(),
+      "python": platform.python_version(),
+      "numpy": np.__version__,
+      "jax": jax.__version__,
+      "cpu_count": os.cpu_count(),
+      "load_average_at_end": load,
+    },
+    "ticks": args.ticks,
+    "blocks": args.blocks,
+    "command": " ".join([os.path.basename(sys.executable)] + sys.argv),
+    "rows": rows,
   }
   os.makedirs(os.path.dirname(args.out), exist_ok=True)
   with open(args.out, "w") as f:

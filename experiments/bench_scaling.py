@@ -37,8 +37,12 @@ from mpipjax.primitives import FitConfig, fit
 
 def _driver():
   try:
-    return subprocess.run(["nvidia-smi", "--query-gpu=name,driver_version", "--format=csv,noheader"],
-                          capture_output=True, text=True, timeout=20).stdout.strip()
+    return subprocess.run(
+      ["nvidia-smi", "--query-gpu=name,driver_version", "--format=csv,noheader"],
+      capture_output=True,
+      text=True,
+      timeout=20,
+    ).stdout.strip()
   except (OSError, subprocess.SubprocessError):
     return ""
 
@@ -55,32 +59,56 @@ def main(argv=None):
   devices = jax.devices()
   counts = [k for k in (1, 2, 4, 8) if k <= len(devices)]
   model = fit(synthetic.cyclic_demos(30, seed=0), FitConfig(basis=BasisConfig("vonmises", 10)))
-  cost = CostConfig(knee_channels=("knee_force",), muscle_channels=("muscle_force",),
-                    prosthesis_ankle=None, control=("ankle_offset",))
+  cost = CostConfig(
+    knee_channels=("knee_force",),
+    muscle_channels=("muscle_force",),
+    prosthesis_ankle=None,
+    control=("ankle_offset",),
+  )
   mcfg = mpc.MPCConfig(cost=cost, n_candidates=8, iterations=50)
-  ctrl = controllers.mpip(model, mcfg, None, enkf.FilterConfig(update="sqrt"), None,
-                          controllers.ControllerConfig(control_rate=50.0))
+  ctrl = controllers.mpip(
+    model,
+    mcfg,
+    None,
+    enkf.FilterConfig(update="sqrt"),
+    None,
+    controllers.ControllerConfig(control_rate=50.0),
+  )
   obs, _ = synthetic.stream(3, seed=3)
   obs = np.where([g == "observed" for g in model.layout.groups], obs, np.nan)
-  seq = jnp.asarray(obs[: 2 * args.ticks: 2], jnp.float32)
+  seq = jnp.asarray(obs[: 2 * args.ticks : 2], jnp.float32)
   mask = jnp.isfinite(seq)
 
   def walker(key):
     def body(state, inp):
       state, cmd, _ = ctrl.step(state, *inp)
       return state, cmd[0]
+
     return jax.lax.scan(body, ctrl.init(key), (seq, mask))[1]
 
   keys = jax.random.split(jax.random.PRNGKey(0), args.walkers)
-  cfg = sweep.SweepConfig(n_basis=(8,), control_every=(1,), noise_scale=tuple(
-      np.linspace(0.5, 4.0, args.settings).round(4)), signal_horizon=(0.2,), n_candidates=4,
-                          iterations=20)
+  cfg = sweep.SweepConfig(
+    n_basis=(8,),
+    control_every=(1,),
+    noise_scale=tuple(np.linspace(0.5, 4.0, args.settings).round(4)),
+    signal_horizon=(0.2,),
+    n_candidates=4,
+    iterations=20,
+  )
   demos = sweep._load_demos(cfg)
   group, traced = sweep.shape_groups(cfg)[0], sweep.traced_grid(cfg)
 
-  res = dict(backend=jax.default_backend(), device=str(devices[0].device_kind),
-             n_devices=len(devices), driver=_driver(), jax=jax.__version__, walkers=args.walkers,
-             ticks=args.ticks, settings=len(traced), rows=[])
+  res = dict(
+    backend=jax.default_backend(),
+    device=str(devices[0].device_kind),
+    n_devices=len(devices),
+    driver=_driver(),
+    jax=jax.__version__,
+    walkers=args.walkers,
+    ticks=args.ticks,
+    settings=len(traced),
+    rows=[],
+  )
   ref_cmd = ref_sweep = None
   for k in counts:
     mesh = parallel.batch_mesh(devices[:k])
@@ -95,26 +123,35 @@ def main(argv=None):
     t_sweep = time.perf_counter() - t0
     if ref_cmd is None:
       ref_cmd, ref_sweep = cmds, sw
-    row = dict(devices=k,
-               mpip_strides_per_s=args.walkers * args.ticks / args.ticks_per_stride / t_mpip,
-               mpip_ticks_per_s=args.walkers * args.ticks / t_mpip,
-               sweep_settings_per_s=len(traced) / t_sweep,
-               max_abs_diff_commands=float(np.max(np.abs(cmds - ref_cmd))),
-               max_abs_diff_sweep=float(np.nanmax(np.abs(sw - ref_sweep))))
+    row = dict(
+      devices=k,
+      mpip_strides_per_s=args.walkers * args.ticks / args.ticks_per_stride / t_mpip,
+      mpip_ticks_per_s=args.walkers * args.ticks / t_mpip,
+      sweep_settings_per_s=len(traced) / t_sweep,
+      max_abs_diff_commands=float(np.max(np.abs(cmds - ref_cmd))),
+      max_abs_diff_sweep=float(np.nanmax(np.abs(sw - ref_sweep))),
+    )
     res["rows"].append(row)
   base = res["rows"][0]
-  print(f"{res['backend']} ({res['device']}, {res['driver']}); {args.walkers} MPIP walkers x "
-        f"{args.ticks} ticks; {len(traced)} sweep settings")
+  print(
+    f"{res['backend']} ({res['device']}, {res['driver']}); {args.walkers} MPIP walkers x "
+    f"{args.ticks} ticks; {len(traced)} sweep settings"
+  )
   print(" devices | MPIP strides/s  eff. | sweep settings/s  eff. | max |diff| vs 1 device")
   for r in res["rows"]:
     k = r["devices"]
     r["mpip_efficiency"] = r["mpip_strides_per_s"] / (k * base["mpip_strides_per_s"])
     r["sweep_efficiency"] = r["sweep_settings_per_s"] / (k * base["sweep_settings_per_s"])
-    print(f" {k:7d} | {r['mpip_strides_per_s']:14.1f} {r['mpip_efficiency']:5.2f} | "
-          f"{r['sweep_settings_per_s']:16.2f} {r['sweep_efficiency']:5.2f} | "
-          f"{r['max_abs_diff_commands']:.2e} / {r['max_abs_diff_sweep']:.2e}")
-  out = args.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results",
-                                 f"bench_scaling_{res['backend']}_{len(devices)}dev.json")
+    print(
+      f" {k:7d} | {r['mpip_strides_per_s']:14.1f} {r['mpip_efficiency']:5.2f} | "
+      f"{r['sweep_settings_per_s']:16.2f} {r['sweep_efficiency']:5.2f} | "
+      f"{r['max_abs_diff_commands']:.2e} / {r['max_abs_diff_sweep']:.2e}"
+    )
+  out = args.out or os.path.join(
+    os.path.dirname(os.path.abspath(__file__)),
+    "results",
+    f"bench_scaling_{res['backend']}_{len(devices)}dev.json",
+  )
   os.makedirs(os.path.dirname(out), exist_ok=True)
   with open(out, "w") as f:
     json.dump(res, f, indent=1)

@@ -45,6 +45,7 @@ def bench_mujoco(seconds: float) -> dict:
   import mujoco
 
   from mpipjax.sim import model as M
+
   cfg = M.ModelConfig()
   m = M.build_model(cfg)
   lay = M.layout(m, cfg)
@@ -63,7 +64,9 @@ def bench_mujoco(seconds: float) -> dict:
         resets += 1
     n += 500
   el = time.perf_counter() - t0
-  return dict(kind="mujoco_1thread", walkers=1, steps=n, seconds=el, steps_per_s=n / el, resets=resets)
+  return dict(
+    kind="mujoco_1thread", walkers=1, steps=n, seconds=el, steps_per_s=n / el, resets=resets
+  )
 
 
 _PARTIAL: list[dict] = []
@@ -71,20 +74,28 @@ _WRITE = None
 
 
 def _give_up(B, timeout_s):
-  print(f"  MJX B={B}: no result after {timeout_s:.0f} s (hung or too slow); writing what was "
-        "measured and exiting", flush=True)
+  print(
+    f"  MJX B={B}: no result after {timeout_s:.0f} s (hung or too slow); writing what was "
+    "measured and exiting",
+    flush=True,
+  )
   if _WRITE is not None:
-    _WRITE(_PARTIAL + [dict(kind="timeout", walkers=B, steps=0, seconds=timeout_s, steps_per_s=0.0)])
+    _WRITE(
+      _PARTIAL + [dict(kind="timeout", walkers=B, steps=0, seconds=timeout_s, steps_per_s=0.0)]
+    )
   os._exit(3)
 
 
-def bench_mjx(walkers: list[int], chunk_steps: int, chunks: int, timeout_s: float = 600.0) -> list[dict]:
+def bench_mjx(
+  walkers: list[int], chunk_steps: int, chunks: int, timeout_s: float = 600.0
+) -> list[dict]:
   """Time the rollout for each batch size (one compile per size, sequential)."""
   import jax
   import jax.numpy as jnp
 
   from mpipjax.sim import model as M
   from mpipjax.sim import rollout as R
+
   cfg = M.ModelConfig()
   m = M.build_model(cfg)
   lay = M.layout(m, cfg)
@@ -113,11 +124,22 @@ def bench_mjx(walkers: list[int], chunk_steps: int, chunks: int, timeout_s: floa
     el = time.perf_counter() - t0
     steps = B * chunk_steps * chunks
     assert np.all(np.isfinite(np.asarray(rec.values))), "non-finite recording"
-    r = dict(kind=f"mjx_{jax.default_backend()}", walkers=B, steps=steps, seconds=el,
-             steps_per_s=steps / el, compile_and_first_chunk_s=compile_s, chunk_steps=chunk_steps,
-             chunks=chunks, fallen_fraction=float(np.mean(np.asarray(st.walkers.fallen))))
-    print(f"  MJX {jax.default_backend()} B={B}: {r['steps_per_s']:,.0f} steps/s "
-          f"(compile + first chunk {compile_s:.1f} s)", flush=True)
+    r = dict(
+      kind=f"mjx_{jax.default_backend()}",
+      walkers=B,
+      steps=steps,
+      seconds=el,
+      steps_per_s=steps / el,
+      compile_and_first_chunk_s=compile_s,
+      chunk_steps=chunk_steps,
+      chunks=chunks,
+      fallen_fraction=float(np.mean(np.asarray(st.walkers.fallen))),
+    )
+    print(
+      f"  MJX {jax.default_backend()} B={B}: {r['steps_per_s']:,.0f} steps/s "
+      f"(compile + first chunk {compile_s:.1f} s)",
+      flush=True,
+    )
     out.append(r)
     _PARTIAL.append(r)
     timer.cancel()
@@ -132,9 +154,13 @@ def main(argv=None):
   ap.add_argument("--x64", action="store_true", help="float64 MJX physics (jax_enable_x64)")
   ap.add_argument("--chunk-steps", type=int, default=None)
   ap.add_argument("--chunks", type=int, default=None)
-  ap.add_argument("--timeout", type=float, default=None,
-                  help="seconds for the whole MJX part (default 215 on GPU, so that --gpu ends in "
-                       "< 4 min); at the deadline partial results are written and the run exits")
+  ap.add_argument(
+    "--timeout",
+    type=float,
+    default=None,
+    help="seconds for the whole MJX part (default 215 on GPU, so that --gpu ends in "
+    "< 4 min); at the deadline partial results are written and the run exits",
+  )
   args = ap.parse_args(argv)
   if not args.gpu:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -159,10 +185,19 @@ def main(argv=None):
   base = res[0]["steps_per_s"]
   print(f"  MuJoCo: {base:,.0f} steps/s", flush=True)
   print(f"({'c' if args.gpu else 'b'}) MJX rollouts on {backend}", flush=True)
-  meta = dict(backend=backend, device=device, cpu_count=os.cpu_count(), platform=platform.platform(),
-              jax=jax.__version__, mujoco=mujoco.__version__, timestep=0.002, model="amputee planar",
-              mjx_dtype="float64" if args.x64 else "float32",
-              argv=sys.argv[1:], time=time.strftime("%Y-%m-%d %H:%M:%S"))
+  meta = dict(
+    backend=backend,
+    device=device,
+    cpu_count=os.cpu_count(),
+    platform=platform.platform(),
+    jax=jax.__version__,
+    mujoco=mujoco.__version__,
+    timestep=0.002,
+    model="amputee planar",
+    mjx_dtype="float64" if args.x64 else "float32",
+    argv=sys.argv[1:],
+    time=time.strftime("%Y-%m-%d %H:%M:%S"),
+  )
   global _WRITE
   _WRITE = lambda mjx_res: write(res + mjx_res, base, meta)
   res += bench_mjx(walkers, chunk_steps, chunks, timeout_s)
@@ -175,11 +210,15 @@ def write(res, base, meta):
     r["seconds_for_5.5M_steps"] = 5.5e6 / r["steps_per_s"] if r["steps_per_s"] > 0 else float("inf")
   print("\nkind               walkers      steps/s   x MuJoCo-1T   s per 5.5M steps")
   for r in res:
-    print(f"{r['kind']:<18} {r['walkers']:>7} {r['steps_per_s']:>12,.0f} {r['ratio_vs_mujoco_1thread']:>12.2f}"
-          f" {r['seconds_for_5.5M_steps']:>18.1f}")
+    print(
+      f"{r['kind']:<18} {r['walkers']:>7} {r['steps_per_s']:>12,.0f} {r['ratio_vs_mujoco_1thread']:>12.2f}"
+      f" {r['seconds_for_5.5M_steps']:>18.1f}"
+    )
   best = max(r["steps_per_s"] for r in res)
-  print(f"goal (5.5M steps < 60 s): {'met' if best >= GOAL_STEPS_PER_S else 'not met'} "
-        f"(best {best:,.0f} steps/s, need {GOAL_STEPS_PER_S:,.0f})")
+  print(
+    f"goal (5.5M steps < 60 s): {'met' if best >= GOAL_STEPS_PER_S else 'not met'} "
+    f"(best {best:,.0f} steps/s, need {GOAL_STEPS_PER_S:,.0f})"
+  )
   RESULTS.mkdir(parents=True, exist_ok=True)
   stem = RESULTS / f"bench_sim_{meta['backend']}{'_x64' if meta['mjx_dtype'] == 'float64' else ''}"
   stem.with_suffix(".json").write_text(json.dumps(dict(meta=meta, results=res), indent=2))

@@ -24,11 +24,10 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from mpipjax import closed_loop, controllers, mpc
+from mpipjax import closed_loop, controllers, mpc, table1
 from mpipjax.basis import BasisConfig
 from mpipjax.data import Demonstrations
 from mpipjax.primitives import FitConfig, fit
-from mpipjax import table1
 
 
 def predicted_sensitivity(model, channels, delta=0.01, grid=400):
@@ -59,8 +58,9 @@ def demo_slopes(demos, channels):
   off = np.array([a[:, names.index("prosthesis_offset")].mean() for a in demos.trajectories])
   out = {}
   for c in channels:
-    imp = np.array([np.maximum(a[:, names.index(c)], 0).sum() / demos.sample_rate
-                    for a in demos.trajectories])
+    imp = np.array(
+      [np.maximum(a[:, names.index(c)], 0).sum() / demos.sample_rate for a in demos.trajectories]
+    )
     out[c] = float(np.polyfit(off, imp, 1)[0])
   return out
 
@@ -73,10 +73,18 @@ def main(argv=None):
   ap.add_argument("--duration", type=float, default=20.0)
   ap.add_argument("--out", default="experiments/results/diagnose_control_effect.json")
   args = ap.parse_args(argv)
-  channels = ("knee_contact_vertical_r", "knee_contact_vertical_l", "knee_reaction_vertical_r",
-              "knee_reaction_vertical_l", "muscle_groups_r")
-  chans = table1.DEFAULT_CHANNELS[:-1] + ("knee_reaction_vertical_r", "knee_reaction_vertical_l",
-                                          "prosthesis_offset")
+  channels = (
+    "knee_contact_vertical_r",
+    "knee_contact_vertical_l",
+    "knee_reaction_vertical_r",
+    "knee_reaction_vertical_l",
+    "muscle_groups_r",
+  )
+  chans = table1.DEFAULT_CHANNELS[:-1] + (
+    "knee_reaction_vertical_r",
+    "knee_reaction_vertical_l",
+    "prosthesis_offset",
+  )
   demos = table1.ip_demonstrations(Demonstrations.load_npz(args.demos), chans)
   model = fit(demos, FitConfig(basis=BasisConfig("vonmises", 10)))
   pred = predicted_sensitivity(model, channels)
@@ -86,24 +94,39 @@ def main(argv=None):
   causal_pts = {c: [] for c in channels}
   offsets = (-args.amplitude, 0.0, args.amplitude)
   for a in offsets:
-    r = closed_loop.run(f"offset {a:+.3f}", controllers.passive(model.layout, a, model=None),
-                        walkers, cfg, model=model)
+    r = closed_loop.run(
+      f"offset {a:+.3f}",
+      controllers.passive(model.layout, a, model=None),
+      walkers,
+      cfg,
+      model=model,
+    )
     names, values = table1.derived_values(r)
     valid = np.asarray(r.strides.valid)
     for c in channels:
       imp = table1.stride_integral(values, names, c, r.strides, r.dt)
       causal_pts[c].append(float(imp[valid].mean()))
   causal = {c: float(np.polyfit(offsets, causal_pts[c], 1)[0]) for c in channels}
-  print(f"{'channel':28s} {'IP predicted':>14s} {'across demos':>14s} {'causal (walks)':>15s}"
-        "   [N·s per rad]")
+  print(
+    f"{'channel':28s} {'IP predicted':>14s} {'across demos':>14s} {'causal (walks)':>15s}"
+    "   [N·s per rad]"
+  )
   for c in channels:
     print(f"{c:28s} {pred[c]:14.0f} {across[c]:14.0f} {causal[c]:15.0f}")
   os.makedirs(os.path.dirname(args.out), exist_ok=True)
   with open(args.out, "w") as f:
-    json.dump(dict(predicted=pred, across_demos=across, causal=causal,
-                   causal_points={c: dict(zip(map(str, offsets), v))
-                                  for c, v in causal_pts.items()},
-                   strides=len(demos), config=vars(args)), f, indent=1)
+    json.dump(
+      dict(
+        predicted=pred,
+        across_demos=across,
+        causal=causal,
+        causal_points={c: dict(zip(map(str, offsets), v)) for c, v in causal_pts.items()},
+        strides=len(demos),
+        config=vars(args),
+      ),
+      f,
+      indent=1,
+    )
   print("wrote", args.out)
 
 

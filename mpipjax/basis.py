@@ -64,8 +64,9 @@ class BasisConfig:
     if not isinstance(self.n_basis, (int, np.integer)) or self.n_basis < 1:
       raise ValueError(f"basis.n_basis: expected a positive integer, got {self.n_basis!r}")
     if self.kind == "polynomial" and self.n_basis > 16:
-      raise ValueError(f"basis.n_basis: polynomial bases support at most 16 terms, got "
-                       f"{self.n_basis}")
+      raise ValueError(
+        f"basis.n_basis: polynomial bases support at most 16 terms, got {self.n_basis}"
+      )
     if self.width is not None and not (np.isfinite(self.width) and self.width > 0):
       raise ValueError(f"basis.width: expected a positive number or None, got {self.width!r}")
 

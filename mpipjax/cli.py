@@ -46,8 +46,11 @@ class Progress:
       return
     self._next = (int(frac * 10) + 1) / 10
     dt = time.perf_counter() - self.t0
-    print(f"{self.label}: {done}/{self.total} ({100 * frac:.0f}%, {dt:.1f} s)", file=self.stream,
-          flush=True)
+    print(
+      f"{self.label}: {done}/{self.total} ({100 * frac:.0f}%, {dt:.1f} s)",
+      file=self.stream,
+      flush=True,
+    )
 
 
 def _default_out(cfg, *parts):
@@ -71,6 +74,7 @@ def _sha256_file(path: str) -> str:
 
 def _setup_jax(cfg) -> None:
   import jax
+
   jax.config.update("jax_enable_x64", bool(cfg.x64))
 
 
@@ -86,8 +90,9 @@ def _experiment(name: str) -> str:
     path = os.path.join(base, name)
     if os.path.isfile(path):
       return path
-  raise SystemExit(f"error: experiments/{name} is not available (looked in {ROOT} and the "
-                   f"current directory)")
+  raise SystemExit(
+    f"error: experiments/{name} is not available (looked in {ROOT} and the current directory)"
+  )
 
 
 # ---- subcommands -----------------------------------------------------------------------------
@@ -100,15 +105,19 @@ def cmd_simulate(args, cfg) -> int:
   t0 = time.perf_counter()
   if backend == "synthetic":
     from mpipjax import synthetic
+
     s = cfg.sim
-    demos = synthetic.cyclic_demos(s.n_demos, seed=s.seed, mean_length=s.mean_length,
-                                   offset=s.offset, noise=s.noise)
+    demos = synthetic.cyclic_demos(
+      s.n_demos, seed=s.seed, mean_length=s.mean_length, offset=s.offset, noise=s.noise
+    )
     demos.save_npz(out)
   else:
     demos = simulate_mujoco(cfg, out)
   config_lib.save_resolved(cfg, _config_path_for(out))
-  print(f"simulate ({backend}): {len(demos)} demonstrations, {len(demos.schema)} channels at "
-        f"{demos.sample_rate:g} Hz -> {out} ({time.perf_counter() - t0:.1f} s)")
+  print(
+    f"simulate ({backend}): {len(demos)} demonstrations, {len(demos.schema)} channels at "
+    f"{demos.sample_rate:g} Hz -> {out} ({time.perf_counter() - t0:.1f} s)"
+  )
   return 0
 
 
@@ -118,14 +127,23 @@ def simulate_mujoco(cfg, out: str):
   try:
     from mpipjax.sim import demos as demos_lib
   except ImportError as e:
-    raise SystemExit(f"error: the MuJoCo demonstrations backend (mpipjax.sim.demos) is not "
-                     f"available ({e}); use --synthetic or sim.backend='synthetic'") from None
+    raise SystemExit(
+      f"error: the MuJoCo demonstrations backend (mpipjax.sim.demos) is not "
+      f"available ({e}); use --synthetic or sim.backend='synthetic'"
+    ) from None
   s = cfg.sim
-  sim_cfg = demos_lib.SimulateConfig(params=s.walker, walkers=s.walkers, duration=s.duration,
-                                     quasi_passive=s.quasi_passive, random_offset=s.offset,
-                                     seed=s.seed, out=out)
-  print(f"simulate (mujoco): {s.walkers} walkers x {s.duration:g} s ...", file=sys.stderr,
-        flush=True)
+  sim_cfg = demos_lib.SimulateConfig(
+    params=s.walker,
+    walkers=s.walkers,
+    duration=s.duration,
+    quasi_passive=s.quasi_passive,
+    random_offset=s.offset,
+    seed=s.seed,
+    out=out,
+  )
+  print(
+    f"simulate (mujoco): {s.walkers} walkers x {s.duration:g} s ...", file=sys.stderr, flush=True
+  )
   return demos_lib.simulate(sim_cfg)
 
 
@@ -140,8 +158,9 @@ def select_channels(demos, names):
     from mpipjax.table1 import ip_demonstrations
   except ImportError:
     missing = [n for n in names if n not in demos.schema.names]
-    raise ValueError(f"data.channels: {missing} are not in the demonstrations; valid: "
-                     f"{list(demos.schema.names)}") from None
+    raise ValueError(
+      f"data.channels: {missing} are not in the demonstrations; valid: {list(demos.schema.names)}"
+    ) from None
   return ip_demonstrations(demos, names)
 
 
@@ -150,20 +169,31 @@ def cmd_train(args, cfg) -> int:
   from mpipjax import checkpoint
   from mpipjax.data import Demonstrations
   from mpipjax.primitives import fit, reconstruction_report
+
   demos_path = args.demos or _default_out(cfg, "demos.npz")
   out = args.out or _default_out(cfg, "checkpoint")
   demos = select_channels(Demonstrations.load_npz(demos_path), cfg.data.channels)
   t0 = time.perf_counter()
-  print(f"train: fitting {cfg.fit.basis.kind} x {cfg.fit.basis.n_basis} basis to {len(demos)} "
-        f"demonstrations ...", file=sys.stderr, flush=True)
+  print(
+    f"train: fitting {cfg.fit.basis.kind} x {cfg.fit.basis.n_basis} basis to {len(demos)} "
+    f"demonstrations ...",
+    file=sys.stderr,
+    flush=True,
+  )
   model = fit(demos, cfg.fit)
   report = reconstruction_report(model)
-  meta = {"demos": os.path.abspath(demos_path), "demos_sha256": _sha256_file(demos_path),
-          "n_demos": len(demos), "lengths": demos.lengths.tolist(),
-          "reconstruction_rmse": report, "fit_seconds": time.perf_counter() - t0,
-          "command": sys.argv}
-  checkpoint.save_model(out, model, config=config_lib.to_dict(cfg), metadata=meta,
-                        overwrite=args.overwrite)
+  meta = {
+    "demos": os.path.abspath(demos_path),
+    "demos_sha256": _sha256_file(demos_path),
+    "n_demos": len(demos),
+    "lengths": demos.lengths.tolist(),
+    "reconstruction_rmse": report,
+    "fit_seconds": time.perf_counter() - t0,
+    "command": sys.argv,
+  }
+  checkpoint.save_model(
+    out, model, config=config_lib.to_dict(cfg), metadata=meta, overwrite=args.overwrite
+  )
   config_lib.save_resolved(cfg, _config_path_for(out))
   print("train: RMS reconstruction error per channel")
   for name, unit in zip(model.layout.names, model.layout.units):
@@ -175,29 +205,46 @@ def cmd_train(args, cfg) -> int:
 def build_controller(cfg, model, metadata=None):
   """`export.freeze` of a model with the config's filter, MPC, cost and export settings."""
   import jax
+
   from mpipjax import enkf, mpc
   from mpipjax.export import freeze
+
   f = cfg.filter
   filter_params = enkf.default_params(model, **f.param_overrides())
   mpc_config = cfg.mpc.mpc_config(cfg.cost)
-  mpc_params = mpc.default_params(model, mpc_config, cfg.cost.weights.as_dict(),
-                                  **cfg.mpc.param_overrides())
+  mpc_params = mpc.default_params(
+    model, mpc_config, cfg.cost.weights.as_dict(), **cfg.mpc.param_overrides()
+  )
   e = cfg.export
-  return freeze(model, f.filter_config(), filter_params, mpc_config, mpc_params,
-                key=jax.random.PRNGKey(f.seed), observed=e.observed or None,
-                control_rate=e.control_rate, sensor_gate=e.sensor_gate,
-                command_margin=e.command_margin, observe_command=e.observe_command,
-                metadata=metadata)
+  return freeze(
+    model,
+    f.filter_config(),
+    filter_params,
+    mpc_config,
+    mpc_params,
+    key=jax.random.PRNGKey(f.seed),
+    observed=e.observed or None,
+    control_rate=e.control_rate,
+    sensor_gate=e.sensor_gate,
+    command_margin=e.command_margin,
+    observe_command=e.observe_command,
+    metadata=metadata,
+  )
 
 
 def cmd_export(args, cfg) -> int:
   _setup_jax(cfg)
   from mpipjax import checkpoint
+
   ckpt_path = args.checkpoint or _default_out(cfg, "checkpoint")
   out = args.out or _default_out(cfg, "controller.npz")
   ck = checkpoint.load_model(ckpt_path)
-  meta = {"checkpoint": os.path.abspath(ckpt_path), "checkpoint_step": ck.step,
-          "training": ck.metadata, "config": config_lib.to_dict(cfg)}
+  meta = {
+    "checkpoint": os.path.abspath(ckpt_path),
+    "checkpoint_step": ck.step,
+    "training": ck.metadata,
+    "config": config_lib.to_dict(cfg),
+  }
   frozen = build_controller(cfg, ck.model, meta)
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   frozen.save(out)
@@ -205,11 +252,15 @@ def cmd_export(args, cfg) -> int:
   h = frozen.header
   print(f"export: {out} ({os.path.getsize(out) / 1024:.1f} KiB, sha256 {_sha256_file(out)[:16]})")
   print(f"  reads   {h['observed']}")
-  print(f"  returns {h['control']} in [{h['bounds']['command_lo']}, {h['bounds']['command_hi']}] "
-        f"{h['bounds']['command_units']}")
-  print(f"  filter  {h['filter']['ensemble_size']} members, sqrt update; MPC "
-        f"{h['mpc']['n_candidates']} candidates x {h['mpc']['iterations']} "
-        f"{h['mpc']['optimizer']} iterations")
+  print(
+    f"  returns {h['control']} in [{h['bounds']['command_lo']}, {h['bounds']['command_hi']}] "
+    f"{h['bounds']['command_units']}"
+  )
+  print(
+    f"  filter  {h['filter']['ensemble_size']} members, sqrt update; MPC "
+    f"{h['mpc']['n_candidates']} candidates x {h['mpc']['iterations']} "
+    f"{h['mpc']['optimizer']} iterations"
+  )
   return 0
 
 
@@ -222,20 +273,26 @@ def evaluate_stream(controller_path: str, cfg, quiet: bool = False) -> dict:
   command statistics describe what the controller would send.
   """
   import numpy as np
+
   from mpipjax import synthetic
   from mpipjax.export.runtime import Controller
+
   ctl = Controller.load(controller_path)
   e = cfg.eval
-  obs, phase = synthetic.stream(e.n_cycles, seed=e.seed, length=e.length, offset=e.offset,
-                                noise=e.noise)
+  obs, phase = synthetic.stream(
+    e.n_cycles, seed=e.seed, length=e.length, offset=e.offset, noise=e.noise
+  )
   if obs.shape[1] != ctl.n_channels:
-    raise SystemExit(f"error: the synthetic stream has {obs.shape[1]} channels, the controller "
-                     f"{ctl.n_channels} ({list(ctl.names)}); evaluate it in its own world")
+    raise SystemExit(
+      f"error: the synthetic stream has {obs.shape[1]} channels, the controller "
+      f"{ctl.n_channels} ({list(ctl.names)}); evaluate it in its own world"
+    )
   observed = list(e.observed) or list(ctl.observed)
   for n in observed:
     if n not in ctl.observed:
-      raise SystemExit(f"error: eval.observed: {n!r} is not read by this controller; it reads "
-                       f"{list(ctl.observed)}")
+      raise SystemExit(
+        f"error: eval.observed: {n!r} is not read by this controller; it reads {list(ctl.observed)}"
+      )
   rng = np.random.default_rng(e.seed + 1)
   t_count = obs.shape[0]
   cols = [ctl.names.index(n) for n in ctl.observed]
@@ -261,34 +318,42 @@ def evaluate_stream(controller_path: str, cfg, quiet: bool = False) -> dict:
   phase_err = (est_phase - phase + 0.5) % 1.0 - 0.5
   skip = min(e.length // 2, t_count // 2)  # the first half stride: the filter locks on
   out = {
-      "mode": "stream (open loop, synthetic)",
-      "controller": os.path.abspath(controller_path),
-      "ticks": t_count,
-      "phase_rmse": float(np.sqrt(np.mean(phase_err[skip:] ** 2))),
-      "channel_rmse": {},
-      "commands": {},
-      "counters": dict(ctl.counters),
-      "ticks_per_second": t_count / wall,
-      "tick_ms": {"mean": 1e3 * float(tick_times.mean()),
-                  "p99": 1e3 * float(np.percentile(tick_times, 99)),
-                  "max": 1e3 * float(tick_times.max())},
+    "mode": "stream (open loop, synthetic)",
+    "controller": os.path.abspath(controller_path),
+    "ticks": t_count,
+    "phase_rmse": float(np.sqrt(np.mean(phase_err[skip:] ** 2))),
+    "channel_rmse": {},
+    "commands": {},
+    "counters": dict(ctl.counters),
+    "ticks_per_second": t_count / wall,
+    "tick_ms": {
+      "mean": 1e3 * float(tick_times.mean()),
+      "p99": 1e3 * float(np.percentile(tick_times, 99)),
+      "max": 1e3 * float(tick_times.max()),
+    },
   }
   for d, (name, group, unit) in enumerate(zip(ctl.names, ctl.groups, ctl.units)):
     err = est[skip:, d] - obs[skip:, d]
-    out["channel_rmse"][name] = {"group": group, "unit": unit,
-                                 "rmse": float(np.sqrt(np.mean(err**2))),
-                                 "signal_sd": float(obs[skip:, d].std())}
+    out["channel_rmse"][name] = {
+      "group": group,
+      "unit": unit,
+      "rmse": float(np.sqrt(np.mean(err**2))),
+      "signal_sd": float(obs[skip:, d].std()),
+    }
   lo, hi = ctl.command_lo, ctl.command_hi
   for j, name in enumerate(ctl.control):
     c = commands[:, j]
     human = obs[:, ctl.names.index(name)]
     out["commands"][name] = {
-        "mean": float(c.mean()), "sd": float(c.std()), "min": float(c.min()),
-        "max": float(c.max()), "bounds": [float(lo[j]), float(hi[j])],
-        "in_bounds": bool(np.all((c >= lo[j]) & (c <= hi[j]))),
-        "finite": bool(np.all(np.isfinite(c))),
-        "mean_change_from_stream_control": float(np.mean(c - human)),
-        "mean_abs_step": float(np.mean(np.abs(np.diff(c)))),
+      "mean": float(c.mean()),
+      "sd": float(c.std()),
+      "min": float(c.min()),
+      "max": float(c.max()),
+      "bounds": [float(lo[j]), float(hi[j])],
+      "in_bounds": bool(np.all((c >= lo[j]) & (c <= hi[j]))),
+      "finite": bool(np.all(np.isfinite(c))),
+      "mean_change_from_stream_control": float(np.mean(c - human)),
+      "mean_abs_step": float(np.mean(np.abs(np.diff(c)))),
     }
   return out
 
@@ -301,45 +366,65 @@ def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = 
   reproduces it; tests/test_export.py), at the walkers' prosthesis rate.
   """
   import numpy as np
+
   try:
     from mpipjax import closed_loop
   except ImportError as e:
-    raise SystemExit(f"error: the closed-loop evaluation (mpipjax.closed_loop) is not available "
-                     f"({e}); use eval.mode='stream'") from None
+    raise SystemExit(
+      f"error: the closed-loop evaluation (mpipjax.closed_loop) is not available "
+      f"({e}); use eval.mode='stream'"
+    ) from None
   from mpipjax import checkpoint, controllers, enkf, mpc
+
   model = checkpoint.load_model(checkpoint_path).model
   e = cfg.eval
-  cl = closed_loop.ClosedLoopConfig(walker=e.walker, walkers=e.walkers, duration=e.duration,
-                                    prosthesis_every=e.prosthesis_every, seed=e.seed)
+  cl = closed_loop.ClosedLoopConfig(
+    walker=e.walker,
+    walkers=e.walkers,
+    duration=e.duration,
+    prosthesis_every=e.prosthesis_every,
+    seed=e.seed,
+  )
   walkers = closed_loop.make_walkers(cl)
   rate = 1.0 / (walkers.control_dt * e.prosthesis_every)
   mpc_config = cfg.mpc.mpc_config(cfg.cost)
-  mpc_params = mpc.default_params(model, mpc_config, cfg.cost.weights.as_dict(),
-                                  **cfg.mpc.param_overrides())
-  ctl = controllers.mpip(model, mpc_config, mpc_params, cfg.filter.filter_config(),
-                         enkf.default_params(model, **cfg.filter.param_overrides()),
-                         controllers.ControllerConfig(control_rate=rate,
-                                                      observe_command=cfg.export.observe_command))
+  mpc_params = mpc.default_params(
+    model, mpc_config, cfg.cost.weights.as_dict(), **cfg.mpc.param_overrides()
+  )
+  ctl = controllers.mpip(
+    model,
+    mpc_config,
+    mpc_params,
+    cfg.filter.filter_config(),
+    enkf.default_params(model, **cfg.filter.param_overrides()),
+    controllers.ControllerConfig(control_rate=rate, observe_command=cfg.export.observe_command),
+  )
   latent = [n for n, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
-  run = closed_loop.run("mpip", ctl, walkers, cl, model=model, latent=latent,
-                        progress=not quiet)
+  run = closed_loop.run("mpip", ctl, walkers, cl, model=model, latent=latent, progress=not quiet)
   commands = run.commands[np.isfinite(run.commands)]
   try:  # derived channels (muscle_groups_r) as the Table 1 experiment computes them
     from mpipjax.table1 import derived_values
+
     names, values = derived_values(run)
   except ImportError:
     names, values = run.channels, run.values
   return {
-      "mode": "closed loop (simulated amputee walkers, JAX twin of the exported controller)",
-      "checkpoint": os.path.abspath(checkpoint_path),
-      "walkers": int(e.walkers), "duration_s": float(e.duration), "control_rate_hz": rate,
-      "time_alive_s": np.asarray(run.time_alive).tolist(),
-      "falls": int(np.sum(run.fell)),
-      "strides": int(np.sum(np.asarray(run.strides.valid))),
-      "commands": {"mean": float(commands.mean()), "sd": float(commands.std()),
-                   "min": float(commands.min()), "max": float(commands.max())},
-      "forecast_nrmse": closed_loop.forecast_nrmse(run, 1.0, names, values),
-      "wall_s": float(run.wall_s),
+    "mode": "closed loop (simulated amputee walkers, JAX twin of the exported controller)",
+    "checkpoint": os.path.abspath(checkpoint_path),
+    "walkers": int(e.walkers),
+    "duration_s": float(e.duration),
+    "control_rate_hz": rate,
+    "time_alive_s": np.asarray(run.time_alive).tolist(),
+    "falls": int(np.sum(run.fell)),
+    "strides": int(np.sum(np.asarray(run.strides.valid))),
+    "commands": {
+      "mean": float(commands.mean()),
+      "sd": float(commands.std()),
+      "min": float(commands.min()),
+      "max": float(commands.max()),
+    },
+    "forecast_nrmse": closed_loop.forecast_nrmse(run, 1.0, names, values),
+    "wall_s": float(run.wall_s),
   }
 
 
@@ -350,24 +435,33 @@ def cmd_evaluate(args, cfg) -> int:
   config_lib.save_resolved(cfg, os.path.join(out_dir, "config.json"))
   if cfg.eval.mode == "closed_loop":
     _setup_jax(cfg)
-    result = evaluate_closed_loop(cfg, args.checkpoint or _default_out(cfg, "checkpoint"),
-                                  out_dir, quiet=args.quiet)
+    result = evaluate_closed_loop(
+      cfg, args.checkpoint or _default_out(cfg, "checkpoint"), out_dir, quiet=args.quiet
+    )
   else:
     result = evaluate_stream(controller, cfg, quiet=args.quiet)
   _write_json(os.path.join(out_dir, "evaluation.json"), result)
   if cfg.eval.mode == "closed_loop":
-    print(f"evaluate ({result['mode']}): {result['strides']} strides, {result['falls']} falls, "
-          f"commands {result['commands']}, forecast NRMSE {result['forecast_nrmse']}")
+    print(
+      f"evaluate ({result['mode']}): {result['strides']} strides, {result['falls']} falls, "
+      f"commands {result['commands']}, forecast NRMSE {result['forecast_nrmse']}"
+    )
   else:
-    print(f"evaluate ({result['mode']}): {result['ticks']} ticks, phase RMSE "
-          f"{result['phase_rmse']:.4f}, {result['ticks_per_second']:.0f} ticks/s "
-          f"(p99 {result['tick_ms']['p99']:.2f} ms)")
+    print(
+      f"evaluate ({result['mode']}): {result['ticks']} ticks, phase RMSE "
+      f"{result['phase_rmse']:.4f}, {result['ticks_per_second']:.0f} ticks/s "
+      f"(p99 {result['tick_ms']['p99']:.2f} ms)"
+    )
     for name, r in result["channel_rmse"].items():
-      print(f"  {name:24s} {r['group']:9s} RMSE {r['rmse']:10.4g} {r['unit']:5s} "
-            f"(signal sd {r['signal_sd']:.4g})")
+      print(
+        f"  {name:24s} {r['group']:9s} RMSE {r['rmse']:10.4g} {r['unit']:5s} "
+        f"(signal sd {r['signal_sd']:.4g})"
+      )
     for name, c in result["commands"].items():
-      print(f"  command {name}: mean {c['mean']:.4g} sd {c['sd']:.4g} range [{c['min']:.4g}, "
-            f"{c['max']:.4g}] within bounds {c['in_bounds']}")
+      print(
+        f"  command {name}: mean {c['mean']:.4g} sd {c['sd']:.4g} range [{c['min']:.4g}, "
+        f"{c['max']:.4g}] within bounds {c['in_bounds']}"
+      )
     print(f"  counters {result['counters']}")
   print(f"evaluate: -> {os.path.join(out_dir, 'evaluation.json')}")
   return 0
@@ -379,9 +473,15 @@ def cmd_bench(args, cfg) -> int:
   try:
     _experiment(script)
   except SystemExit:
-    found = sorted(p[6:-3] for p in os.listdir(os.path.join(ROOT, "experiments"))
-                   if p.startswith("bench_") and p.endswith(".py")) \
-        if os.path.isdir(os.path.join(ROOT, "experiments")) else []
+    found = (
+      sorted(
+        p[6:-3]
+        for p in os.listdir(os.path.join(ROOT, "experiments"))
+        if p.startswith("bench_") and p.endswith(".py")
+      )
+      if os.path.isdir(os.path.join(ROOT, "experiments"))
+      else []
+    )
     raise SystemExit(f"error: no benchmark {name!r}; available: {found}") from None
   path = _experiment(script)
   cmd = [sys.executable, path] + [a for a in args.rest if a != "--"]
@@ -395,8 +495,11 @@ def cmd_sweep(args, cfg) -> int:
     from mpipjax import sweep
   except ImportError as e:
     raise SystemExit(f"error: the sweep (mpipjax.sweep) is not available ({e})") from None
-  argv = (["--config", args.config] if args.config else []) + \
-      sum((["--set", s] for s in args.set), []) + [a for a in args.rest if a != "--"]
+  argv = (
+    (["--config", args.config] if args.config else [])
+    + sum((["--set", s] for s in args.set), [])
+    + [a for a in args.rest if a != "--"]
+  )
   print(f"sweep: mpipjax.sweep {' '.join(argv)}", file=sys.stderr, flush=True)
   sweep.main(argv)
   return 0
@@ -407,14 +510,19 @@ def cmd_reproduce(args, cfg) -> int:
   try:
     from mpipjax import table1
   except ImportError as e:
-    raise SystemExit(f"error: the Table 1 experiment (mpipjax.table1) is not available ({e})"
-                     ) from None
+    raise SystemExit(
+      f"error: the Table 1 experiment (mpipjax.table1) is not available ({e})"
+    ) from None
   config = args.config
   default = os.path.join(ROOT, "configs", "table1_sim.toml")
   if config is None and os.path.isfile(default):
     config = default
-  argv = (["--config", config] if config else []) + sum((["--set", s] for s in args.set), []) \
-      + (["--resume"] if args.resume else []) + [a for a in args.rest if a != "--"]
+  argv = (
+    (["--config", config] if config else [])
+    + sum((["--set", s] for s in args.set), [])
+    + (["--resume"] if args.resume else [])
+    + [a for a in args.rest if a != "--"]
+  )
   print(f"reproduce: mpipjax.table1 {' '.join(argv)}", file=sys.stderr, flush=True)
   table1.main(argv)
   return 0
@@ -425,74 +533,117 @@ def cmd_reproduce(args, cfg) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
   common = argparse.ArgumentParser(add_help=False)
-  common.add_argument("-c", "--config", help="TOML config (configs/*.toml) or a resolved "
-                      "config.json; default: the built-in defaults")
-  common.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                      help="override a config value, e.g. --set fit.basis.n_basis=12 "
-                      "(repeatable; later wins)")
-  ap = argparse.ArgumentParser(prog="mpipjax", description=__doc__,
-                               formatter_class=argparse.RawDescriptionHelpFormatter)
+  common.add_argument(
+    "-c",
+    "--config",
+    help="TOML config (configs/*.toml) or a resolved config.json; default: the built-in defaults",
+  )
+  common.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="KEY=VALUE",
+    help="override a config value, e.g. --set fit.basis.n_basis=12 (repeatable; later wins)",
+  )
+  ap = argparse.ArgumentParser(
+    prog="mpipjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-  p = sub.add_parser("simulate", parents=[common], help="make demonstrations (NPZ)",
-                     description="Make training demonstrations: the MuJoCo amputee walker "
-                     "(sim.backend='mujoco') or synthetic gait-like strides.")
-  p.add_argument("--synthetic", action="store_true",
-                 help="synthetic strides (mpipjax.synthetic) whatever sim.backend says")
+  p = sub.add_parser(
+    "simulate",
+    parents=[common],
+    help="make demonstrations (NPZ)",
+    description="Make training demonstrations: the MuJoCo amputee walker "
+    "(sim.backend='mujoco') or synthetic gait-like strides.",
+  )
+  p.add_argument(
+    "--synthetic",
+    action="store_true",
+    help="synthetic strides (mpipjax.synthetic) whatever sim.backend says",
+  )
   p.add_argument("--out", help="demonstrations NPZ (default OUT_DIR/NAME/demos.npz)")
   p.set_defaults(fn=cmd_simulate)
 
-  p = sub.add_parser("train", parents=[common], help="fit an IP and checkpoint it",
-                     description="Fit an interaction primitive to a demonstrations NPZ "
-                     "([fit], [fit.basis]) and save it as an orbax checkpoint.")
+  p = sub.add_parser(
+    "train",
+    parents=[common],
+    help="fit an IP and checkpoint it",
+    description="Fit an interaction primitive to a demonstrations NPZ "
+    "([fit], [fit.basis]) and save it as an orbax checkpoint.",
+  )
   p.add_argument("--demos", help="demonstrations NPZ (default OUT_DIR/NAME/demos.npz)")
   p.add_argument("--out", help="checkpoint directory (default OUT_DIR/NAME/checkpoint)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing checkpoint step")
   p.set_defaults(fn=cmd_train)
 
-  p = sub.add_parser("export", parents=[common], help="freeze a checkpoint for the device",
-                     description="Freeze a checkpoint with the [filter], [mpc], [cost] and "
-                     "[export] settings into a versioned controller .npz for the NumPy runtime.")
+  p = sub.add_parser(
+    "export",
+    parents=[common],
+    help="freeze a checkpoint for the device",
+    description="Freeze a checkpoint with the [filter], [mpc], [cost] and "
+    "[export] settings into a versioned controller .npz for the NumPy runtime.",
+  )
   p.add_argument("--checkpoint", help="checkpoint directory (default OUT_DIR/NAME/checkpoint)")
   p.add_argument("--out", help="controller file (default OUT_DIR/NAME/controller.npz)")
   p.set_defaults(fn=cmd_export)
 
-  p = sub.add_parser("evaluate", parents=[common], help="evaluate an exported controller",
-                     description="Evaluate an exported controller: eval.mode='stream' runs it "
-                     "open loop on a held-out synthetic walk (phase, latent-channel estimates, "
-                     "command statistics, safety counters, tick times); 'closed_loop' drives the "
-                     "simulated amputee walkers (mpipjax.closed_loop) with the JAX twin of the "
-                     "exported controller built from --checkpoint.")
-  p.add_argument("--controller", help="controller file (stream mode; default "
-                 "OUT_DIR/NAME/controller.npz)")
-  p.add_argument("--checkpoint", help="checkpoint (closed-loop mode; default "
-                 "OUT_DIR/NAME/checkpoint)")
+  p = sub.add_parser(
+    "evaluate",
+    parents=[common],
+    help="evaluate an exported controller",
+    description="Evaluate an exported controller: eval.mode='stream' runs it "
+    "open loop on a held-out synthetic walk (phase, latent-channel estimates, "
+    "command statistics, safety counters, tick times); 'closed_loop' drives the "
+    "simulated amputee walkers (mpipjax.closed_loop) with the JAX twin of the "
+    "exported controller built from --checkpoint.",
+  )
+  p.add_argument(
+    "--controller", help="controller file (stream mode; default OUT_DIR/NAME/controller.npz)"
+  )
+  p.add_argument(
+    "--checkpoint", help="checkpoint (closed-loop mode; default OUT_DIR/NAME/checkpoint)"
+  )
   p.add_argument("--out", help="result folder (default OUT_DIR/NAME/evaluation)")
   p.add_argument("--quiet", action="store_true", help="no progress lines")
   p.set_defaults(fn=cmd_evaluate)
 
-  p = sub.add_parser("sweep", parents=[common], help="sweep filter / MPC settings",
-                     description="Sweep filter and MPC settings on held-out strides "
-                     "(mpipjax.sweep; resumable from its orbax checkpoint). --config takes "
-                     "configs/sweep.toml-style files (mpipjax.sweep's keys).")
+  p = sub.add_parser(
+    "sweep",
+    parents=[common],
+    help="sweep filter / MPC settings",
+    description="Sweep filter and MPC settings on held-out strides "
+    "(mpipjax.sweep; resumable from its orbax checkpoint). --config takes "
+    "configs/sweep.toml-style files (mpipjax.sweep's keys).",
+  )
   p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
   p.set_defaults(fn=cmd_sweep)
 
-  p = sub.add_parser("reproduce", parents=[common], help="the paper's Table 1 experiment",
-                     description="Run the paper's simulation experiment (mpipjax.table1: "
-                     "demonstrations, fit, closed-loop evaluation of every controller, Table 1, "
-                     "Figs. 4-5). --config defaults to configs/table1_sim.toml when present "
-                     "(its keys are mpipjax.table1.Table1Config's); arguments after '--' go to "
-                     "it (e.g. -- --demos demos.npz).")
-  p.add_argument("--resume", action="store_true",
-                 help="reuse the IP and the finished controllers in <out_dir>/parts/ (same "
-                      "config only); walk only the missing controllers")
+  p = sub.add_parser(
+    "reproduce",
+    parents=[common],
+    help="the paper's Table 1 experiment",
+    description="Run the paper's simulation experiment (mpipjax.table1: "
+    "demonstrations, fit, closed-loop evaluation of every controller, Table 1, "
+    "Figs. 4-5). --config defaults to configs/table1_sim.toml when present "
+    "(its keys are mpipjax.table1.Table1Config's); arguments after '--' go to "
+    "it (e.g. -- --demos demos.npz).",
+  )
+  p.add_argument(
+    "--resume",
+    action="store_true",
+    help="reuse the IP and the finished controllers in <out_dir>/parts/ (same "
+    "config only); walk only the missing controllers",
+  )
   p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for mpipjax.table1")
   p.set_defaults(fn=cmd_reproduce, config_cls="table1")
 
-  p = sub.add_parser("bench", help="run experiments/bench_NAME.py",
-                     description="Run a benchmark script experiments/bench_NAME.py; arguments "
-                     "after NAME go to the script.")
+  p = sub.add_parser(
+    "bench",
+    help="run experiments/bench_NAME.py",
+    description="Run a benchmark script experiments/bench_NAME.py; arguments "
+    "after NAME go to the script.",
+  )
   p.add_argument("name", help="benchmark name, e.g. runtime, enkf")
   p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
   p.set_defaults(fn=cmd_bench, config=None, set=[])
@@ -505,8 +656,11 @@ def main(argv=None) -> int:
   args = ap.parse_args(argv)
   try:
     # bench, sweep and reproduce read their own configs (mpipjax.sweep, mpipjax.table1).
-    cfg = None if args.command in ("bench", "sweep", "reproduce") else \
-        config_lib.load(args.config, args.set)
+    cfg = (
+      None
+      if args.command in ("bench", "sweep", "reproduce")
+      else config_lib.load(args.config, args.set)
+    )
     return int(args.fn(args, cfg) or 0)
   except ValueError as e:  # bad configs, files, checkpoints: one line, no traceback
     print(f"mpipjax {args.command}: error: {e}", file=sys.stderr)

@@ -29,17 +29,18 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mpipjax import controllers as controllers_lib
 from mpipjax import enkf
 from mpipjax.biomech import events as events_lib
 from mpipjax.biomech import metrics as metrics_lib
-from mpipjax import controllers as controllers_lib
 from mpipjax.controllers import Controller, FilterControllerState
 from mpipjax.primitives import IPModel
 from mpipjax.sim import continuation as C
@@ -98,8 +99,9 @@ class ClosedLoopConfig:
     if not self.duration > 0:
       raise ValueError(f"duration: expected > 0 s, got {self.duration!r}")
     if not 0 < self.min_stride < self.max_stride:
-      raise ValueError(f"min_stride, max_stride: need 0 < min < max, got {self.min_stride}, "
-                       f"{self.max_stride}")
+      raise ValueError(
+        f"min_stride, max_stride: need 0 < min < max, got {self.min_stride}, {self.max_stride}"
+      )
 
 
 class ClosedLoopRun(NamedTuple):
@@ -160,18 +162,28 @@ def controller_keys(walkers: Walkers, seed: int) -> jax.Array:
 def make_walkers(config: ClosedLoopConfig) -> Walkers:
   params, meta = walker_lib.load_params(config.walker)
   if meta.get("model") != "amputee":
-    raise ValueError(f"walker: set {config.walker!r} was tuned on {meta.get('model')!r}; "
-                     "closed-loop evaluation needs an amputee walker")
+    raise ValueError(
+      f"walker: set {config.walker!r} was tuned on {meta.get('model')!r}; "
+      "closed-loop evaluation needs an amputee walker"
+    )
   control_dt = float(meta.get("control_dt", 0.01))
   tm = C.tuning_model(demos_lib.model_config_for(meta))
   n = config.walkers
   batched = walker_lib.WalkerParams(
-      np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
-      np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)))
-  states = C.initial_states(tm, batched, np.random.default_rng(config.seed), n,
-                            joint_sd=config.joint_sd, speed_frac=config.speed_frac)
-  return Walkers(tm, batched, states, control_dt, sensors_lib.sensor_layout(tm.model,
-                                                                            tm.model_config))
+    np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
+    np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)),
+  )
+  states = C.initial_states(
+    tm,
+    batched,
+    np.random.default_rng(config.seed),
+    n,
+    joint_sd=config.joint_sd,
+    speed_frac=config.speed_frac,
+  )
+  return Walkers(
+    tm, batched, states, control_dt, sensors_lib.sensor_layout(tm.model, tm.model_config)
+  )
 
 
 class _ChannelReader:
@@ -203,11 +215,12 @@ class _ChannelReader:
   def all(self, states, ctrls, chunk: int = 512) -> np.ndarray:
     parts = []
     for i in range(0, len(states), chunk):
-      batch = self._inputs(states[i:i + chunk], ctrls[i:i + chunk])
-      n = len(states[i:i + chunk])
+      batch = self._inputs(states[i : i + chunk], ctrls[i : i + chunk])
+      n = len(states[i : i + chunk])
       if n < chunk and len(states) > chunk:  # pad: one compiled shape
-        batch = jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk - n, 0)]),
-                             batch)
+        batch = jax.tree.map(
+          lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk - n, 0)]), batch
+        )
       parts.append(np.asarray(self._all(batch), np.float64)[:n])
     return np.concatenate(parts, 0)
 
@@ -215,8 +228,17 @@ class _ChannelReader:
 class _ControllerPolicy:
   """Adapts a vmapped :class:`Controller` to ``BatchRunner``'s offset-policy protocol."""
 
-  def __init__(self, controller: Controller, model: IPModel | None, reader: _ChannelReader,
-               walkers: Walkers, every: int, seed: int, latent: Sequence[str], mpc_params=None):
+  def __init__(
+    self,
+    controller: Controller,
+    model: IPModel | None,
+    reader: _ChannelReader,
+    walkers: Walkers,
+    every: int,
+    seed: int,
+    latent: Sequence[str],
+    mpc_params=None,
+  ):
     self.reader, self.walkers, self.every, self.seed = reader, walkers, every, seed
     self.model, self.mpc_params = model, mpc_params
     self.obs_index, self.obs_mask = _observation_map(model)
@@ -227,8 +249,7 @@ class _ControllerPolicy:
     self._forecast = None if fc is None else jax.jit(jax.vmap(fc))
 
   def reset(self, n: int) -> None:
-    self.state = _with_params(self._init(controller_keys(self.walkers, self.seed)),
-                              self.mpc_params)
+    self.state = _with_params(self._init(controller_keys(self.walkers, self.seed)), self.mpc_params)
     self.phys = self.walkers.states.copy()
     self.ctrl = np.zeros((n, self.walkers.tm.model.nu))
     self.calls = 0
@@ -268,12 +289,20 @@ def _stride_windows(foot_force, t_alive, config: ClosedLoopConfig, dt: float, bo
   within 0.5 s of a fall are not counted.
   """
   n_ok = int(t_alive / dt) - (int(0.5 / dt) if t_alive < config.duration else 0)
-  ev = events_lib.detect(np.asarray(foot_force[:max(n_ok, 0)]), 0.1 * body_weight,
-                         0.05 * body_weight, int(round(0.1 / dt)), int(round(0.1 / dt)))
+  ev = events_lib.detect(
+    np.asarray(foot_force[: max(n_ok, 0)]),
+    0.1 * body_weight,
+    0.05 * body_weight,
+    int(round(0.1 / dt)),
+    int(round(0.1 / dt)),
+  )
   hs = events_lib.event_indices(ev.heel_strike)
   hs = hs[hs > 0]  # a stance at t = 0 is no heel strike
-  bounds = [(int(a), int(b)) for a, b in zip(hs[config.skip_strides:], hs[config.skip_strides + 1:])
-            if config.min_stride <= (b - a) * dt <= config.max_stride][: config.max_strides]
+  bounds = [
+    (int(a), int(b))
+    for a, b in zip(hs[config.skip_strides :], hs[config.skip_strides + 1 :])
+    if config.min_stride <= (b - a) * dt <= config.max_stride
+  ][: config.max_strides]
   s = config.max_strides
   start, stop, valid = np.zeros(s, np.int32), np.zeros(s, np.int32), np.zeros(s, bool)
   for k, (a, b) in enumerate(bounds):
@@ -286,10 +315,15 @@ def _observation_map(model: IPModel | None) -> tuple[np.ndarray, np.ndarray]:
   it is not observed: latent and control channels), and the observation mask."""
   observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
   names = model.layout.names if model is not None else observed_names + ("prosthesis_offset",)
-  groups = model.layout.groups if model is not None else ("observed",) * len(
-      observed_names) + ("control",)
-  index = np.array([observed_names.index(n) if (g == "observed" and n in observed_names) else -1
-                    for n, g in zip(names, groups)])
+  groups = (
+    model.layout.groups if model is not None else ("observed",) * len(observed_names) + ("control",)
+  )
+  index = np.array(
+    [
+      observed_names.index(n) if (g == "observed" and n in observed_names) else -1
+      for n, g in zip(names, groups)
+    ]
+  )
   return index, index >= 0
 
 
@@ -320,13 +354,23 @@ def tile_walkers(walkers: Walkers, k: int) -> Walkers:
   if not (isinstance(k, (int, np.integer)) and k >= 1):
     raise ValueError(f"k: expected a positive number of copies, got {k!r}")
   tile = lambda x: np.concatenate([np.asarray(x)] * k, 0)
-  return walkers._replace(params=walker_lib.WalkerParams(*map(tile, walkers.params)),
-                          states=tile(walkers.states), copies=walkers.copies * int(k))
+  return walkers._replace(
+    params=walker_lib.WalkerParams(*map(tile, walkers.params)),
+    states=tile(walkers.states),
+    copies=walkers.copies * int(k),
+  )
 
 
-def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopConfig,
-        model: IPModel | None = None, latent: Sequence[str] = (), progress: bool = True,
-        mpc_params=None) -> ClosedLoopRun:
+def run(
+  name: str,
+  controller: Controller,
+  walkers: Walkers,
+  config: ClosedLoopConfig,
+  model: IPModel | None = None,
+  latent: Sequence[str] = (),
+  progress: bool = True,
+  mpc_params=None,
+) -> ClosedLoopRun:
   """Run `controller` on every walker for `config.duration` seconds and record everything.
 
   Args:
@@ -351,7 +395,8 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
   record = _record_mjx if config.engine == "mjx" else _record_mujoco
   chunk_s = []
   names, values, time_alive, fell, commands, forecasts, velocity = record(
-      name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params)
+    name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params
+  )
   n, t_len = values.shape[:2]
   # A fallen walker's samples from its fall on (a frozen, possibly non-finite state) hold the
   # last sample before the fall: no stride is counted there, and no NaN reaches any metric.
@@ -360,37 +405,54 @@ def run(name: str, controller: Controller, walkers: Walkers, config: ClosedLoopC
       k = int(np.clip(np.floor(time_alive[w] / walkers.control_dt) - 1, 1, t_len))
       good = np.isfinite(values[w, :k]).all(axis=1)
       last = int(np.nonzero(good)[0][-1]) if good.any() else 0
-      values[w, last + 1:] = values[w, last]
+      values[w, last + 1 :] = values[w, last]
   values = np.where(np.isfinite(values), values, 0.0)
   names = list(names)
   side = "l" if walkers.tm.model_config.prosthesis_side == "l" else "r"
-  foot = values[:, :, names.index(f"heel_force_{side}")] + values[:, :, names.index(
-      f"toe_force_{side}")]
+  foot = (
+    values[:, :, names.index(f"heel_force_{side}")] + values[:, :, names.index(f"toe_force_{side}")]
+  )
   weight = float(walkers.tm.sensors.total_weight)
-  windows = [_stride_windows(foot[w], time_alive[w], config, walkers.control_dt, weight)
-             for w in range(n)]
+  windows = [
+    _stride_windows(foot[w], time_alive[w], config, walkers.control_dt, weight) for w in range(n)
+  ]
   strides = metrics_lib.StrideWindows(*(np.stack([w[i] for w in windows]) for i in range(3)))
   fc = {}
   if forecasts is not None:
     fc = {c: forecasts[:, :, i, :] for i, c in enumerate(latent)}
   else:
     velocity = np.full((n, t_len), np.nan)
-  return ClosedLoopRun(name, tuple(names), values, walkers.control_dt, strides,
-                       np.asarray(time_alive), np.asarray(fell), commands, fc, velocity,
-                       float(walkers.tm.sensors.total_weight / C.GRAVITY),
-                       time.perf_counter() - t0, tuple(chunk_s))
+  return ClosedLoopRun(
+    name,
+    tuple(names),
+    values,
+    walkers.control_dt,
+    strides,
+    np.asarray(time_alive),
+    np.asarray(fell),
+    commands,
+    fc,
+    velocity,
+    float(walkers.tm.sensors.total_weight / C.GRAVITY),
+    time.perf_counter() - t0,
+    tuple(chunk_s),
+  )
 
 
-def _record_mujoco(name, controller, walkers, config, model, latent, progress, chunk_s,
-                   mpc_params=None):
+def _record_mujoco(
+  name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None
+):
   """The plain-MuJoCo engine: (names, values (n, T, C), time_alive, fell, commands (n, T),
   forecasts (n, T, L, A) or None, phase velocity (n, T))."""
   reader = _ChannelReader(walkers)
-  policy = _ControllerPolicy(controller, model, reader, walkers, config.prosthesis_every,
-                             config.seed + 7, latent, mpc_params)
-  runner = C.BatchRunner(walkers.tm, C.RolloutConfig(duration=config.duration,
-                                                     control_dt=walkers.control_dt),
-                         nthread=config.threads)
+  policy = _ControllerPolicy(
+    controller, model, reader, walkers, config.prosthesis_every, config.seed + 7, latent, mpc_params
+  )
+  runner = C.BatchRunner(
+    walkers.tm,
+    C.RolloutConfig(duration=config.duration, control_dt=walkers.control_dt),
+    nthread=config.threads,
+  )
   show = C.progress_printer(name, config.duration) if progress else None
 
   def on_step(t, sd, state, ctrl, alive):
@@ -430,6 +492,7 @@ def _mjx_start(walkers: Walkers):
   from mujoco import mjx
 
   from mpipjax.sim import model as model_lib
+
   key = (walkers.control_dt,)
   # the cache holds the states array, so its identity is not reused while cached
   if _MJX_CACHE.get("states") is walkers.states and _MJX_CACHE.get("key") == key:
@@ -450,33 +513,39 @@ def _mjx_start(walkers: Walkers):
   mx = mjx.put_model(m, impl="jax")
   slay = sensors_lib.sensor_layout(m, cfg)
   init_fn, _ = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
-  params = walker_lib.WalkerParams(jnp.asarray(walkers.params.reflex, jnp.float32),
-                                   jnp.asarray(walkers.params.init, jnp.float32))
+  params = walker_lib.WalkerParams(
+    jnp.asarray(walkers.params.reflex, jnp.float32), jnp.asarray(walkers.params.init, jnp.float32)
+  )
   d0 = mjx.make_data(mx, impl="jax")
 
   def human_init(p, q, v, a):
     d = mjx.forward(mx, d0.replace(qpos=q, qvel=v, act=a))
     return init_fn(p, d, sensors_lib.observed_mjx(mx, d, slay))
 
-  h_state = jax.jit(jax.vmap(human_init))(params, jnp.asarray(qpos), jnp.asarray(qvel),
-                                          jnp.asarray(act))
-  _MJX_CACHE.update(states=walkers.states, key=key, state=None,
-                    value=(m, mx, params, qpos, qvel, act, h_state))
+  h_state = jax.jit(jax.vmap(human_init))(
+    params, jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(act)
+  )
+  _MJX_CACHE.update(
+    states=walkers.states, key=key, state=None, value=(m, mx, params, qpos, qvel, act, h_state)
+  )
   return _MJX_CACHE["value"]
 
 
-def _record_mjx(name, controller, walkers, config, model, latent, progress, chunk_s,
-                mpc_params=None):
+def _record_mjx(
+  name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None
+):
   """The MJX engine (float64): the same outputs as :func:`_record_mujoco`."""
   from mpipjax.sim import rollout as rollout_lib
+
   with jax.enable_x64(True):
     m, mx, params, qpos, qvel, act, h_state = _mjx_start(walkers)
     cfg = walkers.tm.model_config
     dt = float(m.opt.timestep)
     per_tick = int(round(walkers.control_dt / dt))
     if abs(per_tick * dt - walkers.control_dt) > 1e-9:
-      raise ValueError(f"walkers: control_dt {walkers.control_dt} is not a multiple of the "
-                       f"physics step {dt}")
+      raise ValueError(
+        f"walkers: control_dt {walkers.control_dt} is not a multiple of the physics step {dt}"
+      )
     chunk = max(per_tick, int(round(config.chunk_seconds / walkers.control_dt)) * per_tick)
     obs_index, obs_mask = _observation_map(model)
     take, mask = jnp.asarray(np.maximum(obs_index, 0)), jnp.asarray(obs_mask)
@@ -493,29 +562,37 @@ def _record_mjx(name, controller, walkers, config, model, latent, progress, chun
 
     record_fn = None
     if fc is not None and isinstance(c_state, FilterControllerState):
+
       def record_fn(c):
         f, v = fc(c)
         return jnp.concatenate([f.reshape(-1), v.reshape(1)])
 
     _, human_step = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
     walker_rc = C.RolloutConfig()  # the MuJoCo engine's fall criteria
-    rc = rollout_lib.RolloutConfig(chunk_steps=chunk, record_every=per_tick, human_every=per_tick,
-                                   prosthesis_every=per_tick * config.prosthesis_every,
-                                   fall_height=walker_rc.min_pelvis_height,
-                                   max_pitch=walker_rc.max_pitch)
-    ro = rollout_lib.make_rollout(m, cfg, human_step, prosthesis_step, rc, mx=mx,
-                                  prosthesis_record=record_fn)
+    rc = rollout_lib.RolloutConfig(
+      chunk_steps=chunk,
+      record_every=per_tick,
+      human_every=per_tick,
+      prosthesis_every=per_tick * config.prosthesis_every,
+      fall_height=walker_rc.min_pelvis_height,
+      max_pitch=walker_rc.max_pitch,
+    )
+    ro = rollout_lib.make_rollout(
+      m, cfg, human_step, prosthesis_step, rc, mx=mx, prosthesis_record=record_fn
+    )
     start = _MJX_CACHE["state"]
     if start is None:
       start = rollout_lib.init_state(ro, m, qpos, qvel, h_state, c_state, act=act, theta_ref=0.0)
       _MJX_CACHE["state"] = start
     state = start._replace(walkers=start.walkers._replace(prosthesis=c_state))
     t_len = int(round(config.duration / walkers.control_dt))
-    state, rec = rollout_lib.run(ro, params, state, t_len * per_tick, progress=progress,
-                                 chunk_seconds=chunk_s)
+    state, rec = rollout_lib.run(
+      ro, params, state, t_len * per_tick, progress=progress, chunk_seconds=chunk_s
+    )
     if progress:
-      print(f"[{name}] {n} walkers x {config.duration:.0f} s on {jax.default_backend()}",
-            flush=True)
+      print(
+        f"[{name}] {n} walkers x {config.duration:.0f} s on {jax.default_backend()}", flush=True
+      )
   values = np.swapaxes(np.asarray(rec.values, np.float64), 0, 1)[:, :t_len]  # (n, T, C)
   fall_time = np.asarray(state.walkers.fall_time, np.float64)
   fell = np.asarray(state.walkers.fallen) & (fall_time <= config.duration)
@@ -526,13 +603,14 @@ def _record_mjx(name, controller, walkers, config, model, latent, progress, chun
   if rec.extra is not None:
     extra = np.swapaxes(np.asarray(rec.extra, np.float64), 0, 1)[:, :t_len]
     n_l, n_a = len(latent), len(FORECAST_AHEAD)
-    forecasts = extra[:, :, :n_l * n_a].reshape(n, t_len, n_l, n_a)
+    forecasts = extra[:, :, : n_l * n_a].reshape(n, t_len, n_l, n_a)
     velocity = extra[:, :, -1]
   return tuple(names), values, time_alive, fell, commands, forecasts, velocity
 
 
-def forecast_nrmse(run: ClosedLoopRun, steps_per_tick: float = 1.0, names=None,
-                   values=None) -> dict:
+def forecast_nrmse(
+  run: ClosedLoopRun, steps_per_tick: float = 1.0, names=None, values=None
+) -> dict:
   """Normalised RMSE of the filter's latent forecasts during closed-loop walking.
 
   A forecast made at step `t` for `Δphi` ahead is compared with the channel's recorded value at
@@ -556,8 +634,11 @@ def forecast_nrmse(run: ClosedLoopRun, steps_per_tick: float = 1.0, names=None,
     for k, ahead in enumerate(FORECAST_AHEAD):
       dsteps = ahead / np.maximum(run.forecast_phase_velocity * steps_per_tick, 1e-6)
       target = np.arange(t_len)[None, :] + np.round(dsteps).astype(int)
-      ok = (target <= alive_until[:, None]) & np.isfinite(f[:, :, k]) & (
-          np.arange(t_len)[None, :] >= 100)  # skip the first second (filter warm-up)
+      ok = (
+        (target <= alive_until[:, None])
+        & np.isfinite(f[:, :, k])
+        & (np.arange(t_len)[None, :] >= 100)
+      )  # skip the first second (filter warm-up)
       tgt = np.clip(target, 0, t_len - 1)
       err = f[:, :, k] - np.take_along_axis(y, tgt, axis=1)
       res[ahead] = float(np.sqrt(np.mean(err[ok] ** 2)) / max(sd, 1e-9)) if ok.any() else None

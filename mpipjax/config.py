@@ -19,7 +19,8 @@ import os
 import tomllib
 import types
 import typing
-from typing import Any, Literal, Sequence
+from collections.abc import Sequence
+from typing import Any, Literal
 
 from mpipjax import mpc as _mpc
 from mpipjax.basis import BasisConfig  # noqa: F401  (re-exported section type)
@@ -27,8 +28,13 @@ from mpipjax.enkf import FilterConfig
 from mpipjax.primitives import FitConfig
 
 # Cost terms of `mpipjax.costs` (kept literal here so reading a config needs no JAX import).
-COST_TERMS = ("knee_force_reduction", "muscle_force_reduction", "knee_force_increase",
-              "ankle_symmetry", "control_change")
+COST_TERMS = (
+  "knee_force_reduction",
+  "muscle_force_reduction",
+  "knee_force_increase",
+  "ankle_symmetry",
+  "control_change",
+)
 
 
 def _positive(obj, *names):
@@ -121,8 +127,9 @@ class FilterSection:
 
   def __post_init__(self):
     self.filter_config()  # validates ensemble_size / init / update
-    _nonnegative(self, "noise_scale", "phase_process_noise", "initial_phase_std",
-                 "phase_velocity_std_scale")
+    _nonnegative(
+      self, "noise_scale", "phase_process_noise", "initial_phase_std", "phase_velocity_std_scale"
+    )
     if not 0.0 <= self.wrap_pull <= 1.0:
       raise ValueError(f"wrap_pull: expected a number in [0, 1], got {self.wrap_pull!r}")
 
@@ -131,10 +138,14 @@ class FilterSection:
 
   def param_overrides(self) -> dict[str, float]:
     """Keyword overrides for `enkf.default_params`."""
-    return dict(noise_scale=self.noise_scale, phase_process_noise=self.phase_process_noise,
-                initial_phase_mean=self.initial_phase_mean,
-                initial_phase_std=self.initial_phase_std,
-                phase_velocity_std_scale=self.phase_velocity_std_scale, wrap_pull=self.wrap_pull)
+    return dict(
+      noise_scale=self.noise_scale,
+      phase_process_noise=self.phase_process_noise,
+      initial_phase_mean=self.initial_phase_mean,
+      initial_phase_std=self.initial_phase_std,
+      phase_velocity_std_scale=self.phase_velocity_std_scale,
+      wrap_pull=self.wrap_pull,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,11 +186,15 @@ class CostSection:
 
   def cost_config(self):
     from mpipjax import costs
-    return costs.CostConfig(knee_channels=self.knee_channels,
-                            muscle_channels=self.muscle_channels,
-                            prosthesis_ankle=self.prosthesis_ankle,
-                            intact_ankle=self.intact_ankle, control=self.control,
-                            symmetry_shift=self.symmetry_shift)
+
+    return costs.CostConfig(
+      knee_channels=self.knee_channels,
+      muscle_channels=self.muscle_channels,
+      prosthesis_ankle=self.prosthesis_ankle,
+      intact_ankle=self.intact_ankle,
+      control=self.control,
+      symmetry_shift=self.symmetry_shift,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -211,8 +226,15 @@ class MPCSection:
   ridge: float = _mpc.PARAM_DEFAULTS["ridge"]
   prior_blend: float = _mpc.PARAM_DEFAULTS["prior_blend"]
 
-  _PARAMS = ("signal_horizon", "control_horizon", "learning_rate", "final_learning_rate",
-             "shrinkage", "ridge", "prior_blend")
+  _PARAMS = (
+    "signal_horizon",
+    "control_horizon",
+    "learning_rate",
+    "final_learning_rate",
+    "shrinkage",
+    "ridge",
+    "prior_blend",
+  )
 
   def mpc_config(self, cost: CostSection):
     static = {k: v for k, v in to_dict(self).items() if k not in self._PARAMS}
@@ -290,8 +312,7 @@ class ExportConfig:
 
   def __post_init__(self):
     if self.control_rate is not None and not self.control_rate > 0:
-      raise ValueError(f"control_rate: expected a positive number of Hz, got "
-                       f"{self.control_rate!r}")
+      raise ValueError(f"control_rate: expected a positive number of Hz, got {self.control_rate!r}")
     if not self.sensor_gate > 0:
       raise ValueError(f"sensor_gate: expected a positive number, got {self.sensor_gate!r}")
     _nonnegative(self, "command_margin")
@@ -402,8 +423,7 @@ def _coerce(value, tp, key: str):
       return None
   else:
     raise ValueError(f"{key}: unsupported config type {tp!r}")
-  raise ValueError(f"{key}: expected {_type_name(tp)}, got {value!r} "
-                   f"({type(value).__name__})")
+  raise ValueError(f"{key}: expected {_type_name(tp)}, got {value!r} ({type(value).__name__})")
 
 
 def from_dict(cls, data: dict, prefix: str = ""):
@@ -421,8 +441,10 @@ def from_dict(cls, data: dict, prefix: str = ""):
   for k, v in data.items():
     key = f"{prefix}.{k}" if prefix else k
     if k not in fields:
-      raise ValueError(f"unknown config key {key!r}; valid keys"
-                       f"{' in [' + prefix + ']' if prefix else ''}: {fields}")
+      raise ValueError(
+        f"unknown config key {key!r}; valid keys"
+        f"{' in [' + prefix + ']' if prefix else ''}: {fields}"
+      )
     kwargs[k] = _coerce(v, hints[k], key)
   try:
     return cls(**kwargs)
@@ -474,13 +496,16 @@ def _apply(data: dict, path: list[str], value, cls) -> None:
     fields = [f.name for f in dataclasses.fields(tp)]
     if part not in fields:
       section = ".".join(path[:i])
-      raise ValueError(f"unknown config key {key!r}; valid keys"
-                       f"{' in [' + section + ']' if section else ''}: {fields}")
+      raise ValueError(
+        f"unknown config key {key!r}; valid keys"
+        f"{' in [' + section + ']' if section else ''}: {fields}"
+      )
     tp = _hints(tp)[part]
     if i == len(path) - 1:
       if dataclasses.is_dataclass(tp):
-        raise ValueError(f"--set {key}: is a table; set one of its keys "
-                         f"{[f.name for f in dataclasses.fields(tp)]}")
+        raise ValueError(
+          f"--set {key}: is a table; set one of its keys {[f.name for f in dataclasses.fields(tp)]}"
+        )
       node[part] = value
     else:
       node = node.setdefault(part, {})
@@ -506,8 +531,9 @@ def load(path: str | os.PathLike | None = None, overrides: Sequence[str] = (), c
     try:
       data = json.loads(raw) if path.endswith(".json") else tomllib.loads(raw.decode())
     except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as e:
-      raise ValueError(f"config {path!r}: not valid {'JSON' if path.endswith('.json') else 'TOML'}"
-                       f" ({e})") from None
+      raise ValueError(
+        f"config {path!r}: not valid {'JSON' if path.endswith('.json') else 'TOML'} ({e})"
+      ) from None
   for text in overrides:
     keys, value = parse_override(text)
     _apply(data, keys, value, cls)

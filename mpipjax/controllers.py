@@ -35,7 +35,8 @@ trajectories, ``command_bounds``). ``StepInfo.clipped`` says when clipping chang
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, NamedTuple, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -102,10 +103,12 @@ class ControllerConfig:
       object.__setattr__(self, "control", tuple(self.control))
       if not self.control:
         raise ValueError("control: expected at least one channel name or None")
-    if self.control_rate is not None and not (np.isfinite(self.control_rate)
-                                              and self.control_rate > 0):
-      raise ValueError(f"control_rate: expected a positive rate in Hz or None, got "
-                       f"{self.control_rate!r}")
+    if self.control_rate is not None and not (
+      np.isfinite(self.control_rate) and self.control_rate > 0
+    ):
+      raise ValueError(
+        f"control_rate: expected a positive rate in Hz or None, got {self.control_rate!r}"
+      )
     for name in ("command_lo", "command_hi"):
       v = getattr(self, name)
       if v is not None:
@@ -129,8 +132,10 @@ def _control_indices(layout: ChannelLayout, names: Sequence[str] | None) -> tupl
       raise ValueError(f"control: unknown channel {n!r}; control channels of this model: {valid}")
     i = layout.names.index(n)
     if layout.groups[i] != "control":
-      raise ValueError(f"control: channel {n!r} is in group {layout.groups[i]!r}; control "
-                       f"channels of this model: {valid}")
+      raise ValueError(
+        f"control: channel {n!r} is in group {layout.groups[i]!r}; control "
+        f"channels of this model: {valid}"
+      )
     out.append(i)
   return tuple(out)
 
@@ -139,8 +144,9 @@ def command_bounds(model: IPModel, control: Sequence[int], grid: int = 200):
   """Trained range of each control channel: min / max over demonstrations and a phase grid of
   the fitted trajectories `Phi(phi)^T w_{n, c}`. Returns `(lo (C,), hi (C,))`."""
   phi = jnp.linspace(0.0, 1.0, grid)
-  traj = jnp.einsum("gb,ncb->ngc", model.basis(phi),
-                    model.channel_weights(model.demo_weights)[:, list(control)])
+  traj = jnp.einsum(
+    "gb,ncb->ngc", model.basis(phi), model.channel_weights(model.demo_weights)[:, list(control)]
+  )
   return traj.min(axis=(0, 1)), traj.max(axis=(0, 1))
 
 
@@ -151,15 +157,15 @@ def _bounds(config: ControllerConfig, control: tuple[int, ...], model: IPModel |
     lo, hi = command_bounds(model, control)
   for name, given in (("command_lo", config.command_lo), ("command_hi", config.command_hi)):
     if given is not None and len(given) != c:
-      raise ValueError(f"{name}: expected {c} value(s) (one per control channel), got "
-                       f"{len(given)}")
+      raise ValueError(f"{name}: expected {c} value(s) (one per control channel), got {len(given)}")
   if config.command_lo is not None:
     lo = jnp.asarray(config.command_lo, dtype)
   if config.command_hi is not None:
     hi = jnp.asarray(config.command_hi, dtype)
   if lo is None or hi is None:
-    raise ValueError("command_lo/command_hi: needed when there is no model to take the trained "
-                     "command range from")
+    raise ValueError(
+      "command_lo/command_hi: needed when there is no model to take the trained command range from"
+    )
   lo, hi = jnp.asarray(lo, dtype), jnp.asarray(hi, dtype)
   if np.any(np.asarray(lo) > np.asarray(hi)):
     raise ValueError(f"command_lo/command_hi: lo > hi ({np.asarray(lo)} > {np.asarray(hi)})")
@@ -184,20 +190,26 @@ def _clip(raw, lo, hi):
 def _check_obs(layout: ChannelLayout, obs, mask):
   d = layout.n_channels
   if jnp.shape(obs) != (d,):
-    raise ValueError(f"obs: expected shape ({d},) in channel order {list(layout.names)}, got "
-                     f"{jnp.shape(obs)}")
+    raise ValueError(
+      f"obs: expected shape ({d},) in channel order {list(layout.names)}, got {jnp.shape(obs)}"
+    )
   if jnp.shape(mask) != (d,):
     raise ValueError(f"mask: expected shape ({d},), got {jnp.shape(mask)}")
 
 
 # ---- passive ----------------------------------------------------------------------------
 
+
 class PassiveState(NamedTuple):
   key: jax.Array
 
 
-def passive(layout: ChannelLayout, offset, config: ControllerConfig = ControllerConfig(),
-            model: IPModel | None = None) -> Controller:
+def passive(
+  layout: ChannelLayout,
+  offset,
+  config: ControllerConfig = ControllerConfig(),
+  model: IPModel | None = None,
+) -> Controller:
   """A constant spring offset `(C,)` (a scalar broadcasts), clipped to the offset bounds
   (config bounds, else the model's trained range if `model` is given, else unbounded)."""
   control = _control_indices(layout, config.control)
@@ -218,6 +230,7 @@ def passive(layout: ChannelLayout, offset, config: ControllerConfig = Controller
 
 
 # ---- quasi-passive (the training prosthesis) ----------------------------------------------
+
 
 def _set_load_channels(config) -> None:
   """A frozen config's ``load_channels`` as a non-empty tuple of names (a string is one name)."""
@@ -257,8 +270,9 @@ class QuasiPassiveConfig:
     for name in ("amplitude", "center", "width", "contact_load", "min_stride", "first_stride"):
       v = getattr(self, name)
       if not np.isfinite(v) or v < 0 or (name in ("width", "first_stride") and v == 0):
-        raise ValueError(f"{name}: expected a finite number >= 0 (> 0 for width, first_stride), "
-                         f"got {v!r}")
+        raise ValueError(
+          f"{name}: expected a finite number >= 0 (> 0 for width, first_stride), got {v!r}"
+        )
     lo, hi = self.stride_range
     if not (0 < lo < hi and np.isfinite(hi)):
       raise ValueError(f"stride_range: expected 0 < lo < hi (s), got {self.stride_range!r}")
@@ -275,9 +289,13 @@ class QuasiPassiveState(NamedTuple):
   key: jax.Array
 
 
-def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPassiveConfig(),
-                  body_weight: float = 700.0, config: ControllerConfig = ControllerConfig(),
-                  model: IPModel | None = None) -> Controller:
+def quasi_passive(
+  layout: ChannelLayout,
+  qp_config: QuasiPassiveConfig = QuasiPassiveConfig(),
+  body_weight: float = 700.0,
+  config: ControllerConfig = ControllerConfig(),
+  model: IPModel | None = None,
+) -> Controller:
   """The paper's training prosthesis without its random offsets, from the foot-load sensors.
 
   Each tick: the load is the sum of ``load_channels``; a heel strike is the load crossing
@@ -304,8 +322,9 @@ def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPa
   zero = jnp.zeros((), dtype)
 
   def init(key):
-    return QuasiPassiveState(zero, jnp.asarray(q.first_stride, dtype), jnp.zeros((), bool),
-                             jnp.zeros((), bool), key)
+    return QuasiPassiveState(
+      zero, jnp.asarray(q.first_stride, dtype), jnp.zeros((), bool), jnp.zeros((), bool), key
+    )
 
   def step(state, obs, mask):
     _check_obs(layout, obs, mask)
@@ -314,22 +333,29 @@ def quasi_passive(layout: ChannelLayout, qp_config: QuasiPassiveConfig = QuasiPa
     load_ok = jnp.all(ok[load_idx])
     load = jnp.sum(jnp.where(ok, obs, 0.0)[load_idx])
     loaded = jnp.where(load_ok, load > threshold, state.loaded)
-    strike = load_ok & loaded & ~state.loaded & (
-        (state.since_strike >= q.min_stride) | ~state.struck)
+    strike = (
+      load_ok & loaded & ~state.loaded & ((state.since_strike >= q.min_stride) | ~state.struck)
+    )
     in_range = (state.since_strike > q.stride_range[0]) & (state.since_strike < q.stride_range[1])
     period = jnp.where(strike & in_range, state.since_strike, state.period)
     since = jnp.where(strike, 0.0, state.since_strike)
     phi = jnp.clip(since / period, 0.0, 1.0)
-    raw = jnp.broadcast_to(-q.amplitude * jnp.exp(-((phi - q.center) / q.width) ** 2),
-                           (len(control),)).astype(dtype)
+    raw = jnp.broadcast_to(
+      -q.amplitude * jnp.exp(-(((phi - q.center) / q.width) ** 2)), (len(control),)
+    ).astype(dtype)
     cmd, clipped = _clip(raw, lo, hi)
     info = StepInfo(phi, raw, clipped, zero, jnp.zeros((), jnp.int32))
-    return QuasiPassiveState(since + dt, period, loaded, state.struck | strike, state.key), cmd, info
+    return (
+      QuasiPassiveState(since + dt, period, loaded, state.struck | strike, state.key),
+      cmd,
+      info,
+    )
 
   return Controller(init, step)
 
 
 # ---- reactive IP and MPIP ---------------------------------------------------------------
+
 
 class FilterControllerState(NamedTuple):
   """State of the IP / MPIP controllers: the filter ensemble, the key, the last command and,
@@ -355,9 +381,16 @@ def _filter_tick(model, filter_config, filter_params, config, control, state, ob
     idx = jnp.asarray(control)
     obs = obs.at[idx].set(state.command)
     mask = mask.at[idx].set(True)
-  fstate, diag = enkf.step(model, filter_params, state.filter, obs, mask, k_filter,
-                           method=filter_config.update,
-                           dt_steps=config.dt_steps(model.layout.sample_rate))
+  fstate, diag = enkf.step(
+    model,
+    filter_params,
+    state.filter,
+    obs,
+    mask,
+    k_filter,
+    method=filter_config.update,
+    dt_steps=config.dt_steps(model.layout.sample_rate),
+  )
   return fstate, diag, key, k_solve
 
 
@@ -366,12 +399,15 @@ def _ip_command(model, fstate, control):
   return mean[0, jnp.asarray(control)]
 
 
-def reactive_ip(model: IPModel, filter_config: enkf.FilterConfig = enkf.FilterConfig(),
-                filter_params: enkf.FilterParams | None = None,
-                config: ControllerConfig = ControllerConfig()) -> Controller:
+def reactive_ip(
+  model: IPModel,
+  filter_config: enkf.FilterConfig = enkf.FilterConfig(),
+  filter_params: enkf.FilterParams | None = None,
+  config: ControllerConfig = ControllerConfig(),
+) -> Controller:
   """The paper's reactive IP: command = the filter's mean control at the current phase.
 
-      u = (1/E) sum_j Phi(phi_j)^T w_{u, j}
+  u = (1/E) sum_j Phi(phi_j)^T w_{u, j}
   """
   filter_params = enkf.default_params(model) if filter_params is None else filter_params
   control = _control_indices(model.layout, config.control)
@@ -386,8 +422,9 @@ def reactive_ip(model: IPModel, filter_config: enkf.FilterConfig = enkf.FilterCo
     return FilterControllerState(fstate, key, cmd)
 
   def step(state, obs, mask):
-    fstate, diag, key, _ = _filter_tick(model, filter_config, filter_params, config, control,
-                                        state, obs, mask)
+    fstate, diag, key, _ = _filter_tick(
+      model, filter_config, filter_params, config, control, state, obs, mask
+    )
     raw = _ip_command(model, fstate, control)
     cmd, clipped = _clip(raw, lo, hi)
     info = StepInfo(diag.phase_mean, raw, clipped, zero, jnp.zeros((), jnp.int32))
@@ -396,11 +433,14 @@ def reactive_ip(model: IPModel, filter_config: enkf.FilterConfig = enkf.FilterCo
   return Controller(init, step)
 
 
-def mpip(model: IPModel, mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
-         mpc_params: mpc_lib.MPCParams | None = None,
-         filter_config: enkf.FilterConfig = enkf.FilterConfig(),
-         filter_params: enkf.FilterParams | None = None,
-         config: ControllerConfig = ControllerConfig()) -> Controller:
+def mpip(
+  model: IPModel,
+  mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
+  mpc_params: mpc_lib.MPCParams | None = None,
+  filter_config: enkf.FilterConfig = enkf.FilterConfig(),
+  filter_params: enkf.FilterParams | None = None,
+  config: ControllerConfig = ControllerConfig(),
+) -> Controller:
   """MPIP: filter step, then an MPC solve over the control weights; `u = Phi_u(phi)^T v*`.
 
   If the solver finds no finite candidate (``mpc.STATUS_FALLBACK``) it returns the posterior
@@ -408,8 +448,10 @@ def mpip(model: IPModel, mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
   """
   mpc_lib.validate(model, mpc_config, mpc_params)
   if config.control is not None and tuple(config.control) != mpc_config.cost.control:
-    raise ValueError(f"control: the controller commands {list(config.control)} but the MPC "
-                     f"optimises {list(mpc_config.cost.control)}; leave control=None")
+    raise ValueError(
+      f"control: the controller commands {list(config.control)} but the MPC "
+      f"optimises {list(mpc_config.cost.control)}; leave control=None"
+    )
   control = _control_indices(model.layout, mpc_config.cost.control)
   filter_params = enkf.default_params(model) if filter_params is None else filter_params
   mpc_params = mpc_lib.default_params(model, mpc_config) if mpc_params is None else mpc_params
@@ -426,8 +468,9 @@ def mpip(model: IPModel, mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
     return FilterControllerState(fstate, key, cmd, mpc_params)
 
   def step(state, obs, mask):
-    fstate, diag, key, k_solve = _filter_tick(model, filter_config, filter_params, config,
-                                              control, state, obs, mask)
+    fstate, diag, key, k_solve = _filter_tick(
+      model, filter_config, filter_params, config, control, state, obs, mask
+    )
     result = mpc_lib.solve(model, fstate, mpc_config, state.mpc, k_solve)
     cmd, clipped = _clip(result.command, lo, hi)
     info = StepInfo(result.phase, result.command, clipped, result.cost, result.stats.status)
@@ -436,8 +479,9 @@ def mpip(model: IPModel, mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
   return Controller(init, step)
 
 
-def with_mpc_params(state: FilterControllerState,
-                    params: mpc_lib.MPCParams) -> FilterControllerState:
+def with_mpc_params(
+  state: FilterControllerState, params: mpc_lib.MPCParams
+) -> FilterControllerState:
   """An MPIP state (one walker's or a batch's) with its MPC numbers replaced by `params`.
 
   A batch of walkers then walks a batch of settings (cost weights, horizons, ...) in one call of
@@ -459,12 +503,13 @@ def with_mpc_params(state: FilterControllerState,
   for name in mpc_lib.MPCParams._fields:
     new, old = np.shape(getattr(params, name)), np.shape(getattr(state.mpc, name))
     if new != old:
-      raise ValueError(f"params.{name}: expected shape {old} (the state's; a batched state has "
-                       f"a leading walker axis), got {new}")
+      raise ValueError(
+        f"params.{name}: expected shape {old} (the state's; a batched state has "
+        f"a leading walker axis), got {new}"
+      )
   params = jax.tree.map(lambda x, like: jnp.asarray(x, like.dtype), params, state.mpc)
   mpc_lib.check_values(params)  # after the cast (a horizon may underflow in float32)
   return state._replace(mpc=params)
-
 
 
 # ---- finite-state impedance (Open Source Leg ankle) -------------------------------------
@@ -522,24 +567,33 @@ class ImpedanceParams(NamedTuple):
   load_heel_strike: jax.Array
 
 
-def default_impedance_params(body_weight: float = 700.0, dtype=None,
-                             **overrides) -> ImpedanceParams:
+def default_impedance_params(
+  body_weight: float = 700.0, dtype=None, **overrides
+) -> ImpedanceParams:
   """OSL ankle FSM defaults: equilibria -2, -20, 25, 15 deg; thresholds 0.25 BW and 6 deg
   (early -> late stance), 0.15 BW (toe off), 15 deg and 3 rad/s or 0.25 s (swing), 0.4 BW
   (heel strike)."""
   dtype = dtype or jnp.asarray(0.0).dtype
-  base = dict(body_weight=body_weight, equilibrium=np.deg2rad([-2.0, -20.0, 25.0, 15.0]),
-              load_late_stance=0.25, ankle_late_stance=np.deg2rad(6.0), load_swing=0.15,
-              ankle_swing_extension=np.deg2rad(15.0), velocity_swing_extension=3.0,
-              swing_flexion_timeout=0.25, load_heel_strike=0.4)
+  base = dict(
+    body_weight=body_weight,
+    equilibrium=np.deg2rad([-2.0, -20.0, 25.0, 15.0]),
+    load_late_stance=0.25,
+    ankle_late_stance=np.deg2rad(6.0),
+    load_swing=0.15,
+    ankle_swing_extension=np.deg2rad(15.0),
+    velocity_swing_extension=3.0,
+    swing_flexion_timeout=0.25,
+    load_heel_strike=0.4,
+  )
   unknown = set(overrides) - set(base)
   if unknown:
     raise ValueError(f"unknown impedance param(s) {sorted(unknown)}; valid: {sorted(base)}")
   base.update(overrides)
   params = ImpedanceParams(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
   if params.equilibrium.shape != (4,):
-    raise ValueError(f"equilibrium: expected 4 angles {FSM_STATES}, got shape "
-                     f"{params.equilibrium.shape}")
+    raise ValueError(
+      f"equilibrium: expected 4 angles {FSM_STATES}, got shape {params.equilibrium.shape}"
+    )
   return params
 
 
@@ -552,10 +606,13 @@ class ImpedanceState(NamedTuple):
   key: jax.Array
 
 
-def impedance(layout: ChannelLayout, fsm_config: ImpedanceConfig = ImpedanceConfig(),
-              params: ImpedanceParams | None = None,
-              config: ControllerConfig = ControllerConfig(),
-              model: IPModel | None = None) -> Controller:
+def impedance(
+  layout: ChannelLayout,
+  fsm_config: ImpedanceConfig = ImpedanceConfig(),
+  params: ImpedanceParams | None = None,
+  config: ControllerConfig = ControllerConfig(),
+  model: IPModel | None = None,
+) -> Controller:
   """The OSL ankle's four-state FSM; each state commands its equilibrium angle as the offset.
 
   Transitions (checked once per tick; an unavailable (NaN / masked) input never fires one):
@@ -573,16 +630,20 @@ def impedance(layout: ChannelLayout, fsm_config: ImpedanceConfig = ImpedanceConf
 
   load_idx = np.asarray([find(n, "load_channels") for n in fsm_config.load_channels])
   ankle_idx = find(fsm_config.ankle_channel, "ankle_channel")
-  vel_idx = None if fsm_config.ankle_velocity_channel is None else \
-      find(fsm_config.ankle_velocity_channel, "ankle_velocity_channel")
+  vel_idx = (
+    None
+    if fsm_config.ankle_velocity_channel is None
+    else find(fsm_config.ankle_velocity_channel, "ankle_velocity_channel")
+  )
   control = _control_indices(layout, config.control)
   dtype = params.body_weight.dtype
   lo, hi = _bounds_or_unbounded(config, control, model, dtype)
   dt = 1.0 / (config.control_rate or layout.sample_rate)  # seconds per tick
 
   def init(key):
-    return ImpedanceState(jnp.asarray(EARLY_STANCE, jnp.int32), jnp.zeros((), dtype),
-                          jnp.asarray(jnp.nan, dtype), key)
+    return ImpedanceState(
+      jnp.asarray(EARLY_STANCE, jnp.int32), jnp.zeros((), dtype), jnp.asarray(jnp.nan, dtype), key
+    )
 
   def step(state, obs, mask):
     _check_obs(layout, obs, mask)
@@ -599,12 +660,19 @@ def impedance(layout: ChannelLayout, fsm_config: ImpedanceConfig = ImpedanceConf
       vel_ok, velocity = ok[vel_idx], safe[vel_idx]
     bw = params.body_weight
     s = state.fsm
-    es_ls = load_ok & angle_ok & (load > params.load_late_stance * bw) & \
-        (angle > params.ankle_late_stance)
+    es_ls = (
+      load_ok
+      & angle_ok
+      & (load > params.load_late_stance * bw)
+      & (angle > params.ankle_late_stance)
+    )
     ls_sf = load_ok & (load < params.load_swing * bw)
-    sf_se = (angle_ok & vel_ok & (angle > params.ankle_swing_extension) &
-             (velocity < params.velocity_swing_extension)) | \
-        (state.time_in_state + dt > params.swing_flexion_timeout)
+    sf_se = (
+      angle_ok
+      & vel_ok
+      & (angle > params.ankle_swing_extension)
+      & (velocity < params.velocity_swing_extension)
+    ) | (state.time_in_state + dt > params.swing_flexion_timeout)
     se_es = load_ok & (load > params.load_heel_strike * bw)
     fire = jnp.stack([es_ls, ls_sf, sf_se, se_es])[s]
     nxt = jnp.where(fire, (s + 1) % 4, s).astype(jnp.int32)
@@ -627,8 +695,10 @@ def run(controller: Controller, key: jax.Array, observations, masks):
   observations = jnp.asarray(observations)
   masks = jnp.asarray(masks, bool)
   if observations.ndim != 2 or masks.shape != observations.shape:
-    raise ValueError(f"observations/masks: expected equal (T, D) shapes, got "
-                     f"{observations.shape} and {masks.shape}")
+    raise ValueError(
+      f"observations/masks: expected equal (T, D) shapes, got "
+      f"{observations.shape} and {masks.shape}"
+    )
 
   def body(state, inp):
     state, cmd, info = controller.step(state, *inp)

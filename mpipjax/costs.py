@@ -37,7 +37,8 @@ and naming it in a cost dict is an error.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Mapping, NamedTuple
+from collections.abc import Callable, Mapping
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -51,8 +52,13 @@ MUSCLE_FORCE_REDUCTION = "muscle_force_reduction"
 KNEE_FORCE_INCREASE = "knee_force_increase"
 ANKLE_SYMMETRY = "ankle_symmetry"
 CONTROL_CHANGE = "control_change"
-BUILTIN_TERMS = (KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION, KNEE_FORCE_INCREASE,
-                 ANKLE_SYMMETRY, CONTROL_CHANGE)
+BUILTIN_TERMS = (
+  KNEE_FORCE_REDUCTION,
+  MUSCLE_FORCE_REDUCTION,
+  KNEE_FORCE_INCREASE,
+  ANKLE_SYMMETRY,
+  CONTROL_CHANGE,
+)
 
 
 class UserTerm(NamedTuple):
@@ -115,8 +121,9 @@ class CostConfig:
       if v is not None and not (isinstance(v, str) and v):
         raise ValueError(f"{what}: expected a channel name or None, got {v!r}")
     if not np.isfinite(self.symmetry_shift):
-      raise ValueError(f"symmetry_shift: expected a finite phase shift, got "
-                       f"{self.symmetry_shift!r}")
+      raise ValueError(
+        f"symmetry_shift: expected a finite phase shift, got {self.symmetry_shift!r}"
+      )
     terms = tuple(UserTerm(*t) for t in self.user_terms)
     seen = set(BUILTIN_TERMS)
     for t in terms:
@@ -174,14 +181,17 @@ def resolve(config: CostConfig, layout: ChannelLayout) -> ResolvedChannels:
   valid_control = [layout.names[i] for i in layout.channels("control")]
   for n, i in zip(config.control, control):
     if layout.groups[i] != "control":
-      raise ValueError(f"control: channel {n!r} is in group {layout.groups[i]!r}, not 'control'; "
-                       f"control channels of this model: {valid_control}")
+      raise ValueError(
+        f"control: channel {n!r} is in group {layout.groups[i]!r}, not 'control'; "
+        f"control channels of this model: {valid_control}"
+      )
   if len(set(control)) != len(control):
     raise ValueError(f"control: duplicate channel in {list(config.control)}")
   knee = tuple(find(n, "knee_channels") for n in config.knee_channels)
   muscle = tuple(find(n, "muscle_channels") for n in config.muscle_channels)
-  pros = None if config.prosthesis_ankle is None else find(config.prosthesis_ankle,
-                                                           "prosthesis_ankle")
+  pros = (
+    None if config.prosthesis_ankle is None else find(config.prosthesis_ankle, "prosthesis_ankle")
+  )
   intact = None if config.intact_ankle is None else find(config.intact_ankle, "intact_ankle")
   return ResolvedChannels(knee, muscle, pros, intact, control)
 
@@ -200,8 +210,10 @@ def weight_vector(config: CostConfig, cost: Mapping[str, float] | None, dtype=No
     raise ValueError(f"cost: unknown term(s) {unknown}; valid terms: {list(names)}")
   for name, w in cost.items():
     if not config.available(name):
-      raise ValueError(f"cost: term {name!r} is unavailable with this CostConfig (its channels "
-                       f"are not configured; e.g. ankle_symmetry needs intact_ankle)")
+      raise ValueError(
+        f"cost: term {name!r} is unavailable with this CostConfig (its channels "
+        f"are not configured; e.g. ankle_symmetry needs intact_ankle)"
+      )
     if not np.isfinite(w):
       raise ValueError(f"cost: weight of {name!r} must be finite, got {w!r}")
   dtype = dtype or jnp.asarray(0.0).dtype
@@ -212,12 +224,15 @@ def as_dict(config: CostConfig, values) -> dict[str, jax.Array]:
   """`{term name: values[..., l]}` of a fixed-order `(..., L)` array (e.g. per-term costs)."""
   values = jnp.asarray(values)
   if values.shape[-1] != config.n_terms:
-    raise ValueError(f"values: expected a last axis of {config.n_terms} terms "
-                     f"{list(config.term_names)}, got shape {values.shape}")
+    raise ValueError(
+      f"values: expected a last axis of {config.n_terms} terms "
+      f"{list(config.term_names)}, got shape {values.shape}"
+    )
   return {n: values[..., i] for i, n in enumerate(config.term_names)}
 
 
 # ---- quadrature -------------------------------------------------------------------------
+
 
 def horizon_nodes(phase, length, cyclic: bool, order: int, panels: int):
   """Composite Gauss–Legendre nodes and weights over the horizon `[phase, phase + length]`.
@@ -249,6 +264,7 @@ def shift_phase(phases, shift, cyclic: bool):
 
 
 # ---- the terms --------------------------------------------------------------------------
+
 
 class QuadraticTerms(NamedTuple):
   """Every term as `T_l(v) = v^T H_l v + 2 g_l^T v + c_l` (zeros for user terms).
@@ -283,9 +299,20 @@ def _gram_quadratic(gram, offsets, gains):
   return 0.5 * (hess + hess.T), lin, const
 
 
-def quadratic_terms(basis: Basis, layout: ChannelLayout, config: CostConfig,
-                    channels: ResolvedChannels, offset, gain, control_mean, phase,
-                    signal_horizon, control_horizon, nodes, node_weights) -> QuadraticTerms:
+def quadratic_terms(
+  basis: Basis,
+  layout: ChannelLayout,
+  config: CostConfig,
+  channels: ResolvedChannels,
+  offset,
+  gain,
+  control_mean,
+  phase,
+  signal_horizon,
+  control_horizon,
+  nodes,
+  node_weights,
+) -> QuadraticTerms:
   """The quadratic forms of every term (built-in ones; user terms get zeros).
 
   Args:
@@ -324,28 +351,32 @@ def quadratic_terms(basis: Basis, layout: ChannelLayout, config: CostConfig,
     p, i = channels.prosthesis_ankle, channels.intact_ankle
     diff_gain = f_p @ gains[p] - f_i @ gains[i]  # (Q, U)
     diff_off = f_p @ offs[p] - f_i @ offs[i]  # (Q,)
-    sym = (jnp.einsum("q,qu,qv->uv", node_weights, diff_gain, diff_gain),
-           jnp.einsum("q,q,qu->u", node_weights, diff_off, diff_gain),
-           jnp.sum(node_weights * diff_off**2))
+    sym = (
+      jnp.einsum("q,qu,qv->uv", node_weights, diff_gain, diff_gain),
+      jnp.einsum("q,q,qu->u", node_weights, diff_off, diff_gain),
+      jnp.sum(node_weights * diff_off**2),
+    )
   else:
     sym = (jnp.zeros((u, u), dtype), jnp.zeros((u,), dtype), jnp.zeros((), dtype))
   built = {
-      KNEE_FORCE_REDUCTION: knee,
-      MUSCLE_FORCE_REDUCTION: muscle,
-      KNEE_FORCE_INCREASE: tuple(-x for x in knee),
-      ANKLE_SYMMETRY: sym,
-      CONTROL_CHANGE: change,
+    KNEE_FORCE_REDUCTION: knee,
+    MUSCLE_FORCE_REDUCTION: muscle,
+    KNEE_FORCE_INCREASE: tuple(-x for x in knee),
+    ANKLE_SYMMETRY: sym,
+    CONTROL_CHANGE: change,
   }
   zero = (jnp.zeros((u, u), dtype), jnp.zeros((u,), dtype), jnp.zeros((), dtype))
   rows = [built.get(n, zero) for n in config.term_names]
-  return QuadraticTerms(jnp.stack([r[0] for r in rows]), jnp.stack([r[1] for r in rows]),
-                        jnp.stack([jnp.asarray(r[2], dtype) for r in rows]))
+  return QuadraticTerms(
+    jnp.stack([r[0] for r in rows]),
+    jnp.stack([r[1] for r in rows]),
+    jnp.stack([jnp.asarray(r[2], dtype) for r in rows]),
+  )
 
 
 def evaluate_quadratic(terms: QuadraticTerms, v) -> jax.Array:
   """`(L,)` term values `v^T H_l v + 2 g_l^T v + c_l`."""
-  return (jnp.einsum("u,luv,v->l", v, terms.hessian, v) + 2 * terms.linear @ v
-          + terms.constant)
+  return jnp.einsum("u,luv,v->l", v, terms.hessian, v) + 2 * terms.linear @ v + terms.constant
 
 
 def user_term_values(config: CostConfig, trajectories, phases, weights) -> jax.Array:
@@ -362,8 +393,10 @@ def user_term_values(config: CostConfig, trajectories, phases, weights) -> jax.A
   for t in config.user_terms:
     f = jnp.asarray(t.fn(trajectories, phases))
     if f.shape != phases.shape:
-      raise ValueError(f"user term {t.name!r}: fn must return shape {phases.shape} (one value "
-                       f"per quadrature node), got {f.shape}")
+      raise ValueError(
+        f"user term {t.name!r}: fn must return shape {phases.shape} (one value "
+        f"per quadrature node), got {f.shape}"
+      )
     vals.append(jnp.sum(weights * f))
   return jnp.stack(vals)
 
@@ -386,7 +419,7 @@ def term_scales(model: IPModel, config: CostConfig, grid: int = 200) -> jax.Arra
   cov = model.weight_cov
 
   def var(c):
-    blk = cov[c * b:(c + 1) * b, c * b:(c + 1) * b]
+    blk = cov[c * b : (c + 1) * b, c * b : (c + 1) * b]
     return jnp.mean(jnp.einsum("gi,ij,gj->g", f, blk, f))
 
   def mean_square(c):
@@ -395,15 +428,17 @@ def term_scales(model: IPModel, config: CostConfig, grid: int = 200) -> jax.Arra
   tiny = jnp.asarray(1e-12, cov.dtype)
 
   def total(fn, idx):
-    return jnp.maximum(sum((fn(c) for c in idx), jnp.zeros((), cov.dtype)), tiny) if idx \
-        else jnp.ones((), cov.dtype)
+    return (
+      jnp.maximum(sum((fn(c) for c in idx), jnp.zeros((), cov.dtype)), tiny)
+      if idx
+      else jnp.ones((), cov.dtype)
+    )
 
   scales = {
-      KNEE_FORCE_REDUCTION: total(mean_square, ch.knee),
-      KNEE_FORCE_INCREASE: total(mean_square, ch.knee),
-      MUSCLE_FORCE_REDUCTION: total(mean_square, ch.muscle),
-      ANKLE_SYMMETRY: total(var, (ch.prosthesis_ankle,) if ch.prosthesis_ankle is not None
-                            else ()),
-      CONTROL_CHANGE: total(var, ch.control),
+    KNEE_FORCE_REDUCTION: total(mean_square, ch.knee),
+    KNEE_FORCE_INCREASE: total(mean_square, ch.knee),
+    MUSCLE_FORCE_REDUCTION: total(mean_square, ch.muscle),
+    ANKLE_SYMMETRY: total(var, (ch.prosthesis_ankle,) if ch.prosthesis_ankle is not None else ()),
+    CONTROL_CHANGE: total(var, ch.control),
   }
   return jnp.stack([scales.get(n, jnp.ones((), cov.dtype)) for n in config.term_names])

@@ -17,7 +17,8 @@ import csv
 import dataclasses
 import json
 import os
-from typing import Iterable, NamedTuple, Sequence
+from collections.abc import Iterable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -55,7 +56,8 @@ class Schema:
       seen.add(c.name)
       if c.group not in GROUPS:
         raise ValueError(
-            f"schema: channel {c.name!r} has group {c.group!r}; expected one of {GROUPS}")
+          f"schema: channel {c.name!r} has group {c.group!r}; expected one of {GROUPS}"
+        )
       if not isinstance(c.unit, str):
         raise ValueError(f"schema: channel {c.name!r} unit must be a string, got {c.unit!r}")
     for g in GROUPS:
@@ -96,7 +98,7 @@ class Schema:
     return [list(c) for c in self.channels]
 
   @classmethod
-  def from_json(cls, obj) -> "Schema":
+  def from_json(cls, obj) -> Schema:
     if not isinstance(obj, list) or not all(isinstance(c, list) and len(c) == 3 for c in obj):
       raise ValueError("schema: expected a list of [name, group, unit] triples")
     return cls(tuple(Channel(*map(str, c)) for c in obj))
@@ -108,7 +110,8 @@ def _check_array(i: int, arr, width: int) -> np.ndarray:
     raise ValueError(f"demonstration {i}: expected a (T, D) array of rank 2, got shape {a.shape}")
   if a.shape[1] != width:
     raise ValueError(
-        f"demonstration {i}: expected width D={width} (one column per channel), got {a.shape[1]}")
+      f"demonstration {i}: expected width D={width} (one column per channel), got {a.shape[1]}"
+    )
   if not np.issubdtype(a.dtype, np.number):
     raise ValueError(f"demonstration {i}: expected a numeric array, got dtype {a.dtype}")
   a = a.astype(np.float64)
@@ -116,8 +119,9 @@ def _check_array(i: int, arr, width: int) -> np.ndarray:
   if bad.any():
     t, d = np.argwhere(bad)[0]
     raise ValueError(
-        f"demonstration {i}: {int(bad.sum())} non-finite value(s) (NaN/inf), first at "
-        f"sample {t}, column {d}")
+      f"demonstration {i}: {int(bad.sum())} non-finite value(s) (NaN/inf), first at "
+      f"sample {t}, column {d}"
+    )
   return a
 
 
@@ -140,8 +144,9 @@ class Demonstrations:
       raise ValueError(f"schema: expected a Schema, got {type(self.schema).__name__}")
     if isinstance(self.trajectories, np.ndarray) and self.trajectories.ndim != 3:
       raise ValueError(
-          "trajectories: expected a sequence of (T_n, D) arrays, got one array of shape "
-          f"{self.trajectories.shape}")
+        "trajectories: expected a sequence of (T_n, D) arrays, got one array of shape "
+        f"{self.trajectories.shape}"
+      )
     trajs = tuple(_check_array(i, a, len(self.schema)) for i, a in enumerate(self.trajectories))
     if len(trajs) < 2:
       raise ValueError(f"trajectories: need at least 2 demonstrations, got {len(trajs)}")
@@ -166,10 +171,11 @@ class Demonstrations:
     short = [i for i, a in enumerate(self.trajectories) if a.shape[0] < min_samples]
     if short:
       raise ValueError(
-          f"demonstration {short[0]} has {self.trajectories[short[0]].shape[0]} samples; the "
-          f"basis needs at least {min_samples} ({len(short)} demonstration(s) too short)")
+        f"demonstration {short[0]} has {self.trajectories[short[0]].shape[0]} samples; the "
+        f"basis needs at least {min_samples} ({len(short)} demonstration(s) too short)"
+      )
 
-  def select(self, names: Sequence[str]) -> "Demonstrations":
+  def select(self, names: Sequence[str]) -> Demonstrations:
     """The same demonstrations restricted to the channels `names` (in that order)."""
     idx = list(self.schema.indices(names))
     schema = Schema(tuple(self.schema.channels[i] for i in idx))
@@ -184,21 +190,21 @@ class Demonstrations:
   def save_npz(self, path: str | os.PathLike) -> None:
     """Write one `.npz` (no pickle): a JSON header, the concatenated samples and offsets."""
     header = {
-        "format": NPZ_FORMAT,
-        "version": NPZ_VERSION,
-        "schema": self.schema.to_json(),
-        "sample_rate": self.sample_rate,
+      "format": NPZ_FORMAT,
+      "version": NPZ_VERSION,
+      "schema": self.schema.to_json(),
+      "sample_rate": self.sample_rate,
     }
     lengths = self.lengths
     np.savez(
-        path,
-        header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
-        samples=np.concatenate(self.trajectories, axis=0),
-        lengths=lengths.astype(np.int64),
+      path,
+      header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+      samples=np.concatenate(self.trajectories, axis=0),
+      lengths=lengths.astype(np.int64),
     )
 
   @classmethod
-  def load_npz(cls, path: str | os.PathLike) -> "Demonstrations":
+  def load_npz(cls, path: str | os.PathLike) -> Demonstrations:
     with np.load(path, allow_pickle=False) as f:
       for key in ("header", "samples", "lengths"):
         if key not in f:
@@ -209,14 +215,16 @@ class Demonstrations:
       raise ValueError(f"{path}: format {header.get('format')!r}, expected {NPZ_FORMAT!r}")
     if header.get("version") != NPZ_VERSION:
       raise ValueError(
-          f"{path}: file version {header.get('version')!r}, this mpipjax reads version "
-          f"{NPZ_VERSION}")
+        f"{path}: file version {header.get('version')!r}, this mpipjax reads version {NPZ_VERSION}"
+      )
     if lengths.sum() != samples.shape[0]:
-      raise ValueError(f"{path}: lengths sum to {lengths.sum()} but there are "
-                       f"{samples.shape[0]} samples")
+      raise ValueError(
+        f"{path}: lengths sum to {lengths.sum()} but there are {samples.shape[0]} samples"
+      )
     splits = np.cumsum(lengths)[:-1]
-    return cls(Schema.from_json(header["schema"]), tuple(np.split(samples, splits)),
-               header["sample_rate"])
+    return cls(
+      Schema.from_json(header["schema"]), tuple(np.split(samples, splits)), header["sample_rate"]
+    )
 
   # ---- CSV -------------------------------------------------------------------------------
 
@@ -227,8 +235,15 @@ class Demonstrations:
     """
     os.makedirs(directory, exist_ok=True)
     with open(os.path.join(directory, "meta.json"), "w") as f:
-      json.dump({"format": NPZ_FORMAT + ".csv", "version": NPZ_VERSION,
-                 "sample_rate": self.sample_rate, "count": len(self)}, f)
+      json.dump(
+        {
+          "format": NPZ_FORMAT + ".csv",
+          "version": NPZ_VERSION,
+          "sample_rate": self.sample_rate,
+          "count": len(self),
+        },
+        f,
+      )
     for i, a in enumerate(self.trajectories):
       with open(os.path.join(directory, f"demo_{i:04d}.csv"), "w", newline="") as f:
         w = csv.writer(f)
@@ -238,7 +253,7 @@ class Demonstrations:
         w.writerows(a.tolist())
 
   @classmethod
-  def load_csv(cls, directory: str | os.PathLike) -> "Demonstrations":
+  def load_csv(cls, directory: str | os.PathLike) -> Demonstrations:
     meta_path = os.path.join(directory, "meta.json")
     if not os.path.exists(meta_path):
       raise ValueError(f"{directory}: missing meta.json (sample rate); not a demonstrations folder")

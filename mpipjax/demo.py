@@ -29,8 +29,9 @@ def run(n_demos: int = 40, seed: int = 0) -> dict:
   mask = np.broadcast_to(observed, obs.shape)
   params = enkf.default_params(model)
   state0 = enkf.init(model, enkf.FilterConfig(update="sqrt"), params, jax.random.PRNGKey(seed))
-  states, diag = jax.jit(lambda o, m: enkf.filter(model, params, state0, o, m,
-                                                  method="sqrt"))(jnp.asarray(obs), mask)
+  states, diag = jax.jit(lambda o, m: enkf.filter(model, params, state0, o, m, method="sqrt"))(
+    jnp.asarray(obs), mask
+  )
   phase_err = np.abs((np.asarray(diag.phase_mean) - true_phase + 0.5) % 1 - 0.5)
   rows = []
   for n in (10, 30, 50, 70):

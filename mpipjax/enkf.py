@@ -62,10 +62,12 @@ class FilterConfig:
       raise ValueError(f"init: expected one of {INITS}, got {self.init!r}")
     if self.update not in UPDATES:
       raise ValueError(f"update: expected one of {UPDATES}, got {self.update!r}")
-    if self.ensemble_size is not None and (not isinstance(self.ensemble_size, (int, np.integer))
-                                           or self.ensemble_size < 2):
-      raise ValueError(f"ensemble_size: expected an integer >= 2 or None, got "
-                       f"{self.ensemble_size!r}")
+    if self.ensemble_size is not None and (
+      not isinstance(self.ensemble_size, (int, np.integer)) or self.ensemble_size < 2
+    ):
+      raise ValueError(
+        f"ensemble_size: expected an integer >= 2 or None, got {self.ensemble_size!r}"
+      )
 
 
 class FilterParams(NamedTuple):
@@ -123,13 +125,13 @@ def default_params(model: IPModel, **overrides) -> FilterParams:
   """Filter params with the fit's observation noise; keyword overrides by field name."""
   dtype = model.weight_mean.dtype
   base = dict(
-      observation_noise=model.observation_noise,
-      noise_scale=1.0,
-      phase_process_noise=1e-10,
-      initial_phase_mean=0.0,
-      initial_phase_std=0.0,
-      phase_velocity_std_scale=1.0,
-      wrap_pull=0.25,
+    observation_noise=model.observation_noise,
+    noise_scale=1.0,
+    phase_process_noise=1e-10,
+    initial_phase_mean=0.0,
+    initial_phase_std=0.0,
+    phase_velocity_std_scale=1.0,
+    wrap_pull=0.25,
   )
   unknown = set(overrides) - set(base)
   if unknown:
@@ -142,8 +144,10 @@ def ensemble_size(model: IPModel, config: FilterConfig) -> int:
   n = model.demo_weights.shape[0]
   if config.init == "demos":
     if config.ensemble_size not in (None, n):
-      raise ValueError(f"ensemble_size: init='demos' uses one member per demonstration ({n}), "
-                       f"got {config.ensemble_size}; use init='prior' for other sizes")
+      raise ValueError(
+        f"ensemble_size: init='demos' uses one member per demonstration ({n}), "
+        f"got {config.ensemble_size}; use init='prior' for other sizes"
+      )
     return n
   return config.ensemble_size or n
 
@@ -157,8 +161,9 @@ def init(model: IPModel, config: FilterConfig, params: FilterParams, key: jax.Ar
     weights = model.demo_weights
   else:
     chol = jnp.linalg.cholesky(model.weight_cov)
-    weights = model.weight_mean + jax.random.normal(k_w, (e, model.weight_mean.shape[0]),
-                                                    dtype) @ chol.T
+    weights = (
+      model.weight_mean + jax.random.normal(k_w, (e, model.weight_mean.shape[0]), dtype) @ chol.T
+    )
   phase = params.initial_phase_mean + params.initial_phase_std * jax.random.normal(k_p, (e,), dtype)
   phase = _wrap_phase(model, phase)
   vel_std = params.phase_velocity_std_scale * jnp.sqrt(model.phase_velocity_var)
@@ -167,8 +172,9 @@ def init(model: IPModel, config: FilterConfig, params: FilterParams, key: jax.Ar
   return FilterState(ensemble, weights)
 
 
-def predict(model: IPModel, params: FilterParams, state: FilterState, key: jax.Array,
-            dt_steps=1.0) -> FilterState:
+def predict(
+  model: IPModel, params: FilterParams, state: FilterState, key: jax.Array, dt_steps=1.0
+) -> FilterState:
   """Propagate every member `dt_steps` samples (constant phase velocity + process noise)."""
   x = state.ensemble
   dt = jnp.asarray(dt_steps, x.dtype)
@@ -180,11 +186,13 @@ def predict(model: IPModel, params: FilterParams, state: FilterState, key: jax.A
   weights = x[:, 2:]
   if model.layout.cyclic:
     wrapped = phase >= 1.0
-    weights = jnp.where(wrapped[:, None],
-                        weights + params.wrap_pull * (state.prior_weights - weights), weights)
+    weights = jnp.where(
+      wrapped[:, None], weights + params.wrap_pull * (state.prior_weights - weights), weights
+    )
   phase = _wrap_phase(model, phase)
   return state._replace(
-      ensemble=jnp.concatenate([phase[:, None], velocity[:, None], weights], axis=1))
+    ensemble=jnp.concatenate([phase[:, None], velocity[:, None], weights], axis=1)
+  )
 
 
 def observe(model: IPModel, ensemble: jax.Array) -> jax.Array:
@@ -216,8 +224,10 @@ def _clean(model: IPModel, obs, mask):
   d = model.layout.n_channels
   obs = jnp.asarray(obs)
   if obs.shape != (d,):
-    raise ValueError(f"obs: expected shape ({d},) (one value per channel "
-                     f"{list(model.layout.names)}), got {obs.shape}")
+    raise ValueError(
+      f"obs: expected shape ({d},) (one value per channel "
+      f"{list(model.layout.names)}), got {obs.shape}"
+    )
   mask = jnp.ones((d,), bool) if mask is None else jnp.asarray(mask)
   if mask.shape != (d,):
     raise ValueError(f"mask: expected shape ({d},), got {mask.shape}")
@@ -226,8 +236,15 @@ def _clean(model: IPModel, obs, mask):
   return jnp.where(used, obs, 0.0).astype(model.weight_mean.dtype), used
 
 
-def update(model: IPModel, params: FilterParams, state: FilterState, obs, mask=None,
-           key: jax.Array | None = None, method: str = "stochastic") -> FilterState:
+def update(
+  model: IPModel,
+  params: FilterParams,
+  state: FilterState,
+  obs,
+  mask=None,
+  key: jax.Array | None = None,
+  method: str = "stochastic",
+) -> FilterState:
   """Condition the ensemble on one observation (channels with `mask` False or NaN are skipped).
 
   Args:
@@ -286,8 +303,17 @@ def update(model: IPModel, params: FilterParams, state: FilterState, obs, mask=N
   return state._replace(ensemble=x_new.at[:, 0].set(phase))
 
 
-def step(model: IPModel, params: FilterParams, state: FilterState, obs, mask, key: jax.Array,
-         *, method: str = "stochastic", dt_steps=1.0):
+def step(
+  model: IPModel,
+  params: FilterParams,
+  state: FilterState,
+  obs,
+  mask,
+  key: jax.Array,
+  *,
+  method: str = "stochastic",
+  dt_steps=1.0,
+):
   """Predict `dt_steps` samples ahead, then update on `obs`. Returns `(state, Diagnostics)`."""
   k_pred, k_upd = jax.random.split(key)
   state = predict(model, params, state, k_pred, dt_steps)
@@ -298,8 +324,17 @@ def step(model: IPModel, params: FilterParams, state: FilterState, obs, mask, ke
   return state, Diagnostics(phase_mean, phase_std, y_pred, used)
 
 
-def filter(model: IPModel, params: FilterParams, state: FilterState, observations, masks=None,
-           key: jax.Array | None = None, *, method: str = "stochastic", dt_steps=1.0):
+def filter(
+  model: IPModel,
+  params: FilterParams,
+  state: FilterState,
+  observations,
+  masks=None,
+  key: jax.Array | None = None,
+  *,
+  method: str = "stochastic",
+  dt_steps=1.0,
+):
   """Run `step` over a `(T, D)` sequence with `lax.scan`. Returns `(final_state, Diagnostics)`
   with `(T, ...)` leaves. `masks` is `(T, D)` bool or `None` (every finite value observed)."""
   observations = jnp.asarray(observations)
@@ -347,8 +382,11 @@ def forecast(model: IPModel, state: FilterState, phases, relative: bool = True):
   phases = jnp.atleast_1d(jnp.asarray(phases, state.ensemble.dtype))
   if phases.ndim != 1:
     raise ValueError(f"phases: expected shape (K,), got {phases.shape}")
-  at = state.phase[:, None] + phases[None, :] if relative else \
-      jnp.broadcast_to(phases, (state.ensemble.shape[0], phases.shape[0]))
+  at = (
+    state.phase[:, None] + phases[None, :]
+    if relative
+    else jnp.broadcast_to(phases, (state.ensemble.shape[0], phases.shape[0]))
+  )
   at = _wrap_phase(model, at)
   values = jnp.einsum("ekb,edb->ekd", model.basis(at), model.channel_weights(state.weights))
   return values.mean(axis=0), values.var(axis=0, ddof=1)

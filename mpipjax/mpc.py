@@ -71,7 +71,8 @@ ablations are ``vmap``s and never recompile.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal, Mapping, NamedTuple
+from collections.abc import Mapping
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -130,8 +131,14 @@ class MPCConfig:
       raise ValueError(f"prediction: expected one of {PREDICTIONS}, got {self.prediction!r}")
     if self.optimizer not in OPTIMIZERS:
       raise ValueError(f"optimizer: expected one of {OPTIMIZERS}, got {self.optimizer!r}")
-    for name in ("n_candidates", "iterations", "quadrature_order", "quadrature_panels",
-                 "grid_size", "unroll"):
+    for name in (
+      "n_candidates",
+      "iterations",
+      "quadrature_order",
+      "quadrature_panels",
+      "grid_size",
+      "unroll",
+    ):
       v = getattr(self, name)
       if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
         raise ValueError(f"{name}: expected a positive integer, got {v!r}")
@@ -169,12 +176,23 @@ class MPCParams(NamedTuple):
 DEFAULT_COST = {costs_lib.KNEE_FORCE_REDUCTION: 1.0, costs_lib.CONTROL_CHANGE: 0.1}
 # Defaults of the traced scalars of ``MPCParams`` (the one place they are written; the
 # ``[mpc]`` section of ``mpipjax.config`` reads them from here).
-PARAM_DEFAULTS = dict(signal_horizon=0.25, control_horizon=0.25, learning_rate=0.1,
-                      final_learning_rate=1e-2, shrinkage=0.1, ridge=1e-6, prior_blend=0.5)
+PARAM_DEFAULTS = dict(
+  signal_horizon=0.25,
+  control_horizon=0.25,
+  learning_rate=0.1,
+  final_learning_rate=1e-2,
+  shrinkage=0.1,
+  ridge=1e-6,
+  prior_blend=0.5,
+)
 
 
-def default_params(model: IPModel | None, config: MPCConfig = MPCConfig(),
-                   cost: Mapping[str, float] | None = None, **overrides) -> MPCParams:
+def default_params(
+  model: IPModel | None,
+  config: MPCConfig = MPCConfig(),
+  cost: Mapping[str, float] | None = None,
+  **overrides,
+) -> MPCParams:
   """MPC params with checked values.
 
   Args:
@@ -190,8 +208,11 @@ def default_params(model: IPModel | None, config: MPCConfig = MPCConfig(),
   """
   dtype = model.weight_mean.dtype if model is not None else jnp.asarray(0.0).dtype
   weights = costs_lib.weight_vector(config.cost, DEFAULT_COST if cost is None else cost, dtype)
-  scales = costs_lib.term_scales(model, config.cost) if model is not None else \
-      jnp.ones((config.cost.n_terms,), dtype)
+  scales = (
+    costs_lib.term_scales(model, config.cost)
+    if model is not None
+    else jnp.ones((config.cost.n_terms,), dtype)
+  )
   base = dict(cost_weights=weights, term_scales=scales, **PARAM_DEFAULTS)
   unknown = set(overrides) - set(base)
   if unknown:
@@ -211,10 +232,19 @@ def check_params(params: MPCParams, config: MPCConfig) -> None:
   n = config.cost.n_terms
   for name in ("cost_weights", "term_scales"):
     if jnp.shape(getattr(params, name)) != (n,):
-      raise ValueError(f"{name}: expected shape ({n},) for terms {list(config.cost.term_names)}, "
-                       f"got {jnp.shape(getattr(params, name))}")
-  for name in ("signal_horizon", "control_horizon", "learning_rate", "final_learning_rate",
-               "shrinkage", "ridge", "prior_blend"):
+      raise ValueError(
+        f"{name}: expected shape ({n},) for terms {list(config.cost.term_names)}, "
+        f"got {jnp.shape(getattr(params, name))}"
+      )
+  for name in (
+    "signal_horizon",
+    "control_horizon",
+    "learning_rate",
+    "final_learning_rate",
+    "shrinkage",
+    "ridge",
+    "prior_blend",
+  ):
     if jnp.shape(getattr(params, name)) != ():
       raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(getattr(params, name))}")
   check_values(params)
@@ -225,15 +255,15 @@ def check_values(params: MPCParams) -> None:
   batch of settings is checked element by element, and the message names the index of each of
   the first bad entries: for a batch of walkers, the leading index is the walker's)."""
   checks = [
-      ("cost_weights", np.isfinite, "finite"),
-      ("term_scales", lambda x: (x > 0) & np.isfinite(x), "finite and > 0"),
-      ("signal_horizon", lambda x: (0 < x) & (x <= 1), "in (0, 1] (phase units)"),
-      ("control_horizon", lambda x: (0 < x) & (x <= 1), "in (0, 1] (phase units)"),
-      ("learning_rate", lambda x: np.isfinite(x) & (x > 0), "> 0"),
-      ("final_learning_rate", lambda x: np.isfinite(x) & (x > 0), "> 0"),
-      ("shrinkage", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
-      ("ridge", lambda x: np.isfinite(x) & (x >= 0), ">= 0"),
-      ("prior_blend", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
+    ("cost_weights", np.isfinite, "finite"),
+    ("term_scales", lambda x: (x > 0) & np.isfinite(x), "finite and > 0"),
+    ("signal_horizon", lambda x: (0 < x) & (x <= 1), "in (0, 1] (phase units)"),
+    ("control_horizon", lambda x: (0 < x) & (x <= 1), "in (0, 1] (phase units)"),
+    ("learning_rate", lambda x: np.isfinite(x) & (x > 0), "> 0"),
+    ("final_learning_rate", lambda x: np.isfinite(x) & (x > 0), "> 0"),
+    ("shrinkage", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
+    ("ridge", lambda x: np.isfinite(x) & (x >= 0), ">= 0"),
+    ("prior_blend", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
   ]
   for name, ok, what in checks:
     v = getattr(params, name)
@@ -266,8 +296,9 @@ def validate(model: IPModel, config: MPCConfig, params: MPCParams | None = None)
     raise ValueError(f"config: expected an MPCConfig, got {type(config).__name__}")
   iu = control_weight_indices(model, config)
   if config.control_subspace > iu.size:
-    raise ValueError(f"control_subspace: at most the {iu.size} control weights, got "
-                     f"{config.control_subspace}")
+    raise ValueError(
+      f"control_subspace: at most the {iu.size} control weights, got {config.control_subspace}"
+    )
   lo, hi = model.weight_lo, model.weight_hi
   if _concrete(lo) and _concrete(hi):
     lo, hi = np.asarray(lo)[iu], np.asarray(hi)[iu]
@@ -275,14 +306,17 @@ def validate(model: IPModel, config: MPCConfig, params: MPCParams | None = None)
       raise ValueError("weight_lo/weight_hi: control weight bounds must be finite")
     bad = np.nonzero(lo > hi)[0]
     if bad.size:
-      raise ValueError(f"weight_lo/weight_hi: control weight bounds have lo > hi at "
-                       f"{bad.size} weight(s), first at control weight {int(bad[0])} "
-                       f"(lo={lo[bad[0]]:.4g} > hi={hi[bad[0]]:.4g})")
+      raise ValueError(
+        f"weight_lo/weight_hi: control weight bounds have lo > hi at "
+        f"{bad.size} weight(s), first at control weight {int(bad[0])} "
+        f"(lo={lo[bad[0]]:.4g} > hi={hi[bad[0]]:.4g})"
+      )
   if params is not None:
     check_params(params, config)
 
 
 # ---- posterior and prediction -----------------------------------------------------------
+
 
 def shrunk_posterior(model: IPModel, state: enkf.FilterState, shrinkage, ridge, prior_blend=0.0):
   """Sample mean `(W,)` and shrunk covariance `(W, W)` of the ensemble's weights.
@@ -331,12 +365,18 @@ def predictive_map(mean, cov, control_index, prediction: str = "conditional"):
   else:
     b_x, a_x = s_xu, jnp.zeros((ix.size,), mean.dtype)
   offset = jnp.zeros((n,), mean.dtype).at[ix].set(a_x)
-  gain = jnp.zeros((n, iu.size), mean.dtype).at[ix].set(b_x).at[iu].set(
-      jnp.eye(iu.size, dtype=mean.dtype))
+  gain = (
+    jnp.zeros((n, iu.size), mean.dtype)
+    .at[ix]
+    .set(b_x)
+    .at[iu]
+    .set(jnp.eye(iu.size, dtype=mean.dtype))
+  )
   return offset, gain
 
 
 # ---- the problem ------------------------------------------------------------------------
+
 
 class Problem(NamedTuple):
   """Everything the solver needs that does not depend on `v` (built once per control tick).
@@ -381,32 +421,60 @@ def principal_control_directions(model: IPModel, control_index, r: int) -> jax.A
   return vecs[:, ::-1][:, :r]
 
 
-def prepare(model: IPModel, state: enkf.FilterState, config: MPCConfig,
-            params: MPCParams) -> Problem:
+def prepare(
+  model: IPModel, state: enkf.FilterState, config: MPCConfig, params: MPCParams
+) -> Problem:
   """Build the ``Problem`` of one control tick from a filter state (pure, jittable)."""
   validate(model, config, params)
   layout = model.layout
   ch = costs_lib.resolve(config.cost, layout)
   iu = layout.weight_indices(ch.control)
   phase, _ = enkf.phase_stats(model, state)
-  mean, cov = shrunk_posterior(model, state, params.shrinkage, params.ridge,
-                               params.prior_blend)
+  mean, cov = shrunk_posterior(model, state, params.shrinkage, params.ridge, params.prior_blend)
   offset, gain = predictive_map(mean, cov, iu, config.prediction)
   mu_u = mean[iu]
-  nodes, node_w = costs_lib.horizon_nodes(phase, params.signal_horizon, layout.cyclic,
-                                          config.quadrature_order, config.quadrature_panels)
-  terms = costs_lib.quadratic_terms(model.basis, layout, config.cost, ch, offset, gain, mu_u,
-                                    phase, params.signal_horizon, params.control_horizon,
-                                    nodes, node_w)
+  nodes, node_w = costs_lib.horizon_nodes(
+    phase, params.signal_horizon, layout.cyclic, config.quadrature_order, config.quadrature_panels
+  )
+  terms = costs_lib.quadratic_terms(
+    model.basis,
+    layout,
+    config.cost,
+    ch,
+    offset,
+    gain,
+    mu_u,
+    phase,
+    params.signal_horizon,
+    params.control_horizon,
+    nodes,
+    node_w,
+  )
   feats = model.basis(nodes)  # (Q, B)
   d, b = layout.n_channels, layout.n_basis
   node_offset = jnp.einsum("qb,db->qd", feats, offset.reshape(d, b))
   node_gain = jnp.einsum("qb,dbu->qdu", feats, gain.reshape(d, b, -1))
   starts = jnp.concatenate([mu_u[None], model.weight_mean[iu][None], state.weights[:, iu]])
-  directions = (principal_control_directions(model, iu, config.control_subspace)
-                if config.control_subspace else None)
-  return Problem(phase, model.weight_lo[iu], model.weight_hi[iu], mu_u, starts, terms, offset,
-                 gain, nodes, node_w, node_offset, node_gain, directions)
+  directions = (
+    principal_control_directions(model, iu, config.control_subspace)
+    if config.control_subspace
+    else None
+  )
+  return Problem(
+    phase,
+    model.weight_lo[iu],
+    model.weight_hi[iu],
+    mu_u,
+    starts,
+    terms,
+    offset,
+    gain,
+    nodes,
+    node_w,
+    node_offset,
+    node_gain,
+    directions,
+  )
 
 
 def quadratic_problem(hessian, linear, constant, lower, upper, starts=None) -> Problem:
@@ -422,25 +490,46 @@ def quadratic_problem(hessian, linear, constant, lower, upper, starts=None) -> P
   lower, upper = jnp.asarray(lower, dtype), jnp.asarray(upper, dtype)
   if starts is None:
     starts = (0.5 * (lower + upper))[None]
-  terms = QuadraticTerms(0.5 * (hessian + hessian.T)[None], linear[None],
-                         jnp.asarray(constant, dtype)[None])
+  terms = QuadraticTerms(
+    0.5 * (hessian + hessian.T)[None], linear[None], jnp.asarray(constant, dtype)[None]
+  )
   zq = jnp.zeros((0,), dtype)
-  return Problem(jnp.zeros((), dtype), lower, upper, jnp.asarray(starts)[0], jnp.asarray(starts),
-                 terms, jnp.zeros((u,), dtype), jnp.eye(u, dtype=dtype), zq, zq,
-                 jnp.zeros((0, 1), dtype), jnp.zeros((0, 1, u), dtype))
+  return Problem(
+    jnp.zeros((), dtype),
+    lower,
+    upper,
+    jnp.asarray(starts)[0],
+    jnp.asarray(starts),
+    terms,
+    jnp.zeros((u,), dtype),
+    jnp.eye(u, dtype=dtype),
+    zq,
+    zq,
+    jnp.zeros((0, 1), dtype),
+    jnp.zeros((0, 1, u), dtype),
+  )
 
 
 def qp_params(dtype=None, **overrides) -> MPCParams:
   """``MPCParams`` for a ``quadratic_problem`` (one term, weight 1, scale 1)."""
   dtype = dtype or jnp.asarray(0.0).dtype
-  base = dict(cost_weights=jnp.ones((1,), dtype), term_scales=jnp.ones((1,), dtype),
-              signal_horizon=1.0, control_horizon=1.0, learning_rate=0.1,
-              final_learning_rate=1e-2, shrinkage=0.0, ridge=0.0, prior_blend=0.0)
+  base = dict(
+    cost_weights=jnp.ones((1,), dtype),
+    term_scales=jnp.ones((1,), dtype),
+    signal_horizon=1.0,
+    control_horizon=1.0,
+    learning_rate=0.1,
+    final_learning_rate=1e-2,
+    shrinkage=0.0,
+    ridge=0.0,
+    prior_blend=0.0,
+  )
   base.update(overrides)
   return MPCParams(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
 
 
 # ---- the solver -------------------------------------------------------------------------
+
 
 class SolverStats(NamedTuple):
   """Diagnostics of one solve.
@@ -526,13 +615,13 @@ def term_values(problem: Problem, config: MPCConfig, v) -> jax.Array:
   vals = costs_lib.evaluate_quadratic(problem.terms, v)
   if config.cost.user_terms:
     traj = problem.node_offset + problem.node_gain @ v
-    vals = vals + costs_lib.user_term_values(config.cost, traj, problem.nodes,
-                                             problem.node_weights)
+    vals = vals + costs_lib.user_term_values(config.cost, traj, problem.nodes, problem.node_weights)
   return vals
 
 
-def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
-                  key: jax.Array) -> Solution:
+def solve_problem(
+  problem: Problem, config: MPCConfig, params: MPCParams, key: jax.Array
+) -> Solution:
   """Projected gradient from `K` starts (vmapped), `T` iterations each (``lax.scan``).
 
   Args:
@@ -546,8 +635,10 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
   """
   n_terms = problem.terms.constant.shape[0]
   if params.cost_weights.shape != (n_terms,) or params.term_scales.shape != (n_terms,):
-    raise ValueError(f"cost_weights/term_scales: expected shape ({n_terms},) (one per term), "
-                     f"got {params.cost_weights.shape} / {params.term_scales.shape}")
+    raise ValueError(
+      f"cost_weights/term_scales: expected shape ({n_terms},) (one per term), "
+      f"got {params.cost_weights.shape} / {params.term_scales.shape}"
+    )
   if config.cost.user_terms and n_terms != config.cost.n_terms:
     raise ValueError(f"problem has {n_terms} terms but config.cost has {config.cost.n_terms}")
   coef = params.cost_weights / params.term_scales
@@ -563,8 +654,9 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
     j = v @ h @ v + 2 * g @ v + c
     if has_user:
       traj = problem.node_offset + problem.node_gain @ v
-      j = j + coef @ costs_lib.user_term_values(config.cost, traj, problem.nodes,
-                                                problem.node_weights)
+      j = j + coef @ costs_lib.user_term_values(
+        config.cost, traj, problem.nodes, problem.node_weights
+      )
     return j
 
   lo, hi = problem.lower, problem.upper
@@ -572,7 +664,7 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
   opt = _optimizer(config.optimizer)
   n_iter = config.iterations
   frac = jnp.arange(n_iter, dtype=lo.dtype) / max(n_iter - 1, 1)
-  rates = params.learning_rate * params.final_learning_rate ** frac
+  rates = params.learning_rate * params.final_learning_rate**frac
   if has_user:
     grad = jax.grad(objective)
   else:  # the quadratic's gradient in closed form: one matvec per iteration (h symmetric)
@@ -622,15 +714,17 @@ def solve_problem(problem: Problem, config: MPCConfig, params: MPCParams,
   z = jnp.where(span > 0, (v_best - lo) / jnp.where(span > 0, span, 1.0), 0.0)
   pg = jnp.where(span > 0, jnp.clip(z - gz, 0.0, 1.0) - z, 0.0)
   stats = SolverStats(
-      status=jnp.where(ok, STATUS_OK, STATUS_FALLBACK).astype(jnp.int32),
-      best_index=best.astype(jnp.int32),
-      n_finite=finite.sum().astype(jnp.int32),
-      start_cost=objective(starts[best]),
-      projected_gradient_norm=jax.lax.stop_gradient(jnp.linalg.norm(pg)))
+    status=jnp.where(ok, STATUS_OK, STATUS_FALLBACK).astype(jnp.int32),
+    best_index=best.astype(jnp.int32),
+    n_finite=finite.sum().astype(jnp.int32),
+    start_cost=objective(starts[best]),
+    projected_gradient_norm=jax.lax.stop_gradient(jnp.linalg.norm(pg)),
+  )
   return Solution(v_best, objective(v_best), vals, contrib, starts, finals, final_costs, stats)
 
 
 # ---- the full MPC step ------------------------------------------------------------------
+
 
 class MPCResult(NamedTuple):
   """One MPC solve from a filter state.
@@ -697,8 +791,9 @@ def command(model: IPModel, config: MPCConfig, control_weights, phase, lower=Non
   return out
 
 
-def solve(model: IPModel, state: enkf.FilterState, config: MPCConfig, params: MPCParams,
-          key: jax.Array) -> MPCResult:
+def solve(
+  model: IPModel, state: enkf.FilterState, config: MPCConfig, params: MPCParams, key: jax.Array
+) -> MPCResult:
   """One receding-horizon MPC solve from the filter's posterior (pure, jittable, vmappable).
 
   Args:
@@ -714,14 +809,27 @@ def solve(model: IPModel, state: enkf.FilterState, config: MPCConfig, params: MP
   problem = prepare(model, state, config, params)
   sol = solve_problem(problem, config, params, key)
   grid = costs_lib.shift_phase(
-      problem.phase + params.signal_horizon * jnp.linspace(0.0, 1.0, config.grid_size,
-                                                           dtype=problem.phase.dtype),
-      0.0, model.layout.cyclic)
+    problem.phase
+    + params.signal_horizon * jnp.linspace(0.0, 1.0, config.grid_size, dtype=problem.phase.dtype),
+    0.0,
+    model.layout.cyclic,
+  )
   traj = trajectories(model, problem, sol.control_weights, grid)
   cmd = command(model, config, sol.control_weights, problem.phase, problem.lower, problem.upper)
-  return MPCResult(sol.control_weights, cmd, sol.cost, sol.term_values, sol.term_costs,
-                   problem.phase, grid, traj, sol.candidate_starts, sol.candidate_weights,
-                   sol.candidate_costs, sol.stats)
+  return MPCResult(
+    sol.control_weights,
+    cmd,
+    sol.cost,
+    sol.term_values,
+    sol.term_costs,
+    problem.phase,
+    grid,
+    traj,
+    sol.candidate_starts,
+    sol.candidate_weights,
+    sol.candidate_costs,
+    sol.stats,
+  )
 
 
 def term_dict(config: MPCConfig, values) -> dict[str, jax.Array]:

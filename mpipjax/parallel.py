@@ -11,7 +11,7 @@ On CPU, several host devices can be forced for tests with
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp

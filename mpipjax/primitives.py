@@ -93,8 +93,11 @@ class ChannelLayout:
   def weight_indices(self, channels) -> np.ndarray:
     """Indices into the stacked weight vector of the given channel indices."""
     b = self.n_basis
-    return np.concatenate([np.arange(d * b, (d + 1) * b) for d in channels]).astype(np.int32) \
-        if len(channels) else np.zeros((0,), np.int32)
+    return (
+      np.concatenate([np.arange(d * b, (d + 1) * b) for d in channels]).astype(np.int32)
+      if len(channels)
+      else np.zeros((0,), np.int32)
+    )
 
 
 class IPModel(NamedTuple):
@@ -148,8 +151,7 @@ def fit(demos: Demonstrations, config: FitConfig = FitConfig()) -> IPModel:
   if not isinstance(demos, Demonstrations):
     raise ValueError(f"demos: expected Demonstrations, got {type(demos).__name__}")
   demos.check_length(basis_lib.min_samples(config.basis))
-  b64 = basis_lib.make_basis(config.basis, dtype=np.float64 if jax.config.jax_enable_x64
-                             else None)
+  b64 = basis_lib.make_basis(config.basis, dtype=np.float64 if jax.config.jax_enable_x64 else None)
   n_basis = config.basis.n_basis
   d_count = len(demos.schema)
 
@@ -181,23 +183,28 @@ def fit(demos: Demonstrations, config: FitConfig = FitConfig()) -> IPModel:
   span = hi - lo
   lo, hi = lo - config.bound_margin * span, hi + config.bound_margin * span
 
-  noise = np.maximum(mse * config.noise_factor,
-                     config.noise_floor * np.maximum(channel_var, 1e-12))
-  layout = ChannelLayout(demos.schema.names, demos.schema.groups, demos.schema.units,
-                         n_basis, demos.sample_rate, config.cyclic)
+  noise = np.maximum(mse * config.noise_factor, config.noise_floor * np.maximum(channel_var, 1e-12))
+  layout = ChannelLayout(
+    demos.schema.names,
+    demos.schema.groups,
+    demos.schema.units,
+    n_basis,
+    demos.sample_rate,
+    config.cyclic,
+  )
   f = lambda x: jnp.asarray(x, dtype=jnp.asarray(0.0).dtype)
   return IPModel(
-      basis=basis_lib.make_basis(config.basis),
-      layout=layout,
-      weight_mean=f(mu),
-      weight_cov=f(sigma),
-      demo_weights=f(weights),
-      phase_velocity_mean=f(velocity.mean()),
-      phase_velocity_var=f(velocity.var(ddof=1) if len(velocity) > 1 else 0.0),
-      observation_noise=f(noise),
-      weight_lo=f(lo),
-      weight_hi=f(hi),
-      reconstruction_rmse=f(np.sqrt(mse)),
+    basis=basis_lib.make_basis(config.basis),
+    layout=layout,
+    weight_mean=f(mu),
+    weight_cov=f(sigma),
+    demo_weights=f(weights),
+    phase_velocity_mean=f(velocity.mean()),
+    phase_velocity_var=f(velocity.var(ddof=1) if len(velocity) > 1 else 0.0),
+    observation_noise=f(noise),
+    weight_lo=f(lo),
+    weight_hi=f(hi),
+    reconstruction_rmse=f(np.sqrt(mse)),
   )
 
 

@@ -23,11 +23,10 @@ from __future__ import annotations
 import csv
 import dataclasses
 import itertools
-import json
 import os
 import sys
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -42,8 +41,15 @@ from mpipjax.primitives import FitConfig, IPModel, fit
 
 AHEAD = (0.1, 0.2, 0.3)
 SHAPE_KEYS = ("n_basis", "width_scale", "ensemble_size", "control_every")
-TRACED_KEYS = ("noise_scale", "phase_process_noise", "wrap_pull", "signal_horizon",
-               "knee_weight", "muscle_weight", "control_change")
+TRACED_KEYS = (
+  "noise_scale",
+  "phase_process_noise",
+  "wrap_pull",
+  "signal_horizon",
+  "knee_weight",
+  "muscle_weight",
+  "control_change",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,8 +104,9 @@ class SweepConfig:
     if not 0 < self.holdout < 1:
       raise ValueError(f"holdout: expected a fraction in (0, 1), got {self.holdout}")
     if not 0 < self.observe_fraction < 1:
-      raise ValueError(f"observe_fraction: expected a fraction in (0, 1), got "
-                       f"{self.observe_fraction}")
+      raise ValueError(
+        f"observe_fraction: expected a fraction in (0, 1), got {self.observe_fraction}"
+      )
     if any(int(v) < 1 for v in self.control_every):
       raise ValueError("control_every: values must be integers >= 1")
     if any(not 0 < h <= 1 for h in self.signal_horizon):
@@ -119,8 +126,11 @@ def traced_grid(cfg: SweepConfig):
 
 
 def metric_names(latent: Sequence[str]) -> tuple[str, ...]:
-  return ("phase_error",) + tuple(f"nrmse_{c}_{a}" for c in latent for a in AHEAD) + (
-      "mpc_relative_cost", "mpc_command_change")
+  return (
+    ("phase_error",)
+    + tuple(f"nrmse_{c}_{a}" for c in latent for a in AHEAD)
+    + ("mpc_relative_cost", "mpc_command_change")
+  )
 
 
 def _load_demos(cfg: SweepConfig) -> Demonstrations:
@@ -128,9 +138,11 @@ def _load_demos(cfg: SweepConfig) -> Demonstrations:
     d = Demonstrations.load_npz(cfg.demos)
   else:
     from mpipjax import synthetic
+
     d = synthetic.cyclic_demos(40, seed=0)
   if cfg.channels:
     from mpipjax.table1 import ip_demonstrations
+
     d = ip_demonstrations(d, cfg.channels)
   return d
 
@@ -139,12 +151,11 @@ def _test_arrays(model: IPModel, strides: Sequence[np.ndarray], observe_fraction
   """Padded held-out strides, decimated by `every`: observations, masks, and the truth."""
   d = model.layout.n_channels
   observed = np.array([g == "observed" for g in model.layout.groups])
-  t_max = max(len(s) for s in strides)
   n_obs = [int(observe_fraction * (len(s) - 1)) for s in strides]
   t_steps = max(n // every + 1 for n in n_obs)
   obs = np.full((len(strides), t_steps, d), np.nan)
   for i, s in enumerate(strides):
-    seq = s[: n_obs[i] + 1: every]
+    seq = s[: n_obs[i] + 1 : every]
     obs[i, : len(seq)] = seq
   mask = np.isfinite(obs) & observed
   last = np.array([(n // every) * every for n in n_obs])  # sample index of the last observation
@@ -166,9 +177,10 @@ def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced, mesh=
   n = len(demos)
   n_test = max(1, int(round(cfg.holdout * n)))
   train = Demonstrations(demos.schema, demos.trajectories[: n - n_test], demos.sample_rate)
-  test = demos.trajectories[n - n_test:]
+  test = demos.trajectories[n - n_test :]
   bcfg = BasisConfig(cfg.basis, int(n_basis))
   from mpipjax.basis import make_basis
+
   width = float(make_basis(bcfg).width) * float(width_scale)
   model = fit(train, FitConfig(basis=BasisConfig(cfg.basis, int(n_basis), width)))
   layout = model.layout
@@ -176,15 +188,21 @@ def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced, mesh=
   lat_idx = np.array([layout.index(c) for c in latent])
   obs, mask, true_phase, truth = _test_arrays(model, test, cfg.observe_fraction, int(every))
   sd = np.array([np.std(np.concatenate([s[:, j] for s in test])) for j in lat_idx])
-  fcfg = enkf.FilterConfig(ensemble_size=int(ensemble_size) or None,
-                           init="prior" if int(ensemble_size) else "demos", update="sqrt")
-  cost_cfg = CostConfig(knee_channels=(cfg.knee_channel,), muscle_channels=(cfg.muscle_channel,),
-                        prosthesis_ankle=None, control=(cfg.control_channel,))
+  fcfg = enkf.FilterConfig(
+    ensemble_size=int(ensemble_size) or None,
+    init="prior" if int(ensemble_size) else "demos",
+    update="sqrt",
+  )
+  cost_cfg = CostConfig(
+    knee_channels=(cfg.knee_channel,),
+    muscle_channels=(cfg.muscle_channel,),
+    prosthesis_ankle=None,
+    control=(cfg.control_channel,),
+  )
   mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=cfg.n_candidates, iterations=cfg.iterations)
   base_params = enkf.default_params(model, initial_phase_std=cfg.initial_phase_std)
   base_mpc = mpc.default_params(model, mcfg)
-  ctrl = layout.index(cfg.control_channel)
-  iu = layout.weight_indices((ctrl,))
+  layout.index(cfg.control_channel)  # the control channel must exist
   names = mpc.term_dict(mcfg, jnp.zeros(cost_cfg.n_terms))
 
   def one(setting, o, m, tp, tr, key):
@@ -209,19 +227,25 @@ def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced, mesh=
     res = mpc.solve(model, state, mcfg, mp, key)
     problem = mpc.prepare(model, state, mcfg, mp)
     # Cost of the reactive IP's control weights (the posterior mean) under the same objective.
-    ip_cost = jnp.sum(mp.cost_weights / mp.term_scales *
-                      mpc.term_values(problem, mcfg, problem.control_mean))
+    ip_cost = jnp.sum(
+      mp.cost_weights / mp.term_scales * mpc.term_values(problem, mcfg, problem.control_mean)
+    )
     ip_cmd = mpc.command(model, mcfg, problem.control_mean, problem.phase)
-    return (phase_err, err.T, res.cost / jnp.maximum(ip_cost, 1e-12),
-            jnp.abs(res.command[0] - ip_cmd[0]))
+    return (
+      phase_err,
+      err.T,
+      res.cost / jnp.maximum(ip_cost, 1e-12),
+      jnp.abs(res.command[0] - ip_cmd[0]),
+    )
 
   # Traced settings are the batch: split over every visible device (parallel.sharded_vmap).
   per_setting = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))
   batch = parallel.sharded_vmap(per_setting, mesh, in_axes=(0, None, None, None, None, None))
   settings = jnp.asarray(np.array(traced, dtype=np.float64), model.weight_mean.dtype)
   keys = jax.random.split(jax.random.PRNGKey(0), obs.shape[0])
-  pe, err, rel, dcmd = batch(settings, jnp.asarray(obs), jnp.asarray(mask),
-                             jnp.asarray(true_phase), jnp.asarray(truth), keys)
+  pe, err, rel, dcmd = batch(
+    settings, jnp.asarray(obs), jnp.asarray(mask), jnp.asarray(true_phase), jnp.asarray(truth), keys
+  )
   err = np.asarray(err)  # (S, N, L, A)
   rows = [np.nanmean(np.asarray(pe), axis=1)]
   for j in range(len(latent)):
@@ -240,8 +264,10 @@ def run(cfg: SweepConfig, progress: bool = True) -> str:
   latent = [c.name for c in demos.schema.channels if c.group == "latent"]
   names = metric_names(latent)
   ckpt = os.path.join(os.path.abspath(cfg.out_dir), "checkpoint")
-  like = {"done": np.zeros(len(groups), bool),
-          "results": np.full((len(groups), len(traced), len(names)), np.nan)}
+  like = {
+    "done": np.zeros(len(groups), bool),
+    "results": np.full((len(groups), len(traced), len(names)), np.nan),
+  }
   saved = checkpoint.restore_state(ckpt, like)
   state = like if saved is None else jax.tree.map(np.asarray, saved.state)
   if saved is not None and saved.metadata.get("config") != config_lib.to_dict(cfg):
@@ -256,12 +282,17 @@ def run(cfg: SweepConfig, progress: bool = True) -> str:
     res, _ = evaluate_group(cfg, demos, group, traced)
     state["results"][gi] = res
     state["done"][gi] = True
-    checkpoint.save_state(ckpt, int(state["done"].sum()), state,
-                          metadata={"config": config_lib.to_dict(cfg)})
+    checkpoint.save_state(
+      ckpt, int(state["done"].sum()), state, metadata={"config": config_lib.to_dict(cfg)}
+    )
     if progress:
       bar = "#" * int(30 * (gi + 1) / len(groups))
-      print(f"  [{bar:<30s}] {gi + 1}/{len(groups)} {label}: {len(traced)} settings vmapped, "
-            f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
+      print(
+        f"  [{bar:<30s}] {gi + 1}/{len(groups)} {label}: {len(traced)} settings vmapped, "
+        f"{time.perf_counter() - t0:.0f} s",
+        file=sys.stderr,
+        flush=True,
+      )
   path = os.path.join(cfg.out_dir, "sweep.csv")
   with open(path, "w", newline="") as f:
     w = csv.writer(f)
@@ -281,13 +312,15 @@ def run(cfg: SweepConfig, progress: bool = True) -> str:
 
 def plot(cfg, groups, traced, names, results):
   import matplotlib
+
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+
   keys = [k for k in SHAPE_KEYS + TRACED_KEYS if len(getattr(cfg, k)) > 1]
   shown = [m for m in names if m == "phase_error" or m.endswith("_0.2") or m.startswith("mpc_")]
-  fig, axes = plt.subplots(len(shown), max(len(keys), 1), figsize=(3 * max(len(keys), 1),
-                                                                   2.2 * len(shown)),
-                           squeeze=False)
+  fig, axes = plt.subplots(
+    len(shown), max(len(keys), 1), figsize=(3 * max(len(keys), 1), 2.2 * len(shown)), squeeze=False
+  )
   flat = [(g, t) for g in groups for t in traced]
   res = results.reshape(len(flat), len(names))
   for c, key in enumerate(keys):
@@ -307,6 +340,7 @@ def plot(cfg, groups, traced, names, results):
 
 def main(argv=None):
   import argparse
+
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   ap.add_argument("--config", default=None, help="TOML config (default: built-in synthetic sweep)")
   ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")

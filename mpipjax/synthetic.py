@@ -19,7 +19,8 @@ import numpy as np
 
 from mpipjax.data import Channel, Demonstrations, Schema
 
-SCHEMA = Schema((
+SCHEMA = Schema(
+  (
     Channel("heel_force", "observed", "N"),
     Channel("toe_force", "observed", "N"),
     Channel("thigh_angle", "observed", "rad"),
@@ -27,7 +28,8 @@ SCHEMA = Schema((
     Channel("knee_force", "latent", "N"),
     Channel("muscle_force", "latent", "N"),
     Channel("ankle_offset", "control", "rad"),
-))
+  )
+)
 
 
 def _bump(phi, center, width):
@@ -43,14 +45,21 @@ def profiles(phi, amp, offset, knee_gain=300.0, muscle_gain=-150.0):
   thigh = 0.35 * amp[2] * np.cos(2 * np.pi * phi) + 0.05
   ankle = 0.15 * np.sin(2 * np.pi * (phi - 0.1)) + 0.8 * control
   effect = _bump(phi, 0.3, 0.12) + 0.5 * _bump(phi, 0.6, 0.1)
-  knee = 1000 * amp[3] * (_bump(phi, 0.12, 0.06) + 0.8 * _bump(phi, 0.45, 0.08)) \
-      + knee_gain * effect * control * 10
+  knee = (
+    1000 * amp[3] * (_bump(phi, 0.12, 0.06) + 0.8 * _bump(phi, 0.45, 0.08))
+    + knee_gain * effect * control * 10
+  )
   muscle = 600 * amp[3] * _bump(phi, 0.2, 0.1) + muscle_gain * effect * control * 10
   return np.stack([heel, toe, thigh, ankle, knee, muscle, control], axis=-1)
 
 
-def cyclic_demos(n_demos: int = 20, seed: int = 0, mean_length: int = 100,
-                 offset: float = 0.05, noise: float = 0.01) -> Demonstrations:
+def cyclic_demos(
+  n_demos: int = 20,
+  seed: int = 0,
+  mean_length: int = 100,
+  offset: float = 0.05,
+  noise: float = 0.01,
+) -> Demonstrations:
   """`n_demos` synthetic strides at 100 Hz with random length, amplitude and control offset."""
   rng = np.random.default_rng(seed)
   trajs = []
@@ -63,8 +72,9 @@ def cyclic_demos(n_demos: int = 20, seed: int = 0, mean_length: int = 100,
   return Demonstrations(SCHEMA, tuple(trajs), 100.0)
 
 
-def stream(n_cycles: int = 3, seed: int = 1, length: int = 100, offset: float = 0.0,
-           noise: float = 0.01):
+def stream(
+  n_cycles: int = 3, seed: int = 1, length: int = 100, offset: float = 0.0, noise: float = 0.01
+):
   """A continuous walk of `n_cycles` strides: `(observations (T, D), true_phase (T,))`."""
   rng = np.random.default_rng(seed)
   amp = 1.0 + 0.1 * rng.standard_normal(4)

@@ -28,15 +28,15 @@ import math
 import os
 import sys
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from mpipjax import closed_loop, controllers, enkf, mpc
-from mpipjax import table1_store as store
 from mpipjax import config as config_lib
+from mpipjax import table1_store as store
 from mpipjax.basis import BasisConfig
 from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.biomech import stability
@@ -47,16 +47,33 @@ from mpipjax.table1_store import ControllerResult
 
 PROSTHETIC_MUSCLES = "muscle_groups_r"
 DEFAULT_CHANNELS = (
-    "heel_force_r", "toe_force_r", "heel_force_l", "toe_force_l", "thigh_angle_r",
-    "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l", "prosthesis_ankle_angle",
-    "prosthesis_ankle_velocity", "knee_contact_vertical_r", "knee_contact_vertical_l",
-    PROSTHETIC_MUSCLES, "prosthesis_offset")
+  "heel_force_r",
+  "toe_force_r",
+  "heel_force_l",
+  "toe_force_l",
+  "thigh_angle_r",
+  "thigh_angle_l",
+  "thigh_velocity_r",
+  "thigh_velocity_l",
+  "prosthesis_ankle_angle",
+  "prosthesis_ankle_velocity",
+  "knee_contact_vertical_r",
+  "knee_contact_vertical_l",
+  PROSTHETIC_MUSCLES,
+  "prosthesis_offset",
+)
 CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
 # Second baselines the MPIP rows are also paired against: the IP's clone of the training
 # prosthesis, and the training prosthesis itself (its curve without the random offsets).
 SECOND_BASELINES = ("reactive_ip", "quasi_passive")
-LDS_CHANNELS = ("thigh_angle_r", "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l",
-                "prosthesis_ankle_angle", "prosthesis_ankle_velocity")
+LDS_CHANNELS = (
+  "thigh_angle_r",
+  "thigh_angle_l",
+  "thigh_velocity_r",
+  "thigh_velocity_l",
+  "prosthesis_ankle_angle",
+  "prosthesis_ankle_velocity",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -116,7 +133,7 @@ class MPCSection:
   control_horizon: float = 0.3
   control_change: float = 0.1
   learning_rate: float = 0.1
-  control_subspace: int = 0    # 0: free control weights; r: the prior's r principal directions
+  control_subspace: int = 0  # 0: free control weights; r: the prior's r principal directions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,9 +159,11 @@ class Table1Config:
     lc = stability.LyapunovConfig()
     if self.eval.lds_strides * lc.samples_per_stride < lc.min_points():
       need = -(-lc.min_points() // lc.samples_per_stride)
-      raise ValueError(f"eval.lds_strides: the Lyapunov exponent needs >= {need} strides "
-                       f"({lc.min_points()} samples at {lc.samples_per_stride} per stride), got "
-                       f"{self.eval.lds_strides}")
+      raise ValueError(
+        f"eval.lds_strides: the Lyapunov exponent needs >= {need} strides "
+        f"({lc.min_points()} samples at {lc.samples_per_stride} per stride), got "
+        f"{self.eval.lds_strides}"
+      )
 
 
 def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Table1Config:
@@ -152,6 +171,7 @@ def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Table
 
 
 # ---- data and model -------------------------------------------------------------------------
+
 
 def ip_demonstrations(demos: Demonstrations, channels: Sequence[str]) -> Demonstrations:
   """The IP's channels from simulated demonstrations, adding derived ones
@@ -169,7 +189,9 @@ def ip_demonstrations(demos: Demonstrations, channels: Sequence[str]) -> Demonst
       extra.append((c, idx))
       cols.append(Channel(c, "latent", "N"))
     else:
-      raise ValueError(f"ip.channels: unknown channel {c!r}; valid: {names + ['muscle_groups_r', 'muscle_groups_l']}")
+      raise ValueError(
+        f"ip.channels: unknown channel {c!r}; valid: {names + ['muscle_groups_r', 'muscle_groups_l']}"
+      )
   trajs = []
   for a in demos.trajectories:
     out = []
@@ -191,8 +213,13 @@ def derived_values(run: closed_loop.ClosedLoopRun) -> tuple[tuple[str, ...], np.
   return tuple(names), np.concatenate(cols, -1)
 
 
-def build_controllers(model: IPModel, cfg: Table1Config, control_rate: float,
-                      body_weight: float = 800.0, names: Sequence[str] | None = None):
+def build_controllers(
+  model: IPModel,
+  cfg: Table1Config,
+  control_rate: float,
+  body_weight: float = 800.0,
+  names: Sequence[str] | None = None,
+):
   """The controllers `names` (default: ``cfg.controllers``) by name, each for one walker."""
   names = tuple(cfg.controllers if names is None else names)
   bad = [c for c in names if c not in CONTROLLERS]
@@ -206,43 +233,63 @@ def build_controllers(model: IPModel, cfg: Table1Config, control_rate: float,
     if name == "passive":
       out[name] = controllers.passive(model.layout, cfg.eval.passive_offset, ctrl_cfg, model)
     elif name == "quasi_passive":
-      qp = controllers.QuasiPassiveConfig(amplitude=cfg.demos.quasi_passive,
-                                          load_channels=("heel_force_r", "toe_force_r"))
+      qp = controllers.QuasiPassiveConfig(
+        amplitude=cfg.demos.quasi_passive, load_channels=("heel_force_r", "toe_force_r")
+      )
       out[name] = controllers.quasi_passive(model.layout, qp, body_weight, ctrl_cfg, model)
     elif name == "reactive_ip":
       out[name] = controllers.reactive_ip(model, fcfg, fparams, ctrl_cfg)
     elif name == "impedance":
-      fsm = controllers.ImpedanceConfig(load_channels=("heel_force_r", "toe_force_r"),
-                                        ankle_channel="prosthesis_ankle_angle",
-                                        ankle_velocity_channel="prosthesis_ankle_velocity")
+      fsm = controllers.ImpedanceConfig(
+        load_channels=("heel_force_r", "toe_force_r"),
+        ankle_channel="prosthesis_ankle_angle",
+        ankle_velocity_channel="prosthesis_ankle_velocity",
+      )
       out[name] = controllers.impedance(
-          model.layout, fsm, controllers.default_impedance_params(body_weight), ctrl_cfg, model)
+        model.layout, fsm, controllers.default_impedance_params(body_weight), ctrl_cfg, model
+      )
     else:
       mcfg, mparams = mpc_setup(model, cfg, name)
-      out[name] = controllers.mpip(model, mcfg, mparams, fcfg, fparams,
-                                   dataclasses.replace(ctrl_cfg, control=None))
+      out[name] = controllers.mpip(
+        model, mcfg, mparams, fcfg, fparams, dataclasses.replace(ctrl_cfg, control=None)
+      )
   return out
 
 
 def filter_params(model: IPModel, cfg: Table1Config) -> enkf.FilterParams:
   # The walkers start mid-gait at an unknown phase: the members' phases start spread out.
-  return enkf.default_params(model, wrap_pull=cfg.ip.wrap_pull,
-                             initial_phase_std=cfg.ip.initial_phase_std,
-                             phase_process_noise=cfg.ip.phase_process_noise)
+  return enkf.default_params(
+    model,
+    wrap_pull=cfg.ip.wrap_pull,
+    initial_phase_std=cfg.ip.initial_phase_std,
+    phase_process_noise=cfg.ip.phase_process_noise,
+  )
 
 
 def mpc_setup(model: IPModel, cfg: Table1Config, name: str):
   m = cfg.mpc
-  cost_cfg = CostConfig(knee_channels=(m.knee_channel,), muscle_channels=(m.muscle_channel,),
-                        prosthesis_ankle="prosthesis_ankle_angle", intact_ankle=None,
-                        control=("prosthesis_offset",))
-  mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=m.n_candidates, iterations=m.iterations,
-                       control_subspace=m.control_subspace)
+  cost_cfg = CostConfig(
+    knee_channels=(m.knee_channel,),
+    muscle_channels=(m.muscle_channel,),
+    prosthesis_ankle="prosthesis_ankle_angle",
+    intact_ankle=None,
+    control=("prosthesis_offset",),
+  )
+  mcfg = mpc.MPCConfig(
+    cost=cost_cfg,
+    n_candidates=m.n_candidates,
+    iterations=m.iterations,
+    control_subspace=m.control_subspace,
+  )
   term = KNEE_FORCE_REDUCTION if name == "mpip_knee" else MUSCLE_FORCE_REDUCTION
-  mparams = mpc.default_params(model, mcfg, {term: 1.0, CONTROL_CHANGE: m.control_change},
-                               signal_horizon=m.signal_horizon,
-                               control_horizon=m.control_horizon,
-                               learning_rate=m.learning_rate)
+  mparams = mpc.default_params(
+    model,
+    mcfg,
+    {term: 1.0, CONTROL_CHANGE: m.control_change},
+    signal_horizon=m.signal_horizon,
+    control_horizon=m.control_horizon,
+    learning_rate=m.learning_rate,
+  )
   return mcfg, mparams
 
 
@@ -262,15 +309,19 @@ def run_metrics(run: closed_loop.ClosedLoopRun):
 def stride_integral(values, names, channel, strides, dt, positive=True):
   col = jnp.asarray(values[..., list(names).index(channel)])
   col = jnp.maximum(col, 0.0) if positive else col
-  return np.asarray(jax.vmap(lambda x, w: metrics_lib.stride_integral(x, w, dt))(
-      col, jax.tree.map(jnp.asarray, strides)))
+  return np.asarray(
+    jax.vmap(lambda x, w: metrics_lib.stride_integral(x, w, dt))(
+      col, jax.tree.map(jnp.asarray, strides)
+    )
+  )
 
 
 def stride_mean(signal, strides, dt):
   """Per-stride time average of a (n, T) signal."""
   s = jnp.asarray(signal)
   integral = jax.vmap(lambda x, w: metrics_lib.stride_integral(x, w, dt))(
-      s, jax.tree.map(jnp.asarray, strides))
+    s, jax.tree.map(jnp.asarray, strides)
+  )
   duration = (np.asarray(strides.stop) - np.asarray(strides.start)) * dt
   return np.where(np.asarray(strides.valid), np.asarray(integral) / np.maximum(duration, dt), 0.0)
 
@@ -297,8 +348,7 @@ def lyapunov(values, names, strides, k: int) -> np.ndarray:
     return np.full(n, np.nan)
   # each walker's first k counted strides only: a (k*100)^2 distance matrix, not (S*100)^2
   first = np.argsort(~valid, axis=1, kind="stable")[:, :k]
-  sub = type(strides)(*(jnp.asarray(np.take_along_axis(np.asarray(x), first, 1))
-                        for x in strides))
+  sub = type(strides)(*(jnp.asarray(np.take_along_axis(np.asarray(x), first, 1)) for x in strides))
   idx = [list(names).index(c) for c in LDS_CHANNELS]
   return np.asarray(_lyapunov_walkers(jnp.asarray(values[..., idx]), sub, k), np.float64)
 
@@ -315,7 +365,7 @@ def knee_curve(values, names, strides, channel, body_mass) -> tuple[np.ndarray, 
   for w in range(values.shape[0]):
     for a, b, ok in zip(*(np.asarray(x[w]) for x in strides)):
       if ok:
-        y = values[w, a:b + 1, col]
+        y = values[w, a : b + 1, col]
         curves.append(np.interp(grid, np.linspace(0, 100, len(y)), y))
   if not curves:
     return np.full((2, KNEE_CURVE_POINTS), np.nan), 0
@@ -323,13 +373,16 @@ def knee_curve(values, names, strides, channel, body_mass) -> tuple[np.ndarray, 
   return np.stack([c.mean(0), c.std(0)]), len(c)
 
 
-def fig4_observations(cfg: Table1Config, model: IPModel, run: closed_loop.ClosedLoopRun,
-                      names, values) -> np.ndarray | None:
+def fig4_observations(
+  cfg: Table1Config, model: IPModel, run: closed_loop.ClosedLoopRun, names, values
+) -> np.ndarray | None:
   """The filter's observations (NaN: not observed) of the first walker with a counted stride,
   up to early stance of that stride: the tick Fig. 4 shows. None without a counted stride."""
   every = cfg.eval.prosthesis_every
-  obs_idx = [list(names).index(n) if g == "observed" else -1
-             for n, g in zip(model.layout.names, model.layout.groups)]
+  obs_idx = [
+    list(names).index(n) if g == "observed" else -1
+    for n, g in zip(model.layout.names, model.layout.groups)
+  ]
   with_stride = np.nonzero(np.asarray(run.strides.valid).any(1))[0]
   if not len(with_stride):
     return None
@@ -337,34 +390,42 @@ def fig4_observations(cfg: Table1Config, model: IPModel, run: closed_loop.Closed
   valid = np.asarray(run.strides.valid[w])
   a = int(np.asarray(run.strides.start[w])[valid][0])
   b = int(np.asarray(run.strides.stop[w])[valid][0])
-  seq = values[w, :int(a + 0.15 * (b - a)):every]
+  seq = values[w, : int(a + 0.15 * (b - a)) : every]
   return np.stack([seq[:, i] if i >= 0 else np.full(len(seq), np.nan) for i in obs_idx], 1)
 
 
-def controller_result(cfg: Table1Config, model: IPModel, name: str,
-                      run: closed_loop.ClosedLoopRun) -> ControllerResult:
+def controller_result(
+  cfg: Table1Config, model: IPModel, name: str, run: closed_loop.ClosedLoopRun
+) -> ControllerResult:
   """The stride-level numbers of one controller's run (what the table and figures use)."""
   m, names, values = run_metrics(run)
   knee = cfg.mpc.knee_channel
   extra = {
-      "knee_cost_impulse": stride_integral(values, names, knee, run.strides, run.dt),
-      "knee_contact_impulse_l": stride_integral(values, names, "knee_contact_vertical_l",
-                                                run.strides, run.dt),
-      "offset_command": stride_mean(run.commands, run.strides, run.dt),
+    "knee_cost_impulse": stride_integral(values, names, knee, run.strides, run.dt),
+    "knee_contact_impulse_l": stride_integral(
+      values, names, "knee_contact_vertical_l", run.strides, run.dt
+    ),
+    "offset_command": stride_mean(run.commands, run.strides, run.dt),
   }
   curve, count = knee_curve(values, names, run.strides, knee, run.body_mass)
   return ControllerResult(
-      name=name, metrics=jax.tree.map(np.asarray, m), extra=extra,
-      fell=np.asarray(run.fell, bool),
-      lds=lyapunov(values, names, run.strides, cfg.eval.lds_strides),
-      forecast=closed_loop.forecast_nrmse(run, 1.0, names, values) if run.forecasts else None,
-      knee_curve=curve, knee_strides=count,
-      fig4_observations=fig4_observations(cfg, model, run, names, values)
-      if name == "mpip_knee" else None,
-      body_mass=float(run.body_mass))
+    name=name,
+    metrics=jax.tree.map(np.asarray, m),
+    extra=extra,
+    fell=np.asarray(run.fell, bool),
+    lds=lyapunov(values, names, run.strides, cfg.eval.lds_strides),
+    forecast=closed_loop.forecast_nrmse(run, 1.0, names, values) if run.forecasts else None,
+    knee_curve=curve,
+    knee_strides=count,
+    fig4_observations=fig4_observations(cfg, model, run, names, values)
+    if name == "mpip_knee"
+    else None,
+    body_mass=float(run.body_mass),
+  )
 
 
 # ---- the experiment -----------------------------------------------------------------------------
+
 
 def _progress(msg):
   print(msg, file=sys.stderr, flush=True)
@@ -380,6 +441,7 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
   over several calls.
   """
   from mpipjax.sim import demos as demos_lib
+
   t_start = time.perf_counter()
   os.makedirs(cfg.out_dir, exist_ok=True)
   config_lib.save_resolved(cfg, os.path.join(cfg.out_dir, "config.json"))
@@ -391,16 +453,30 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
   else:
     if demos is None:
       _progress(f"[1/4] demonstrations: {cfg.demos.walkers} walkers x {cfg.demos.duration:.0f} s")
-      demos = demos_lib.simulate(demos_lib.SimulateConfig(
-          params=cfg.walker, walkers=cfg.demos.walkers, duration=cfg.demos.duration,
-          quasi_passive=cfg.demos.quasi_passive, random_offset=cfg.demos.random_offset,
-          random_knots=cfg.demos.random_knots, seed=cfg.demos.seed, threads=cfg.threads,
-          out=os.path.join(cfg.out_dir, "demos.npz")))
+      demos = demos_lib.simulate(
+        demos_lib.SimulateConfig(
+          params=cfg.walker,
+          walkers=cfg.demos.walkers,
+          duration=cfg.demos.duration,
+          quasi_passive=cfg.demos.quasi_passive,
+          random_offset=cfg.demos.random_offset,
+          random_knots=cfg.demos.random_knots,
+          seed=cfg.demos.seed,
+          threads=cfg.threads,
+          out=os.path.join(cfg.out_dir, "demos.npz"),
+        )
+      )
     correlation = demos_lib.offset_load_correlation(demos)
     ipd = ip_demonstrations(demos, cfg.ip.channels)
     _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
-    model = fit(ipd, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis),
-                               noise_factor=cfg.ip.noise_factor, shrinkage=cfg.ip.shrinkage))
+    model = fit(
+      ipd,
+      FitConfig(
+        basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis),
+        noise_factor=cfg.ip.noise_factor,
+        shrinkage=cfg.ip.shrinkage,
+      ),
+    )
     store.save_ip(ip_path, model, correlation, ip_fp)
   results, todo = {}, []
   for name in cfg.controllers:
@@ -410,20 +486,31 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
     else:
       todo.append((name, path, fp))
   if resume:
-    _progress(f"resume: {len(results)} controllers from {parts} "
-              f"({', '.join(results) or 'none'}), {len(todo)} to walk")
+    _progress(
+      f"resume: {len(results)} controllers from {parts} "
+      f"({', '.join(results) or 'none'}), {len(todo)} to walk"
+    )
   if todo:
     cl_cfg = closed_loop.ClosedLoopConfig(
-        walker=cfg.walker, walkers=cfg.eval.walkers, duration=cfg.eval.duration,
-        prosthesis_every=cfg.eval.prosthesis_every, seed=cfg.eval.seed, threads=cfg.threads,
-        engine=cfg.eval.engine, chunk_seconds=cfg.eval.chunk_seconds)
+      walker=cfg.walker,
+      walkers=cfg.eval.walkers,
+      duration=cfg.eval.duration,
+      prosthesis_every=cfg.eval.prosthesis_every,
+      seed=cfg.eval.seed,
+      threads=cfg.threads,
+      engine=cfg.eval.engine,
+      chunk_seconds=cfg.eval.chunk_seconds,
+    )
     walkers = closed_loop.make_walkers(cl_cfg)
     control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
-    ctrls = build_controllers(model, cfg, control_rate, walkers.tm.sensors.total_weight,
-                              names=[name for name, _, _ in todo])
+    ctrls = build_controllers(
+      model, cfg, control_rate, walkers.tm.sensors.total_weight, names=[name for name, _, _ in todo]
+    )
     latent = [c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
-    _progress(f"[3/4] closed loop: {len(todo)} controllers x {cfg.eval.walkers} walkers x "
-              f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz")
+    _progress(
+      f"[3/4] closed loop: {len(todo)} controllers x {cfg.eval.walkers} walkers x "
+      f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz"
+    )
     for name, path, fp in todo:
       r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
       results[name] = controller_result(cfg, model, name, r)
@@ -445,18 +532,18 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
 
 
 COLUMNS = (
-    ("medial_knee_impulse_r", "Medial knee impulse (N·m·s)"),
-    ("knee_cost_impulse", "Vertical knee impulse, cost knee {knee} (N·s)"),
-    ("vertical_knee_impulse_r", "Vertical knee reaction impulse r (N·s)"),
-    ("vertical_knee_impulse_l", "Vertical knee reaction impulse l (N·s)"),
-    ("knee_contact_impulse_l", "Vertical knee contact impulse l (N·s)"),
-    ("muscle_impulse_r", "Muscle impulse r, six groups (N·s)"),
-    ("prosthetic_torque_impulse", "Prosthetic impulse (N·m·s)"),
-    ("prosthetic_grf_impulse", "Prosthetic foot GRF impulse (N·s)"),
-    ("offset_command", "Offset command, stride mean (rad)"),
-    ("walking_speed", "Speed (m/s)"),
-    ("step_length_symmetry", "Step-length SI"),
-    ("stance_time_symmetry", "Stance-time SI"),
+  ("medial_knee_impulse_r", "Medial knee impulse (N·m·s)"),
+  ("knee_cost_impulse", "Vertical knee impulse, cost knee {knee} (N·s)"),
+  ("vertical_knee_impulse_r", "Vertical knee reaction impulse r (N·s)"),
+  ("vertical_knee_impulse_l", "Vertical knee reaction impulse l (N·s)"),
+  ("knee_contact_impulse_l", "Vertical knee contact impulse l (N·s)"),
+  ("muscle_impulse_r", "Muscle impulse r, six groups (N·s)"),
+  ("prosthetic_torque_impulse", "Prosthetic impulse (N·m·s)"),
+  ("prosthetic_grf_impulse", "Prosthetic foot GRF impulse (N·s)"),
+  ("offset_command", "Offset command, stride mean (rad)"),
+  ("walking_speed", "Speed (m/s)"),
+  ("step_length_symmetry", "Step-length SI"),
+  ("stance_time_symmetry", "Stance-time SI"),
 )
 
 
@@ -469,10 +556,15 @@ def tabulate(cfg: Table1Config, results: dict, correlation) -> dict:
   extra = {name: res.extra for name, res in results.items()}
   for name, res in results.items():
     m = metrics[name]
-    row = {"controller": name, "strides": int(np.asarray(m.valid).sum()),
-           "falls": int(np.asarray(res.fell).sum()), "walkers": n,
-           "falls_per_1000_strides": float(1000 * np.asarray(res.fell).sum() /
-                                           max(int(np.asarray(m.valid).sum()), 1))}
+    row = {
+      "controller": name,
+      "strides": int(np.asarray(m.valid).sum()),
+      "falls": int(np.asarray(res.fell).sum()),
+      "walkers": n,
+      "falls_per_1000_strides": float(
+        1000 * np.asarray(res.fell).sum() / max(int(np.asarray(m.valid).sum()), 1)
+      ),
+    }
     for key, _ in COLUMNS:
       if key in extra[name]:
         vals, valid = extra[name][key], np.asarray(m.valid)
@@ -489,12 +581,17 @@ def tabulate(cfg: Table1Config, results: dict, correlation) -> dict:
       s = metrics_lib.summarize(vals, valid, bvals if name != base else None, bvalid, note=note)
       row[key] = s
     finite = np.isfinite(res.lds)
-    row["lds"] = metrics_lib.summarize(
-        res.lds, finite) if finite.any() else metrics_lib.summarize(
-            None, note=f"no walker has {cfg.eval.lds_strides} counted strides (eval.lds_strides)")
+    row["lds"] = (
+      metrics_lib.summarize(res.lds, finite)
+      if finite.any()
+      else metrics_lib.summarize(
+        None, note=f"no walker has {cfg.eval.lds_strides} counted strides (eval.lds_strides)"
+      )
+    )
     row["forecast_nrmse"] = res.forecast
     rows.append(row)
     table[name] = row
+
   # The MPIP rows against the second baselines as well (paired, on the cost's own measure).
   def measure(name, key):
     return extra[name][key] if key in extra[name] else np.asarray(getattr(metrics[name], key))
@@ -506,13 +603,18 @@ def tabulate(cfg: Table1Config, results: dict, correlation) -> dict:
       if name in results and second in results:
         key = "knee_cost_impulse" if name == "mpip_knee" else "muscle_impulse_r"
         vs[second][name] = metrics_lib.summarize(
-            measure(name, key), np.asarray(metrics[name].valid), measure(second, key),
-            np.asarray(metrics[second].valid))
+          measure(name, key),
+          np.asarray(metrics[name].valid),
+          measure(second, key),
+          np.asarray(metrics[second].valid),
+        )
   write_tables(cfg, rows, vs, correlation)
-  return {"rows": [_plain(row) for row in rows],
-          **{f"vs_{second}": _plain(vs[second]) for second in SECOND_BASELINES},
-          "offset_load_correlation": correlation,
-          "lds_strides": cfg.eval.lds_strides}
+  return {
+    "rows": [_plain(row) for row in rows],
+    **{f"vs_{second}": _plain(vs[second]) for second in SECOND_BASELINES},
+    "offset_load_correlation": correlation,
+    "lds_strides": cfg.eval.lds_strides,
+  }
 
 
 def _plain(obj):
@@ -529,21 +631,25 @@ def _cell(s, digits=3):
 
 
 SECOND_BASELINE_TITLES = {
-    "reactive_ip": "Paired against reactive IP (the IP's clone of the training prosthesis):",
-    "quasi_passive": "Paired against quasi-passive (the training prosthesis's curve without its "
-                     "random offsets, which the paper calls the passive prosthesis):",
+  "reactive_ip": "Paired against reactive IP (the IP's clone of the training prosthesis):",
+  "quasi_passive": "Paired against quasi-passive (the training prosthesis's curve without its "
+  "random offsets, which the paper calls the passive prosthesis):",
 }
 
 
 def write_tables(cfg, rows, vs, correlation):
   knee = cfg.mpc.knee_channel
   heads = [h.format(knee=knee) for _, h in COLUMNS]
-  md = [f"# {cfg.name}: closed-loop simulation (Table 1)", "",
-        f"Planar MyoLeg26 transtibial amputee (prosthesis right), reflex walker "
-        f"`{cfg.walker}`; {cfg.eval.walkers} walkers x {cfg.eval.duration:.0f} s per controller, "
-        "same starts; mean ± sd over strides (n); Δ vs passive: paired mean [95% CI] (%).", "",
-        "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
-        "|" + "---|" * (len(heads) + 4)]
+  md = [
+    f"# {cfg.name}: closed-loop simulation (Table 1)",
+    "",
+    f"Planar MyoLeg26 transtibial amputee (prosthesis right), reflex walker "
+    f"`{cfg.walker}`; {cfg.eval.walkers} walkers x {cfg.eval.duration:.0f} s per controller, "
+    "same starts; mean ± sd over strides (n); Δ vs passive: paired mean [95% CI] (%).",
+    "",
+    "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
+    "|" + "---|" * (len(heads) + 4),
+  ]
   csv = ["controller,metric,mean,sd,n,diff_mean,diff_ci_low,diff_ci_high,diff_percent"]
   for row in rows:
     cells = []
@@ -556,33 +662,62 @@ def write_tables(cfg, rows, vs, correlation):
         c += f"<br>Δ {d.mean:.3g} [{d.ci_low:.3g}, {d.ci_high:.3g}]{pct}"
       cells.append(c)
       d = s.difference
-      csv.append(",".join(str(x) for x in [row["controller"], key, s.mean, s.sd, s.n,
-                                           d.mean if d else "", d.ci_low if d else "",
-                                           d.ci_high if d else "", d.percent if d else ""]))
+      csv.append(
+        ",".join(
+          str(x)
+          for x in [
+            row["controller"],
+            key,
+            s.mean,
+            s.sd,
+            s.n,
+            d.mean if d else "",
+            d.ci_low if d else "",
+            d.ci_high if d else "",
+            d.percent if d else "",
+          ]
+        )
+      )
     csv.append(f"{row['controller']},lds,{row['lds'].mean},{row['lds'].sd},{row['lds'].n},,,,")
     csv.append(f"{row['controller']},falls,{row['falls']},,{row['walkers']},,,,")
-    md.append(f"| {row['controller']} | {row['strides']} | {row['falls']}/{row['walkers']} | "
-              + " | ".join(cells) + f" | {_cell(row['lds'])} |")
+    md.append(
+      f"| {row['controller']} | {row['strides']} | {row['falls']}/{row['walkers']} | "
+      + " | ".join(cells)
+      + f" | {_cell(row['lds'])} |"
+    )
   for second, pairs in vs.items():
     if not pairs:
       continue
     md += ["", SECOND_BASELINE_TITLES[second], ""]
     for name, s in pairs.items():
       d = s.difference
-      md.append(f"- {name}: Δ {d.mean:.4g} [{d.ci_low:.4g}, {d.ci_high:.4g}] ({d.percent:+.1f}%), "
-                f"n = {d.n} pairs")
-  md += ["", "Paper (OpenSim, 60 strides): MPIP knee -18% vertical and -34% medial knee impulse; "
-         "MPIP muscle -11% muscle impulse, against passive.", "",
-         "Forecast quality of the latent channels in closed loop (NRMSE = RMSE / sd, at 0.1 / "
-         "0.2 / 0.3 phase ahead):", ""]
+      md.append(
+        f"- {name}: Δ {d.mean:.4g} [{d.ci_low:.4g}, {d.ci_high:.4g}] ({d.percent:+.1f}%), "
+        f"n = {d.n} pairs"
+      )
+  md += [
+    "",
+    "Paper (OpenSim, 60 strides): MPIP knee -18% vertical and -34% medial knee impulse; "
+    "MPIP muscle -11% muscle impulse, against passive.",
+    "",
+    "Forecast quality of the latent channels in closed loop (NRMSE = RMSE / sd, at 0.1 / "
+    "0.2 / 0.3 phase ahead):",
+    "",
+  ]
   for row in rows:
     if row.get("forecast_nrmse"):
-      parts = [f"{ch}: " + " / ".join("n/a" if v is None else f"{v:.2f}" for v in d.values())
-               for ch, d in row["forecast_nrmse"].items()]
+      parts = [
+        f"{ch}: " + " / ".join("n/a" if v is None else f"{v:.2f}" for v in d.values())
+        for ch, d in row["forecast_nrmse"].items()
+      ]
       md.append(f"- {row['controller']}: " + "; ".join(parts))
-  md += ["", "Training data: offset vs load correlation across strides: " +
-         ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}"
-                   for k, v in correlation.items())]
+  md += [
+    "",
+    "Training data: offset vs load correlation across strides: "
+    + ", ".join(
+      f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in correlation.items()
+    ),
+  ]
   with open(os.path.join(cfg.out_dir, "table1.md"), "w") as f:
     f.write("\n".join(md) + "\n")
   with open(os.path.join(cfg.out_dir, "table1.csv"), "w") as f:
@@ -592,8 +727,10 @@ def write_tables(cfg, rows, vs, correlation):
 
 def figures(cfg: Table1Config, model: IPModel, results: dict) -> None:
   import matplotlib
+
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
+
   knee = cfg.mpc.knee_channel
   fig, ax = plt.subplots(figsize=(6, 4))
   grid = np.linspace(0, 100, KNEE_CURVE_POINTS)
@@ -620,18 +757,28 @@ def figure_candidates(cfg, model, obs):
   """Fig. 4: the MPC's candidates at one tick (the filter replayed on `obs`, the sensors of
   the first walker with a counted stride up to its early stance)."""
   import matplotlib.pyplot as plt
+
   every = cfg.eval.prosthesis_every
   mcfg, mparams = mpc_setup(model, cfg, "mpip_knee")
   fparams = filter_params(model, cfg)
   s0 = enkf.init(model, enkf.FilterConfig(update=cfg.ip.update), fparams, jax.random.PRNGKey(0))
-  state, _ = enkf.filter(model, fparams, s0, jnp.asarray(obs, jnp.float32), None,
-                         jax.random.PRNGKey(1), method=cfg.ip.update, dt_steps=float(every))
+  state, _ = enkf.filter(
+    model,
+    fparams,
+    s0,
+    jnp.asarray(obs, jnp.float32),
+    None,
+    jax.random.PRNGKey(1),
+    method=cfg.ip.update,
+    dt_steps=float(every),
+  )
   res = mpc.solve(model, state, mcfg, mparams, jax.random.PRNGKey(2))
   problem = mpc.prepare(model, state, mcfg, mparams)
   k = model.layout.index(cfg.mpc.knee_channel)
   grid = np.asarray(res.grid_phases)
   traj = jax.vmap(lambda v: mpc.trajectories(model, problem, v, res.grid_phases))(
-      res.candidate_weights)
+    res.candidate_weights
+  )
   fig, ax = plt.subplots(figsize=(6, 4))
   x = np.arange(len(grid)) / (len(grid) - 1) * float(mparams.signal_horizon)
   for i in range(traj.shape[0]):
@@ -650,14 +797,23 @@ def figure_candidates(cfg, model, obs):
 
 def main(argv=None):
   import argparse
+
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   ap.add_argument("--config", default=None, help="TOML config (default: built-in CPU default)")
-  ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                  help="override a config value, e.g. --set eval.walkers=4")
+  ap.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="KEY=VALUE",
+    help="override a config value, e.g. --set eval.walkers=4",
+  )
   ap.add_argument("--demos", default=None, help="reuse a demonstrations NPZ instead of simulating")
-  ap.add_argument("--resume", action="store_true",
-                  help="reuse the IP and the controllers' results in <out_dir>/parts/ (their "
-                       "fingerprints must match this run's); walk only the missing controllers")
+  ap.add_argument(
+    "--resume",
+    action="store_true",
+    help="reuse the IP and the controllers' results in <out_dir>/parts/ (their "
+    "fingerprints must match this run's); walk only the missing controllers",
+  )
   args = ap.parse_args(argv)
   cfg = load_config(args.config, args.set)
   demos = Demonstrations.load_npz(args.demos) if args.demos else None

@@ -28,7 +28,8 @@ import hashlib
 import json
 import os
 import zipfile
-from typing import Any, Mapping, NamedTuple
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -79,6 +80,7 @@ class ControllerResult(NamedTuple):
 
 # ---- fingerprints ---------------------------------------------------------------------------
 
+
 def _sha(*parts: str) -> str:
   h = hashlib.sha256()
   for p in parts:
@@ -91,7 +93,9 @@ def walker_digest(name: str) -> str:
   """SHA-256 of a committed walker parameter set (parameters and metadata) and the MuJoCo
   version: a re-tuned walker under the same name is another walker."""
   import mujoco
+
   from mpipjax.sim import walker as walker_lib
+
   params, meta = walker_lib.load_params(name)
   h = hashlib.sha256(json.dumps([mujoco.__version__, meta], sort_keys=True, default=str).encode())
   for a in (params.reflex, params.init):
@@ -101,8 +105,11 @@ def walker_digest(name: str) -> str:
 
 def _config_json(cfg, sections=None, mpc_free=False) -> str:
   d = config_lib.to_dict(cfg)
-  keep = {k: v for k, v in d.items() if k not in _NOT_FINGERPRINTED
-          and (sections is None or k in sections)}
+  keep = {
+    k: v
+    for k, v in d.items()
+    if k not in _NOT_FINGERPRINTED and (sections is None or k in sections)
+  }
   if mpc_free and "mpc" in keep:  # of the MPC settings, such a controller sees only this one
     keep["mpc"] = {"knee_channel": keep["mpc"]["knee_channel"]}
   if "walker" in keep:
@@ -124,8 +131,11 @@ def demos_digest(demos: Demonstrations) -> str:
 def ip_fingerprint(cfg, demos: Demonstrations | None = None) -> str:
   """What decides the IP: the walker, the demonstrations (their settings, or their digest
   when given) and the fit settings."""
-  source = "simulated:" + _config_json(cfg, ("walker", "demos")) if demos is None \
-      else "given:" + demos_digest(demos)
+  source = (
+    "simulated:" + _config_json(cfg, ("walker", "demos"))
+    if demos is None
+    else "given:" + demos_digest(demos)
+  )
   return _sha(f"ip/{FORMAT}", source, _config_json(cfg, ("ip",)))
 
 
@@ -143,11 +153,13 @@ def result_fingerprint(cfg, model: IPModel, name: str) -> str:
   """What decides one controller's result: the config, the IP and the controller's name. For
   the controllers in :data:`MPC_FREE` the ``[mpc]`` settings other than ``knee_channel`` (their
   knee-cost column and Fig. 5 curve) are left out."""
-  return _sha(f"result/{FORMAT}", _config_json(cfg, mpc_free=name in MPC_FREE),
-              model_digest(model), name)
+  return _sha(
+    f"result/{FORMAT}", _config_json(cfg, mpc_free=name in MPC_FREE), model_digest(model), name
+  )
 
 
 # ---- files ----------------------------------------------------------------------------------
+
 
 def _write(path: str, arrays: dict) -> None:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -168,40 +180,54 @@ def _open(path: str, kind: str, fingerprint: str) -> dict:
     if key not in data:
       raise ValueError(f"{path}: not an mpipjax Table 1 {kind} file (no {key!r} entry)")
   if int(data["format"]) != FORMAT:
-    raise ValueError(f"{path}: file format {int(data['format'])}, this mpipjax reads format "
-                     f"{FORMAT}; run without --resume to recompute it")
+    raise ValueError(
+      f"{path}: file format {int(data['format'])}, this mpipjax reads format "
+      f"{FORMAT}; run without --resume to recompute it"
+    )
   if str(data["kind"]) != kind:
     raise ValueError(f"{path}: holds a {str(data['kind'])!r}, expected a {kind!r}")
   if str(data["fingerprint"]) != fingerprint:
     raise ValueError(
-        f"{path}: made with another configuration or IP than this run's (fingerprint "
-        f"{str(data['fingerprint'])[:12]} vs {fingerprint[:12]}); run without --resume, or "
-        f"remove {os.path.dirname(path)}")
+      f"{path}: made with another configuration or IP than this run's (fingerprint "
+      f"{str(data['fingerprint'])[:12]} vs {fingerprint[:12]}); run without --resume, or "
+      f"remove {os.path.dirname(path)}"
+    )
   return data
 
 
 def _header(kind: str, fingerprint: str) -> dict:
-  return {"format": np.asarray(FORMAT), "kind": np.asarray(kind),
-          "fingerprint": np.asarray(fingerprint)}
+  return {
+    "format": np.asarray(FORMAT),
+    "kind": np.asarray(kind),
+    "fingerprint": np.asarray(fingerprint),
+  }
 
 
 def save_ip(path: str, model: IPModel, correlation: Mapping, fingerprint: str) -> None:
   """The fitted IP and the training data's offset-load correlation (the table reports it)."""
   arrays = {f"model/{k}": v for k, v in checkpoint.model_arrays(model).items()}
-  meta = {"layout": checkpoint.layout_to_json(model.layout), "basis_kind": model.basis.kind,
-          "correlation": dict(correlation)}
-  _write(path, {**_header("ip", fingerprint), **arrays,
-                "meta": np.asarray(json.dumps(meta, default=float))})
+  meta = {
+    "layout": checkpoint.layout_to_json(model.layout),
+    "basis_kind": model.basis.kind,
+    "correlation": dict(correlation),
+  }
+  _write(
+    path,
+    {**_header("ip", fingerprint), **arrays, "meta": np.asarray(json.dumps(meta, default=float))},
+  )
 
 
 def load_ip(path: str, fingerprint: str) -> tuple[IPModel, dict]:
   data = _open(path, "ip", fingerprint)
   try:
     meta = json.loads(str(data["meta"]))
-    arrays = {k[len("model/"):]: v for k, v in data.items() if k.startswith("model/")}
-    model = checkpoint.model_from_arrays(checkpoint.layout_from_json(meta["layout"]),
-                                         meta["basis_kind"], arrays,
-                                         dtype=arrays["weight_mean"].dtype)
+    arrays = {k[len("model/") :]: v for k, v in data.items() if k.startswith("model/")}
+    model = checkpoint.model_from_arrays(
+      checkpoint.layout_from_json(meta["layout"]),
+      meta["basis_kind"],
+      arrays,
+      dtype=arrays["weight_mean"].dtype,
+    )
     return model, meta["correlation"]
   except (KeyError, ValueError, TypeError) as e:
     raise ValueError(f"{path}: malformed ip file ({e})") from None
@@ -211,25 +237,43 @@ def save_result(path: str, result: ControllerResult, fingerprint: str) -> None:
   valid = np.asarray(result.metrics.valid)
   slots = valid.shape[1]
   used = int(np.nonzero(valid.any(0))[0].max()) + 1 if valid.any() else 0
-  arrays = {f"metrics/{f}": np.asarray(v)[:, :used] for f, v in result.metrics._asdict().items()
-            if v is not None}
+  arrays = {
+    f"metrics/{f}": np.asarray(v)[:, :used]
+    for f, v in result.metrics._asdict().items()
+    if v is not None
+  }
   arrays.update({f"extra/{k}": np.asarray(v)[:, :used] for k, v in result.extra.items()})
   if result.fig4_observations is not None:
     arrays["fig4_observations"] = np.asarray(result.fig4_observations)
-  forecast = None if result.forecast is None else {
-      ch: [[float(k), v] for k, v in d.items()] for ch, d in result.forecast.items()}
-  meta = {"name": result.name, "forecast": forecast, "knee_strides": result.knee_strides,
-          "body_mass": result.body_mass, "stride_slots": slots}
-  _write(path, {**_header("controller result", fingerprint), **arrays,
-                "fell": np.asarray(result.fell, bool), "lds": np.asarray(result.lds),
-                "knee_curve": np.asarray(result.knee_curve),
-                "meta": np.asarray(json.dumps(meta, default=float))})
+  forecast = (
+    None
+    if result.forecast is None
+    else {ch: [[float(k), v] for k, v in d.items()] for ch, d in result.forecast.items()}
+  )
+  meta = {
+    "name": result.name,
+    "forecast": forecast,
+    "knee_strides": result.knee_strides,
+    "body_mass": result.body_mass,
+    "stride_slots": slots,
+  }
+  _write(
+    path,
+    {
+      **_header("controller result", fingerprint),
+      **arrays,
+      "fell": np.asarray(result.fell, bool),
+      "lds": np.asarray(result.lds),
+      "knee_curve": np.asarray(result.knee_curve),
+      "meta": np.asarray(json.dumps(meta, default=float)),
+    },
+  )
 
 
 def _pad(a: np.ndarray, slots: int) -> np.ndarray:
   """Per-stride ``(walkers, used)`` back to ``(walkers, slots)`` (zeros; ``valid`` False)."""
   out = np.zeros((a.shape[0], slots), a.dtype)
-  out[:, :a.shape[1]] = a
+  out[:, : a.shape[1]] = a
   return out
 
 
@@ -239,15 +283,26 @@ def load_result(path: str, fingerprint: str) -> ControllerResult:
     meta = json.loads(str(data["meta"]))
     slots = int(meta["stride_slots"])
     fields = metrics_lib.StrideMetrics._fields
-    metrics = metrics_lib.StrideMetrics(**{
-        f: _pad(data[f"metrics/{f}"], slots) if f"metrics/{f}" in data else None for f in fields})
-    extra = {k[len("extra/"):]: _pad(v, slots) for k, v in data.items() if k.startswith("extra/")}
-    forecast = None if meta["forecast"] is None else {
-        ch: {float(k): v for k, v in pairs} for ch, pairs in meta["forecast"].items()}
+    metrics = metrics_lib.StrideMetrics(
+      **{f: _pad(data[f"metrics/{f}"], slots) if f"metrics/{f}" in data else None for f in fields}
+    )
+    extra = {k[len("extra/") :]: _pad(v, slots) for k, v in data.items() if k.startswith("extra/")}
+    forecast = (
+      None
+      if meta["forecast"] is None
+      else {ch: {float(k): v for k, v in pairs} for ch, pairs in meta["forecast"].items()}
+    )
     return ControllerResult(
-        name=meta["name"], metrics=metrics, extra=extra, fell=data["fell"], lds=data["lds"],
-        forecast=forecast, knee_curve=data["knee_curve"],
-        knee_strides=int(meta["knee_strides"]), fig4_observations=data.get("fig4_observations"),
-        body_mass=float(meta["body_mass"]))
+      name=meta["name"],
+      metrics=metrics,
+      extra=extra,
+      fell=data["fell"],
+      lds=data["lds"],
+      forecast=forecast,
+      knee_curve=data["knee_curve"],
+      knee_strides=int(meta["knee_strides"]),
+      fig4_observations=data.get("fig4_observations"),
+      body_mass=float(meta["body_mass"]),
+    )
   except (KeyError, ValueError, TypeError) as e:
     raise ValueError(f"{path}: malformed controller result file ({e})") from None

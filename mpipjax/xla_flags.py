@@ -47,6 +47,7 @@ def scheduler_off(flags: str) -> bool:
 def _backend_started() -> bool:
   try:
     from jax._src import xla_bridge
+
     return bool(xla_bridge.backends_are_initialized())
   except (ImportError, AttributeError):  # an API we cannot see: assume the worst
     return True

@@ -1,5 +1,4 @@
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.integrate import quad
@@ -17,8 +16,7 @@ def test_integral_and_gram_match_quadrature(x64, kind, a, b):
   basis = make_basis(BasisConfig(kind, 6))
   f = lambda p: np.asarray(basis(p))
   integral = np.array([_quad(lambda p: f(p)[i], a, b) for i in range(6)])
-  gram = np.array([[_quad(lambda p: f(p)[i] * f(p)[j], a, b) for j in range(6)]
-                   for i in range(6)])
+  gram = np.array([[_quad(lambda p: f(p)[i] * f(p)[j], a, b) for j in range(6)] for i in range(6)])
   tol = 1e-6 if kind == "vonmises" else 1e-10
   np.testing.assert_allclose(basis.integral(a, b), integral, atol=tol, rtol=tol)
   np.testing.assert_allclose(basis.gram(a, b), gram, atol=tol, rtol=tol)
@@ -47,8 +45,7 @@ def test_polynomial_is_legendre(x64):
   ref = np.stack([np.polynomial.legendre.Legendre.basis(k)(2 * x - 1) for k in range(5)], -1)
   np.testing.assert_allclose(basis(x), ref, atol=1e-12)
   # Shifted Legendre polynomials are orthogonal on [0, 1] with norm 1 / (2k + 1).
-  np.testing.assert_allclose(basis.gram(0.0, 1.0), np.diag(1 / (2 * np.arange(5) + 1)),
-                             atol=1e-12)
+  np.testing.assert_allclose(basis.gram(0.0, 1.0), np.diag(1 / (2 * np.arange(5) + 1)), atol=1e-12)
 
 
 def test_width_is_traced_no_recompile():
@@ -73,11 +70,14 @@ def test_grad_through_gram_matches_finite_difference(x64):
   np.testing.assert_allclose(g, fd, rtol=1e-6)
 
 
-@pytest.mark.parametrize("kwargs, match", [
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
     (dict(kind="spline"), "basis.kind"),
     (dict(n_basis=0), "basis.n_basis"),
     (dict(width=-1.0), "basis.width"),
-])
+  ],
+)
 def test_bad_config(kwargs, match):
   with pytest.raises(ValueError, match=match):
     BasisConfig(**kwargs)

@@ -29,9 +29,9 @@ def test_hysteresis_ignores_chatter_between_thresholds():
 
 def test_minimum_durations_drop_short_runs():
   f = np.zeros(60)
-  f[10:30] = 100.0   # a stance of 20
-  f[33:35] = 100.0   # a 2-sample blip in swing: dropped (short stance runs go first)
-  f[45:47] = 100.0   # another
+  f[10:30] = 100.0  # a stance of 20
+  f[33:35] = 100.0  # a 2-sample blip in swing: dropped (short stance runs go first)
+  f[45:47] = 100.0  # another
   ev = E.detect(f, 10.0, 5.0, min_stance=5, min_swing=5)
   assert E.event_indices(ev.heel_strike).tolist() == [10]
   assert E.event_indices(ev.toe_off).tolist() == [30]
@@ -40,7 +40,9 @@ def test_minimum_durations_drop_short_runs():
   g = np.zeros(60)
   g[10:30] = g[32:50] = 100.0  # a 2-sample gap inside stance: filled
   ev = E.detect(g, 10.0, 5.0, min_stance=5, min_swing=5)
-  assert E.event_indices(ev.heel_strike).tolist() == [10] and E.event_indices(ev.toe_off).tolist() == [50]
+  assert E.event_indices(ev.heel_strike).tolist() == [10] and E.event_indices(
+    ev.toe_off
+  ).tolist() == [50]
 
 
 def test_numpy_and_jax_agree_and_jit_vmap():
@@ -53,8 +55,12 @@ def test_numpy_and_jax_agree_and_jit_vmap():
   for a, b in zip(ev_np, ev_j):
     np.testing.assert_array_equal(a, np.asarray(b))
   np.testing.assert_array_equal(ev_np.contact, on)
-  batch = jax.vmap(lambda x: E.detect(x, 10.0, 5.0, 5, 5).heel_strike)(jnp.stack([jnp.asarray(f)] * 3))
-  assert batch.shape == (3, f.size) and np.all(np.asarray(batch).sum(1) == 3)  # strikes at 100, 200, 300
+  batch = jax.vmap(lambda x: E.detect(x, 10.0, 5.0, 5, 5).heel_strike)(
+    jnp.stack([jnp.asarray(f)] * 3)
+  )
+  assert batch.shape == (3, f.size) and np.all(
+    np.asarray(batch).sum(1) == 3
+  )  # strikes at 100, 200, 300
 
 
 def test_bad_arguments():
@@ -82,8 +88,10 @@ def test_events_recover_simulator_contacts(march, decimation):
   min_len = 50 // (2 * decimation)  # 50 ms
   n_events = 0
   for s, side in enumerate("rl"):
-    force = (march.values[:, names.index(f"heel_force_{side}")]
-             + march.values[:, names.index(f"toe_force_{side}")])[::decimation]
+    force = (
+      march.values[:, names.index(f"heel_force_{side}")]
+      + march.values[:, names.index(f"toe_force_{side}")]
+    )[::decimation]
     truth = (march.in_contact[:, 2 * s] | march.in_contact[:, 2 * s + 1])[::decimation]
     # the simulator's sustained transitions: its contact state without runs shorter than 50 ms
     truth = E._drop_short(np, E._drop_short(np, truth, True, min_len), False, min_len)

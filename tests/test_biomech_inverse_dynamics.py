@@ -22,14 +22,18 @@ def _id(m, lay, mo, s):
   foot, shank = ID.segments(m, lay, s)
   fk = ID.kinematics(mo.xipos[:, foot.body_ids], mo.ximat[:, foot.body_ids], dt)
   sk = ID.kinematics(mo.xipos[:, shank.body_ids], mo.ximat[:, shank.body_ids], dt)
-  f = mo.sphere_force[:, 2 * s:2 * s + 2]          # force plate: the foot's contact forces
+  f = mo.sphere_force[:, 2 * s : 2 * s + 2]  # force plate: the foot's contact forces
   grf = f.sum(axis=1)
   w = f[..., 2]
-  cop = np.where(w.sum(1, keepdims=True) > 1e-9,
-                 (w[..., None] * mo.sphere_point[:, 2 * s:2 * s + 2]).sum(1) / np.maximum(w.sum(1, keepdims=True), 1e-9),
-                 mo.sphere_point[:, 2 * s])
-  return ID.foot_shank(grf, cop, foot, fk, shank, sk, mo.xanchor[:, lay.ankle_jnt[s]],
-                       mo.xanchor[:, lay.knee_jnt[s]]), grf
+  cop = np.where(
+    w.sum(1, keepdims=True) > 1e-9,
+    (w[..., None] * mo.sphere_point[:, 2 * s : 2 * s + 2]).sum(1)
+    / np.maximum(w.sum(1, keepdims=True), 1e-9),
+    mo.sphere_point[:, 2 * s],
+  )
+  return ID.foot_shank(
+    grf, cop, foot, fk, shank, sk, mo.xanchor[:, lay.ankle_jnt[s]], mo.xanchor[:, lay.knee_jnt[s]]
+  ), grf
 
 
 @pytest.mark.parametrize("side", [0, 1], ids=["prosthetic", "intact"])
@@ -60,7 +64,9 @@ def test_static_segments_give_weight_minus_grf():
   lay = M.layout(m, cfg)
   foot, shank = ID.segments(m, lay, 0)
   T = 5
-  still = lambda seg: ID.kinematics(np.ones((T, seg.mass.size, 3)), np.tile(np.eye(3), (T, seg.mass.size, 1, 1)), 0.01)
+  still = lambda seg: ID.kinematics(
+    np.ones((T, seg.mass.size, 3)), np.tile(np.eye(3), (T, seg.mass.size, 1, 1)), 0.01
+  )
   grf = np.tile([10.0, 0.0, 400.0], (T, 1))
   pts = np.zeros((T, 3))
   loads = ID.foot_shank(grf, pts, foot, still(foot), shank, still(shank), pts, pts + [0, 0, 0.4])

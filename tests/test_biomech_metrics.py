@@ -1,7 +1,5 @@
 """Per-stride gait metrics against hand-computed profiles; planar n/a; t quantiles; summaries."""
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -59,8 +57,9 @@ def test_muscle_impulse_sums_the_groups(x64):
   groups = np.tile([100.0, 50.0, 400.0, 200.0, 150.0, 300.0], (200, 1))  # (T, 6), sum 1200 N
   s = _strides([(5, 105)])
   np.testing.assert_allclose(mt.muscle_impulse(groups, s, DT), [1200.0 * 1.0], rtol=1e-12)
-  np.testing.assert_allclose(mt.muscle_impulse(groups.sum(1), s, DT),
-                             mt.muscle_impulse(groups, s, DT), rtol=1e-12)
+  np.testing.assert_allclose(
+    mt.muscle_impulse(groups.sum(1), s, DT), mt.muscle_impulse(groups, s, DT), rtol=1e-12
+  )
 
 
 def test_prosthetic_impulses_of_sines(x64):
@@ -71,12 +70,14 @@ def test_prosthetic_impulses_of_sines(x64):
   t = np.arange(n + 1) * dt
   torque = 80.0 * np.sin(2 * np.pi * t / period)
   s = _strides([(0, n)])
-  np.testing.assert_allclose(mt.prosthetic_torque_impulse(torque, s, dt),
-                             [2 * 80.0 * period / np.pi], rtol=1e-5)
+  np.testing.assert_allclose(
+    mt.prosthetic_torque_impulse(torque, s, dt), [2 * 80.0 * period / np.pi], rtol=1e-5
+  )
   tau = 0.6
   grf = np.where(t <= tau, 900.0 * np.sin(np.pi * t / tau), -3.0)  # -3 N round-off off contact
-  np.testing.assert_allclose(mt.prosthetic_grf_impulse(grf, s, dt), [2 * 900.0 * tau / np.pi],
-                             rtol=1e-5)
+  np.testing.assert_allclose(
+    mt.prosthetic_grf_impulse(grf, s, dt), [2 * 900.0 * tau / np.pi], rtol=1e-5
+  )
 
 
 def test_peak_in_body_weights_and_impact_angle(x64):
@@ -87,8 +88,9 @@ def test_peak_in_body_weights_and_impact_angle(x64):
   np.testing.assert_allclose(pk, [1200.0 / BW, 0.0], rtol=1e-12, atol=1e-12)
   angle = np.zeros(400)
   angle[100], angle[200] = 0.1, -0.05
-  np.testing.assert_allclose(mt.impact_ankle_angle(angle, s), [np.rad2deg(0.1), np.rad2deg(-0.05)],
-                             rtol=1e-12)
+  np.testing.assert_allclose(
+    mt.impact_ankle_angle(angle, s), [np.rad2deg(0.1), np.rad2deg(-0.05)], rtol=1e-12
+  )
 
 
 def test_speed_stance_time_and_symmetry(x64):
@@ -128,8 +130,11 @@ def test_step_lengths_from_footfalls(x64):
 
 
 def test_falls_and_fall_index():
-  assert float(mt.falls_per_1000_strides(jnp.array([True, False, True, False]),
-                                         jnp.array([100, 100, 100, 100]))) == pytest.approx(5.0)
+  assert float(
+    mt.falls_per_1000_strides(
+      jnp.array([True, False, True, False]), jnp.array([100, 100, 100, 100])
+    )
+  ) == pytest.approx(5.0)
   assert float(mt.falls_per_1000_strides(jnp.array([False]), jnp.array([0]))) == 0.0
   z = jnp.array([0.9, 0.9, 0.7, 0.4, 0.3, 0.9])
   assert int(mt.first_fall_index(z, 0.5)) == 3
@@ -148,7 +153,8 @@ def test_windows_from_events_mask_and_alive():
   hs[[5, 115, 228, 340]] = True
   alive = np.arange(400) < 300  # fell at sample 300: the stride closing at 340 is excluded
   w = jax.jit(mt.windows_from_events, static_argnames="max_strides")(
-    jnp.asarray(hs), max_strides=5, alive=jnp.asarray(alive))
+    jnp.asarray(hs), max_strides=5, alive=jnp.asarray(alive)
+  )
   np.testing.assert_array_equal(w.start[:3], [5, 115, 228])
   np.testing.assert_array_equal(w.stop[:3], [115, 228, 340])
   np.testing.assert_array_equal(w.valid, [True, True, False, False, False])
@@ -168,8 +174,9 @@ def test_medial_knee_impulse_is_not_available_for_a_planar_model(x64):
     mt.medial_knee_impulse(moment, s, DT, planar=True)
   with pytest.raises(mt.MetricUnavailable):
     mt.medial_knee_impulse(None, s, DT, planar=False)
-  np.testing.assert_allclose(mt.medial_knee_impulse(moment, s, DT, planar=False), [40.0],
-                             rtol=1e-12)
+  np.testing.assert_allclose(
+    mt.medial_knee_impulse(moment, s, DT, planar=False), [40.0], rtol=1e-12
+  )
 
   sig = _gait(n_time=400, seed=0)
   m = mt.stride_metrics(sig, _strides([(20, 130), (130, 245)]), DT, MASS)
@@ -181,8 +188,9 @@ def test_medial_knee_impulse_is_not_available_for_a_planar_model(x64):
   row = mt.format_row("Passive", [summ["medial_knee_impulse_r"], summ["vertical_knee_impulse_r"]])
   assert row.startswith("| Passive | n/a | ") and "±" in row
   # a 3D model's moment is reported as a number
-  m3 = mt.stride_metrics(sig._replace(knee_adduction_moment=np.full((400, 2), 30.0)),
-                         _strides([(20, 130)]), DT, MASS)
+  m3 = mt.stride_metrics(
+    sig._replace(knee_adduction_moment=np.full((400, 2), 30.0)), _strides([(20, 130)]), DT, MASS
+  )
   np.testing.assert_allclose(m3.medial_knee_impulse_r, [30.0 * 1.1], rtol=1e-12)
 
 
@@ -198,8 +206,9 @@ def _gait(n_time=600, seed=0, n_groups=6):
   load_r = np.maximum(800 * np.sin(phase), 0.0)
   load_l = np.maximum(800 * np.sin(phase + np.pi * 1.05), 0.0)
   return mt.GaitSignals(
-    knee_force_vertical=(np.stack([load_r * 1.4 - 50, load_l * 1.3 - 50], 1)
-                         + rng.normal(0, 5, (n_time, 2))),
+    knee_force_vertical=(
+      np.stack([load_r * 1.4 - 50, load_l * 1.3 - 50], 1) + rng.normal(0, 5, (n_time, 2))
+    ),
     muscle_forces=np.abs(rng.normal(200, 50, (n_time, 2, n_groups))),
     prosthesis_torque=60 * np.sin(phase + 0.3) + rng.normal(0, 1, n_time),
     grf_vertical=np.stack([load_r, load_l], 1),
@@ -216,20 +225,28 @@ def test_stride_metrics_match_the_single_metrics(x64):
   sig = _gait()
   s = _strides([(0, 110), (110, 220), (220, 330)], n_pad=1)
   m = mt.stride_metrics(sig, s, DT, MASS)
-  np.testing.assert_allclose(m.vertical_knee_impulse_l,
-                             mt.vertical_knee_impulse(sig.knee_force_vertical[:, 1], s, DT),
-                             rtol=1e-12)
-  np.testing.assert_allclose(m.muscle_impulse_r, mt.muscle_impulse(sig.muscle_forces[:, 0], s, DT),
-                             rtol=1e-12)
-  np.testing.assert_allclose(m.prosthetic_grf_impulse,
-                             mt.prosthetic_grf_impulse(sig.grf_vertical[:, 0], s, DT), rtol=1e-12)
-  np.testing.assert_allclose(m.prosthetic_torque_impulse,
-                             mt.prosthetic_torque_impulse(sig.prosthesis_torque, s, DT), rtol=1e-12)
-  np.testing.assert_allclose(m.peak_knee_force_r,
-                             mt.peak_body_weights(sig.knee_force_vertical[:, 0], s, MASS),
-                             rtol=1e-12)
-  np.testing.assert_allclose(m.peak_toe_force_l, mt.peak_body_weights(sig.toe_force[:, 1], s, MASS),
-                             rtol=1e-12)
+  np.testing.assert_allclose(
+    m.vertical_knee_impulse_l,
+    mt.vertical_knee_impulse(sig.knee_force_vertical[:, 1], s, DT),
+    rtol=1e-12,
+  )
+  np.testing.assert_allclose(
+    m.muscle_impulse_r, mt.muscle_impulse(sig.muscle_forces[:, 0], s, DT), rtol=1e-12
+  )
+  np.testing.assert_allclose(
+    m.prosthetic_grf_impulse, mt.prosthetic_grf_impulse(sig.grf_vertical[:, 0], s, DT), rtol=1e-12
+  )
+  np.testing.assert_allclose(
+    m.prosthetic_torque_impulse,
+    mt.prosthetic_torque_impulse(sig.prosthesis_torque, s, DT),
+    rtol=1e-12,
+  )
+  np.testing.assert_allclose(
+    m.peak_knee_force_r, mt.peak_body_weights(sig.knee_force_vertical[:, 0], s, MASS), rtol=1e-12
+  )
+  np.testing.assert_allclose(
+    m.peak_toe_force_l, mt.peak_body_weights(sig.toe_force[:, 1], s, MASS), rtol=1e-12
+  )
   np.testing.assert_allclose(m.walking_speed[:3], 1.2, rtol=2e-3)
   np.testing.assert_allclose(m.stride_time, [1.1, 1.1, 1.1, 0.0], rtol=1e-12)
   np.testing.assert_array_equal(m.valid, [True, True, True, False])
@@ -245,8 +262,9 @@ def test_stride_metrics_match_the_single_metrics(x64):
   np.testing.assert_allclose(m.stance_time_r[:3], m.stance_time_l[:3], atol=0.011)  # same duty
   # the left side as prosthesis swaps the roles
   ml = mt.stride_metrics(sig, s, DT, MASS, prosthesis_side="l")
-  np.testing.assert_allclose(ml.prosthetic_grf_impulse,
-                             mt.prosthetic_grf_impulse(sig.grf_vertical[:, 1], s, DT), rtol=1e-12)
+  np.testing.assert_allclose(
+    ml.prosthetic_grf_impulse, mt.prosthetic_grf_impulse(sig.grf_vertical[:, 1], s, DT), rtol=1e-12
+  )
   with pytest.raises(ValueError, match="prosthesis_side"):
     mt.stride_metrics(sig, s, DT, MASS, prosthesis_side="x")
 
@@ -256,16 +274,21 @@ def test_stride_metrics_jit_equals_nojit_and_vmap_equals_loop():
   strides = [_strides([(0, 110), (110, 220), (220, 330 + 5 * k)], n_pad=1) for k in range(3)]
   f = lambda sig, s, mass: mt.stride_metrics(sig, s, DT, mass)
   masses = jnp.array([70.0, 75.0, 80.0])
-  loop = [f(jax.tree.map(jnp.asarray, sig), s, masses[k])
-          for k, (sig, s) in enumerate(zip(sigs, strides))]
+  loop = [
+    f(jax.tree.map(jnp.asarray, sig), s, masses[k]) for k, (sig, s) in enumerate(zip(sigs, strides))
+  ]
   jf = jax.jit(f)
   for k in range(3):
-    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3),
-                 jf(jax.tree.map(jnp.asarray, sigs[k]), strides[k], masses[k]), loop[k])
+    jax.tree.map(
+      lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3),
+      jf(jax.tree.map(jnp.asarray, sigs[k]), strides[k], masses[k]),
+      loop[k],
+    )
   stack = lambda trees: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *trees)
   batched = jax.jit(jax.vmap(f))(stack(sigs), stack(strides), masses)
-  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3),
-               batched, stack(loop))
+  jax.tree.map(
+    lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-3), batched, stack(loop)
+  )
   assert batched.vertical_knee_impulse_r.shape == (3, 4)
   # a second call with new values does not recompile
   n = jf._cache_size()
@@ -275,11 +298,17 @@ def test_stride_metrics_jit_equals_nojit_and_vmap_equals_loop():
 
 def test_gait_signals_from_sensor_channel_names():
   groups = ("hamstrings", "bifemsh", "vasti", "rectfem", "iliopsoas", "glutmax")
-  names = (["heel_force_r", "toe_force_r", "heel_force_l", "toe_force_l", "prosthesis_ankle_angle"]
-           + [f"{c}_{s}" for s in "rl"
-              for c in ("knee_reaction_vertical", "knee_contact_vertical", "grf_z", "cop_x")]
-           + ["prosthesis_torque"] + [f"group_{g}_{s}" for s in "rl" for g in groups]
-           + ["pelvis_x", "pelvis_z"])
+  names = (
+    ["heel_force_r", "toe_force_r", "heel_force_l", "toe_force_l", "prosthesis_ankle_angle"]
+    + [
+      f"{c}_{s}"
+      for s in "rl"
+      for c in ("knee_reaction_vertical", "knee_contact_vertical", "grf_z", "cop_x")
+    ]
+    + ["prosthesis_torque"]
+    + [f"group_{g}_{s}" for s in "rl" for g in groups]
+    + ["pelvis_x", "pelvis_z"]
+  )
   values = np.arange(7 * len(names), dtype=float).reshape(7, len(names))
   sig = mt.gait_signals(values, names)
   col = lambda n: values[:, names.index(n)]
@@ -294,7 +323,7 @@ def test_gait_signals_from_sensor_channel_names():
   batched = mt.gait_signals(np.stack([values, values], 1), names)  # (T, B, C)
   assert batched.muscle_forces.shape == (7, 2, 2, 6)
   with pytest.raises(ValueError, match="grf_z_l"):
-    mt.gait_signals(values[:, 1:], [n for n in names if n != "grf_z_l"][:len(names) - 1])
+    mt.gait_signals(values[:, 1:], [n for n in names if n != "grf_z_l"][: len(names) - 1])
 
 
 # ------------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ from mpipjax.biomech import metrics as mt
 from mpipjax.biomech import stability as st
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _logistic(n=3000, x0=0.1234):
   x = np.empty(n)
   x[0] = x0
@@ -32,7 +32,7 @@ def _rk4(f, v, dt, n):
   return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _lorenz(n, dt):
   def f(v):
     return np.array([10.0 * (v[1] - v[0]), v[0] * (28.0 - v[2]) - v[1], v[0] * v[1] - 8 / 3 * v[2]])
@@ -61,33 +61,44 @@ _stride_lyapunov = jax.jit(st.stride_lyapunov, static_argnames=("config",))
 # against nolds.lyap_r (1-D series)
 
 
-@pytest.mark.parametrize("emb_dim,lag,min_tsep,traj",
-                         [(1, 1, 10, 10), (3, 2, 20, 15), (5, 3, 50, 51)])
+@pytest.mark.parametrize(
+  "emb_dim,lag,min_tsep,traj", [(1, 1, 10, 10), (3, 2, 20, 15), (5, 3, 50, 51)]
+)
 def test_matches_nolds_lyap_r(x64, emb_dim, lag, min_tsep, traj):
   nolds = pytest.importorskip("nolds")
   x = _logistic()[:1200] + 0.3 * np.sin(np.arange(1200) / 7.0)  # aperiodic, with a slow component
-  ref = nolds.lyap_r(x, emb_dim=emb_dim, lag=lag, min_tsep=min_tsep, trajectory_len=traj,
-                     fit="poly")
+  ref = nolds.lyap_r(
+    x, emb_dim=emb_dim, lag=lag, min_tsep=min_tsep, trajectory_len=traj, fit="poly"
+  )
   # z-scoring a 1-D series scales all distances (same slope); chunking changes only the blocking
   variants = ((None, False), (128, True)) if emb_dim == 5 else ((None, False),)
   for chunk, standardize in variants:
-    cfg = _config(emb_dim=emb_dim, lag=lag, min_tsep=min_tsep, trajectory_len=traj,
-                  fit_range=(0, traj - 1), chunk_size=chunk, standardize=standardize)
+    cfg = _config(
+      emb_dim=emb_dim,
+      lag=lag,
+      min_tsep=min_tsep,
+      trajectory_len=traj,
+      fit_range=(0, traj - 1),
+      chunk_size=chunk,
+      standardize=standardize,
+    )
     res = _max_lyapunov(x, config=cfg)
     assert bool(res.ok)
     # float64 both sides, the same neighbours: only summation order differs
     np.testing.assert_allclose(float(res.exponent), ref, rtol=1e-9, atol=1e-12)
-  np.testing.assert_array_equal(st.delay_embed(x, emb_dim, lag),
-                                nolds.measures.delay_embedding(x, emb_dim, lag))
+  np.testing.assert_array_equal(
+    st.delay_embed(x, emb_dim, lag), nolds.measures.delay_embedding(x, emb_dim, lag)
+  )
 
 
 def test_matches_nolds_in_float32():
   nolds = pytest.importorskip("nolds")
   x = _lorenz(1500, 0.02)[:, 0]
   ref = nolds.lyap_r(x, emb_dim=3, lag=5, min_tsep=50, trajectory_len=40, fit="poly")
-  res = _max_lyapunov(jnp.asarray(x, jnp.float32),
-                       config=_config(emb_dim=3, lag=5, min_tsep=50, trajectory_len=40,
-                                      fit_range=(0, 39)))
+  res = _max_lyapunov(
+    jnp.asarray(x, jnp.float32),
+    config=_config(emb_dim=3, lag=5, min_tsep=50, trajectory_len=40, fit_range=(0, 39)),
+  )
   # float32 Gram distances can swap near-tied neighbours of a few points; the mean slope moves
   # by far less than 1%.
   np.testing.assert_allclose(float(res.exponent), ref, rtol=1e-2)
@@ -126,8 +137,9 @@ def test_lorenz_exponent(x64):
   # Rosenstein's estimate a little low (here ~0.82); 15% covers that, while a wrong distance,
   # time step or scaling would be off by far more.
   dt = 0.02
-  cfg = _config(min_tsep=50, trajectory_len=126, fit_range=(25, 125), chunk_size=1000,
-                standardize=False)
+  cfg = _config(
+    min_tsep=50, trajectory_len=126, fit_range=(25, 125), chunk_size=1000, standardize=False
+  )
   res = _max_lyapunov(_lorenz(5000, dt), config=cfg)
   assert bool(res.ok)
   np.testing.assert_allclose(float(res.exponent) / dt, 0.906, rtol=0.15)
@@ -141,22 +153,31 @@ def test_decaying_transverse_perturbation_of_a_limit_cycle_gives_exactly_minus_g
   n, strides = 100, 40
   i = np.arange(n * strides + 1)
   gamma_t = 0.05  # per stride
-  state = np.stack([np.cos(2 * np.pi * i / n), np.sin(2 * np.pi * i / n),
-                    np.exp(-gamma_t * i / n)], 1)
+  state = np.stack(
+    [np.cos(2 * np.pi * i / n), np.sin(2 * np.pi * i / n), np.exp(-gamma_t * i / n)], 1
+  )
   s = mt.windows_from_heel_strikes(jnp.arange(0, n * strides + 1, n), strides + 1)
   res = _stride_lyapunov(state, s, config=st.LyapunovConfig())
   assert bool(res.ok)
   np.testing.assert_allclose(float(res.exponent), -gamma_t, rtol=1e-6)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _van_der_pol_and_rossler():
   mu = 0.2
-  vdp = _rk4(lambda v: np.array([v[1], mu * (1 - v[0] ** 2) * v[1] - v[0]]), np.array([0.5, 0.0]),
-             2 * np.pi / 150, 150 * 65)
+  vdp = _rk4(
+    lambda v: np.array([v[1], mu * (1 - v[0] ** 2) * v[1] - v[0]]),
+    np.array([0.5, 0.0]),
+    2 * np.pi / 150,
+    150 * 65,
+  )
   a, b, c = 0.2, 0.2, 5.7
-  ros = _rk4(lambda v: np.array([-v[1] - v[2], v[0] + a * v[1], b + v[2] * (v[0] - c)]),
-             np.array([1.0, 1.0, 0.0]), 6.07 / 150, 150 * 70)[150 * 5:]
+  ros = _rk4(
+    lambda v: np.array([-v[1] - v[2], v[0] + a * v[1], b + v[2] * (v[0] - c)]),
+    np.array([1.0, 1.0, 0.0]),
+    6.07 / 150,
+    150 * 70,
+  )[150 * 5 :]
   return vdp, ros
 
 
@@ -185,8 +206,9 @@ def test_limit_cycle_is_near_zero_and_chaos_positive_through_the_stride_pipeline
 
 def test_resample_strides_is_exact_for_linear_signals(x64):
   x = np.stack([np.arange(500.0), 3.0 - 2 * np.arange(500.0)], 1)
-  s = mt.StrideWindows(jnp.array([10, 117, 0]), jnp.array([117, 240, 0]),
-                       jnp.array([True, True, False]))
+  s = mt.StrideWindows(
+    jnp.array([10, 117, 0]), jnp.array([117, 240, 0]), jnp.array([True, True, False])
+  )
   rs = np.asarray(st.resample_strides(x, s, 100))
   assert rs.shape == (3, 100, 2)
   k = np.arange(100) / 100
@@ -204,8 +226,9 @@ def test_n_strides_uses_the_first_valid_strides(x64):
   cfg = st.LyapunovConfig()
   short = _stride_lyapunov(ros, s, config=cfg, n_strides=30)
   cut = s._replace(valid=s.valid & (jnp.arange(60) < 30))
-  np.testing.assert_allclose(float(short.exponent),
-                             float(_stride_lyapunov(ros, cut, config=cfg).exponent), rtol=1e-12)
+  np.testing.assert_allclose(
+    float(short.exponent), float(_stride_lyapunov(ros, cut, config=cfg).exponent), rtol=1e-12
+  )
   full = float(_stride_lyapunov(ros, s, config=cfg).exponent)
   assert float(short.exponent) != pytest.approx(full)  # the count did matter
 
@@ -216,10 +239,13 @@ def test_jit_nojit_and_vmap_over_walkers():
   n_walkers, n_strides, length = 3, 12, 110
   t = np.arange(n_strides * length + 20)
   base = np.stack([np.sin(2 * np.pi * t / length), np.cos(2 * np.pi * t / length)], 1)
-  states = np.stack([base + 0.05 * np.cumsum(rng.normal(size=base.shape), 0) / 10
-                     for _ in range(n_walkers)]).astype(np.float32)
-  strides = [mt.windows_from_heel_strikes(jnp.arange(n_strides + 1) * length + w, n_strides + 1 - w)
-             for w in range(n_walkers)]  # different stride counts per walker
+  states = np.stack(
+    [base + 0.05 * np.cumsum(rng.normal(size=base.shape), 0) / 10 for _ in range(n_walkers)]
+  ).astype(np.float32)
+  strides = [
+    mt.windows_from_heel_strikes(jnp.arange(n_strides + 1) * length + w, n_strides + 1 - w)
+    for w in range(n_walkers)
+  ]  # different stride counts per walker
   cfg = st.LyapunovConfig(emb_dim=2, lag=10)
   f = lambda x, s: st.stride_lyapunov(x, s, cfg)
   loop = [f(jnp.asarray(states[w]), strides[w]) for w in range(n_walkers)]  # eager, no jit

@@ -15,8 +15,9 @@ from mpipjax.primitives import FitConfig, fit
 
 
 def _model(kind="vonmises"):
-  return fit(synthetic.cyclic_demos(8, seed=3, mean_length=60),
-             FitConfig(basis=BasisConfig(kind, 6)))
+  return fit(
+    synthetic.cyclic_demos(8, seed=3, mean_length=60), FitConfig(basis=BasisConfig(kind, 6))
+  )
 
 
 @pytest.mark.parametrize("kind", ["vonmises", "gaussian"])
@@ -37,8 +38,9 @@ def test_model_round_trip_restores_identical_arrays(tmp_path, kind, x64):
   assert out.metadata["demos"] == "x.npz" and "jax" in out.metadata
   # The restored model works like the original.
   phase = jnp.linspace(0, 1, 5)
-  np.testing.assert_array_equal(out.model.trajectory(out.model.weight_mean, phase),
-                                model.trajectory(model.weight_mean, phase))
+  np.testing.assert_array_equal(
+    out.model.trajectory(out.model.weight_mean, phase), model.trajectory(model.weight_mean, phase)
+  )
 
 
 def test_existing_step_needs_overwrite_and_latest_is_loaded(tmp_path):
@@ -107,6 +109,7 @@ def test_mismatched_checkpoints_error_clearly(tmp_path):
     m["format"] = checkpoint.MODEL_FORMAT
     for k in ("names", "groups", "units"):
       m["layout"][k] = m["layout"][k][:-1]
+
   _edit_meta(tmp_path, drop_channel)
   with pytest.raises(ValueError, match="needs"):
     checkpoint.load_model(tmp_path)

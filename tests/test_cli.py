@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import jax
-import numpy as np
 import pytest
 
 from mpipjax import checkpoint, cli, config
@@ -71,6 +70,7 @@ def test_overrides_reach_the_run_and_bad_ones_name_the_key(tmp_path, restore_x64
   out = tmp_path / "d.npz"
   assert _run("simulate", "--synthetic", "-c", TINY, "--set", "sim.n_demos=3", "--out", out) == 0
   from mpipjax.data import Demonstrations
+
   assert len(Demonstrations.load_npz(out)) == 3
   capsys.readouterr()
   assert _run("train", "-c", TINY, "--set", "fit.basis.nbasis=4") == 2
@@ -81,12 +81,15 @@ def test_overrides_reach_the_run_and_bad_ones_name_the_key(tmp_path, restore_x64
   assert _run("export", "-c", TINY, "--checkpoint", tmp_path / "nowhere") == 2
   assert "no such directory" in capsys.readouterr().err
   assert _run("evaluate", "-c", TINY, "--controller", out) == 2  # a demos file is no controller
-  assert "format 'mpipjax.demonstrations', expected 'mpipjax.frozen_controller'" in \
-      capsys.readouterr().err
+  assert (
+    "format 'mpipjax.demonstrations', expected 'mpipjax.frozen_controller'"
+    in capsys.readouterr().err
+  )
 
 
-@pytest.mark.parametrize("command", ["simulate", "train", "export", "evaluate", "sweep", "bench",
-                                     "reproduce"])
+@pytest.mark.parametrize(
+  "command", ["simulate", "train", "export", "evaluate", "sweep", "bench", "reproduce"]
+)
 def test_every_subcommand_has_help(command, capsys):
   with pytest.raises(SystemExit) as e:
     cli.main([command, "--help"])
@@ -99,6 +102,7 @@ def test_every_subcommand_has_help(command, capsys):
 
 def test_reproduce_forwards_resume_to_the_table(monkeypatch):
   from mpipjax import table1
+
   seen = []
   monkeypatch.setattr(table1, "main", seen.append)
   assert cli.main(["reproduce", "--set", "eval.walkers=2", "--resume"]) == 0
@@ -111,8 +115,13 @@ def test_bench_names_the_available_benchmarks(capsys):
 
 
 def test_entry_point_runs_as_a_module():
-  out = subprocess.run([sys.executable, "-m", "mpipjax.cli", "--help"], capture_output=True,
-                       text=True, timeout=120, cwd=ROOT)
+  out = subprocess.run(
+    [sys.executable, "-m", "mpipjax.cli", "--help"],
+    capture_output=True,
+    text=True,
+    timeout=120,
+    cwd=ROOT,
+  )
   assert out.returncode == 0, out.stderr
   for command in ("simulate", "train", "export", "evaluate", "sweep", "bench", "reproduce"):
     assert command in out.stdout

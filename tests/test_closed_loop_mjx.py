@@ -17,21 +17,45 @@ LATENT = ("knee_contact_vertical_r", "knee_contact_vertical_l")
 @pytest.fixture(scope="module")
 def runs():
   demos = demos_lib.simulate(demos_lib.SimulateConfig(walkers=2, duration=8.0, threads=2, seed=3))
-  channels = ("heel_force_r", "toe_force_r", "heel_force_l", "toe_force_l", "thigh_angle_r",
-              "thigh_angle_l", "prosthesis_ankle_angle") + LATENT + ("prosthesis_offset",)
-  model = fit(table1.ip_demonstrations(demos, channels), FitConfig(basis=BasisConfig("vonmises", 8)))
+  channels = (
+    (
+      "heel_force_r",
+      "toe_force_r",
+      "heel_force_l",
+      "toe_force_l",
+      "thigh_angle_r",
+      "thigh_angle_l",
+      "prosthesis_ankle_angle",
+    )
+    + LATENT
+    + ("prosthesis_offset",)
+  )
+  model = fit(
+    table1.ip_demonstrations(demos, channels), FitConfig(basis=BasisConfig("vonmises", 8))
+  )
   out = {"model": model}
   for engine in ("mujoco", "mjx"):
-    cfg = closed_loop.ClosedLoopConfig(walkers=2, duration=4.0, prosthesis_every=2, threads=2,
-                                       seed=5, engine=engine, chunk_seconds=2.0, skip_strides=1)
+    cfg = closed_loop.ClosedLoopConfig(
+      walkers=2,
+      duration=4.0,
+      prosthesis_every=2,
+      threads=2,
+      seed=5,
+      engine=engine,
+      chunk_seconds=2.0,
+      skip_strides=1,
+    )
     walkers = closed_loop.make_walkers(cfg)
     rate = 1.0 / (walkers.control_dt * cfg.prosthesis_every)
     ctrl = controllers.reactive_ip(
-        model, enkf.FilterConfig(update="sqrt"),
-        enkf.default_params(model, initial_phase_std=0.25, phase_process_noise=1e-9),
-        controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=rate))
-    out[engine] = closed_loop.run("reactive_ip", ctrl, walkers, cfg, model=model, latent=LATENT,
-                                  progress=False)
+      model,
+      enkf.FilterConfig(update="sqrt"),
+      enkf.default_params(model, initial_phase_std=0.25, phase_process_noise=1e-9),
+      controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=rate),
+    )
+    out[engine] = closed_loop.run(
+      "reactive_ip", ctrl, walkers, cfg, model=model, latent=LATENT, progress=False
+    )
     out["parts"] = (ctrl, walkers, cfg)
   return out
 
@@ -61,7 +85,7 @@ def test_mjx_engine_records_commands_and_forecasts(runs):
   np.testing.assert_array_equal(b.commands, b.values[:, :, names.index("prosthesis_offset")])
   assert np.ptp(b.commands) > 0  # the reactive IP moves the offset
   assert set(b.forecasts) == set(LATENT)
-  for ch, f in b.forecasts.items():
+  for f in b.forecasts.values():
     assert f.shape == b.values.shape[:2] + (len(closed_loop.FORECAST_AHEAD),)
     assert np.isfinite(f[:, 100:]).all()
   nrmse = closed_loop.forecast_nrmse(b)
@@ -77,11 +101,12 @@ def test_mjx_engine_reuses_the_walkers_start_for_the_next_controller(runs):
   start, value = closed_loop._MJX_CACHE["state"], closed_loop._MJX_CACHE["value"]
   assert start is not None
   short = dataclasses.replace(cfg, duration=2.0)
-  again = closed_loop.run("reactive_ip", ctrl, walkers, short, model=runs["model"],
-                          latent=LATENT, progress=False)
+  again = closed_loop.run(
+    "reactive_ip", ctrl, walkers, short, model=runs["model"], latent=LATENT, progress=False
+  )
   # a rebuild would have replaced both (the state with the next run's)
   assert closed_loop._MJX_CACHE["state"] is start and closed_loop._MJX_CACHE["value"] is value
-  np.testing.assert_array_equal(again.values, runs["mjx"].values[:, :again.values.shape[1]])
+  np.testing.assert_array_equal(again.values, runs["mjx"].values[:, : again.values.shape[1]])
 
 
 def test_bad_engine():

@@ -12,8 +12,10 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def test_defaults_and_toml_sections(tmp_path):
   path = tmp_path / "c.toml"
-  path.write_text('name = "x"\n[fit]\nridge = 1\n[fit.basis]\nkind = "vonmises"\nn_basis = 7\n'
-                  '[filter]\nensemble_size = 12\ninit = "prior"\n')
+  path.write_text(
+    'name = "x"\n[fit]\nridge = 1\n[fit.basis]\nkind = "vonmises"\nn_basis = 7\n'
+    '[filter]\nensemble_size = 12\ninit = "prior"\n'
+  )
   cfg = config.load(path)
   assert cfg.name == "x"
   assert cfg.fit.basis.kind == "vonmises" and cfg.fit.basis.n_basis == 7
@@ -24,9 +26,18 @@ def test_defaults_and_toml_sections(tmp_path):
 
 
 def test_overrides_are_parsed_to_the_field_type():
-  cfg = config.load(None, ["fit.basis.n_basis=12", "fit.basis.width=0.3", "fit.cyclic=false",
-                           "filter.update=stochastic", "filter.ensemble_size=none",
-                           "eval.observed=['heel_force', 'toe_force']", "name=run 1"])
+  cfg = config.load(
+    None,
+    [
+      "fit.basis.n_basis=12",
+      "fit.basis.width=0.3",
+      "fit.cyclic=false",
+      "filter.update=stochastic",
+      "filter.ensemble_size=none",
+      "eval.observed=['heel_force', 'toe_force']",
+      "name=run 1",
+    ],
+  )
   assert cfg.fit.basis.n_basis == 12 and cfg.fit.basis.width == 0.3
   assert cfg.fit.cyclic is False
   assert cfg.filter.update == "stochastic" and cfg.filter.ensemble_size is None
@@ -36,21 +47,30 @@ def test_overrides_are_parsed_to_the_field_type():
   assert config.load(None, ["seed=1", "seed=2"]).seed == 2
 
 
-@pytest.mark.parametrize("override, message", [
-    ("fit.basis.nbasis=3", r"unknown config key 'fit.basis.nbasis'; valid keys in \[fit.basis\]: "
-                           r"\['kind', 'n_basis', 'width'\]"),
+@pytest.mark.parametrize(
+  "override, message",
+  [
+    (
+      "fit.basis.nbasis=3",
+      r"unknown config key 'fit.basis.nbasis'; valid keys in \[fit.basis\]: "
+      r"\['kind', 'n_basis', 'width'\]",
+    ),
     ("fitt.ridge=1", r"unknown config key 'fitt'; valid keys: \['name', "),
     ("fit.ridge=abc", r"fit.ridge: expected float, got 'abc'"),
     ("fit.basis.n_basis=2.5", r"fit.basis.n_basis: expected int, got 2.5"),
     ("fit.cyclic=1", r"fit.cyclic: expected bool, got 1"),
-    ("fit.basis.kind=fourier", r"fit.basis.kind: expected one of 'gaussian', 'vonmises', "
-                               r"'polynomial', got 'fourier'"),
+    (
+      "fit.basis.kind=fourier",
+      r"fit.basis.kind: expected one of 'gaussian', 'vonmises', "
+      r"'polynomial', got 'fourier'",
+    ),
     ("fit=3", r"fit: is a table; set one of its keys \['basis', "),
     ("fit.ridge.x=3", r"'fit.ridge' is not a table"),
     ("sim.n_demos=0", r"sim: n_demos: expected a positive value"),
     ("filter.wrap_pull=2", r"filter: wrap_pull: expected a number in \[0, 1\]"),
     ("novalue", r"expected key.sub=value"),
-])
+  ],
+)
 def test_bad_overrides_name_the_key(override, message):
   with pytest.raises(ValueError, match=message):
     config.load(None, [override])
@@ -82,8 +102,11 @@ def test_resolved_config_round_trips(tmp_path):
 
 
 # configs/table1_sim*.toml and sweep.toml map onto mpipjax.table1 / mpipjax.sweep's classes.
-MINE = [p for p in sorted(glob.glob(os.path.join(ROOT, "configs", "*.toml")))
-        if not os.path.basename(p).startswith(("table1_sim", "sweep"))]
+MINE = [
+  p
+  for p in sorted(glob.glob(os.path.join(ROOT, "configs", "*.toml")))
+  if not os.path.basename(p).startswith(("table1_sim", "sweep"))
+]
 
 
 @pytest.mark.parametrize("path", MINE, ids=os.path.basename)
@@ -93,9 +116,18 @@ def test_committed_configs_load(path):
 
 def test_mpc_section_defaults_are_the_library_defaults():
   from mpipjax import mpc
+
   m, lib = config.MPCSection(), mpc.MPCConfig()
-  for f in ("prediction", "n_candidates", "iterations", "optimizer", "quadrature_order",
-            "quadrature_panels", "grid_size", "unroll"):
+  for f in (
+    "prediction",
+    "n_candidates",
+    "iterations",
+    "optimizer",
+    "quadrature_order",
+    "quadrature_panels",
+    "grid_size",
+    "unroll",
+  ):
     assert getattr(m, f) == getattr(lib, f), f
   params = mpc.default_params(None, lib)
   for f in m._PARAMS:

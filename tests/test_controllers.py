@@ -17,12 +17,12 @@ OBSERVED = [0, 1, 2, 3]
 CONTROL = 6
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model():
   return fit(synthetic.cyclic_demos(20, seed=0), FitConfig(basis=BasisConfig("vonmises", 8)))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _stream(n=150, offset=0.02):
   """Two strides of a held-out walk; the device sees the sensors only (NaN elsewhere)."""
   obs, phase = synthetic.stream(2, seed=3, offset=offset)
@@ -31,16 +31,17 @@ def _stream(n=150, offset=0.02):
   return np.where(mask, obs, np.nan)[:n], mask[:n], obs[:n], phase[:n]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _run(name: str, observe_command: bool = False):
   """One jitted `controllers.run` per controller, shared by the tests (fewer compiles)."""
   model = _model()
   fcfg = enkf.FilterConfig(update="sqrt")
   c = {
-      "passive": lambda: ctl.passive(model.layout, 0.5, model=model),  # more than allowed
-      "reactive_ip": lambda: ctl.reactive_ip(
-          model, fcfg, config=ctl.ControllerConfig(observe_command=observe_command)),
-      "impedance": lambda: ctl.impedance(model.layout, model=model),
+    "passive": lambda: ctl.passive(model.layout, 0.5, model=model),  # more than allowed
+    "reactive_ip": lambda: ctl.reactive_ip(
+      model, fcfg, config=ctl.ControllerConfig(observe_command=observe_command)
+    ),
+    "impedance": lambda: ctl.impedance(model.layout, model=model),
   }[name]()
   return jax.jit(lambda k, o, m: ctl.run(c, k, o, m))
 
@@ -90,6 +91,7 @@ def _scan_from(controller, state, obs, mask):
   def body(st, inp):
     st, cmd, _ = controller.step(st, *inp)
     return st, cmd
+
   return jax.lax.scan(body, state, (obs, mask))[1]
 
 
@@ -124,11 +126,16 @@ def test_mpc_params_in_the_state_let_walkers_walk_different_cost_weights_in_one_
   with pytest.raises(ValueError, match=r"params.cost_weights: expected shape \(2, "):
     ctl.with_mpc_params(state, knee)
   bad = stacked(knee, muscle._replace(signal_horizon=jnp.asarray(1.5)))
-  with pytest.raises(ValueError, match=r"signal_horizon: expected in \(0, 1\] \(phase units\), "
-                     r"got 1.5 at index 1$"):  # walker 1's
+  with pytest.raises(
+    ValueError,
+    match=r"signal_horizon: expected in \(0, 1\] \(phase units\), "
+    r"got 1.5 at index 1$",
+  ):  # walker 1's
     ctl.with_mpc_params(state, bad)
   bad = stacked(knee._replace(cost_weights=knee.cost_weights.at[2].set(jnp.nan)), muscle)
-  with pytest.raises(ValueError, match=r"cost_weights: expected finite, got nan at index \(0, 2\)$"):
+  with pytest.raises(
+    ValueError, match=r"cost_weights: expected finite, got nan at index \(0, 2\)$"
+  ):
     ctl.with_mpc_params(state, bad)
   ip = ctl.reactive_ip(model, fcfg)
   with pytest.raises(ValueError, match="state: expected the state of an mpip controller"):
@@ -148,8 +155,8 @@ def test_reactive_ip_command_is_the_forecast_control_mean_and_respects_the_contr
   for t in range(0, 120, 2):
     state, cmd, info = step(state, obs[t], mask[t])
   mean, _ = enkf.forecast(model, state.filter, jnp.zeros(1))
-  np.testing.assert_allclose(cmd, mean[0, CONTROL:CONTROL + 1], rtol=1e-6)
-  np.testing.assert_allclose(info.raw_command, mean[0, CONTROL:CONTROL + 1], rtol=1e-6)
+  np.testing.assert_allclose(cmd, mean[0, CONTROL : CONTROL + 1], rtol=1e-6)
+  np.testing.assert_allclose(info.raw_command, mean[0, CONTROL : CONTROL + 1], rtol=1e-6)
   err = (float(info.phase) - phase[118] + 0.5) % 1 - 0.5
   assert abs(err) < 0.03, err
   # The same walk at 100 Hz with dt_steps = 1 ends at the same phase.
@@ -159,9 +166,10 @@ def test_reactive_ip_command_is_the_forecast_control_mean_and_respects_the_contr
 
 def test_observe_command_feeds_the_last_command_to_the_filter():
   obs, mask, _, _ = _stream()
-  runs = {flag: _run("reactive_ip", flag)(jax.random.PRNGKey(0), obs, mask)
-          for flag in (False, True)}
-  (s0, c0, _), (s1, c1, _) = runs[False], runs[True]
+  runs = {
+    flag: _run("reactive_ip", flag)(jax.random.PRNGKey(0), obs, mask) for flag in (False, True)
+  }
+  (s0, _, _), (s1, c1, _) = runs[False], runs[True]
   # Observing its own command changes the filter and pins the control channel.
   assert not np.allclose(s0.filter.ensemble, s1.filter.ensemble)
   spread = lambda st: float(np.std(np.asarray(st.filter.weights)[:, 48:56]))
@@ -183,8 +191,9 @@ def test_impedance_fsm_walks_through_its_four_states_and_holds_on_missing_load()
   prev = np.concatenate([[0], changes[:-1]])
   np.testing.assert_array_equal(changes, (prev + 1) % 4)
   lo, hi = ctl.command_bounds(model, (CONTROL,))
-  np.testing.assert_allclose(np.asarray(cmds)[:, 0],
-                             np.clip(np.asarray(params.equilibrium)[states], lo[0], hi[0]))
+  np.testing.assert_allclose(
+    np.asarray(cmds)[:, 0], np.clip(np.asarray(params.equilibrium)[states], lo[0], hi[0])
+  )
   # Foot load unavailable (NaN): no load-driven transition fires.
   step = jax.jit(c.step)
   s = c.init(jax.random.PRNGKey(0))
@@ -201,8 +210,9 @@ def test_impedance_fsm_walks_through_its_four_states_and_holds_on_missing_load()
 def test_bad_inputs():
   model = _model()
   with pytest.raises(ValueError, match=r"obs: expected shape \(7,\)"):
-    ctl.passive(model.layout, 0.0).step(ctl.PassiveState(jax.random.PRNGKey(0)), jnp.zeros(5),
-                                        jnp.ones(7, bool))
+    ctl.passive(model.layout, 0.0).step(
+      ctl.PassiveState(jax.random.PRNGKey(0)), jnp.zeros(5), jnp.ones(7, bool)
+    )
   with pytest.raises(ValueError, match="control: unknown channel 'offset'"):
     ctl.passive(model.layout, 0.0, ctl.ControllerConfig(control="offset"))
   with pytest.raises(ValueError, match="control: channel 'knee_force' is in group 'latent'"):
@@ -218,8 +228,7 @@ def test_bad_inputs():
   with pytest.raises(ValueError, match="unknown impedance param"):
     ctl.default_impedance_params(stiffness=1.0)
   with pytest.raises(ValueError, match="signal_horizon"):
-    ctl.mpip(model, mpc_params=mpc.default_params(model)._replace(
-        signal_horizon=jnp.asarray(-1.0)))
+    ctl.mpip(model, mpc_params=mpc.default_params(model)._replace(signal_horizon=jnp.asarray(-1.0)))
 
 
 def _load_stream(dt, strikes, stance=0.6, n=None, bw=700.0):
@@ -234,6 +243,7 @@ def _load_stream(dt, strikes, stance=0.6, n=None, bw=700.0):
 
 def test_quasi_passive_matches_the_training_policy():
   from mpipjax.sim.continuation import StrideOffsetPolicy
+
   model = _model()
   dt, bw = 1.0 / model.layout.sample_rate, 700.0
   # 0.1: the first strike may come at once; 4.55: chatter inside 0.3 s, ignored
@@ -243,8 +253,11 @@ def test_quasi_passive_matches_the_training_policy():
   obs[:, :2] = load
   mask = np.zeros(obs.shape, bool)
   mask[:, :2] = True
-  c = ctl.quasi_passive(model.layout, ctl.QuasiPassiveConfig(
-      amplitude=0.1, load_channels=("heel_force", "toe_force")), body_weight=bw)
+  c = ctl.quasi_passive(
+    model.layout,
+    ctl.QuasiPassiveConfig(amplitude=0.1, load_channels=("heel_force", "toe_force")),
+    body_weight=bw,
+  )
   _, cmds, info = jax.jit(lambda k, o, m: ctl.run(c, k, o, m))(jax.random.PRNGKey(0), obs, mask)
   # The reference: the NumPy training policy fed the strikes as the tuning runner detects them.
   pol = StrideOffsetPolicy(quasi_passive=0.1, random=0.0, bounds=(-1.0, 1.0), control_dt=dt)
@@ -262,8 +275,9 @@ def test_quasi_passive_matches_the_training_policy():
   k = int(round(2.15 / dt))
   assert float(info.phase[k]) == 0.0 and 0.0 < float(info.phase[k + 10]) < 0.2
   # One step: jit == eager; an unavailable load fires no strike (the stride clock runs on).
-  s = c.init(jax.random.PRNGKey(0))._replace(since_strike=jnp.asarray(0.8),
-                                            struck=jnp.asarray(True))
+  s = c.init(jax.random.PRNGKey(0))._replace(
+    since_strike=jnp.asarray(0.8), struck=jnp.asarray(True)
+  )
   y = obs[int(round(0.5 / dt))]
   a = c.step(s, y, mask[0])
   b = jax.jit(c.step)(s, y, mask[0])
@@ -278,5 +292,6 @@ def test_quasi_passive_matches_the_training_policy():
   with pytest.raises(ValueError, match="width"):
     ctl.QuasiPassiveConfig(width=0.0)
   with pytest.raises(ValueError, match="body_weight"):
-    ctl.quasi_passive(model.layout, ctl.QuasiPassiveConfig(load_channels=("heel_force",)),
-                      body_weight=-1.0)
+    ctl.quasi_passive(
+      model.layout, ctl.QuasiPassiveConfig(load_channels=("heel_force",)), body_weight=-1.0
+    )

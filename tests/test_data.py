@@ -4,8 +4,9 @@ import pytest
 from mpipjax import synthetic
 from mpipjax.data import Channel, Demonstrations, Schema
 
-SCHEMA = Schema((Channel("a", "observed", "N"), Channel("b", "latent", "N"),
-                 Channel("u", "control", "rad")))
+SCHEMA = Schema(
+  (Channel("a", "observed", "N"), Channel("b", "latent", "N"), Channel("u", "control", "rad"))
+)
 
 
 def _demos(n=3, t=20):
@@ -25,8 +26,9 @@ def test_npz_round_trip(tmp_path):
 
 def test_npz_never_unpickles(tmp_path):
   p = tmp_path / "evil.npz"
-  np.savez(p, header=np.array([{"x": 1}], dtype=object), samples=np.zeros((2, 3)),
-           lengths=np.array([1, 1]))
+  np.savez(
+    p, header=np.array([{"x": 1}], dtype=object), samples=np.zeros((2, 3)), lengths=np.array([1, 1])
+  )
   with pytest.raises(ValueError, match="pickle"):
     Demonstrations.load_npz(p)
 
@@ -37,6 +39,7 @@ def test_npz_wrong_version(tmp_path):
   with np.load(tmp_path / "d.npz") as f:
     arrays = dict(f)
   import json
+
   header = json.loads(arrays["header"].tobytes())
   header["version"] = 99
   arrays["header"] = np.frombuffer(json.dumps(header).encode(), np.uint8)
@@ -66,14 +69,17 @@ def test_select_and_index():
     d.select(["u", "a"])
 
 
-@pytest.mark.parametrize("trajs, match", [
+@pytest.mark.parametrize(
+  "trajs, match",
+  [
     ([np.zeros((5, 3))], "at least 2 demonstrations"),
     ([np.zeros((5, 3)), np.zeros(5)], "rank 2"),
     ([np.zeros((5, 3)), np.zeros((5, 4))], "width D=3"),
     ([np.zeros((5, 3)), np.full((5, 3), np.nan)], "non-finite"),
     ([np.zeros((5, 3)), np.full((5, 3), np.inf)], "non-finite"),
     ([np.zeros((5, 3)), np.zeros((1, 3))], "at least 2 samples"),
-])
+  ],
+)
 def test_bad_demonstrations(trajs, match):
   with pytest.raises(ValueError, match=match):
     Demonstrations(SCHEMA, tuple(trajs), 100.0)
@@ -84,12 +90,15 @@ def test_bad_sample_rate():
     Demonstrations(SCHEMA, (np.zeros((5, 3)),) * 2, -1.0)
 
 
-@pytest.mark.parametrize("channels, match", [
+@pytest.mark.parametrize(
+  "channels, match",
+  [
     ((("a", "observed", "N"), ("a", "latent", "N"), ("u", "control", "")), "duplicate"),
     ((("a", "observed", "N"), ("b", "hidden", "N"), ("u", "control", "")), "group 'hidden'"),
     ((("a", "observed", "N"), ("u", "control", "")), "group 'latent' has no channel"),
     ((), "at least one channel"),
-])
+  ],
+)
 def test_bad_schema(channels, match):
   with pytest.raises(ValueError, match=match):
     Schema(tuple(Channel(*c) for c in channels))

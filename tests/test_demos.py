@@ -13,7 +13,7 @@ def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
   pol.reset(3)
   none = np.zeros(3, bool)
   first = pol(0.0, none)
-  assert np.allclose(pol(0.05, none), first)          # no strike: the random part is held
+  assert np.allclose(pol(0.05, none), first)  # no strike: the random part is held
   vals = [first]
   for k in range(1, 400):
     strike = np.array([k % 110 == 0, False, k % 90 == 0])
@@ -30,8 +30,9 @@ def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
 
 def test_stride_offset_policy_knots_vary_within_the_stride_and_stay_continuous():
   K = 4
-  pol = C.StrideOffsetPolicy(quasi_passive=0.0, random=0.1, bounds=(-0.2, 0.2), seed=1,
-                             first_stride=1.0, knots=K)
+  pol = C.StrideOffsetPolicy(
+    quasi_passive=0.0, random=0.1, bounds=(-0.2, 0.2), seed=1, first_stride=1.0, knots=K
+  )
   pol.reset(2)
   vals = []
   for k in range(300):
@@ -42,7 +43,7 @@ def test_stride_offset_policy_knots_vary_within_the_stride_and_stay_continuous()
   # Within a stride: piecewise linear through K + 1 knots (phase 1/K = 25 samples here).
   seg = vals[100:126, 0]
   np.testing.assert_allclose(np.diff(seg, 2), 0.0, atol=1e-12)  # one segment: a straight line
-  assert np.ptp(vals[100:200, 0]) > 0.02                      # the shape varies in a stride
+  assert np.ptp(vals[100:200, 0]) > 0.02  # the shape varies in a stride
   # Continuous across heel strikes: the new stride starts where the old one ended.
   assert abs(vals[200, 0] - vals[199, 0]) < 0.1 / 25 * 1.01 + 1e-12
   # Walker 1 never strikes: after its first stride (phase 1) its offset holds the last knot.
@@ -79,8 +80,9 @@ def test_simulate_config_rejects_bad_values():
 
 def test_simulate_writes_valid_demonstrations(tmp_path):
   out = tmp_path / "demos.npz"
-  cfg = D.SimulateConfig(params="amputee", walkers=2, duration=9.0, threads=1, out=str(out),
-                         skip_strides=1, seed=1)
+  cfg = D.SimulateConfig(
+    params="amputee", walkers=2, duration=9.0, threads=1, out=str(out), skip_strides=1, seed=1
+  )
   demos = D.simulate(cfg)
   back = data_lib.Demonstrations.load_npz(out)
   assert len(back) == len(demos) >= 2

@@ -15,11 +15,10 @@ OBSERVED = [0, 1, 2, 3]  # heel, toe, thigh, ankle; knee and muscle are latent, 
 KNEE = 4
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model(x64: bool, n_demos=30):
   with jax.enable_x64(x64):
-    return fit(synthetic.cyclic_demos(n_demos, seed=0),
-               FitConfig(basis=BasisConfig("vonmises", 8)))
+    return fit(synthetic.cyclic_demos(n_demos, seed=0), FitConfig(basis=BasisConfig("vonmises", 8)))
 
 
 def _fixed_phase_state(model, weights, phase=0.37):
@@ -34,7 +33,7 @@ def _dense_conditional(model, mu, sigma, phase, y, observed, r):
   nb, d = model.layout.n_basis, model.layout.n_channels
   h = np.zeros((len(observed), d * nb))
   for i, c in enumerate(observed):
-    h[i, c * nb:(c + 1) * nb] = feats
+    h[i, c * nb : (c + 1) * nb] = feats
   s = h @ sigma @ h.T + np.diag(r[observed])
   k = sigma @ h.T @ np.linalg.inv(s)
   return mu + k @ (y[observed] - h @ mu), sigma - k @ h @ sigma
@@ -48,13 +47,17 @@ def test_sqrt_update_is_exact_kalman_at_any_ensemble_size(x64):
   mask = np.zeros(7, bool)
   mask[OBSERVED] = True
   for e in (5, 40):
-    w = model.weight_mean + rng.normal(size=(e, model.weight_mean.shape[0])) @ \
-        np.linalg.cholesky(np.asarray(model.weight_cov)).T
+    w = (
+      model.weight_mean
+      + rng.normal(size=(e, model.weight_mean.shape[0]))
+      @ np.linalg.cholesky(np.asarray(model.weight_cov)).T
+    )
     state = _fixed_phase_state(model, jnp.asarray(w))
     post = enkf.update(model, params, state, y, mask, method="sqrt")
     mu, sigma = np.mean(w, 0), np.cov(w, rowvar=False)
-    m_ref, c_ref = _dense_conditional(model, mu, sigma, 0.37, y, OBSERVED,
-                                      np.asarray(params.observation_noise))
+    m_ref, c_ref = _dense_conditional(
+      model, mu, sigma, 0.37, y, OBSERVED, np.asarray(params.observation_noise)
+    )
     m, c = enkf.weight_posterior(post)
     scale = np.sqrt(np.diag(sigma)).max()
     np.testing.assert_allclose(m, m_ref, atol=1e-8 * scale)
@@ -69,8 +72,9 @@ def test_stochastic_update_converges_to_exact_conditional(x64):
   mask = np.zeros(7, bool)
   mask[OBSERVED] = True
   mu, sigma = np.asarray(model.weight_mean), np.asarray(model.weight_cov)
-  m_ref, c_ref = _dense_conditional(model, mu, sigma, 0.37, y, OBSERVED,
-                                    np.asarray(params.observation_noise))
+  m_ref, c_ref = _dense_conditional(
+    model, mu, sigma, 0.37, y, OBSERVED, np.asarray(params.observation_noise)
+  )
   sd = np.sqrt(np.diag(sigma))
   errors = []
   for i, e in enumerate((100, 1000, 20000)):
@@ -79,8 +83,7 @@ def test_stochastic_update_converges_to_exact_conditional(x64):
     state = _fixed_phase_state(model, state.weights)
     post = enkf.update(model, params, state, y, mask, jax.random.PRNGKey(10 + i))
     m, c = enkf.weight_posterior(post)
-    errors.append((np.abs((m - m_ref) / sd).max(),
-                   np.abs(c - c_ref).max() / np.abs(c_ref).max()))
+    errors.append((np.abs((m - m_ref) / sd).max(), np.abs(c - c_ref).max() / np.abs(c_ref).max()))
   mean_err, cov_err = zip(*errors)
   assert mean_err[2] < mean_err[0] and cov_err[2] < cov_err[0]
   assert mean_err[2] < 0.05 and cov_err[2] < 0.05, errors
@@ -109,8 +112,14 @@ def test_more_of_the_cycle_observed_means_better_phase_and_latent_forecast():
     mean, _ = enkf.forecast(model, state, ahead)
     future = obs[horizon - 1 + (ahead * 99).round().astype(int), KNEE]
     latent_err.append(float(np.sqrt(np.mean((np.asarray(mean[:, KNEE]) - future) ** 2))))
-  print("observed fraction", fractions, "phase error", np.round(phase_err, 4),
-        "knee forecast RMSE (N)", np.round(latent_err, 1))
+  print(
+    "observed fraction",
+    fractions,
+    "phase error",
+    np.round(phase_err, 4),
+    "knee forecast RMSE (N)",
+    np.round(latent_err, 1),
+  )
   assert phase_err[-1] < 0.5 * phase_err[0] and phase_err[2] < phase_err[0]
   assert latent_err[-1] < 0.5 * latent_err[0] and latent_err[2] < latent_err[0]
 
@@ -226,9 +235,16 @@ def test_no_recompile_when_mask_or_noise_change():
   y = jnp.asarray(synthetic.profiles(0.01, np.ones(4), 0.0))
   key = jax.random.PRNGKey(1)
   step(params, state, y, jnp.ones(7, bool), key)
-  step(params._replace(noise_scale=jnp.asarray(3.0, params.noise_scale.dtype),
-                       observation_noise=params.observation_noise * 2), state, y,
-       jnp.zeros(7, bool).at[0].set(True), key)
+  step(
+    params._replace(
+      noise_scale=jnp.asarray(3.0, params.noise_scale.dtype),
+      observation_noise=params.observation_noise * 2,
+    ),
+    state,
+    y,
+    jnp.zeros(7, bool).at[0].set(True),
+    key,
+  )
   step(params, state, y.at[3].set(jnp.nan), jnp.ones(7, bool), key)
   assert len(traces) == 1
 
@@ -261,11 +277,18 @@ def test_cyclic_wrap_pulls_toward_prior_member(x64):
   params = enkf.default_params(model, wrap_pull=0.25)
   state = enkf.init(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
   moved = state.weights + 1.0
-  ens = state.ensemble.at[:, 2:].set(moved).at[:, 0].set(
-      jnp.linspace(0.9, 0.999, state.ensemble.shape[0])).at[:, 1].set(0.0101)
+  ens = (
+    state.ensemble.at[:, 2:]
+    .set(moved)
+    .at[:, 0]
+    .set(jnp.linspace(0.9, 0.999, state.ensemble.shape[0]))
+    .at[:, 1]
+    .set(0.0101)
+  )
   state = enkf.FilterState(ens, state.prior_weights)
-  out = enkf.predict(model, params._replace(phase_process_noise=jnp.asarray(0.0)), state,
-                     jax.random.PRNGKey(1), 1.0)
+  out = enkf.predict(
+    model, params._replace(phase_process_noise=jnp.asarray(0.0)), state, jax.random.PRNGKey(1), 1.0
+  )
   wrapped = np.asarray(ens[:, 0] + 0.0101 >= 1.0)
   assert wrapped.any() and (~wrapped).any()
   np.testing.assert_allclose(out.weights[wrapped], moved[wrapped] - 0.25, atol=1e-12)

@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from mpipjax import controllers, enkf, mpc, synthetic
@@ -28,21 +29,30 @@ RUNTIME_FILE = os.path.abspath(runtime.__file__)
 LENGTH = 80  # samples per stride of the synthetic world
 # The symmetry term needs an "intact ankle": the thigh angle stands in for it here.
 COST = CostConfig(intact_ankle="thigh_angle")
-WEIGHTS = {"knee_force_reduction": 1.0, "muscle_force_reduction": 0.2, "ankle_symmetry": 0.3,
-           "control_change": 0.1}
+WEIGHTS = {
+  "knee_force_reduction": 1.0,
+  "muscle_force_reduction": 0.2,
+  "ankle_symmetry": 0.3,
+  "control_change": 0.1,
+}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model(x64: bool, kind: str = "vonmises"):
   with jax.enable_x64(x64):
-    return fit(synthetic.cyclic_demos(16, seed=0, mean_length=LENGTH),
-               FitConfig(basis=BasisConfig(kind, 7)))
+    return fit(
+      synthetic.cyclic_demos(16, seed=0, mean_length=LENGTH), FitConfig(basis=BasisConfig(kind, 7))
+    )
 
 
 def _settings(model, n_candidates=12, iterations=40):
   cfg = mpc.MPCConfig(cost=COST, n_candidates=n_candidates, iterations=iterations)
-  return (enkf.FilterConfig(update="sqrt"), enkf.default_params(model, phase_process_noise=0.0),
-          cfg, mpc.default_params(model, cfg, WEIGHTS))
+  return (
+    enkf.FilterConfig(update="sqrt"),
+    enkf.default_params(model, phase_process_noise=0.0),
+    cfg,
+    mpc.default_params(model, cfg, WEIGHTS),
+  )
 
 
 def _closed_loop_recording(ctl: Controller, n_ticks: int, seed: int = 5):
@@ -87,11 +97,17 @@ def _parity(x64: bool, kind: str, n_candidates: int, observe_command: bool = Fal
     for o, m in zip(obs, mask):
       ctl.step(o, m)
       phases.append(ctl.phase)
-    jax_ctl = controllers.mpip(model, cfg, mp, fc, fp,
-                               controllers.ControllerConfig(observe_command=observe_command))
+    jax_ctl = controllers.mpip(
+      model, cfg, mp, fc, fp, controllers.ControllerConfig(observe_command=observe_command)
+    )
     _, ref, info = jax.jit(lambda o, m: controllers.run(jax_ctl, key, o, m))(obs, mask)
-    return commands, np.asarray(ref, np.float64), np.array(phases), \
-        np.asarray(info.phase, np.float64), ctl
+    return (
+      commands,
+      np.asarray(ref, np.float64),
+      np.array(phases),
+      np.asarray(info.phase, np.float64),
+      ctl,
+    )
 
 
 @pytest.mark.parametrize("kind, observe_command", [("vonmises", False), ("gaussian", True)])
@@ -146,27 +162,32 @@ def test_runtime_equals_mpc_solve_with_random_starts(x64):
 # ---- safety -----------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _fuzz_controller(gate: float):
   with jax.enable_x64(True):
-    model = fit(synthetic.cyclic_demos(10, seed=1, mean_length=60),
-                FitConfig(basis=BasisConfig("vonmises", 6)))
+    model = fit(
+      synthetic.cyclic_demos(10, seed=1, mean_length=60),
+      FitConfig(basis=BasisConfig("vonmises", 6)),
+    )
     fc, fp, cfg, mp = _settings(model, n_candidates=6, iterations=15)
     return freeze(model, fc, fp, cfg, mp, sensor_gate=gate)
 
 
 _GARBAGE = st.one_of(
-    st.floats(allow_nan=True, allow_infinity=True, width=64),
-    st.sampled_from([np.nan, np.inf, -np.inf, 1e308, -1e308, 1e30, 0.0, 5e-324]),
-    st.floats(-2000.0, 2000.0))
+  st.floats(allow_nan=True, allow_infinity=True, width=64),
+  st.sampled_from([np.nan, np.inf, -np.inf, 1e308, -1e308, 1e30, 0.0, 5e-324]),
+  st.floats(-2000.0, 2000.0),
+)
 _STEPS = 200
 
 
 @settings(max_examples=50, deadline=None, derandomize=True)
-@given(obs=hnp.arrays(np.float64, (_STEPS, 4), elements=_GARBAGE),
-       mask=hnp.arrays(np.bool_, (_STEPS, 4)),
-       dt=st.sampled_from([None, 1.0, 0.0, np.nan, np.inf, 3.0]),
-       gate=st.sampled_from([5.0, np.inf]))
+@given(
+  obs=hnp.arrays(np.float64, (_STEPS, 4), elements=_GARBAGE),
+  mask=hnp.arrays(np.bool_, (_STEPS, 4)),
+  dt=st.sampled_from([None, 1.0, 0.0, np.nan, np.inf, 3.0]),
+  gate=st.sampled_from([5.0, np.inf]),
+)
 def test_fuzz_never_nan_never_out_of_bounds(obs, mask, dt, gate):
   # 50 examples x 200 steps = 10,000 steps of random, NaN, inf, huge and missing inputs.
   ctl = _fuzz_controller(gate).controller()
@@ -199,8 +220,9 @@ def test_fallbacks_are_counted():
   ctl.coef_knee = np.nan
   command = ctl.step(np.zeros(4), np.zeros(4, bool))
   assert ctl.counters["mpc_fallbacks"] == 1 and np.all(np.isfinite(command))
-  np.testing.assert_allclose(command, np.clip(ctl._ip_command(ctl.ensemble), ctl.command_lo,
-                                              ctl.command_hi))
+  np.testing.assert_allclose(
+    command, np.clip(ctl._ip_command(ctl.ensemble), ctl.command_lo, ctl.command_hi)
+  )
 
 
 def test_reset_restores_the_prior():
@@ -278,9 +300,11 @@ def test_corrupted_files_are_refused_with_the_reason(tmp_path):
   (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
   with pytest.raises(ControllerFileError, match="corrupt|checksum mismatch"):
     Controller.load(tmp_path / "flipped.npz")
+
   # An array changed and the zip rewritten consistently: only the SHA-256 catches it.
   def bump(arrays):
     arrays["command_hi"] = arrays["command_hi"] + 1.0
+
   _rewrite(path, tmp_path / "bumped.npz", edit_arrays=bump)
   with pytest.raises(ControllerFileError, match="checksum mismatch for array 'command_hi'"):
     Controller.load(tmp_path / "bumped.npz")
@@ -289,8 +313,7 @@ def test_corrupted_files_are_refused_with_the_reason(tmp_path):
   with pytest.raises(ControllerFileError, match="schema version 2, this runtime reads version 1"):
     Controller.load(tmp_path / "v2.npz")
   # An edited setting in the header.
-  _rewrite(path, tmp_path / "edited.npz",
-           edit_header=lambda h: h["mpc"].update(iterations=1))
+  _rewrite(path, tmp_path / "edited.npz", edit_header=lambda h: h["mpc"].update(iterations=1))
   with pytest.raises(ControllerFileError, match="header checksum mismatch"):
     Controller.load(tmp_path / "edited.npz")
   # A missing array, a foreign format, a broken header, not a zip at all.
@@ -343,8 +366,9 @@ def test_sgd_optimizer_matches_mpc_solve(x64):
     return mpc.solve(model, state, cfg, mp, jax.random.PRNGKey(0))
 
   res = tick(state)
-  np.testing.assert_allclose(ctl.step(o, mask),
-                             np.clip(res.command, ctl.command_lo, ctl.command_hi), atol=1e-9)
+  np.testing.assert_allclose(
+    ctl.step(o, mask), np.clip(res.command, ctl.command_lo, ctl.command_hi), atol=1e-9
+  )
 
 
 # ---- no JAX on the device -------------------------------------------------------------------
@@ -378,14 +402,21 @@ def test_runtime_runs_with_jax_unimportable(tmp_path, how):
     script = _DEVICE_SCRIPT.format(import_line="from mpipjax.export.runtime import Controller")
     cwd = os.path.dirname(os.path.dirname(RUNTIME_FILE))
     env["PYTHONPATH"] = os.path.dirname(cwd)
-  out = subprocess.run([sys.executable, "-c", script, str(path)], cwd=cwd, env=env,
-                       capture_output=True, text=True, timeout=120)
+  out = subprocess.run(
+    [sys.executable, "-c", script, str(path)],
+    cwd=cwd,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=120,
+  )
   assert out.returncode == 0, out.stderr
   assert out.stdout.strip() == "ok 50 50"
 
 
 def test_runtime_source_imports_only_numpy_and_the_standard_library():
   import ast
+
   tree = ast.parse(open(RUNTIME_FILE).read())
   names = set()
   for node in ast.walk(tree):

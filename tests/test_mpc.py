@@ -17,14 +17,15 @@ KNEE, MUSCLE, ANKLE, CONTROL = 4, 5, 3, 6
 OBSERVED = [0, 1, 2, 3]
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _model(x64: bool, kind: str = "vonmises", cyclic: bool = True):
   with jax.enable_x64(x64):
-    return fit(synthetic.cyclic_demos(20, seed=0),
-               FitConfig(basis=BasisConfig(kind, 8), cyclic=cyclic))
+    return fit(
+      synthetic.cyclic_demos(20, seed=0), FitConfig(basis=BasisConfig(kind, 8), cyclic=cyclic)
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _state(x64: bool, start: int = 0, offset: float = 0.02):
   """The filter state after 25 samples from sample `start` of a held-out walk with control
   offset `offset` (sensors only; one compiled filter for every start)."""
@@ -36,10 +37,10 @@ def _state(x64: bool, start: int = 0, offset: float = 0.02):
     mask = np.zeros(obs.shape, bool)
     mask[:, OBSERVED] = True
     run = _filter(x64)
-    return run(state, jnp.asarray(obs[start:start + 25]), jnp.asarray(mask[start:start + 25]))
+    return run(state, jnp.asarray(obs[start : start + 25]), jnp.asarray(mask[start : start + 25]))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _filter(x64: bool):
   model = _model(x64)
   params = enkf.default_params(model)
@@ -49,7 +50,7 @@ def _filter(x64: bool):
 TRACES = []
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _solver(x64: bool):
   """One jitted `mpc.solve` (default config) shared by the tests; counts its traces."""
   model = _model(x64)
@@ -65,8 +66,9 @@ def _solver(x64: bool):
 def _prior_state(model, phase):
   """Members = the demonstrations' weights, all at `phase` (no filtering needed)."""
   e = model.demo_weights.shape[0]
-  ens = jnp.concatenate([jnp.full((e, 1), phase), jnp.full((e, 1), 0.01), model.demo_weights],
-                        axis=1)
+  ens = jnp.concatenate(
+    [jnp.full((e, 1), phase), jnp.full((e, 1), 0.01), model.demo_weights], axis=1
+  )
   return enkf.FilterState(ens, model.demo_weights)
 
 
@@ -80,8 +82,14 @@ def _exact_box_qp(h, g, c, lo, hi):
   hf = h[np.ix_(free, free)]
   gf = g[free] + h[np.ix_(free, fixed)] @ v[fixed]
   chol = np.linalg.cholesky(hf)
-  ref = lsq_linear(chol.T, -np.linalg.solve(chol, gf), bounds=(lo[free], hi[free]),
-                   method="bvls", tol=1e-15, lsq_solver="exact")
+  ref = lsq_linear(
+    chol.T,
+    -np.linalg.solve(chol, gf),
+    bounds=(lo[free], hi[free]),
+    method="bvls",
+    tol=1e-15,
+    lsq_solver="exact",
+  )
   v[free] = ref.x
   at_bound = np.isclose(v, lo, rtol=0, atol=1e-9) | np.isclose(v, hi, rtol=0, atol=1e-9)
   return v, v @ h @ v + 2 * g @ v + c, int(np.sum(at_bound & free))
@@ -122,8 +130,13 @@ def test_projected_gradient_matches_exact_box_qp_optimum():
   stack = lambda i: jnp.asarray(np.stack([p[i] for p in probs]), jnp.float32)
   cfg = mpc.MPCConfig()
   params = mpc.qp_params()
-  solve = jax.jit(jax.vmap(lambda h, g, c, lo, hi, k: mpc.solve_problem(
-      mpc.quadratic_problem(h, g, c, lo, hi), cfg, params, k)))
+  solve = jax.jit(
+    jax.vmap(
+      lambda h, g, c, lo, hi, k: mpc.solve_problem(
+        mpc.quadratic_problem(h, g, c, lo, hi), cfg, params, k
+      )
+    )
+  )
   keys = jax.random.split(jax.random.PRNGKey(0), len(probs))
   sol = solve(stack(0), stack(1), stack(2), stack(3), stack(4), keys)
   v = np.asarray(sol.control_weights, np.float64)
@@ -149,8 +162,9 @@ def test_gram_cost_equals_quadrature_cost_including_wrap(x64):
   # form Gram term; von Mises / Gaussian, cyclic (wrap past phase 1) and non-cyclic (clip).
   knee_sq = costs.UserTerm("knee_sq_quadrature", lambda traj, phases: traj[:, KNEE] ** 2)
   change_sq = costs.UserTerm("control_sq", lambda traj, phases: traj[:, CONTROL] ** 2)
-  cfg = mpc.MPCConfig(cost=costs.CostConfig(user_terms=(knee_sq, change_sq)),
-                      quadrature_order=16, quadrature_panels=4)
+  cfg = mpc.MPCConfig(
+    cost=costs.CostConfig(user_terms=(knee_sq, change_sq)), quadrature_order=16, quadrature_panels=4
+  )
   rng = np.random.default_rng(1)
   for kind, cyclic in (("vonmises", True), ("gaussian", True), ("gaussian", False)):
     model = _model(True, kind, cyclic)
@@ -158,8 +172,11 @@ def test_gram_cost_equals_quadrature_cost_including_wrap(x64):
     @jax.jit
     def evaluate(state, params, v, grid):
       prob = mpc.prepare(model, state, cfg, params)
-      return (mpc.term_values(prob, cfg, v), mpc.term_values(prob, cfg, v - prob.control_mean),
-              mpc.trajectories(model, prob, v, grid))
+      return (
+        mpc.term_values(prob, cfg, v),
+        mpc.term_values(prob, cfg, v - prob.control_mean),
+        mpc.trajectories(model, prob, v, grid),
+      )
 
     iu = mpc.control_weight_indices(model, cfg)
     lo, hi = np.asarray(model.weight_lo)[iu], np.asarray(model.weight_hi)[iu]
@@ -224,28 +241,42 @@ def test_knee_reduction_lowers_and_increase_raises_the_command_and_predicted_kne
   @jax.jit
   def reactive(state, params, grid):  # what the IP alone predicts (v = posterior mean)
     prob = mpc.prepare(model, state, cfg, params)
-    return (mpc.trajectories(model, prob, prob.control_mean, grid),
-            mpc.command(model, cfg, prob.control_mean, prob.phase), prob.lower, prob.upper)
+    return (
+      mpc.trajectories(model, prob, prob.control_mean, grid),
+      mpc.command(model, cfg, prob.control_mean, prob.phase),
+      prob.lower,
+      prob.upper,
+    )
 
   for start, offset in ((0, 0.02), (10, -0.02)):  # from phases ~0.24 and ~0.37: large effect
     state = _state(False, start, offset)
-    down, up = (solve(state, mpc.default_params(model, cfg, {name: 1.0, "control_change": 0.1}),
-                      jax.random.PRNGKey(0))
-                for name in ("knee_force_reduction", "knee_force_increase"))
+    down, up = (
+      solve(
+        state,
+        mpc.default_params(model, cfg, {name: 1.0, "control_change": 0.1}),
+        jax.random.PRNGKey(0),
+      )
+      for name in ("knee_force_reduction", "knee_force_increase")
+    )
     grid = down.grid_phases
     ip, ip_command, lo, hi = reactive(state, mpc.default_params(model, cfg), grid)
     ip, ip_command = np.asarray(ip), float(ip_command[0])
     knee_ip = np.trapezoid(ip[:, KNEE] ** 2, grid)
     knee_down = np.trapezoid(np.asarray(down.trajectories[:, KNEE]) ** 2, grid)
     knee_up = np.trapezoid(np.asarray(up.trajectories[:, KNEE]) ** 2, grid)
-    print(f"start={start}: command down {float(down.command[0]):.4f} < IP {ip_command:.4f} < "
-          f"up {float(up.command[0]):.4f}; ∫knee² {knee_down:.4g} < {knee_ip:.4g} < "
-          f"{knee_up:.4g}")
+    print(
+      f"start={start}: command down {float(down.command[0]):.4f} < IP {ip_command:.4f} < "
+      f"up {float(up.command[0]):.4f}; ∫knee² {knee_down:.4g} < {knee_ip:.4g} < "
+      f"{knee_up:.4g}"
+    )
     assert float(down.command[0]) < ip_command - 1e-3 < float(up.command[0]) - 2e-3
     assert knee_down < 0.95 * knee_ip and knee_up > 1.05 * knee_ip
     # The mean control over the horizon moves the same way (not only at the current phase).
-    assert np.mean(down.trajectories[:, CONTROL]) < np.mean(ip[:, CONTROL]) < \
-        np.mean(up.trajectories[:, CONTROL])
+    assert (
+      np.mean(down.trajectories[:, CONTROL])
+      < np.mean(ip[:, CONTROL])
+      < np.mean(up.trajectories[:, CONTROL])
+    )
     # Against the synthetic world's truth, d knee / d u = profiles(u = 1) - profiles(u = 0)
     # (linear): the knee force really drops. With the knee term alone the optimum is the box
     # edge along the demonstrated (constant-offset) direction and the predicted change matches
@@ -259,13 +290,23 @@ def test_knee_reduction_lowers_and_increase_raises_the_command_and_predicted_kne
       true = np.mean(slope * (np.asarray(r.trajectories[:, CONTROL]) - ip[:, CONTROL]))
       return predicted, true
 
-    knee_only = {lam: solve(state, mpc.default_params(model, cfg, {"knee_force_reduction": 1.0},
-                                                      prior_blend=lam), jax.random.PRNGKey(0))
-                 for lam in (0.5, 0.0)}
-    (p_d, t_d), (p_b, t_b), (p_p, t_p) = change(down), change(knee_only[0.5]), \
-        change(knee_only[0.0])
-    print(f"  knee change predicted / true (N): with control change {p_d:.0f} / {t_d:.0f}; "
-          f"knee only {p_b:.0f} / {t_b:.0f}; pure posterior {p_p:.0f} / {t_p:.0f}")
+    knee_only = {
+      lam: solve(
+        state,
+        mpc.default_params(model, cfg, {"knee_force_reduction": 1.0}, prior_blend=lam),
+        jax.random.PRNGKey(0),
+      )
+      for lam in (0.5, 0.0)
+    }
+    (p_d, t_d), (p_b, t_b), (p_p, t_p) = (
+      change(down),
+      change(knee_only[0.5]),
+      change(knee_only[0.0]),
+    )
+    print(
+      f"  knee change predicted / true (N): with control change {p_d:.0f} / {t_d:.0f}; "
+      f"knee only {p_b:.0f} / {t_b:.0f}; pure posterior {p_p:.0f} / {t_p:.0f}"
+    )
     assert t_d < -10 and t_b < -50
     assert abs(p_b - t_b) < 0.15 * abs(t_b)
     assert abs(p_p) > 3 * abs(t_p)
@@ -294,20 +335,30 @@ def test_vmap_over_16_cost_weight_vectors_equals_loop_and_params_never_recompile
   weights[:, :3] = rng.uniform(0, 1, (16, 3)) * (rng.uniform(size=(16, 3)) < 0.7)
   weights[:, 4] = rng.uniform(0.01, 1.0, 16)  # ablations: zeros switch terms off
   weights = jnp.asarray(weights)
-  batched = jax.jit(jax.vmap(lambda w: mpc.solve(model, state, cfg, base._replace(
-      cost_weights=w), key)))(weights)
+  batched = jax.jit(
+    jax.vmap(lambda w: mpc.solve(model, state, cfg, base._replace(cost_weights=w), key))
+  )(weights)
   looped = [single(state, base._replace(cost_weights=w), key) for w in weights]
   np.testing.assert_allclose(batched.cost, [r.cost for r in looped], rtol=1e-5, atol=1e-7)
   # float32: vmapped and single matmuls round differently over 200 iterations; 2e-5 rad.
-  np.testing.assert_allclose(batched.command, np.stack([r.command for r in looped]),
-                             rtol=0, atol=2e-5)
-  np.testing.assert_allclose(batched.term_costs, np.stack([r.term_costs for r in looped]),
-                             rtol=1e-4, atol=1e-5 * float(np.abs(batched.cost).max()))
+  np.testing.assert_allclose(
+    batched.command, np.stack([r.command for r in looped]), rtol=0, atol=2e-5
+  )
+  np.testing.assert_allclose(
+    batched.term_costs,
+    np.stack([r.term_costs for r in looped]),
+    rtol=1e-4,
+    atol=1e-5 * float(np.abs(batched.cost).max()),
+  )
   n = len(TRACES)
   # Every traced number changes; none recompiles.
-  for over in (dict(signal_horizon=0.4, control_horizon=0.1), dict(learning_rate=0.05),
-               dict(shrinkage=0.3, ridge=1e-4, prior_blend=0.9), dict(final_learning_rate=0.1),
-               dict(term_scales=np.ones(5))):
+  for over in (
+    dict(signal_horizon=0.4, control_horizon=0.1),
+    dict(learning_rate=0.05),
+    dict(shrinkage=0.3, ridge=1e-4, prior_blend=0.9),
+    dict(final_learning_rate=0.1),
+    dict(term_scales=np.ones(5)),
+  ):
     out = single(state, mpc.default_params(model, cfg, **over), jax.random.PRNGKey(1))
     assert np.isfinite(float(out.cost))
   assert len(TRACES) == n, "changing MPCParams recompiled"
@@ -340,10 +391,12 @@ def test_command_clipped_into_box_implied_range_and_fallback_on_nan():
   iu = mpc.control_weight_indices(model, cfg)
   lo, hi = model.weight_lo[iu], model.weight_hi[iu]
   phase = 0.3
-  np.testing.assert_allclose(mpc.command(model, cfg, hi + 1.0, phase, lo, hi),
-                             mpc.command(model, cfg, hi, phase), rtol=1e-6)
-  np.testing.assert_allclose(mpc.command(model, cfg, lo - 1.0, phase, lo, hi),
-                             mpc.command(model, cfg, lo, phase), rtol=1e-6)
+  np.testing.assert_allclose(
+    mpc.command(model, cfg, hi + 1.0, phase, lo, hi), mpc.command(model, cfg, hi, phase), rtol=1e-6
+  )
+  np.testing.assert_allclose(
+    mpc.command(model, cfg, lo - 1.0, phase, lo, hi), mpc.command(model, cfg, lo, phase), rtol=1e-6
+  )
   # A NaN cost weight makes every candidate non-finite: the clipped posterior mean is returned.
   bad = params._replace(cost_weights=params.cost_weights.at[0].set(jnp.nan))
   r = _solver(False)(state, bad, jax.random.PRNGKey(0))
@@ -357,8 +410,11 @@ def test_bad_inputs_raise_before_jit():
   model = _model(False)
   state = _state(False)
   cfg = mpc.MPCConfig()
-  with pytest.raises(ValueError, match=r"unknown term\(s\) \['knee'\]; valid terms: "
-                                       r"\['knee_force_reduction'"):
+  with pytest.raises(
+    ValueError,
+    match=r"unknown term\(s\) \['knee'\]; valid terms: "
+    r"\['knee_force_reduction'",
+  ):
     mpc.default_params(model, cfg, {"knee": 1.0})
   with pytest.raises(ValueError, match="ankle_symmetry.*unavailable"):
     mpc.default_params(model, cfg, {"ankle_symmetry": 1.0})
@@ -376,8 +432,11 @@ def test_bad_inputs_raise_before_jit():
   with pytest.raises(ValueError, match="learning_rate"):
     mpc.default_params(model, cfg, learning_rate=-1.0)
   six = mpc.default_params(model, cfg)._replace(learning_rate=-jnp.arange(1.0, 7.0))
-  with pytest.raises(ValueError, match=r"learning_rate: expected > 0, got -1.0 at index 0, .*"
-                                       r"-4.0 at index 3 \(6 bad entries in all\)$"):
+  with pytest.raises(
+    ValueError,
+    match=r"learning_rate: expected > 0, got -1.0 at index 0, .*"
+    r"-4.0 at index 3 \(6 bad entries in all\)$",
+  ):
     mpc.check_values(six)  # a batch of six settings: the first four bad ones are named
   with pytest.raises(ValueError, match="shrinkage"):
     mpc.default_params(model, cfg, shrinkage=2.0)
@@ -398,11 +457,19 @@ def test_bad_inputs_raise_before_jit():
   wrong = costs.UserTerm("bad", lambda traj, phases: traj)
   cfg_bad = mpc.MPCConfig(cost=costs.CostConfig(user_terms=(wrong,)))
   with pytest.raises(ValueError, match="user term 'bad': fn must return shape"):
-    jax.eval_shape(lambda s: mpc.solve(model, s, cfg_bad, mpc.default_params(model, cfg_bad),
-                                       jax.random.PRNGKey(0)), state)
+    jax.eval_shape(
+      lambda s: mpc.solve(
+        model, s, cfg_bad, mpc.default_params(model, cfg_bad), jax.random.PRNGKey(0)
+      ),
+      state,
+    )
   with pytest.raises(ValueError, match="cost_weights: expected shape"):
-    jax.eval_shape(lambda s: mpc.solve(model, s, cfg, params._replace(
-        cost_weights=jnp.ones(3)), jax.random.PRNGKey(0)), state)
+    jax.eval_shape(
+      lambda s: mpc.solve(
+        model, s, cfg, params._replace(cost_weights=jnp.ones(3)), jax.random.PRNGKey(0)
+      ),
+      state,
+    )
 
 
 def test_control_subspace_solves_the_reduced_qp_exactly():
@@ -417,7 +484,8 @@ def test_control_subspace_solves_the_reduced_qp_exactly():
     b = np.linalg.qr(rng.normal(size=(u, r)))[0]
     a = 0.5 * (lo + hi) + 0.1 * (hi - lo) * rng.uniform(-1, 1, u)  # the subspace's anchor
     prob = mpc.quadratic_problem(h, g, c, lo, hi, starts=a[None])._replace(
-        directions=jnp.asarray(b, jnp.float32))
+      directions=jnp.asarray(b, jnp.float32)
+    )
     sol = solve(prob, jax.random.PRNGKey(r))
     v = np.asarray(sol.control_weights, np.float64)
     # the reference: min over z of J(a + B z), on the interval the box leaves (r = 1)
@@ -430,8 +498,10 @@ def test_control_subspace_solves_the_reduced_qp_exactly():
       z = np.clip(z, zlo, zhi)
     ref = a + b @ z
     j = lambda x: x @ h @ x + 2 * g @ x + c
-    print(f"r={r}: J ours {j(v):.6g}, reduced optimum {j(ref):.6g}, "
-          f"off-subspace {np.linalg.norm(v - a - b @ (b.T @ (v - a))):.2e}")
+    print(
+      f"r={r}: J ours {j(v):.6g}, reduced optimum {j(ref):.6g}, "
+      f"off-subspace {np.linalg.norm(v - a - b @ (b.T @ (v - a))):.2e}"
+    )
     assert np.all(v >= lo - 1e-5) and np.all(v <= hi + 1e-5)
     assert abs(j(v) - j(ref)) <= 1e-3 * abs(j(ref)) + 1e-4
     np.testing.assert_allclose(v, ref, atol=2e-3 * np.max(hi - lo))
@@ -468,5 +538,6 @@ def test_control_subspace_from_the_prior_and_its_errors():
   with pytest.raises(ValueError, match="control_subspace: at most"):
     mpc.validate(model, mpc.MPCConfig(control_subspace=iu.size + 1))
   from mpipjax.export import freeze
+
   with pytest.raises(ValueError, match="control_subspace"):
     freeze(model, mpc_config=cfg)

@@ -5,7 +5,6 @@ import subprocess
 import sys
 import textwrap
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -44,8 +43,9 @@ SCRIPT = textwrap.dedent("""
 
 def test_sharded_equals_unsharded_on_forced_host_devices():
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-  res = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env,
-                       timeout=300)
+  res = subprocess.run(
+    [sys.executable, "-c", SCRIPT], capture_output=True, text=True, env=env, timeout=300
+  )
   assert res.returncode == 0, res.stderr[-3000:]
   assert "SHARDED_OK (10," in res.stdout
 

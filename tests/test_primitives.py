@@ -27,8 +27,9 @@ def test_fit_recovers_exact_basis_weights(x64):
 
 def test_fit_prior_and_noise(x64):
   demos = synthetic.cyclic_demos(25, noise=0.02)
-  model = fit(demos, FitConfig(basis=BasisConfig("vonmises", 12), noise_factor=2.0,
-                               bound_margin=0.1))
+  model = fit(
+    demos, FitConfig(basis=BasisConfig("vonmises", 12), noise_factor=2.0, bound_margin=0.1)
+  )
   w = np.asarray(model.demo_weights)
   assert w.shape == (25, 7 * 12)
   cov = np.asarray(model.weight_cov)
@@ -41,7 +42,9 @@ def test_fit_prior_and_noise(x64):
   # Noise is residual MSE times the factor; residual of a 2%-noise channel is about 2% of scale.
   rmse = reconstruction_report(model)
   assert set(rmse) == set(demos.schema.names)
-  np.testing.assert_allclose(model.observation_noise, 2.0 * np.asarray(model.reconstruction_rmse)**2)
+  np.testing.assert_allclose(
+    model.observation_noise, 2.0 * np.asarray(model.reconstruction_rmse) ** 2
+  )
   heel_scale = max(np.abs(t[:, 0]).max() for t in demos.trajectories)
   assert 0.005 * heel_scale < rmse["heel_force"] < 0.05 * heel_scale
   span = w.max(0) - w.min(0)
@@ -54,9 +57,14 @@ def test_fit_rejects_short_demos():
     fit(demos, FitConfig(basis=BasisConfig("gaussian", 20)))
 
 
-@pytest.mark.parametrize("kwargs, match", [(dict(ridge=-1.0), "ridge"),
-                                           (dict(noise_factor=0.0), "noise_factor"),
-                                           (dict(basis="gaussian"), "basis")])
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
+    (dict(ridge=-1.0), "ridge"),
+    (dict(noise_factor=0.0), "noise_factor"),
+    (dict(basis="gaussian"), "basis"),
+  ],
+)
 def test_bad_fit_config(kwargs, match):
   with pytest.raises(ValueError, match=match):
     FitConfig(**kwargs)

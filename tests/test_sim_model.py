@@ -7,7 +7,16 @@ import pytest
 from mpipjax.sim import model as M
 
 ANKLE_MUSCLES = ("gastroc", "soleus", "tibant", "edl", "fdl")
-KNEE_HIP_MUSCLES = ("abd", "add", "hamstrings", "bifemsh", "glutmax", "iliopsoas", "rectfem", "vasti")
+KNEE_HIP_MUSCLES = (
+  "abd",
+  "add",
+  "hamstrings",
+  "bifemsh",
+  "glutmax",
+  "iliopsoas",
+  "rectfem",
+  "vasti",
+)
 
 
 @pytest.fixture(scope="module")
@@ -31,11 +40,30 @@ def test_amputee_structure(amputee):
   bodies = _names(m, mujoco.mjtObj.mjOBJ_BODY, m.nbody)
   joints = _names(m, mujoco.mjtObj.mjOBJ_JOINT, m.njnt)
   acts = _names(m, mujoco.mjtObj.mjOBJ_ACTUATOR, m.nu)
-  assert {"pelvis", "femur_r", "pros_tibia_r", "pros_foot_r", "femur_l", "tibia_l", "talus_l",
-          "calcn_l", "toes_l"} <= bodies
+  assert {
+    "pelvis",
+    "femur_r",
+    "pros_tibia_r",
+    "pros_foot_r",
+    "femur_l",
+    "tibia_l",
+    "talus_l",
+    "calcn_l",
+    "toes_l",
+  } <= bodies
   assert not {"tibia_r", "talus_r", "calcn_r", "toes_r", "gastroc_r_med_gas_r-P2"} & bodies
-  assert {"root_x", "root_z", "root_pitch", "hip_flexion_r", "knee_angle_r", "ankle_angle_r",
-          "hip_flexion_l", "knee_angle_l", "ankle_angle_l", "mtp_angle_l"} <= joints
+  assert {
+    "root_x",
+    "root_z",
+    "root_pitch",
+    "hip_flexion_r",
+    "knee_angle_r",
+    "ankle_angle_r",
+    "hip_flexion_l",
+    "knee_angle_l",
+    "ankle_angle_l",
+    "mtp_angle_l",
+  } <= joints
   assert not {"hip_adduction_r", "hip_rotation_l", "mtp_angle_r", "root"} & joints
   for mus in ANKLE_MUSCLES:
     assert f"{mus}_r" not in acts and f"{mus}_l" in acts
@@ -64,7 +92,9 @@ def test_prosthesis_spring_law(amputee):
   lay = M.layout(m, cfg)
   a = lay.prosthesis_actuator
   np.testing.assert_allclose(m.actuator_gainprm[a, 0], cfg.ankle_stiffness)
-  np.testing.assert_allclose(m.actuator_biasprm[a, :3], [0.0, -cfg.ankle_stiffness, -cfg.ankle_damping])
+  np.testing.assert_allclose(
+    m.actuator_biasprm[a, :3], [0.0, -cfg.ankle_stiffness, -cfg.ankle_damping]
+  )
   np.testing.assert_allclose(m.actuator_ctrlrange[a], cfg.offset_bounds)
   d = mujoco.MjData(m)
   d.qpos[:], d.qvel[:] = M.initial_state(m, cfg)
@@ -92,11 +122,14 @@ def test_only_spheres_collide_with_zero_margins(amputee, intact):
       assert m.geom_size[g, 0] == cfg.contact_radius
     # spheres do not collide with one another
     g1, g2 = lay.heel_geom[0], lay.toe_geom[1]
-    assert not (m.geom_contype[g1] & m.geom_conaffinity[g2] or m.geom_contype[g2] & m.geom_conaffinity[g1])
+    assert not (
+      m.geom_contype[g1] & m.geom_conaffinity[g2] or m.geom_contype[g2] & m.geom_conaffinity[g1]
+    )
 
 
 def test_mjx_put_model_and_contact_count(amputee):
   from mujoco import mjx
+
   cfg, m = amputee
   mx = mjx.put_model(m, impl="jax")
   d = mjx.make_data(mx, impl="jax")
@@ -107,7 +140,9 @@ def test_mjx_put_model_and_contact_count(amputee):
 def test_initial_state_feet_on_floor_and_overrides(amputee):
   cfg, m = amputee
   lay = M.layout(m, cfg)
-  q, v = M.initial_state(m, cfg, joints={"knee_angle_l": -0.4, "hip_flexion_l": 0.3}, forward_speed=1.1)
+  q, v = M.initial_state(
+    m, cfg, joints={"knee_angle_l": -0.4, "hip_flexion_l": 0.3}, forward_speed=1.1
+  )
   d = mujoco.MjData(m)
   d.qpos[:] = q
   mujoco.mj_kinematics(m, d)
@@ -170,17 +205,20 @@ def test_save_xml_reloads(tmp_path, amputee):
   assert np.sum(m2.body_mass) == pytest.approx(np.sum(m.body_mass))
 
 
-@pytest.mark.parametrize("kwargs, match", [
-  (dict(variant="transfemoral"), "variant must be one of"),
-  (dict(prosthesis_side="right"), "prosthesis_side must be one of"),
-  (dict(timestep=0.0), "timestep"),
-  (dict(ankle_stiffness=-1.0), "ankle_stiffness"),
-  (dict(offset_bounds=(0.2, -0.2)), "offset_bounds"),
-  (dict(offset_bounds=(-0.2, 0.5)), "offset_bounds"),
-  (dict(prosthetic_foot_mass=0.0), "prosthetic_foot_mass"),
-  (dict(planar="yes"), "planar"),
-  (dict(solver_iterations=0), "solver_iterations"),
-])
+@pytest.mark.parametrize(
+  "kwargs, match",
+  [
+    (dict(variant="transfemoral"), "variant must be one of"),
+    (dict(prosthesis_side="right"), "prosthesis_side must be one of"),
+    (dict(timestep=0.0), "timestep"),
+    (dict(ankle_stiffness=-1.0), "ankle_stiffness"),
+    (dict(offset_bounds=(0.2, -0.2)), "offset_bounds"),
+    (dict(offset_bounds=(-0.2, 0.5)), "offset_bounds"),
+    (dict(prosthetic_foot_mass=0.0), "prosthetic_foot_mass"),
+    (dict(planar="yes"), "planar"),
+    (dict(solver_iterations=0), "solver_iterations"),
+  ],
+)
 def test_bad_config_raises(kwargs, match):
   with pytest.raises(ValueError, match=match):
     M.ModelConfig(**kwargs)

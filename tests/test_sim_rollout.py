@@ -42,8 +42,20 @@ def world():
   st0 = R.init_state(ro, m, qs, vs, jnp.zeros(B), offsets)
   st1, rec1 = ro.chunk(params, st0)
   st2, rec2 = ro.chunk(params, st1)
-  return dict(cfg=cfg, m=m, lay=lay, ro=ro, q=q, v=v, params=params, st0=st0, st1=st1, st2=st2,
-              rec1=rec1, rec2=rec2)
+  return dict(
+    cfg=cfg,
+    m=m,
+    lay=lay,
+    ro=ro,
+    q=q,
+    v=v,
+    params=params,
+    st0=st0,
+    st1=st1,
+    st2=st2,
+    rec1=rec1,
+    rec2=rec2,
+  )
 
 
 def _ch(rec, name):
@@ -54,10 +66,16 @@ def test_shapes_and_finiteness(world):
   rec, ro = world["rec1"], world["ro"]
   assert np.asarray(rec.values).shape == (CHUNK, 3, len(ro.slay.channel_names))
   assert rec.channel_names == ro.slay.channel_names
-  assert np.all(np.isfinite(np.asarray(rec.values))) and np.all(np.isfinite(np.asarray(world["rec2"].values)))
+  assert np.all(np.isfinite(np.asarray(rec.values))) and np.all(
+    np.isfinite(np.asarray(world["rec2"].values))
+  )
   leaves = jax.tree_util.tree_leaves(world["st2"].walkers.data)
-  assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves if jnp.issubdtype(x.dtype, jnp.floating))
-  np.testing.assert_allclose(np.asarray(rec.time), np.arange(CHUNK) * world["cfg"].timestep, atol=1e-6)
+  assert all(
+    np.all(np.isfinite(np.asarray(x))) for x in leaves if jnp.issubdtype(x.dtype, jnp.floating)
+  )
+  np.testing.assert_allclose(
+    np.asarray(rec.time), np.arange(CHUNK) * world["cfg"].timestep, atol=1e-6
+  )
   assert int(world["st2"].step) == 2 * CHUNK
 
 
@@ -66,17 +84,42 @@ def test_mjx_matches_mujoco_reference(world):
   m, cfg, lay = world["m"], world["cfg"], world["lay"]
   n = 2 * CHUNK
   _, vals, ts, fall = R.rollout_mujoco(
-    m, cfg, world["q"], world["v"], n, human, np.full(len(lay.muscle_ctrl), EXCITATION), 0.0,
-    prosthesis, 0.05, world["ro"].config)
+    m,
+    cfg,
+    world["q"],
+    world["v"],
+    n,
+    human,
+    np.full(len(lay.muscle_ctrl), EXCITATION),
+    0.0,
+    prosthesis,
+    0.05,
+    world["ro"].config,
+  )
   assert fall == -1.0 and vals.shape == (n, len(world["ro"].channel_names))
-  mjx_vals = np.concatenate([np.asarray(world["rec1"].values)[:, 0], np.asarray(world["rec2"].values)[:, 0]])
+  mjx_vals = np.concatenate(
+    [np.asarray(world["rec1"].values)[:, 0], np.asarray(world["rec2"].values)[:, 0]]
+  )
   names = world["ro"].channel_names
-  for name, atol in (("pelvis_z", 2e-5), ("pelvis_x", 2e-5), ("thigh_angle_r", 1e-4),
-                     ("prosthesis_ankle_angle", 1e-4), ("prosthesis_offset", 1e-7)):
+  for name, atol in (
+    ("pelvis_z", 2e-5),
+    ("pelvis_x", 2e-5),
+    ("thigh_angle_r", 1e-4),
+    ("prosthesis_ankle_angle", 1e-4),
+    ("prosthesis_offset", 1e-7),
+  ):
     i = names.index(name)
     np.testing.assert_allclose(mjx_vals[:, i], vals[:, i], atol=atol, err_msg=name)
-  for name in ("heel_force_l", "toe_force_l", "grf_z_r", "knee_reaction_vertical_l",
-               "knee_reaction_vertical_r", "knee_contact_vertical_l", "prosthesis_torque", "group_vasti_l"):
+  for name in (
+    "heel_force_l",
+    "toe_force_l",
+    "grf_z_r",
+    "knee_reaction_vertical_l",
+    "knee_reaction_vertical_r",
+    "knee_contact_vertical_l",
+    "prosthesis_torque",
+    "group_vasti_l",
+  ):
     i = names.index(name)
     scale = max(np.abs(vals[:, i]).max(), 1.0)
     # after one step and over the chunk: contact forces within 3 % of their range
@@ -181,9 +224,10 @@ def test_rollout_sharded_over_two_devices_equals_one_walker_at_a_time():
   import os
   import subprocess
   import sys
-  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
-             JAX_PLATFORMS="cpu")
-  res = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True,
-                       env=env, timeout=600)
+
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  res = subprocess.run(
+    [sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True, env=env, timeout=600
+  )
   assert res.returncode == 0, res.stderr[-3000:]
   assert "SHARDED_ROLLOUT_OK" in res.stdout

@@ -20,8 +20,12 @@ def _hold(cfg, joints, excitation=0.0, seconds=1.2):
   d = mujoco.MjData(m)
   d.qpos[:], _ = M.initial_state(m, cfg, joints=joints)
   ref = d.qpos.copy()
-  held = [(lay.hip_qpos, lay.hip_dof, 1500, 40), (lay.knee_qpos, lay.knee_dof, 1000, 20),
-          (lay.ankle_qpos, lay.ankle_dof, 300, 1), (lay.mtp_qpos, lay.mtp_dof, 2, 0.02)]
+  held = [
+    (lay.hip_qpos, lay.hip_dof, 1500, 40),
+    (lay.knee_qpos, lay.knee_dof, 1000, 20),
+    (lay.ankle_qpos, lay.ankle_dof, 300, 1),
+    (lay.mtp_qpos, lay.mtp_dof, 2, 0.02),
+  ]
   d.ctrl[list(lay.muscle_ctrl)] = excitation
   for _ in range(int(seconds / m.opt.timestep)):
     d.qfrc_applied[:] = 0
@@ -29,7 +33,9 @@ def _hold(cfg, joints, excitation=0.0, seconds=1.2):
       for s in range(2):
         if qa[s] >= 0 and not (qa is lay.ankle_qpos and s == lay.prosthesis_side):
           d.qfrc_applied[da[s]] = -kp * (d.qpos[qa[s]] - ref[qa[s]]) - kv * d.qvel[da[s]]
-    d.qfrc_applied[lay.root_pitch_dof] = -3000 * d.qpos[lay.root_pitch_qpos] - 300 * d.qvel[lay.root_pitch_dof]
+    d.qfrc_applied[lay.root_pitch_dof] = (
+      -3000 * d.qpos[lay.root_pitch_qpos] - 300 * d.qvel[lay.root_pitch_dof]
+    )
     mujoco.mj_step(m, d)
   mujoco.mj_forward(m, d)
   return m, d, slay
@@ -38,8 +44,11 @@ def _hold(cfg, joints, excitation=0.0, seconds=1.2):
 @pytest.fixture(scope="module")
 def standing():
   cfg = M.ModelConfig()
-  m, d, slay = _hold(cfg, {"knee_angle_r": -0.2, "knee_angle_l": -0.2, "hip_flexion_r": 0.1,
-                           "hip_flexion_l": 0.1}, excitation=0.15)
+  m, d, slay = _hold(
+    cfg,
+    {"knee_angle_r": -0.2, "knee_angle_l": -0.2, "hip_flexion_r": 0.1, "hip_flexion_l": 0.1},
+    excitation=0.15,
+  )
   return cfg, m, d, slay, dict(zip(slay.channel_names, S.read_mujoco(m, d, slay)))
 
 
@@ -57,15 +66,21 @@ def test_channel_schema(standing):
   names = [t[0] for t in triples]
   assert tuple(names) == slay.channel_names and len(set(names)) == len(names)
   assert all(t[1] in GROUPS for t in triples)
-  assert [t[0] for t in triples[:slay.n_observed]] == [t[0] for t in S.OBSERVED]
+  assert [t[0] for t in triples[: slay.n_observed]] == [t[0] for t in S.OBSERVED]
   units = dict((t[0], t[2]) for t in triples)
   assert units["heel_force_r"] == "N" and units["thigh_angle_l"] == "rad"
   assert units["thigh_velocity_r"] == "rad/s" and units["knee_moment_l"] == "N*m"
-  assert units["prosthesis_offset"] == "rad" and dict((t[0], t[1]) for t in triples)["prosthesis_offset"] == "control"
+  assert (
+    units["prosthesis_offset"] == "rad"
+    and dict((t[0], t[1]) for t in triples)["prosthesis_offset"] == "control"
+  )
   # one force channel per muscle (21 in the amputee) and 6 groups per side
   assert sum(n.startswith("force_") for n in names) == len(slay.base.muscle_ctrl) == 21
   assert sum(n.startswith("group_") for n in names) == 12
-  assert S.channel_index(slay, ["pelvis_z", "heel_force_r"]).tolist() == [names.index("pelvis_z"), 0]
+  assert S.channel_index(slay, ["pelvis_z", "heel_force_r"]).tolist() == [
+    names.index("pelvis_z"),
+    0,
+  ]
   with pytest.raises(ValueError, match="unknown channels"):
     S.channel_index(slay, ["knee_force_r"])
 
@@ -80,10 +95,14 @@ def test_static_pose_knee_reaction_is_weight_above_knee(standing):
   assert ch["heel_force_r"] + ch["toe_force_r"] == pytest.approx(ch["grf_z_r"], rel=1e-6)
   for s, side in enumerate("rl"):
     # compressive vertical knee force = the leg's load minus the weight below the knee
-    assert ch[f"knee_reaction_vertical_{side}"] == pytest.approx(ch[f"grf_z_{side}"] - below[s] * G, rel=3e-3)
+    assert ch[f"knee_reaction_vertical_{side}"] == pytest.approx(
+      ch[f"grf_z_{side}"] - below[s] * G, rel=3e-3
+    )
     assert ch[f"knee_reaction_vertical_{side}"] > 50.0
     # nearly vertical shank: axial compression ~ vertical compression
-    assert ch[f"knee_reaction_axial_{side}"] == pytest.approx(ch[f"knee_reaction_vertical_{side}"], rel=0.02)
+    assert ch[f"knee_reaction_axial_{side}"] == pytest.approx(
+      ch[f"knee_reaction_vertical_{side}"], rel=0.02
+    )
   total = ch["knee_reaction_vertical_r"] + ch["knee_reaction_vertical_l"]
   assert total == pytest.approx(weight - sum(below) * G, rel=3e-3)  # weight above the knees
 
@@ -120,9 +139,10 @@ def test_thigh_velocity_sign():
   cfg = M.ModelConfig()
   m = M.build_model(cfg)
   slay = S.sensor_layout(m, cfg)
-  lay = slay.base
   d = mujoco.MjData(m)
-  d.qpos[:], d.qvel[:] = M.initial_state(m, cfg, velocities={"hip_flexion_l": 2.0, "root_pitch": 0.5})
+  d.qpos[:], d.qvel[:] = M.initial_state(
+    m, cfg, velocities={"hip_flexion_l": 2.0, "root_pitch": 0.5}
+  )
   mujoco.mj_forward(m, d)
   ch = dict(zip(slay.channel_names, S.read_mujoco(m, d, slay)))
   assert ch["thigh_velocity_l"] == pytest.approx(2.5, rel=1e-4)

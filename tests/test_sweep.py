@@ -9,8 +9,15 @@ from mpipjax import sweep
 
 
 def _cfg(tmp_path, **kw):
-  base = dict(out_dir=str(tmp_path / "sw"), n_basis=(6,), control_every=(1, 2),
-              noise_scale=(0.5, 2.0), signal_horizon=(0.2,), n_candidates=2, iterations=5)
+  base = dict(
+    out_dir=str(tmp_path / "sw"),
+    n_basis=(6,),
+    control_every=(1, 2),
+    noise_scale=(0.5, 2.0),
+    signal_horizon=(0.2,),
+    n_candidates=2,
+    iterations=5,
+  )
   base.update(kw)
   return sweep.SweepConfig(**base)
 

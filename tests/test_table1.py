@@ -16,18 +16,36 @@ from mpipjax import table1
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
   out = tmp_path_factory.mktemp("table1")
-  cfg = table1.load_config(None, [
-      f"out_dir={out}", "threads=2",
+  cfg = table1.load_config(
+    None,
+    [
+      f"out_dir={out}",
+      "threads=2",
       'controllers=["passive","quasi_passive","reactive_ip","mpip_knee"]',
-      "demos.walkers=2", "demos.duration=7.0", "eval.walkers=2", "eval.duration=5.0",
-      "eval.prosthesis_every=4", "mpc.n_candidates=4", "mpc.iterations=10", "ip.n_basis=8"])
+      "demos.walkers=2",
+      "demos.duration=7.0",
+      "eval.walkers=2",
+      "eval.duration=5.0",
+      "eval.prosthesis_every=4",
+      "mpc.n_candidates=4",
+      "mpc.iterations=10",
+      "ip.n_basis=8",
+    ],
+  )
   return cfg, table1.run(cfg), out
 
 
 def test_table_files_and_rows(result):
   cfg, summary, out = result
-  for name in ("table1.md", "table1.csv", "summary.json", "config.json", "demos.npz",
-               "fig5_knee_force.png", "fig4_mpc_candidates.png"):
+  for name in (
+    "table1.md",
+    "table1.csv",
+    "summary.json",
+    "config.json",
+    "demos.npz",
+    "fig5_knee_force.png",
+    "fig4_mpc_candidates.png",
+  ):
     assert os.path.getsize(out / name) > 0, name
   rows = {r["controller"]: r for r in summary["rows"]}
   assert set(rows) == {"passive", "quasi_passive", "reactive_ip", "mpip_knee"}
@@ -83,6 +101,7 @@ def test_bad_table_config():
 
 # ---- resuming from the per-controller parts ----------------------------------------------------
 
+
 def _rows(summary):
   return json.dumps(summary["rows"], sort_keys=True, default=float)
 
@@ -98,12 +117,14 @@ def test_resume_reuses_every_part(result, monkeypatch):
   monkeypatch.setattr(table1.closed_loop, "run", refuse)
   monkeypatch.setattr(table1, "fit", refuse)
   from mpipjax.sim import demos as demos_lib
+
   monkeypatch.setattr(demos_lib, "simulate", refuse)
   again = table1.run(cfg, resume=True)
   assert _rows(again) == _rows(summary)
   # not only their JSON: the forecast tables keep their float keys through the files
-  assert [r["forecast_nrmse"] for r in again["rows"]] == \
-      [r["forecast_nrmse"] for r in summary["rows"]]
+  assert [r["forecast_nrmse"] for r in again["rows"]] == [
+    r["forecast_nrmse"] for r in summary["rows"]
+  ]
   for second in table1.SECOND_BASELINES:
     assert again[f"vs_{second}"] == summary[f"vs_{second}"]
 
@@ -113,8 +134,9 @@ def test_resume_walks_only_the_missing_controller(result, monkeypatch, tmp_path)
   shutil.copytree(out / "parts", tmp_path / "parts")
   os.remove(tmp_path / "parts" / "quasi_passive.npz")
   walked, real = [], table1.closed_loop.run
-  monkeypatch.setattr(table1.closed_loop, "run",
-                      lambda name, *a, **k: walked.append(name) or real(name, *a, **k))
+  monkeypatch.setattr(
+    table1.closed_loop, "run", lambda name, *a, **k: walked.append(name) or real(name, *a, **k)
+  )
   again = table1.run(dataclasses.replace(cfg, out_dir=str(tmp_path)), resume=True)
   assert walked == ["quasi_passive"]
   assert (tmp_path / "parts" / "quasi_passive.npz").exists()
@@ -125,13 +147,15 @@ def test_resume_walks_only_the_missing_controller(result, monkeypatch, tmp_path)
 def test_resume_refuses_parts_of_another_config(result, tmp_path):
   cfg, _, out = result
   shutil.copytree(out / "parts", tmp_path / "parts")
-  other = dataclasses.replace(cfg, out_dir=str(tmp_path),
-                              eval=dataclasses.replace(cfg.eval, seed=cfg.eval.seed + 1))
+  other = dataclasses.replace(
+    cfg, out_dir=str(tmp_path), eval=dataclasses.replace(cfg.eval, seed=cfg.eval.seed + 1)
+  )
   with pytest.raises(ValueError, match="passive.npz: made with another configuration"):
     table1.run(other, resume=True)
   # the IP is fingerprinted by the demonstrations and the fit settings
-  other = dataclasses.replace(cfg, out_dir=str(tmp_path),
-                              ip=dataclasses.replace(cfg.ip, shrinkage=1e-3))
+  other = dataclasses.replace(
+    cfg, out_dir=str(tmp_path), ip=dataclasses.replace(cfg.ip, shrinkage=1e-3)
+  )
   with pytest.raises(ValueError, match="ip.npz: made with another configuration"):
     table1.run(other, resume=True)
 
@@ -139,11 +163,14 @@ def test_resume_refuses_parts_of_another_config(result, tmp_path):
 def test_mpc_ablation_reuses_the_baselines_parts(result, tmp_path):
   cfg, _, out = result
   from mpipjax import table1_store as store
+
   model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
-  ablation = dataclasses.replace(cfg, out_dir=str(tmp_path),
-                                 mpc=dataclasses.replace(cfg.mpc, control_change=0.0))
+  ablation = dataclasses.replace(
+    cfg, out_dir=str(tmp_path), mpc=dataclasses.replace(cfg.mpc, control_change=0.0)
+  )
   knee = dataclasses.replace(
-      cfg, mpc=dataclasses.replace(cfg.mpc, knee_channel="knee_contact_vertical_l"))
+    cfg, mpc=dataclasses.replace(cfg.mpc, knee_channel="knee_contact_vertical_l")
+  )
   for name in cfg.controllers:
     fp = store.result_fingerprint(cfg, model, name)
     same = store.result_fingerprint(ablation, model, name) == fp
@@ -160,6 +187,7 @@ def test_mpc_ablation_reuses_the_baselines_parts(result, tmp_path):
 def test_part_files_roundtrip_and_bad_files(result, tmp_path):
   cfg, _, out = result
   from mpipjax import table1_store as store
+
   model, correlation = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
   fp = store.result_fingerprint(cfg, model, "mpip_knee")
   res = store.load_result(str(out / "parts" / "mpip_knee.npz"), fp)
@@ -177,8 +205,9 @@ def test_part_files_roundtrip_and_bad_files(result, tmp_path):
   assert back.forecast == res.forecast and back.body_mass == res.body_mass
   with pytest.raises(ValueError, match="holds a 'controller result', expected a 'ip'"):
     store.load_ip(str(tmp_path / "copy.npz"), fp)
-  np.savez(tmp_path / "old.npz", format=np.asarray(99), kind=np.asarray("ip"),
-           fingerprint=np.asarray(fp))
+  np.savez(
+    tmp_path / "old.npz", format=np.asarray(99), kind=np.asarray("ip"), fingerprint=np.asarray(fp)
+  )
   with pytest.raises(ValueError, match="file format 99"):
     store.load_ip(str(tmp_path / "old.npz"), fp)
   np.savez(tmp_path / "foreign.npz", x=np.zeros(3))
@@ -193,25 +222,38 @@ def test_lyapunov_batched_equals_per_walker_reference():
   a walker with fewer counted strides than asked is left out (NaN)."""
   from mpipjax.biomech import stability
   from mpipjax.biomech.metrics import StrideWindows
+
   rng = np.random.default_rng(0)
   per, n_str, slots, k = 100, 14, 16, 10
   t = np.arange(per * n_str + 1) / per
   names = ("other",) + table1.LDS_CHANNELS[::-1]  # the state is picked by name, not position
-  values = np.stack([np.stack([np.sin(2 * np.pi * (t + 0.1 * j)) + 0.05 * rng.standard_normal(t.size)
-                               for j in range(len(names))], 1) for _ in range(2)])
+  values = np.stack(
+    [
+      np.stack(
+        [
+          np.sin(2 * np.pi * (t + 0.1 * j)) + 0.05 * rng.standard_normal(t.size)
+          for j in range(len(names))
+        ],
+        1,
+      )
+      for _ in range(2)
+    ]
+  )
   start = np.zeros((2, slots), np.int32)
   stop = np.zeros((2, slots), np.int32)
   valid = np.zeros((2, slots), bool)
   start[:, :n_str] = np.arange(n_str) * per
   stop[:, :n_str] = start[:, :n_str] + per
   valid[0, :n_str] = True
-  valid[1, :k - 2] = True  # too few
+  valid[1, : k - 2] = True  # too few
   strides = StrideWindows(start, stop, valid)
   got = table1.lyapunov(values, names, strides, k)
-  ref = stability.stride_lyapunov(jnp.asarray(values[0][:, [names.index(c) for c in
-                                                            table1.LDS_CHANNELS]]),
-                                  StrideWindows(*(jnp.asarray(x[0]) for x in strides)),
-                                  stability.LyapunovConfig(), k)
+  ref = stability.stride_lyapunov(
+    jnp.asarray(values[0][:, [names.index(c) for c in table1.LDS_CHANNELS]]),
+    StrideWindows(*(jnp.asarray(x[0]) for x in strides)),
+    stability.LyapunovConfig(),
+    k,
+  )
   assert bool(ref.ok)
   # float32: jit and eager may pick a different nearest neighbour now and then (~1e-4 here)
   np.testing.assert_allclose(got[0], float(ref.exponent), rtol=5e-3)
@@ -223,11 +265,13 @@ def test_lyapunov_batched_equals_per_walker_reference():
 def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
   # Three copies of one walker: the knee cost, the knee cost again, the muscle cost (one program).
   cfg, _, out = result
-  from mpipjax import closed_loop, controllers
+  from mpipjax import closed_loop
   from mpipjax import table1_store as store
+
   model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
-  cl_cfg = closed_loop.ClosedLoopConfig(walkers=1, duration=2.0, prosthesis_every=4, threads=2,
-                                        seed=cfg.eval.seed)
+  cl_cfg = closed_loop.ClosedLoopConfig(
+    walkers=1, duration=2.0, prosthesis_every=4, threads=2, seed=cfg.eval.seed
+  )
   walkers = closed_loop.make_walkers(cl_cfg)
   rate = 1.0 / (walkers.control_dt * cl_cfg.prosthesis_every)
   ctrl = table1.build_controllers(model, cfg, rate, names=["mpip_knee"])["mpip_knee"]
@@ -236,8 +280,7 @@ def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
   three = closed_loop.tile_walkers(walkers, 3)
   np.testing.assert_array_equal(three.states[2], walkers.states[0])
   stacked = jax.tree.map(lambda *x: jnp.stack(x), knee, knee, muscle)
-  r = closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, mpc_params=stacked,
-                      progress=False)
+  r = closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, mpc_params=stacked, progress=False)
   own = closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, progress=False)  # all knee
   assert not r.fell.any()
   # the copies share starts and filter draws: with the same numbers they walk alike
@@ -251,7 +294,8 @@ def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
     closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, mpc_params=knee, progress=False)
   passive = table1.build_controllers(model, cfg, rate, names=["passive"])["passive"]
   with pytest.raises(ValueError, match="mpc_params: controller 'passive' is not an mpip"):
-    closed_loop.run("passive", passive, three, cl_cfg, model=model, mpc_params=stacked,
-                    progress=False)
+    closed_loop.run(
+      "passive", passive, three, cl_cfg, model=model, mpc_params=stacked, progress=False
+    )
   with pytest.raises(ValueError, match="k: expected a positive number of copies"):
     closed_loop.tile_walkers(walkers, 0)

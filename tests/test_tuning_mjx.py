@@ -14,24 +14,37 @@ DURATION = 1.0
 @pytest.fixture(scope="module")
 def setup():
   params, meta = W.load_params("amputee")
-  tm = C.tuning_model(M.ModelConfig(variant="amputee", visual_meshes=False,
-                                    ankle_stiffness=meta.get("ankle_stiffness", 225.0)))
+  tm = C.tuning_model(
+    M.ModelConfig(
+      variant="amputee", visual_meshes=False, ankle_stiffness=meta.get("ankle_stiffness", 225.0)
+    )
+  )
   n = 3
   reflex = np.repeat(np.asarray(params.reflex)[None], n, 0).copy()
   reflex[2] = 0.0  # no reflexes: no muscle drive, the walker collapses within the second
   batched = W.WalkerParams(reflex, np.repeat(np.asarray(params.init)[None], n, 0))
-  states = C.initial_states(tm, batched, np.random.default_rng(5), n, joint_sd=0.02, speed_frac=0.05)
+  states = C.initial_states(
+    tm, batched, np.random.default_rng(5), n, joint_sd=0.02, speed_frac=0.05
+  )
   # walker 1 wears the quasi-passive curve (deterministic: no random offsets), the others 0
-  policy = lambda: C.StrideOffsetPolicy(quasi_passive=0.1, random=0.0, seed=0, mask=[False, True, False])
+  policy = lambda: C.StrideOffsetPolicy(
+    quasi_passive=0.1, random=0.0, seed=0, mask=[False, True, False]
+  )
   rc = C.RolloutConfig(duration=DURATION, control_dt=0.01)
   out = {}
-  for name, runner in (("mujoco", C.BatchRunner(tm, rc, nthread=1)),
-                       ("mjx", C.MjxBatchRunner(tm, rc, chunk_seconds=0.5, batch_size=4))):
+  for name, runner in (
+    ("mujoco", C.BatchRunner(tm, rc, nthread=1)),
+    ("mjx", C.MjxBatchRunner(tm, rc, chunk_seconds=0.5, batch_size=4)),
+  ):
     steps = []
-    res = runner.run(batched, states, offsets=policy(),
-                     on_step=lambda t, sd, st, ctrl, alive: steps.append(
-                         (t, np.array(sd), np.array(st[:, :1 + tm.model.nq]), np.array(ctrl),
-                          np.array(alive))))
+    res = runner.run(
+      batched,
+      states,
+      offsets=policy(),
+      on_step=lambda t, sd, st, ctrl, alive: steps.append(
+        (t, np.array(sd), np.array(st[:, : 1 + tm.model.nq]), np.array(ctrl), np.array(alive))
+      ),
+    )
     out[name] = (res, steps)
   return tm, out
 
@@ -61,7 +74,7 @@ def test_mjx_runner_on_step_sees_the_same_walk(setup):
     for col in idx.heel + idx.toe:  # foot loads within 2 % of body weight (walkers 0, 1)
       np.testing.assert_allclose(sdb[:2, col], sda[:2, col], atol=0.02 * idx.total_weight)
     np.testing.assert_allclose(stb[:2], sta[:2], atol=5e-3)  # time and qpos
-    np.testing.assert_allclose(cb[:2], ca[:2], atol=1e-3)   # excitations and the offset
+    np.testing.assert_allclose(cb[:2], ca[:2], atol=1e-3)  # excitations and the offset
   # the prosthesis: walker 1 follows the quasi-passive curve, walkers 0 and 2 stay at 0
   offs_a = np.array([s[3][:, tm.spring_actuator] for s in sa])
   offs_b = np.array([s[3][:, tm.spring_actuator] for s in sb])
@@ -87,8 +100,9 @@ def test_mjx_runner_bad_run_input(setup):
   tm, _ = setup
   params, _ = W.load_params("amputee")
   states = C.initial_states(tm, params, None, 3)
-  batched = W.WalkerParams(np.repeat(np.asarray(params.reflex)[None], 3, 0),
-                           np.repeat(np.asarray(params.init)[None], 3, 0))
+  batched = W.WalkerParams(
+    np.repeat(np.asarray(params.reflex)[None], 3, 0), np.repeat(np.asarray(params.init)[None], 3, 0)
+  )
   r = C.MjxBatchRunner(tm, C.RolloutConfig(duration=DURATION, control_dt=0.01), batch_size=2)
   with pytest.raises(ValueError, match="batch_size"):
     r.run(batched, states)

@@ -19,10 +19,12 @@ def _sensor_sequence(n, seed=0):
   for k in range(n):
     p = ph[k] + np.array([math.pi, 0.0])  # legs in antiphase
     load = np.clip(1.2 * np.sin(p) + 0.2, 0.0, None) + 0.02 * rng.standard_normal(2)
-    out.append(W.WalkerSensors(
+    out.append(
+      W.WalkerSensors(
         trunk_pitch=np.float32(0.1 + 0.05 * math.sin(2 * ph[k])),
         trunk_pitch_vel=np.float32(0.3 * math.cos(2 * ph[k])),
-        pelvis_x=np.float32(1.2 * t[k]), pelvis_vx=np.float32(1.2 + 0.1 * math.sin(2 * ph[k])),
+        pelvis_x=np.float32(1.2 * t[k]),
+        pelvis_vx=np.float32(1.2 + 0.1 * math.sin(2 * ph[k])),
         load=load.astype(np.float32),
         hip=(0.25 * np.cos(p) + 0.1).astype(np.float32),
         hip_vel=(-0.25 * 2 * math.pi / 1.1 * np.sin(p)).astype(np.float32),
@@ -32,8 +34,11 @@ def _sensor_sequence(n, seed=0):
         mtp=(0.1 * np.sin(p)).astype(np.float32),
         foot_x=(1.2 * t[k] + 0.3 * np.cos(p)).astype(np.float32),
         foot_vx=(1.2 - 1.2 * np.sin(p)).astype(np.float32),
-        muscle_force=np.clip(0.3 + 0.3 * np.sin(p)[:, None] + 0.05 * rng.standard_normal((2, 6)),
-                             0, 1).astype(np.float32)))
+        muscle_force=np.clip(
+          0.3 + 0.3 * np.sin(p)[:, None] + 0.05 * rng.standard_normal((2, 6)), 0, 1
+        ).astype(np.float32),
+      )
+    )
   return out
 
 
@@ -44,9 +49,14 @@ def _params(seed=1):
   return W.WalkerParams(jnp.asarray(reflex), jnp.asarray(init))
 
 
-@pytest.mark.parametrize("config", [
-    W.WalkerConfig(), W.WalkerConfig(delayed=True, control_dt=0.002),
-    W.WalkerConfig(prosthesis_side="r")])
+@pytest.mark.parametrize(
+  "config",
+  [
+    W.WalkerConfig(),
+    W.WalkerConfig(delayed=True, control_dt=0.002),
+    W.WalkerConfig(prosthesis_side="r"),
+  ],
+)
 def test_jax_step_matches_numpy_reference(config):
   seq = _sensor_sequence(400)
   params = _params()
@@ -59,8 +69,22 @@ def test_jax_step_matches_numpy_reference(config):
     state, exc = step(params, state, s, config)
     exc_ref = ref.step(s)
     np.testing.assert_allclose(np.asarray(exc), exc_ref, atol=2e-5, rtol=1e-4)
-    ph = np.stack([np.asarray(x) for x in (state.stance, state.swing, state.sw1, state.sw2,
-                                           state.sw3, state.sw4, state.sw2_flag, state.in_contact)], 1)
+    ph = np.stack(
+      [
+        np.asarray(x)
+        for x in (
+          state.stance,
+          state.swing,
+          state.sw1,
+          state.sw2,
+          state.sw3,
+          state.sw4,
+          state.sw2_flag,
+          state.in_contact,
+        )
+      ],
+      1,
+    )
     np.testing.assert_array_equal(ph, ref.phases())
     if prev is not None:
       switches += int(np.any(prev != ph))
@@ -104,7 +128,8 @@ def test_delays_delay_the_response():
   dt = 0.001
   config = W.WalkerConfig(delayed=True, control_dt=dt)
   base = _sensor_sequence(1)[0]._replace(
-      load=np.array([0.0, 1.0], np.float32), muscle_force=np.zeros((2, 6), np.float32))
+    load=np.array([0.0, 1.0], np.float32), muscle_force=np.zeros((2, 6), np.float32)
+  )
   params = W.default_params()
   state = W.init_state(params, base, config)
   step = jax.jit(W.step, static_argnums=3)
@@ -116,8 +141,10 @@ def test_delays_delay_the_response():
     state, exc = step(params, state, kicked if k >= 5 else base, config)
     series.append(np.asarray(exc)[1])
   series = np.array(series)
+
   def onset(col):
     return int(np.argmax(np.abs(series[:, col] - series[0, col]) > 1e-4))
+
   # SOL: force sensed after LONG (10 ms), output after LONG (10 ms) -> 20 steps; VAS: 5 + 5.
   assert onset(sol) - 5 == config.steps(W.LONG) * 2 == 20
   assert onset(vas) - 5 == config.steps(W.MID) * 2 == 10
@@ -157,26 +184,35 @@ def test_committed_params_keep_walking_on_cpu(name, variant):
   """A short closed-loop rollout with the committed set walks a few strides on this MuJoCo."""
   from mpipjax.sim import continuation as C
   from mpipjax.sim import model as M
+
   params, meta = W.load_params(name)
   assert meta["model"] == variant
   assert meta["mujoco"] and meta["command"] and "seed" in meta
-  tm = C.tuning_model(M.ModelConfig(variant=variant, visual_meshes=False,
-                                    timestep=meta["timestep"],
-                                    ankle_stiffness=meta["ankle_stiffness"]))
+  tm = C.tuning_model(
+    M.ModelConfig(
+      variant=variant,
+      visual_meshes=False,
+      timestep=meta["timestep"],
+      ankle_stiffness=meta["ankle_stiffness"],
+    )
+  )
   batched = W.WalkerParams(np.asarray(params.reflex)[None], np.asarray(params.init)[None])
   states = C.initial_states(tm, batched, None, 1)
-  runner = C.BatchRunner(tm, C.RolloutConfig(duration=6.0, control_dt=meta["control_dt"]),
-                         nthread=1)
+  runner = C.BatchRunner(
+    tm, C.RolloutConfig(duration=6.0, control_dt=meta["control_dt"]), nthread=1
+  )
   r = runner.run(batched, states)
   assert not r.fell[0]
-  assert r.distance[0] > 4.0           # >= 0.67 m/s over 6 s
-  assert r.strikes[0] >= 4             # several right/prosthetic heel strikes
+  assert r.distance[0] > 4.0  # >= 0.67 m/s over 6 s
+  assert r.strikes[0] >= 4  # several right/prosthetic heel strikes
 
 
 def test_continuation_blends_ankle_from_muscles_to_spring():
   import mujoco
+
   from mpipjax.sim import continuation as C
   from mpipjax.sim import model as M
+
   cfg = M.ModelConfig(variant="intact", visual_meshes=False)
   tm = C.tuning_model(cfg, continuation_side="r")
   base = C.tuning_model(cfg, continuation_side="r").model
@@ -185,7 +221,9 @@ def test_continuation_blends_ankle_from_muscles_to_spring():
   tib = mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_BODY, "tibia_r")
   C.set_continuation(tm, 0.0, base)
   assert tm.model.actuator_gainprm[tm.spring_actuator, 0] == 0.0
-  np.testing.assert_allclose(tm.model.actuator_gainprm[sol, 2], base.actuator_gainprm[sol, 2], rtol=1e-6)
+  np.testing.assert_allclose(
+    tm.model.actuator_gainprm[sol, 2], base.actuator_gainprm[sol, 2], rtol=1e-6
+  )
   C.set_continuation(tm, 1.0, base)
   assert tm.model.actuator_gainprm[sol, 2] < 1e-3
   assert tm.model.actuator_gainprm[sol_l, 2] == base.actuator_gainprm[sol_l, 2]
@@ -205,13 +243,16 @@ def test_continuation_blends_ankle_from_muscles_to_spring():
 def test_mjx_sensor_adapter_matches_mujoco_sensors(variant):
   """sensors_from_mjx (from data arrays) equals the MuJoCo-sensor path used in tuning."""
   import mujoco
+
   from mpipjax.sim import continuation as C
   from mpipjax.sim import model as M
+
   cfg = M.ModelConfig(variant=variant, visual_meshes=False)
   tm = C.tuning_model(cfg)
   params = W.default_params()
-  st = C.initial_states(tm, W.WalkerParams(np.asarray(params.reflex)[None],
-                                           np.asarray(params.init)[None]), None, 1)[0]
+  st = C.initial_states(
+    tm, W.WalkerParams(np.asarray(params.reflex)[None], np.asarray(params.init)[None]), None, 1
+  )[0]
   m = tm.model
   d = mujoco.MjData(m)
   mujoco.mj_setState(m, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
@@ -227,19 +268,39 @@ def test_mjx_sensor_adapter_matches_mujoco_sensors(variant):
   lay = tm.layout
   # Rebuild the adapter's arguments the way make_rollout_human does.
   fmax = np.array([[f for _, f in idx.muscle[i]] for i in range(2)])
-  ids = np.array([[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{W.MYOLEG_MUSCLES[k]}_{s}")
-                   for k in W.FORCE_FEEDBACK] for s in W.LEGS])
+  ids = np.array(
+    [
+      [
+        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{W.MYOLEG_MUSCLES[k]}_{s}")
+        for k in W.FORCE_FEEDBACK
+      ]
+      for s in W.LEGS
+    ]
+  )
   pros = cfg.prosthesis_side if cfg.amputee else None
   feet = [lay.foot_body[i] if W.LEGS[i] == pros else lay.talus_body[i] for i in range(2)]
-  got = W.sensors_from_mjx(d, lay, fmax, ids, feet, idx.total_weight, loads,
-                           int(m.body_rootid[lay.pelvis_body]))
+  got = W.sensors_from_mjx(
+    d, lay, fmax, ids, feet, idx.total_weight, loads, int(m.body_rootid[lay.pelvis_body])
+  )
   for name in W.WalkerSensors._fields:
-    np.testing.assert_allclose(np.asarray(getattr(got, name)), np.asarray(getattr(ref, name)),
-                               rtol=1e-5, atol=1e-6, err_msg=name)
+    np.testing.assert_allclose(
+      np.asarray(getattr(got, name)),
+      np.asarray(getattr(ref, name)),
+      rtol=1e-5,
+      atol=1e-6,
+      err_msg=name,
+    )
   # And the rollout human produces one excitation per muscle in muscle_ctrl order.
-  obs = np.array([d.sensordata[idx.heel[0]], d.sensordata[idx.toe[0]],
-                  d.sensordata[idx.heel[1]], d.sensordata[idx.toe[1]]])
+  obs = np.array(
+    [
+      d.sensordata[idx.heel[0]],
+      d.sensordata[idx.toe[0]],
+      d.sensordata[idx.heel[1]],
+      d.sensordata[idx.toe[1]],
+    ]
+  )
   from mpipjax.sim.rollout import StepInput
+
   state = init_fn(params, d, obs)
   _, exc = human_step(params, state, StepInput(d, obs))
   assert exc.shape == (len(lay.muscle_ctrl),)

@@ -12,11 +12,15 @@ FLAG = xla_flags.CPU_SCHEDULER_FLAG
 
 def test_flag_added_to_other_flags_and_user_setting_kept():
   assert xla_flags.with_cpu_scheduler_off("") == f"{FLAG}=false"
-  assert xla_flags.with_cpu_scheduler_off(" --xla_force_host_platform_device_count=2 ") == \
-      f"--xla_force_host_platform_device_count=2 {FLAG}=false"
+  assert (
+    xla_flags.with_cpu_scheduler_off(" --xla_force_host_platform_device_count=2 ")
+    == f"--xla_force_host_platform_device_count=2 {FLAG}=false"
+  )
   assert xla_flags.with_cpu_scheduler_off(f"{FLAG}=true") == f"{FLAG}=true"  # the user decides
   assert xla_flags.with_cpu_scheduler_off(FLAG) == FLAG
-  assert xla_flags.with_cpu_scheduler_off(f"{FLAG}_x=1") == f"{FLAG}_x=1 {FLAG}=false"  # another flag
+  assert (
+    xla_flags.with_cpu_scheduler_off(f"{FLAG}_x=1") == f"{FLAG}_x=1 {FLAG}=false"
+  )  # another flag
 
 
 def test_scheduler_off_reads_the_last_setting():
@@ -52,8 +56,9 @@ def _run(mode, xla=None):
   env.pop("XLA_FLAGS", None)
   if xla is not None:
     env["XLA_FLAGS"] = xla
-  res = subprocess.run([sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True,
-                       env=env, timeout=300)
+  res = subprocess.run(
+    [sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True, env=env, timeout=300
+  )
   assert res.returncode == 0, res.stderr[-3000:]
   line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")][-1]
   return line.split()[1:]

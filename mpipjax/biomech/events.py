@@ -69,8 +69,9 @@ def _drop_short(xp, mask, value, min_len):
   return xp.where(short, not value, mask)
 
 
-def contact_state(force, on_threshold: float, off_threshold: float, min_stance: int = 1,
-                  min_swing: int = 1):
+def contact_state(
+  force, on_threshold: float, off_threshold: float, min_stance: int = 1, min_swing: int = 1
+):
   """Boolean contact state of one foot from its total force (see the module docstring).
 
   Args:
@@ -104,18 +105,27 @@ def contact_state(force, on_threshold: float, off_threshold: float, min_stance: 
 def _check(force, on_threshold, off_threshold, min_stance, min_swing):
   if np.ndim(force) != 1 or np.shape(force)[0] < 2:
     raise ValueError(f"force: expected a 1-D array of >= 2 samples, got shape {np.shape(force)}")
-  if not (np.isfinite(on_threshold) and np.isfinite(off_threshold)
-          and 0.0 <= off_threshold <= on_threshold):
+  if not (
+    np.isfinite(on_threshold)
+    and np.isfinite(off_threshold)
+    and 0.0 <= off_threshold <= on_threshold
+  ):
     raise ValueError(
       f"on_threshold, off_threshold: need 0 <= off_threshold <= on_threshold (finite), got "
-      f"{on_threshold!r}, {off_threshold!r}")
+      f"{on_threshold!r}, {off_threshold!r}"
+    )
   for name, v in (("min_stance", min_stance), ("min_swing", min_swing)):
     if not (isinstance(v, (int, np.integer)) and v >= 1):
       raise ValueError(f"{name}: expected an int >= 1 (samples), got {v!r}")
 
 
-def detect(force, on_threshold: float = 10.0, off_threshold: float = 5.0, min_stance: int = 5,
-           min_swing: int = 5) -> GaitEvents:
+def detect(
+  force,
+  on_threshold: float = 10.0,
+  off_threshold: float = 5.0,
+  min_stance: int = 5,
+  min_swing: int = 5,
+) -> GaitEvents:
   """Contact state, heel strikes and toe offs of one foot (masks, see :class:`GaitEvents`).
 
   Args: as :func:`contact_state`. Defaults: 10 N on, 5 N off, 5 samples minimum (50 ms at the

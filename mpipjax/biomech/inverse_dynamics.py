@@ -87,9 +87,12 @@ def segments(model: mujoco.MjModel, lay: ModelLayout, side: int) -> tuple[Segmen
     raise ValueError(f"side: expected 0 (r) or 1 (l), got {side!r}")
   ankle_body = int(model.jnt_bodyid[lay.ankle_jnt[side]])
   foot = [b for b in _subtree(model, ankle_body) if model.body_mass[b] > 0]
-  shank = [b for b in _subtree(model, lay.tibia_body[side])
-           if b not in foot and model.body_mass[b] > 0]
-  mk = lambda ids: Segment(np.array(ids), model.body_mass[ids].copy(), model.body_inertia[ids].copy())
+  shank = [
+    b for b in _subtree(model, lay.tibia_body[side]) if b not in foot and model.body_mass[b] > 0
+  ]
+  mk = lambda ids: Segment(
+    np.array(ids), model.body_mass[ids].copy(), model.body_inertia[ids].copy()
+  )
   return mk(foot), mk(shank)
 
 
@@ -101,8 +104,9 @@ def _second_difference(x, dt):
 
 
 def _vee(W):
-  return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
-                         W[..., 1, 0] - W[..., 0, 1]], axis=-1)
+  return 0.5 * np.stack(
+    [W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0], W[..., 1, 0] - W[..., 0, 1]], axis=-1
+  )
 
 
 def kinematics(com, rot, dt: float) -> Kinematics:
@@ -140,14 +144,26 @@ def _segment_sums(seg: Segment, kin: Kinematics, point, gravity):
   ma = seg.mass[None, :, None] * (kin.acc - gravity[None, None, :])
   I_world = np.einsum("tkij,kj,tklj->tkil", kin.rot, seg.inertia, kin.rot)
   Iw = np.einsum("tkij,tkj->tki", I_world, kin.omega)
-  ang = (np.einsum("tkij,tkj->tki", I_world, kin.alpha) + np.cross(kin.omega, Iw)
-         + np.cross(kin.com - point[:, None, :], ma))
+  ang = (
+    np.einsum("tkij,tkj->tki", I_world, kin.alpha)
+    + np.cross(kin.omega, Iw)
+    + np.cross(kin.com - point[:, None, :], ma)
+  )
   return ma.sum(axis=1), ang.sum(axis=1)
 
 
-def foot_shank(grf, cop, foot: Segment, foot_kin: Kinematics, shank: Segment,
-               shank_kin: Kinematics, ankle, knee, gravity=(0.0, 0.0, -9.81),
-               free_moment=None) -> JointLoads:
+def foot_shank(
+  grf,
+  cop,
+  foot: Segment,
+  foot_kin: Kinematics,
+  shank: Segment,
+  shank_kin: Kinematics,
+  ankle,
+  knee,
+  gravity=(0.0, 0.0, -9.81),
+  free_moment=None,
+) -> JointLoads:
   """Ankle and knee loads by Newton–Euler, foot then shank (see the module docstring).
 
   Args:
@@ -163,7 +179,10 @@ def foot_shank(grf, cop, foot: Segment, foot_kin: Kinematics, shank: Segment,
   for name, x in (("grf", grf), ("cop", cop), ("ankle", ankle), ("knee", knee)):
     if x.shape != (T, 3):
       raise ValueError(f"{name}: expected shape ({T}, 3), got {x.shape}")
-  if foot_kin.com.shape[:2] != (T, foot.mass.shape[0]) or shank_kin.com.shape[:2] != (T, shank.mass.shape[0]):
+  if foot_kin.com.shape[:2] != (T, foot.mass.shape[0]) or shank_kin.com.shape[:2] != (
+    T,
+    shank.mass.shape[0],
+  ):
     raise ValueError("foot_kin, shank_kin: expected (T, K) matching the segments' bodies")
   g = np.asarray(gravity, float).reshape(3)
   mfree = np.zeros((T, 3)) if free_moment is None else np.asarray(free_moment, float)

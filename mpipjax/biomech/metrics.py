@@ -54,7 +54,8 @@ from __future__ import annotations
 
 import math
 import statistics
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -102,7 +103,8 @@ SIDES = ("r", "l")
 GRAVITY = 9.81  # m/s^2
 PLANAR_MEDIAL_REASON = (
   "medial (adduction) knee impulse needs a 3D model: a planar model has no frontal-plane knee "
-  "moment, so it is not reported (n/a)")
+  "moment, so it is not reported (n/a)"
+)
 
 
 class MetricUnavailable(ValueError):
@@ -186,7 +188,8 @@ def _check_strides(strides: StrideWindows) -> StrideWindows:
   if start.ndim != 1 or start.shape != stop.shape or start.shape != valid.shape:
     raise ValueError(
       f"strides: start, stop and valid must be (S,) arrays of one shape, got "
-      f"{start.shape}, {stop.shape}, {valid.shape}")
+      f"{start.shape}, {stop.shape}, {valid.shape}"
+    )
   return StrideWindows(start, stop, valid.astype(bool))
 
 
@@ -402,8 +405,9 @@ def falls_per_1000_strides(fell, n_strides) -> jnp.ndarray:
   """
   falls = jnp.sum(jnp.asarray(fell).astype(jnp.float32))
   strides = jnp.sum(jnp.asarray(n_strides)).astype(falls.dtype)
-  return jnp.where(strides > 0, 1000.0 * falls / jnp.maximum(strides, 1.0),
-                   jnp.where(falls > 0, jnp.inf, 0.0))
+  return jnp.where(
+    strides > 0, 1000.0 * falls / jnp.maximum(strides, 1.0), jnp.where(falls > 0, jnp.inf, 0.0)
+  )
 
 
 # ------------------------------------------------------------------------------------------
@@ -438,9 +442,13 @@ class GaitSignals(NamedTuple):
   knee_adduction_moment: jnp.ndarray | None = None
 
 
-def gait_signals(values, channel_names: Sequence[str], muscle_groups: Sequence[str] | None = None,
-                 knee_adduction_channels: Sequence[str] | None = None,
-                 knee_force_channel: str = "knee_reaction_vertical") -> GaitSignals:
+def gait_signals(
+  values,
+  channel_names: Sequence[str],
+  muscle_groups: Sequence[str] | None = None,
+  knee_adduction_channels: Sequence[str] | None = None,
+  knee_force_channel: str = "knee_reaction_vertical",
+) -> GaitSignals:
   """Pick :class:`GaitSignals` out of a recording with :mod:`mpipjax.sim.sensors` channel names.
 
   Args:
@@ -463,8 +471,9 @@ def gait_signals(values, channel_names: Sequence[str], muscle_groups: Sequence[s
   names = list(channel_names)
   pos = {n: i for i, n in enumerate(names)}
   if muscle_groups is None:
-    muscle_groups = [n[len("group_"):-2] for n in names
-                     if n.startswith("group_") and n.endswith("_r")]
+    muscle_groups = [
+      n[len("group_") : -2] for n in names if n.startswith("group_") and n.endswith("_r")
+    ]
     if not muscle_groups:
       raise ValueError(f"channel_names: no group_<g>_r muscle-group channels in {names}")
   wanted = {
@@ -529,17 +538,35 @@ class StrideMetrics(NamedTuple):
 
 
 UNITS = {
-  "vertical_knee_impulse": "N·s", "medial_knee_impulse": "N·m·s", "muscle_impulse": "N·s",
-  "prosthetic_torque_impulse": "N·m·s", "prosthetic_grf_impulse": "N·s", "peak_heel_force": "BW",
-  "peak_toe_force": "BW", "peak_knee_force": "BW", "impact_ankle_angle": "deg",
-  "stride_time": "s", "walking_speed": "m/s", "stance_time": "s", "stance_time_symmetry": "SI",
-  "step_length": "m", "step_length_symmetry": "SI",
+  "vertical_knee_impulse": "N·s",
+  "medial_knee_impulse": "N·m·s",
+  "muscle_impulse": "N·s",
+  "prosthetic_torque_impulse": "N·m·s",
+  "prosthetic_grf_impulse": "N·s",
+  "peak_heel_force": "BW",
+  "peak_toe_force": "BW",
+  "peak_knee_force": "BW",
+  "impact_ankle_angle": "deg",
+  "stride_time": "s",
+  "walking_speed": "m/s",
+  "stance_time": "s",
+  "stance_time_symmetry": "SI",
+  "step_length": "m",
+  "step_length_symmetry": "SI",
 }
 
 
-def stride_metrics(signals: GaitSignals, strides: StrideWindows, dt, body_mass, *,
-                   prosthesis_side: str = "r", contact=None, contact_threshold=20.0,
-                   gravity=GRAVITY) -> StrideMetrics:
+def stride_metrics(
+  signals: GaitSignals,
+  strides: StrideWindows,
+  dt,
+  body_mass,
+  *,
+  prosthesis_side: str = "r",
+  contact=None,
+  contact_threshold=20.0,
+  gravity=GRAVITY,
+) -> StrideMetrics:
   """All per-stride metrics of one walker's recording.
 
   Args:
@@ -580,25 +607,32 @@ def stride_metrics(signals: GaitSignals, strides: StrideWindows, dt, body_mass, 
     if in_contact.shape != (n_time, 2):
       raise ValueError(f"contact: expected a (T={n_time}, 2) mask, got {in_contact.shape}")
 
-  integrands = [jnp.maximum(knee, 0.0), jnp.sum(muscles, axis=2),
-                jnp.abs(jnp.asarray(s.prosthesis_torque))[:, None],
-                jnp.maximum(grf[:, p:p + 1], 0.0)]
+  integrands = [
+    jnp.maximum(knee, 0.0),
+    jnp.sum(muscles, axis=2),
+    jnp.abs(jnp.asarray(s.prosthesis_torque))[:, None],
+    jnp.maximum(grf[:, p : p + 1], 0.0),
+  ]
   if not planar:
-    integrands.append(jnp.maximum(_as_columns("knee_adduction_moment", s.knee_adduction_moment,
-                                              n_time), 0.0))
+    integrands.append(
+      jnp.maximum(_as_columns("knee_adduction_moment", s.knee_adduction_moment, n_time), 0.0)
+    )
   integ, peak, dur = _reduce(
-    strides, dt,
+    strides,
+    dt,
     integrands=jnp.concatenate(integrands, axis=1),
     peaks=jnp.concatenate([heel, toe, knee], axis=1),
-    indicators=in_contact)
+    indicators=in_contact,
+  )
   bw = jnp.asarray(body_mass) * gravity
   peak = peak / bw
 
   step_p, step_o, found = step_lengths(foot_x[:, p], foot_x[:, o], in_contact[:, o], strides)
   step = [None, None]
   step[p], step[o] = step_p, step_o
-  stride_time = jnp.where(strides.valid,
-                          (strides.stop - strides.start) * jnp.asarray(dt, integ.dtype), 0.0)
+  stride_time = jnp.where(
+    strides.valid, (strides.stop - strides.start) * jnp.asarray(dt, integ.dtype), 0.0
+  )
   return StrideMetrics(
     vertical_knee_impulse_r=integ[:, 0],
     vertical_knee_impulse_l=integ[:, 1],
@@ -681,8 +715,12 @@ def t_quantile(p: float, df: int) -> float:
     return (2 * p - 1) / math.sqrt(2 * p * (1 - p))
   z = statistics.NormalDist().inv_cdf(p)
   v = float(df)
-  t = (z + (z ** 3 + z) / (4 * v) + (5 * z ** 5 + 16 * z ** 3 + 3 * z) / (96 * v ** 2)
-       + (3 * z ** 7 + 19 * z ** 5 + 17 * z ** 3 - 15 * z) / (384 * v ** 3))
+  t = (
+    z
+    + (z**3 + z) / (4 * v)
+    + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * v**2)
+    + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * v**3)
+  )
   target = 2 * p - 1
   lo, hi = 0.0, max(2.0 * t, 1.0)
   while _t_cdf_two_sided(hi, df) < target:
@@ -742,8 +780,9 @@ def _valid_values(name, values, valid):
   return x, m
 
 
-def summarize(values, valid=None, baseline=None, baseline_valid=None, level: float = 0.95,
-              note: str = "") -> Summary:
+def summarize(
+  values, valid=None, baseline=None, baseline_valid=None, level: float = 0.95, note: str = ""
+) -> Summary:
   """Mean ± sd over valid entries, and optionally the paired difference against a baseline.
 
   Args:
@@ -785,8 +824,9 @@ def summarize(values, valid=None, baseline=None, baseline_valid=None, level: flo
   return Summary(mean, sd, n, True, note, diff)
 
 
-def summarize_metrics(metrics: StrideMetrics, baseline: StrideMetrics | None = None,
-                      level: float = 0.95) -> dict[str, Summary]:
+def summarize_metrics(
+  metrics: StrideMetrics, baseline: StrideMetrics | None = None, level: float = 0.95
+) -> dict[str, Summary]:
   """:func:`summarize` every field of (batched) :class:`StrideMetrics`; ``None`` fields give n/a."""
   out = {}
   for name, v in metrics._asdict().items():
@@ -826,12 +866,15 @@ def format_difference(summary: Summary | None, digits: int = 3) -> str:
   if summary is None or not summary.available or summary.difference is None:
     return "n/a"
   d = summary.difference
-  return (f"{_fmt(d.mean, digits)} [{_fmt(d.ci_low, digits)}, {_fmt(d.ci_high, digits)}] "
-          f"({d.percent:+.1f}%)")
+  return (
+    f"{_fmt(d.mean, digits)} [{_fmt(d.ci_low, digits)}, {_fmt(d.ci_high, digits)}] "
+    f"({d.percent:+.1f}%)"
+  )
 
 
-def format_row(label: str, cells: Sequence[Summary | None], digits: int = 3,
-               differences: bool = False) -> str:
+def format_row(
+  label: str, cells: Sequence[Summary | None], digits: int = 3, differences: bool = False
+) -> str:
   """One Markdown table row: ``| label | cell | ... |`` (n/a for unavailable metrics)."""
   fmt = format_difference if differences else format_cell
   return "| " + " | ".join([label] + [fmt(c, digits) for c in cells]) + " |"

@@ -57,8 +57,14 @@ __all__ = [
 
 #: A multivariate gait state (sensor channel names) for the exponent; 8 dimensions.
 GAIT_STATE_CHANNELS = (
-  "thigh_angle_r", "thigh_angle_l", "thigh_velocity_r", "thigh_velocity_l",
-  "prosthesis_ankle_angle", "prosthesis_ankle_velocity", "pelvis_z", "pelvis_vx",
+  "thigh_angle_r",
+  "thigh_angle_l",
+  "thigh_velocity_r",
+  "thigh_velocity_l",
+  "prosthesis_ankle_angle",
+  "prosthesis_ankle_velocity",
+  "pelvis_z",
+  "pelvis_vx",
 )
 
 
@@ -99,11 +105,14 @@ class LyapunovConfig:
     if not (0 <= a < b < self.trajectory_len):
       raise ValueError(
         f"LyapunovConfig.fit_range: expected 0 <= first < last < trajectory_len="
-        f"{self.trajectory_len}, got {self.fit_range!r}")
-    if self.chunk_size is not None and not (isinstance(self.chunk_size, int)
-                                            and self.chunk_size >= 1):
-      raise ValueError(f"LyapunovConfig.chunk_size: expected None or a positive int, got "
-                       f"{self.chunk_size!r}")
+        f"{self.trajectory_len}, got {self.fit_range!r}"
+      )
+    if self.chunk_size is not None and not (
+      isinstance(self.chunk_size, int) and self.chunk_size >= 1
+    ):
+      raise ValueError(
+        f"LyapunovConfig.chunk_size: expected None or a positive int, got {self.chunk_size!r}"
+      )
 
   def min_points(self) -> int:
     """Fewest series samples for which every reference point has a neighbour (as nolds)."""
@@ -199,9 +208,10 @@ def delay_embed(series, emb_dim: int, lag: int) -> jnp.ndarray:
   x = _as_state(series)
   m = x.shape[0] - (emb_dim - 1) * lag
   if m < 1:
-    raise ValueError(f"series: {x.shape[0]} samples are too few to embed with emb_dim={emb_dim}, "
-                     f"lag={lag}")
-  return jnp.concatenate([x[k * lag:k * lag + m] for k in range(emb_dim)], axis=1)
+    raise ValueError(
+      f"series: {x.shape[0]} samples are too few to embed with emb_dim={emb_dim}, lag={lag}"
+    )
+  return jnp.concatenate([x[k * lag : k * lag + m] for k in range(emb_dim)], axis=1)
 
 
 def _neighbours(points, n_traj, min_tsep, chunk_size):
@@ -248,7 +258,8 @@ def max_lyapunov(series, config: LyapunovConfig = LyapunovConfig(), n_valid=None
     raise ValueError(
       f"series: {n} samples, but emb_dim={config.emb_dim}, lag={config.lag}, min_tsep="
       f"{config.min_tsep} and trajectory_len={config.trajectory_len} need at least "
-      f"{config.min_points()}")
+      f"{config.min_points()}"
+    )
   n_valid = jnp.asarray(n if n_valid is None else n_valid, jnp.int32)
   used = (jnp.arange(n) < n_valid)[:, None]
   count = jnp.maximum(n_valid, 1).astype(x.dtype)
@@ -302,8 +313,9 @@ def max_lyapunov(series, config: LyapunovConfig = LyapunovConfig(), n_valid=None
   return LyapunovResult(slope * config.samples_per_stride, slope, div, n_ref, ok)
 
 
-def stride_lyapunov(state, strides: StrideWindows, config: LyapunovConfig = LyapunovConfig(),
-                    n_strides=None) -> LyapunovResult:
+def stride_lyapunov(
+  state, strides: StrideWindows, config: LyapunovConfig = LyapunovConfig(), n_strides=None
+) -> LyapunovResult:
   """Local dynamic stability of one walker: resample its strides, concatenate, :func:`max_lyapunov`.
 
   Args:

@@ -44,7 +44,7 @@ def segment(values, strike_idx, min_len: int = 2, max_len: int | None = None) ->
   """
   starts, stops = _bounds(np.asarray(values).shape[0], strike_idx, min_len, max_len)
   v = np.asarray(values)
-  return [v[a:b + 1] for a, b in zip(starts, stops)]
+  return [v[a : b + 1] for a, b in zip(starts, stops)]
 
 
 def _bounds(T, strike_idx, min_len, max_len):
@@ -73,8 +73,9 @@ def resample(stride, n: int = 101) -> np.ndarray:
   return (1.0 - w) * s[i0] + w * s[i0 + 1]
 
 
-def strides(values, strike_idx, dt: float, n: int = 101, min_len: int = 2,
-            max_len: int | None = None) -> Strides:
+def strides(
+  values, strike_idx, dt: float, n: int = 101, min_len: int = 2, max_len: int | None = None
+) -> Strides:
   """Segment ``values`` ``(T, C)`` at heel strikes and resample every stride to ``n`` samples.
 
   Args:
@@ -90,5 +91,9 @@ def strides(values, strike_idx, dt: float, n: int = 101, min_len: int = 2,
   if not (np.isfinite(dt) and dt > 0):
     raise ValueError(f"dt: expected a positive sample period, got {dt!r}")
   a, b = _bounds(v.shape[0], strike_idx, min_len, max_len)
-  cycles = np.stack([resample(v[i:j + 1], n) for i, j in zip(a, b)]) if a.size else np.zeros((0, n, v.shape[1]))
+  cycles = (
+    np.stack([resample(v[i : j + 1], n) for i, j in zip(a, b)])
+    if a.size
+    else np.zeros((0, n, v.shape[1]))
+  )
   return Strides(cycles, a, b, (b - a) * float(dt))

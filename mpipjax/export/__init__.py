@@ -6,10 +6,10 @@ usual deployment is to copy ``runtime.py`` by itself.
 """
 
 from mpipjax.export.runtime import (
-    FORMAT,
-    SCHEMA_VERSION,
-    Controller,
-    ControllerFileError,
+  FORMAT,
+  SCHEMA_VERSION,
+  Controller,
+  ControllerFileError,
 )
 
 __all__ = ["FORMAT", "SCHEMA_VERSION", "Controller", "ControllerFileError"]

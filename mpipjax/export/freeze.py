@@ -18,7 +18,8 @@ from __future__ import annotations
 import datetime
 import importlib.metadata
 import math
-from typing import Mapping, NamedTuple
+from collections.abc import Mapping
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -83,20 +84,22 @@ def _json_float(x) -> float:
   return x
 
 
-def freeze(model: IPModel,
-           filter_config: enkf.FilterConfig = enkf.FilterConfig(update="sqrt"),
-           filter_params: enkf.FilterParams | None = None,
-           mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
-           mpc_params: mpc_lib.MPCParams | None = None,
-           cost: Mapping[str, float] | None = None,
-           *,
-           key: jax.Array | None = None,
-           observed=None,
-           control_rate: float | None = None,
-           sensor_gate: float = 5.0,
-           command_margin: float = 0.0,
-           observe_command: bool = False,
-           metadata: Mapping | None = None) -> FrozenController:
+def freeze(
+  model: IPModel,
+  filter_config: enkf.FilterConfig = enkf.FilterConfig(update="sqrt"),
+  filter_params: enkf.FilterParams | None = None,
+  mpc_config: mpc_lib.MPCConfig = mpc_lib.MPCConfig(),
+  mpc_params: mpc_lib.MPCParams | None = None,
+  cost: Mapping[str, float] | None = None,
+  *,
+  key: jax.Array | None = None,
+  observed=None,
+  control_rate: float | None = None,
+  sensor_gate: float = 5.0,
+  command_margin: float = 0.0,
+  observe_command: bool = False,
+  metadata: Mapping | None = None,
+) -> FrozenController:
   """Freeze a model plus filter and MPC settings for the NumPy runtime.
 
   Args:
@@ -128,19 +131,27 @@ def freeze(model: IPModel,
   if not isinstance(model, IPModel):
     raise ValueError(f"model: expected an IPModel, got {type(model).__name__}")
   if filter_config.update != "sqrt":
-    raise ValueError(f"filter_config.update: the device runtime uses the deterministic 'sqrt' "
-                     f"update, got {filter_config.update!r}")
+    raise ValueError(
+      f"filter_config.update: the device runtime uses the deterministic 'sqrt' "
+      f"update, got {filter_config.update!r}"
+    )
   if filter_params is None:
     filter_params = enkf.default_params(model, phase_process_noise=0.0)
   if float(filter_params.phase_process_noise) != 0.0:
-    raise ValueError(f"filter_params.phase_process_noise: the device runtime's predict is "
-                     f"deterministic; freeze with 0 (got {float(filter_params.phase_process_noise)})")
+    raise ValueError(
+      f"filter_params.phase_process_noise: the device runtime's predict is "
+      f"deterministic; freeze with 0 (got {float(filter_params.phase_process_noise)})"
+    )
   if mpc_config.optimizer not in RUNTIME_OPTIMIZERS:
-    raise ValueError(f"mpc_config.optimizer: the runtime implements {RUNTIME_OPTIMIZERS}, got "
-                     f"{mpc_config.optimizer!r}")
+    raise ValueError(
+      f"mpc_config.optimizer: the runtime implements {RUNTIME_OPTIMIZERS}, got "
+      f"{mpc_config.optimizer!r}"
+    )
   if mpc_config.control_subspace:
-    raise ValueError(f"mpc_config.control_subspace: the device runtime moves the control weights "
-                     f"freely in their box (0); got {mpc_config.control_subspace}")
+    raise ValueError(
+      f"mpc_config.control_subspace: the device runtime moves the control weights "
+      f"freely in their box (0); got {mpc_config.control_subspace}"
+    )
   if mpc_params is None:
     mpc_params = mpc_lib.default_params(model, mpc_config, cost)
   mpc_lib.validate(model, mpc_config, mpc_params)
@@ -150,8 +161,10 @@ def freeze(model: IPModel,
   scales = np.asarray(mpc_params.term_scales, np.float64)
   for name, w in zip(names, weights):
     if name not in costs_lib.BUILTIN_TERMS and w != 0.0:
-      raise ValueError(f"mpc_params.cost_weights: user term {name!r} has weight {w}; the device "
-                       f"runtime has only the built-in terms {list(costs_lib.BUILTIN_TERMS)}")
+      raise ValueError(
+        f"mpc_params.cost_weights: user term {name!r} has weight {w}; the device "
+        f"runtime has only the built-in terms {list(costs_lib.BUILTIN_TERMS)}"
+      )
   if not (sensor_gate > 0):
     raise ValueError(f"sensor_gate: expected a positive number (or inf), got {sensor_gate!r}")
   if not (math.isfinite(command_margin) and command_margin >= 0):
@@ -179,106 +192,135 @@ def freeze(model: IPModel,
   unit_starts = jax.random.uniform(mpc_key, (n_rand, iu.shape[0]), lo_u.dtype)
   n_iter = mpc_config.iterations
   frac = jnp.arange(n_iter, dtype=dtype) / max(n_iter - 1, 1)
-  rates = mpc_params.learning_rate * mpc_params.final_learning_rate ** frac
+  rates = mpc_params.learning_rate * mpc_params.final_learning_rate**frac
 
   quad_x, quad_w = basis_lib.composite_gauss_legendre(  # costs.horizon_nodes
-      mpc_config.quadrature_order, mpc_config.quadrature_panels)
+    mpc_config.quadrature_order, mpc_config.quadrature_panels
+  )
   gl_x, gl_w = basis_lib.composite_gauss_legendre(  # the von Mises integrals
-      basis_lib._GL_ORDER, basis_lib._GL_PANELS)
+    basis_lib._GL_ORDER, basis_lib._GL_PANELS
+  )
 
   ch_lo, ch_hi = channel_ranges(model)
   span = ch_hi - ch_lo
   sensor_lo, sensor_hi = ch_lo - sensor_gate * span, ch_hi + sensor_gate * span
   cidx = np.asarray(ch.control)
   # The controllers' own trained command range, so that clipping matches them.
-  cmd_lo, cmd_hi = (np.asarray(b, np.float64) for b in
-                    controllers_lib.command_bounds(model, tuple(ch.control)))
+  cmd_lo, cmd_hi = (
+    np.asarray(b, np.float64) for b in controllers_lib.command_bounds(model, tuple(ch.control))
+  )
   command_lo = cmd_lo - command_margin * (cmd_hi - cmd_lo)
   command_hi = cmd_hi + command_margin * (cmd_hi - cmd_lo)
   mean_control = np.asarray(model.weight_mean, np.float64).reshape(
-      layout.n_channels, layout.n_basis)[cidx]
+    layout.n_channels, layout.n_basis
+  )[cidx]
 
   f64 = lambda x: np.asarray(x, np.float64)
   arrays = {
-      "basis_centers": f64(model.basis.centers),
-      "basis_width": f64(model.basis.width),
-      "gl_x01": f64(gl_x),
-      "gl_w01": f64(gl_w),
-      "legendre_coeffs": basis_lib._legendre_coeffs(layout.n_basis).astype(np.float64),
-      "observed_index": observed_index,
-      "control_index": cidx.astype(np.int32),
-      "initial_ensemble": f64(state.ensemble),
-      "prior_weights": f64(state.prior_weights),
-      "observation_noise": f64(filter_params.noise_scale * filter_params.observation_noise),
-      "sensor_lo": f64(np.where(np.isfinite(sensor_lo), sensor_lo, -np.inf)),
-      "sensor_hi": f64(np.where(np.isfinite(sensor_hi), sensor_hi, np.inf)),
-      "command_lo": f64(command_lo),
-      "command_hi": f64(command_hi),
-      "mean_control_weights": mean_control,
-      "control_weight_index": iu.astype(np.int32),
-      "other_weight_index": ix,
-      "control_lo": f64(lo_u),
-      "control_hi": f64(hi_u),
-      "prior_control_mean": f64(model.weight_mean[iu]),
-      "prior_weight_cov": f64(model.weight_cov),
-      "random_unit_starts": f64(unit_starts),
-      "cost_coefficients": weights / scales,
-      "learning_rates": f64(rates),
-      "quadrature_x01": quad_x,
-      "quadrature_w01": quad_w,
+    "basis_centers": f64(model.basis.centers),
+    "basis_width": f64(model.basis.width),
+    "gl_x01": f64(gl_x),
+    "gl_w01": f64(gl_w),
+    "legendre_coeffs": basis_lib._legendre_coeffs(layout.n_basis).astype(np.float64),
+    "observed_index": observed_index,
+    "control_index": cidx.astype(np.int32),
+    "initial_ensemble": f64(state.ensemble),
+    "prior_weights": f64(state.prior_weights),
+    "observation_noise": f64(filter_params.noise_scale * filter_params.observation_noise),
+    "sensor_lo": f64(np.where(np.isfinite(sensor_lo), sensor_lo, -np.inf)),
+    "sensor_hi": f64(np.where(np.isfinite(sensor_hi), sensor_hi, np.inf)),
+    "command_lo": f64(command_lo),
+    "command_hi": f64(command_hi),
+    "mean_control_weights": mean_control,
+    "control_weight_index": iu.astype(np.int32),
+    "other_weight_index": ix,
+    "control_lo": f64(lo_u),
+    "control_hi": f64(hi_u),
+    "prior_control_mean": f64(model.weight_mean[iu]),
+    "prior_weight_cov": f64(model.weight_cov),
+    "random_unit_starts": f64(unit_starts),
+    "cost_coefficients": weights / scales,
+    "learning_rates": f64(rates),
+    "quadrature_x01": quad_x,
+    "quadrature_w01": quad_w,
   }
   header = {
-      "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-      "mpipjax_version": _version("mpipjax"),
-      "jax_version": jax.__version__,
-      "frozen_dtype": str(dtype),
-      "channels": {"names": list(layout.names), "groups": list(layout.groups),
-                   "units": list(layout.units)},
-      "observed": list(observed),
-      "control": [layout.names[i] for i in cidx],
-      "rates": {"sample_rate": _json_float(layout.sample_rate),
-                "control_rate": _json_float(control_rate)},
-      "n_basis": int(layout.n_basis),
-      "cyclic": bool(layout.cyclic),
-      "basis_kind": model.basis.kind,
-      "bounds": {"command_lo": command_lo.tolist(), "command_hi": command_hi.tolist(),
-                 "command_units": [layout.units[i] for i in cidx],
-                 "control_weight_lo": f64(lo_u).tolist(), "control_weight_hi": f64(hi_u).tolist()},
-      "filter": {"ensemble_size": int(n_members), "init": filter_config.init,
-                 "update": filter_config.update,
-                 "noise_scale": _json_float(filter_params.noise_scale),
-                 "phase_process_noise": 0.0,
-                 "initial_phase_mean": _json_float(filter_params.initial_phase_mean),
-                 "initial_phase_std": _json_float(filter_params.initial_phase_std),
-                 "phase_velocity_std_scale": _json_float(filter_params.phase_velocity_std_scale),
-                 "wrap_pull": _json_float(filter_params.wrap_pull),
-                 "observe_command": bool(observe_command)},
-      "mpc": {"prediction": mpc_config.prediction,
-              "n_candidates": int(mpc_config.n_candidates),
-              "iterations": int(n_iter),
-              "optimizer": mpc_config.optimizer,
-              "adam_b1": 0.9, "adam_b2": 0.999, "adam_eps": 1e-8,
-              "adam_eps_root": mpc_lib._EPS_ROOT,
-              "signal_horizon": _json_float(mpc_params.signal_horizon),
-              "control_horizon": _json_float(mpc_params.control_horizon),
-              "learning_rate": _json_float(mpc_params.learning_rate),
-              "final_learning_rate": _json_float(mpc_params.final_learning_rate),
-              "shrinkage": _json_float(mpc_params.shrinkage),
-              "ridge": _json_float(mpc_params.ridge),
-              "prior_blend": _json_float(mpc_params.prior_blend),
-              "covariance_epsilon": float(np.sqrt(np.finfo(np.dtype(dtype)).tiny)),
-              "quadrature_order": int(mpc_config.quadrature_order),
-              "quadrature_panels": int(mpc_config.quadrature_panels),
-              "random_starts": int(n_rand)},
-      "cost": {"term_names": list(names), "weights": weights.tolist(),
-               "scales": scales.tolist(),
-               "channels": {"knee": list(ch.knee), "muscle": list(ch.muscle),
-                            "prosthesis_ankle": ch.prosthesis_ankle,
-                            "intact_ankle": ch.intact_ankle, "control": list(ch.control)},
-               "symmetry_shift": _json_float(mpc_config.cost.symmetry_shift)},
-      "safety": {"sensor_gate": float(sensor_gate) if math.isfinite(sensor_gate) else "inf",
-                 "command_margin": float(command_margin)},
-      "metadata": dict(metadata or {}),
+    "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    "mpipjax_version": _version("mpipjax"),
+    "jax_version": jax.__version__,
+    "frozen_dtype": str(dtype),
+    "channels": {
+      "names": list(layout.names),
+      "groups": list(layout.groups),
+      "units": list(layout.units),
+    },
+    "observed": list(observed),
+    "control": [layout.names[i] for i in cidx],
+    "rates": {
+      "sample_rate": _json_float(layout.sample_rate),
+      "control_rate": _json_float(control_rate),
+    },
+    "n_basis": int(layout.n_basis),
+    "cyclic": bool(layout.cyclic),
+    "basis_kind": model.basis.kind,
+    "bounds": {
+      "command_lo": command_lo.tolist(),
+      "command_hi": command_hi.tolist(),
+      "command_units": [layout.units[i] for i in cidx],
+      "control_weight_lo": f64(lo_u).tolist(),
+      "control_weight_hi": f64(hi_u).tolist(),
+    },
+    "filter": {
+      "ensemble_size": int(n_members),
+      "init": filter_config.init,
+      "update": filter_config.update,
+      "noise_scale": _json_float(filter_params.noise_scale),
+      "phase_process_noise": 0.0,
+      "initial_phase_mean": _json_float(filter_params.initial_phase_mean),
+      "initial_phase_std": _json_float(filter_params.initial_phase_std),
+      "phase_velocity_std_scale": _json_float(filter_params.phase_velocity_std_scale),
+      "wrap_pull": _json_float(filter_params.wrap_pull),
+      "observe_command": bool(observe_command),
+    },
+    "mpc": {
+      "prediction": mpc_config.prediction,
+      "n_candidates": int(mpc_config.n_candidates),
+      "iterations": int(n_iter),
+      "optimizer": mpc_config.optimizer,
+      "adam_b1": 0.9,
+      "adam_b2": 0.999,
+      "adam_eps": 1e-8,
+      "adam_eps_root": mpc_lib._EPS_ROOT,
+      "signal_horizon": _json_float(mpc_params.signal_horizon),
+      "control_horizon": _json_float(mpc_params.control_horizon),
+      "learning_rate": _json_float(mpc_params.learning_rate),
+      "final_learning_rate": _json_float(mpc_params.final_learning_rate),
+      "shrinkage": _json_float(mpc_params.shrinkage),
+      "ridge": _json_float(mpc_params.ridge),
+      "prior_blend": _json_float(mpc_params.prior_blend),
+      "covariance_epsilon": float(np.sqrt(np.finfo(np.dtype(dtype)).tiny)),
+      "quadrature_order": int(mpc_config.quadrature_order),
+      "quadrature_panels": int(mpc_config.quadrature_panels),
+      "random_starts": int(n_rand),
+    },
+    "cost": {
+      "term_names": list(names),
+      "weights": weights.tolist(),
+      "scales": scales.tolist(),
+      "channels": {
+        "knee": list(ch.knee),
+        "muscle": list(ch.muscle),
+        "prosthesis_ankle": ch.prosthesis_ankle,
+        "intact_ankle": ch.intact_ankle,
+        "control": list(ch.control),
+      },
+      "symmetry_shift": _json_float(mpc_config.cost.symmetry_shift),
+    },
+    "safety": {
+      "sensor_gate": float(sensor_gate) if math.isfinite(sensor_gate) else "inf",
+      "command_margin": float(command_margin),
+    },
+    "metadata": dict(metadata or {}),
   }
   return FrozenController(header, arrays)
 

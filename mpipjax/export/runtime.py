@@ -63,8 +63,9 @@ def array_sha256(a: np.ndarray) -> str:
 def header_sha256(header: dict) -> str:
   """SHA-256 of the canonical JSON of `header` without its own ``header_sha256`` entry."""
   body = {k: v for k, v in header.items() if k != "header_sha256"}
-  return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"),
-                                   allow_nan=False).encode()).hexdigest()
+  return hashlib.sha256(
+    json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+  ).hexdigest()
 
 
 def write(path, header: dict, arrays: dict) -> None:
@@ -75,9 +76,15 @@ def write(path, header: dict, arrays: dict) -> None:
   for k, v in arrays.items():
     if v.dtype == object:
       raise ValueError(f"arrays: {k!r} has dtype object (would need pickle)")
-  header = dict(header, format=FORMAT, schema_version=SCHEMA_VERSION,
-                arrays={k: {"shape": list(v.shape), "dtype": v.dtype.str,
-                            "sha256": array_sha256(v)} for k, v in arrays.items()})
+  header = dict(
+    header,
+    format=FORMAT,
+    schema_version=SCHEMA_VERSION,
+    arrays={
+      k: {"shape": list(v.shape), "dtype": v.dtype.str, "sha256": array_sha256(v)}
+      for k, v in arrays.items()
+    },
+  )
   header["header_sha256"] = header_sha256(header)
   blob = json.dumps(header, sort_keys=True, allow_nan=False).encode()
   with open(path, "wb") as f:
@@ -102,8 +109,9 @@ def read(path) -> tuple[dict, dict]:
   except ControllerFileError:
     raise
   except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
-    raise ControllerFileError(f"{where}: unreadable or corrupt file ({type(e).__name__}: {e})") \
-        from None
+    raise ControllerFileError(
+      f"{where}: unreadable or corrupt file ({type(e).__name__}: {e})"
+    ) from None
   try:
     header = json.loads(raw.tobytes().decode())
   except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -113,22 +121,28 @@ def read(path) -> tuple[dict, dict]:
   if header.get("format") != FORMAT:
     raise ControllerFileError(f"{where}: format {header.get('format')!r}, expected {FORMAT!r}")
   if header.get("schema_version") != SCHEMA_VERSION:
-    raise ControllerFileError(f"{where}: schema version {header.get('schema_version')!r}, this "
-                              f"runtime reads version {SCHEMA_VERSION}")
+    raise ControllerFileError(
+      f"{where}: schema version {header.get('schema_version')!r}, this "
+      f"runtime reads version {SCHEMA_VERSION}"
+    )
   if header.get("header_sha256") != header_sha256(header):
-    raise ControllerFileError(f"{where}: header checksum mismatch (the header was edited or "
-                              f"corrupted)")
+    raise ControllerFileError(
+      f"{where}: header checksum mismatch (the header was edited or corrupted)"
+    )
   specs = header.get("arrays")
   if not isinstance(specs, dict):
     raise ControllerFileError(f"{where}: header lists no arrays")
   if set(specs) != set(data):
-    raise ControllerFileError(f"{where}: arrays {sorted(data)} differ from the header's "
-                              f"{sorted(specs)}")
+    raise ControllerFileError(
+      f"{where}: arrays {sorted(data)} differ from the header's {sorted(specs)}"
+    )
   for k, spec in specs.items():
     a = data[k]
     if a.dtype.str != spec.get("dtype") or list(a.shape) != spec.get("shape"):
-      raise ControllerFileError(f"{where}: array {k!r} is {a.dtype.str}{list(a.shape)}, the "
-                                f"header says {spec.get('dtype')}{spec.get('shape')}")
+      raise ControllerFileError(
+        f"{where}: array {k!r} is {a.dtype.str}{list(a.shape)}, the "
+        f"header says {spec.get('dtype')}{spec.get('shape')}"
+      )
     if array_sha256(a) != spec.get("sha256"):
       raise ControllerFileError(f"{where}: checksum mismatch for array {k!r}")
   return header, data
@@ -155,8 +169,9 @@ class _Basis:
       # erf is scalar (math.erf): evaluate it once per distinct midpoint.
       self._mid, self._mid_index = np.unique(mid, return_inverse=True)
       self._mid_index = self._mid_index.reshape(mid.shape)
-      self._gram_scale = np.exp(-((c[:, None] - c[None, :]) ** 2) / (4 * h**2)) * h \
-          * math.sqrt(math.pi) / 2
+      self._gram_scale = (
+        np.exp(-((c[:, None] - c[None, :]) ** 2) / (4 * h**2)) * h * math.sqrt(math.pi) / 2
+      )
     if kind == "polynomial":
       k = np.arange(2 * self.n - 1)
       self._hankel = np.arange(self.n)[:, None] + np.arange(self.n)[None, :]
@@ -188,7 +203,7 @@ class _Basis:
       w = (b - a) * self.gl_w01
       f = self.evaluate(x)
       return (f * w[:, None]).T @ f
-    mono = (b ** self._pow - a ** self._pow) / self._pow
+    mono = (b**self._pow - a**self._pow) / self._pow
     return self.legendre @ mono[self._hankel] @ self.legendre.T
 
   def horizon_gram(self, a: float, length: float, cyclic: bool) -> np.ndarray:
@@ -205,8 +220,14 @@ class _Basis:
 _clip = getattr(getattr(np, "_core", None), "umath", None)
 _clip = getattr(_clip, "clip", None) or np.clip
 
-COUNTERS = ("steps", "unobserved_nonfinite", "unobserved_gated", "filter_resets",
-            "mpc_fallbacks", "commands_clipped")
+COUNTERS = (
+  "steps",
+  "unobserved_nonfinite",
+  "unobserved_gated",
+  "filter_resets",
+  "mpc_fallbacks",
+  "commands_clipped",
+)
 
 
 class Controller:
@@ -233,16 +254,24 @@ class Controller:
     self.groups = tuple(ch["groups"])
     self.units = tuple(ch["units"])
     self.n_channels = len(self.names)
-    a = {k: np.asarray(v, np.float64) if v.dtype.kind == "f" else np.asarray(v)
-         for k, v in arrays.items()}
+    a = {
+      k: np.asarray(v, np.float64) if v.dtype.kind == "f" else np.asarray(v)
+      for k, v in arrays.items()
+    }
     self._a = a
     self.n_basis = int(header["n_basis"])
     self.cyclic = bool(header["cyclic"])
     self.sample_rate = float(header["rates"]["sample_rate"])
     self.control_rate = float(header["rates"]["control_rate"])
     self.dt_steps = self.sample_rate / self.control_rate
-    self.basis = _Basis(header["basis_kind"], a["basis_centers"], a["basis_width"],
-                        a.get("gl_x01"), a.get("gl_w01"), a.get("legendre_coeffs"))
+    self.basis = _Basis(
+      header["basis_kind"],
+      a["basis_centers"],
+      a["basis_width"],
+      a.get("gl_x01"),
+      a.get("gl_w01"),
+      a.get("legendre_coeffs"),
+    )
     self.observed_index = np.asarray(a["observed_index"], np.int64)
     self.observed = tuple(self.names[i] for i in self.observed_index)
     self.control_index = np.asarray(a["control_index"], np.int64)
@@ -259,9 +288,11 @@ class Controller:
     e, s = self.initial_ensemble.shape
     self.n_members, self.n_state = e, s
     if s != 2 + self.n_channels * self.n_basis or self.prior_weights.shape != (e, s - 2):
-      raise ValueError(f"initial_ensemble {self.initial_ensemble.shape} / prior_weights "
-                       f"{self.prior_weights.shape} do not fit {self.n_channels} channels x "
-                       f"{self.n_basis} basis functions")
+      raise ValueError(
+        f"initial_ensemble {self.initial_ensemble.shape} / prior_weights "
+        f"{self.prior_weights.shape} do not fit {self.n_channels} channels x "
+        f"{self.n_basis} basis functions"
+      )
     if self.basis.kind not in ("gaussian", "vonmises", "polynomial"):
       raise ValueError(f"basis_kind {self.basis.kind!r} is unknown to this runtime")
     self.counters = dict.fromkeys(COUNTERS, 0)
@@ -271,21 +302,21 @@ class Controller:
   # -- construction ----------------------------------------------------------------------------
 
   @classmethod
-  def load(cls, path) -> "Controller":
+  def load(cls, path) -> Controller:
     """Read, verify and prepare a controller file (raises ``ControllerFileError``)."""
     header, arrays = read(path)
     try:
       return cls(header, arrays)
     except (KeyError, TypeError, ValueError, IndexError) as e:
-      raise ControllerFileError(f"{os.fspath(path)}: inconsistent controller file "
-                                f"({type(e).__name__}: {e})") from None
+      raise ControllerFileError(
+        f"{os.fspath(path)}: inconsistent controller file ({type(e).__name__}: {e})"
+      ) from None
 
   def reset(self) -> None:
     """Back to the prior ensemble (start of a walk); counters are kept."""
     self.ensemble = self.initial_ensemble.copy()
     self.phase = float(self._phase_mean(self.ensemble[:, 0]))
-    self.last_command = np.clip(self._ip_command(self.ensemble), self.command_lo,
-                                self.command_hi)
+    self.last_command = np.clip(self._ip_command(self.ensemble), self.command_lo, self.command_hi)
     self.last_control_weights = None
     self.last_cost = math.nan
 
@@ -307,8 +338,9 @@ class Controller:
     if not self.cyclic:
       return np.add.reduce(phase) / e
     ang = 2 * np.pi * phase
-    return np.mod(math.atan2(np.add.reduce(np.sin(ang)) / e, np.add.reduce(np.cos(ang)) / e)
-                  / (2 * np.pi), 1.0)
+    return np.mod(
+      math.atan2(np.add.reduce(np.sin(ang)) / e, np.add.reduce(np.cos(ang)) / e) / (2 * np.pi), 1.0
+    )
 
   def _observe(self, x):
     feats = self.basis.evaluate(x[:, 0])  # (E, B)
@@ -364,8 +396,7 @@ class Controller:
       y = np.zeros(d)
       used = np.zeros(d, bool)
       y[self.observed_index] = obs
-      m = np.ones(obs.shape[0], bool) if mask is None else \
-          np.asarray(mask, bool).reshape(-1)
+      m = np.ones(obs.shape[0], bool) if mask is None else np.asarray(mask, bool).reshape(-1)
       if m.shape != obs.shape:
         raise ValueError(f"mask: expected shape {obs.shape}, got {m.shape}")
       used[self.observed_index] = m
@@ -375,9 +406,11 @@ class Controller:
       if used.shape != (d,):
         raise ValueError(f"mask: expected shape ({d},), got {used.shape}")
     else:
-      raise ValueError(f"obs: expected {len(self.observed_index)} values (channels "
-                       f"{list(self.observed)}) or {d} (all channels {list(self.names)}), got "
-                       f"{obs.shape[0]}")
+      raise ValueError(
+        f"obs: expected {len(self.observed_index)} values (channels "
+        f"{list(self.observed)}) or {d} (all channels {list(self.names)}), got "
+        f"{obs.shape[0]}"
+      )
     finite = np.isfinite(y)
     bad = used & ~finite
     self.counters["unobserved_nonfinite"] += int(bad.sum())
@@ -452,7 +485,6 @@ class Controller:
   def _setup_mpc(self):
     """Everything of the MPC that does not depend on the observation."""
     a, m = self._a, self.header["mpc"]
-    b = self.n_basis
     self.prediction_form = m["prediction"]
     if self.prediction_form not in ("conditional", "paper"):
       raise ValueError(f"mpc.prediction {self.prediction_form!r} is unknown to this runtime")
@@ -524,10 +556,11 @@ class Controller:
       cov *= 1 - self.prior_blend
       cov += self.prior_cov_blend
     d = cov.diagonal().copy()
-    per_channel = np.repeat(np.add.reduce(d.reshape(-1, self.n_basis), axis=1) / self.n_basis,
-                            self.n_basis)
+    per_channel = np.repeat(
+      np.add.reduce(d.reshape(-1, self.n_basis), axis=1) / self.n_basis, self.n_basis
+    )
     cov *= 1 - self.shrinkage
-    cov.flat[::n_w + 1] += self.shrinkage * d + self.ridge * per_channel + self.tiny_sqrt
+    cov.flat[:: n_w + 1] += self.shrinkage * d + self.ridge * per_channel + self.tiny_sqrt
     cov += cov.T
     cov *= 0.5
     return mean, cov
@@ -619,8 +652,9 @@ class Controller:
     mu_u = mean[self.iu]
     h, g, c = self._quadratic(phase, offset, gain, mu_u)
     lo, hi = self.lower, self.upper
-    starts = np.concatenate([mu_u[None], self.prior_control[None], w[:, self.iu],
-                             self.random_starts])[: self.n_candidates]
+    starts = np.concatenate(
+      [mu_u[None], self.prior_control[None], w[:, self.iu], self.random_starts]
+    )[: self.n_candidates]
     starts = np.minimum(np.maximum(starts, lo), hi)
     v = self._iterate(starts, h, g)
     costs = np.add.reduce((v @ h) * v, axis=1) + 2 * (v @ g) + c

@@ -5,25 +5,25 @@ batched closed-loop rollouts. (``walker`` and ``demos`` live beside them.)
 """
 
 from mpipjax.sim.model import (
-    PAPER_MUSCLE_GROUPS,
-    SIDES,
-    ModelConfig,
-    ModelLayout,
-    build_model,
-    build_spec,
-    initial_state,
-    layout,
-    save_xml,
+  PAPER_MUSCLE_GROUPS,
+  SIDES,
+  ModelConfig,
+  ModelLayout,
+  build_model,
+  build_spec,
+  initial_state,
+  layout,
+  save_xml,
 )
 
 __all__ = [
-    "PAPER_MUSCLE_GROUPS",
-    "SIDES",
-    "ModelConfig",
-    "ModelLayout",
-    "build_model",
-    "build_spec",
-    "initial_state",
-    "layout",
-    "save_xml",
+  "PAPER_MUSCLE_GROUPS",
+  "SIDES",
+  "ModelConfig",
+  "ModelLayout",
+  "build_model",
+  "build_spec",
+  "initial_state",
+  "layout",
+  "save_xml",
 ]

@@ -134,16 +134,27 @@ def sensor_index(model: mujoco.MjModel) -> SensorIndex:
     return tuple(out)
 
   return SensorIndex(
-      root_x=adr("ws_pos_root_x"), root_z=adr("ws_pos_root_z"), root_pitch=adr("ws_pos_root_pitch"),
-      root_vx=adr("ws_vel_root_x"), root_pitch_vel=adr("ws_vel_root_pitch"),
-      hip=legs("ws_pos_hip_flexion_{}"), hip_vel=legs("ws_vel_hip_flexion_{}"),
-      knee=legs("ws_pos_knee_angle_{}"), knee_vel=legs("ws_vel_knee_angle_{}"),
-      ankle=legs("ws_pos_ankle_angle_{}"), ankle_vel=legs("ws_vel_ankle_angle_{}"),
-      mtp=legs("ws_pos_mtp_angle_{}"), foot_x=legs("ws_footpos_{}"), foot_vx=legs("ws_footvel_{}"),
-      heel=legs("ws_touch_heel_{}"), toe=legs("ws_touch_toe_{}"), heel_x=legs("ws_heelpos_{}"),
-      muscle=forces(walker_lib.FORCE_FEEDBACK),
-      total_weight=float(np.sum(model.body_mass)) * GRAVITY,
-      knee_muscle=forces(KNEE_MUSCLES))
+    root_x=adr("ws_pos_root_x"),
+    root_z=adr("ws_pos_root_z"),
+    root_pitch=adr("ws_pos_root_pitch"),
+    root_vx=adr("ws_vel_root_x"),
+    root_pitch_vel=adr("ws_vel_root_pitch"),
+    hip=legs("ws_pos_hip_flexion_{}"),
+    hip_vel=legs("ws_vel_hip_flexion_{}"),
+    knee=legs("ws_pos_knee_angle_{}"),
+    knee_vel=legs("ws_vel_knee_angle_{}"),
+    ankle=legs("ws_pos_ankle_angle_{}"),
+    ankle_vel=legs("ws_vel_ankle_angle_{}"),
+    mtp=legs("ws_pos_mtp_angle_{}"),
+    foot_x=legs("ws_footpos_{}"),
+    foot_vx=legs("ws_footvel_{}"),
+    heel=legs("ws_touch_heel_{}"),
+    toe=legs("ws_touch_toe_{}"),
+    heel_x=legs("ws_heelpos_{}"),
+    muscle=forces(walker_lib.FORCE_FEEDBACK),
+    total_weight=float(np.sum(model.body_mass)) * GRAVITY,
+    knee_muscle=forces(KNEE_MUSCLES),
+  )
 
 
 def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
@@ -152,15 +163,25 @@ def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
   col = lambda a: sd[..., a] if a >= 0 else xp.zeros(sd.shape[:-1], sd.dtype)
   legs = lambda adrs: xp.stack([col(a) for a in adrs], axis=-1)
   load = (legs(idx.heel) + legs(idx.toe)) / idx.total_weight
-  force = xp.stack([
-      xp.stack([-col(a) / fmax for a, fmax in idx.muscle[i]], axis=-1) for i in range(2)], axis=-2)
+  force = xp.stack(
+    [xp.stack([-col(a) / fmax for a, fmax in idx.muscle[i]], axis=-1) for i in range(2)], axis=-2
+  )
   return walker_lib.WalkerSensors(
-      trunk_pitch=-col(idx.root_pitch), trunk_pitch_vel=-col(idx.root_pitch_vel),
-      pelvis_x=col(idx.root_x), pelvis_vx=col(idx.root_vx), load=load,
-      hip=legs(idx.hip), hip_vel=legs(idx.hip_vel), knee=legs(idx.knee),
-      knee_vel=legs(idx.knee_vel), ankle=legs(idx.ankle), mtp=legs(idx.mtp),
-      foot_x=legs(tuple(a if a < 0 else a for a in idx.foot_x)),
-      foot_vx=legs(idx.foot_vx), muscle_force=force)
+    trunk_pitch=-col(idx.root_pitch),
+    trunk_pitch_vel=-col(idx.root_pitch_vel),
+    pelvis_x=col(idx.root_x),
+    pelvis_vx=col(idx.root_vx),
+    load=load,
+    hip=legs(idx.hip),
+    hip_vel=legs(idx.hip_vel),
+    knee=legs(idx.knee),
+    knee_vel=legs(idx.knee_vel),
+    ankle=legs(idx.ankle),
+    mtp=legs(idx.mtp),
+    foot_x=legs(tuple(a if a < 0 else a for a in idx.foot_x)),
+    foot_vx=legs(idx.foot_vx),
+    muscle_force=force,
+  )
 
 
 def knee_muscle_load(sd, idx: SensorIndex, xp=np):
@@ -169,8 +190,13 @@ def knee_muscle_load(sd, idx: SensorIndex, xp=np):
   the shank, before projection onto the contact direction)."""
   sd = xp.asarray(sd)
   zero = xp.zeros(sd.shape[:-1], sd.dtype)
-  return xp.stack([sum((-sd[..., a] if a >= 0 else zero) for a, _ in idx.knee_muscle[i])
-                   / idx.total_weight for i in range(2)], axis=-1)
+  return xp.stack(
+    [
+      sum((-sd[..., a] if a >= 0 else zero) for a, _ in idx.knee_muscle[i]) / idx.total_weight
+      for i in range(2)
+    ],
+    axis=-1,
+  )
 
 
 # ---- models -------------------------------------------------------------------------------
@@ -181,27 +207,31 @@ class TuningModel(NamedTuple):
   model_config: model_lib.ModelConfig
   layout: model_lib.ModelLayout
   sensors: SensorIndex
-  muscle_map: np.ndarray       # (2, 11) actuator id per (leg, MUSCLES) or -1
-  spring_actuator: int         # ankle spring (prosthesis or continuation) or -1
-  spring_side: int             # leg index of that spring or -1
+  muscle_map: np.ndarray  # (2, 11) actuator id per (leg, MUSCLES) or -1
+  spring_actuator: int  # ankle spring (prosthesis or continuation) or -1
+  spring_side: int  # leg index of that spring or -1
 
 
 def _muscle_map(model: mujoco.MjModel) -> np.ndarray:
   out = -np.ones((2, len(walker_lib.MUSCLES)), np.int64)
   for i, side in enumerate(model_lib.SIDES):
     for j, m in enumerate(walker_lib.MUSCLES):
-      out[i, j] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR,
-                                    f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}")
+      out[i, j] = mujoco.mj_name2id(
+        model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
+      )
   return out
 
 
-def tuning_model(config: model_lib.ModelConfig, continuation_side: str | None = None) -> TuningModel:
+def tuning_model(
+  config: model_lib.ModelConfig, continuation_side: str | None = None
+) -> TuningModel:
   """Build ``config``'s model with walker sensors; for the intact variant optionally add a
   continuation ankle spring (zero stiffness until ``set_continuation``) on ``continuation_side``."""
   if continuation_side is not None and (config.amputee or continuation_side not in model_lib.SIDES):
     raise ValueError(
-        f"continuation_side: needs the intact variant and 'r'/'l', got {continuation_side!r} "
-        f"with variant {config.variant!r}")
+      f"continuation_side: needs the intact variant and 'r'/'l', got {continuation_side!r} "
+      f"with variant {config.variant!r}"
+    )
   spec = model_lib.build_spec(config)
   if continuation_side is not None:
     act = spec.add_actuator()
@@ -215,8 +245,9 @@ def tuning_model(config: model_lib.ModelConfig, continuation_side: str | None = 
   m = spec.compile()
   lay = model_lib.layout(m, config)
   if continuation_side is not None:
-    spring = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR,
-                               f"continuation_spring_{continuation_side}")
+    spring = mujoco.mj_name2id(
+      m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"continuation_spring_{continuation_side}"
+    )
     side = model_lib.SIDES.index(continuation_side)
   else:
     spring, side = lay.prosthesis_actuator, lay.prosthesis_side
@@ -236,7 +267,9 @@ def set_continuation(tm: TuningModel, a: float, base: mujoco.MjModel | None = No
   base = base if base is not None else m
   side = model_lib.SIDES[tm.spring_side]
   for mus in walker_lib.ANKLE_MUSCLES:
-    i = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{walker_lib.MYOLEG_MUSCLES[mus]}_{side}")
+    i = mujoco.mj_name2id(
+      m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{walker_lib.MYOLEG_MUSCLES[mus]}_{side}"
+    )
     if i >= 0:
       m.actuator_gainprm[i, 2] = base.actuator_gainprm[i, 2] * (1.0 - a) + 1e-6
       m.actuator_biasprm[i, 2] = base.actuator_biasprm[i, 2] * (1.0 - a) + 1e-6
@@ -246,18 +279,28 @@ def set_continuation(tm: TuningModel, a: float, base: mujoco.MjModel | None = No
   m.actuator_biasprm[s, 1] = -k
   m.actuator_biasprm[s, 2] = -b
   tib = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"tibia_{side}")
-  foot = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{n}_{side}") for n in ("talus", "calcn", "toes")]
+  foot = [
+    mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{n}_{side}")
+    for n in ("talus", "calcn", "toes")
+  ]
   foot_mass = sum(base.body_mass[f] for f in foot)
   for bid, target in [(tib, cfg.prosthetic_shank_mass)] + [
-      (f, cfg.prosthetic_foot_mass * base.body_mass[f] / foot_mass) for f in foot]:
+    (f, cfg.prosthetic_foot_mass * base.body_mass[f] / foot_mass) for f in foot
+  ]:
     scale = (1 - a) + a * target / base.body_mass[bid]
     m.body_mass[bid] = base.body_mass[bid] * scale
     m.body_inertia[bid] = base.body_inertia[bid] * scale
 
 
 # ---- initial states -----------------------------------------------------------------------
-def initial_states(tm: TuningModel, params: walker_lib.WalkerParams, rng: np.random.Generator | None,
-                   n: int, joint_sd: float = 0.0, speed_frac: float = 0.0):
+def initial_states(
+  tm: TuningModel,
+  params: walker_lib.WalkerParams,
+  rng: np.random.Generator | None,
+  n: int,
+  joint_sd: float = 0.0,
+  speed_frac: float = 0.0,
+):
   """``n`` physics states (mjSTATE_FULLPHYSICS) from the walker's initial-state multipliers,
   with joint angles perturbed by N(0, joint_sd) and pelvis speed by U(-speed_frac, speed_frac).
 
@@ -267,22 +310,36 @@ def initial_states(tm: TuningModel, params: walker_lib.WalkerParams, rng: np.ran
   init = np.asarray(params.init, np.float64)
   init = np.broadcast_to(init, (n, walker_lib.N_INIT))
   phys = np.asarray(walker_lib.init_values(init, np), np.float64)
-  act0 = np.asarray(walker_lib.initial_activations(
-      walker_lib.WalkerParams(np.asarray(params.reflex), init), walker_lib.WalkerConfig(
-          prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None), np))
+  act0 = np.asarray(
+    walker_lib.initial_activations(
+      walker_lib.WalkerParams(np.asarray(params.reflex), init),
+      walker_lib.WalkerConfig(
+        prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None
+      ),
+      np,
+    )
+  )
   act0 = np.broadcast_to(act0, (n, 2, len(walker_lib.MUSCLES)))
   spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
   states = np.zeros((n, mujoco.mj_stateSize(m, spec)))
   d = mujoco.MjData(m)
-  names = ("hip_flexion_r", "hip_flexion_l", "knee_angle_r", "knee_angle_l", "ankle_angle_r",
-           "ankle_angle_l")
+  names = (
+    "hip_flexion_r",
+    "hip_flexion_l",
+    "knee_angle_r",
+    "knee_angle_l",
+    "ankle_angle_r",
+    "ankle_angle_l",
+  )
   for i in range(n):
     noise = rng.normal(0.0, joint_sd, 7) if (rng is not None and joint_sd > 0) else np.zeros(7)
     joints = {"root_pitch": -(phys[i, 0] + noise[0])}
     for k, name in enumerate(names):
       lo, hi = m.jnt_range[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]
       joints[name] = float(np.clip(phys[i, 1 + k] + noise[1 + k], lo + 1e-3, hi - 1e-3))
-    speed = phys[i, 7] * (1.0 + (rng.uniform(-speed_frac, speed_frac) if (rng is not None and speed_frac > 0) else 0.0))
+    speed = phys[i, 7] * (
+      1.0 + (rng.uniform(-speed_frac, speed_frac) if (rng is not None and speed_frac > 0) else 0.0)
+    )
     qpos, qvel = model_lib.initial_state(m, tm.model_config, joints=joints, forward_speed=speed)
     mujoco.mj_resetData(m, d)
     d.qpos[:] = qpos
@@ -342,7 +399,7 @@ def _walker_step(tm: TuningModel, wc: walker_lib.WalkerConfig):
     ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
     if spring >= 0:
       ctrl = ctrl.at[spring].set(offset)
-    return new, ctrl, jnp.mean(exc ** 2)
+    return new, ctrl, jnp.mean(exc**2)
 
   return step
 
@@ -350,27 +407,40 @@ def _walker_step(tm: TuningModel, wc: walker_lib.WalkerConfig):
 class BatchRunner:
   """Closed-loop rollouts of many walkers: plain MuJoCo in threads + the vmapped JAX walker."""
 
-  def __init__(self, tm: TuningModel, rollout_config: RolloutConfig = RolloutConfig(),
-               nthread: int | None = None):
+  def __init__(
+    self,
+    tm: TuningModel,
+    rollout_config: RolloutConfig = RolloutConfig(),
+    nthread: int | None = None,
+  ):
     self.tm = tm
     self.rc = rollout_config
     nsub = rollout_config.control_dt / tm.model.opt.timestep
     if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
       raise ValueError(
-          f"rollout_config.control_dt: must be a multiple of the physics step "
-          f"{tm.model.opt.timestep}, got {rollout_config.control_dt}")
+        f"rollout_config.control_dt: must be a multiple of the physics step "
+        f"{tm.model.opt.timestep}, got {rollout_config.control_dt}"
+      )
     self.nsub = int(round(nsub))
     self.nthread = nthread or max(1, (os.cpu_count() or 1))
     self.datas = [mujoco.MjData(tm.model) for _ in range(self.nthread)]
     self.wc = walker_lib.WalkerConfig(
-        control_dt=rollout_config.control_dt, delayed=rollout_config.delayed,
-        prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None)
+      control_dt=rollout_config.control_dt,
+      delayed=rollout_config.delayed,
+      prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None,
+    )
     self._init = jax.jit(jax.vmap(_walker_init(tm, self.wc)))
     self._step = jax.jit(jax.vmap(_walker_step(tm, self.wc)))
     self._rollout = None
 
-  def run(self, params: walker_lib.WalkerParams, states: np.ndarray, offsets=None,
-          log: bool = False, on_step=None) -> RolloutResult:
+  def run(
+    self,
+    params: walker_lib.WalkerParams,
+    states: np.ndarray,
+    offsets=None,
+    log: bool = False,
+    on_step=None,
+  ) -> RolloutResult:
     """Roll out walkers from physics ``states`` (n, nstate) with batched ``params`` (leading n).
 
     offsets: None (0), constant spring offsets (n,) (rad), or a policy with ``reset(n)`` and
@@ -380,6 +450,7 @@ class BatchRunner:
     after every control step. Fallen walkers stop being stepped.
     """
     from mujoco import rollout as mj_rollout
+
     m = self.tm.model
     n = states.shape[0]
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
@@ -389,8 +460,9 @@ class BatchRunner:
       mujoco.mj_setState(m, d, states[i], spec)
       mujoco.mj_forward(m, d)
       sd0[i] = d.sensordata
-    params = walker_lib.WalkerParams(jnp.asarray(params.reflex, jnp.float32),
-                                     jnp.asarray(params.init, jnp.float32))
+    params = walker_lib.WalkerParams(
+      jnp.asarray(params.reflex, jnp.float32), jnp.asarray(params.init, jnp.float32)
+    )
     wstate = self._init(params, jnp.asarray(sd0, jnp.float32))
     policy = None
     if offsets is None:
@@ -423,23 +495,28 @@ class BatchRunner:
       for k in range(steps):
         t = k * self.rc.control_dt
         off = const if policy is None else np.asarray(policy(t, hs), float)
-        wstate, ctrl, eff = self._step(params, wstate, jnp.asarray(sd, jnp.float32),
-                                       jnp.asarray(off, jnp.float32))
+        wstate, ctrl, eff = self._step(
+          params, wstate, jnp.asarray(sd, jnp.float32), jnp.asarray(off, jnp.float32)
+        )
         ctrl = np.asarray(ctrl, np.float64)
         live = np.nonzero(alive)[0]
-        out_state, out_sd = ro.rollout(m, self.datas,
-                                       state[live], ctrl[live, None, :], nstep=self.nsub)
+        out_state, out_sd = ro.rollout(
+          m, self.datas, state[live], ctrl[live, None, :], nstep=self.nsub
+        )
         state[live] = out_state[:, -1]
         sd = sd.copy()
         sd[live] = out_sd[:, -1]
         if log:
           logs["sensordata"].append(sd.astype(np.float32))
           logs["ctrl"].append(ctrl.astype(np.float32))
-          logs["qpos"].append(state[:, 1:1 + m.nq].astype(np.float32))
+          logs["qpos"].append(state[:, 1 : 1 + m.nq].astype(np.float32))
           logs["state"].append(state.copy())
         z, pitch = state[:, qz], state[:, qp]
-        bad = (~np.isfinite(state).all(axis=1)) | (z < self.rc.min_pelvis_height) | (
-            np.abs(pitch) > self.rc.max_pitch)
+        bad = (
+          (~np.isfinite(state).all(axis=1))
+          | (z < self.rc.min_pelvis_height)
+          | (np.abs(pitch) > self.rc.max_pitch)
+        )
         newly = alive & bad
         t_alive[newly] = t + self.rc.control_dt
         alive &= ~bad
@@ -459,8 +536,15 @@ class BatchRunner:
         if not alive.any():
           break
     steps_alive = np.maximum(t_alive / self.rc.control_dt, 1)
-    return RolloutResult(t_alive, dist, ~alive, effort / steps_alive, strikes, strike_times,
-                         {k: np.stack(v, 1) for k, v in logs.items()} if log else None)
+    return RolloutResult(
+      t_alive,
+      dist,
+      ~alive,
+      effort / steps_alive,
+      strikes,
+      strike_times,
+      {k: np.stack(v, 1) for k, v in logs.items()} if log else None,
+    )
 
 
 class StrideOffsetPolicy:
@@ -482,11 +566,21 @@ class StrideOffsetPolicy:
   0 (the passive prosthesis), e.g. to score one candidate with and without offsets.
   """
 
-  def __init__(self, quasi_passive: float = 0.0, random: float = 0.0,
-               bounds: tuple[float, float] = (-0.2, 0.2), control_dt: float = 0.01,
-               seed: int = 0, first_stride: float = 1.1, mask=None, knots: int = 0):
+  def __init__(
+    self,
+    quasi_passive: float = 0.0,
+    random: float = 0.0,
+    bounds: tuple[float, float] = (-0.2, 0.2),
+    control_dt: float = 0.01,
+    seed: int = 0,
+    first_stride: float = 1.1,
+    mask=None,
+    knots: int = 0,
+  ):
     if not (quasi_passive >= 0 and random >= 0):
-      raise ValueError(f"quasi_passive, random: amplitudes must be >= 0, got {quasi_passive}, {random}")
+      raise ValueError(
+        f"quasi_passive, random: amplitudes must be >= 0, got {quasi_passive}, {random}"
+      )
     if not (isinstance(knots, (int, np.integer)) and knots >= 0):
       raise ValueError(f"knots: must be an int >= 0, got {knots!r}")
     self.knots = int(knots)
@@ -521,7 +615,7 @@ class StrideOffsetPolicy:
         new[:, 0] = self.k[strike, -1]  # continuous across the heel strike
         self.k[strike] = new
     phi = self.phase(t)
-    curve = -np.exp(-((phi - 0.5) / 0.07) ** 2)
+    curve = -np.exp(-(((phi - 0.5) / 0.07) ** 2))
     r = self.r
     if self.knots:
       x = phi * self.knots
@@ -556,21 +650,30 @@ class MjxBatchRunner:
   share one compiled program; ``None`` compiles one per batch size.
   """
 
-  def __init__(self, tm: TuningModel, rollout_config: RolloutConfig = RolloutConfig(),
-               chunk_seconds: float = 2.0, nthread: int | None = None,
-               batch_size: int | None = None):
+  def __init__(
+    self,
+    tm: TuningModel,
+    rollout_config: RolloutConfig = RolloutConfig(),
+    chunk_seconds: float = 2.0,
+    nthread: int | None = None,
+    batch_size: int | None = None,
+  ):
     del nthread  # the BatchRunner signature; MJX uses the device
-    if batch_size is not None and not (isinstance(batch_size, (int, np.integer)) and batch_size >= 1):
+    if batch_size is not None and not (
+      isinstance(batch_size, (int, np.integer)) and batch_size >= 1
+    ):
       raise ValueError(f"batch_size: must be None or an int >= 1, got {batch_size!r}")
     self.batch_size = batch_size
     from mujoco import mjx
+
     self.tm, self.rc = tm, rollout_config
     m = tm.model
     nsub = rollout_config.control_dt / m.opt.timestep
     if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
       raise ValueError(
-          f"rollout_config.control_dt: must be a multiple of the physics step "
-          f"{m.opt.timestep}, got {rollout_config.control_dt}")
+        f"rollout_config.control_dt: must be a multiple of the physics step "
+        f"{m.opt.timestep}, got {rollout_config.control_dt}"
+      )
     if not (chunk_seconds > 0 and math.isfinite(chunk_seconds)):
       raise ValueError(f"chunk_seconds: must be a finite number > 0, got {chunk_seconds!r}")
     self.nsub = int(round(nsub))
@@ -579,8 +682,10 @@ class MjxBatchRunner:
     # the largest chunk <= chunk_seconds that divides the rollout (one compiled program)
     self.chunk = max(c for c in range(1, min(want, self.steps) + 1) if self.steps % c == 0)
     self.wc = walker_lib.WalkerConfig(
-        control_dt=rollout_config.control_dt, delayed=rollout_config.delayed,
-        prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None)
+      control_dt=rollout_config.control_dt,
+      delayed=rollout_config.delayed,
+      prosthesis_side=tm.model_config.prosthesis_side if tm.model_config.amputee else None,
+    )
     with jax.enable_x64(True):
       self.mx = mjx.put_model(m, impl="jax")
       d0 = mjx.make_data(self.mx, impl="jax")
@@ -593,6 +698,7 @@ class MjxBatchRunner:
 
   def _make_chunk(self):
     from mujoco import mjx
+
     tm, rc, wc, mx = self.tm, self.rc, self.wc, self.mx
     idx, nsub, dt = tm.sensors, self.nsub, rc.control_dt
     leg = tm.spring_side if tm.spring_side >= 0 else 0
@@ -614,11 +720,12 @@ class MjxBatchRunner:
       count = carry["count"] + hs
       n = hs.shape[0]
       keys = jax.vmap(lambda i, c: jax.random.fold_in(jax.random.fold_in(key, i), c))(
-          jnp.arange(n), count)
+        jnp.arange(n), count
+      )
       draw = jax.vmap(lambda k: jax.random.uniform(k, (), jnp.float64, -1.0, 1.0))(keys) * amp
       r = jnp.where(hs, draw, carry["r"])
       phi = jnp.clip((t - t_strike) / period, 0.0, 1.0)
-      out = jnp.clip(qp_ * -jnp.exp(-((phi - 0.5) / 0.07) ** 2) + r, lo, hi)
+      out = jnp.clip(qp_ * -jnp.exp(-(((phi - 0.5) / 0.07) ** 2)) + r, lo, hi)
       carry = dict(carry, t_strike=t_strike, period=period, count=count, r=r)
       return jnp.where(mask, out, 0.0), carry
 
@@ -628,18 +735,26 @@ class MjxBatchRunner:
       def body(c, k):
         t = k * dt
         off, c = offsets(pol, c, t, c["hs"])
-        wstate, ctrl, eff = jax.vmap(walker_step)(params, c["wstate"], c["sd"].astype(jnp.float32),
-                                                  off.astype(jnp.float32))
+        wstate, ctrl, eff = jax.vmap(walker_step)(
+          params, c["wstate"], c["sd"].astype(jnp.float32), off.astype(jnp.float32)
+        )
         ctrl = ctrl.astype(jnp.float64)
         d1 = jax.vmap(physics)(c["d"], ctrl)
         alive = c["alive"]
         keep = lambda new, old: jnp.where(
-            jnp.reshape(alive, (-1,) + (1,) * (jnp.ndim(new) - 1)), new, old)
+          jnp.reshape(alive, (-1,) + (1,) * (jnp.ndim(new) - 1)), new, old
+        )
         sd = keep(d1.sensordata, c["sd"])
-        finite = (jnp.all(jnp.isfinite(d1.qpos), 1) & jnp.all(jnp.isfinite(d1.qvel), 1)
-                  & jnp.all(jnp.isfinite(d1.act), 1))
-        bad = ~finite | (d1.qpos[:, qz] < rc.min_pelvis_height) | (
-            jnp.abs(d1.qpos[:, qp]) > rc.max_pitch)
+        finite = (
+          jnp.all(jnp.isfinite(d1.qpos), 1)
+          & jnp.all(jnp.isfinite(d1.qvel), 1)
+          & jnp.all(jnp.isfinite(d1.act), 1)
+        )
+        bad = (
+          ~finite
+          | (d1.qpos[:, qz] < rc.min_pelvis_height)
+          | (jnp.abs(d1.qpos[:, qp]) > rc.max_pitch)
+        )
         newly = alive & bad
         t_alive = jnp.where(newly, t + dt, c["t_alive"])
         alive = alive & ~bad
@@ -652,10 +767,22 @@ class MjxBatchRunner:
         load = (sd[:, idx.heel[leg]] + sd[:, idx.toe[leg]]) / idx.total_weight
         contact = load > walker_lib.CONTACT_LOAD
         hs = contact & ~c["prev"] & alive & (t + dt - c["last"] >= 0.3)
-        c = dict(c, d=d, q=q, sd=sd, wstate=wstate, alive=alive, t_alive=t_alive, dist=dist,
-                 effort=effort, strikes=c["strikes"] + hs, hs=hs, prev=contact,
-                 last=jnp.where(hs, t + dt, c["last"]),
-                 time=jnp.where(alive, d1.time, c["time"]))
+        c = dict(
+          c,
+          d=d,
+          q=q,
+          sd=sd,
+          wstate=wstate,
+          alive=alive,
+          t_alive=t_alive,
+          dist=dist,
+          effort=effort,
+          strikes=c["strikes"] + hs,
+          hs=hs,
+          prev=contact,
+          last=jnp.where(hs, t + dt, c["last"]),
+          time=jnp.where(alive, d1.time, c["time"]),
+        )
         state = jnp.concatenate([c["time"][:, None], q], 1)
         return c, (sd, state, ctrl, alive, hs)
 
@@ -663,8 +790,14 @@ class MjxBatchRunner:
 
     return chunk
 
-  def run(self, params: walker_lib.WalkerParams, states: np.ndarray, offsets=None,
-          log: bool = False, on_step=None) -> RolloutResult:
+  def run(
+    self,
+    params: walker_lib.WalkerParams,
+    states: np.ndarray,
+    offsets=None,
+    log: bool = False,
+    on_step=None,
+  ) -> RolloutResult:
     """As :meth:`BatchRunner.run` (``log`` unsupported; ``state`` in ``on_step`` is
     ``[time, qpos]``)."""
     if log:
@@ -672,9 +805,13 @@ class MjxBatchRunner:
     m = self.tm.model
     states = np.asarray(states, np.float64)
     n = states.shape[0]
-    if states.ndim != 2 or states.shape[1] != mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS):
-      raise ValueError(f"states: expected (n, {mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)}) "
-                       f"full-physics states, got {states.shape}")
+    if states.ndim != 2 or states.shape[1] != mujoco.mj_stateSize(
+      m, mujoco.mjtState.mjSTATE_FULLPHYSICS
+    ):
+      raise ValueError(
+        f"states: expected (n, {mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS)}) "
+        f"full-physics states, got {states.shape}"
+      )
     if not np.all(np.isfinite(states)):
       raise ValueError("states: must be finite")
     if self.batch_size is not None and n > self.batch_size:
@@ -686,23 +823,31 @@ class MjxBatchRunner:
     for st in states:
       mujoco.mj_setState(m, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
       mujoco.mj_forward(m, d)
-      q.append(d.qpos.copy()); v.append(d.qvel.copy()); a.append(d.act.copy())
-      t0.append(d.time); sd0.append(d.sensordata.copy())
+      q.append(d.qpos.copy())
+      v.append(d.qvel.copy())
+      a.append(d.act.copy())
+      t0.append(d.time)
+      sd0.append(d.sensordata.copy())
     policy = isinstance(offsets, StrideOffsetPolicy)
     if policy and offsets.knots:
-      raise ValueError("offsets: MjxBatchRunner runs StrideOffsetPolicy with knots = 0 only "
-                       f"(got knots = {offsets.knots}); use BatchRunner")
+      raise ValueError(
+        "offsets: MjxBatchRunner runs StrideOffsetPolicy with knots = 0 only "
+        f"(got knots = {offsets.knots}); use BatchRunner"
+      )
     if offsets is not None and not policy:
       if hasattr(offsets, "reset"):
-        raise ValueError("offsets: MjxBatchRunner takes None, constant offsets (n,) or a "
-                         f"StrideOffsetPolicy, got {type(offsets).__name__}")
+        raise ValueError(
+          "offsets: MjxBatchRunner takes None, constant offsets (n,) or a "
+          f"StrideOffsetPolicy, got {type(offsets).__name__}"
+        )
       const = np.broadcast_to(np.asarray(offsets, np.float64), (n,))
       if not np.all(np.isfinite(const)):
         raise ValueError("offsets: must be finite")
     else:
       const = np.zeros(n)
-    params = walker_lib.WalkerParams(jnp.asarray(params.reflex, jnp.float32),
-                                     jnp.asarray(params.init, jnp.float32))
+    params = walker_lib.WalkerParams(
+      jnp.asarray(params.reflex, jnp.float32), jnp.asarray(params.init, jnp.float32)
+    )
     if self._init is None:
       self._init = jax.jit(jax.vmap(_walker_init(self.tm, self.wc)))
     wstate = self._init(params, jnp.asarray(np.array(sd0), jnp.float32))
@@ -710,26 +855,50 @@ class MjxBatchRunner:
     t_axis = np.arange(1, self.steps + 1) * self.rc.control_dt
     with jax.enable_x64(True):
       dx = jax.vmap(lambda q_, v_, a_, t_: self._d0.replace(qpos=q_, qvel=v_, act=a_, time=t_))(
-          jnp.asarray(np.array(q)), jnp.asarray(np.array(v)), jnp.asarray(np.array(a)),
-          jnp.asarray(np.array(t0)))
+        jnp.asarray(np.array(q)),
+        jnp.asarray(np.array(v)),
+        jnp.asarray(np.array(a)),
+        jnp.asarray(np.array(t0)),
+      )
       carry = dict(
-          d=dx, d_start=dx, q=dx.qpos, time=dx.time, sd=jnp.asarray(np.array(sd0)), wstate=wstate, alive=jnp.ones(n, bool),
-          t_alive=jnp.full(n, self.rc.duration), x0=jnp.asarray(states[:, 1 + self.tm.layout.root_x_qpos]),
-          dist=jnp.zeros(n), effort=jnp.zeros(n), strikes=jnp.zeros(n, jnp.int32),
-          hs=jnp.zeros(n, bool), prev=jnp.full(n, leg == 1), last=jnp.full(n, -1.0),
-          const=jnp.asarray(const))
+        d=dx,
+        d_start=dx,
+        q=dx.qpos,
+        time=dx.time,
+        sd=jnp.asarray(np.array(sd0)),
+        wstate=wstate,
+        alive=jnp.ones(n, bool),
+        t_alive=jnp.full(n, self.rc.duration),
+        x0=jnp.asarray(states[:, 1 + self.tm.layout.root_x_qpos]),
+        dist=jnp.zeros(n),
+        effort=jnp.zeros(n),
+        strikes=jnp.zeros(n, jnp.int32),
+        hs=jnp.zeros(n, bool),
+        prev=jnp.full(n, leg == 1),
+        last=jnp.full(n, -1.0),
+        const=jnp.asarray(const),
+      )
       pol_values = None
       if policy:
         p = offsets
         if p.mask is not None and p.mask.shape != (n,):
           raise ValueError(f"offsets.mask: expected shape ({n},), got {p.mask.shape}")
         mask = np.ones(n, bool) if p.mask is None else p.mask
-        pol_values = (jnp.float64(p.qp), jnp.float64(p.amp), jnp.float64(p.bounds[0]),
-                      jnp.float64(p.bounds[1]), jax.random.PRNGKey(p.seed), jnp.asarray(mask))
-        carry.update(t_strike=jnp.zeros(n), period=jnp.full(n, float(p.first_stride)),
-                     count=jnp.zeros(n, jnp.int32),
-                     r=jax.random.uniform(jax.random.PRNGKey(p.seed + 1), (n,), jnp.float64,
-                                          -1.0, 1.0) * p.amp)
+        pol_values = (
+          jnp.float64(p.qp),
+          jnp.float64(p.amp),
+          jnp.float64(p.bounds[0]),
+          jnp.float64(p.bounds[1]),
+          jax.random.PRNGKey(p.seed),
+          jnp.asarray(mask),
+        )
+        carry.update(
+          t_strike=jnp.zeros(n),
+          period=jnp.full(n, float(p.first_stride)),
+          count=jnp.zeros(n, jnp.int32),
+          r=jax.random.uniform(jax.random.PRNGKey(p.seed + 1), (n,), jnp.float64, -1.0, 1.0)
+          * p.amp,
+        )
       strike_times = [[] for _ in range(n)]
       for k0 in range(0, self.steps, self.chunk):
         carry, (sd, st, ctrl, alive, hs) = self._chunk(params, carry, k0, pol_values, policy=policy)
@@ -744,14 +913,23 @@ class MjxBatchRunner:
           break
       out = {k: np.asarray(carry[k]) for k in ("t_alive", "dist", "effort", "strikes", "alive")}
     steps_alive = np.maximum(out["t_alive"] / self.rc.control_dt, 1)
-    return RolloutResult(out["t_alive"], out["dist"], ~out["alive"], out["effort"] / steps_alive,
-                         out["strikes"].astype(np.int64), strike_times, None)
+    return RolloutResult(
+      out["t_alive"],
+      out["dist"],
+      ~out["alive"],
+      out["effort"] / steps_alive,
+      out["strikes"].astype(np.int64),
+      strike_times,
+      None,
+    )
 
   def _run_padded(self, params, states, offsets, on_step):
     n, pad = states.shape[0], self.batch_size - states.shape[0]
     grow = lambda x: np.concatenate([np.asarray(x), np.repeat(np.asarray(x)[:1], pad, 0)])
-    params = walker_lib.WalkerParams(grow(np.broadcast_to(params.reflex, (n,) + np.shape(params.reflex)[-2:])),
-                                     grow(np.broadcast_to(params.init, (n,) + np.shape(params.init)[-1:])))
+    params = walker_lib.WalkerParams(
+      grow(np.broadcast_to(params.reflex, (n,) + np.shape(params.reflex)[-2:])),
+      grow(np.broadcast_to(params.init, (n,) + np.shape(params.init)[-1:])),
+    )
     if isinstance(offsets, StrideOffsetPolicy):
       mask = np.ones(n, bool) if offsets.mask is None else offsets.mask
       if mask.shape != (n,):
@@ -759,28 +937,48 @@ class MjxBatchRunner:
       offsets = _copy_policy(offsets, np.concatenate([mask, np.zeros(pad, bool)]))
     elif offsets is not None and not hasattr(offsets, "reset"):
       offsets = grow(np.broadcast_to(np.asarray(offsets, np.float64), (n,)))
-    cut = None if on_step is None else (
-        lambda t, sd, st, c, a: on_step(t, sd[:n], st[:n], c[:n], a[:n]))
+    cut = (
+      None
+      if on_step is None
+      else (lambda t, sd, st, c, a: on_step(t, sd[:n], st[:n], c[:n], a[:n]))
+    )
     r = self.run(params, grow(states), offsets, on_step=cut)
-    return RolloutResult(r.time_alive[:n], r.distance[:n], r.fell[:n], r.effort[:n],
-                         r.strikes[:n], r.strike_times[:n], None)
+    return RolloutResult(
+      r.time_alive[:n],
+      r.distance[:n],
+      r.fell[:n],
+      r.effort[:n],
+      r.strikes[:n],
+      r.strike_times[:n],
+      None,
+    )
 
 
 def _where_walkers(pred, a, b):
   """Leafwise ``where(pred[walker], a, b)`` over batched pytrees."""
   return jax.tree_util.tree_map(
-      lambda x, y: jnp.where(jnp.reshape(pred, (-1,) + (1,) * (jnp.ndim(x) - 1)), x, y), a, b)
+    lambda x, y: jnp.where(jnp.reshape(pred, (-1,) + (1,) * (jnp.ndim(x) - 1)), x, y), a, b
+  )
 
 
 def _copy_policy(p: StrideOffsetPolicy, mask) -> StrideOffsetPolicy:
-  return StrideOffsetPolicy(quasi_passive=p.qp, random=p.amp, bounds=p.bounds, control_dt=p.dt,
-                            seed=p.seed, first_stride=p.first_stride, mask=mask, knots=p.knots)
+  return StrideOffsetPolicy(
+    quasi_passive=p.qp,
+    random=p.amp,
+    bounds=p.bounds,
+    control_dt=p.dt,
+    seed=p.seed,
+    first_stride=p.first_stride,
+    mask=mask,
+    knots=p.knots,
+  )
 
 
 def progress_printer(label: str, duration: float, every_s: float = 5.0):
   """An ``on_step`` callback for :meth:`BatchRunner.run` that prints a progress bar to stderr
   every ``every_s`` wall seconds (and at the end): simulated time and walkers still walking."""
   import sys
+
   t0 = time.perf_counter()
   last = [t0]
 
@@ -790,9 +988,13 @@ def progress_printer(label: str, duration: float, every_s: float = 5.0):
     if now - last[0] > every_s or done:
       last[0] = now
       bar = "#" * int(30 * min(t / duration, 1.0))
-      print(f"\r  {label:<22s} [{bar:<30s}] {t:5.1f}/{duration:.0f} s sim, "
-            f"{int(np.sum(alive))}/{len(alive)} walking, {now - t0:5.0f} s", end="",
-            file=sys.stderr, flush=True)
+      print(
+        f"\r  {label:<22s} [{bar:<30s}] {t:5.1f}/{duration:.0f} s sim, "
+        f"{int(np.sum(alive))}/{len(alive)} walking, {now - t0:5.0f} s",
+        end="",
+        file=sys.stderr,
+        flush=True,
+      )
       if done:
         print(file=sys.stderr)
 

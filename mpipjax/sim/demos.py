@@ -76,8 +76,9 @@ class SimulateConfig:
         raise ValueError(f"{name}: must be >= 0 rad, got {getattr(self, name)!r}")
     if not (0 < self.min_stride < self.max_stride):
       raise ValueError(
-          f"min_stride, max_stride: need 0 < min_stride < max_stride, got "
-          f"{self.min_stride!r}, {self.max_stride!r}")
+        f"min_stride, max_stride: need 0 < min_stride < max_stride, got "
+        f"{self.min_stride!r}, {self.max_stride!r}"
+      )
     if not (isinstance(self.random_knots, int) and self.random_knots >= 0):
       raise ValueError(f"random_knots: must be an int >= 0, got {self.random_knots!r}")
     if self.skip_strides < 0:
@@ -87,12 +88,17 @@ class SimulateConfig:
 def model_config_for(meta: dict) -> model_lib.ModelConfig:
   """The amputee ModelConfig a committed walker set was tuned on (from its metadata)."""
   return model_lib.ModelConfig(
-      variant="amputee", visual_meshes=False, timestep=float(meta.get("timestep", 0.002)),
-      ankle_stiffness=float(meta.get("ankle_stiffness", 225.0)),
-      prosthesis_side=meta.get("prosthesis_side", "r"))
+    variant="amputee",
+    visual_meshes=False,
+    timestep=float(meta.get("timestep", 0.002)),
+    ankle_stiffness=float(meta.get("ankle_stiffness", 225.0)),
+    prosthesis_side=meta.get("prosthesis_side", "r"),
+  )
 
 
-def channel_samples(tm: C.TuningModel, states: np.ndarray, ctrls: np.ndarray) -> tuple[np.ndarray, tuple]:
+def channel_samples(
+  tm: C.TuningModel, states: np.ndarray, ctrls: np.ndarray
+) -> tuple[np.ndarray, tuple]:
   """All :mod:`sensors` channels for physics states (T, nstate) with ctrl (T, nu): (T, D), channels."""
   m = tm.model
   slay = sensors_lib.sensor_layout(m, tm.model_config)
@@ -109,15 +115,16 @@ def channel_samples(tm: C.TuningModel, states: np.ndarray, ctrls: np.ndarray) ->
   return np.asarray(out, np.float64), sensors_lib.channels(slay)
 
 
-def heel_strikes(load: np.ndarray, threshold: float = walker_lib.CONTACT_LOAD,
-                 hold: int = 10, min_gap: int = 30) -> np.ndarray:
+def heel_strikes(
+  load: np.ndarray, threshold: float = walker_lib.CONTACT_LOAD, hold: int = 10, min_gap: int = 30
+) -> np.ndarray:
   """Sample indices where a foot's load (body weights) rises above ``threshold`` and stays
   there for ``hold`` samples (a toe tap in swing is no strike), at least ``min_gap`` samples
   after the previous strike."""
   on = np.asarray(load) > threshold
   out = []
   for i in np.nonzero(on[1:] & ~on[:-1])[0] + 1:
-    if i + hold <= len(on) and on[i:i + hold].all() and (not out or i - out[-1] >= min_gap):
+    if i + hold <= len(on) and on[i : i + hold].all() and (not out or i - out[-1] >= min_gap):
       out.append(int(i))
   return np.array(out, np.int64)
 
@@ -125,10 +132,11 @@ def heel_strikes(load: np.ndarray, threshold: float = walker_lib.CONTACT_LOAD,
 def _stride_bounds(load, t_alive, cfg: SimulateConfig, control_dt: float):
   """(start, stop) sample indices of clean strides from one walker's prosthetic-foot load."""
   n_ok = int(t_alive / control_dt) - int(0.5 / control_dt)
-  strikes = heel_strikes(load[:max(n_ok, 0)], hold=int(round(0.1 / control_dt)),
-                         min_gap=int(round(0.3 / control_dt)))
+  strikes = heel_strikes(
+    load[: max(n_ok, 0)], hold=int(round(0.1 / control_dt)), min_gap=int(round(0.3 / control_dt))
+  )
   out = []
-  for a, b in zip(strikes[cfg.skip_strides:], strikes[cfg.skip_strides + 1:]):
+  for a, b in zip(strikes[cfg.skip_strides :], strikes[cfg.skip_strides + 1 :]):
     if cfg.min_stride <= (b - a) * control_dt <= cfg.max_stride:
       out.append((int(a), int(b)))
   return out
@@ -144,52 +152,77 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     raise ValueError(f"config: expected a SimulateConfig, got {type(config).__name__}")
   params, meta = walker_lib.load_params(config.params)
   if meta.get("model") != "amputee":
-    raise ValueError(f"params: set {config.params!r} was tuned on {meta.get('model')!r}, "
-                     "demonstrations need an amputee walker")
+    raise ValueError(
+      f"params: set {config.params!r} was tuned on {meta.get('model')!r}, "
+      "demonstrations need an amputee walker"
+    )
   control_dt = float(meta.get("control_dt", 0.01))
   tm = C.tuning_model(model_config_for(meta))
   n = config.walkers
   rng = np.random.default_rng(config.seed)
   batched = walker_lib.WalkerParams(
-      np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
-      np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)))
+    np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
+    np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)),
+  )
   states = C.initial_states(tm, batched, rng, n, joint_sd=0.02, speed_frac=0.05)
-  policy = C.StrideOffsetPolicy(quasi_passive=config.quasi_passive, random=config.random_offset,
-                                bounds=tm.model_config.offset_bounds, control_dt=control_dt,
-                                seed=config.seed + 1, knots=config.random_knots)
-  runner = C.BatchRunner(tm, C.RolloutConfig(duration=config.duration, control_dt=control_dt),
-                         nthread=config.threads)
-  res = runner.run(batched, states, offsets=policy, log=True,
-                   on_step=C.progress_printer("demonstrations", config.duration))
+  policy = C.StrideOffsetPolicy(
+    quasi_passive=config.quasi_passive,
+    random=config.random_offset,
+    bounds=tm.model_config.offset_bounds,
+    control_dt=control_dt,
+    seed=config.seed + 1,
+    knots=config.random_knots,
+  )
+  runner = C.BatchRunner(
+    tm, C.RolloutConfig(duration=config.duration, control_dt=control_dt), nthread=config.threads
+  )
+  res = runner.run(
+    batched,
+    states,
+    offsets=policy,
+    log=True,
+    on_step=C.progress_printer("demonstrations", config.duration),
+  )
   trajs = []
   channels = None
   for w in range(n):
     idx = tm.sensors
     side = tm.spring_side
-    load = (res.log["sensordata"][w, :, idx.heel[side]] + res.log["sensordata"][w, :, idx.toe[side]]
-            ) / idx.total_weight
+    load = (
+      res.log["sensordata"][w, :, idx.heel[side]] + res.log["sensordata"][w, :, idx.toe[side]]
+    ) / idx.total_weight
     bounds = _stride_bounds(load, res.time_alive[w], config, control_dt)
     if not bounds:
       continue
     lo, hi = bounds[0][0], bounds[-1][1]
-    samples, channels = channel_samples(tm, res.log["state"][w, lo:hi + 1],
-                                        res.log["ctrl"][w, lo:hi + 1])
+    samples, channels = channel_samples(
+      tm, res.log["state"][w, lo : hi + 1], res.log["ctrl"][w, lo : hi + 1]
+    )
     for a, b in bounds:
-      trajs.append(samples[a - lo:b - lo])
+      trajs.append(samples[a - lo : b - lo])
   if len(trajs) < 2:
     raise ValueError(
-        f"config: only {len(trajs)} clean strides from {n} walkers over {config.duration} s "
-        f"(time alive {np.round(res.time_alive, 1).tolist()}); the walker set "
-        f"{config.params!r} does not walk well enough for demonstrations")
+      f"config: only {len(trajs)} clean strides from {n} walkers over {config.duration} s "
+      f"(time alive {np.round(res.time_alive, 1).tolist()}); the walker set "
+      f"{config.params!r} does not walk well enough for demonstrations"
+    )
   schema = data_lib.Schema(tuple(data_lib.Channel(*c) for c in channels))
   demos = data_lib.Demonstrations(schema, tuple(trajs), 1.0 / control_dt)
   if config.out:
     demos.save_npz(config.out)
     with open(os.path.splitext(config.out)[0] + ".json", "w") as f:
-      json.dump(dict(config=dataclasses.asdict(config), walker=meta.get("name", config.params),
-                     walker_results=meta.get("results"), strides=len(trajs),
-                     time_alive=np.round(res.time_alive, 2).tolist(),
-                     correlation=offset_load_correlation(demos)), f, indent=1)
+      json.dump(
+        dict(
+          config=dataclasses.asdict(config),
+          walker=meta.get("name", config.params),
+          walker_results=meta.get("results"),
+          strides=len(trajs),
+          time_alive=np.round(res.time_alive, 2).tolist(),
+          correlation=offset_load_correlation(demos),
+        ),
+        f,
+        indent=1,
+      )
   return demos
 
 
@@ -203,10 +236,10 @@ def offset_load_correlation(demos: data_lib.Demonstrations, side: str = "r") -> 
   other = "l" if side == "r" else "r"
   off = np.array([np.mean(a[:, names.index("prosthesis_offset")]) for a in demos.trajectories])
   loads = {
-      f"knee_reaction_peak_{side}": f"knee_reaction_vertical_{side}",
-      f"knee_reaction_peak_{other}": f"knee_reaction_vertical_{other}",
-      f"knee_contact_peak_{side}": f"knee_contact_vertical_{side}",
-      f"knee_contact_peak_{other}": f"knee_contact_vertical_{other}",
+    f"knee_reaction_peak_{side}": f"knee_reaction_vertical_{side}",
+    f"knee_reaction_peak_{other}": f"knee_reaction_vertical_{other}",
+    f"knee_contact_peak_{side}": f"knee_contact_vertical_{side}",
+    f"knee_contact_peak_{other}": f"knee_contact_vertical_{other}",
   }
   out = {"strides": int(len(off)), "offset_sd": float(np.std(off))}
   for key, ch in loads.items():
@@ -215,6 +248,7 @@ def offset_load_correlation(demos: data_lib.Demonstrations, side: str = "r") -> 
   groups = [i for i, nm in enumerate(names) if nm.startswith("group_") and nm.endswith(f"_{side}")]
   if groups:
     peak = np.array([np.max(a[:, groups].sum(1)) for a in demos.trajectories])
-    out[f"muscle_groups_peak_{side}"] = (float(np.corrcoef(off, peak)[0, 1])
-                                         if np.std(off) > 0 and np.std(peak) > 0 else None)
+    out[f"muscle_groups_peak_{side}"] = (
+      float(np.corrcoef(off, peak)[0, 1]) if np.std(off) > 0 and np.std(peak) > 0 else None
+    )
   return out

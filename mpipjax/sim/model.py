@@ -46,8 +46,9 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping, NamedTuple
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -170,9 +171,7 @@ class ModelConfig:
       if not (np.isfinite(v) and v > 0.0):
         raise ValueError(f"ModelConfig.{name} must be a finite number > 0, got {v!r}")
     if self.contact_radius > 0.05:
-      raise ValueError(
-        f"ModelConfig.contact_radius must be <= 0.05 m, got {self.contact_radius!r}"
-      )
+      raise ValueError(f"ModelConfig.contact_radius must be <= 0.05 m, got {self.contact_radius!r}")
     for name in ("coupled_armature", "via_point_mass"):
       v = getattr(self, name)
       if not (np.isfinite(v) and 0.0 < v <= 0.1):
@@ -343,7 +342,9 @@ def _touch_points(spec: mujoco.MjSpec, side: str) -> tuple[np.ndarray, np.ndarra
 def _add_sphere(body, name: str, site_pos: np.ndarray, config: ModelConfig, rgba) -> None:
   # Foot frames have +y up at zero ankle angle: lift the centre so the sphere's bottom is level
   # with the bottom of MyoLeg's touch site.
-  pos = np.asarray(site_pos, float) + np.array([0.0, config.contact_radius - _TOUCH_SITE_RADIUS, 0.0])
+  pos = np.asarray(site_pos, float) + np.array(
+    [0.0, config.contact_radius - _TOUCH_SITE_RADIUS, 0.0]
+  )
   g = body.add_geom()
   g.name = name
   g.type = mujoco.mjtGeom.mjGEOM_SPHERE
@@ -411,7 +412,11 @@ def _make_prosthesis(spec: mujoco.MjSpec, config: ModelConfig, side: str) -> Non
   height, width = 0.05, 0.09
   m = config.prosthetic_foot_mass
   foot.mass = m
-  foot.ipos = [0.5 * (heel_site[0] + toe_site[0]), 0.5 * (heel_site[1] + toe_site[1]) + 0.01, heel_site[2]]
+  foot.ipos = [
+    0.5 * (heel_site[0] + toe_site[0]),
+    0.5 * (heel_site[1] + toe_site[1]) + 0.01,
+    heel_site[2],
+  ]
   foot.inertia = [
     m / 12.0 * (height**2 + width**2),
     m / 12.0 * (length**2 + width**2),
@@ -631,8 +636,12 @@ def layout(model: mujoco.MjModel, config: ModelConfig = ModelConfig()) -> ModelL
   Raises:
     ValueError: if ``model`` does not match ``config`` (a missing element).
   """
-  J, B, G, A = (mujoco.mjtObj.mjOBJ_JOINT, mujoco.mjtObj.mjOBJ_BODY, mujoco.mjtObj.mjOBJ_GEOM,
-                mujoco.mjtObj.mjOBJ_ACTUATOR)
+  J, B, G, A = (
+    mujoco.mjtObj.mjOBJ_JOINT,
+    mujoco.mjtObj.mjOBJ_BODY,
+    mujoco.mjtObj.mjOBJ_GEOM,
+    mujoco.mjtObj.mjOBJ_ACTUATOR,
+  )
 
   def need(objtype, name):
     i = _id(model, objtype, name)
@@ -648,19 +657,48 @@ def layout(model: mujoco.MjModel, config: ModelConfig = ModelConfig()) -> ModelL
   pros = config.prosthesis_side if config.amputee else None
   if config.planar:
     jx, jz, jp = (need(J, n) for n in _ROOT_JOINTS)
-    root = (int(model.jnt_qposadr[jx]), int(model.jnt_qposadr[jz]), int(model.jnt_qposadr[jp]),
-            int(model.jnt_dofadr[jx]), int(model.jnt_dofadr[jz]), int(model.jnt_dofadr[jp]))
+    root = (
+      int(model.jnt_qposadr[jx]),
+      int(model.jnt_qposadr[jz]),
+      int(model.jnt_qposadr[jp]),
+      int(model.jnt_dofadr[jx]),
+      int(model.jnt_dofadr[jz]),
+      int(model.jnt_dofadr[jp]),
+    )
   else:
     jr = need(J, "root")
     q0, d0 = int(model.jnt_qposadr[jr]), int(model.jnt_dofadr[jr])
     root = (q0, q0 + 2, -1, d0, d0 + 2, -1)
 
-  per: dict[str, list] = {k: [] for k in (
-    "hip_qpos", "knee_qpos", "ankle_qpos", "mtp_qpos", "hip_dof", "knee_dof", "ankle_dof",
-    "mtp_dof", "hip_jnt", "knee_jnt", "ankle_jnt", "femur_body", "tibia_body", "talus_body",
-    "foot_body", "toes_body", "heel_geom", "toe_geom", "muscle_ids", "muscle_names",
-    "group_ids")}
-  muscles_all = [i for i in range(model.nu) if model.actuator_dyntype[i] == mujoco.mjtDyn.mjDYN_MUSCLE]
+  per: dict[str, list] = {
+    k: []
+    for k in (
+      "hip_qpos",
+      "knee_qpos",
+      "ankle_qpos",
+      "mtp_qpos",
+      "hip_dof",
+      "knee_dof",
+      "ankle_dof",
+      "mtp_dof",
+      "hip_jnt",
+      "knee_jnt",
+      "ankle_jnt",
+      "femur_body",
+      "tibia_body",
+      "talus_body",
+      "foot_body",
+      "toes_body",
+      "heel_geom",
+      "toe_geom",
+      "muscle_ids",
+      "muscle_names",
+      "group_ids",
+    )
+  }
+  muscles_all = [
+    i for i in range(model.nu) if model.actuator_dyntype[i] == mujoco.mjtDyn.mjDYN_MUSCLE
+  ]
   for side in SIDES:
     jh, jk, ja = (need(J, f"{n}_{side}") for n in ("hip_flexion", "knee_angle", "ankle_angle"))
     jm = opt_id(J, f"mtp_angle_{side}")

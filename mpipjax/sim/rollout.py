@@ -40,13 +40,13 @@ last finite state before the fall, so it never produces NaN, and its samples are
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import sys
 import time as _time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -108,16 +108,21 @@ class RolloutConfig:
     if self.chunk_steps % self.record_every:
       raise ValueError(
         f"RolloutConfig.record_every ({self.record_every}) must divide chunk_steps "
-        f"({self.chunk_steps})")
+        f"({self.chunk_steps})"
+      )
     if not (np.isfinite(self.fall_height) and 0.0 < self.fall_height < 2.0):
       raise ValueError(f"RolloutConfig.fall_height must be in (0, 2) m, got {self.fall_height!r}")
     if not (np.isfinite(self.max_qvel) and self.max_qvel > 0):
       raise ValueError(f"RolloutConfig.max_qvel must be a finite number > 0, got {self.max_qvel!r}")
     if self.max_pitch is not None and not (np.isfinite(self.max_pitch) and self.max_pitch > 0):
-      raise ValueError(f"RolloutConfig.max_pitch must be None or a number > 0, got {self.max_pitch!r}")
+      raise ValueError(
+        f"RolloutConfig.max_pitch must be None or a number > 0, got {self.max_pitch!r}"
+      )
     if self.channels is not None:
       if isinstance(self.channels, str) or not all(isinstance(c, str) for c in self.channels):
-        raise ValueError(f"RolloutConfig.channels must be a tuple of names or None, got {self.channels!r}")
+        raise ValueError(
+          f"RolloutConfig.channels must be a tuple of names or None, got {self.channels!r}"
+        )
       object.__setattr__(self, "channels", tuple(self.channels))
 
 
@@ -200,13 +205,16 @@ def _integrate(m, d):
   if integ == int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST):
     return mjx.implicit(m, d)
   raise ValueError(
-    f"model integrator {integ}: rollouts support Euler and implicitfast (RK4 re-runs forward)")
+    f"model integrator {integ}: rollouts support Euler and implicitfast (RK4 re-runs forward)"
+  )
 
 
 def _where_tree(pred, a, b):
   """Leafwise ``where(pred[walker], a, b)`` over batched pytrees."""
+
   def sel(x, y):
     return jnp.where(jnp.reshape(pred, (-1,) + (1,) * (jnp.ndim(x) - 1)), x, y)
+
   return jax.tree_util.tree_map(sel, a, b)
 
 
@@ -245,15 +253,20 @@ def make_rollout(
     raise ValueError(f"config must be a RolloutConfig, got {type(config).__name__}")
   if not isinstance(model_config, ModelConfig):
     raise ValueError(f"model_config must be a ModelConfig, got {type(model_config).__name__}")
-  if int(mj_model.opt.integrator) not in (int(mujoco.mjtIntegrator.mjINT_EULER),
-                                          int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)):
+  if int(mj_model.opt.integrator) not in (
+    int(mujoco.mjtIntegrator.mjINT_EULER),
+    int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST),
+  ):
     raise ValueError("mj_model: rollouts support the Euler and implicitfast integrators only")
   if jax.default_backend() == "cpu" and not xla_flags.SCHEDULER_OFF:
     warnings.warn(
-        "XLA CPU's concurrency-optimized scheduler is on (JAX started before mpipjax was "
-        "imported, or XLA_FLAGS turns it on): batched MJX rollouts of 32 or more walkers can "
-        f"hang; import mpipjax before using JAX, or start Python with "
-        f"XLA_FLAGS={xla_flags.CPU_SCHEDULER_FLAG}=false", RuntimeWarning, stacklevel=2)
+      "XLA CPU's concurrency-optimized scheduler is on (JAX started before mpipjax was "
+      "imported, or XLA_FLAGS turns it on): batched MJX rollouts of 32 or more walkers can "
+      f"hang; import mpipjax before using JAX, or start Python with "
+      f"XLA_FLAGS={xla_flags.CPU_SCHEDULER_FLAG}=false",
+      RuntimeWarning,
+      stacklevel=2,
+    )
   slay = _sensors.sensor_layout(mj_model, model_config)
   if config.max_pitch is not None and slay.base.root_pitch_qpos < 0:
     raise ValueError("config.max_pitch: needs a planar model (the 3D root has no pitch joint)")
@@ -283,6 +296,7 @@ def make_rollout(
       h2, exc = human_step(p, h, StepInput(d, o))
       exc = jnp.clip(jnp.asarray(exc, d.ctrl.dtype), 0.0, 1.0)
       return h2, d.replace(ctrl=d.ctrl.at[muscle_ctrl].set(exc))
+
     h2, d2 = jax.vmap(one)(params, w.human, w.data, obs)
     return w._replace(human=h2, data=d2)
 
@@ -291,6 +305,7 @@ def make_rollout(
       c2, ref = prosthesis_step(c, StepInput(d, o))
       ref = jnp.clip(jnp.asarray(ref, d.ctrl.dtype).reshape(()), lo, hi)
       return c2, d.replace(ctrl=d.ctrl.at[pa].set(ref))
+
     c2, d2 = jax.vmap(one)(w.prosthesis, w.data, obs)
     return w._replace(prosthesis=c2, data=d2)
 
@@ -301,25 +316,37 @@ def make_rollout(
     w0, step = state.walkers, state.step
     w = w0._replace(data=jax.vmap(lambda d: mjx.forward(mx, d))(w0.data))
     obs = jax.vmap(observed)(w.data)
-    w = jax.lax.cond(step % config.human_every == 0,
-                     lambda w: human_tick(params, w, obs), lambda w: w, w)
+    w = jax.lax.cond(
+      step % config.human_every == 0, lambda w: human_tick(params, w, obs), lambda w: w, w
+    )
     if pa >= 0:
-      w = jax.lax.cond(step % config.prosthesis_every == 0,
-                       lambda w: prosthesis_tick(w, obs), lambda w: w, w)
+      w = jax.lax.cond(
+        step % config.prosthesis_every == 0, lambda w: prosthesis_tick(w, obs), lambda w: w, w
+      )
 
     def write(bufs):
       buf, tbuf, abuf, xbuf = bufs
       r = k // config.record_every
       if prosthesis_record is not None:
         xbuf = xbuf.at[r].set(jax.vmap(prosthesis_record)(w.prosthesis).astype(xbuf.dtype))
-      return (buf.at[r].set(jax.vmap(record)(w.data).astype(buf.dtype)),
-              tbuf.at[r].set(w.data.time[0].astype(tbuf.dtype)),
-              abuf.at[r].set(~w0.fallen), xbuf)
-    buf, tbuf, abuf, xbuf = jax.lax.cond(k % config.record_every == 0, write, lambda b: b,
-                                         (buf, tbuf, abuf, xbuf))
+      return (
+        buf.at[r].set(jax.vmap(record)(w.data).astype(buf.dtype)),
+        tbuf.at[r].set(w.data.time[0].astype(tbuf.dtype)),
+        abuf.at[r].set(~w0.fallen),
+        xbuf,
+      )
+
+    buf, tbuf, abuf, xbuf = jax.lax.cond(
+      k % config.record_every == 0, write, lambda b: b, (buf, tbuf, abuf, xbuf)
+    )
     d1 = jax.vmap(lambda d: _integrate(mx, d))(w.data)
-    ok = jax.vmap(lambda d: jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.act))
-                  & jnp.all(jnp.abs(d.qvel) < max_qvel))(d1)  # NaN fails the comparison too
+    ok = jax.vmap(
+      lambda d: (
+        jnp.all(jnp.isfinite(d.qpos))
+        & jnp.all(jnp.isfinite(d.act))
+        & jnp.all(jnp.abs(d.qvel) < max_qvel)
+      )
+    )(d1)  # NaN fails the comparison too
     ok = ok & (d1.qpos[:, zq] >= fall_h)
     if config.max_pitch is not None:
       ok = ok & (jnp.abs(d1.qpos[:, lay.root_pitch_qpos]) <= config.max_pitch)
@@ -331,7 +358,9 @@ def make_rollout(
       data=_where_tree(keep, d1, w0.data),
       human=_where_tree(keep, w.human, w0.human),
       prosthesis=_where_tree(keep, w.prosthesis, w0.prosthesis),
-      fallen=fallen, fall_time=fall_time)
+      fallen=fallen,
+      fall_time=fall_time,
+    )
     return (RolloutState(w_out, step + 1), buf, tbuf, abuf, xbuf), None
 
   def chunk(params, state: RolloutState):
@@ -341,11 +370,17 @@ def make_rollout(
     if prosthesis_record is not None:
       one = jax.tree_util.tree_map(lambda x: x[0], state.walkers.prosthesis)
       n_extra = int(np.prod(jax.eval_shape(prosthesis_record, one).shape))
-    bufs = (jnp.zeros((n_records, B, len(idx)), dtype), jnp.zeros((n_records,), dtype),
-            jnp.zeros((n_records, B), bool), jnp.zeros((n_records, B, n_extra), dtype))
+    bufs = (
+      jnp.zeros((n_records, B, len(idx)), dtype),
+      jnp.zeros((n_records,), dtype),
+      jnp.zeros((n_records, B), bool),
+      jnp.zeros((n_records, B, n_extra), dtype),
+    )
     (state, buf, tbuf, abuf, xbuf), _ = jax.lax.scan(
-      lambda c, k: physics_step(params, c, k), (state,) + bufs,
-      jnp.arange(config.chunk_steps, dtype=jnp.int32))
+      lambda c, k: physics_step(params, c, k),
+      (state,) + bufs,
+      jnp.arange(config.chunk_steps, dtype=jnp.int32),
+    )
     return state, (buf, tbuf, abuf, xbuf)
 
   jitted = jax.jit(chunk)
@@ -360,13 +395,19 @@ def make_rollout(
   def place(params, state: RolloutState):
     B = state.walkers.fallen.shape[0]
     if B % len(devices):
-      raise ValueError(f"state: the number of walkers ({B}) must be a multiple of the number of "
-                       f"devices ({len(devices)})")
+      raise ValueError(
+        f"state: the number of walkers ({B}) must be a multiple of the number of "
+        f"devices ({len(devices)})"
+      )
     for leaf in jax.tree_util.tree_leaves(params):
       if np.ndim(leaf) == 0 or np.shape(leaf)[0] != B:
-        raise ValueError(f"params: every leaf needs a leading walker axis of {B}, got {np.shape(leaf)}")
+        raise ValueError(
+          f"params: every leaf needs a leading walker axis of {B}, got {np.shape(leaf)}"
+        )
     params = jax.device_put(params, batched)
-    state = RolloutState(jax.device_put(state.walkers, batched), jax.device_put(state.step, replicated))
+    state = RolloutState(
+      jax.device_put(state.walkers, batched), jax.device_put(state.step, replicated)
+    )
     return params, state
 
   def chunk_recording(params, state: RolloutState):
@@ -404,7 +445,11 @@ def init_state(
   leaves = jax.tree_util.tree_leaves((human_state, prosthesis_state))
   qpos = np.asarray(qpos, float)
   qvel = np.asarray(qvel, float)
-  B = qpos.shape[0] if qpos.ndim == 2 else (np.shape(leaves[0])[0] if leaves and np.ndim(leaves[0]) else 1)
+  B = (
+    qpos.shape[0]
+    if qpos.ndim == 2
+    else (np.shape(leaves[0])[0] if leaves and np.ndim(leaves[0]) else 1)
+  )
   qpos = np.broadcast_to(qpos, (B, mj_model.nq)) if qpos.ndim == 1 else qpos
   qvel = np.broadcast_to(qvel, (B, mj_model.nv)) if qvel.ndim == 1 else qvel
   if qpos.shape != (B, mj_model.nq):
@@ -413,10 +458,15 @@ def init_state(
     raise ValueError(f"qvel: expected shape ({B}, {mj_model.nv}), got {qvel.shape}")
   for leaf in leaves:
     if np.ndim(leaf) == 0 or np.shape(leaf)[0] != B:
-      raise ValueError(f"human_state, prosthesis_state: every leaf needs a leading walker axis of "
-                       f"{B}, got a leaf of shape {np.shape(leaf)}")
-  act = (np.zeros((B, mj_model.na)) if act is None
-         else np.broadcast_to(np.asarray(act, float), (B, mj_model.na)))
+      raise ValueError(
+        f"human_state, prosthesis_state: every leaf needs a leading walker axis of "
+        f"{B}, got a leaf of shape {np.shape(leaf)}"
+      )
+  act = (
+    np.zeros((B, mj_model.na))
+    if act is None
+    else np.broadcast_to(np.asarray(act, float), (B, mj_model.na))
+  )
   if not (np.all(np.isfinite(qpos)) and np.all(np.isfinite(qvel)) and np.all(np.isfinite(act))):
     raise ValueError("qpos, qvel, act: must be finite")
   ctrl = np.zeros((B, mj_model.nu))
@@ -425,7 +475,9 @@ def init_state(
     lo, hi = rollout.model_config.offset_bounds
     ref = 0.5 * (lo + hi) if theta_ref is None else float(theta_ref)
     if not lo <= ref <= hi:
-      raise ValueError(f"theta_ref: must lie in offset_bounds {rollout.model_config.offset_bounds}, got {ref}")
+      raise ValueError(
+        f"theta_ref: must lie in offset_bounds {rollout.model_config.offset_bounds}, got {ref}"
+      )
     ctrl[:, pa] = ref
   d0 = mjx.make_data(rollout.model, impl="jax")
   # With jax_enable_x64 mjx.forward returns some int fields as int64 where make_data has int32;
@@ -434,13 +486,25 @@ def init_state(
   d0 = jax.tree_util.tree_map(lambda x, s: jnp.asarray(x, s.dtype), d0, shapes)
   dtype = d0.qpos.dtype
   data = jax.vmap(lambda q, v, a, c: d0.replace(qpos=q, qvel=v, act=a, ctrl=c))(
-    jnp.asarray(qpos, dtype), jnp.asarray(qvel, dtype), jnp.asarray(act, dtype), jnp.asarray(ctrl, dtype))
-  walkers = WalkerState(data, human_state, prosthesis_state, jnp.zeros(B, bool), -jnp.ones(B, dtype))
+    jnp.asarray(qpos, dtype),
+    jnp.asarray(qvel, dtype),
+    jnp.asarray(act, dtype),
+    jnp.asarray(ctrl, dtype),
+  )
+  walkers = WalkerState(
+    data, human_state, prosthesis_state, jnp.zeros(B, bool), -jnp.ones(B, dtype)
+  )
   return RolloutState(walkers, jnp.zeros((), jnp.int32))
 
 
-def run(rollout: Rollout, params, state: RolloutState, n_steps: int, progress: bool = True,
-        chunk_seconds: list | None = None):
+def run(
+  rollout: Rollout,
+  params,
+  state: RolloutState,
+  n_steps: int,
+  progress: bool = True,
+  chunk_seconds: list | None = None,
+):
   """Advance ``state`` by at least ``n_steps`` physics steps, in whole chunks, on the host.
 
   Args:
@@ -473,10 +537,19 @@ def run(rollout: Rollout, params, state: RolloutState, n_steps: int, progress: b
     if progress:
       el = _time.perf_counter() - t0
       n_alive = int(np.sum(~np.asarray(state.walkers.fallen)))
-      print(f"[rollout] chunk {k + 1}/{n_chunks}  t={float(ts[-1][-1]):.2f}s  "
-            f"alive {n_alive}/{alive[-1].shape[1]}  wall {el:.1f}s", file=sys.stderr, flush=True)
-  rec = Recording(np.concatenate(vals), np.concatenate(ts), np.concatenate(alive), rollout.channel_names,
-                  np.concatenate(extra) if extra else None)
+      print(
+        f"[rollout] chunk {k + 1}/{n_chunks}  t={float(ts[-1][-1]):.2f}s  "
+        f"alive {n_alive}/{alive[-1].shape[1]}  wall {el:.1f}s",
+        file=sys.stderr,
+        flush=True,
+      )
+  rec = Recording(
+    np.concatenate(vals),
+    np.concatenate(ts),
+    np.concatenate(alive),
+    rollout.channel_names,
+    np.concatenate(extra) if extra else None,
+  )
   return state, rec
 
 
@@ -543,7 +616,8 @@ def rollout_mujoco(
   for step in range(n_steps):
     mujoco.mj_forward(mj_model, d)
     need_obs = (human_step is not None and step % config.human_every == 0) or (
-      prosthesis_step is not None and pa >= 0 and step % config.prosthesis_every == 0)
+      prosthesis_step is not None and pa >= 0 and step % config.prosthesis_every == 0
+    )
     if need_obs or (record and step % config.record_every == 0):
       x = _sensors.inputs_from_mujoco(mj_model, d, slay)
       obs = np.asarray(_sensors._compute_observed_jit(x, slay))
@@ -635,8 +709,13 @@ def tracked_motion_mujoco(
     targets: ``t -> {joint name: angle}``.
     gains: ``{"hip": (kp, kv), "knee": ..., "ankle": ..., "mtp": ..., "pitch": ...}`` overrides.
   """
-  g = {"hip": (1500.0, 40.0), "knee": (1000.0, 20.0), "ankle": (300.0, 1.0), "mtp": (2.0, 0.02),
-       "pitch": (3000.0, 300.0)}
+  g = {
+    "hip": (1500.0, 40.0),
+    "knee": (1000.0, 20.0),
+    "ankle": (300.0, 1.0),
+    "mtp": (2.0, 0.02),
+    "pitch": (3000.0, 300.0),
+  }
   g.update(gains or {})
   slay = _sensors.sensor_layout(mj_model, model_config)
   lay = slay.base
@@ -648,10 +727,12 @@ def tracked_motion_mujoco(
     d.ctrl[pa] = 0.5 * sum(model_config.offset_bounds)
   held = []  # (qpos adr, dof adr, kp, kv, joint name)
   for s in range(2):
-    for key, qa, da, jn in (("hip", lay.hip_qpos, lay.hip_dof, "hip_flexion"),
-                            ("knee", lay.knee_qpos, lay.knee_dof, "knee_angle"),
-                            ("ankle", lay.ankle_qpos, lay.ankle_dof, "ankle_angle"),
-                            ("mtp", lay.mtp_qpos, lay.mtp_dof, "mtp_angle")):
+    for key, qa, da, jn in (
+      ("hip", lay.hip_qpos, lay.hip_dof, "hip_flexion"),
+      ("knee", lay.knee_qpos, lay.knee_dof, "knee_angle"),
+      ("ankle", lay.ankle_qpos, lay.ankle_dof, "ankle_angle"),
+      ("mtp", lay.mtp_qpos, lay.mtp_dof, "mtp_angle"),
+    ):
       if qa[s] < 0 or (key == "ankle" and s == lay.prosthesis_side):
         continue
       held.append((qa[s], da[s], *g[key], f"{jn}_{'rl'[s]}"))
@@ -664,7 +745,9 @@ def tracked_motion_mujoco(
       ref = float(tg.get(name, q0[qa]))
       d.qfrc_applied[da] = -kp * (d.qpos[qa] - ref) - kv * d.qvel[da]
     kp, kv = g["pitch"]
-    d.qfrc_applied[lay.root_pitch_dof] = -kp * d.qpos[lay.root_pitch_qpos] - kv * d.qvel[lay.root_pitch_dof]
+    d.qfrc_applied[lay.root_pitch_dof] = (
+      -kp * d.qpos[lay.root_pitch_qpos] - kv * d.qvel[lay.root_pitch_dof]
+    )
     mujoco.mj_forward(mj_model, d)
     x = _sensors.inputs_from_mujoco(mj_model, d, slay)
     T["time"].append(d.time)
@@ -682,11 +765,21 @@ def tracked_motion_mujoco(
     T["con"].append(con)
     mujoco.mj_Euler(mj_model, d)
   a = {k: np.array(v) for k, v in T.items()}
-  return TrackedMotion(a["time"], a["values"], slay.channel_names, a["xipos"], a["ximat"],
-                       a["xanchor"], a["sf"], a["sp"], a["con"])
+  return TrackedMotion(
+    a["time"],
+    a["values"],
+    slay.channel_names,
+    a["xipos"],
+    a["ximat"],
+    a["xanchor"],
+    a["sf"],
+    a["sp"],
+    a["con"],
+  )
 
 
 def initial_state_for(mj_model, model_config):
   """``model.initial_state`` (standing, feet on the floor) for ``mj_model``."""
   from mpipjax.sim.model import initial_state
+
   return initial_state(mj_model, model_config)

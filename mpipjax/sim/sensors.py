@@ -219,8 +219,11 @@ def _knee_muscles(model: mujoco.MjModel, lay: ModelLayout, side: int):
       continue
     t = model.actuator_trnid[a, 0]
     adr, num = model.tendon_adr[t], model.tendon_num[t]
-    sites = [int(model.wrap_objid[w]) for w in range(adr, adr + num)
-             if model.wrap_type[w] == mujoco.mjtWrap.mjWRAP_SITE]
+    sites = [
+      int(model.wrap_objid[w])
+      for w in range(adr, adr + num)
+      if model.wrap_type[w] == mujoco.mjtWrap.mjWRAP_SITE
+    ]
     inside = [int(model.site_bodyid[s]) in shank for s in sites]
     for k in range(len(sites) - 1):
       if inside[k] != inside[k + 1]:
@@ -301,10 +304,20 @@ def inputs_from_mjx(m, d, slay: SensorLayout, postconstraint: bool = True) -> Se
   else:
     cfrc_int = jnp.zeros((d.xpos.shape[0], 6))
   return SensorInputs(
-    qpos=d.qpos, qvel=d.qvel, ctrl=d.ctrl, xmat=d.xmat, xanchor=d.xanchor,
-    subtree_com=d.subtree_com, cvel=d.cvel, cfrc_int=cfrc_int,
-    actuator_force=d.actuator_force, qfrc_actuator=d.qfrc_actuator, site_xpos=d.site_xpos,
-    sphere_force=sf, sphere_normal=sn, sphere_point=sp,
+    qpos=d.qpos,
+    qvel=d.qvel,
+    ctrl=d.ctrl,
+    xmat=d.xmat,
+    xanchor=d.xanchor,
+    subtree_com=d.subtree_com,
+    cvel=d.cvel,
+    cfrc_int=cfrc_int,
+    actuator_force=d.actuator_force,
+    qfrc_actuator=d.qfrc_actuator,
+    site_xpos=d.site_xpos,
+    sphere_force=sf,
+    sphere_normal=sn,
+    sphere_point=sp,
   )
 
 
@@ -340,14 +353,26 @@ def inputs_from_mujoco(m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout) 
     pos[c] = con.pos
     mujoco.mj_contactForce(m, d, c, f6)
     force_cf[c] = f6[:3]
-  bottoms = np.stack([d.geom_xpos[g] - np.array([0.0, 0.0, m.geom_size[g, 0]]) for g in slay.spheres])
+  bottoms = np.stack(
+    [d.geom_xpos[g] - np.array([0.0, 0.0, m.geom_size[g, 0]]) for g in slay.spheres]
+  )
   sf, sn, sp = _sphere_arrays(geom, frame, pos, force_cf, slay.spheres, bottoms, xp=np)
   c = lambda x: np.array(x, dtype=float)
   return SensorInputs(
-    qpos=c(d.qpos), qvel=c(d.qvel), ctrl=c(d.ctrl), xmat=c(d.xmat).reshape(-1, 3, 3),
-    xanchor=c(d.xanchor), subtree_com=c(d.subtree_com), cvel=c(d.cvel), cfrc_int=cfrc_int,
-    actuator_force=c(d.actuator_force), qfrc_actuator=c(d.qfrc_actuator), site_xpos=c(d.site_xpos),
-    sphere_force=np.asarray(sf), sphere_normal=np.asarray(sn), sphere_point=np.asarray(sp),
+    qpos=c(d.qpos),
+    qvel=c(d.qvel),
+    ctrl=c(d.ctrl),
+    xmat=c(d.xmat).reshape(-1, 3, 3),
+    xanchor=c(d.xanchor),
+    subtree_com=c(d.subtree_com),
+    cvel=c(d.cvel),
+    cfrc_int=cfrc_int,
+    actuator_force=c(d.actuator_force),
+    qfrc_actuator=c(d.qfrc_actuator),
+    site_xpos=c(d.site_xpos),
+    sphere_force=np.asarray(sf),
+    sphere_normal=np.asarray(sn),
+    sphere_point=np.asarray(sp),
   )
 
 
@@ -369,10 +394,21 @@ def compute_observed(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
   ankle_q = x.qpos[lay.ankle_qpos[ps]]
   ankle_v = x.qvel[lay.ankle_dof[ps]]
   offset = x.ctrl[lay.prosthesis_actuator] if lay.prosthesis_actuator >= 0 else jnp.zeros(())
-  return jnp.stack([
-    x.sphere_normal[0], x.sphere_normal[1], x.sphere_normal[2], x.sphere_normal[3],
-    thigh_angle[0], thigh_angle[1], thigh_vel[0], thigh_vel[1], ankle_q, ankle_v, offset,
-  ])
+  return jnp.stack(
+    [
+      x.sphere_normal[0],
+      x.sphere_normal[1],
+      x.sphere_normal[2],
+      x.sphere_normal[3],
+      thigh_angle[0],
+      thigh_angle[1],
+      thigh_vel[0],
+      thigh_vel[1],
+      ankle_q,
+      ankle_v,
+      offset,
+    ]
+  )
 
 
 def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
@@ -404,16 +440,28 @@ def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
     mid = 0.5 * (x.sphere_point[feet[0]] + x.sphere_point[feet[1]])
     cop = jnp.where(
       n > 1e-9,
-      (x.sphere_normal[feet[0]] * x.sphere_point[feet[0]] + x.sphere_normal[feet[1]] * x.sphere_point[feet[1]])
+      (
+        x.sphere_normal[feet[0]] * x.sphere_point[feet[0]]
+        + x.sphere_normal[feet[1]] * x.sphere_point[feet[1]]
+      )
       / jnp.maximum(n, 1e-9),
       mid,
     )
     latent += [
-      -f[2], f[0], -jnp.dot(f, axis), -contact[2], -jnp.dot(contact, axis), jnp.dot(tau_p, lat),
-      x.qfrc_actuator[lay.ankle_dof[s]], grf[0], grf[2], cop[0],
+      -f[2],
+      f[0],
+      -jnp.dot(f, axis),
+      -contact[2],
+      -jnp.dot(contact, axis),
+      jnp.dot(tau_p, lat),
+      x.qfrc_actuator[lay.ankle_dof[s]],
+      grf[0],
+      grf[2],
+      cop[0],
     ]
-  latent.append(x.actuator_force[lay.prosthesis_actuator] if lay.prosthesis_actuator >= 0
-                else jnp.zeros(()))
+  latent.append(
+    x.actuator_force[lay.prosthesis_actuator] if lay.prosthesis_actuator >= 0 else jnp.zeros(())
+  )
   muscle_ids = np.array(lay.muscle_ids[0] + lay.muscle_ids[1], dtype=np.int32)
   forces = tension[muscle_ids]
   groups = []
@@ -421,9 +469,15 @@ def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
     for ids in lay.group_ids[s]:
       groups.append(jnp.sum(tension[np.array(ids, dtype=np.int32)]))
   pelvis = [x.qpos[lay.root_x_qpos], x.qpos[lay.root_z_qpos], x.qvel[lay.root_x_dof]]
-  return jnp.concatenate([
-    compute_observed(x, slay), jnp.stack(latent), forces, jnp.stack(groups), jnp.stack(pelvis),
-  ])
+  return jnp.concatenate(
+    [
+      compute_observed(x, slay),
+      jnp.stack(latent),
+      forces,
+      jnp.stack(groups),
+      jnp.stack(pelvis),
+    ]
+  )
 
 
 def read_mjx(m, d, slay: SensorLayout) -> jnp.ndarray:
@@ -451,7 +505,9 @@ def observed_mujoco(m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout) -> 
   return np.asarray(_compute_observed_jit(inputs_from_mujoco(m, d, slay), slay))
 
 
-def joint_structure_force_mujoco(m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout) -> np.ndarray:
+def joint_structure_force_mujoco(
+  m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout
+) -> np.ndarray:
   """MuJoCo's own knee force excluding muscles: world force ``(2, 3)`` (r, l) that the thigh
   exerts on the shank through the joint, from C ``mj_rnePostConstraint`` (which applies tendon
   forces on bodies). The independent reference for ``knee_contact_*``."""

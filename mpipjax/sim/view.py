@@ -19,15 +19,21 @@ from mpipjax.sim.model import ModelConfig, build_model, initial_state, save_xml
 
 
 def main(argv: list[str] | None = None) -> None:
-  parser = argparse.ArgumentParser(prog="python -m mpipjax.sim.view", description=__doc__.split("\n")[0])
+  parser = argparse.ArgumentParser(
+    prog="python -m mpipjax.sim.view", description=__doc__.split("\n")[0]
+  )
   parser.add_argument("--variant", default="amputee", choices=("amputee", "intact"))
   parser.add_argument("--side", default="r", choices=("r", "l"), help="prosthesis side")
   parser.add_argument("--3d", dest="three_d", action="store_true", help="3D root instead of planar")
   parser.add_argument("--stiffness", type=float, default=ModelConfig.ankle_stiffness)
   parser.add_argument("--save", metavar="PATH", help="write the MJCF to PATH and exit")
   args = parser.parse_args(argv)
-  config = ModelConfig(variant=args.variant, prosthesis_side=args.side, planar=not args.three_d,
-                       ankle_stiffness=args.stiffness)
+  config = ModelConfig(
+    variant=args.variant,
+    prosthesis_side=args.side,
+    planar=not args.three_d,
+    ankle_stiffness=args.stiffness,
+  )
   with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     if args.save:

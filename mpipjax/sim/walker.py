@@ -44,9 +44,17 @@ LEGS = ("r", "l")
 # Song-Geyer muscle groups of the planar 22-muscle model, and their MyoLeg26 actuator stems.
 MUSCLES = ("HFL", "GLU", "HAM", "RF", "VAS", "BFSH", "GAS", "SOL", "TA", "FDL", "EDL")
 MYOLEG_MUSCLES = {
-    "HFL": "iliopsoas", "GLU": "glutmax", "HAM": "hamstrings", "RF": "rectfem", "VAS": "vasti",
-    "BFSH": "bifemsh", "GAS": "gastroc", "SOL": "soleus", "TA": "tibant", "FDL": "fdl",
-    "EDL": "edl",
+  "HFL": "iliopsoas",
+  "GLU": "glutmax",
+  "HAM": "hamstrings",
+  "RF": "rectfem",
+  "VAS": "vasti",
+  "BFSH": "bifemsh",
+  "GAS": "gastroc",
+  "SOL": "soleus",
+  "TA": "tibant",
+  "FDL": "fdl",
+  "EDL": "edl",
 }
 ANKLE_MUSCLES = ("GAS", "SOL", "TA", "FDL", "EDL")
 # Muscles whose normalised force F / F_max is fed back (WalkerSensors.muscle_force columns).
@@ -54,35 +62,64 @@ FORCE_FEEDBACK = ("GLU", "VAS", "SOL", "GAS", "HAM", "FDL")
 # Contralateral afferent copies used by module 4.
 AFFERENT_COPIES = ("HFL", "GLU", "HAM", "RF")
 
-BASE_STIM = 0.01          # minimal excitation of every muscle
-CONTACT_LOAD = 0.1        # foot load (body weights) above which a foot is in contact
+BASE_STIM = 0.01  # minimal excitation of every muscle
+CONTACT_LOAD = 0.1  # foot load (body weights) above which a foot is in contact
 
 _DEG = math.pi / 180.0
 
 # name, scale, offset: value = multiplier * scale + offset (angles in rad).
 _REFLEX_SPEC = (
-    ("theta_tgt", 10 * _DEG, 0.0), ("alpha_0", 20 * _DEG, 55 * _DEG),
-    ("alpha_delta", 10 * _DEG, 0.0), ("C_d", 2 * _DEG, 0.0), ("C_v", 2 * _DEG, 0.0),
-    ("Tr_St_sup", 1.0, 0.0), ("Tr_Sw", 1.5, 0.0),
-    ("knee_tgt", 15 * _DEG, 160 * _DEG), ("knee_sw_tgt", 20 * _DEG, 100 * _DEG),
-    ("knee_off_st", 10 * _DEG, 165 * _DEG), ("ankle_tgt", 20 * _DEG, 60 * _DEG),
-    ("mtp_tgt", 10 * _DEG, 35 * _DEG),
-    ("1_GLU_FG", 0.2, 0.0), ("1_VAS_FG", 2.0, 0.0), ("1_SOL_FG", 1.9, 0.0), ("1_FDL_FG", 1.1, 0.0),
-    ("2_HAM_FG", 0.5, 0.0), ("2_VAS_BFSH_PG", 1.2, 0.0), ("2_BFSH_PG", 1.2, 0.0),
-    ("2_GAS_FG", 1.0, 0.0),
-    ("3_HFL_Th", 0.6, 0.0), ("3_HFL_d_Th", 0.3, 0.0), ("3_GLU_Th", 0.5, 0.0),
-    ("3_GLU_d_Th", 0.1, 0.0), ("3_HAM_GLU_SG", 1.0, 0.0),
-    ("4_HFL_C_GLU_PG", 0.1, 0.0), ("4_HFL_C_HAM_PG", 0.1, 0.0), ("4_GLU_C_HFL_PG", 0.1, 0.0),
-    ("4_GLU_C_RF_PG", 0.1, 0.0), ("4_HAM_GLU_PG", 0.1, 0.0),
-    ("5_TA_PG", 1.1, 0.0), ("5_TA_SOL_FG", 0.4, 0.0), ("5_EDL_PG", 1.1, 0.0),
-    ("5_EDL_FDL_FG", 0.4, 0.0),
-    ("6_HFL_RF_PG", 1.5, 0.0), ("6_HFL_RF_VG", 0.15, 0.0), ("6_GLU_HAM_PG", 0.5, 0.0),
-    ("6_GLU_HAM_VG", 0.05, 0.0),
-    ("7_BFSH_RF_VG", 0.5, 0.0), ("7_BFSH_PG", 0.2, 0.0),
-    ("8_RF_VG", 0.1, 0.0), ("8_BFSH_PG", 1.0, 0.0), ("8_BFSH_VG", 2.5, 0.0),
-    ("9_HAM_PG", 1.0, 0.0), ("9_BFSH_HAM_SG", 3.0, 0.0), ("9_BFSH_HAM_Thr", 0.65, 0.0),
-    ("9_GAS_HAM_SG", 2.0, 0.0), ("9_GAS_HAM_Thr", 0.65, 0.0),
-    ("10_HFL_PG", 0.4, 0.0), ("10_GLU_PG", 0.4, 0.0), ("10_VAS_PG", 0.3, 0.0),
+  ("theta_tgt", 10 * _DEG, 0.0),
+  ("alpha_0", 20 * _DEG, 55 * _DEG),
+  ("alpha_delta", 10 * _DEG, 0.0),
+  ("C_d", 2 * _DEG, 0.0),
+  ("C_v", 2 * _DEG, 0.0),
+  ("Tr_St_sup", 1.0, 0.0),
+  ("Tr_Sw", 1.5, 0.0),
+  ("knee_tgt", 15 * _DEG, 160 * _DEG),
+  ("knee_sw_tgt", 20 * _DEG, 100 * _DEG),
+  ("knee_off_st", 10 * _DEG, 165 * _DEG),
+  ("ankle_tgt", 20 * _DEG, 60 * _DEG),
+  ("mtp_tgt", 10 * _DEG, 35 * _DEG),
+  ("1_GLU_FG", 0.2, 0.0),
+  ("1_VAS_FG", 2.0, 0.0),
+  ("1_SOL_FG", 1.9, 0.0),
+  ("1_FDL_FG", 1.1, 0.0),
+  ("2_HAM_FG", 0.5, 0.0),
+  ("2_VAS_BFSH_PG", 1.2, 0.0),
+  ("2_BFSH_PG", 1.2, 0.0),
+  ("2_GAS_FG", 1.0, 0.0),
+  ("3_HFL_Th", 0.6, 0.0),
+  ("3_HFL_d_Th", 0.3, 0.0),
+  ("3_GLU_Th", 0.5, 0.0),
+  ("3_GLU_d_Th", 0.1, 0.0),
+  ("3_HAM_GLU_SG", 1.0, 0.0),
+  ("4_HFL_C_GLU_PG", 0.1, 0.0),
+  ("4_HFL_C_HAM_PG", 0.1, 0.0),
+  ("4_GLU_C_HFL_PG", 0.1, 0.0),
+  ("4_GLU_C_RF_PG", 0.1, 0.0),
+  ("4_HAM_GLU_PG", 0.1, 0.0),
+  ("5_TA_PG", 1.1, 0.0),
+  ("5_TA_SOL_FG", 0.4, 0.0),
+  ("5_EDL_PG", 1.1, 0.0),
+  ("5_EDL_FDL_FG", 0.4, 0.0),
+  ("6_HFL_RF_PG", 1.5, 0.0),
+  ("6_HFL_RF_VG", 0.15, 0.0),
+  ("6_GLU_HAM_PG", 0.5, 0.0),
+  ("6_GLU_HAM_VG", 0.05, 0.0),
+  ("7_BFSH_RF_VG", 0.5, 0.0),
+  ("7_BFSH_PG", 0.2, 0.0),
+  ("8_RF_VG", 0.1, 0.0),
+  ("8_BFSH_PG", 1.0, 0.0),
+  ("8_BFSH_VG", 2.5, 0.0),
+  ("9_HAM_PG", 1.0, 0.0),
+  ("9_BFSH_HAM_SG", 3.0, 0.0),
+  ("9_BFSH_HAM_Thr", 0.65, 0.0),
+  ("9_GAS_HAM_SG", 2.0, 0.0),
+  ("9_GAS_HAM_Thr", 0.65, 0.0),
+  ("10_HFL_PG", 0.4, 0.0),
+  ("10_GLU_PG", 0.4, 0.0),
+  ("10_VAS_PG", 0.3, 0.0),
 )
 REFLEX_NAMES = tuple(s[0] for s in _REFLEX_SPEC)
 N_REFLEX = len(REFLEX_NAMES)  # 51
@@ -93,15 +130,19 @@ REFLEX_OFFSET = np.array([s[2] for s in _REFLEX_SPEC])
 # Initial state (the walker starts in a left-stance, right-swing posture, "walk_left"):
 # MuJoCo joint angles (rad) and pelvis speed, then 18 initial muscle activations.
 _INIT_SPEC = (
-    ("trunk_pitch", 10 * _DEG, 0.0),
-    ("hip_r", 5 * _DEG, -15 * _DEG), ("hip_l", 5 * _DEG, 20 * _DEG),
-    ("knee_r", 5 * _DEG, -30 * _DEG), ("knee_l", 5 * _DEG, -10 * _DEG),
-    ("ankle_r", 5 * _DEG, -5 * _DEG), ("ankle_l", 5 * _DEG, -8 * _DEG),
-    ("speed", 0.1, 1.4),
+  ("trunk_pitch", 10 * _DEG, 0.0),
+  ("hip_r", 5 * _DEG, -15 * _DEG),
+  ("hip_l", 5 * _DEG, 20 * _DEG),
+  ("knee_r", 5 * _DEG, -30 * _DEG),
+  ("knee_l", 5 * _DEG, -10 * _DEG),
+  ("ankle_r", 5 * _DEG, -5 * _DEG),
+  ("ankle_l", 5 * _DEG, -8 * _DEG),
+  ("speed", 0.1, 1.4),
 )
 INIT_ACT_MUSCLES = ("GLU", "HFL", "HAM", "RF", "BFSH", "GAS", "SOL", "VAS", "TA")
 INIT_NAMES = tuple(s[0] for s in _INIT_SPEC) + tuple(
-    f"act_{m}_{leg}" for leg in LEGS for m in INIT_ACT_MUSCLES)
+  f"act_{m}_{leg}" for leg in LEGS for m in INIT_ACT_MUSCLES
+)
 N_INIT = len(INIT_NAMES)  # 26
 INIT_SCALE = np.array([s[1] for s in _INIT_SPEC] + [0.01] * 18)
 INIT_OFFSET = np.array([s[2] for s in _INIT_SPEC] + [0.0] * 18)
@@ -191,8 +232,7 @@ class WalkerConfig:
     if not (isinstance(self.control_dt, (int, float)) and 0.0 < self.control_dt <= 0.05):
       raise ValueError(f"control_dt: must be in (0, 0.05] s, got {self.control_dt!r}")
     if self.prosthesis_side not in (None, "r", "l"):
-      raise ValueError(
-          f"prosthesis_side: must be None, 'r' or 'l', got {self.prosthesis_side!r}")
+      raise ValueError(f"prosthesis_side: must be None, 'r' or 'l', got {self.prosthesis_side!r}")
 
   def steps(self, delay: float) -> int:
     """A delay in control steps (0 in the non-delayed mode)."""
@@ -208,7 +248,8 @@ class WalkerConfig:
 # ---- raw sensor vector layout -------------------------------------------------------------
 _BODY = ("trunk_pitch", "trunk_pitch_vel", "pelvis_x", "pelvis_vx")
 _LEG = ("load", "hip", "hip_vel", "knee", "knee_vel", "ankle", "mtp", "foot_x", "foot_vx") + tuple(
-    f"F_{m}" for m in FORCE_FEEDBACK)
+  f"F_{m}" for m in FORCE_FEEDBACK
+)
 N_SENSORS = len(_BODY) + 2 * len(_LEG)  # 34
 _SB = {n: i for i, n in enumerate(_BODY)}
 _SL = {n: len(_BODY) + 2 * i for i, n in enumerate(_LEG)}  # index of the r entry; l is +1
@@ -216,11 +257,22 @@ _SL = {n: len(_BODY) + 2 * i for i, n in enumerate(_LEG)}  # index of the r entr
 # ---- output vector layout -----------------------------------------------------------------
 _O_ALPHA = 0
 _O_SWING = 2
-_O_STIM = 4                       # 2 x 11, leg-major
+_O_STIM = 4  # 2 x 11, leg-major
 _O_CAFF = _O_STIM + 2 * len(MUSCLES)  # 2 x 4, leg-major
 N_OUTPUTS = _O_CAFF + 2 * len(AFFERENT_COPIES)  # 34
-_STIM_DELAY = {"GLU": SHORT, "HAM": SHORT, "HFL": SHORT, "RF": SHORT, "BFSH": MID, "VAS": MID,
-               "SOL": LONG, "GAS": LONG, "TA": LONG, "FDL": LONG, "EDL": LONG}
+_STIM_DELAY = {
+  "GLU": SHORT,
+  "HAM": SHORT,
+  "HFL": SHORT,
+  "RF": SHORT,
+  "BFSH": MID,
+  "VAS": MID,
+  "SOL": LONG,
+  "GAS": LONG,
+  "TA": LONG,
+  "FDL": LONG,
+  "EDL": LONG,
+}
 
 
 def flatten_sensors(s: WalkerSensors, xp=jnp):
@@ -238,7 +290,8 @@ def flatten_sensors(s: WalkerSensors, xp=jnp):
 def physical_gains(reflex, xp=jnp):
   """Multipliers (..., 51) -> physical gains and targets (..., 51)."""
   return reflex * xp.asarray(REFLEX_SCALE, dtype=xp.float32) + xp.asarray(
-      REFLEX_OFFSET, dtype=xp.float32)
+    REFLEX_OFFSET, dtype=xp.float32
+  )
 
 
 def init_values(init, xp=jnp):
@@ -272,8 +325,11 @@ def _muscle_mask(config: WalkerConfig) -> np.ndarray:
 
 def default_params(symmetric_reflex=None) -> WalkerParams:
   """All multipliers 1 (the nominal Song-Geyer/MyoAssist scales)."""
-  reflex = np.ones((2, N_REFLEX), np.float32) if symmetric_reflex is None else np.tile(
-      np.asarray(symmetric_reflex, np.float32).reshape(1, N_REFLEX), (2, 1))
+  reflex = (
+    np.ones((2, N_REFLEX), np.float32)
+    if symmetric_reflex is None
+    else np.tile(np.asarray(symmetric_reflex, np.float32).reshape(1, N_REFLEX), (2, 1))
+  )
   return WalkerParams(jnp.asarray(reflex), jnp.ones((N_INIT,), jnp.float32))
 
 
@@ -311,27 +367,46 @@ def init_state(params: WalkerParams, sensors: WalkerSensors, config: WalkerConfi
   length = config.buffer_length
   raw = flatten_sensors(sensors)
   g = _gain_dict(params.reflex)
-  s = lambda n: raw[_SL[n]:_SL[n] + 2]
-  alpha_tgt = _alpha_target(g, raw[_SB["trunk_pitch"]], raw[_SB["pelvis_x"]],
-                            raw[_SB["pelvis_vx"]], s("foot_x")[::-1], s("foot_vx")[::-1])
-  out = jnp.concatenate([
+  s = lambda n: raw[_SL[n] : _SL[n] + 2]
+  alpha_tgt = _alpha_target(
+    g,
+    raw[_SB["trunk_pitch"]],
+    raw[_SB["pelvis_x"]],
+    raw[_SB["pelvis_vx"]],
+    s("foot_x")[::-1],
+    s("foot_vx")[::-1],
+  )
+  out = jnp.concatenate(
+    [
       alpha_tgt.astype(jnp.float32),
       jnp.array([1.0, 0.0], jnp.float32),  # the right leg is initiating swing
       initial_activations(params, config).reshape(-1),
       jnp.full((2 * len(AFFERENT_COPIES),), BASE_STIM, jnp.float32),
-  ])
+    ]
+  )
   one = jnp.array([1.0, 0.0], jnp.float32)
   zero = jnp.zeros((2,), jnp.float32)
   return WalkerState(
-      sensor_buffer=jnp.tile(raw[None], (length, 1)),
-      output_buffer=jnp.tile(out[None], (length, 1)),
-      ptr=jnp.zeros((), jnp.int32),
-      stance=one[::-1], swing=one, sw1=one, sw2=zero, sw3=zero, sw4=zero, sw2_flag=zero,
-      in_contact=one[::-1])
+    sensor_buffer=jnp.tile(raw[None], (length, 1)),
+    output_buffer=jnp.tile(out[None], (length, 1)),
+    ptr=jnp.zeros((), jnp.int32),
+    stance=one[::-1],
+    swing=one,
+    sw1=one,
+    sw2=zero,
+    sw3=zero,
+    sw4=zero,
+    sw2_flag=zero,
+    in_contact=one[::-1],
+  )
 
 
-def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
-         config: WalkerConfig = WalkerConfig()) -> tuple[WalkerState, jax.Array]:
+def step(
+  params: WalkerParams,
+  state: WalkerState,
+  sensors: WalkerSensors,
+  config: WalkerConfig = WalkerConfig(),
+) -> tuple[WalkerState, jax.Array]:
   """One control step: new sensors in, muscle excitations out.
 
   Args:
@@ -359,19 +434,25 @@ def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
 
   # -- supraspinal layer: foot placement and swing initiation in double support.
   alpha_tgt_new = _alpha_target(
-      g, body("trunk_pitch", SHORT), body("pelvis_x", SHORT), body("pelvis_vx", SHORT),
-      leg("foot_x", LONG + LONG_LOOP, contra=True), leg("foot_vx", LONG + LONG_LOOP, contra=True))
+    g,
+    body("trunk_pitch", SHORT),
+    body("pelvis_x", SHORT),
+    body("pelvis_vx", SHORT),
+    leg("foot_x", LONG + LONG_LOOP, contra=True),
+    leg("foot_vx", LONG + LONG_LOOP, contra=True),
+  )
   supra_alpha = (math.pi - leg("hip", SHORT + LONG_LOOP)) - 0.5 * (
-      math.pi + leg("knee", MID + LONG_LOOP))
+    math.pi + leg("knee", MID + LONG_LOOP)
+  )
   supra_contact = leg("load", MID + LONG_LOOP) > CONTACT_LOAD
-  obuf = state.output_buffer.at[ptr, _O_ALPHA:_O_ALPHA + 2].set(f32(alpha_tgt_new))
-  alpha_tgt = obuf[(ptr - config.steps(LONG_LOOP)) % length, _O_ALPHA:_O_ALPHA + 2]
+  obuf = state.output_buffer.at[ptr, _O_ALPHA : _O_ALPHA + 2].set(f32(alpha_tgt_new))
+  alpha_tgt = obuf[(ptr - config.steps(LONG_LOOP)) % length, _O_ALPHA : _O_ALPHA + 2]
   double = supra_contact[0] & supra_contact[1]
   err = jnp.abs(supra_alpha - alpha_tgt)
   r_far = err[0] > err[1]
   far = jnp.stack([r_far, ~r_far])
-  obuf = obuf.at[ptr, _O_SWING:_O_SWING + 2].set(f32(double & far))
-  swing_delayed = obuf[(ptr - config.steps(LONG_LOOP)) % length, _O_SWING:_O_SWING + 2]
+  obuf = obuf.at[ptr, _O_SWING : _O_SWING + 2].set(f32(double & far))
+  swing_delayed = obuf[(ptr - config.steps(LONG_LOOP)) % length, _O_SWING : _O_SWING + 2]
   swing_init = jnp.where(double & ~far, 0.0, swing_delayed)
 
   # -- module-level sensing.
@@ -386,11 +467,19 @@ def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
   load = leg("load", SHORT)
   load_c = leg("load", SHORT, contra=True)
   contact = f32(leg("load", MID) > CONTACT_LOAD)
-  contact_c = f32(leg("load", MID, contra=True) > CONTACT_LOAD)
   theta = body("trunk_pitch", SHORT + LONG_LOOP)
   dtheta = body("trunk_pitch_vel", SHORT + LONG_LOOP)
-  F = {m: leg(f"F_{m}", d) for m, d in
-       (("GLU", SHORT), ("HAM", SHORT), ("VAS", MID), ("GAS", LONG), ("SOL", LONG), ("FDL", LONG))}
+  F = {
+    m: leg(f"F_{m}", d)
+    for m, d in (
+      ("GLU", SHORT),
+      ("HAM", SHORT),
+      ("VAS", MID),
+      ("GAS", LONG),
+      ("SOL", LONG),
+      ("FDL", LONG),
+    )
+  }
 
   # -- phase machine.
   touchdown = (1.0 - state.in_contact) * contact
@@ -409,7 +498,9 @@ def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
   in_sw = swing > 0
   knee_flexed = in_sw & (sw1 > 0) & (phi_knee <= g["knee_sw_tgt"])
   late = in_sw & (sw1 <= 0)
-  sw2_new = jnp.where(knee_flexed, 1.0, jnp.where(late & (sw2 > 0) & (alpha <= alpha_tgt), 0.0, sw2))
+  sw2_new = jnp.where(
+    knee_flexed, 1.0, jnp.where(late & (sw2 > 0) & (alpha <= alpha_tgt), 0.0, sw2)
+  )
   sw3_new = jnp.where(late & (alpha <= alpha_tgt + g["alpha_delta"]), 1.0, sw3)
   sw4_new = jnp.where(late & (dalpha >= 0) & (sw2_flag > 0), 1.0, sw4)
   sw1 = jnp.where(knee_flexed, 0.0, sw1)
@@ -420,8 +511,12 @@ def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
   # -- swing modules (6-10) first: their afferent copies feed the other leg's module 4.
   transfer = st_sw0 * g["Tr_Sw"] * load_c
   hip_tgt = alpha_tgt + 0.5 * g["knee_tgt"]
-  s_hfl6 = (transfer + swing) * relu(g["6_HFL_RF_PG"] * (alpha - alpha_tgt) + g["6_HFL_RF_VG"] * dalpha)
-  s_glu6 = (transfer + swing) * relu(-g["6_GLU_HAM_PG"] * (alpha - alpha_tgt) - g["6_GLU_HAM_VG"] * dalpha)
+  s_hfl6 = (transfer + swing) * relu(
+    g["6_HFL_RF_PG"] * (alpha - alpha_tgt) + g["6_HFL_RF_VG"] * dalpha
+  )
+  s_glu6 = (transfer + swing) * relu(
+    -g["6_GLU_HAM_PG"] * (alpha - alpha_tgt) - g["6_GLU_HAM_VG"] * dalpha
+  )
   s_bfsh7 = (sw1 + transfer) * relu(-g["7_BFSH_RF_VG"] * dalpha)
   s_rf8 = sw2 * relu(-g["8_RF_VG"] * dphi_knee)
   s_bfsh8 = sw2 * relu(g["8_BFSH_VG"] * dphi_knee) * relu(g["8_BFSH_PG"] * (alpha - alpha_tgt))
@@ -431,8 +526,9 @@ def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
   s_hfl10 = sw4 * relu(g["10_HFL_PG"] * (phi_hip - hip_tgt))
   s_glu10 = sw4 * relu(-g["10_GLU_PG"] * (phi_hip - hip_tgt))
   s_vas10 = sw4 * relu(-g["10_VAS_PG"] * (phi_knee - g["knee_tgt"]))
-  caff_new = jnp.clip(jnp.stack([s_hfl6 + s_hfl10, s_glu6 + s_glu10, s_ham9, s_rf8], axis=1),
-                      BASE_STIM, 1.0)  # (2, 4): HFL, GLU, HAM, RF
+  caff_new = jnp.clip(
+    jnp.stack([s_hfl6 + s_hfl10, s_glu6 + s_glu10, s_ham9, s_rf8], axis=1), BASE_STIM, 1.0
+  )  # (2, 4): HFL, GLU, HAM, RF
   obuf = obuf.at[ptr, _O_CAFF:].set(f32(caff_new.reshape(-1)))
   caff = obuf[(ptr - config.steps(SHORT)) % length, _O_CAFF:].reshape(2, 4)[::-1]  # contra's
 
@@ -461,17 +557,17 @@ def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
   s_edl5_st = -stance * g["5_EDL_FDL_FG"] * relu(F["FDL"])
 
   stim = {
-      "HFL": s_hfl3 + s_hfl4 + s_hfl6 + s_hfl10,
-      "GLU": s_glu1 + s_glu3 + s_glu4 + s_glu6 + s_glu10,
-      "HAM": s_ham2 + s_ham3 + s_ham4 + s_ham9,
-      "RF": s_rf8,
-      "VAS": s_vas1 + s_vas2 + s_vas10,
-      "BFSH": s_bfsh2 + s_bfsh7 + s_bfsh8 + s_bfsh9,
-      "GAS": s_gas2 + s_gas9,
-      "SOL": s_sol1,
-      "TA": s_ta5 + s_ta5_st,
-      "FDL": s_fdl1,
-      "EDL": s_edl5 + s_edl5_st,
+    "HFL": s_hfl3 + s_hfl4 + s_hfl6 + s_hfl10,
+    "GLU": s_glu1 + s_glu3 + s_glu4 + s_glu6 + s_glu10,
+    "HAM": s_ham2 + s_ham3 + s_ham4 + s_ham9,
+    "RF": s_rf8,
+    "VAS": s_vas1 + s_vas2 + s_vas10,
+    "BFSH": s_bfsh2 + s_bfsh7 + s_bfsh8 + s_bfsh9,
+    "GAS": s_gas2 + s_gas9,
+    "SOL": s_sol1,
+    "TA": s_ta5 + s_ta5_st,
+    "FDL": s_fdl1,
+    "EDL": s_edl5 + s_edl5_st,
   }
   stim_new = jnp.clip(BASE_STIM + jnp.stack([stim[m] for m in MUSCLES], axis=1), BASE_STIM, 1.0)
   obuf = obuf.at[ptr, _O_STIM:_O_CAFF].set(f32(stim_new.reshape(-1)))
@@ -482,9 +578,18 @@ def step(params: WalkerParams, state: WalkerState, sensors: WalkerSensors,
   excitation = jnp.stack(cols, axis=1) * jnp.asarray(_muscle_mask(config))
 
   new_state = WalkerState(
-      sensor_buffer=sbuf, output_buffer=obuf, ptr=(ptr + 1) % length,
-      stance=f32(stance), swing=f32(swing), sw1=f32(sw1), sw2=f32(sw2), sw3=f32(sw3),
-      sw4=f32(sw4), sw2_flag=f32(sw2_flag), in_contact=contact)
+    sensor_buffer=sbuf,
+    output_buffer=obuf,
+    ptr=(ptr + 1) % length,
+    stance=f32(stance),
+    swing=f32(swing),
+    sw1=f32(sw1),
+    sw2=f32(sw2),
+    sw3=f32(sw3),
+    sw4=f32(sw4),
+    sw2_flag=f32(sw2_flag),
+    in_contact=contact,
+  )
   return new_state, excitation
 
 
@@ -498,8 +603,10 @@ class NumpyReflexWalker:
 
   def __init__(self, params: WalkerParams, sensors: WalkerSensors, config: WalkerConfig):
     self.config = config
-    self.g = [dict(zip(REFLEX_NAMES, physical_gains(np.asarray(params.reflex[i], np.float64), np)))
-              for i in range(2)]
+    self.g = [
+      dict(zip(REFLEX_NAMES, physical_gains(np.asarray(params.reflex[i], np.float64), np)))
+      for i in range(2)
+    ]
     raw = np.asarray(flatten_sensors(sensors, np), np.float64)
     self.hist = deque([raw] * config.buffer_length, maxlen=config.buffer_length)
     act = np.asarray(initial_activations(params, config, np), np.float64)
@@ -507,18 +614,27 @@ class NumpyReflexWalker:
     self.alpha_hist = [deque(maxlen=config.buffer_length) for _ in range(2)]
     for i in range(2):
       c = 1 - i
-      a0 = (g[i]["alpha_0"] - g[i]["C_d"] * (raw[_SB["pelvis_x"]] - raw[_SL["foot_x"] + c])
-            - g[i]["C_v"] * (raw[_SB["pelvis_vx"]] - raw[_SL["foot_vx"] + c])
-            - raw[_SB["trunk_pitch"]])
+      a0 = (
+        g[i]["alpha_0"]
+        - g[i]["C_d"] * (raw[_SB["pelvis_x"]] - raw[_SL["foot_x"] + c])
+        - g[i]["C_v"] * (raw[_SB["pelvis_vx"]] - raw[_SL["foot_vx"] + c])
+        - raw[_SB["trunk_pitch"]]
+      )
       self.alpha_hist[i].extend([a0] * config.buffer_length)
-    self.swing_hist = [deque([v] * config.buffer_length, maxlen=config.buffer_length)
-                       for v in (1.0, 0.0)]
-    self.stim_hist = [deque([act[i]] * config.buffer_length, maxlen=config.buffer_length)
-                      for i in range(2)]
-    self.caff_hist = [deque([np.full(4, BASE_STIM)] * config.buffer_length,
-                            maxlen=config.buffer_length) for _ in range(2)]
-    self.phase = [dict(st=0, sw=1, sw1=1, sw2=0, sw3=0, sw4=0, flag2=0, contact=0),
-                  dict(st=1, sw=0, sw1=0, sw2=0, sw3=0, sw4=0, flag2=0, contact=1)]
+    self.swing_hist = [
+      deque([v] * config.buffer_length, maxlen=config.buffer_length) for v in (1.0, 0.0)
+    ]
+    self.stim_hist = [
+      deque([act[i]] * config.buffer_length, maxlen=config.buffer_length) for i in range(2)
+    ]
+    self.caff_hist = [
+      deque([np.full(4, BASE_STIM)] * config.buffer_length, maxlen=config.buffer_length)
+      for _ in range(2)
+    ]
+    self.phase = [
+      dict(st=0, sw=1, sw1=1, sw2=0, sw3=0, sw4=0, flag2=0, contact=0),
+      dict(st=1, sw=0, sw1=0, sw2=0, sw3=0, sw4=0, flag2=0, contact=1),
+    ]
     self.mask = _muscle_mask(config)
 
   def _d(self, delay):
@@ -535,14 +651,17 @@ class NumpyReflexWalker:
     alpha_tgt, supra_alpha, supra_contact = [0.0, 0.0], [0.0, 0.0], [False, False]
     for i in range(2):
       c = 1 - i
-      new = (g[i]["alpha_0"]
-             - g[i]["C_d"] * (s("pelvis_x", 0, SHORT) - s("foot_x", c, LONG + LONG_LOOP))
-             - g[i]["C_v"] * (s("pelvis_vx", 0, SHORT) - s("foot_vx", c, LONG + LONG_LOOP))
-             - s("trunk_pitch", 0, SHORT))
+      new = (
+        g[i]["alpha_0"]
+        - g[i]["C_d"] * (s("pelvis_x", 0, SHORT) - s("foot_x", c, LONG + LONG_LOOP))
+        - g[i]["C_v"] * (s("pelvis_vx", 0, SHORT) - s("foot_vx", c, LONG + LONG_LOOP))
+        - s("trunk_pitch", 0, SHORT)
+      )
       self.alpha_hist[i].append(new)
       alpha_tgt[i] = self.alpha_hist[i][-1 - d(LONG_LOOP)]
       supra_alpha[i] = (math.pi - s("hip", i, SHORT + LONG_LOOP)) - 0.5 * (
-          math.pi + s("knee", i, MID + LONG_LOOP))
+        math.pi + s("knee", i, MID + LONG_LOOP)
+      )
       supra_contact[i] = s("load", i, MID + LONG_LOOP) > CONTACT_LOAD
     swing_init = [0.0, 0.0]
     if supra_contact[0] and supra_contact[1]:
@@ -563,11 +682,16 @@ class NumpyReflexWalker:
       ph = self.phase[i]
       gi = g[i]
       x = dict(
-          phi_hip=math.pi - s("hip", i, SHORT), dphi_hip=-s("hip_vel", i, SHORT),
-          phi_knee=math.pi + s("knee", i, MID), dphi_knee=s("knee_vel", i, MID),
-          phi_ankle=0.5 * math.pi - s("ankle", i, LONG), phi_mtp=0.5 * math.pi - s("mtp", i, LONG),
-          load=s("load", i, SHORT), load_c=s("load", c, SHORT),
-          contact=s("load", i, MID) > CONTACT_LOAD)
+        phi_hip=math.pi - s("hip", i, SHORT),
+        dphi_hip=-s("hip_vel", i, SHORT),
+        phi_knee=math.pi + s("knee", i, MID),
+        dphi_knee=s("knee_vel", i, MID),
+        phi_ankle=0.5 * math.pi - s("ankle", i, LONG),
+        phi_mtp=0.5 * math.pi - s("mtp", i, LONG),
+        load=s("load", i, SHORT),
+        load_c=s("load", c, SHORT),
+        contact=s("load", i, MID) > CONTACT_LOAD,
+      )
       x["alpha"] = x["phi_hip"] - 0.5 * x["phi_knee"]
       x["dalpha"] = x["dphi_hip"] - 0.5 * x["dphi_knee"]
       if not ph["contact"] and x["contact"]:
@@ -598,19 +722,21 @@ class NumpyReflexWalker:
       e = x["alpha"] - alpha_tgt[i]
       hip_tgt = alpha_tgt[i] + 0.5 * gi["knee_tgt"]
       o = dict(
-          hfl6=(tr + ph["sw"]) * max(gi["6_HFL_RF_PG"] * e + gi["6_HFL_RF_VG"] * x["dalpha"], 0),
-          glu6=(tr + ph["sw"]) * max(-gi["6_GLU_HAM_PG"] * e - gi["6_GLU_HAM_VG"] * x["dalpha"], 0),
-          bfsh7=(ph["sw1"] + tr) * max(-gi["7_BFSH_RF_VG"] * x["dalpha"], 0),
-          rf8=ph["sw2"] * max(-gi["8_RF_VG"] * x["dphi_knee"], 0),
-          bfsh8=ph["sw2"] * max(gi["8_BFSH_VG"] * x["dphi_knee"], 0) * max(gi["8_BFSH_PG"] * e, 0))
+        hfl6=(tr + ph["sw"]) * max(gi["6_HFL_RF_PG"] * e + gi["6_HFL_RF_VG"] * x["dalpha"], 0),
+        glu6=(tr + ph["sw"]) * max(-gi["6_GLU_HAM_PG"] * e - gi["6_GLU_HAM_VG"] * x["dalpha"], 0),
+        bfsh7=(ph["sw1"] + tr) * max(-gi["7_BFSH_RF_VG"] * x["dalpha"], 0),
+        rf8=ph["sw2"] * max(-gi["8_RF_VG"] * x["dphi_knee"], 0),
+        bfsh8=ph["sw2"] * max(gi["8_BFSH_VG"] * x["dphi_knee"], 0) * max(gi["8_BFSH_PG"] * e, 0),
+      )
       o["ham9"] = ph["sw3"] * max(-gi["9_HAM_PG"] * (e - gi["alpha_delta"]), 0)
       o["bfsh9"] = ph["sw3"] * max(gi["9_BFSH_HAM_SG"] * (o["ham9"] - gi["9_BFSH_HAM_Thr"]), 0)
       o["gas9"] = ph["sw3"] * max(gi["9_GAS_HAM_SG"] * (o["ham9"] - gi["9_GAS_HAM_Thr"]), 0)
       o["hfl10"] = ph["sw4"] * max(gi["10_HFL_PG"] * (x["phi_hip"] - hip_tgt), 0)
       o["glu10"] = ph["sw4"] * max(-gi["10_GLU_PG"] * (x["phi_hip"] - hip_tgt), 0)
       o["vas10"] = ph["sw4"] * max(-gi["10_VAS_PG"] * (x["phi_knee"] - gi["knee_tgt"]), 0)
-      caff = np.clip([o["hfl6"] + o["hfl10"], o["glu6"] + o["glu10"], o["ham9"], o["rf8"]],
-                     BASE_STIM, 1.0)
+      caff = np.clip(
+        [o["hfl6"] + o["hfl10"], o["glu6"] + o["glu10"], o["ham9"], o["rf8"]], BASE_STIM, 1.0
+      )
       self.caff_hist[i].append(caff)
       sw_out.append(o)
 
@@ -621,35 +747,63 @@ class NumpyReflexWalker:
       st_sw0 = ph["st"] * swing_init[i]
       st_st = ph["st"] * (1 - st_sw0)
       sup = st_st + st_sw0 * min(max(1 - gi["Tr_St_sup"] * x["load_c"], 0), 1)
-      F = {m: s(f"F_{m}", i, dl) for m, dl in
-           (("GLU", SHORT), ("HAM", SHORT), ("VAS", MID), ("GAS", LONG), ("SOL", LONG),
-            ("FDL", LONG))}
+      F = {
+        m: s(f"F_{m}", i, dl)
+        for m, dl in (
+          ("GLU", SHORT),
+          ("HAM", SHORT),
+          ("VAS", MID),
+          ("GAS", LONG),
+          ("SOL", LONG),
+          ("FDL", LONG),
+        )
+      }
       th, dth = s("trunk_pitch", 0, SHORT + LONG_LOOP), s("trunk_pitch_vel", 0, SHORT + LONG_LOOP)
-      glu3 = ph["st"] * x["load"] * (gi["3_GLU_Th"] * (th - gi["theta_tgt"]) + gi["3_GLU_d_Th"] * dth)
+      glu3 = (
+        ph["st"] * x["load"] * (gi["3_GLU_Th"] * (th - gi["theta_tgt"]) + gi["3_GLU_d_Th"] * dth)
+      )
       caff_c = self.caff_hist[c][-1 - d(SHORT)]
       csw = self.phase[c]["sw"]
       glu4 = csw * (gi["4_GLU_C_HFL_PG"] * caff_c[0] + gi["4_GLU_C_RF_PG"] * caff_c[3])
       stim = dict(
-          HFL=(ph["st"] * x["load"] * max(-gi["3_HFL_Th"] * (th - gi["theta_tgt"])
-                                          - gi["3_HFL_d_Th"] * dth, 0)
-               + csw * (gi["4_HFL_C_GLU_PG"] * caff_c[1] + gi["4_HFL_C_HAM_PG"] * caff_c[2])
-               + o["hfl6"] + o["hfl10"]),
-          GLU=sup * max(gi["1_GLU_FG"] * F["GLU"], 0) + max(glu3, 0) + glu4 + o["glu6"] + o["glu10"],
-          HAM=(sup * max(gi["2_HAM_FG"] * F["HAM"], 0) + max(gi["3_HAM_GLU_SG"] * glu3, 0)
-               + csw * gi["4_HAM_GLU_PG"] * glu4 + o["ham9"]),
-          RF=o["rf8"],
-          VAS=(sup * max(gi["1_VAS_FG"] * F["VAS"], 0)
-               - sup * max(gi["2_VAS_BFSH_PG"] * (x["phi_knee"] - gi["knee_off_st"]), 0)
-               + o["vas10"]),
-          BFSH=(sup * gi["2_BFSH_PG"] * max(x["phi_knee"] - gi["knee_off_st"], 0) + o["bfsh7"]
-                + o["bfsh8"] + o["bfsh9"]),
-          GAS=ph["st"] * max(gi["2_GAS_FG"] * F["GAS"], 0) + o["gas9"],
-          SOL=ph["st"] * max(gi["1_SOL_FG"] * F["SOL"], 0),
-          TA=(max(gi["5_TA_PG"] * (x["phi_ankle"] - gi["ankle_tgt"]), 0)
-              - ph["st"] * gi["5_TA_SOL_FG"] * max(F["SOL"], 0)),
-          FDL=ph["st"] * max(gi["1_FDL_FG"] * F["FDL"], 0),
-          EDL=(max(gi["5_EDL_PG"] * (x["phi_mtp"] - gi["mtp_tgt"]), 0)
-               - ph["st"] * gi["5_EDL_FDL_FG"] * max(F["FDL"], 0)),
+        HFL=(
+          ph["st"]
+          * x["load"]
+          * max(-gi["3_HFL_Th"] * (th - gi["theta_tgt"]) - gi["3_HFL_d_Th"] * dth, 0)
+          + csw * (gi["4_HFL_C_GLU_PG"] * caff_c[1] + gi["4_HFL_C_HAM_PG"] * caff_c[2])
+          + o["hfl6"]
+          + o["hfl10"]
+        ),
+        GLU=sup * max(gi["1_GLU_FG"] * F["GLU"], 0) + max(glu3, 0) + glu4 + o["glu6"] + o["glu10"],
+        HAM=(
+          sup * max(gi["2_HAM_FG"] * F["HAM"], 0)
+          + max(gi["3_HAM_GLU_SG"] * glu3, 0)
+          + csw * gi["4_HAM_GLU_PG"] * glu4
+          + o["ham9"]
+        ),
+        RF=o["rf8"],
+        VAS=(
+          sup * max(gi["1_VAS_FG"] * F["VAS"], 0)
+          - sup * max(gi["2_VAS_BFSH_PG"] * (x["phi_knee"] - gi["knee_off_st"]), 0)
+          + o["vas10"]
+        ),
+        BFSH=(
+          sup * gi["2_BFSH_PG"] * max(x["phi_knee"] - gi["knee_off_st"], 0)
+          + o["bfsh7"]
+          + o["bfsh8"]
+          + o["bfsh9"]
+        ),
+        GAS=ph["st"] * max(gi["2_GAS_FG"] * F["GAS"], 0) + o["gas9"],
+        SOL=ph["st"] * max(gi["1_SOL_FG"] * F["SOL"], 0),
+        TA=(
+          max(gi["5_TA_PG"] * (x["phi_ankle"] - gi["ankle_tgt"]), 0)
+          - ph["st"] * gi["5_TA_SOL_FG"] * max(F["SOL"], 0)
+        ),
+        FDL=ph["st"] * max(gi["1_FDL_FG"] * F["FDL"], 0),
+        EDL=(
+          max(gi["5_EDL_PG"] * (x["phi_mtp"] - gi["mtp_tgt"]), 0)
+          - ph["st"] * gi["5_EDL_FDL_FG"] * max(F["FDL"], 0)
+        ),
       )
       new = np.clip(BASE_STIM + np.array([stim[m] for m in MUSCLES]), BASE_STIM, 1.0)
       self.stim_hist[i].append(new)
@@ -675,14 +829,22 @@ def load_params(name: str) -> tuple[WalkerParams, dict]:
   """
   path = os.path.join(_DATA_DIR, f"walker_{name}.json")
   if not os.path.exists(path):
-    available = sorted(f[len("walker_"):-len(".json")] for f in os.listdir(_DATA_DIR)
-                       if f.startswith("walker_") and f.endswith(".json")) if os.path.isdir(
-                           _DATA_DIR) else []
+    available = (
+      sorted(
+        f[len("walker_") : -len(".json")]
+        for f in os.listdir(_DATA_DIR)
+        if f.startswith("walker_") and f.endswith(".json")
+      )
+      if os.path.isdir(_DATA_DIR)
+      else []
+    )
     raise ValueError(f"name: no walker parameter set {name!r}; available: {available}")
   with open(path) as f:
     obj = json.load(f)
-  params = WalkerParams(jnp.asarray(np.asarray(obj["reflex"], np.float32)),
-                        jnp.asarray(np.asarray(obj["init"], np.float32)))
+  params = WalkerParams(
+    jnp.asarray(np.asarray(obj["reflex"], np.float32)),
+    jnp.asarray(np.asarray(obj["init"], np.float32)),
+  )
   check_params(params)
   meta = {k: v for k, v in obj.items() if k not in ("reflex", "init")}
   return params, meta
@@ -700,8 +862,16 @@ def save_params(path: str, params: WalkerParams, **meta) -> None:
 
 
 # ---- adapters ------------------------------------------------------------------------------
-def sensors_from_mjx(d, model_layout, muscle_fmax, muscle_force_ids, foot_bodies, total_weight,
-                     foot_loads, root_body: int) -> WalkerSensors:
+def sensors_from_mjx(
+  d,
+  model_layout,
+  muscle_fmax,
+  muscle_force_ids,
+  foot_bodies,
+  total_weight,
+  foot_loads,
+  root_body: int,
+) -> WalkerSensors:
   """WalkerSensors from an ``mjx.Data`` after forward dynamics (pure, jittable).
 
   Args:
@@ -728,12 +898,21 @@ def sensors_from_mjx(d, model_layout, muscle_fmax, muscle_force_ids, foot_bodies
   ids = np.asarray(muscle_force_ids)
   f = jnp.where(ids >= 0, -d.actuator_force[np.maximum(ids, 0)], 0.0) / jnp.asarray(muscle_fmax)
   return WalkerSensors(
-      trunk_pitch=-d.qpos[lay.root_pitch_qpos], trunk_pitch_vel=-d.qvel[lay.root_pitch_dof],
-      pelvis_x=d.qpos[lay.root_x_qpos], pelvis_vx=d.qvel[lay.root_x_dof],
-      load=jnp.asarray(foot_loads) / total_weight,
-      hip=q(lay.hip_qpos), hip_vel=v(lay.hip_dof), knee=q(lay.knee_qpos), knee_vel=v(lay.knee_dof),
-      ankle=q(lay.ankle_qpos), mtp=q(lay.mtp_qpos), foot_x=p[:, 0], foot_vx=vel[:, 0],
-      muscle_force=f)
+    trunk_pitch=-d.qpos[lay.root_pitch_qpos],
+    trunk_pitch_vel=-d.qvel[lay.root_pitch_dof],
+    pelvis_x=d.qpos[lay.root_x_qpos],
+    pelvis_vx=d.qvel[lay.root_x_dof],
+    load=jnp.asarray(foot_loads) / total_weight,
+    hip=q(lay.hip_qpos),
+    hip_vel=v(lay.hip_dof),
+    knee=q(lay.knee_qpos),
+    knee_vel=v(lay.knee_dof),
+    ankle=q(lay.ankle_qpos),
+    mtp=q(lay.mtp_qpos),
+    foot_x=p[:, 0],
+    foot_vx=vel[:, 0],
+    muscle_force=f,
+  )
 
 
 def make_rollout_human(model, model_config, control_dt: float = 0.01, delayed: bool = False):
@@ -750,7 +929,9 @@ def make_rollout_human(model, model_config, control_dt: float = 0.01, delayed: b
   MJX from the same starts walked the same 7 of 8 for 6 s with distances within 0.2 m.
   """
   import mujoco
+
   from mpipjax.sim import model as model_lib
+
   lay = model_lib.layout(model, model_config)
   pros = model_config.prosthesis_side if model_config.amputee else None
   wc = WalkerConfig(control_dt=control_dt, delayed=delayed, prosthesis_side=pros)
@@ -763,7 +944,9 @@ def make_rollout_human(model, model_config, control_dt: float = 0.01, delayed: b
       if a >= 0:
         ids[i, j], fmax[i, j] = a, model.actuator_gainprm[a, 2]
     for j, m in enumerate(MUSCLES):
-      act_of[i, j] = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{MYOLEG_MUSCLES[m]}_{side}")
+      act_of[i, j] = mujoco.mj_name2id(
+        model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{MYOLEG_MUSCLES[m]}_{side}"
+      )
   feet = np.array([lay.foot_body[i] if LEGS[i] == pros else lay.talus_body[i] for i in range(2)])
   weight = float(np.sum(model.body_mass)) * 9.81
   root = int(model.body_rootid[lay.pelvis_body])
