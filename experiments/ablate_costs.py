@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import os
 import sys
@@ -29,9 +30,9 @@ import numpy as np
 
 from mpipjax import costs, enkf, mpc, synthetic
 from mpipjax.basis import BasisConfig
-from mpipjax.data import Demonstrations
+from mpipjax.data import Demonstrations, select_channels
 from mpipjax.primitives import FitConfig, fit
-from mpipjax.table1 import DEFAULT_CHANNELS, ip_demonstrations
+from mpipjax.table1 import DEFAULT_CHANNELS
 
 
 def main(argv=None):
@@ -82,7 +83,7 @@ def main(argv=None):
     json.dump(vars(args), f, indent=1)
 
   if args.demos:
-    demos = ip_demonstrations(Demonstrations.load_npz(args.demos), DEFAULT_CHANNELS)
+    demos = select_channels(Demonstrations.load_npz(args.demos), DEFAULT_CHANNELS)
     knee, muscle, control = "knee_contact_vertical_r", "muscle_groups_r", "prosthesis_offset"
   else:
     demos = synthetic.cyclic_demos(40, seed=0)
@@ -189,13 +190,8 @@ def main(argv=None):
 
     cfg = table1.load_config("configs/table1_sim.toml")
     n_w = args.walkers or cfg.eval.walkers
-    cl_cfg = closed_loop.ClosedLoopConfig(
-      walker=cfg.walker,
-      walkers=n_w,
-      duration=args.duration or cfg.eval.duration,
-      prosthesis_every=cfg.eval.prosthesis_every,
-      seed=cfg.eval.seed,
-      threads=cfg.threads,
+    cl_cfg = dataclasses.replace(
+      table1.closed_loop_config(cfg), walkers=n_w, duration=args.duration or cfg.eval.duration
     )
     walkers = closed_loop.make_walkers(cl_cfg)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
@@ -212,8 +208,7 @@ def main(argv=None):
       model,
       mcfg,
       base,
-      enkf.FilterConfig(update="sqrt"),
-      table1.filter_params(model, cfg),
+      *cfg.filter.build(model),
       controllers.ControllerConfig(control_rate=rate),
     )
     r = closed_loop.run(

@@ -19,14 +19,19 @@ experiments/results/bench_closed_loop_<backend>.json.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 
-import jax
-import numpy as np
+from mpipjax import xla_flags
 
-from mpipjax import closed_loop, table1
-from mpipjax.data import Demonstrations
+xla_flags.configure()  # before JAX starts: the MJX engine's CPU scheduler flag
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mpipjax import closed_loop, table1  # noqa: E402
+from mpipjax.data import Demonstrations, select_channels  # noqa: E402
 
 
 def main(argv=None):
@@ -52,7 +57,7 @@ def main(argv=None):
   if os.path.exists(args.demos):
     raw = Demonstrations.load_npz(args.demos)
   else:  # e.g. a fresh GPU machine: the demonstrations are generated, not carried
-    from mpipjax.sim import demos as demos_lib
+    from mpipjax import demonstrations
 
     print(
       f"{args.demos} missing: simulating {cfg.demos.walkers} walkers x "
@@ -60,24 +65,11 @@ def main(argv=None):
       flush=True,
     )
     os.makedirs(os.path.dirname(os.path.abspath(args.demos)), exist_ok=True)
-    raw = demos_lib.simulate(
-      demos_lib.SimulateConfig(
-        params=cfg.walker,
-        walkers=cfg.demos.walkers,
-        duration=cfg.demos.duration,
-        quasi_passive=cfg.demos.quasi_passive,
-        random_offset=cfg.demos.random_offset,
-        random_knots=cfg.demos.random_knots,
-        seed=cfg.demos.seed,
-        threads=args.threads,
-        out=args.demos,
-      )
-    )
-  demos = table1.ip_demonstrations(raw, cfg.ip.channels)
-  from mpipjax.basis import BasisConfig
-  from mpipjax.primitives import FitConfig, fit
+    raw = demonstrations.from_config(dataclasses.replace(cfg, threads=args.threads), out=args.demos)
+  demos = select_channels(raw, cfg.ip.channels)
+  from mpipjax.primitives import fit
 
-  model = fit(demos, FitConfig(basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis)))
+  model = fit(demos, cfg.ip.fit)
   rows = {}
   cpu_rows = (
     ()

@@ -25,10 +25,15 @@ import os
 import subprocess
 import time
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from mpipjax import xla_flags
 
+xla_flags.configure()  # before JAX starts: the MJX engine's CPU scheduler flag
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from mpipjax import config as config_lib  # noqa: E402
 from mpipjax import controllers, enkf, mpc, parallel, sweep, synthetic
 from mpipjax.basis import BasisConfig
 from mpipjax.costs import CostConfig
@@ -87,13 +92,18 @@ def main(argv=None):
     return jax.lax.scan(body, ctrl.init(key), (seq, mask))[1]
 
   keys = jax.random.split(jax.random.PRNGKey(0), args.walkers)
-  cfg = sweep.SweepConfig(
-    n_basis=(8,),
-    control_every=(1,),
-    noise_scale=tuple(np.linspace(0.5, 4.0, args.settings).round(4)),
-    signal_horizon=(0.2,),
-    n_candidates=4,
-    iterations=20,
+  cfg = config_lib.load(
+    None,
+    [
+      "sweep.n_basis=[8]",
+      "sweep.control_every=[1]",
+      f"sweep.noise_scale={list(np.linspace(0.5, 4.0, args.settings).round(4))}",
+      "sweep.signal_horizon=[0.2]",
+      "filter.initial_phase_std=0.05",
+      "mpc.n_candidates=4",
+      "mpc.iterations=20",
+      "demos.n_demos=40",
+    ],
   )
   demos = sweep._load_demos(cfg)
   group, traced = sweep.shape_groups(cfg)[0], sweep.traced_grid(cfg)

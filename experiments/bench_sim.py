@@ -35,7 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-import mpipjax  # noqa: F401  (its XLA flags must be set before JAX starts: mpipjax.xla_flags)
+from mpipjax import xla_flags
+
+xla_flags.configure()  # before JAX starts: the MJX engine's CPU scheduler flag
 
 RESULTS = Path(__file__).resolve().parent / "results"
 GOAL_STEPS_PER_S = 5.5e6 / 60.0

@@ -26,7 +26,7 @@ import numpy as np
 
 from mpipjax import closed_loop, controllers, mpc, table1
 from mpipjax.basis import BasisConfig
-from mpipjax.data import Demonstrations
+from mpipjax.data import Demonstrations, select_channels
 from mpipjax.primitives import FitConfig, fit
 
 
@@ -85,7 +85,7 @@ def main(argv=None):
     "knee_reaction_vertical_l",
     "prosthesis_offset",
   )
-  demos = table1.ip_demonstrations(Demonstrations.load_npz(args.demos), chans)
+  demos = select_channels(Demonstrations.load_npz(args.demos), chans)
   model = fit(demos, FitConfig(basis=BasisConfig("vonmises", 10)))
   pred = predicted_sensitivity(model, channels)
   across = demo_slopes(demos, channels)

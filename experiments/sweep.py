@@ -1,13 +1,16 @@
 """Sweep filter and MPC settings on held-out strides (see mpipjax/sweep.py for what is measured).
 
     python experiments/sweep.py --config configs/sweep.toml
-    python experiments/sweep.py --set n_basis=[8,12]        # synthetic strides, quick
+    python experiments/sweep.py --set sweep.n_basis=[8,12]        # synthetic strides, quick
 
-An interrupted sweep resumes from its orbax checkpoint in out_dir without redoing finished
-shape groups. Results: out_dir/sweep.csv (one row per setting and metric), sweep_summary.png.
+The same as ``mpipjax sweep``. An interrupted sweep resumes from its orbax checkpoint in
+out_dir/name without redoing finished shape groups. Results: sweep.csv (one row per setting and
+metric) and sweep_summary.png there.
 """
 
-from mpipjax.sweep import main
+import sys
+
+from mpipjax.cli import main
 
 if __name__ == "__main__":
-  main()
+  sys.exit(main(["sweep", *sys.argv[1:]]))

@@ -1,4 +1,5 @@
-from __future__ import annotations
+"""mpipjax: Model-Predictive Interaction Primitives in JAX.
 
-# Before anything starts JAX: XLA CPU's concurrency-optimized scheduler off (batched MJX hangs).
-from mpipjax import xla_flags as _xla_flags  # noqa: F401
+Importing the package changes no global setting; see :mod:`mpipjax.xla_flags` for the one XLA
+flag the MJX engine needs on CPU.
+"""

@@ -28,47 +28,20 @@ its kind is static.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import typing
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import erf
 
-KINDS = ("gaussian", "vonmises", "polynomial")
+from mpipjax.config import BasisConfig
+
+KINDS = typing.get_args(typing.get_type_hints(BasisConfig)["kind"])
 
 # Composite Gauss-Legendre rule for the von Mises partial integrals.
 _GL_PANELS = 32
 _GL_ORDER = 8
-
-
-@dataclasses.dataclass(frozen=True)
-class BasisConfig:
-  """Static choice of basis.
-
-  Attributes:
-    kind: "gaussian", "vonmises" or "polynomial".
-    n_basis: number of basis functions per channel.
-    width: Gaussian std `h` in phase units, or von Mises concentration `kappa`. `None` picks a
-      default from the spacing of the centres (Gaussian: `h` = spacing; von Mises:
-      `kappa` so that neighbouring bumps cross at about 0.6). Unused by polynomials.
-  """
-
-  kind: Literal["gaussian", "vonmises", "polynomial"] = "gaussian"
-  n_basis: int = 10
-  width: float | None = None
-
-  def __post_init__(self):
-    if self.kind not in KINDS:
-      raise ValueError(f"basis.kind: expected one of {KINDS}, got {self.kind!r}")
-    if not isinstance(self.n_basis, (int, np.integer)) or self.n_basis < 1:
-      raise ValueError(f"basis.n_basis: expected a positive integer, got {self.n_basis!r}")
-    if self.kind == "polynomial" and self.n_basis > 16:
-      raise ValueError(
-        f"basis.n_basis: polynomial bases support at most 16 terms, got {self.n_basis}"
-      )
-    if self.width is not None and not (np.isfinite(self.width) and self.width > 0):
-      raise ValueError(f"basis.width: expected a positive number or None, got {self.width!r}")
 
 
 @jax.tree_util.register_dataclass

@@ -10,9 +10,11 @@
     mpipjax reproduce                 (the paper's Table 1: mpipjax.table1)
     mpipjax sweep --config configs/sweep.toml    (mpipjax.sweep)
 
-Every subcommand takes ``--config FILE`` (TOML, or a resolved ``config.json``) and any number of
-``--set key.sub=value`` overrides (``mpipjax.config``), and writes the resolved config next to its
-results (``<result>.config.json``, or ``config.json`` inside a result folder).
+Every subcommand but ``bench`` reads one config tree (``mpipjax.config.Config``): ``--config
+FILE`` (TOML, or a resolved ``config.json``) and any number of ``--set section.key=value``
+overrides, and writes the resolved config next to its results (``<result>.config.json``, or
+``config.json`` inside a result folder). The steps of one pipeline (simulate, train, export,
+evaluate) share one config.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import sys
 import time
 
 from mpipjax import config as config_lib
+from mpipjax import xla_flags
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -99,88 +102,46 @@ def _experiment(name: str) -> str:
 
 
 def cmd_simulate(args, cfg) -> int:
-  out = args.out or _default_out(cfg, "demos.npz")
-  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-  backend = "synthetic" if args.synthetic else cfg.sim.backend
-  t0 = time.perf_counter()
-  if backend == "synthetic":
-    from mpipjax import synthetic
+  from mpipjax import demonstrations
 
-    s = cfg.sim
-    demos = synthetic.cyclic_demos(
-      s.n_demos, seed=s.seed, mean_length=s.mean_length, offset=s.offset, noise=s.noise
+  out = args.out or _default_out(cfg, "demos.npz")
+  source = "synthetic" if args.synthetic else cfg.demos.source
+  if source == "file":
+    raise ValueError(
+      "demos.source: 'file' reads demonstrations; simulate makes them ('synthetic' or 'walker')"
     )
-    demos.save_npz(out)
-  else:
-    demos = simulate_mujoco(cfg, out)
+  t0 = time.perf_counter()
+  demos = demonstrations.from_config(cfg, out=out, source=source)
   config_lib.save_resolved(cfg, _config_path_for(out))
   print(
-    f"simulate ({backend}): {len(demos)} demonstrations, {len(demos.schema)} channels at "
+    f"simulate ({source}): {len(demos)} demonstrations, {len(demos.schema)} channels at "
     f"{demos.sample_rate:g} Hz -> {out} ({time.perf_counter() - t0:.1f} s)"
   )
   return 0
 
 
-def simulate_mujoco(cfg, out: str):
-  """The MuJoCo walker backend (``mpipjax.sim.demos.simulate``), imported on use: ``[sim]``'s
-  walker, walkers, duration, quasi_passive, offset (the per-stride random offset) and seed."""
-  try:
-    from mpipjax.sim import demos as demos_lib
-  except ImportError as e:
-    raise SystemExit(
-      f"error: the MuJoCo demonstrations backend (mpipjax.sim.demos) is not "
-      f"available ({e}); use --synthetic or sim.backend='synthetic'"
-    ) from None
-  s = cfg.sim
-  sim_cfg = demos_lib.SimulateConfig(
-    params=s.walker,
-    walkers=s.walkers,
-    duration=s.duration,
-    quasi_passive=s.quasi_passive,
-    random_offset=s.offset,
-    seed=s.seed,
-    out=out,
-  )
-  print(
-    f"simulate (mujoco): {s.walkers} walkers x {s.duration:g} s ...", file=sys.stderr, flush=True
-  )
-  return demos_lib.simulate(sim_cfg)
-
-
-def select_channels(demos, names):
-  """The demonstrations restricted to `names` (all when empty); derived channels such as
-  ``muscle_groups_r`` come from ``mpipjax.table1.ip_demonstrations``."""
-  if not names:
-    return demos
-  if all(n in demos.schema.names for n in names):
-    return demos.select(names)
-  try:
-    from mpipjax.table1 import ip_demonstrations
-  except ImportError:
-    missing = [n for n in names if n not in demos.schema.names]
-    raise ValueError(
-      f"data.channels: {missing} are not in the demonstrations; valid: {list(demos.schema.names)}"
-    ) from None
-  return ip_demonstrations(demos, names)
-
-
 def cmd_train(args, cfg) -> int:
   _setup_jax(cfg)
   from mpipjax import checkpoint
-  from mpipjax.data import Demonstrations
+  from mpipjax.data import Demonstrations, select_channels
   from mpipjax.primitives import fit, reconstruction_report
 
-  demos_path = args.demos or _default_out(cfg, "demos.npz")
+  if args.demos:
+    demos_path = args.demos
+  elif cfg.demos.source == "file":
+    demos_path = cfg.demos.path
+  else:
+    demos_path = _default_out(cfg, "demos.npz")
   out = args.out or _default_out(cfg, "checkpoint")
-  demos = select_channels(Demonstrations.load_npz(demos_path), cfg.data.channels)
+  demos = select_channels(Demonstrations.load_npz(demos_path), cfg.ip.channels)
   t0 = time.perf_counter()
   print(
-    f"train: fitting {cfg.fit.basis.kind} x {cfg.fit.basis.n_basis} basis to {len(demos)} "
+    f"train: fitting {cfg.ip.fit.basis.kind} x {cfg.ip.fit.basis.n_basis} basis to {len(demos)} "
     f"demonstrations ...",
     file=sys.stderr,
     flush=True,
   )
-  model = fit(demos, cfg.fit)
+  model = fit(demos, cfg.ip.fit)
   report = reconstruction_report(model)
   meta = {
     "demos": os.path.abspath(demos_path),
@@ -206,23 +167,18 @@ def build_controller(cfg, model, metadata=None):
   """`export.freeze` of a model with the config's filter, MPC, cost and export settings."""
   import jax
 
-  from mpipjax import enkf, mpc
   from mpipjax.export import freeze
 
-  f = cfg.filter
-  filter_params = enkf.default_params(model, **f.param_overrides())
-  mpc_config = cfg.mpc.mpc_config(cfg.cost)
-  mpc_params = mpc.default_params(
-    model, mpc_config, cfg.cost.weights.as_dict(), **cfg.mpc.param_overrides()
-  )
+  filter_config, filter_params = cfg.filter.build(model)
+  mpc_config, mpc_params = cfg.mpc.build(model)
   e = cfg.export
   return freeze(
     model,
-    f.filter_config(),
+    filter_config,
     filter_params,
     mpc_config,
     mpc_params,
-    key=jax.random.PRNGKey(f.seed),
+    key=jax.random.PRNGKey(cfg.filter.seed),
     observed=e.observed or None,
     control_rate=e.control_rate,
     sensor_gate=e.sensor_gate,
@@ -374,40 +330,27 @@ def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = 
       f"error: the closed-loop evaluation (mpipjax.closed_loop) is not available "
       f"({e}); use eval.mode='stream'"
     ) from None
-  from mpipjax import checkpoint, controllers, enkf, mpc
+  from mpipjax import checkpoint, controllers, table1
 
   model = checkpoint.load_model(checkpoint_path).model
   e = cfg.eval
-  cl = closed_loop.ClosedLoopConfig(
-    walker=e.walker,
-    walkers=e.walkers,
-    duration=e.duration,
-    prosthesis_every=e.prosthesis_every,
-    seed=e.seed,
-  )
+  cl = table1.closed_loop_config(cfg)
   walkers = closed_loop.make_walkers(cl)
   rate = 1.0 / (walkers.control_dt * e.prosthesis_every)
-  mpc_config = cfg.mpc.mpc_config(cfg.cost)
-  mpc_params = mpc.default_params(
-    model, mpc_config, cfg.cost.weights.as_dict(), **cfg.mpc.param_overrides()
-  )
+  mpc_config, mpc_params = cfg.mpc.build(model)
+  filter_config, filter_params = cfg.filter.build(model)
   ctl = controllers.mpip(
     model,
     mpc_config,
     mpc_params,
-    cfg.filter.filter_config(),
-    enkf.default_params(model, **cfg.filter.param_overrides()),
+    filter_config,
+    filter_params,
     controllers.ControllerConfig(control_rate=rate, observe_command=cfg.export.observe_command),
   )
   latent = [n for n, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
   run = closed_loop.run("mpip", ctl, walkers, cl, model=model, latent=latent, progress=not quiet)
   commands = run.commands[np.isfinite(run.commands)]
-  try:  # derived channels (muscle_groups_r) as the Table 1 experiment computes them
-    from mpipjax.table1 import derived_values
-
-    names, values = derived_values(run)
-  except ImportError:
-    names, values = run.channels, run.values
+  names, values = table1.derived_values(run)  # muscle_groups_{r,l} as Table 1 computes them
   return {
     "mode": "closed loop (simulated amputee walkers, JAX twin of the exported controller)",
     "checkpoint": os.path.abspath(checkpoint_path),
@@ -490,41 +433,22 @@ def cmd_bench(args, cfg) -> int:
 
 
 def cmd_sweep(args, cfg) -> int:
-  """Resumable sweeps of filter / MPC settings: ``mpipjax.sweep`` (its own config class)."""
-  try:
-    from mpipjax import sweep
-  except ImportError as e:
-    raise SystemExit(f"error: the sweep (mpipjax.sweep) is not available ({e})") from None
-  argv = (
-    (["--config", args.config] if args.config else [])
-    + sum((["--set", s] for s in args.set), [])
-    + [a for a in args.rest if a != "--"]
-  )
-  print(f"sweep: mpipjax.sweep {' '.join(argv)}", file=sys.stderr, flush=True)
-  sweep.main(argv)
+  """Resumable sweeps of filter / MPC settings (``mpipjax.sweep``; values in ``[sweep]``)."""
+  _setup_jax(cfg)
+  from mpipjax import sweep
+
+  path = sweep.run(cfg)
+  print(f"sweep: -> {path}")
   return 0
 
 
 def cmd_reproduce(args, cfg) -> int:
   """The paper's simulation experiment: ``mpipjax.table1`` (Table 1, Figs. 4-5)."""
-  try:
-    from mpipjax import table1
-  except ImportError as e:
-    raise SystemExit(
-      f"error: the Table 1 experiment (mpipjax.table1) is not available ({e})"
-    ) from None
-  config = args.config
-  default = os.path.join(ROOT, "configs", "table1_sim.toml")
-  if config is None and os.path.isfile(default):
-    config = default
-  argv = (
-    (["--config", config] if config else [])
-    + sum((["--set", s] for s in args.set), [])
-    + (["--resume"] if args.resume else [])
-    + [a for a in args.rest if a != "--"]
-  )
-  print(f"reproduce: mpipjax.table1 {' '.join(argv)}", file=sys.stderr, flush=True)
-  table1.main(argv)
+  from mpipjax import table1
+  from mpipjax.data import Demonstrations
+
+  demos = Demonstrations.load_npz(args.demos) if args.demos else None
+  table1.run(cfg, demos, resume=args.resume)
   return 0
 
 
@@ -613,10 +537,9 @@ def build_parser() -> argparse.ArgumentParser:
     parents=[common],
     help="sweep filter / MPC settings",
     description="Sweep filter and MPC settings on held-out strides "
-    "(mpipjax.sweep; resumable from its orbax checkpoint). --config takes "
-    "configs/sweep.toml-style files (mpipjax.sweep's keys).",
+    "(mpipjax.sweep; resumable from its orbax checkpoint): [sweep] holds the values "
+    "visited, [demos], [ip], [filter] and [mpc] the fixed settings.",
   )
-  p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
   p.set_defaults(fn=cmd_sweep)
 
   p = sub.add_parser(
@@ -625,9 +548,11 @@ def build_parser() -> argparse.ArgumentParser:
     help="the paper's Table 1 experiment",
     description="Run the paper's simulation experiment (mpipjax.table1: "
     "demonstrations, fit, closed-loop evaluation of every controller, Table 1, "
-    "Figs. 4-5). --config defaults to configs/table1_sim.toml when present "
-    "(its keys are mpipjax.table1.Table1Config's); arguments after '--' go to "
-    "it (e.g. -- --demos demos.npz).",
+    "Figs. 4-5). Without --config: mpipjax.table1.default_config(), the settings "
+    "configs/table1_sim.toml writes out.",
+  )
+  p.add_argument(
+    "--demos", help="demonstrations NPZ to fit instead of walking the training prosthesis"
   )
   p.add_argument(
     "--resume",
@@ -635,8 +560,7 @@ def build_parser() -> argparse.ArgumentParser:
     help="reuse the IP and the finished controllers in <out_dir>/parts/ (same "
     "config only); walk only the missing controllers",
   )
-  p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for mpipjax.table1")
-  p.set_defaults(fn=cmd_reproduce, config_cls="table1")
+  p.set_defaults(fn=cmd_reproduce)
 
   p = sub.add_parser(
     "bench",
@@ -652,15 +576,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
   """Entry point of the ``mpipjax`` command. Returns the exit status."""
+  # Before anything starts JAX: the MJX engine's CPU scheduler flag (mpipjax.xla_flags).
+  xla_flags.configure()
   ap = build_parser()
   args = ap.parse_args(argv)
   try:
-    # bench, sweep and reproduce read their own configs (mpipjax.sweep, mpipjax.table1).
-    cfg = (
-      None
-      if args.command in ("bench", "sweep", "reproduce")
-      else config_lib.load(args.config, args.set)
-    )
+    if args.command == "bench":  # the benchmark scripts parse their own arguments
+      cfg = None
+    elif args.command == "reproduce" and args.config is None:
+      from mpipjax import table1
+
+      cfg = table1.load_config(None, args.set)
+    else:
+      cfg = config_lib.load(args.config, args.set)
     return int(args.fn(args, cfg) or 0)
   except ValueError as e:  # bad configs, files, checkpoints: one line, no traceback
     print(f"mpipjax {args.command}: error: {e}", file=sys.stderr)

@@ -41,6 +41,7 @@ from mpipjax import controllers as controllers_lib
 from mpipjax import enkf
 from mpipjax.biomech import events as events_lib
 from mpipjax.biomech import metrics as metrics_lib
+from mpipjax.config import WorldConfig
 from mpipjax.controllers import Controller, FilterControllerState
 from mpipjax.primitives import IPModel
 from mpipjax.sim import continuation as C
@@ -70,6 +71,7 @@ class ClosedLoopConfig:
     threads: MuJoCo threads (None: all cores; ``"mujoco"`` engine).
     engine: ``"mujoco"`` (plain MuJoCo threads) or ``"mjx"`` (one batched MJX program, GPU).
     chunk_seconds: simulated seconds per jitted chunk (``"mjx"``: host progress granularity).
+    world: the prosthesis (``config.WorldConfig``: spring stiffness, damping, offset bounds).
   """
 
   walker: str = "amputee"
@@ -86,6 +88,7 @@ class ClosedLoopConfig:
   threads: int | None = None
   engine: str = "mujoco"
   chunk_seconds: float = 1.0
+  world: WorldConfig = WorldConfig()
 
   def __post_init__(self):
     if self.engine not in ENGINES:
@@ -167,7 +170,7 @@ def make_walkers(config: ClosedLoopConfig) -> Walkers:
       "closed-loop evaluation needs an amputee walker"
     )
   control_dt = float(meta.get("control_dt", 0.01))
-  tm = C.tuning_model(demos_lib.model_config_for(meta))
+  tm = C.tuning_model(demos_lib.model_config_for(meta, config.world))
   n = config.walkers
   batched = walker_lib.WalkerParams(
     np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),

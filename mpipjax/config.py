@@ -1,33 +1,50 @@
-"""Experiment configs: `configs/*.toml` mapped onto frozen dataclasses.
+"""One config tree: every setting of mpipjax, from TOML files onto frozen dataclasses.
 
-A TOML file holds nested tables (``[fit.basis]``, ``[filter]``, ``[mpc]``, ...) that map onto
-nested frozen dataclasses; ``--set key.sub=value`` overrides are parsed to the field's type.
-Unknown keys and wrong types raise ``ValueError`` naming the key and listing the valid ones.
-Every missing key takes the dataclass default, so a config file only says what differs.
+A config file holds the sections of :class:`Config`, each named after a concept of the paper:
 
-    cfg = load("configs/tiny.toml", overrides=["fit.basis.n_basis=6", "filter.update=sqrt"])
+    [world]    the simulated amputee: prosthesis spring, damping, offset bounds
+    [walker]   the committed reflex-walker parameter set
+    [demos]    where demonstrations come from: synthetic strides, walker walks, or a file
+    [ip]       the interaction primitive: its channels and the fit (``[ip.fit]``,
+               ``[ip.fit.basis]``)
+    [filter]   the EnBIP filter (static choices and traced numbers)
+    [mpc]      the model-predictive controller, with its cost (``[mpc.cost]``,
+               ``[mpc.cost.weights]``)
+    [eval]     held-out evaluation: an open-loop stream or the closed-loop walkers (Table 1)
+    [tune]     the reflex-walker tuner (``mpipjax.tune``)
+    [export]   the frozen controller for the device
+    [sweep]    the values a sweep of filter and MPC settings visits
+
+Every key has one default, here; the library's own defaults (``enkf.FilterConfig``,
+``enkf.default_params``, ``mpc.MPCConfig``, ``mpc.default_params``) read them from these
+classes, so the Python API and a TOML file agree. A file only says what differs; ``--set
+section.key=value`` overrides are parsed to the field's type; unknown keys and bad values raise
+``ValueError`` naming the key. Reading a config imports no JAX: the ``build`` methods import the
+library when they are called.
+
+    cfg = load("configs/tiny.toml", overrides=["ip.fit.basis.n_basis=6", "filter.update=sqrt"])
+    filter_config, filter_params = cfg.filter.build(model)
+    mpc_config, mpc_params = cfg.mpc.build(model)
     save_resolved(cfg, "runs/tiny/config.json")   # what actually ran, next to the results
 
-The resolved config is JSON (TOML has no null); `load` reads it back like a TOML file.
+The resolved config is JSON (TOML has no null); :func:`load` reads it back like a TOML file.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tomllib
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
-from mpipjax import mpc as _mpc
-from mpipjax.basis import BasisConfig  # noqa: F401  (re-exported section type)
-from mpipjax.enkf import FilterConfig
-from mpipjax.primitives import FitConfig
+import numpy as np
 
-# Cost terms of `mpipjax.costs` (kept literal here so reading a config needs no JAX import).
+# Cost terms of `mpipjax.costs` (literal here so that reading a config needs no JAX).
 COST_TERMS = (
   "knee_force_reduction",
   "muscle_force_reduction",
@@ -35,82 +52,249 @@ COST_TERMS = (
   "ankle_symmetry",
   "control_change",
 )
+# Controllers of the closed-loop evaluation (`mpipjax.paper.table1`); passive is the baseline.
+CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
 
 
-def _positive(obj, *names):
+def _positive(obj, section: str, *names):
   for n in names:
     v = getattr(obj, n)
-    if v <= 0:
-      raise ValueError(f"{n}: expected a positive value, got {v!r}")
+    if not v > 0:
+      raise ValueError(f"{section}.{n}: expected a positive value, got {v!r}")
 
 
-def _nonnegative(obj, *names):
+def _nonnegative(obj, section: str, *names):
   for n in names:
     v = getattr(obj, n)
     if not v >= 0:
-      raise ValueError(f"{n}: expected a value >= 0, got {v!r}")
+      raise ValueError(f"{section}.{n}: expected a value >= 0, got {v!r}")
 
 
-# ---- sections --------------------------------------------------------------------------------
+def _finite(obj, section: str, *names):
+  for n in names:
+    v = getattr(obj, n)
+    if v is not None and not math.isfinite(v):
+      raise ValueError(f"{section}.{n}: expected a finite number, got {v!r}")
+
+
+def _fraction(obj, section: str, *names):
+  for n in names:
+    v = getattr(obj, n)
+    if not 0.0 <= v <= 1.0:
+      raise ValueError(f"{section}.{n}: expected a number in [0, 1], got {v!r}")
+
+
+# ---- the simulated world -------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
-class SimConfig:
-  """Where demonstrations come from (`mpipjax simulate`).
+class WorldConfig:
+  """The simulated planar MyoLeg26 transtibial amputee (``mpipjax.sim.model.ModelConfig``).
+
+  The prosthesis ankle is a spring with an offset, ``tau = -k (theta - theta_ref) - b thetadot``;
+  the controllers command ``theta_ref``.
 
   Attributes:
-    backend: "synthetic" (`mpipjax.synthetic.cyclic_demos`) or "mujoco" (`mpipjax.sim.demos`).
-    n_demos: number of demonstrations (strides).
-    seed: random seed of the demonstrations.
-    mean_length: mean stride length in samples (synthetic).
-    offset: half-range of the random control offsets of the training prosthesis (rad for the
-      walker: its per-stride random offset).
-    noise: sensor noise relative to each channel's peak (synthetic).
-    walker: committed reflex-walker set (mujoco; ``mpipjax/data/walker_<name>.json``).
-    walkers: walkers in parallel (mujoco).
-    duration: simulated seconds per walker (mujoco).
-    quasi_passive: amplitude of the training prosthesis' push-off offset curve, rad (mujoco).
+    spring_stiffness: ``k`` (N·m/rad); ``None`` keeps the stiffness the walker set was tuned on
+      (the paper's prosthesis, osim-rl's ``ankleSpring``: 225).
+    spring_damping: ``b`` (N·m·s/rad).
+    offset_bounds: ``(lo, hi)`` of the spring offset ``theta_ref`` (rad), the actuator's range.
   """
 
-  backend: Literal["synthetic", "mujoco"] = "synthetic"
-  n_demos: int = 20
-  seed: int = 0
-  mean_length: int = 100
-  offset: float = 0.05
-  noise: float = 0.01
-  walker: str = "amputee"
-  walkers: int = 8
-  duration: float = 30.0
-  quasi_passive: float = 0.1
+  spring_stiffness: float | None = None
+  spring_damping: float = 1.0
+  offset_bounds: tuple[float, ...] = (-0.2, 0.2)
 
   def __post_init__(self):
-    _positive(self, "n_demos", "mean_length", "walkers", "duration")
-    _nonnegative(self, "offset", "noise", "quasi_passive")
+    if self.spring_stiffness is not None and not (
+      math.isfinite(self.spring_stiffness) and self.spring_stiffness > 0
+    ):
+      raise ValueError(
+        f"world.spring_stiffness: expected a positive number of N·m/rad or none, got "
+        f"{self.spring_stiffness!r}"
+      )
+    if not (math.isfinite(self.spring_damping) and self.spring_damping >= 0):
+      raise ValueError(
+        f"world.spring_damping: expected a finite number >= 0, got {self.spring_damping!r}"
+      )
+    b = self.offset_bounds
+    if len(b) != 2 or not all(math.isfinite(x) for x in b) or not b[0] < b[1]:
+      raise ValueError(f"world.offset_bounds: expected [lo, hi] with lo < hi, got {list(b)}")
+
+  def model_overrides(self, tuned_stiffness: float) -> dict[str, Any]:
+    """Keyword arguments of ``ModelConfig`` for a walker set tuned at `tuned_stiffness`."""
+    k = tuned_stiffness if self.spring_stiffness is None else self.spring_stiffness
+    return dict(
+      ankle_stiffness=float(k),
+      ankle_damping=float(self.spring_damping),
+      offset_bounds=(float(self.offset_bounds[0]), float(self.offset_bounds[1])),
+    )
 
 
 @dataclasses.dataclass(frozen=True)
-class DataConfig:
-  """Which demonstration channels `mpipjax train` fits.
+class WalkerConfig:
+  """The reflex walker (Song & Geyer 2015) that plays the human.
 
   Attributes:
-    channels: channel names to keep, in this order (empty: every channel of the file). Names
-      the file lacks but `mpipjax.table1.ip_demonstrations` derives (``muscle_groups_r``) are
-      derived.
+    params: committed parameter set, ``mpipjax/data/walker_<params>.json`` (tuned by
+      ``mpipjax.tune`` for one MuJoCo version; its metadata say which).
+  """
+
+  params: str = "amputee"
+
+  def __post_init__(self):
+    if not self.params:
+      raise ValueError("walker.params: expected the name of a committed walker set, got ''")
+
+
+# ---- demonstrations and the IP -------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class DemosConfig:
+  """Where the training demonstrations come from.
+
+  Attributes:
+    source: ``"synthetic"`` (gait-like strides, ``mpipjax.synthetic.cyclic_demos``),
+      ``"walker"`` (the reflex walker with the training prosthesis, ``mpipjax.sim.demos``) or
+      ``"file"`` (a demonstrations NPZ, ``path``).
+    path: the NPZ of ``source = "file"``.
+    seed: seed of the strides (synthetic) or of the walkers' starts and random offsets.
+    random_offset: half-range of the training prosthesis's random offsets (rad): one constant
+      per stride (``random_knots = 0``) or a piecewise-linear curve of ``random_knots`` segments.
+    random_knots: see ``random_offset``.
+    quasi_passive: amplitude of the training prosthesis's push-off offset curve (rad; walker).
+    walkers: walkers in parallel (walker), each from a perturbed start.
+    duration: simulated seconds per walker (walker).
+    n_demos: strides (synthetic).
+    mean_length: mean stride length in samples (synthetic).
+    noise: sensor noise relative to each channel's peak (synthetic).
+  """
+
+  source: Literal["synthetic", "walker", "file"] = "synthetic"
+  path: str = ""
+  seed: int = 0
+  random_offset: float = 0.05
+  random_knots: int = 0
+  quasi_passive: float = 0.1
+  walkers: int = 8
+  duration: float = 30.0
+  n_demos: int = 20
+  mean_length: int = 100
+  noise: float = 0.01
+
+  def __post_init__(self):
+    _positive(self, "demos", "walkers", "duration", "n_demos", "mean_length")
+    _nonnegative(self, "demos", "random_offset", "random_knots", "quasi_passive", "noise")
+    _finite(self, "demos", "random_offset", "quasi_passive", "duration", "noise")
+    if self.source == "file" and not self.path:
+      raise ValueError("demos.path: source = 'file' needs the path of a demonstrations NPZ")
+
+
+@dataclasses.dataclass(frozen=True)
+class BasisConfig:
+  """Static choice of basis (``mpipjax.basis``).
+
+  Attributes:
+    kind: "vonmises" (periodic, for gait), "gaussian" or "polynomial".
+    n_basis: number of basis functions per channel.
+    width: Gaussian std `h` in phase units, or von Mises concentration `kappa`. `None` picks a
+      default from the spacing of the centres (Gaussian: `h` = spacing; von Mises:
+      `kappa` so that neighbouring bumps cross at about 0.6). Unused by polynomials.
+  """
+
+  kind: Literal["gaussian", "vonmises", "polynomial"] = "vonmises"
+  n_basis: int = 10
+  width: float | None = None
+
+  def __post_init__(self):
+    kinds = ("gaussian", "vonmises", "polynomial")
+    if self.kind not in kinds:
+      raise ValueError(f"basis.kind: expected one of {kinds}, got {self.kind!r}")
+    if (
+      not isinstance(self.n_basis, (int, np.integer))
+      or isinstance(self.n_basis, bool)
+      or self.n_basis < 1
+    ):
+      raise ValueError(f"basis.n_basis: expected a positive integer, got {self.n_basis!r}")
+    if self.kind == "polynomial" and self.n_basis > 16:
+      raise ValueError(
+        f"basis.n_basis: polynomial bases support at most 16 terms, got {self.n_basis}"
+      )
+    if self.width is not None and not (np.isfinite(self.width) and self.width > 0):
+      raise ValueError(f"basis.width: expected a positive number or None, got {self.width!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+  """Static fit settings (``mpipjax.primitives.fit``).
+
+  Attributes:
+    basis: which basis (kind, count, width).
+    ridge: per-sample ridge `lam` of the least-squares fit (the penalty is `lam T_n`).
+    shrinkage: added to the diagonal of `Sigma`, relative to its mean diagonal per channel
+      (keeps the prior invertible with fewer demos than weights).
+    noise_factor: `R_d` = residual MSE of channel `d` times this factor.
+    noise_floor: lower bound on `R_d` relative to the variance of channel `d` (a perfectly
+      fitted channel must not get zero noise).
+    bound_margin: bounds widen by this fraction of their range on each side.
+    cyclic: the behaviour repeats (gait): phase wraps from 1 to 0.
+  """
+
+  basis: BasisConfig = BasisConfig()
+  ridge: float = 1e-6
+  shrinkage: float = 1e-4
+  noise_factor: float = 1.0
+  noise_floor: float = 1e-6
+  bound_margin: float = 0.0
+  cyclic: bool = True
+
+  def __post_init__(self):
+    if not isinstance(self.basis, BasisConfig):
+      raise ValueError(f"basis: expected a BasisConfig, got {type(self.basis).__name__}")
+    for name in ("ridge", "shrinkage", "noise_floor", "bound_margin"):
+      v = getattr(self, name)
+      if not (np.isfinite(v) and v >= 0):
+        raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+    if not (np.isfinite(self.noise_factor) and self.noise_factor > 0):
+      raise ValueError(f"noise_factor: expected a positive number, got {self.noise_factor!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class IPConfig:
+  """The interaction primitive: which demonstration channels it models, and how it is fitted.
+
+  Attributes:
+    channels: channel names, in this order (empty: every channel of the demonstrations).
+      ``muscle_groups_{r,l}`` (the summed tensions of the paper's six muscle groups on one side)
+      are derived from the walker's ``group_*`` channels.
+    fit: the fit (``[ip.fit]``, ``[ip.fit.basis]``).
   """
 
   channels: tuple[str, ...] = ()
+  fit: FitConfig = FitConfig()
+
+
+# ---- filter and MPC ------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
 class FilterSection:
-  """Filter settings: the static `enkf.FilterConfig` plus the traced `enkf.FilterParams` scalars.
+  """The EnBIP filter: the static ``enkf.FilterConfig`` and the traced ``enkf.FilterParams``.
 
   Attributes:
-    ensemble_size, init, update: see `enkf.FilterConfig`.
-    noise_scale, initial_phase_mean, initial_phase_std, phase_velocity_std_scale, wrap_pull:
-      see `enkf.FilterParams`.
+    ensemble_size: members `E`; none means one per demonstration (the paper's choice). With
+      ``init = "demos"`` it must be none or the number of demonstrations.
+    init: "demos" (members are the demonstration weights) or "prior" (`E` draws of the prior).
+    update: "sqrt" (deterministic square-root update, what the device runs) or "stochastic"
+      (perturbed observations).
+    noise_scale: multiplies the fitted observation noise.
     phase_process_noise: `q` of the predict step; 0 makes the predict deterministic, which the
       device runtime requires (it never samples).
+    initial_phase_mean, initial_phase_std: the members' initial phases; a walk that starts
+      mid-stride needs a spread (0.25 finds any phase).
+    phase_velocity_std_scale: scales the prior spread of the phase velocities.
+    wrap_pull: how far a member's phase is pulled back towards the ensemble across the wrap.
     seed: PRNG seed of the initial ensemble.
   """
 
@@ -125,34 +309,53 @@ class FilterSection:
   wrap_pull: float = 0.25
   seed: int = 0
 
+  _PARAMS = (
+    "noise_scale",
+    "phase_process_noise",
+    "initial_phase_mean",
+    "initial_phase_std",
+    "phase_velocity_std_scale",
+    "wrap_pull",
+  )
+
   def __post_init__(self):
-    self.filter_config()  # validates ensemble_size / init / update
+    if self.ensemble_size is not None and self.ensemble_size < 2:
+      raise ValueError(
+        f"filter.ensemble_size: expected an integer >= 2 or none, got {self.ensemble_size!r}"
+      )
+    _finite(self, "filter", *self._PARAMS)
     _nonnegative(
-      self, "noise_scale", "phase_process_noise", "initial_phase_std", "phase_velocity_std_scale"
+      self,
+      "filter",
+      "noise_scale",
+      "phase_process_noise",
+      "initial_phase_std",
+      "phase_velocity_std_scale",
     )
-    if not 0.0 <= self.wrap_pull <= 1.0:
-      raise ValueError(f"wrap_pull: expected a number in [0, 1], got {self.wrap_pull!r}")
+    _fraction(self, "filter", "wrap_pull")
 
-  def filter_config(self) -> FilterConfig:
-    return FilterConfig(ensemble_size=self.ensemble_size, init=self.init, update=self.update)
+  def param_values(self) -> dict[str, float]:
+    """The traced numbers by ``enkf.FilterParams`` field."""
+    return {k: getattr(self, k) for k in self._PARAMS}
 
-  def param_overrides(self) -> dict[str, float]:
-    """Keyword overrides for `enkf.default_params`."""
-    return dict(
-      noise_scale=self.noise_scale,
-      phase_process_noise=self.phase_process_noise,
-      initial_phase_mean=self.initial_phase_mean,
-      initial_phase_std=self.initial_phase_std,
-      phase_velocity_std_scale=self.phase_velocity_std_scale,
-      wrap_pull=self.wrap_pull,
-    )
+  def filter_config(self):
+    """The static ``enkf.FilterConfig``."""
+    from mpipjax import enkf
+
+    return enkf.FilterConfig(ensemble_size=self.ensemble_size, init=self.init, update=self.update)
+
+  def build(self, model):
+    """``(enkf.FilterConfig, enkf.FilterParams)`` for `model` (its fitted observation noise)."""
+    from mpipjax import enkf
+
+    return self.filter_config(), enkf.default_params(model, **self.param_values())
 
 
 @dataclasses.dataclass(frozen=True)
 class CostWeights:
-  """Weights `alpha_l` of the built-in cost terms (`mpipjax.costs`); 0 switches a term off.
+  """Weights `alpha_l` of the built-in cost terms (``mpipjax.costs``); 0 switches a term off.
 
-  Defaults are ``mpc.DEFAULT_COST``: knee-force reduction with a small control-change penalty.
+  The default is the paper's knee-force reduction with a small control-change penalty.
   """
 
   knee_force_reduction: float = 1.0
@@ -161,6 +364,10 @@ class CostWeights:
   ankle_symmetry: float = 0.0
   control_change: float = 0.1
 
+  def __post_init__(self):
+    _finite(self, "mpc.cost.weights", *COST_TERMS)
+    _nonnegative(self, "mpc.cost.weights", *COST_TERMS)
+
   def as_dict(self) -> dict[str, float]:
     """The non-zero weights (a zero-weight term needs no channels)."""
     return {k: v for k, v in to_dict(self).items() if v != 0.0}
@@ -168,12 +375,16 @@ class CostWeights:
 
 @dataclasses.dataclass(frozen=True)
 class CostSection:
-  """The MPC cost: term weights (``[cost.weights]``) and the channels each term uses.
+  """The MPC cost: term weights (``[mpc.cost.weights]``) and the channels each term uses.
 
   Attributes:
     weights: term weights.
-    knee_channels, muscle_channels, prosthesis_ankle, intact_ankle, control, symmetry_shift:
-      see `costs.CostConfig`.
+    knee_channels: channel(s) of the knee-force terms (reduction and increase).
+    muscle_channels: channel(s) of the muscle-force term.
+    prosthesis_ankle: prosthesis ankle angle channel of the symmetry term, or none.
+    intact_ankle: intact ankle angle channel of the symmetry term, or none.
+    control: the control channel(s) the MPC optimises.
+    symmetry_shift: phase shift of the intact ankle (half a cycle).
   """
 
   weights: CostWeights = CostWeights()
@@ -185,6 +396,7 @@ class CostSection:
   symmetry_shift: float = 0.5
 
   def cost_config(self):
+    """The static ``costs.CostConfig``."""
     from mpipjax import costs
 
     return costs.CostConfig(
@@ -199,33 +411,57 @@ class CostSection:
 
 @dataclasses.dataclass(frozen=True)
 class MPCSection:
-  """MPC settings: the static `mpc.MPCConfig` fields and the traced `mpc.MPCParams` scalars.
+  """The MPC: the static ``mpc.MPCConfig``, the traced ``mpc.MPCParams`` and the cost.
 
   Attributes:
-    prediction, n_candidates, iterations, optimizer, quadrature_order, quadrature_panels,
-      grid_size, unroll: see `mpc.MPCConfig` (its cost comes from ``[cost]``).
-    signal_horizon, control_horizon, learning_rate, final_learning_rate, shrinkage, ridge,
-      prior_blend: see `mpc.MPCParams` (cost weights from ``[cost.weights]``, term scales
-      from the model).
+    prediction: "conditional" (Gaussian conditional) or "paper" (raw cross-covariance).
+    n_candidates: `K` candidate starts solved in parallel.
+    iterations: `T` projected-gradient iterations per candidate.
+    optimizer: optax optimiser of the projected gradient ("adam" or "sgd").
+    quadrature_order, quadrature_panels: Gauss–Legendre nodes per panel and panels per horizon
+      piece of the non-quadratic terms.
+    grid_size: phases of the predicted trajectories returned over the signal horizon.
+    unroll: ``lax.scan`` unroll of the solver loop (speed only).
+    control_subspace: 0: the control weights move freely in their box; `r >= 1`: only along
+      the `r` principal directions of the prior's control-weight covariance.
+    signal_horizon, control_horizon: `H_x`, `H_u` in phase units, in (0, 1].
+    learning_rate: `eta`, the first step as a fraction of the box width.
+    final_learning_rate: the last step's rate relative to `eta` (exponential decay).
+    shrinkage: shrinkage of the posterior covariance toward its diagonal, in [0, 1].
+    ridge: ridge on the diagonal relative to each channel's mean weight variance.
+    prior_blend: weight of the IP prior covariance in the covariance blend, in [0, 1].
+    cost: the cost (``[mpc.cost]``, ``[mpc.cost.weights]``).
   """
 
-  # Defaults come from the library (one copy): mpc.MPCConfig's fields, mpc.PARAM_DEFAULTS.
-  prediction: Literal["conditional", "paper"] = _mpc.MPCConfig.prediction
-  n_candidates: int = _mpc.MPCConfig.n_candidates
-  iterations: int = _mpc.MPCConfig.iterations
-  optimizer: str = _mpc.MPCConfig.optimizer
-  quadrature_order: int = _mpc.MPCConfig.quadrature_order
-  quadrature_panels: int = _mpc.MPCConfig.quadrature_panels
-  grid_size: int = _mpc.MPCConfig.grid_size
-  unroll: int = _mpc.MPCConfig.unroll
-  signal_horizon: float = _mpc.PARAM_DEFAULTS["signal_horizon"]
-  control_horizon: float = _mpc.PARAM_DEFAULTS["control_horizon"]
-  learning_rate: float = _mpc.PARAM_DEFAULTS["learning_rate"]
-  final_learning_rate: float = _mpc.PARAM_DEFAULTS["final_learning_rate"]
-  shrinkage: float = _mpc.PARAM_DEFAULTS["shrinkage"]
-  ridge: float = _mpc.PARAM_DEFAULTS["ridge"]
-  prior_blend: float = _mpc.PARAM_DEFAULTS["prior_blend"]
+  prediction: Literal["conditional", "paper"] = "conditional"
+  n_candidates: int = 32
+  iterations: int = 200
+  optimizer: Literal["adam", "sgd"] = "adam"
+  quadrature_order: int = 8
+  quadrature_panels: int = 4
+  grid_size: int = 50
+  unroll: int = 1
+  control_subspace: int = 0
+  signal_horizon: float = 0.25
+  control_horizon: float = 0.25
+  learning_rate: float = 0.1
+  final_learning_rate: float = 1e-2
+  shrinkage: float = 0.1
+  ridge: float = 1e-6
+  prior_blend: float = 0.5
+  cost: CostSection = CostSection()
 
+  _STATIC = (
+    "prediction",
+    "n_candidates",
+    "iterations",
+    "optimizer",
+    "quadrature_order",
+    "quadrature_panels",
+    "grid_size",
+    "unroll",
+    "control_subspace",
+  )
   _PARAMS = (
     "signal_horizon",
     "control_horizon",
@@ -236,72 +472,132 @@ class MPCSection:
     "prior_blend",
   )
 
-  def mpc_config(self, cost: CostSection):
-    static = {k: v for k, v in to_dict(self).items() if k not in self._PARAMS}
-    return _mpc.MPCConfig(cost=cost.cost_config(), **static)
+  def __post_init__(self):
+    _positive(
+      self,
+      "mpc",
+      "n_candidates",
+      "iterations",
+      "quadrature_order",
+      "quadrature_panels",
+      "grid_size",
+      "unroll",
+    )
+    _nonnegative(self, "mpc", "control_subspace", "ridge")
+    _finite(self, "mpc", *self._PARAMS)
+    for name in ("signal_horizon", "control_horizon"):
+      v = getattr(self, name)
+      if not 0.0 < v <= 1.0:
+        raise ValueError(f"mpc.{name}: expected a phase horizon in (0, 1], got {v!r}")
+    _positive(self, "mpc", "learning_rate", "final_learning_rate")
+    _fraction(self, "mpc", "shrinkage", "prior_blend")
 
-  def param_overrides(self) -> dict[str, float]:
-    """Keyword overrides for `mpc.default_params`."""
+  def static_values(self) -> dict[str, Any]:
+    """The static fields by ``mpc.MPCConfig`` field (the cost apart)."""
+    return {k: getattr(self, k) for k in self._STATIC}
+
+  def param_values(self) -> dict[str, float]:
+    """The traced numbers by ``mpc.MPCParams`` field (cost weights and scales apart)."""
     return {k: getattr(self, k) for k in self._PARAMS}
+
+  def mpc_config(self):
+    """The static ``mpc.MPCConfig``."""
+    from mpipjax import mpc
+
+    return mpc.MPCConfig(cost=self.cost.cost_config(), **self.static_values())
+
+  def build(self, model, weights: Mapping[str, float] | None = None):
+    """``(mpc.MPCConfig, mpc.MPCParams)`` for `model`; `weights` (term name -> weight) replace
+    ``[mpc.cost.weights]`` (Table 1's knee and muscle rows each set their own term)."""
+    from mpipjax import mpc
+
+    config = self.mpc_config()
+    w = self.cost.weights.as_dict() if weights is None else dict(weights)
+    return config, mpc.default_params(model, config, w, **self.param_values())
+
+
+# ---- evaluation, export, sweep -------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-  """Held-out evaluation (`mpipjax evaluate`).
+  """Held-out evaluation: an open-loop synthetic stream, or closed-loop walkers (Table 1).
 
   Attributes:
-    mode: "stream" (open loop on a held-out synthetic walk) or "closed_loop" (the simulated
-      closed-loop evaluation).
-    n_cycles: strides of the held-out stream.
-    seed: seed of the held-out stream (differs from the training seed by default).
-    length: samples per stride of the stream.
-    offset: control offset of the stream's human.
-    noise: sensor noise of the stream.
-    dropout: probability that an observed channel is missing at a tick.
-    nan_rate: probability that an observed value is NaN at a tick (a sensor glitch).
-    observed: channels the device reads; empty means the model's "observed" group.
-    walker: closed loop: the committed reflex-walker set (``mpipjax/data/walker_<name>.json``).
-    walkers: closed loop: walkers in parallel (perturbed starts from ``seed``).
-    duration: closed loop: simulated seconds per walker.
-    prosthesis_every: closed loop: a prosthesis tick every this many walker steps (10 ms).
+    mode: "stream" (a frozen controller open loop on a held-out synthetic walk) or
+      "closed_loop" (controllers drive the prosthesis of simulated walkers).
+    seed: seed of the stream, or of the walkers' perturbed starts (same seed: same walkers for
+      every controller).
+    n_cycles, length, offset, noise: the stream's strides, samples per stride, control offset
+      and sensor noise.
+    dropout: probability that an observed channel is missing at a tick (stream).
+    nan_rate: probability that an observed value is NaN at a tick (stream).
+    observed: channels the device reads (stream); empty means the model's "observed" group.
+    controllers: the closed-loop controllers (Table 1's rows); "passive" is the baseline.
+    walkers: walkers in parallel.
+    duration: simulated seconds per walker.
+    prosthesis_every: a prosthesis tick every this many walker control steps (10 ms).
+    passive_offset: the passive controller's constant offset (rad).
+    engine: "mujoco" (plain MuJoCo in threads, CPU) or "mjx" (one batched float64 MJX program
+      per chunk, for GPUs).
+    chunk_seconds: simulated seconds per jitted chunk (mjx).
+    lds_strides: strides per walker for the local dynamic stability (walkers with fewer
+      counted strides are left out).
   """
 
   mode: Literal["stream", "closed_loop"] = "stream"
-  n_cycles: int = 5
   seed: int = 101
+  n_cycles: int = 5
   length: int = 100
   offset: float = 0.0
   noise: float = 0.01
   dropout: float = 0.0
   nan_rate: float = 0.0
   observed: tuple[str, ...] = ()
-  walker: str = "amputee"
-  walkers: int = 4
-  duration: float = 10.0
+  controllers: tuple[str, ...] = CONTROLLERS
+  walkers: int = 8
+  duration: float = 20.0
   prosthesis_every: int = 2
+  passive_offset: float = 0.0
+  engine: Literal["mujoco", "mjx"] = "mujoco"
+  chunk_seconds: float = 1.0
+  lds_strides: int = 12
 
   def __post_init__(self):
-    _positive(self, "n_cycles", "length", "walkers", "duration", "prosthesis_every")
-    _nonnegative(self, "noise")
-    for name in ("dropout", "nan_rate"):
-      v = getattr(self, name)
-      if not 0.0 <= v <= 1.0:
-        raise ValueError(f"eval.{name}: expected a probability in [0, 1], got {v!r}")
+    _positive(
+      self,
+      "eval",
+      "n_cycles",
+      "length",
+      "walkers",
+      "duration",
+      "prosthesis_every",
+      "chunk_seconds",
+      "lds_strides",
+    )
+    _nonnegative(self, "eval", "noise")
+    _finite(self, "eval", "offset", "noise", "passive_offset", "duration")
+    _fraction(self, "eval", "dropout", "nan_rate")
+    bad = [c for c in self.controllers if c not in CONTROLLERS]
+    if bad:
+      raise ValueError(f"eval.controllers: unknown {bad}; valid: {list(CONTROLLERS)}")
+    if "passive" not in self.controllers:
+      raise ValueError("eval.controllers: 'passive' is the baseline of the paired differences")
 
 
 @dataclasses.dataclass(frozen=True)
 class ExportConfig:
-  """`mpipjax export`: the frozen controller for the device (`export.freeze`).
+  """``mpipjax export``: the frozen controller for the device (``export.freeze``).
 
   Attributes:
-    observed: channels the device reads (`step(obs)` takes them in this order); empty means
+    observed: channels the device reads (``step(obs)`` takes them in this order); empty means
       the model's "observed" group.
-    control_rate: control ticks per second on the device; `None` is the demonstrations' rate.
+    control_rate: control ticks per second on the device; none is the demonstrations' rate.
     sensor_gate: values further than this many trained ranges outside the trained range are
       treated as unobserved.
     command_margin: the command range is the trained range widened by this fraction of it.
     observe_command: feed the previous command to the filter as the control channel's
-      observation (as ``controllers.ControllerConfig.observe_command``).
+      observation.
   """
 
   observed: tuple[str, ...] = ()
@@ -311,44 +607,141 @@ class ExportConfig:
   observe_command: bool = False
 
   def __post_init__(self):
-    if self.control_rate is not None and not self.control_rate > 0:
-      raise ValueError(f"control_rate: expected a positive number of Hz, got {self.control_rate!r}")
+    if self.control_rate is not None and not (
+      math.isfinite(self.control_rate) and self.control_rate > 0
+    ):
+      raise ValueError(
+        f"export.control_rate: expected a positive number of Hz, got {self.control_rate!r}"
+      )
     if not self.sensor_gate > 0:
-      raise ValueError(f"sensor_gate: expected a positive number, got {self.sensor_gate!r}")
-    _nonnegative(self, "command_margin")
+      raise ValueError(f"export.sensor_gate: expected a positive number, got {self.sensor_gate!r}")
+    _nonnegative(self, "export", "command_margin")
+    _finite(self, "export", "command_margin")
+
+
+# Sweep settings that change shapes (looped) and those that are traced (vmapped in one call).
+SWEEP_SHAPE_KEYS = ("n_basis", "width_scale", "ensemble_size", "control_every")
+SWEEP_TRACED_KEYS = (
+  "noise_scale",
+  "phase_process_noise",
+  "wrap_pull",
+  "signal_horizon",
+  "knee_weight",
+  "muscle_weight",
+  "control_change",
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+  """The values a sweep of filter and MPC settings visits (``mpipjax.sweep``).
+
+  Every other setting (demonstrations, IP channels, basis kind, filter, MPC solver, cost
+  channels) comes from the rest of the tree.
+
+  Attributes:
+    holdout: fraction of strides (the last ones) held out for evaluation.
+    observe_fraction: fraction of each held-out stride observed before forecasting.
+    n_basis, width_scale, ensemble_size (0: one member per demonstration), control_every:
+      shape-changing settings, looped.
+    noise_scale, phase_process_noise, wrap_pull, signal_horizon, knee_weight, muscle_weight,
+      control_change: traced settings, vmapped in one call per shape group.
+  """
+
+  holdout: float = 0.25
+  observe_fraction: float = 0.4
+  n_basis: tuple[int, ...] = (8, 12)
+  width_scale: tuple[float, ...] = (1.0,)
+  ensemble_size: tuple[int, ...] = (0,)
+  control_every: tuple[int, ...] = (1, 2)
+  noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0)
+  phase_process_noise: tuple[float, ...] = (1e-10,)
+  wrap_pull: tuple[float, ...] = (0.25,)
+  signal_horizon: tuple[float, ...] = (0.2, 0.3)
+  knee_weight: tuple[float, ...] = (1.0,)
+  muscle_weight: tuple[float, ...] = (0.0,)
+  control_change: tuple[float, ...] = (0.1,)
+
+  def __post_init__(self):
+    for k in SWEEP_SHAPE_KEYS + SWEEP_TRACED_KEYS:
+      v = getattr(self, k)
+      if not v:
+        raise ValueError(f"sweep.{k}: needs at least one value")
+      if not all(math.isfinite(x) for x in v):
+        raise ValueError(f"sweep.{k}: expected finite values, got {list(v)}")
+    if not 0 < self.holdout < 1:
+      raise ValueError(f"sweep.holdout: expected a fraction in (0, 1), got {self.holdout}")
+    if not 0 < self.observe_fraction < 1:
+      raise ValueError(
+        f"sweep.observe_fraction: expected a fraction in (0, 1), got {self.observe_fraction}"
+      )
+    if any(v < 1 for v in self.n_basis):
+      raise ValueError(f"sweep.n_basis: values must be integers >= 1, got {list(self.n_basis)}")
+    if any(v < 1 for v in self.control_every):
+      raise ValueError(
+        f"sweep.control_every: values must be integers >= 1, got {list(self.control_every)}"
+      )
+    if any(v < 0 for v in self.ensemble_size) or any(v == 1 for v in self.ensemble_size):
+      raise ValueError(
+        f"sweep.ensemble_size: values must be 0 (one member per demonstration) or >= 2, got "
+        f"{list(self.ensemble_size)}"
+      )
+    for k in SWEEP_TRACED_KEYS + ("width_scale",):
+      if any(v < 0 for v in getattr(self, k)):
+        raise ValueError(f"sweep.{k}: values must be >= 0, got {list(getattr(self, k))}")
+    if any(v == 0 for v in self.width_scale):
+      raise ValueError(f"sweep.width_scale: values must be > 0, got {list(self.width_scale)}")
+    if any(not 0 < h <= 1 for h in self.signal_horizon):
+      raise ValueError(
+        f"sweep.signal_horizon: values must lie in (0, 1], got {list(self.signal_horizon)}"
+      )
+    if any(v > 1 for v in self.wrap_pull):
+      raise ValueError(f"sweep.wrap_pull: values must lie in [0, 1], got {list(self.wrap_pull)}")
+
+
+# ---- the root ------------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-  """One experiment's settings (the root of a `configs/*.toml` file).
+  """Every setting of one run (the root of a ``configs/*.toml`` file).
 
   Attributes:
-    name: run name (results go to `out_dir/name` unless a command says otherwise).
+    name: run name; results go to ``out_dir/name``.
     out_dir: root directory of results.
-    seed: global seed.
+    seed: seed of the controllers' PRNG keys in closed loop.
     x64: run JAX in float64 (the device runtime always computes in float64).
-    sim: demonstrations.
-    data: which demonstration channels are fitted.
-    fit: IP fit (with `[fit.basis]`).
-    filter: EnBIP filter.
-    mpc: model-predictive control (see `mpipjax.mpc`).
-    cost: cost weights (see `mpipjax.costs`).
-    eval: held-out evaluation.
-    export: frozen controller.
+    threads: MuJoCo threads of the plain-MuJoCo engine (none: every core).
+    world, walker, demos, ip, filter, mpc, eval, export, sweep: the sections.
   """
 
   name: str = "default"
   out_dir: str = "runs"
   seed: int = 0
   x64: bool = True
-  sim: SimConfig = SimConfig()
-  data: DataConfig = DataConfig()
-  fit: FitConfig = FitConfig()
+  threads: int | None = None
+  world: WorldConfig = WorldConfig()
+  walker: WalkerConfig = WalkerConfig()
+  demos: DemosConfig = DemosConfig()
+  ip: IPConfig = IPConfig()
   filter: FilterSection = FilterSection()
   mpc: MPCSection = MPCSection()
-  cost: CostSection = CostSection()
   eval: EvalConfig = EvalConfig()
   export: ExportConfig = ExportConfig()
+  sweep: SweepConfig = SweepConfig()
+
+  def __post_init__(self):
+    if not self.name or os.sep in self.name:
+      raise ValueError(f"name: expected a run name without {os.sep!r}, got {self.name!r}")
+    if self.threads is not None and self.threads < 1:
+      raise ValueError(
+        f"threads: expected a positive number of threads or none, got {self.threads!r}"
+      )
+
+  @property
+  def run_dir(self) -> str:
+    """Where this run's results go: ``out_dir/name``."""
+    return os.path.join(self.out_dir, self.name)
 
 
 # ---- generic mapping -------------------------------------------------------------------------
@@ -538,6 +931,15 @@ def load(path: str | os.PathLike | None = None, overrides: Sequence[str] = (), c
     keys, value = parse_override(text)
     _apply(data, keys, value, cls)
   return from_dict(cls, data)
+
+
+def load_onto(base, overrides: Sequence[str] = ()):
+  """`base` (a config dataclass, e.g. an experiment's ``default_config()``) with `overrides`."""
+  data = to_dict(base)
+  for text in overrides:
+    keys, value = parse_override(text)
+    _apply(data, keys, value, type(base))
+  return from_dict(type(base), data)
 
 
 def save_resolved(cfg, path: str | os.PathLike) -> str:

@@ -45,6 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpipjax.basis import Basis, composite_gauss_legendre
+from mpipjax.config import CostSection
 from mpipjax.primitives import ChannelLayout, IPModel
 
 KNEE_FORCE_REDUCTION = "knee_force_reduction"
@@ -102,12 +103,12 @@ class CostConfig:
     user_terms: extra ``UserTerm``s, after the built-in terms in the term order.
   """
 
-  knee_channels: tuple[str, ...] = ("knee_force",)
-  muscle_channels: tuple[str, ...] = ("muscle_force",)
-  prosthesis_ankle: str | None = "ankle_angle"
-  intact_ankle: str | None = None
-  control: tuple[str, ...] = ("ankle_offset",)
-  symmetry_shift: float = 0.5
+  knee_channels: tuple[str, ...] = CostSection.knee_channels
+  muscle_channels: tuple[str, ...] = CostSection.muscle_channels
+  prosthesis_ankle: str | None = CostSection.prosthesis_ankle
+  intact_ankle: str | None = CostSection.intact_ankle
+  control: tuple[str, ...] = CostSection.control
+  symmetry_shift: float = CostSection.symmetry_shift
   user_terms: tuple[UserTerm, ...] = ()
 
   def __post_init__(self):

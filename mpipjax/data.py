@@ -281,3 +281,62 @@ class Demonstrations:
     if schema is None:
       raise ValueError(f"{directory}: no demo_*.csv files")
     return cls(schema, tuple(trajs), meta["sample_rate"])
+
+
+# ---- derived channels ----------------------------------------------------------------------
+
+# Channels computed from others: the summed tensions of the paper's six muscle groups on one
+# side (the walker records them as ``group_<name>_<side>``).
+DERIVED_PREFIX = "muscle_groups_"
+
+
+def _derived_columns(names: Sequence[str], channel: str) -> list[int] | None:
+  """The columns summed into a derived `channel`, or None if it is not a derived name."""
+  if not channel.startswith(DERIVED_PREFIX):
+    return None
+  side = channel[len(DERIVED_PREFIX) :]
+  return [i for i, n in enumerate(names) if n.startswith("group_") and n.endswith(f"_{side}")]
+
+
+def with_derived_channels(names: Sequence[str], values: np.ndarray):
+  """``(names, values)`` of recorded channels (last axis) plus ``muscle_groups_{r,l}``."""
+  names = list(names)
+  cols = [values]
+  for side in "rl":
+    idx = _derived_columns(names, f"{DERIVED_PREFIX}{side}")
+    cols.append(values[..., idx].sum(-1, keepdims=True))
+  return tuple(names) + tuple(f"{DERIVED_PREFIX}{s}" for s in "rl"), np.concatenate(cols, -1)
+
+
+def select_channels(
+  demos: Demonstrations, channels: Sequence[str], what: str = "ip.channels"
+) -> Demonstrations:
+  """`demos` restricted to `channels`, in that order (all of them when empty), deriving
+  ``muscle_groups_{r,l}`` from the ``group_*`` channels where the file lacks them.
+
+  Raises:
+    ValueError: a channel neither in the demonstrations nor derivable (named with `what`).
+  """
+  if not channels:
+    return demos
+  names = list(demos.schema.names)
+  cols, sources = [], []
+  for c in channels:
+    if c in names:
+      cols.append(demos.schema.channels[names.index(c)])
+      sources.append(names.index(c))
+      continue
+    idx = _derived_columns(names, c)
+    if idx is None or not idx:
+      need = f" ({c!r} needs group_*_{c[-1]} channels)" if idx is not None else ""
+      raise ValueError(
+        f"{what}: unknown channel {c!r}{need}; valid: "
+        f"{names + [DERIVED_PREFIX + 'r', DERIVED_PREFIX + 'l']}"
+      )
+    cols.append(Channel(c, "latent", "N"))
+    sources.append(idx)
+  trajs = tuple(
+    np.stack([a[:, s].sum(1) if isinstance(s, list) else a[:, s] for s in sources], 1)
+    for a in demos.trajectories
+  )
+  return Demonstrations(Schema(tuple(cols)), trajs, demos.sample_rate)

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mpipjax.config import FilterSection
 from mpipjax.primitives import IPModel
 
 UPDATES = ("stochastic", "sqrt")
@@ -53,9 +54,9 @@ class FilterConfig:
     update: "stochastic" (perturbed observations) or "sqrt" (deterministic square root).
   """
 
-  ensemble_size: int | None = None
-  init: Literal["demos", "prior"] = "demos"
-  update: Literal["stochastic", "sqrt"] = "stochastic"
+  ensemble_size: int | None = FilterSection.ensemble_size
+  init: Literal["demos", "prior"] = FilterSection.init
+  update: Literal["stochastic", "sqrt"] = FilterSection.update
 
   def __post_init__(self):
     if self.init not in INITS:
@@ -122,17 +123,12 @@ class Diagnostics(NamedTuple):
 
 
 def default_params(model: IPModel, **overrides) -> FilterParams:
-  """Filter params with the fit's observation noise; keyword overrides by field name."""
+  """Filter params with the fit's observation noise; keyword overrides by field name.
+
+  The defaults are ``config.FilterSection``'s (what a config file without ``[filter]`` runs).
+  """
   dtype = model.weight_mean.dtype
-  base = dict(
-    observation_noise=model.observation_noise,
-    noise_scale=1.0,
-    phase_process_noise=1e-10,
-    initial_phase_mean=0.0,
-    initial_phase_std=0.0,
-    phase_velocity_std_scale=1.0,
-    wrap_pull=0.25,
-  )
+  base = dict(observation_noise=model.observation_noise, **FilterSection().param_values())
   unknown = set(overrides) - set(base)
   if unknown:
     raise ValueError(f"unknown filter param(s) {sorted(unknown)}; valid: {sorted(base)}")
@@ -243,7 +239,7 @@ def update(
   obs,
   mask=None,
   key: jax.Array | None = None,
-  method: str = "stochastic",
+  method: str = FilterSection.update,
 ) -> FilterState:
   """Condition the ensemble on one observation (channels with `mask` False or NaN are skipped).
 
@@ -311,7 +307,7 @@ def step(
   mask,
   key: jax.Array,
   *,
-  method: str = "stochastic",
+  method: str = FilterSection.update,
   dt_steps=1.0,
 ):
   """Predict `dt_steps` samples ahead, then update on `obs`. Returns `(state, Diagnostics)`."""
@@ -332,7 +328,7 @@ def filter(
   masks=None,
   key: jax.Array | None = None,
   *,
-  method: str = "stochastic",
+  method: str = FilterSection.update,
   dt_steps=1.0,
 ):
   """Run `step` over a `(T, D)` sequence with `lax.scan`. Returns `(final_state, Diagnostics)`

@@ -82,6 +82,7 @@ from optax.projections import projection_box
 
 from mpipjax import costs as costs_lib
 from mpipjax import enkf
+from mpipjax.config import CostWeights, MPCSection
 from mpipjax.costs import CostConfig, QuadraticTerms
 from mpipjax.primitives import IPModel
 
@@ -114,15 +115,15 @@ class MPCConfig:
   """
 
   cost: CostConfig = CostConfig()
-  prediction: Literal["conditional", "paper"] = "conditional"
-  n_candidates: int = 32
-  iterations: int = 200
-  optimizer: str = "adam"
-  quadrature_order: int = 8
-  quadrature_panels: int = 4
-  grid_size: int = 50
-  unroll: int = 1
-  control_subspace: int = 0
+  prediction: Literal["conditional", "paper"] = MPCSection.prediction
+  n_candidates: int = MPCSection.n_candidates
+  iterations: int = MPCSection.iterations
+  optimizer: str = MPCSection.optimizer
+  quadrature_order: int = MPCSection.quadrature_order
+  quadrature_panels: int = MPCSection.quadrature_panels
+  grid_size: int = MPCSection.grid_size
+  unroll: int = MPCSection.unroll
+  control_subspace: int = MPCSection.control_subspace
 
   def __post_init__(self):
     if not isinstance(self.cost, CostConfig):
@@ -173,18 +174,11 @@ class MPCParams(NamedTuple):
   prior_blend: jax.Array
 
 
-DEFAULT_COST = {costs_lib.KNEE_FORCE_REDUCTION: 1.0, costs_lib.CONTROL_CHANGE: 0.1}
+DEFAULT_COST = CostWeights().as_dict()  # knee-force reduction, a small control-change term
 # Defaults of the traced scalars of ``MPCParams`` (the one place they are written; the
 # ``[mpc]`` section of ``mpipjax.config`` reads them from here).
-PARAM_DEFAULTS = dict(
-  signal_horizon=0.25,
-  control_horizon=0.25,
-  learning_rate=0.1,
-  final_learning_rate=1e-2,
-  shrinkage=0.1,
-  ridge=1e-6,
-  prior_blend=0.5,
-)
+# config.MPCSection's numbers: what a config file without [mpc] runs.
+PARAM_DEFAULTS = MPCSection().param_values()
 
 
 def default_params(

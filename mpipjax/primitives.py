@@ -22,42 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpipjax import basis as basis_lib
+from mpipjax.config import FitConfig
 from mpipjax.data import GROUPS, Demonstrations
-
-
-@dataclasses.dataclass(frozen=True)
-class FitConfig:
-  """Static fit settings.
-
-  Attributes:
-    basis: which basis (kind, count, width).
-    ridge: per-sample ridge `lam` of the least-squares fit (the penalty is `lam T_n`).
-    shrinkage: added to the diagonal of `Sigma`, relative to its mean diagonal per channel
-      (keeps the prior invertible with fewer demos than weights).
-    noise_factor: `R_d` = residual MSE of channel `d` times this factor.
-    noise_floor: lower bound on `R_d` relative to the variance of channel `d` (a perfectly
-      fitted channel must not get zero noise).
-    bound_margin: bounds widen by this fraction of their range on each side.
-    cyclic: the behaviour repeats (gait): phase wraps from 1 to 0.
-  """
-
-  basis: basis_lib.BasisConfig = basis_lib.BasisConfig()
-  ridge: float = 1e-6
-  shrinkage: float = 1e-4
-  noise_factor: float = 1.0
-  noise_floor: float = 1e-6
-  bound_margin: float = 0.0
-  cyclic: bool = True
-
-  def __post_init__(self):
-    if not isinstance(self.basis, basis_lib.BasisConfig):
-      raise ValueError(f"basis: expected a BasisConfig, got {type(self.basis).__name__}")
-    for name in ("ridge", "shrinkage", "noise_floor", "bound_margin"):
-      v = getattr(self, name)
-      if not (np.isfinite(v) and v >= 0):
-        raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
-    if not (np.isfinite(self.noise_factor) and self.noise_factor > 0):
-      raise ValueError(f"noise_factor: expected a positive number, got {self.noise_factor!r}")
 
 
 @jax.tree_util.register_static

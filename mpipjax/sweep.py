@@ -32,97 +32,24 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpipjax import checkpoint, enkf, mpc, parallel
+from mpipjax import checkpoint, demonstrations, enkf, mpc, parallel
 from mpipjax import config as config_lib
-from mpipjax.basis import BasisConfig
-from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION, CostConfig
-from mpipjax.data import Demonstrations
-from mpipjax.primitives import FitConfig, IPModel, fit
+from mpipjax.basis import BasisConfig, make_basis
+from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION
+from mpipjax.data import Demonstrations, select_channels
+from mpipjax.primitives import IPModel, fit
 
 AHEAD = (0.1, 0.2, 0.3)
-SHAPE_KEYS = ("n_basis", "width_scale", "ensemble_size", "control_every")
-TRACED_KEYS = (
-  "noise_scale",
-  "phase_process_noise",
-  "wrap_pull",
-  "signal_horizon",
-  "knee_weight",
-  "muscle_weight",
-  "control_change",
-)
+SHAPE_KEYS = config_lib.SWEEP_SHAPE_KEYS
+TRACED_KEYS = config_lib.SWEEP_TRACED_KEYS
 
 
-@dataclasses.dataclass(frozen=True)
-class SweepConfig:
-  """A sweep: the data, the IP channels, and the values of every swept setting.
-
-  Attributes:
-    demos: demonstrations NPZ (``mpipjax simulate``); ``""``: synthetic strides.
-    channels: IP channels (empty: all); the cost channels must be among them.
-    knee_channel, muscle_channel, control_channel: what the MPC cost and command use.
-    holdout: fraction of strides (the last ones) held out for evaluation.
-    observe_fraction: fraction of each held-out stride observed before forecasting.
-    basis: basis kind.
-    n_basis, width_scale, ensemble_size (0: one member per demo), control_every: shape-changing.
-    noise_scale, phase_process_noise, wrap_pull, signal_horizon, knee_weight, muscle_weight,
-      control_change: traced (vmapped).
-    initial_phase_std: filter's initial phase spread.
-    n_candidates, iterations: MPC solver size.
-    out_dir: results and checkpoint directory.
-  """
-
-  demos: str = ""
-  channels: tuple[str, ...] = ()
-  knee_channel: str = "knee_force"
-  muscle_channel: str = "muscle_force"
-  control_channel: str = "ankle_offset"
-  holdout: float = 0.25
-  observe_fraction: float = 0.4
-  basis: str = "vonmises"
-  n_basis: tuple[int, ...] = (8, 12)
-  width_scale: tuple[float, ...] = (1.0,)
-  ensemble_size: tuple[int, ...] = (0,)
-  control_every: tuple[int, ...] = (1, 2)
-  noise_scale: tuple[float, ...] = (0.5, 1.0, 2.0)
-  phase_process_noise: tuple[float, ...] = (1e-10,)
-  wrap_pull: tuple[float, ...] = (0.25,)
-  signal_horizon: tuple[float, ...] = (0.2, 0.3)
-  knee_weight: tuple[float, ...] = (1.0,)
-  muscle_weight: tuple[float, ...] = (0.0,)
-  control_change: tuple[float, ...] = (0.1,)
-  initial_phase_std: float = 0.05
-  n_candidates: int = 8
-  iterations: int = 60
-  out_dir: str = "experiments/results/sweep"
-
-  def __post_init__(self):
-    for k in SHAPE_KEYS + TRACED_KEYS:
-      v = tuple(getattr(self, k))
-      if not v:
-        raise ValueError(f"{k}: needs at least one value")
-      object.__setattr__(self, k, v)
-    if not 0 < self.holdout < 1:
-      raise ValueError(f"holdout: expected a fraction in (0, 1), got {self.holdout}")
-    if not 0 < self.observe_fraction < 1:
-      raise ValueError(
-        f"observe_fraction: expected a fraction in (0, 1), got {self.observe_fraction}"
-      )
-    if any(int(v) < 1 for v in self.control_every):
-      raise ValueError("control_every: values must be integers >= 1")
-    if any(not 0 < h <= 1 for h in self.signal_horizon):
-      raise ValueError("signal_horizon: values must lie in (0, 1]")
+def shape_groups(cfg: config_lib.Config):
+  return list(itertools.product(*(getattr(cfg.sweep, k) for k in SHAPE_KEYS)))
 
 
-def load_config(path=None, overrides: Sequence[str] = ()) -> SweepConfig:
-  return config_lib.load(path, overrides, cls=SweepConfig)
-
-
-def shape_groups(cfg: SweepConfig):
-  return list(itertools.product(*(getattr(cfg, k) for k in SHAPE_KEYS)))
-
-
-def traced_grid(cfg: SweepConfig):
-  return list(itertools.product(*(getattr(cfg, k) for k in TRACED_KEYS)))
+def traced_grid(cfg: config_lib.Config):
+  return list(itertools.product(*(getattr(cfg.sweep, k) for k in TRACED_KEYS)))
 
 
 def metric_names(latent: Sequence[str]) -> tuple[str, ...]:
@@ -133,18 +60,9 @@ def metric_names(latent: Sequence[str]) -> tuple[str, ...]:
   )
 
 
-def _load_demos(cfg: SweepConfig) -> Demonstrations:
-  if cfg.demos:
-    d = Demonstrations.load_npz(cfg.demos)
-  else:
-    from mpipjax import synthetic
-
-    d = synthetic.cyclic_demos(40, seed=0)
-  if cfg.channels:
-    from mpipjax.table1 import ip_demonstrations
-
-    d = ip_demonstrations(d, cfg.channels)
-  return d
+def _load_demos(cfg: config_lib.Config) -> Demonstrations:
+  """``[demos]`` restricted to ``ip.channels``."""
+  return select_channels(demonstrations.from_config(cfg), cfg.ip.channels)
 
 
 def _test_arrays(model: IPModel, strides: Sequence[np.ndarray], observe_fraction, every: int):
@@ -171,45 +89,37 @@ def _test_arrays(model: IPModel, strides: Sequence[np.ndarray], observe_fraction
   return obs, mask, true_phase, truth
 
 
-def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced, mesh=None):
+def evaluate_group(cfg: config_lib.Config, demos: Demonstrations, group, traced, mesh=None):
   """All traced settings of one shape group: `(len(traced), n_metrics)` results."""
   n_basis, width_scale, ensemble_size, every = group
   n = len(demos)
-  n_test = max(1, int(round(cfg.holdout * n)))
+  n_test = max(1, int(round(cfg.sweep.holdout * n)))
   train = Demonstrations(demos.schema, demos.trajectories[: n - n_test], demos.sample_rate)
   test = demos.trajectories[n - n_test :]
-  bcfg = BasisConfig(cfg.basis, int(n_basis))
-  from mpipjax.basis import make_basis
-
-  width = float(make_basis(bcfg).width) * float(width_scale)
-  model = fit(train, FitConfig(basis=BasisConfig(cfg.basis, int(n_basis), width)))
+  kind = cfg.ip.fit.basis.kind
+  width = float(make_basis(BasisConfig(kind, int(n_basis))).width) * float(width_scale)
+  model = fit(train, dataclasses.replace(cfg.ip.fit, basis=BasisConfig(kind, int(n_basis), width)))
   layout = model.layout
   latent = [c for c, g in zip(layout.names, layout.groups) if g == "latent"]
   lat_idx = np.array([layout.index(c) for c in latent])
-  obs, mask, true_phase, truth = _test_arrays(model, test, cfg.observe_fraction, int(every))
+  obs, mask, true_phase, truth = _test_arrays(model, test, cfg.sweep.observe_fraction, int(every))
   sd = np.array([np.std(np.concatenate([s[:, j] for s in test])) for j in lat_idx])
+  update = cfg.filter.update
   fcfg = enkf.FilterConfig(
     ensemble_size=int(ensemble_size) or None,
     init="prior" if int(ensemble_size) else "demos",
-    update="sqrt",
+    update=update,
   )
-  cost_cfg = CostConfig(
-    knee_channels=(cfg.knee_channel,),
-    muscle_channels=(cfg.muscle_channel,),
-    prosthesis_ankle=None,
-    control=(cfg.control_channel,),
-  )
-  mcfg = mpc.MPCConfig(cost=cost_cfg, n_candidates=cfg.n_candidates, iterations=cfg.iterations)
-  base_params = enkf.default_params(model, initial_phase_std=cfg.initial_phase_std)
-  base_mpc = mpc.default_params(model, mcfg)
-  layout.index(cfg.control_channel)  # the control channel must exist
+  _, base_params = cfg.filter.build(model)
+  mcfg, base_mpc = cfg.mpc.build(model)
+  cost_cfg = mcfg.cost
   names = mpc.term_dict(mcfg, jnp.zeros(cost_cfg.n_terms))
 
   def one(setting, o, m, tp, tr, key):
     noise, q, pull, horizon, wk, wm, wc = setting
     fp = base_params._replace(noise_scale=noise, phase_process_noise=q, wrap_pull=pull)
     s0 = enkf.init(model, fcfg, fp, key)
-    state, diag = enkf.filter(model, fp, s0, o, m, key, method="sqrt", dt_steps=float(every))
+    state, diag = enkf.filter(model, fp, s0, o, m, key, method=update, dt_steps=float(every))
     k_last = jnp.sum(jnp.any(m, axis=1)) - 1
     phase = diag.phase_mean[k_last]
     phase_err = jnp.abs(jnp.mod(phase - tp + 0.5, 1.0) - 0.5)
@@ -255,15 +165,15 @@ def evaluate_group(cfg: SweepConfig, demos: Demonstrations, group, traced, mesh=
   return np.stack(rows, 1), latent
 
 
-def run(cfg: SweepConfig, progress: bool = True) -> str:
-  """Run (or resume) the sweep; returns the path of the tidy CSV."""
-  os.makedirs(cfg.out_dir, exist_ok=True)
-  config_lib.save_resolved(cfg, os.path.join(cfg.out_dir, "config.json"))
+def run(cfg: config_lib.Config, progress: bool = True) -> str:
+  """Run (or resume) the sweep in ``cfg.run_dir``; returns the path of the tidy CSV."""
+  os.makedirs(cfg.run_dir, exist_ok=True)
+  config_lib.save_resolved(cfg, os.path.join(cfg.run_dir, "config.json"))
   demos = _load_demos(cfg)
   groups, traced = shape_groups(cfg), traced_grid(cfg)
   latent = [c.name for c in demos.schema.channels if c.group == "latent"]
   names = metric_names(latent)
-  ckpt = os.path.join(os.path.abspath(cfg.out_dir), "checkpoint")
+  ckpt = os.path.join(os.path.abspath(cfg.run_dir), "checkpoint")
   like = {
     "done": np.zeros(len(groups), bool),
     "results": np.full((len(groups), len(traced), len(names)), np.nan),
@@ -293,7 +203,7 @@ def run(cfg: SweepConfig, progress: bool = True) -> str:
         file=sys.stderr,
         flush=True,
       )
-  path = os.path.join(cfg.out_dir, "sweep.csv")
+  path = os.path.join(cfg.run_dir, "sweep.csv")
   with open(path, "w", newline="") as f:
     w = csv.writer(f)
     w.writerow(["setting"] + list(SHAPE_KEYS) + list(TRACED_KEYS) + ["metric", "value"])
@@ -316,7 +226,7 @@ def plot(cfg, groups, traced, names, results):
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  keys = [k for k in SHAPE_KEYS + TRACED_KEYS if len(getattr(cfg, k)) > 1]
+  keys = [k for k in SHAPE_KEYS + TRACED_KEYS if len(getattr(cfg.sweep, k)) > 1]
   shown = [m for m in names if m == "phase_error" or m.endswith("_0.2") or m.startswith("mpc_")]
   fig, axes = plt.subplots(
     len(shown), max(len(keys), 1), figsize=(3 * max(len(keys), 1), 2.2 * len(shown)), squeeze=False
@@ -334,19 +244,5 @@ def plot(cfg, groups, traced, names, results):
       axes[r, c].set_ylabel(m, fontsize=6)
       axes[r, c].tick_params(labelsize=6)
   fig.tight_layout()
-  fig.savefig(os.path.join(cfg.out_dir, "sweep_summary.png"), dpi=110)
+  fig.savefig(os.path.join(cfg.run_dir, "sweep_summary.png"), dpi=110)
   plt.close(fig)
-
-
-def main(argv=None):
-  import argparse
-
-  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-  ap.add_argument("--config", default=None, help="TOML config (default: built-in synthetic sweep)")
-  ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-  args = ap.parse_args(argv)
-  print("wrote", run(load_config(args.config, args.set)))
-
-
-if __name__ == "__main__":
-  main()

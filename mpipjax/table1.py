@@ -34,15 +34,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mpipjax import closed_loop, controllers, enkf, mpc
+from mpipjax import closed_loop, controllers, demonstrations, enkf, mpc
 from mpipjax import config as config_lib
+from mpipjax import data as data_lib
 from mpipjax import table1_store as store
-from mpipjax.basis import BasisConfig
 from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.biomech import stability
-from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION, CostConfig
-from mpipjax.data import Channel, Demonstrations, Schema
-from mpipjax.primitives import FitConfig, IPModel, fit, reconstruction_report
+from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION
+from mpipjax.data import Demonstrations
+from mpipjax.primitives import IPModel, fit, reconstruction_report
 from mpipjax.table1_store import ControllerResult
 
 PROSTHETIC_MUSCLES = "muscle_groups_r"
@@ -76,158 +76,116 @@ LDS_CHANNELS = (
 )
 
 
-@dataclasses.dataclass(frozen=True)
-class DemosSection:
-  """Training walks: walkers, seconds each, quasi-passive amplitude, random offset (rad), random
-  offset knots per stride (0: a constant per stride; see ``demos.SimulateConfig``)."""
-
-  walkers: int = 64
-  duration: float = 30.0
-  quasi_passive: float = 0.1
-  random_offset: float = 0.05
-  random_knots: int = 0
-  seed: int = 0
-
-
-@dataclasses.dataclass(frozen=True)
-class IPSection:
-  """Which channels the IP models and how it is fitted."""
-
-  channels: tuple[str, ...] = DEFAULT_CHANNELS
-  basis: str = "vonmises"
-  n_basis: int = 10
-  noise_factor: float = 1.0
-  shrinkage: float = 1e-4
-  update: str = "sqrt"
-  wrap_pull: float = 0.25
-  initial_phase_std: float = 0.25
-  phase_process_noise: float = 1e-9
-
-
-@dataclasses.dataclass(frozen=True)
-class EvalSection:
-  """Closed-loop walks per controller (same walkers for every controller); ``engine`` is
-  ``"mujoco"`` (plain MuJoCo threads, CPU) or ``"mjx"`` (one batched float64 MJX program per
-  chunk, for GPUs; see :mod:`mpipjax.closed_loop`). Local dynamic stability is computed per
-  walker over its first ``lds_strides`` counted strides (walkers with fewer are left out)."""
-
-  walkers: int = 8
-  duration: float = 20.0
-  prosthesis_every: int = 2
-  seed: int = 100
-  passive_offset: float = 0.0
-  engine: str = "mujoco"
-  chunk_seconds: float = 1.0
-  lds_strides: int = 12
+def default_config() -> config_lib.Config:
+  """The CPU-sized experiment (``configs/table1_sim.toml`` writes the same settings out)."""
+  base = config_lib.Config()
+  cost = dataclasses.replace(
+    base.mpc.cost,
+    weights=config_lib.CostWeights(control_change=0.1),
+    knee_channels=("knee_contact_vertical_r",),
+    muscle_channels=(PROSTHETIC_MUSCLES,),
+    prosthesis_ankle="prosthesis_ankle_angle",
+    control=("prosthesis_offset",),
+  )
+  return dataclasses.replace(
+    base,
+    name="table1_sim",
+    out_dir="experiments/results",
+    demos=config_lib.DemosConfig(source="walker", walkers=64, duration=30.0),
+    ip=config_lib.IPConfig(
+      channels=DEFAULT_CHANNELS,
+      fit=config_lib.FitConfig(basis=config_lib.BasisConfig("vonmises", 10)),
+    ),
+    filter=dataclasses.replace(base.filter, initial_phase_std=0.25, phase_process_noise=1e-9),
+    mpc=dataclasses.replace(
+      base.mpc,
+      n_candidates=8,
+      iterations=50,
+      signal_horizon=0.3,
+      control_horizon=0.3,
+      learning_rate=0.1,
+      cost=cost,
+    ),
+    eval=dataclasses.replace(
+      base.eval, mode="closed_loop", walkers=8, duration=20.0, prosthesis_every=4, seed=100
+    ),
+  )
 
 
-@dataclasses.dataclass(frozen=True)
-class MPCSection:
-  """MPC settings and the channels the knee / muscle costs target."""
-
-  knee_channel: str = "knee_contact_vertical_r"
-  muscle_channel: str = PROSTHETIC_MUSCLES
-  n_candidates: int = 16
-  iterations: int = 100
-  signal_horizon: float = 0.3
-  control_horizon: float = 0.3
-  control_change: float = 0.1
-  learning_rate: float = 0.1
-  control_subspace: int = 0  # 0: free control weights; r: the prior's r principal directions
+def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> config_lib.Config:
+  """`path` (TOML or a resolved JSON) with `overrides`; without a path, :func:`default_config`
+  with the overrides."""
+  if path is None:
+    return config_lib.load_onto(default_config(), overrides)
+  return config_lib.load(path, overrides)
 
 
-@dataclasses.dataclass(frozen=True)
-class Table1Config:
-  """The whole experiment (``configs/table1_sim.toml``)."""
+def check_config(cfg: config_lib.Config) -> None:
+  """What the experiment needs of a config, checked before anything walks.
 
-  name: str = "table1_sim"
-  out_dir: str = "experiments/results/table1_sim"
-  walker: str = "amputee"
-  threads: int | None = None
-  controllers: tuple[str, ...] = CONTROLLERS
-  demos: DemosSection = DemosSection()
-  ip: IPSection = IPSection()
-  eval: EvalSection = EvalSection()
-  mpc: MPCSection = MPCSection()
-
-  def __post_init__(self):
-    bad = [c for c in self.controllers if c not in CONTROLLERS]
-    if bad:
-      raise ValueError(f"controllers: unknown {bad}; valid: {list(CONTROLLERS)}")
-    if "passive" not in self.controllers:
-      raise ValueError("controllers: 'passive' is the baseline of the paired differences")
-    lc = stability.LyapunovConfig()
-    if self.eval.lds_strides * lc.samples_per_stride < lc.min_points():
-      need = -(-lc.min_points() // lc.samples_per_stride)
-      raise ValueError(
-        f"eval.lds_strides: the Lyapunov exponent needs >= {need} strides "
-        f"({lc.min_points()} samples at {lc.samples_per_stride} per stride), got "
-        f"{self.eval.lds_strides}"
-      )
+  Raises:
+    ValueError: naming the key.
+  """
+  if cfg.demos.source == "synthetic":
+    raise ValueError("demos.source: Table 1 needs 'walker' demonstrations (or a 'file' of them)")
+  if not cfg.mpc.cost.knee_channels or not cfg.mpc.cost.muscle_channels:
+    raise ValueError("mpc.cost: Table 1 needs a knee channel and a muscle channel")
+  for what, chans in (
+    ("mpc.cost.knee_channels", cfg.mpc.cost.knee_channels[:1]),
+    ("mpc.cost.muscle_channels", cfg.mpc.cost.muscle_channels[:1]),
+  ):
+    if cfg.ip.channels and chans[0] not in cfg.ip.channels:
+      raise ValueError(f"{what}: {chans[0]!r} is not among ip.channels")
+  lc = stability.LyapunovConfig()
+  if cfg.eval.lds_strides * lc.samples_per_stride < lc.min_points():
+    need = -(-lc.min_points() // lc.samples_per_stride)
+    raise ValueError(
+      f"eval.lds_strides: the Lyapunov exponent needs >= {need} strides "
+      f"({lc.min_points()} samples at {lc.samples_per_stride} per stride), got "
+      f"{cfg.eval.lds_strides}"
+    )
 
 
-def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> Table1Config:
-  return config_lib.load(path, overrides, cls=Table1Config)
+def knee_channel(cfg: config_lib.Config) -> str:
+  """The knee channel of the knee cost and of the main knee impulse column."""
+  return cfg.mpc.cost.knee_channels[0]
 
 
-# ---- data and model -------------------------------------------------------------------------
-
-
-def ip_demonstrations(demos: Demonstrations, channels: Sequence[str]) -> Demonstrations:
-  """The IP's channels from simulated demonstrations, adding derived ones
-  (``muscle_groups_{s}``: the summed tensions of the paper's six groups on side `s`)."""
-  names = list(demos.schema.names)
-  extra, cols = [], []
-  for c in channels:
-    if c in names:
-      cols.append(demos.schema.channels[names.index(c)])
-    elif c.startswith("muscle_groups_"):
-      side = c[-1]
-      idx = [i for i, n in enumerate(names) if n.startswith("group_") and n.endswith(f"_{side}")]
-      if not idx:
-        raise ValueError(f"ip.channels: {c!r} needs group_*_{side} channels in the demonstrations")
-      extra.append((c, idx))
-      cols.append(Channel(c, "latent", "N"))
-    else:
-      raise ValueError(
-        f"ip.channels: unknown channel {c!r}; valid: {names + ['muscle_groups_r', 'muscle_groups_l']}"
-      )
-  trajs = []
-  for a in demos.trajectories:
-    out = []
-    for ch in cols:
-      d = dict(extra).get(ch.name)
-      out.append(a[:, d].sum(1) if d is not None else a[:, names.index(ch.name)])
-    trajs.append(np.stack(out, 1))
-  return Demonstrations(Schema(tuple(cols)), tuple(trajs), demos.sample_rate)
+def closed_loop_config(cfg: config_lib.Config) -> closed_loop.ClosedLoopConfig:
+  """The closed-loop walks of ``[eval]`` on ``[walker]`` in ``[world]``."""
+  e = cfg.eval
+  return closed_loop.ClosedLoopConfig(
+    walker=cfg.walker.params,
+    walkers=e.walkers,
+    duration=e.duration,
+    prosthesis_every=e.prosthesis_every,
+    seed=e.seed,
+    threads=cfg.threads,
+    engine=e.engine,
+    chunk_seconds=e.chunk_seconds,
+    world=cfg.world,
+  )
 
 
 def derived_values(run: closed_loop.ClosedLoopRun) -> tuple[tuple[str, ...], np.ndarray]:
   """The run's channels plus ``muscle_groups_{r,l}``."""
-  names = list(run.channels)
-  cols = [run.values]
-  for side in "rl":
-    idx = [i for i, n in enumerate(names) if n.startswith("group_") and n.endswith(f"_{side}")]
-    cols.append(run.values[..., idx].sum(-1, keepdims=True))
-    names.append(f"muscle_groups_{side}")
-  return tuple(names), np.concatenate(cols, -1)
+  return data_lib.with_derived_channels(run.channels, run.values)
 
 
 def build_controllers(
   model: IPModel,
-  cfg: Table1Config,
+  cfg: config_lib.Config,
   control_rate: float,
   body_weight: float = 800.0,
   names: Sequence[str] | None = None,
 ):
-  """The controllers `names` (default: ``cfg.controllers``) by name, each for one walker."""
-  names = tuple(cfg.controllers if names is None else names)
+  """The controllers `names` (default: ``cfg.eval.controllers``) by name, each for one walker."""
+  names = tuple(cfg.eval.controllers if names is None else names)
   bad = [c for c in names if c not in CONTROLLERS]
   if bad:
     raise ValueError(f"names: unknown controllers {bad}; valid: {list(CONTROLLERS)}")
   ctrl_cfg = controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=control_rate)
-  fcfg = enkf.FilterConfig(update=cfg.ip.update)
-  fparams = filter_params(model, cfg)
+  fcfg, fparams = cfg.filter.build(model)
   out = {}
   for name in names:
     if name == "passive":
@@ -256,41 +214,11 @@ def build_controllers(
   return out
 
 
-def filter_params(model: IPModel, cfg: Table1Config) -> enkf.FilterParams:
-  # The walkers start mid-gait at an unknown phase: the members' phases start spread out.
-  return enkf.default_params(
-    model,
-    wrap_pull=cfg.ip.wrap_pull,
-    initial_phase_std=cfg.ip.initial_phase_std,
-    phase_process_noise=cfg.ip.phase_process_noise,
-  )
-
-
-def mpc_setup(model: IPModel, cfg: Table1Config, name: str):
-  m = cfg.mpc
-  cost_cfg = CostConfig(
-    knee_channels=(m.knee_channel,),
-    muscle_channels=(m.muscle_channel,),
-    prosthesis_ankle="prosthesis_ankle_angle",
-    intact_ankle=None,
-    control=("prosthesis_offset",),
-  )
-  mcfg = mpc.MPCConfig(
-    cost=cost_cfg,
-    n_candidates=m.n_candidates,
-    iterations=m.iterations,
-    control_subspace=m.control_subspace,
-  )
+def mpc_setup(model: IPModel, cfg: config_lib.Config, name: str):
+  """``(MPCConfig, MPCParams)`` of the MPIP row `name`: its own term (knee or muscle force
+  reduction) at weight 1 plus ``[mpc.cost.weights]``'s control-change term."""
   term = KNEE_FORCE_REDUCTION if name == "mpip_knee" else MUSCLE_FORCE_REDUCTION
-  mparams = mpc.default_params(
-    model,
-    mcfg,
-    {term: 1.0, CONTROL_CHANGE: m.control_change},
-    signal_horizon=m.signal_horizon,
-    control_horizon=m.control_horizon,
-    learning_rate=m.learning_rate,
-  )
-  return mcfg, mparams
+  return cfg.mpc.build(model, {term: 1.0, CONTROL_CHANGE: cfg.mpc.cost.weights.control_change})
 
 
 # ---- metrics ----------------------------------------------------------------------------------
@@ -374,7 +302,7 @@ def knee_curve(values, names, strides, channel, body_mass) -> tuple[np.ndarray, 
 
 
 def fig4_observations(
-  cfg: Table1Config, model: IPModel, run: closed_loop.ClosedLoopRun, names, values
+  cfg: config_lib.Config, model: IPModel, run: closed_loop.ClosedLoopRun, names, values
 ) -> np.ndarray | None:
   """The filter's observations (NaN: not observed) of the first walker with a counted stride,
   up to early stance of that stride: the tick Fig. 4 shows. None without a counted stride."""
@@ -395,11 +323,11 @@ def fig4_observations(
 
 
 def controller_result(
-  cfg: Table1Config, model: IPModel, name: str, run: closed_loop.ClosedLoopRun
+  cfg: config_lib.Config, model: IPModel, name: str, run: closed_loop.ClosedLoopRun
 ) -> ControllerResult:
   """The stride-level numbers of one controller's run (what the table and figures use)."""
   m, names, values = run_metrics(run)
-  knee = cfg.mpc.knee_channel
+  knee = knee_channel(cfg)
   extra = {
     "knee_cost_impulse": stride_integral(values, names, knee, run.strides, run.dt),
     "knee_contact_impulse_l": stride_integral(
@@ -431,8 +359,8 @@ def _progress(msg):
   print(msg, file=sys.stderr, flush=True)
 
 
-def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = False) -> dict:
-  """Run the whole experiment; write results under ``cfg.out_dir``; return the summary dict.
+def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: bool = False) -> dict:
+  """Run the whole experiment; write results under ``cfg.run_dir``; return the summary dict.
 
   Each controller's stride-level result is written to ``<out_dir>/parts/<controller>.npz`` as
   soon as its walk ends, and the fitted IP to ``parts/ip.npz`` (:mod:`mpipjax.table1_store`).
@@ -442,10 +370,13 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
   """
   from mpipjax.sim import demos as demos_lib
 
+  check_config(cfg)
   t_start = time.perf_counter()
-  os.makedirs(cfg.out_dir, exist_ok=True)
-  config_lib.save_resolved(cfg, os.path.join(cfg.out_dir, "config.json"))
-  parts = os.path.join(cfg.out_dir, "parts")
+  os.makedirs(cfg.run_dir, exist_ok=True)
+  config_lib.save_resolved(cfg, os.path.join(cfg.run_dir, "config.json"))
+  parts = os.path.join(cfg.run_dir, "parts")
+  if demos is None and cfg.demos.source == "file":
+    demos = demonstrations.from_config(cfg)
   ip_path, ip_fp = os.path.join(parts, "ip.npz"), store.ip_fingerprint(cfg, demos)
   if resume and os.path.exists(ip_path):
     model, correlation = store.load_ip(ip_path, ip_fp)
@@ -453,33 +384,14 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
   else:
     if demos is None:
       _progress(f"[1/4] demonstrations: {cfg.demos.walkers} walkers x {cfg.demos.duration:.0f} s")
-      demos = demos_lib.simulate(
-        demos_lib.SimulateConfig(
-          params=cfg.walker,
-          walkers=cfg.demos.walkers,
-          duration=cfg.demos.duration,
-          quasi_passive=cfg.demos.quasi_passive,
-          random_offset=cfg.demos.random_offset,
-          random_knots=cfg.demos.random_knots,
-          seed=cfg.demos.seed,
-          threads=cfg.threads,
-          out=os.path.join(cfg.out_dir, "demos.npz"),
-        )
-      )
+      demos = demonstrations.from_config(cfg, out=os.path.join(cfg.run_dir, "demos.npz"))
     correlation = demos_lib.offset_load_correlation(demos)
-    ipd = ip_demonstrations(demos, cfg.ip.channels)
+    ipd = data_lib.select_channels(demos, cfg.ip.channels)
     _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
-    model = fit(
-      ipd,
-      FitConfig(
-        basis=BasisConfig(cfg.ip.basis, cfg.ip.n_basis),
-        noise_factor=cfg.ip.noise_factor,
-        shrinkage=cfg.ip.shrinkage,
-      ),
-    )
+    model = fit(ipd, cfg.ip.fit)
     store.save_ip(ip_path, model, correlation, ip_fp)
   results, todo = {}, []
-  for name in cfg.controllers:
+  for name in cfg.eval.controllers:
     path, fp = os.path.join(parts, f"{name}.npz"), store.result_fingerprint(cfg, model, name)
     if resume and os.path.exists(path):
       results[name] = store.load_result(path, fp)
@@ -491,16 +403,7 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
       f"({', '.join(results) or 'none'}), {len(todo)} to walk"
     )
   if todo:
-    cl_cfg = closed_loop.ClosedLoopConfig(
-      walker=cfg.walker,
-      walkers=cfg.eval.walkers,
-      duration=cfg.eval.duration,
-      prosthesis_every=cfg.eval.prosthesis_every,
-      seed=cfg.eval.seed,
-      threads=cfg.threads,
-      engine=cfg.eval.engine,
-      chunk_seconds=cfg.eval.chunk_seconds,
-    )
+    cl_cfg = closed_loop_config(cfg)
     walkers = closed_loop.make_walkers(cl_cfg)
     control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
     ctrls = build_controllers(
@@ -516,18 +419,18 @@ def run(cfg: Table1Config, demos: Demonstrations | None = None, resume: bool = F
       results[name] = controller_result(cfg, model, name, r)
       store.save_result(path, results[name], fp)
       del r  # the full recording is large; the part keeps what the table needs
-  results = {name: results[name] for name in cfg.controllers}
+  results = {name: results[name] for name in cfg.eval.controllers}
   _progress("[4/4] metrics, table, figures")
   summary = tabulate(cfg, results, correlation)
   summary["fit_rmse"] = reconstruction_report(model)
   summary["wall_s"] = time.perf_counter() - t_start
-  with open(os.path.join(cfg.out_dir, "summary.json"), "w") as f:
+  with open(os.path.join(cfg.run_dir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1, default=float)
   try:
     figures(cfg, model, results)
   except ImportError as e:  # matplotlib is a dependency; say so if an install lacks it
     _progress(f"figures skipped: {e}")
-  _progress(f"done in {summary['wall_s']:.0f} s; results in {cfg.out_dir}")
+  _progress(f"done in {summary['wall_s']:.0f} s; results in {cfg.run_dir}")
   return summary
 
 
@@ -547,7 +450,7 @@ COLUMNS = (
 )
 
 
-def tabulate(cfg: Table1Config, results: dict, correlation) -> dict:
+def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
   """Table 1 from the controllers' :class:`ControllerResult` (``"passive"`` among them)."""
   base = "passive"
   rows, table = [], {}
@@ -638,13 +541,13 @@ SECOND_BASELINE_TITLES = {
 
 
 def write_tables(cfg, rows, vs, correlation):
-  knee = cfg.mpc.knee_channel
+  knee = knee_channel(cfg)
   heads = [h.format(knee=knee) for _, h in COLUMNS]
   md = [
     f"# {cfg.name}: closed-loop simulation (Table 1)",
     "",
     f"Planar MyoLeg26 transtibial amputee (prosthesis right), reflex walker "
-    f"`{cfg.walker}`; {cfg.eval.walkers} walkers x {cfg.eval.duration:.0f} s per controller, "
+    f"`{cfg.walker.params}`; {cfg.eval.walkers} walkers x {cfg.eval.duration:.0f} s per controller, "
     "same starts; mean ± sd over strides (n); Δ vs passive: paired mean [95% CI] (%).",
     "",
     "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
@@ -718,20 +621,20 @@ def write_tables(cfg, rows, vs, correlation):
       f"{k} {v:.2f}" if isinstance(v, float) else f"{k} {v}" for k, v in correlation.items()
     ),
   ]
-  with open(os.path.join(cfg.out_dir, "table1.md"), "w") as f:
+  with open(os.path.join(cfg.run_dir, "table1.md"), "w") as f:
     f.write("\n".join(md) + "\n")
-  with open(os.path.join(cfg.out_dir, "table1.csv"), "w") as f:
+  with open(os.path.join(cfg.run_dir, "table1.csv"), "w") as f:
     f.write("\n".join(csv) + "\n")
   print("\n".join(md))
 
 
-def figures(cfg: Table1Config, model: IPModel, results: dict) -> None:
+def figures(cfg: config_lib.Config, model: IPModel, results: dict) -> None:
   import matplotlib
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
-  knee = cfg.mpc.knee_channel
+  knee = knee_channel(cfg)
   fig, ax = plt.subplots(figsize=(6, 4))
   grid = np.linspace(0, 100, KNEE_CURVE_POINTS)
   for name, res in results.items():
@@ -744,7 +647,7 @@ def figures(cfg: Table1Config, model: IPModel, results: dict) -> None:
   ax.legend(fontsize=7)
   ax.set_title("Knee force over the gait cycle (cf. paper Fig. 5)")
   fig.tight_layout()
-  fig.savefig(os.path.join(cfg.out_dir, "fig5_knee_force.png"), dpi=120)
+  fig.savefig(os.path.join(cfg.run_dir, "fig5_knee_force.png"), dpi=120)
   plt.close(fig)
   if "mpip_knee" in results:
     if results["mpip_knee"].fig4_observations is None:
@@ -760,8 +663,8 @@ def figure_candidates(cfg, model, obs):
 
   every = cfg.eval.prosthesis_every
   mcfg, mparams = mpc_setup(model, cfg, "mpip_knee")
-  fparams = filter_params(model, cfg)
-  s0 = enkf.init(model, enkf.FilterConfig(update=cfg.ip.update), fparams, jax.random.PRNGKey(0))
+  fcfg, fparams = cfg.filter.build(model)
+  s0 = enkf.init(model, fcfg, fparams, jax.random.PRNGKey(0))
   state, _ = enkf.filter(
     model,
     fparams,
@@ -769,12 +672,12 @@ def figure_candidates(cfg, model, obs):
     jnp.asarray(obs, jnp.float32),
     None,
     jax.random.PRNGKey(1),
-    method=cfg.ip.update,
+    method=cfg.filter.update,
     dt_steps=float(every),
   )
   res = mpc.solve(model, state, mcfg, mparams, jax.random.PRNGKey(2))
   problem = mpc.prepare(model, state, mcfg, mparams)
-  k = model.layout.index(cfg.mpc.knee_channel)
+  k = model.layout.index(knee_channel(cfg))
   grid = np.asarray(res.grid_phases)
   traj = jax.vmap(lambda v: mpc.trajectories(model, problem, v, res.grid_phases))(
     res.candidate_weights
@@ -787,38 +690,9 @@ def figure_candidates(cfg, model, obs):
   ip_traj = mpc.trajectories(model, problem, problem.control_mean, res.grid_phases)
   ax.plot(x, np.asarray(ip_traj[:, k]), "k--", label="IP mean control")
   ax.set_xlabel(f"phase ahead of {float(res.phase):.2f}")
-  ax.set_ylabel(f"predicted {cfg.mpc.knee_channel} (N)")
+  ax.set_ylabel(f"predicted {knee_channel(cfg)} (N)")
   ax.set_title("MPC candidates (grey) and the chosen one (cf. paper Fig. 4)")
   ax.legend(fontsize=7)
   fig.tight_layout()
-  fig.savefig(os.path.join(cfg.out_dir, "fig4_mpc_candidates.png"), dpi=120)
+  fig.savefig(os.path.join(cfg.run_dir, "fig4_mpc_candidates.png"), dpi=120)
   plt.close(fig)
-
-
-def main(argv=None):
-  import argparse
-
-  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-  ap.add_argument("--config", default=None, help="TOML config (default: built-in CPU default)")
-  ap.add_argument(
-    "--set",
-    action="append",
-    default=[],
-    metavar="KEY=VALUE",
-    help="override a config value, e.g. --set eval.walkers=4",
-  )
-  ap.add_argument("--demos", default=None, help="reuse a demonstrations NPZ instead of simulating")
-  ap.add_argument(
-    "--resume",
-    action="store_true",
-    help="reuse the IP and the controllers' results in <out_dir>/parts/ (their "
-    "fingerprints must match this run's); walk only the missing controllers",
-  )
-  args = ap.parse_args(argv)
-  cfg = load_config(args.config, args.set)
-  demos = Demonstrations.load_npz(args.demos) if args.demos else None
-  run(cfg, demos, resume=args.resume)
-
-
-if __name__ == "__main__":
-  main()

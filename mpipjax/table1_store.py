@@ -10,8 +10,9 @@ controllers of one table can be walked in separate calls (e.g. a GPU lent 10 min
 
 Files are NPZ without pickles (``np.load(allow_pickle=False)``), versioned (``FORMAT``), and
 stamped with a SHA-256 fingerprint of everything that decides their numbers:
-- the resolved config, except names, paths, threads and the controller list (and, for the
-  controllers that run no MPC, the ``[mpc]`` settings other than ``knee_channel``: an MPC
+- the resolved config, except names, paths, threads, the controller list and the sections
+  Table 1 does not read (``[tune]``, ``[export]``, ``[sweep]``); for the controllers that run
+  no MPC, the ``[mpc]`` settings other than the knee channel are left out too (an MPC
   ablation started from a copy of a table's ``parts/`` walks only the MPIP rows);
 - the walker's committed parameters (the file the config's ``walker`` names) and the MuJoCo
   version;
@@ -41,7 +42,7 @@ from mpipjax.primitives import IPModel
 
 FORMAT = 1
 # Settings that do not change a number of the table.
-_NOT_FINGERPRINTED = ("name", "out_dir", "threads", "controllers")
+_NOT_FINGERPRINTED = ("name", "out_dir", "threads", "tune", "export", "sweep")
 # controllers that never run the MPC: their parts serve every MPC ablation of the same table
 MPC_FREE = ("passive", "quasi_passive", "reactive_ip", "impedance")
 
@@ -110,10 +111,12 @@ def _config_json(cfg, sections=None, mpc_free=False) -> str:
     for k, v in d.items()
     if k not in _NOT_FINGERPRINTED and (sections is None or k in sections)
   }
+  if "eval" in keep:  # which rows a table has changes no row's numbers
+    keep["eval"] = {k: v for k, v in keep["eval"].items() if k != "controllers"}
   if mpc_free and "mpc" in keep:  # of the MPC settings, such a controller sees only this one
-    keep["mpc"] = {"knee_channel": keep["mpc"]["knee_channel"]}
+    keep["mpc"] = {"knee_channel": keep["mpc"]["cost"]["knee_channels"][0]}
   if "walker" in keep:
-    keep["walker_digest"] = walker_digest(cfg.walker)
+    keep["walker_digest"] = walker_digest(cfg.walker.params)
   return json.dumps(keep, sort_keys=True)
 
 
@@ -132,7 +135,7 @@ def ip_fingerprint(cfg, demos: Demonstrations | None = None) -> str:
   """What decides the IP: the walker, the demonstrations (their settings, or their digest
   when given) and the fit settings."""
   source = (
-    "simulated:" + _config_json(cfg, ("walker", "demos"))
+    "simulated:" + _config_json(cfg, ("world", "walker", "demos"))
     if demos is None
     else "given:" + demos_digest(demos)
   )

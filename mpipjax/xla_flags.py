@@ -1,17 +1,21 @@
-"""Process-wide XLA settings mpipjax needs, applied when :mod:`mpipjax` is imported.
+"""The process-wide XLA setting the MJX engine needs on CPU, applied where an engine starts.
 
 XLA CPU's concurrency-optimized scheduler deadlocks batched MJX programs: on a 2-core machine
 (jax 0.10.2, mujoco-mjx 3.17) rollouts of 32 or more walkers never returned, every XLA thread
 parked on a futex (see :mod:`mpipjax.sim.rollout`). With the scheduler off they run. The setting
 is a process-wide flag that JAX reads once, when it starts its CPU backend; passed per program
-(``jax.jit(..., compiler_options=...)``) it did not stop the hang. So importing mpipjax adds
+(``jax.jit(..., compiler_options=...)``) it did not stop the hang. Importing mpipjax changes no
+setting: :func:`configure` adds
 
     --xla_cpu_enable_concurrency_optimized_scheduler=false
 
-to ``XLA_FLAGS``, unless ``XLA_FLAGS`` already sets that flag (either value: the user decides).
-It takes effect only if JAX has not started a backend yet; :data:`SCHEDULER_OFF` says whether it
-did, and :func:`mpipjax.sim.rollout.make_rollout` warns on CPU when it did not. The flag only
-changes how XLA CPU orders independent operations, not what they compute.
+to ``XLA_FLAGS`` unless ``XLA_FLAGS`` already sets that flag (either value: the user decides).
+It takes effect only before JAX starts a backend, so the ``mpipjax`` command and the benchmark
+scripts call it first thing, and :func:`mpipjax.sim.rollout.make_rollout` calls it and warns on
+CPU when it came too late. A Python user who runs the MJX engine on CPU calls
+``mpipjax.xla_flags.configure()`` before anything else uses JAX (or sets ``XLA_FLAGS`` in the
+shell). The flag only changes how XLA CPU orders independent operations, not what they
+compute.
 """
 
 from __future__ import annotations
@@ -54,14 +58,17 @@ def _backend_started() -> bool:
 
 
 def configure() -> bool:
-  """Set the flag in ``os.environ["XLA_FLAGS"]``; returns whether it is in effect: the flag
-  is off, and JAX had not started a backend or ``XLA_FLAGS`` already held the flag (set before
-  the process started, as a user does in the shell)."""
+  """Turn the CPU scheduler off for this process, if it is not too late; returns whether it is
+  off in effect.
+
+  ``XLA_FLAGS`` already setting the flag (either value, in the shell or by an earlier call) is
+  left as it is: the user decides. Otherwise the flag is added, which takes effect only while
+  JAX has not started a backend; once it has, nothing is changed and this returns False.
+  """
   flags = os.environ.get("XLA_FLAGS", "")
-  given = _setting(flags) is not None
-  started = _backend_started()
+  if _setting(flags) is not None:
+    return scheduler_off(flags)
+  if _backend_started():
+    return False
   os.environ["XLA_FLAGS"] = with_cpu_scheduler_off(flags)
-  return scheduler_off(os.environ["XLA_FLAGS"]) and (given or not started)
-
-
-SCHEDULER_OFF = configure()
+  return True

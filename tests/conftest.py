@@ -1,5 +1,11 @@
-import jax
-import pytest
+from mpipjax import xla_flags
+
+# Before JAX starts its backend: batched MJX programs hang on CPU with XLA's
+# concurrency-optimized scheduler (mpipjax.xla_flags).
+xla_flags.configure()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 
 @pytest.fixture

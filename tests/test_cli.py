@@ -37,7 +37,7 @@ def test_simulate_train_export_evaluate_end_to_end(tmp_path, restore_x64, capsys
   assert _run("train", *base) == 0
   ck = checkpoint.load_model(run / "checkpoint")
   assert ck.model.layout.n_basis == 6 and ck.model.basis.kind == "vonmises"  # from tiny.toml
-  assert ck.config["fit"]["basis"]["n_basis"] == 6
+  assert ck.config["ip"]["fit"]["basis"]["n_basis"] == 6
   assert ck.metadata["n_demos"] == 12 and len(ck.metadata["demos_sha256"]) == 64
   assert "knee_force" in capsys.readouterr().out  # the reconstruction report
   with pytest.raises(ValueError, match="already has step 0"):  # no silent overwrite ...
@@ -68,15 +68,15 @@ def test_simulate_train_export_evaluate_end_to_end(tmp_path, restore_x64, capsys
 
 def test_overrides_reach_the_run_and_bad_ones_name_the_key(tmp_path, restore_x64, capsys):
   out = tmp_path / "d.npz"
-  assert _run("simulate", "--synthetic", "-c", TINY, "--set", "sim.n_demos=3", "--out", out) == 0
+  assert _run("simulate", "--synthetic", "-c", TINY, "--set", "demos.n_demos=3", "--out", out) == 0
   from mpipjax.data import Demonstrations
 
   assert len(Demonstrations.load_npz(out)) == 3
   capsys.readouterr()
-  assert _run("train", "-c", TINY, "--set", "fit.basis.nbasis=4") == 2
+  assert _run("train", "-c", TINY, "--set", "ip.fit.basis.nbasis=4") == 2
   err = capsys.readouterr().err
-  assert "unknown config key 'fit.basis.nbasis'" in err and "['kind', 'n_basis', 'width']" in err
-  assert _run("train", "-c", TINY, "--set", "fit.ridge=lots") == 2
+  assert "unknown config key 'ip.fit.basis.nbasis'" in err and "['kind', 'n_basis', 'width']" in err
+  assert _run("train", "-c", TINY, "--set", "ip.fit.ridge=lots") == 2
   assert "fit.ridge: expected float, got 'lots'" in capsys.readouterr().err
   assert _run("export", "-c", TINY, "--checkpoint", tmp_path / "nowhere") == 2
   assert "no such directory" in capsys.readouterr().err
@@ -100,13 +100,16 @@ def test_every_subcommand_has_help(command, capsys):
     assert "--set KEY=VALUE" in out and "--config" in out
 
 
-def test_reproduce_forwards_resume_to_the_table(monkeypatch):
+def test_reproduce_runs_the_table_with_overrides_and_resume(monkeypatch):
   from mpipjax import table1
 
   seen = []
-  monkeypatch.setattr(table1, "main", seen.append)
+  monkeypatch.setattr(table1, "run", lambda cfg, demos, resume: seen.append((cfg, demos, resume)))
   assert cli.main(["reproduce", "--set", "eval.walkers=2", "--resume"]) == 0
-  assert "--resume" in seen[0] and seen[0][seen[0].index("--set") + 1] == "eval.walkers=2"
+  cfg, demos, resume = seen[0]
+  assert resume and demos is None
+  assert cfg == config.load_onto(table1.default_config(), ["eval.walkers=2"])
+  assert cli.main(["reproduce", "--set", "eval.walkers=0"]) == 2  # a bad value: named, exit 2
 
 
 def test_bench_names_the_available_benchmarks(capsys):

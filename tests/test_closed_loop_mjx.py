@@ -6,8 +6,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mpipjax import closed_loop, controllers, enkf, table1
+from mpipjax import closed_loop, controllers, enkf
 from mpipjax.basis import BasisConfig
+from mpipjax.data import select_channels
 from mpipjax.primitives import FitConfig, fit
 from mpipjax.sim import demos as demos_lib
 
@@ -30,9 +31,7 @@ def runs():
     + LATENT
     + ("prosthesis_offset",)
   )
-  model = fit(
-    table1.ip_demonstrations(demos, channels), FitConfig(basis=BasisConfig("vonmises", 8))
-  )
+  model = fit(select_channels(demos, channels), FitConfig(basis=BasisConfig("vonmises", 8)))
   out = {"model": model}
   for engine in ("mujoco", "mjx"):
     cfg = closed_loop.ClosedLoopConfig(

@@ -1,8 +1,12 @@
 """Configs: TOML onto frozen dataclasses, --set overrides, errors that name the key."""
 
 import glob
+import inspect
 import os
+import subprocess
+import sys
 
+import numpy as np
 import pytest
 
 from mpipjax import config
@@ -13,14 +17,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def test_defaults_and_toml_sections(tmp_path):
   path = tmp_path / "c.toml"
   path.write_text(
-    'name = "x"\n[fit]\nridge = 1\n[fit.basis]\nkind = "vonmises"\nn_basis = 7\n'
+    'name = "x"\n[ip.fit]\nridge = 1\n[ip.fit.basis]\nkind = "gaussian"\nn_basis = 7\n'
     '[filter]\nensemble_size = 12\ninit = "prior"\n'
   )
   cfg = config.load(path)
   assert cfg.name == "x"
-  assert cfg.fit.basis.kind == "vonmises" and cfg.fit.basis.n_basis == 7
-  assert cfg.fit.ridge == 1.0 and isinstance(cfg.fit.ridge, float)  # int accepted for float
-  assert cfg.fit.shrinkage == config.FitConfig().shrinkage  # untouched keys keep defaults
+  assert cfg.ip.fit.basis.kind == "gaussian" and cfg.ip.fit.basis.n_basis == 7
+  assert cfg.ip.fit.ridge == 1.0 and isinstance(cfg.ip.fit.ridge, float)  # int accepted for float
+  assert cfg.ip.fit.shrinkage == config.FitConfig().shrinkage  # untouched keys keep defaults
   assert cfg.filter.filter_config().ensemble_size == 12
   assert cfg == config.load(path)  # frozen, comparable
 
@@ -29,17 +33,17 @@ def test_overrides_are_parsed_to_the_field_type():
   cfg = config.load(
     None,
     [
-      "fit.basis.n_basis=12",
-      "fit.basis.width=0.3",
-      "fit.cyclic=false",
+      "ip.fit.basis.n_basis=12",
+      "ip.fit.basis.width=0.3",
+      "ip.fit.cyclic=false",
       "filter.update=stochastic",
       "filter.ensemble_size=none",
       "eval.observed=['heel_force', 'toe_force']",
       "name=run 1",
     ],
   )
-  assert cfg.fit.basis.n_basis == 12 and cfg.fit.basis.width == 0.3
-  assert cfg.fit.cyclic is False
+  assert cfg.ip.fit.basis.n_basis == 12 and cfg.ip.fit.basis.width == 0.3
+  assert cfg.ip.fit.cyclic is False
   assert cfg.filter.update == "stochastic" and cfg.filter.ensemble_size is None
   assert cfg.eval.observed == ("heel_force", "toe_force")
   assert cfg.name == "run 1"
@@ -51,23 +55,36 @@ def test_overrides_are_parsed_to_the_field_type():
   "override, message",
   [
     (
-      "fit.basis.nbasis=3",
-      r"unknown config key 'fit.basis.nbasis'; valid keys in \[fit.basis\]: "
+      "ip.fit.basis.nbasis=3",
+      r"unknown config key 'ip.fit.basis.nbasis'; valid keys in \[ip.fit.basis\]: "
       r"\['kind', 'n_basis', 'width'\]",
     ),
     ("fitt.ridge=1", r"unknown config key 'fitt'; valid keys: \['name', "),
-    ("fit.ridge=abc", r"fit.ridge: expected float, got 'abc'"),
-    ("fit.basis.n_basis=2.5", r"fit.basis.n_basis: expected int, got 2.5"),
-    ("fit.cyclic=1", r"fit.cyclic: expected bool, got 1"),
+    ("ip.fit.ridge=abc", r"ip.fit.ridge: expected float, got 'abc'"),
+    ("ip.fit.basis.n_basis=2.5", r"ip.fit.basis.n_basis: expected int, got 2.5"),
+    ("ip.fit.cyclic=1", r"ip.fit.cyclic: expected bool, got 1"),
     (
-      "fit.basis.kind=fourier",
-      r"fit.basis.kind: expected one of 'gaussian', 'vonmises', "
+      "ip.fit.basis.kind=fourier",
+      r"ip.fit.basis.kind: expected one of 'gaussian', 'vonmises', "
       r"'polynomial', got 'fourier'",
     ),
-    ("fit=3", r"fit: is a table; set one of its keys \['basis', "),
-    ("fit.ridge.x=3", r"'fit.ridge' is not a table"),
-    ("sim.n_demos=0", r"sim: n_demos: expected a positive value"),
-    ("filter.wrap_pull=2", r"filter: wrap_pull: expected a number in \[0, 1\]"),
+    ("ip=3", r"ip: is a table; set one of its keys \['channels', 'fit'\]"),
+    ("ip.fit.ridge.x=3", r"'ip.fit.ridge' is not a table"),
+    ("demos.n_demos=0", r"demos.n_demos: expected a positive value"),
+    ("filter.wrap_pull=2", r"filter.wrap_pull: expected a number in \[0, 1\]"),
+    ("filter.initial_phase_mean=nan", r"filter.initial_phase_mean: expected a finite number"),
+    ("mpc.signal_horizon=1.5", r"mpc.signal_horizon: expected a phase horizon in \(0, 1\]"),
+    (
+      "mpc.cost.weights.control_change=-1",
+      r"mpc.cost.weights.control_change: expected a value >= 0",
+    ),
+    ("world.spring_stiffness=0", r"world.spring_stiffness: expected a positive number"),
+    ("world.offset_bounds=[0.1, -0.1]", r"world.offset_bounds: expected \[lo, hi\] with lo < hi"),
+    ("demos.source=file", r"demos.path: source = 'file' needs the path"),
+    ("sweep.noise_scale=[]", r"sweep.noise_scale: needs at least one value"),
+    ("sweep.signal_horizon=[1.5]", r"sweep.signal_horizon: values must lie in \(0, 1\]"),
+    ("eval.controllers=['passive', 'pid']", r"eval.controllers: unknown \['pid'\]"),
+    ("name=a/b", r"name: expected a run name without '/'"),
     ("novalue", r"expected key.sub=value"),
   ],
 )
@@ -78,16 +95,18 @@ def test_bad_overrides_name_the_key(override, message):
 
 def test_unknown_key_and_wrong_type_in_a_file(tmp_path):
   bad = tmp_path / "bad.toml"
-  bad.write_text("[fit]\nridgee = 1.0\n")
-  with pytest.raises(ValueError, match=r"unknown config key 'fit.ridgee'; valid keys in \[fit\]"):
+  bad.write_text("[ip.fit]\nridgee = 1.0\n")
+  with pytest.raises(
+    ValueError, match=r"unknown config key 'ip.fit.ridgee'; valid keys in \[ip.fit\]"
+  ):
     config.load(bad)
-  bad.write_text("[fit]\nbasis = 3\n")
-  with pytest.raises(ValueError, match=r"fit.basis: expected a table"):
+  bad.write_text("[ip.fit]\nbasis = 3\n")
+  with pytest.raises(ValueError, match=r"ip.fit.basis: expected a table"):
     config.load(bad)
   bad.write_text("[eval]\nobserved = ['a', 2]\n")
   with pytest.raises(ValueError, match=r"eval.observed\[1\]: expected str, got 2"):
     config.load(bad)
-  bad.write_text("[fit\n")
+  bad.write_text("[ip\n")
   with pytest.raises(ValueError, match="not valid TOML"):
     config.load(bad)
   with pytest.raises(ValueError, match="no such file"):
@@ -95,42 +114,106 @@ def test_unknown_key_and_wrong_type_in_a_file(tmp_path):
 
 
 def test_resolved_config_round_trips(tmp_path):
-  cfg = config.load(None, ["fit.basis.width=0.2", "eval.observed=['heel_force']", "seed=5"])
+  cfg = config.load(None, ["ip.fit.basis.width=0.2", "eval.observed=['heel_force']", "seed=5"])
   path = config.save_resolved(cfg, tmp_path / "out" / "config.json")
   assert config.load(path) == cfg
   assert config.load(path, ["seed=6"]).seed == 6
 
 
-# configs/table1_sim*.toml and sweep.toml map onto mpipjax.table1 / mpipjax.sweep's classes.
-MINE = [
-  p
-  for p in sorted(glob.glob(os.path.join(ROOT, "configs", "*.toml")))
-  if not os.path.basename(p).startswith(("table1_sim", "sweep"))
-]
+CONFIGS = sorted(glob.glob(os.path.join(ROOT, "configs", "*.toml")))
 
 
-@pytest.mark.parametrize("path", MINE, ids=os.path.basename)
+@pytest.mark.parametrize("path", CONFIGS, ids=os.path.basename)
 def test_committed_configs_load(path):
   assert isinstance(config.load(path), config.Config)
 
 
-def test_mpc_section_defaults_are_the_library_defaults():
+def test_default_toml_writes_out_the_defaults():
+  assert config.load(os.path.join(ROOT, "configs", "default.toml")) == config.Config()
+
+
+def test_reading_a_config_imports_no_jax():
+  code = "import sys, mpipjax.config as c; c.load(None); print('jax' in sys.modules)"
+  res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+  assert res.returncode == 0, res.stderr[-2000:]
+  assert res.stdout.strip() == "False"
+
+
+def test_library_defaults_are_the_config_defaults():
+  """The Python API without arguments runs what a config file without the section runs."""
+  from mpipjax import costs, enkf, mpc
+  from mpipjax.basis import BasisConfig
+  from mpipjax.primitives import FitConfig
+
+  f, m = config.FilterSection(), config.MPCSection()
+  assert enkf.FilterConfig() == f.filter_config()
+  assert inspect.signature(enkf.update).parameters["method"].default == f.update == "sqrt"
+  assert inspect.signature(enkf.filter).parameters["method"].default == f.update
+  assert inspect.signature(enkf.step).parameters["method"].default == f.update
+  model = _tiny_model()
+  params = enkf.default_params(model)
+  for k, v in f.param_values().items():
+    assert float(getattr(params, k)) == pytest.approx(v, rel=1e-6), k
+  assert mpc.MPCConfig() == m.mpc_config()
+  lib = mpc.default_params(None, mpc.MPCConfig())
+  for k, v in m.param_values().items():
+    assert float(getattr(lib, k)) == pytest.approx(v, rel=1e-6), k
+  assert config.CostWeights().as_dict() == mpc.DEFAULT_COST
+  assert config.COST_TERMS == costs.BUILTIN_TERMS
+  assert costs.CostConfig() == config.CostSection().cost_config()
+  assert BasisConfig is config.BasisConfig and FitConfig is config.FitConfig
+
+
+def test_build_assembles_filter_and_mpc_from_the_tree():
   from mpipjax import mpc
 
-  m, lib = config.MPCSection(), mpc.MPCConfig()
-  for f in (
-    "prediction",
-    "n_candidates",
-    "iterations",
-    "optimizer",
-    "quadrature_order",
-    "quadrature_panels",
-    "grid_size",
-    "unroll",
-  ):
-    assert getattr(m, f) == getattr(lib, f), f
-  params = mpc.default_params(None, lib)
-  for f in m._PARAMS:
-    assert getattr(m, f) == pytest.approx(float(getattr(params, f)), rel=1e-6), f
-  assert config.CostWeights().as_dict() == mpc.DEFAULT_COST
-  assert config.COST_TERMS == __import__("mpipjax.costs", fromlist=["x"]).BUILTIN_TERMS
+  cfg = config.load(
+    None,
+    [
+      "filter.update=stochastic",
+      "filter.noise_scale=2.0",
+      "mpc.n_candidates=3",
+      "mpc.signal_horizon=0.4",
+      "mpc.cost.weights.muscle_force_reduction=0.5",
+    ],
+  )
+  model = _tiny_model()
+  fcfg, fparams = cfg.filter.build(model)
+  assert fcfg.update == "stochastic" and float(fparams.noise_scale) == 2.0
+  mcfg, mparams = cfg.mpc.build(model)
+  assert mcfg.n_candidates == 3 and float(mparams.signal_horizon) == pytest.approx(0.4)
+  names = list(mcfg.cost.term_names)
+  w = np.asarray(mparams.cost_weights)
+  assert w[names.index("muscle_force_reduction")] == 0.5
+  assert w[names.index("knee_force_reduction")] == 1.0
+  # Table 1's rows replace the weights
+  _, only = cfg.mpc.build(model, {"muscle_force_reduction": 1.0})
+  assert np.asarray(only.cost_weights)[names.index("knee_force_reduction")] == 0.0
+  assert isinstance(mparams, mpc.MPCParams)
+
+
+def _tiny_model():
+  from mpipjax import synthetic
+  from mpipjax.primitives import fit
+
+  return fit(
+    synthetic.cyclic_demos(6, mean_length=40), config.FitConfig(config.BasisConfig("vonmises", 4))
+  )
+
+
+def test_world_stiffness_reaches_the_actuator():
+  from mpipjax.sim import demos as walks
+  from mpipjax.sim import model as model_lib
+  from mpipjax.sim import walker as walker_lib
+
+  _, meta = walker_lib.load_params("amputee")
+  cfg = config.load(None, ["world.spring_stiffness=450", "world.offset_bounds=[-0.25, 0.15]"])
+  mc = walks.model_config_for(meta, cfg.world)
+  assert mc.ankle_stiffness == 450.0 and mc.offset_bounds == (-0.25, 0.15)
+  m = model_lib.build_model(mc)
+  tuned = model_lib.build_model(walks.model_config_for(meta))
+  # the spring is a position actuator: gain k, bias -k (N·m/rad)
+  assert 450.0 in m.actuator_gainprm[:, 0] and 450.0 not in tuned.actuator_gainprm[:, 0]
+  assert -450.0 in m.actuator_biasprm[:, 1]
+  # none keeps the stiffness the walker set was tuned on
+  assert walks.model_config_for(meta).ankle_stiffness == float(meta.get("ankle_stiffness", 225.0))

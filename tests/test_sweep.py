@@ -5,21 +5,27 @@ import csv
 import numpy as np
 import pytest
 
-from mpipjax import sweep
+from mpipjax import config, sweep
 
 
 def _cfg(tmp_path, **kw):
-  base = dict(
-    out_dir=str(tmp_path / "sw"),
-    n_basis=(6,),
-    control_every=(1, 2),
-    noise_scale=(0.5, 2.0),
-    signal_horizon=(0.2,),
-    n_candidates=2,
-    iterations=5,
+  sweep_values = dict(
+    n_basis=[6], control_every=[1, 2], noise_scale=[0.5, 2.0], signal_horizon=[0.2]
   )
-  base.update(kw)
-  return sweep.SweepConfig(**base)
+  sweep_values.update(kw)
+  return config.load(
+    None,
+    [
+      f"out_dir={tmp_path}",
+      "name=sw",
+      "demos.n_demos=40",
+      "filter.initial_phase_std=0.05",
+      "mpc.n_candidates=2",
+      "mpc.iterations=5",
+      "mpc.cost.prosthesis_ankle=none",
+    ]
+    + [f"sweep.{k}={v}" for k, v in sweep_values.items()],
+  )
 
 
 def test_sweep_resumes_without_redoing_finished_groups(tmp_path, monkeypatch):
@@ -50,11 +56,11 @@ def test_sweep_resumes_without_redoing_finished_groups(tmp_path, monkeypatch):
   assert vals[("1", "0.5", "nrmse_knee_force_0.2")] < 0.5
   # A different config in the same directory is refused, not silently mixed.
   with pytest.raises(ValueError, match="different sweep config"):
-    sweep.run(_cfg(tmp_path, noise_scale=(1.0, 3.0)), progress=False)
+    sweep.run(_cfg(tmp_path, noise_scale=[1.0, 3.0]), progress=False)
 
 
 def test_vmapped_settings_equal_one_at_a_time(tmp_path):
-  cfg = _cfg(tmp_path, control_every=(1,))
+  cfg = _cfg(tmp_path, control_every=[1])
   demos = sweep._load_demos(cfg)
   group = sweep.shape_groups(cfg)[0]
   traced = sweep.traced_grid(cfg)
@@ -65,6 +71,6 @@ def test_vmapped_settings_equal_one_at_a_time(tmp_path):
 
 def test_bad_sweep_config():
   with pytest.raises(ValueError, match="noise_scale: needs at least one value"):
-    sweep.SweepConfig(noise_scale=())
+    config.SweepConfig(noise_scale=())
   with pytest.raises(ValueError, match="signal_horizon"):
-    sweep.SweepConfig(signal_horizon=(1.5,))
+    config.SweepConfig(signal_horizon=(1.5,))

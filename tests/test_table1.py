@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpipjax import table1
+from mpipjax import config, table1
 
 
 @pytest.fixture(scope="module")
@@ -19,9 +19,10 @@ def result(tmp_path_factory):
   cfg = table1.load_config(
     None,
     [
-      f"out_dir={out}",
+      f"out_dir={out.parent}",
+      f"name={out.name}",
       "threads=2",
-      'controllers=["passive","quasi_passive","reactive_ip","mpip_knee"]',
+      'eval.controllers=["passive","quasi_passive","reactive_ip","mpip_knee"]',
       "demos.walkers=2",
       "demos.duration=7.0",
       "eval.walkers=2",
@@ -29,7 +30,7 @@ def result(tmp_path_factory):
       "eval.prosthesis_every=4",
       "mpc.n_candidates=4",
       "mpc.iterations=10",
-      "ip.n_basis=8",
+      "ip.fit.basis.n_basis=8",
     ],
   )
   return cfg, table1.run(cfg), out
@@ -89,14 +90,23 @@ def test_forecasts_logged_for_filter_controllers(result):
 
 
 def test_bad_table_config():
-  with pytest.raises(ValueError, match="controllers: unknown"):
-    table1.Table1Config(controllers=("passive", "pid"))
+  with pytest.raises(ValueError, match="eval.controllers: unknown"):
+    table1.load_config(None, ['eval.controllers=["passive", "pid"]'])
   with pytest.raises(ValueError, match="baseline"):
-    table1.Table1Config(controllers=("mpip_knee",))
+    table1.load_config(None, ['eval.controllers=["mpip_knee"]'])
   with pytest.raises(ValueError, match=r"names: unknown controllers \['pid'\]"):
-    table1.build_controllers(None, table1.Table1Config(), 25.0, names=["passive", "pid"])
+    table1.build_controllers(None, table1.default_config(), 25.0, names=["passive", "pid"])
   with pytest.raises(ValueError, match=r"eval.lds_strides: .* needs >= 2 strides"):
-    table1.load_config(None, ["eval.lds_strides=1"])
+    table1.check_config(table1.load_config(None, ["eval.lds_strides=1"]))
+  with pytest.raises(ValueError, match="demos.source: Table 1 needs 'walker'"):
+    table1.check_config(table1.load_config(None, ["demos.source=synthetic"]))
+  with pytest.raises(ValueError, match="mpc.cost.knee_channels: 'nope' is not among ip.channels"):
+    table1.check_config(table1.load_config(None, ['mpc.cost.knee_channels=["nope"]']))
+
+
+def test_table1_sim_toml_is_the_default_config():
+  path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "configs", "table1_sim.toml")
+  assert config.load(path) == table1.default_config()
 
 
 # ---- resuming from the per-controller parts ----------------------------------------------------
@@ -108,7 +118,7 @@ def _rows(summary):
 
 def test_resume_reuses_every_part(result, monkeypatch):
   cfg, summary, out = result
-  for name in ("ip", *cfg.controllers):
+  for name in ("ip", *cfg.eval.controllers):
     assert os.path.getsize(out / "parts" / f"{name}.npz") > 0, name
 
   def refuse(*a, **k):
@@ -137,7 +147,9 @@ def test_resume_walks_only_the_missing_controller(result, monkeypatch, tmp_path)
   monkeypatch.setattr(
     table1.closed_loop, "run", lambda name, *a, **k: walked.append(name) or real(name, *a, **k)
   )
-  again = table1.run(dataclasses.replace(cfg, out_dir=str(tmp_path)), resume=True)
+  again = table1.run(
+    dataclasses.replace(cfg, out_dir=str(tmp_path.parent), name=tmp_path.name), resume=True
+  )
   assert walked == ["quasi_passive"]
   assert (tmp_path / "parts" / "quasi_passive.npz").exists()
   # the same walkers from the same starts: the recomputed row equals the first run's
@@ -148,13 +160,19 @@ def test_resume_refuses_parts_of_another_config(result, tmp_path):
   cfg, _, out = result
   shutil.copytree(out / "parts", tmp_path / "parts")
   other = dataclasses.replace(
-    cfg, out_dir=str(tmp_path), eval=dataclasses.replace(cfg.eval, seed=cfg.eval.seed + 1)
+    cfg,
+    out_dir=str(tmp_path.parent),
+    name=tmp_path.name,
+    eval=dataclasses.replace(cfg.eval, seed=cfg.eval.seed + 1),
   )
   with pytest.raises(ValueError, match="passive.npz: made with another configuration"):
     table1.run(other, resume=True)
   # the IP is fingerprinted by the demonstrations and the fit settings
   other = dataclasses.replace(
-    cfg, out_dir=str(tmp_path), ip=dataclasses.replace(cfg.ip, shrinkage=1e-3)
+    cfg,
+    out_dir=str(tmp_path.parent),
+    name=tmp_path.name,
+    ip=dataclasses.replace(cfg.ip, fit=dataclasses.replace(cfg.ip.fit, shrinkage=1e-3)),
   )
   with pytest.raises(ValueError, match="ip.npz: made with another configuration"):
     table1.run(other, resume=True)
@@ -166,12 +184,22 @@ def test_mpc_ablation_reuses_the_baselines_parts(result, tmp_path):
 
   model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
   ablation = dataclasses.replace(
-    cfg, out_dir=str(tmp_path), mpc=dataclasses.replace(cfg.mpc, control_change=0.0)
+    cfg,
+    out_dir=str(tmp_path.parent),
+    name=tmp_path.name,
+    mpc=dataclasses.replace(
+      cfg.mpc,
+      cost=dataclasses.replace(cfg.mpc.cost, weights=config.CostWeights(control_change=0.0)),
+    ),
   )
   knee = dataclasses.replace(
-    cfg, mpc=dataclasses.replace(cfg.mpc, knee_channel="knee_contact_vertical_l")
+    cfg,
+    mpc=dataclasses.replace(
+      cfg.mpc,
+      cost=dataclasses.replace(cfg.mpc.cost, knee_channels=("knee_contact_vertical_l",)),
+    ),
   )
-  for name in cfg.controllers:
+  for name in cfg.eval.controllers:
     fp = store.result_fingerprint(cfg, model, name)
     same = store.result_fingerprint(ablation, model, name) == fp
     assert same == (name in store.MPC_FREE), name

@@ -37,8 +37,8 @@ SCRIPT = textwrap.dedent("""
   if sys.argv[1] == "jax_first":
     import jax
     jax.devices()  # JAX's backend starts before mpipjax is imported
-  import mpipjax
   from mpipjax import xla_flags
+  configured = xla_flags.configure() if sys.argv[1] == "configure_first" else None
   from mpipjax.sim import model as M
   from mpipjax.sim import rollout as R
   m = M.build_model(M.ModelConfig())
@@ -47,7 +47,7 @@ SCRIPT = textwrap.dedent("""
     R.make_rollout(m, M.ModelConfig(), R.constant_human, R.constant_prosthesis,
                    R.RolloutConfig(chunk_steps=4, record_every=2))
   warned = any("concurrency-optimized scheduler" in str(w.message) for w in caught)
-  print("RESULT", os.environ["XLA_FLAGS"], xla_flags.SCHEDULER_OFF, warned)
+  print("RESULT", os.environ.get("XLA_FLAGS", "-"), configured, warned)
 """)
 
 
@@ -64,9 +64,21 @@ def _run(mode, xla=None):
   return line.split()[1:]
 
 
-def test_import_sets_the_flag_before_jax_starts_and_rollouts_warn_when_too_late():
-  assert _run("mpipjax_first") == [f"{FLAG}=false", "True", "False"]
-  # JAX started first: the flag is in the environment but not in effect, and the rollout says so
-  assert _run("jax_first") == [f"{FLAG}=false", "False", "True"]
+def test_configure_sets_the_flag_before_jax_starts_and_rollouts_warn_when_too_late():
+  # importing mpipjax sets nothing; configure() before JAX starts turns the scheduler off
+  assert _run("configure_first") == [f"{FLAG}=false", "True", "False"]
+  # JAX started first: too late, the environment is left alone, and the rollout says so
+  assert _run("jax_first") == ["-", "None", "True"]
   # set in the shell before Python started: in effect, even though JAX started first
-  assert _run("jax_first", f"{FLAG}=false") == [f"{FLAG}=false", "True", "False"]
+  assert _run("jax_first", f"{FLAG}=false") == [f"{FLAG}=false", "None", "False"]
+  # the user's own choice stands, and the rollout warns about it
+  assert _run("configure_first", f"{FLAG}=true") == [f"{FLAG}=true", "False", "True"]
+
+
+def test_importing_mpipjax_changes_no_setting():
+  env = dict(os.environ)
+  env.pop("XLA_FLAGS", None)
+  code = "import os, mpipjax, mpipjax.config; print(os.environ.get('XLA_FLAGS', '-'))"
+  res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+  assert res.returncode == 0, res.stderr[-2000:]
+  assert res.stdout.strip() == "-"

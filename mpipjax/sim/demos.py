@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from mpipjax import data as data_lib
+from mpipjax.config import WorldConfig
 from mpipjax.sim import continuation as C
 from mpipjax.sim import model as model_lib
 from mpipjax.sim import sensors as sensors_lib
@@ -50,6 +51,7 @@ class SimulateConfig:
   min_stride, max_stride: strides outside this duration (s) are dropped (contact chatter, stumbles).
   seed: random seed (starts and offsets).
   threads: MuJoCo threads (None: all cores).
+  world: the prosthesis (``config.WorldConfig``: spring stiffness, damping, offset bounds).
   out: NPZ path to write (None: don't write).
   """
 
@@ -64,6 +66,7 @@ class SimulateConfig:
   max_stride: float = 2.0
   seed: int = 0
   threads: int | None = None
+  world: WorldConfig = WorldConfig()
   out: str | None = None
 
   def __post_init__(self):
@@ -85,14 +88,16 @@ class SimulateConfig:
       raise ValueError(f"skip_strides: must be >= 0, got {self.skip_strides!r}")
 
 
-def model_config_for(meta: dict) -> model_lib.ModelConfig:
-  """The amputee ModelConfig a committed walker set was tuned on (from its metadata)."""
+def model_config_for(meta: dict, world: WorldConfig = WorldConfig()) -> model_lib.ModelConfig:
+  """The amputee ModelConfig of a committed walker set (its metadata say what it was tuned
+  on) in `world` (whose prosthesis settings replace the tuned ones where it sets them)."""
+  tuned = float(meta.get("ankle_stiffness", model_lib.ModelConfig.ankle_stiffness))
   return model_lib.ModelConfig(
     variant="amputee",
     visual_meshes=False,
     timestep=float(meta.get("timestep", 0.002)),
-    ankle_stiffness=float(meta.get("ankle_stiffness", 225.0)),
     prosthesis_side=meta.get("prosthesis_side", "r"),
+    **world.model_overrides(tuned),
   )
 
 
@@ -157,7 +162,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
       "demonstrations need an amputee walker"
     )
   control_dt = float(meta.get("control_dt", 0.01))
-  tm = C.tuning_model(model_config_for(meta))
+  tm = C.tuning_model(model_config_for(meta, config.world))
   n = config.walkers
   rng = np.random.default_rng(config.seed)
   batched = walker_lib.WalkerParams(

@@ -29,8 +29,9 @@ XLA CPU: batched MJX programs of 32 or more walkers never returned on a 2-core m
 parked on a futex, the host waiting for a result no worker computed). XLA CPU's
 concurrency-optimized scheduler is what hangs: with it off the same programs run (2026-12-15:
 10 of 10 float64 runs at 32 or 64 walkers hung with it on; 6 of 6 ran with it off, up to 128
-walkers). Importing :mod:`mpipjax` turns it off (:mod:`mpipjax.xla_flags`); :func:`make_rollout`
-warns on CPU when JAX had started with it on.
+walkers). :func:`mpipjax.xla_flags.configure` turns it off before JAX starts (the ``mpipjax``
+command calls it first thing); :func:`make_rollout` calls it too and warns on CPU when it came
+too late.
 
 Falls: a walker whose pelvis height drops below ``fall_height`` or whose state becomes non-finite
 is marked fallen at that time; from then on its state (simulator and controllers) is frozen at the
@@ -258,12 +259,12 @@ def make_rollout(
     int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST),
   ):
     raise ValueError("mj_model: rollouts support the Euler and implicitfast integrators only")
-  if jax.default_backend() == "cpu" and not xla_flags.SCHEDULER_OFF:
+  if not xla_flags.configure() and jax.default_backend() == "cpu":
     warnings.warn(
-      "XLA CPU's concurrency-optimized scheduler is on (JAX started before mpipjax was "
-      "imported, or XLA_FLAGS turns it on): batched MJX rollouts of 32 or more walkers can "
-      f"hang; import mpipjax before using JAX, or start Python with "
-      f"XLA_FLAGS={xla_flags.CPU_SCHEDULER_FLAG}=false",
+      "XLA CPU's concurrency-optimized scheduler is on (JAX started before "
+      "mpipjax.xla_flags.configure() was called, or XLA_FLAGS turns it on): batched MJX "
+      "rollouts of 32 or more walkers can hang; call mpipjax.xla_flags.configure() before "
+      f"using JAX, or start Python with XLA_FLAGS={xla_flags.CPU_SCHEDULER_FLAG}=false",
       RuntimeWarning,
       stacklevel=2,
     )

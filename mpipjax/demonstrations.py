@@ -1,0 +1,62 @@
+"""Training demonstrations from the ``[demos]`` section: synthetic strides, walker walks, a file.
+
+demos = demonstrations.from_config(cfg, out="runs/x/demos.npz")
+demos = data.select_channels(demos, cfg.ip.channels)   # what the IP models
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from mpipjax.config import Config
+from mpipjax.data import Demonstrations
+
+
+def from_config(cfg: Config, out: str | None = None, source: str | None = None) -> Demonstrations:
+  """The demonstrations ``cfg.demos`` describes (`source` overrides ``cfg.demos.source``).
+
+  ``"walker"`` walks ``cfg.walker`` in ``cfg.world`` with the training prosthesis (plain MuJoCo
+  threads, ``mpipjax.sim.demos``); ``"synthetic"`` makes gait-like strides; ``"file"`` reads
+  ``cfg.demos.path``. With `out`, the demonstrations are also written there (NPZ).
+  """
+  d = cfg.demos
+  source = source or d.source
+  if source == "file":
+    if not os.path.isfile(d.path):
+      raise ValueError(f"demos.path: no such demonstrations file {d.path!r}")
+    demos = Demonstrations.load_npz(d.path)
+  elif source == "synthetic":
+    from mpipjax import synthetic
+
+    demos = synthetic.cyclic_demos(
+      d.n_demos, seed=d.seed, mean_length=d.mean_length, offset=d.random_offset, noise=d.noise
+    )
+  elif source == "walker":
+    from mpipjax.sim import demos as walks
+
+    print(
+      f"demonstrations: {d.walkers} walkers x {d.duration:g} s ({cfg.walker.params})",
+      file=sys.stderr,
+      flush=True,
+    )
+    return walks.simulate(
+      walks.SimulateConfig(
+        params=cfg.walker.params,
+        walkers=d.walkers,
+        duration=d.duration,
+        quasi_passive=d.quasi_passive,
+        random_offset=d.random_offset,
+        random_knots=d.random_knots,
+        seed=d.seed,
+        threads=cfg.threads,
+        world=cfg.world,
+        out=out,
+      )
+    )
+  else:
+    raise ValueError(f"demos.source: expected 'synthetic', 'walker' or 'file', got {source!r}")
+  if out is not None:
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    demos.save_npz(out)
+  return demos
