@@ -672,10 +672,10 @@ class GaitRecorder:
     self.fx.append(np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1))  # heel sphere x
 
   def strikes(self, w: int, leg: int, t_alive: float) -> np.ndarray:
-    from mpipjax.sim import demos as D
+    from mpipjax.biomech import strides as St
 
     load = np.array(self.load)[: int(t_alive / self.dt), w, leg]
-    return D.heel_strikes(load, hold=int(round(0.1 / self.dt)), min_gap=int(round(0.3 / self.dt)))
+    return St.heel_strikes(load, self.dt, St.StrideCut(detector="hold", on=W.CONTACT_LOAD))
 
   def metrics(self, w: int, t_alive: float, skip: int = 3):
     """Stride time, stance fraction and step length per leg for walker w."""
@@ -768,6 +768,7 @@ def evaluate_bar(
     )
     sub = W.WalkerParams(batched.reflex[:k], batched.init[:k])
     rk = runner_k.run(sub, states[:k], offsets=offsets, log=True)
+    from mpipjax.biomech import strides as St
     from mpipjax.sim import demos as D
 
     bw = tm.sensors.total_weight
@@ -786,9 +787,7 @@ def evaluate_bar(
         rk.log["sensordata"][w, :T, idx.heel[leg]] + rk.log["sensordata"][w, :T, idx.toe[leg]]
       ) / idx.total_weight
       strikes = list(
-        D.heel_strikes(
-          load, hold=int(round(0.1 / control_dt)), min_gap=int(round(0.3 / control_dt))
-        )
+        St.heel_strikes(load, control_dt, St.StrideCut(detector="hold", on=W.CONTACT_LOAD))
       )
       for a, b in zip(strikes[1:-1], strikes[2:]):
         for s in range(4):

@@ -39,8 +39,8 @@ import numpy as np
 
 from mpipjax import controllers as controllers_lib
 from mpipjax import enkf
-from mpipjax.biomech import events as events_lib
 from mpipjax.biomech import metrics as metrics_lib
+from mpipjax.biomech import strides as strides_lib
 from mpipjax.controllers import Controller, FilterControllerState
 from mpipjax.primitives import IPModel
 from mpipjax.sim import continuation as C
@@ -280,34 +280,29 @@ class _ControllerPolicy:
     return self.command
 
 
-def _stride_windows(foot_force, t_alive, config: ClosedLoopConfig, dt: float, body_weight: float):
-  """Fixed-size stride windows of one walker: prosthetic heel strike to the next.
+def stride_cut(config: ClosedLoopConfig) -> strides_lib.StrideCut:
+  """How the evaluation cuts strides (``biomech.strides``, ``"hysteresis"`` detector).
 
   Heel strikes come from :func:`mpipjax.biomech.events.detect` on the prosthetic foot's normal
-  force (on above 0.1 body weight, off below 0.05, stance and swing at least 0.1 s). The first
-  ``skip_strides`` strides, strides outside ``[min_stride, max_stride]`` s and strides ending
-  within 0.5 s of a fall are not counted.
+  force (on above 0.1 body weight, off below 0.05, stance and swing at least 0.1 s): under a
+  controller the load may chatter near the threshold, which the hysteresis ignores, and a strike
+  is not delayed by a hold. The first ``skip_strides`` strides, strides outside
+  ``[min_stride, max_stride]`` s and strides ending within 0.5 s of a fall are not counted, and
+  at most ``max_strides``. The committed Table 1 was cut with exactly these settings.
   """
-  n_ok = int(t_alive / dt) - (int(0.5 / dt) if t_alive < config.duration else 0)
-  ev = events_lib.detect(
-    np.asarray(foot_force[: max(n_ok, 0)]),
-    0.1 * body_weight,
-    0.05 * body_weight,
-    int(round(0.1 / dt)),
-    int(round(0.1 / dt)),
+  return strides_lib.StrideCut(
+    detector="hysteresis",
+    on=0.1,
+    off=0.05,
+    min_stance=0.1,
+    min_swing=0.1,
+    skip=config.skip_strides,
+    min_stride=config.min_stride,
+    max_stride=config.max_stride,
+    fall_margin=0.5,
+    margin_always=False,
+    max_strides=config.max_strides,
   )
-  hs = events_lib.event_indices(ev.heel_strike)
-  hs = hs[hs > 0]  # a stance at t = 0 is no heel strike
-  bounds = [
-    (int(a), int(b))
-    for a, b in zip(hs[config.skip_strides :], hs[config.skip_strides + 1 :])
-    if config.min_stride <= (b - a) * dt <= config.max_stride
-  ][: config.max_strides]
-  s = config.max_strides
-  start, stop, valid = np.zeros(s, np.int32), np.zeros(s, np.int32), np.zeros(s, bool)
-  for k, (a, b) in enumerate(bounds):
-    start[k], stop[k], valid[k] = a, b, True
-  return start, stop, valid
 
 
 def _observation_map(model: IPModel | None) -> tuple[np.ndarray, np.ndarray]:
@@ -413,8 +408,15 @@ def run(
     values[:, :, names.index(f"heel_force_{side}")] + values[:, :, names.index(f"toe_force_{side}")]
   )
   weight = float(walkers.tm.sensors.total_weight)
+  cut = stride_cut(config)
   windows = [
-    _stride_windows(foot[w], time_alive[w], config, walkers.control_dt, weight) for w in range(n)
+    strides_lib.stride_windows(
+      *strides_lib.cut_strides(
+        foot[w], walkers.control_dt, cut, time_alive[w], config.duration, body_weight=weight
+      ),
+      config.max_strides,
+    )
+    for w in range(n)
   ]
   strides = metrics_lib.StrideWindows(*(np.stack([w[i] for w in windows]) for i in range(3)))
   fc = {}

@@ -3,7 +3,7 @@
 from mpipjax.biomech import events, inverse_dynamics, strides
 from mpipjax.biomech.events import GaitEvents, detect, gait_events
 from mpipjax.biomech.inverse_dynamics import JointLoads, foot_shank, kinematics, segments
-from mpipjax.biomech.strides import Strides, resample, segment
+from mpipjax.biomech.strides import StrideCut, Strides, cut_strides, resample, segment
 
 __all__ = [
   "events",
@@ -16,7 +16,9 @@ __all__ = [
   "foot_shank",
   "kinematics",
   "segments",
+  "StrideCut",
   "Strides",
+  "cut_strides",
   "resample",
   "segment",
 ]

@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from mpipjax import data as data_lib
+from mpipjax.biomech import strides as strides_lib
 from mpipjax.sim import continuation as C
 from mpipjax.sim import model as model_lib
 from mpipjax.sim import sensors as sensors_lib
@@ -115,31 +116,28 @@ def channel_samples(
   return np.asarray(out, np.float64), sensors_lib.channels(slay)
 
 
-def heel_strikes(
-  load: np.ndarray, threshold: float = walker_lib.CONTACT_LOAD, hold: int = 10, min_gap: int = 30
-) -> np.ndarray:
-  """Sample indices where a foot's load (body weights) rises above ``threshold`` and stays
-  there for ``hold`` samples (a toe tap in swing is no strike), at least ``min_gap`` samples
-  after the previous strike."""
-  on = np.asarray(load) > threshold
-  out = []
-  for i in np.nonzero(on[1:] & ~on[:-1])[0] + 1:
-    if i + hold <= len(on) and on[i : i + hold].all() and (not out or i - out[-1] >= min_gap):
-      out.append(int(i))
-  return np.array(out, np.int64)
+def stride_cut(config: SimulateConfig) -> strides_lib.StrideCut:
+  """How the demonstrations are cut into strides (``biomech.strides``, ``"hold"`` detector).
 
-
-def _stride_bounds(load, t_alive, cfg: SimulateConfig, control_dt: float):
-  """(start, stop) sample indices of clean strides from one walker's prosthetic-foot load."""
-  n_ok = int(t_alive / control_dt) - int(0.5 / control_dt)
-  strikes = heel_strikes(
-    load[: max(n_ok, 0)], hold=int(round(0.1 / control_dt)), min_gap=int(round(0.3 / control_dt))
+  A prosthetic heel strike is the prosthetic foot's load rising above the walker's contact
+  threshold (``walker.CONTACT_LOAD``, the load at which its reflexes switch to stance) and held
+  0.1 s, at least 0.3 s after the previous one: the rule the walker's tuning measures strides
+  with (``experiments/tune_walker.py``). The last 0.5 s of every walker are not searched (a
+  stride there may be cut short by the end of the record or lead into a fall);
+  ``skip_strides`` and ``min_stride``, ``max_stride`` select. The committed demonstrations were
+  cut with exactly these settings.
+  """
+  return strides_lib.StrideCut(
+    detector="hold",
+    on=walker_lib.CONTACT_LOAD,
+    hold=0.1,
+    min_gap=0.3,
+    skip=config.skip_strides,
+    min_stride=config.min_stride,
+    max_stride=config.max_stride,
+    fall_margin=0.5,
+    margin_always=True,
   )
-  out = []
-  for a, b in zip(strikes[cfg.skip_strides :], strikes[cfg.skip_strides + 1 :]):
-    if cfg.min_stride <= (b - a) * control_dt <= cfg.max_stride:
-      out.append((int(a), int(b)))
-  return out
 
 
 def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstrations:
@@ -191,7 +189,10 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     load = (
       res.log["sensordata"][w, :, idx.heel[side]] + res.log["sensordata"][w, :, idx.toe[side]]
     ) / idx.total_weight
-    bounds = _stride_bounds(load, res.time_alive[w], config, control_dt)
+    start, stop = strides_lib.cut_strides(
+      load, control_dt, stride_cut(config), t_alive=res.time_alive[w], duration=config.duration
+    )
+    bounds = [(int(a), int(b)) for a, b in zip(start, stop)]
     if not bounds:
       continue
     lo, hi = bounds[0][0], bounds[-1][1]
