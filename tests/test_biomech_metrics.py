@@ -327,19 +327,7 @@ def test_gait_signals_from_sensor_channel_names():
 
 
 # ------------------------------------------------------------------------------------------
-# host side: t quantiles and summaries
-
-
-def test_t_quantile_matches_scipy():
-  stats = pytest.importorskip("scipy.stats")
-  for df in list(range(1, 31)) + [40, 59, 60, 120, 999, 10000]:
-    for p in (0.6, 0.9, 0.95, 0.975, 0.99, 0.995, 0.9995, 0.025, 0.2):
-      assert mt.t_quantile(p, df) == pytest.approx(stats.t.ppf(p, df), rel=1e-9, abs=1e-12), (p, df)
-  assert mt.t_quantile(0.5, 7) == 0.0
-  with pytest.raises(ValueError, match="df"):
-    mt.t_quantile(0.975, 2.5)
-  with pytest.raises(ValueError, match="p"):
-    mt.t_quantile(1.0, 3)
+# host side: summaries
 
 
 def test_summarize_mean_sd_and_paired_difference_ci():

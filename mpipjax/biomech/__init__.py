@@ -1,6 +1,6 @@
-"""Biomechanics: gait events, stride segmentation, Newton–Euler inverse dynamics."""
+"""Biomechanics: gait events, stride segmentation, Newton–Euler inverse dynamics, statistics."""
 
-from mpipjax.biomech import events, inverse_dynamics, strides
+from mpipjax.biomech import events, inverse_dynamics, stats, strides
 from mpipjax.biomech.events import GaitEvents, detect, gait_events
 from mpipjax.biomech.inverse_dynamics import JointLoads, foot_shank, kinematics, segments
 from mpipjax.biomech.strides import StrideCut, Strides, cut_strides, resample, segment
@@ -8,6 +8,7 @@ from mpipjax.biomech.strides import StrideCut, Strides, cut_strides, resample, s
 __all__ = [
   "events",
   "inverse_dynamics",
+  "stats",
   "strides",
   "GaitEvents",
   "detect",

@@ -45,21 +45,22 @@ Metrics (SI units; sides ``r`` / ``l``; the prosthesis is on one side, ``prosthe
   symmetric gait, positive when the right value is larger.
 * falls per 1000 strides: ``1000 * falls / strides``.
 
-Host side (NumPy; no SciPy at runtime): :func:`summarize` gives mean ± sd over valid strides with
-the stride count and, against a baseline, paired differences with a Student-t confidence interval
-(:func:`t_quantile` inverts the exact t distribution for integer degrees of freedom).
+Host side (NumPy): :func:`summarize` gives mean ± sd over valid strides with the stride count and,
+against a baseline, paired differences with a Student-t confidence interval
+(:func:`mpipjax.biomech.stats.mean_ci`).
 """
 
 from __future__ import annotations
 
 import math
-import statistics
 from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from mpipjax.biomech import stats as stats_lib
 
 __all__ = [
   "SIDES",
@@ -89,7 +90,6 @@ __all__ = [
   "StrideMetrics",
   "UNITS",
   "stride_metrics",
-  "t_quantile",
   "PairedDifference",
   "Summary",
   "summarize",
@@ -663,90 +663,15 @@ def stride_metrics(
 
 
 # ------------------------------------------------------------------------------------------
-# host side: t quantiles, summaries, table cells
-
-
-def _t_cdf_two_sided(t: float, df: int) -> float:
-  """``P(|T| <= t)`` for integer ``df`` (Abramowitz & Stegun 26.7.3-4, exact finite series)."""
-  theta = math.atan(abs(t) / math.sqrt(df))
-  c2 = math.cos(theta) ** 2
-  s = math.sin(theta)
-  if df % 2 == 1:
-    total, term = 0.0, math.cos(theta)
-    if df > 1:
-      total = term
-      for k in range(1, (df - 3) // 2 + 1):  # cos^(2k+1) with 2·4···2k / (3·5···(2k+1))
-        term *= c2 * (2 * k) / (2 * k + 1)
-        total += term
-    return (2.0 / math.pi) * (theta + s * total)
-  total, term = 1.0, 1.0
-  for k in range(1, (df - 2) // 2 + 1):  # cos^(2k) with 1·3···(2k-1) / (2·4···2k)
-    term *= c2 * (2 * k - 1) / (2 * k)
-    total += term
-  return s * total
-
-
-def _t_pdf(t: float, df: int) -> float:
-  logc = math.lgamma((df + 1) / 2) - math.lgamma(df / 2) - 0.5 * math.log(df * math.pi)
-  return math.exp(logc - (df + 1) / 2 * math.log1p(t * t / df))
-
-
-def t_quantile(p: float, df: int) -> float:
-  """Quantile ``t`` with ``P(T <= t) = p`` of Student's t with integer ``df >= 1``.
-
-  Exact CDF (finite series in ``arctan(t / sqrt(df))``) inverted by safeguarded Newton from the
-  Cornish-Fisher start; agrees with ``scipy.stats.t.ppf`` to ~1e-10 (see the tests). NumPy-free.
-
-  Raises:
-    ValueError: if ``p`` is not in (0, 1) or ``df`` is not a positive integer.
-  """
-  if not (0.0 < p < 1.0):
-    raise ValueError(f"p: expected a probability in (0, 1), got {p!r}")
-  if int(df) != df or df < 1:
-    raise ValueError(f"df: expected a positive integer, got {df!r}")
-  df = int(df)
-  if p == 0.5:
-    return 0.0
-  if p < 0.5:
-    return -t_quantile(1.0 - p, df)
-  if df == 1:
-    return math.tan(math.pi * (p - 0.5))
-  if df == 2:
-    return (2 * p - 1) / math.sqrt(2 * p * (1 - p))
-  z = statistics.NormalDist().inv_cdf(p)
-  v = float(df)
-  t = (
-    z
-    + (z**3 + z) / (4 * v)
-    + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * v**2)
-    + (3 * z**7 + 19 * z**5 + 17 * z**3 - 15 * z) / (384 * v**3)
-  )
-  target = 2 * p - 1
-  lo, hi = 0.0, max(2.0 * t, 1.0)
-  while _t_cdf_two_sided(hi, df) < target:
-    hi *= 2.0
-  t = min(max(t, lo), hi)
-  for _ in range(100):
-    f = _t_cdf_two_sided(t, df) - target
-    if f > 0:
-      hi = t
-    else:
-      lo = t
-    step = f / (2.0 * _t_pdf(t, df))
-    new = t - step
-    if not (lo < new < hi):
-      new = 0.5 * (lo + hi)
-    if abs(new - t) <= 1e-14 * max(1.0, abs(t)):
-      return new
-    t = new
-  return t
+# host side: summaries, table cells
 
 
 class PairedDifference(NamedTuple):
   """Paired difference ``x - baseline`` over strides valid in both.
 
   Attributes: mean, sd (ddof 1), n (pairs), ci_low, ci_high (``mean ± t_{(1+level)/2, n-1} sd /
-  sqrt(n)``), level, percent (``100 mean / mean(baseline)`` over the same pairs).
+  sqrt(n)``, :func:`mpipjax.biomech.stats.paired_ci`), level, percent (``100 mean /
+  mean(baseline)`` over the same pairs).
   """
 
   mean: float
@@ -810,17 +735,11 @@ def summarize(
     if b.shape != x.shape:
       raise ValueError(f"baseline: shape {b.shape} != values shape {x.shape} (pairs need both)")
     pair = m & bm
-    d = (x - b)[pair]
-    k = d.size
-    dmean = float(d.mean()) if k else math.nan
-    dsd = float(d.std(ddof=1)) if k > 1 else math.nan
-    if k > 1:
-      half = t_quantile(0.5 + level / 2, k - 1) * dsd / math.sqrt(k)
-    else:
-      half = math.nan
+    ci = stats_lib.paired_ci(x[pair], b[pair], level)
+    k = ci.n
     bmean = float(b[pair].mean()) if k else math.nan
-    percent = 100.0 * dmean / bmean if k and bmean != 0 else math.nan
-    diff = PairedDifference(dmean, dsd, k, dmean - half, dmean + half, level, percent)
+    percent = 100.0 * ci.mean / bmean if k and bmean != 0 else math.nan
+    diff = PairedDifference(ci.mean, ci.sd, k, ci.ci_low, ci.ci_high, level, percent)
   return Summary(mean, sd, n, True, note, diff)
 
 
