@@ -244,6 +244,8 @@ def test_cut_strides_selects_by_count_duration_and_fall_margin():
   assert S.cut_strides(load, DT, S.StrideCut(max_strides=2))[0].tolist() == [10, 110]
   assert S.cut_strides(load, DT, S.StrideCut(min_stride=1.01))[0].size == 0
   assert S.cut_strides(load, DT, cut, t_alive=0.3, duration=10.0)[0].size == 0
+  no_min = S.StrideCut(min_stance=0.0, min_swing=0.001)
+  assert S.heel_strikes(load, DT, no_min).tolist() == list(range(10, 1000, 100))
 
 
 def test_stride_windows_and_bad_arguments():

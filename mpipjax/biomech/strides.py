@@ -157,8 +157,8 @@ def heel_strikes(load, dt: float, cut: StrideCut, body_weight: float = 1.0) -> n
     f,
     cut.on * body_weight,
     cut.off * body_weight,
-    _samples(cut.min_stance, dt),
-    _samples(cut.min_swing, dt),
+    max(_samples(cut.min_stance, dt), 1),  # under one sample: no minimum
+    max(_samples(cut.min_swing, dt), 1),
   )
   hs = events_lib.event_indices(ev.heel_strike).astype(np.int64)
   return hs[hs > 0]  # a stance at t = 0 is no heel strike
