@@ -1,13 +1,14 @@
-"""Biomechanics: gait events, stride segmentation, Newton–Euler inverse dynamics."""
+"""Biomechanics: gait events, stride segmentation, Newton–Euler inverse dynamics, statistics."""
 
-from mpipjax.biomech import events, inverse_dynamics, strides
+from mpipjax.biomech import events, inverse_dynamics, stats, strides
 from mpipjax.biomech.events import GaitEvents, detect, gait_events
 from mpipjax.biomech.inverse_dynamics import JointLoads, foot_shank, kinematics, segments
-from mpipjax.biomech.strides import Strides, resample, segment
+from mpipjax.biomech.strides import StrideCut, Strides, cut_strides, resample, segment
 
 __all__ = [
   "events",
   "inverse_dynamics",
+  "stats",
   "strides",
   "GaitEvents",
   "detect",
@@ -16,7 +17,9 @@ __all__ = [
   "foot_shank",
   "kinematics",
   "segments",
+  "StrideCut",
   "Strides",
+  "cut_strides",
   "resample",
   "segment",
 ]
