@@ -1,0 +1,267 @@
+"""The walker tuner (`mpipjax.tune`): its config and its cost's named terms."""
+
+import ast
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+
+from mpipjax import config as config_lib
+from mpipjax.tune import cost as cost_lib
+from mpipjax.tune.config import TuneConfig, TuneCostConfig, TuneCostWeights, parse_stage
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# experiments/tune_walker.py's argparse defaults before the tuner moved into mpipjax.tune
+# (flag dest: default), and the TuneConfig field each maps onto.
+OLD_DEFAULTS = {
+  "start_scale": ("start_scale", ""),
+  "stages": ("stages", "intact,cont:0.25,cont:0.5,cont:0.75,cont:1.0,amputee"),
+  "popsize": ("population", 32),
+  "rollouts": ("rollouts", 3),
+  "sigma": ("sigma", 0.07),
+  "duration": ("duration", 10.0),
+  "max_generations": ("max_generations", 60),
+  "min_generations": ("min_generations", 1),
+  "time_budget": ("time_budget", 1e9),
+  "threads": ("threads", None),
+  "engine": ("engine", "mujoco"),
+  "chunk_seconds": ("chunk_seconds", 2.0),
+  "timestep": ("timestep", 0.002),
+  "control_dt": ("control_dt", 0.01),
+  "stiffness": ("stiffness", 225.0),
+  "v_lo": ("cost.v_lo", 1.0),
+  "v_hi": ("cost.v_hi", 1.4),
+  "joint_sd": ("joint_sd", 0.02),
+  "speed_frac": ("speed_frac", 0.05),
+  "qp_amplitude": ("qp_amplitude", 0.1),
+  "random_offset": ("random_offset", 0.05),
+  "knee_weight": ("cost.weights.knee_load", 0.0),
+  "knee_target": ("cost.knee_target", 4.0),
+  "grf_weight": ("cost.weights.grf", 0.0),
+  "grf_target": ("cost.grf_target", 1.3),
+  "load_percentile": ("cost.load_percentile", 98.0),
+  "asym_weight": ("cost.weights.asymmetry", 0.0),
+  "asym_target": ("cost.asym_target", 0.2),
+  "stride_sd_weight": ("cost.weights.stride_sd", 0.0),
+  "stride_sd_target": ("cost.stride_sd_target", 0.01),
+  "keep_ok": ("keep_ok", False),
+  "seed": ("seed", 0),
+  "checkpoint_every": ("checkpoint_every", 5),
+  "final_rollouts": ("final_rollouts", 8),
+}
+
+
+def _field(cfg, path: str):
+  for part in path.split("."):
+    cfg = getattr(cfg, part)
+  return cfg
+
+
+# ---- config ----------------------------------------------------------------------------------
+def test_config_defaults_are_the_old_flag_defaults():
+  cfg = TuneConfig()
+  for dest, (path, old) in OLD_DEFAULTS.items():
+    new = _field(cfg, path)
+    if dest == "stages":
+      new = ",".join(new)
+    assert new == old and type(new) is type(old), (dest, path, new, old)
+
+
+@pytest.mark.parametrize(
+  "kwargs, message",
+  [
+    (dict(population=0), "tune.population: expected an integer >= 4, got 0"),
+    (dict(population=3), "tune.population: expected an integer >= 4, got 3"),
+    (dict(population=8.0), "tune.population: expected an integer >= 4"),
+    (dict(rollouts=0), "tune.rollouts: expected a positive integer, got 0"),
+    (dict(max_generations=-1), "tune.max_generations: expected an integer >= 0"),
+    (dict(checkpoint_every=0), "tune.checkpoint_every: expected a positive integer"),
+    (dict(final_rollouts=-2), "tune.final_rollouts: expected an integer >= 0"),
+    (dict(threads=0), "tune.threads: expected a positive integer"),
+    (dict(sigma=0.0), "tune.sigma: expected a positive number"),
+    (dict(duration=float("nan")), "tune.duration: expected a positive number"),
+    (dict(joint_sd=-0.1), "tune.joint_sd: expected a number >= 0"),
+    (dict(control_dt=0.003), "tune.control_dt: expected a multiple of timestep"),
+    (dict(engine="gpu"), "tune.engine: expected 'mujoco' or 'mjx'"),
+    (dict(stages=()), "tune.stages: expected a non-empty list"),
+    (dict(stages="intact"), "tune.stages: expected a non-empty list"),
+    (dict(stages=("intact", "walk")), "tune.stages: stage 'walk': expected one of"),
+    (dict(stages=("cont:1.5",)), r"tune.stages: stage 'cont:1.5': expected cont:<a>"),
+    (dict(stages=("cont:x",)), r"tune.stages: stage 'cont:x': expected cont:<a>"),
+    (dict(start_scale="1_VAS_FG"), "tune.start_scale: expected NAME=F"),
+    (dict(start_scale="1_VAS_FG=a"), "tune.start_scale: expected NAME=F"),
+    (dict(keep_ok=1), "tune.keep_ok: expected true or false"),
+    (dict(seed=1.5), "tune.seed: expected an integer"),
+  ],
+)
+def test_config_rejects_bad_values_naming_the_field(kwargs, message):
+  with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+    TuneConfig(**kwargs)
+
+
+@pytest.mark.parametrize(
+  "build, message",
+  [
+    (lambda: TuneCostConfig(v_hi=0.9), "tune.cost.v_hi: expected a speed above v_lo"),
+    (lambda: TuneCostConfig(v_lo=0.0), "tune.cost.v_lo: expected a positive number"),
+    (lambda: TuneCostConfig(load_percentile=101.0), "tune.cost.load_percentile: expected a"),
+    (lambda: TuneCostConfig(knee_target=-1.0), "tune.cost.knee_target: expected a number >= 0"),
+    (lambda: TuneCostWeights(knee_load=float("inf")), "tune.cost.weights.knee_load: expected"),
+  ],
+)
+def test_cost_config_rejects_bad_values_naming_the_field(build, message):
+  with pytest.raises(ValueError, match=message):
+    build()
+
+
+def test_config_from_dict_builds_it_and_rejects_unknown_keys():
+  data = {
+    "start": "a.json",
+    "stages": ["intact", "cont:0.5"],
+    "population": 8,
+    "threads": None,
+    "engine": "mjx",
+    "duration": 5,
+    "cost": {"v_lo": 0.9, "weights": {"knee_load": 1, "alive": 50.0}},
+  }
+  cfg = config_lib.from_dict(TuneConfig, data)
+  assert cfg == TuneConfig(
+    start="a.json",
+    stages=("intact", "cont:0.5"),
+    population=8,
+    engine="mjx",
+    duration=5.0,
+    cost=TuneCostConfig(v_lo=0.9, weights=TuneCostWeights(knee_load=1.0, alive=50.0)),
+  )
+  assert config_lib.from_dict(TuneConfig, config_lib.to_dict(cfg)) == cfg
+  with pytest.raises(ValueError, match="unknown config key 'popsize'"):
+    config_lib.from_dict(TuneConfig, {"popsize": 8})
+  with pytest.raises(ValueError, match="unknown config key 'cost.weights.knee'"):
+    config_lib.from_dict(TuneConfig, {"cost": {"weights": {"knee": 1.0}}})
+  with pytest.raises(ValueError, match="engine: expected one of 'mujoco', 'mjx'"):
+    config_lib.from_dict(TuneConfig, {"engine": "gpu"})
+  with pytest.raises(ValueError, match="tune.population: expected an integer >= 4, got 2"):
+    config_lib.from_dict(TuneConfig, {"population": 2})
+
+
+def _imports(path: str, top_level_only: bool) -> set[str]:
+  with open(path) as f:
+    tree = ast.parse(f.read())
+  nodes = tree.body if top_level_only else list(ast.walk(tree))
+  out = set()
+  for node in nodes:
+    if isinstance(node, ast.Import):
+      out |= {a.name for a in node.names}
+    elif isinstance(node, ast.ImportFrom):
+      out.add(node.module)
+  return out
+
+
+def test_config_module_imports_only_the_standard_library():
+  # a config reader imports mpipjax.tune.config (and so mpipjax.tune) without JAX or MuJoCo
+  tune_dir = os.path.join(ROOT, "mpipjax", "tune")
+  assert _imports(os.path.join(tune_dir, "config.py"), False) <= {
+    "__future__",
+    "dataclasses",
+    "math",
+    "typing",
+  }
+  assert _imports(os.path.join(tune_dir, "__init__.py"), True) <= {
+    "__future__",
+    "mpipjax.tune.config",
+  }
+
+
+def test_parse_stage():
+  assert parse_stage("intact") == ("intact", None)
+  assert parse_stage("robust") == ("robust", None)
+  assert parse_stage("cont:0.25") == ("cont", 0.25)
+  assert parse_stage("cont:1") == ("cont", 1.0)
+  for bad in ("cont:", "cont:-0.1", "cont:nan", "Intact", ""):
+    with pytest.raises(ValueError, match="stage"):
+      parse_stage(bad)
+
+
+# ---- cost ------------------------------------------------------------------------------------
+def _summary(n=200, seed=0):
+  """Rollout summaries that put every term on both sides of its kink."""
+  rng = np.random.default_rng(seed)
+  T = 10.0
+  alive = np.where(rng.random(n) < 0.5, T, rng.uniform(0.2, T, n))
+  return cost_lib.RolloutSummary(
+    duration=T,
+    time_alive=alive,
+    distance=rng.uniform(-0.5, 16.0, n),
+    speed=rng.uniform(0.3, 2.0, n),
+    effort=rng.uniform(0.0, 0.3, n),
+    strides_per_s=rng.uniform(0.6, 1.5, n),
+    knee_load=rng.uniform(0.0, 8.0, (n, 2)),
+    grf=rng.uniform(0.0, 2.5, (n, 2)),
+    asymmetry=rng.uniform(-0.6, 0.6, n),
+    stride_sd=rng.uniform(0.0, 0.05, (n, 2)),
+  )
+
+
+def _documented(s, v_lo, v_hi, w_k, L_t, w_g, G_t, w_a, A_t, w_s, S_t):
+  """The cost as the tuner's docstring writes it, in its written order."""
+  T, t_alive, x, v = s.duration, s.time_alive, s.distance, s.speed
+  vc, w = 0.5 * (v_lo + v_hi), 0.5 * (v_hi - v_lo)
+  J = (
+    100 * (1 - t_alive / T)
+    + 20 * (1 - np.minimum(1, np.clip(x / (v_lo * T), 0, None)))
+    + 10 * (np.maximum(np.abs(v - vc) - w, 0) / 0.2) ** 2
+    + 10 * s.effort
+    + 5 * np.maximum(s.strides_per_s - 1.05, 0)
+  )
+  return (
+    J
+    + w_k * np.sum(np.maximum(s.knee_load - L_t, 0), 1)
+    + w_g * np.sum(np.maximum(s.grf - G_t, 0), 1)
+    + w_a * np.maximum(np.abs(s.asymmetry) - A_t, 0)
+    + w_s * np.sum(np.maximum(s.stride_sd - S_t, 0), 1)
+  )
+
+
+def test_cost_terms_are_the_weights_fields():
+  assert cost_lib.TERM_NAMES == tuple(f.name for f in dataclasses.fields(TuneCostWeights))
+
+
+def test_default_cost_is_the_documented_formula():
+  s = _summary()
+  c = TuneCostConfig()
+  J = cost_lib.rollout_cost(s, c)
+  # the realism terms are off by default
+  np.testing.assert_array_equal(J, _documented(s, 1.0, 1.4, 0, 4.0, 0, 1.3, 0, 0.2, 0, 0.01))
+  assert J.shape == (200,) and np.all(J >= 0) and J.max() > 50  # falls cost
+  # with the realism terms on and other targets: still the formula, float for float
+  c = TuneCostConfig(
+    weights=TuneCostWeights(knee_load=0.5, grf=3.0, asymmetry=10.0, stride_sd=100.0),
+    v_lo=0.9,
+    v_hi=1.3,
+    knee_target=3.0,
+    grf_target=1.2,
+    asym_target=0.1,
+    stride_sd_target=0.02,
+  )
+  J2 = cost_lib.rollout_cost(s, c)
+  np.testing.assert_array_equal(
+    J2, _documented(s, 0.9, 1.3, 0.5, 3.0, 3.0, 1.2, 10.0, 0.1, 100, 0.02)
+  )
+  assert np.all(J2 > _documented(s, 0.9, 1.3, 0, 3.0, 0, 1.2, 0, 0.1, 0, 0.02) - 1e-12)
+
+
+def test_cost_is_the_weighted_sum_of_its_named_terms():
+  s = _summary(seed=1)
+  weights = TuneCostWeights(alive=3.0, distance=0.0, effort=2.0, grf=1.5, stride_sd=7.0)
+  values = cost_lib.terms(s, TuneCostConfig())
+  assert set(values) == set(cost_lib.TERM_NAMES)
+  expected = sum(getattr(weights, n) * values[n] for n in cost_lib.TERM_NAMES)
+  np.testing.assert_allclose(cost_lib.total(values, weights), expected, rtol=1e-12)
+  np.testing.assert_array_equal(values["alive"], 1 - s.time_alive / s.duration)
+  np.testing.assert_array_equal(values["knee_load"], np.sum(np.maximum(s.knee_load - 4.0, 0), 1))
+  ok = cost_lib.passes(s, TuneCostConfig())
+  np.testing.assert_array_equal(ok, (s.time_alive >= s.duration - 1e-6) & (s.speed >= 0.9))
+  with pytest.raises(ValueError, match="values: expected the terms"):
+    cost_lib.total({"alive": values["alive"]}, weights)
