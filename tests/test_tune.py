@@ -1,7 +1,9 @@
-"""The walker tuner (`mpipjax.tune`): its config and its cost's named terms."""
+"""The walker tuner (`mpipjax.tune`): its config, its cost's named terms, a CMA-ES stage and
+resuming one from its checkpoint."""
 
 import ast
 import dataclasses
+import json
 import os
 
 import numpy as np
@@ -12,6 +14,7 @@ from mpipjax.tune import cost as cost_lib
 from mpipjax.tune.config import TuneConfig, TuneCostConfig, TuneCostWeights, parse_stage
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+START = os.path.join(ROOT, "mpipjax", "data", "walker_intact.json")
 
 # experiments/tune_walker.py's argparse defaults before the tuner moved into mpipjax.tune
 # (flag dest: default), and the TuneConfig field each maps onto.
@@ -172,6 +175,12 @@ def test_config_module_imports_only_the_standard_library():
     "__future__",
     "mpipjax.tune.config",
   }
+  import mpipjax.tune
+  from mpipjax.tune import cmaes
+
+  assert mpipjax.tune.run is cmaes.run and mpipjax.tune.run_stage is cmaes.run_stage
+  with pytest.raises(AttributeError, match="no attribute 'nope'"):
+    mpipjax.tune.nope  # noqa: B018
 
 
 def test_parse_stage():
@@ -265,3 +274,93 @@ def test_cost_is_the_weighted_sum_of_its_named_terms():
   np.testing.assert_array_equal(ok, (s.time_alive >= s.duration - 1e-6) & (s.speed >= 0.9))
   with pytest.raises(ValueError, match="values: expected the terms"):
     cost_lib.total({"alive": values["alive"]}, weights)
+
+
+# ---- CMA-ES ----------------------------------------------------------------------------------
+# A tiny stage: 4 candidates x 1 rollout of 1 s of the intact walker, whose committed start
+# walks faster than the band (1.5 m/s > 1.4): CMA-ES slows it within the first generations.
+def _tiny(out_dir, checkpoint_every=1):
+  return TuneConfig(
+    start=START,
+    stages=("intact",),
+    out_dir=str(out_dir),
+    population=4,
+    rollouts=1,
+    duration=1.0,
+    min_generations=3,
+    max_generations=3,
+    final_rollouts=0,
+    checkpoint_every=checkpoint_every,
+    threads=1,
+  )
+
+
+@pytest.fixture(scope="module")
+def tiny_stage(tmp_path_factory):
+  pytest.importorskip("evosax")
+  import orbax.checkpoint as ocp
+
+  from mpipjax.tune import cmaes, stages
+
+  out = tmp_path_factory.mktemp("tune_stage")
+  cfg = _tiny(out, checkpoint_every=100)  # the same numbers, no checkpoints
+  stage = stages.make_stage("intact", cfg)
+  gens = []
+  mgr = ocp.CheckpointManager(str(out / "ckpt"))
+  res = cmaes.run_stage(
+    stage,
+    0,
+    stages.encode(stages.load_start(START), stage.symmetric),
+    cfg,
+    mgr,
+    say=lambda s: None,
+    on_generation=gens.append,
+  )
+  return res, gens, stage
+
+
+def test_cmaes_stage_improves_on_its_start(tiny_stage):
+  res, gens, _ = tiny_stage
+  assert [g["generation"] for g in gens] == [0, 1, 2]
+  assert res.first_generation == 0 and res.generation == 3
+  assert res.record["generations"] == 3 and res.record["evaluations"] == 12
+  best = [g["best_cost"] for g in gens]
+  assert best == sorted(best, reverse=True)  # the best so far never gets worse
+  # and CMA-ES finds a better walker than the start within 3 generations
+  assert best[-1] < res.start_cost - 0.1, (res.start_cost, best)
+  assert res.record["best_cost"] == best[-1] and res.record["reached"]
+
+
+def test_cmaes_stage_resumes_from_its_checkpoint(tmp_path, tiny_stage):
+  pytest.importorskip("evosax")
+  from mpipjax import tune
+
+  _, uninterrupted, stage = tiny_stage
+  cfg = _tiny(tmp_path)
+  built = lambda name, c: stage  # the fixture's stage, its rollouts compiled already
+
+  class Stop(Exception):
+    pass
+
+  def stop_after_first(g):
+    if g["generation"] == 0:
+      raise Stop  # as if killed after generation 0's checkpoint
+
+  with pytest.raises(Stop):
+    tune.run(cfg, say=lambda s: None, on_generation=stop_after_first, make_stage=built)
+  with open(tmp_path / "resume.json") as f:
+    assert json.load(f)["generation"] == 0
+  gens = []
+  summary = tune.run(cfg, say=lambda s: None, on_generation=gens.append, make_stage=built)
+  # the generation count goes on from the checkpoint: generations 1 and 2, not 0, 1, 2
+  assert [g["generation"] for g in gens] == [1, 2]
+  assert summary[0]["generations"] == 2
+  # from the restored CMA-ES state: the same candidates as the uninterrupted stage
+  for g, u in zip(gens, uninterrupted[1:]):
+    assert g["mean_cost"] == pytest.approx(u["mean_cost"], rel=1e-9)
+    assert g["generation_min"] == pytest.approx(u["generation_min"], rel=1e-9)
+  rows = (tmp_path / "progress.tsv").read_text().splitlines()
+  assert [r.split("\t")[1] for r in rows if not r.startswith("stage")] == ["0", "1", "2"]
+  assert os.path.exists(tmp_path / "walker_intact.json")
+  with open(tmp_path / "resume.json") as f:
+    assert json.load(f)["stage"] == 1  # the stage reached its bar: a rerun would skip it

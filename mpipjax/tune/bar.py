@@ -1,0 +1,183 @@
+"""The tuned walker against the issue's bars: many walkers from perturbed starts.
+
+`evaluate_bar` walks ``n`` copies of a walker from perturbed starts (joint angles sd 0.02 rad,
+pelvis speed +-5 %) and reports how many walk the required strides without falling, their speed,
+stride times, stance fractions, step lengths and asymmetry, and, from the logged sensors of a few
+of them, the knee reaction and contact peaks per stride (BW). ``experiments/tune_walker.py
+evaluate`` is its command line.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from mpipjax.sim import continuation as C
+from mpipjax.sim import demos as D
+from mpipjax.sim import model as M
+from mpipjax.sim import walker as W
+
+
+class GaitRecorder:
+  """Per-walker foot loads and foot positions of both legs at every control step; heel strikes
+  (load > 0.1 BW held for 0.1 s, >= 0.3 s apart: no toe taps or chatter) and toe-offs after."""
+
+  def __init__(self, tm: C.TuningModel, n: int, control_dt: float):
+    self.idx, self.n, self.dt = tm.sensors, n, control_dt
+    self.load, self.fx = [], []
+
+  def __call__(self, t, sd, state, ctrl, alive):
+    idx = self.idx
+    self.load.append(
+      np.stack([(sd[:, idx.heel[i]] + sd[:, idx.toe[i]]) / idx.total_weight for i in range(2)], 1)
+    )
+    self.fx.append(np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1))  # heel sphere x
+
+  def strikes(self, w: int, leg: int, t_alive: float) -> np.ndarray:
+    load = np.array(self.load)[: int(t_alive / self.dt), w, leg]
+    return D.heel_strikes(load, hold=int(round(0.1 / self.dt)), min_gap=int(round(0.3 / self.dt)))
+
+  def metrics(self, w: int, t_alive: float, skip: int = 3):
+    """Stride time, stance fraction and step length per leg for walker w."""
+    load = np.array(self.load)[:, w]
+    fx = np.array(self.fx)[:, w]
+    out = {}
+    for i in range(2):
+      hs = self.strikes(w, i, t_alive)[skip:]
+      on = load[:, i] > W.CONTACT_LOAD
+      stance = []
+      for a, b in zip(hs[:-1], hs[1:]):
+        off = np.nonzero(~on[a:b])[0]
+        if len(off):
+          stance.append(off[0] / (b - a))
+      out[f"stride_{i}"] = np.diff(hs) * self.dt
+      out[f"stance_{i}"] = np.array(stance)
+      out[f"step_{i}"] = fx[hs, i] - fx[hs, 1 - i]
+    return out
+
+
+def evaluate_bar(
+  tm: C.TuningModel,
+  params: W.WalkerParams,
+  n: int,
+  strides: int,
+  duration: float,
+  offsets,
+  seed: int,
+  threads,
+  control_dt: float,
+  knee_walkers: int = 4,
+  engine: str = "mujoco",
+):
+  """``n`` walkers from perturbed starts (joint angles sd 0.02 rad, pelvis speed +-5 %): how many
+  walk ``strides`` strides (spring-side / right heel strikes) without falling, and gait metrics.
+
+  Args:
+    tm: the tuning model to walk.
+    params: one walker (unbatched).
+    n: walkers.
+    strides: strides a walker must walk to pass.
+    duration: simulated seconds per walker.
+    offsets: the prosthesis offsets (None, or a ``continuation.StrideOffsetPolicy``).
+    seed: seed of the perturbed starts.
+    threads: MuJoCo threads (None: one per core).
+    control_dt: walker control period (s).
+    knee_walkers: walkers (of the first) whose knee reaction and contact peaks are measured from
+      logged plain-MuJoCo rollouts of at most 20 s.
+    engine: ``"mujoco"`` or ``"mjx"`` for the bar's rollouts.
+
+  Returns:
+    A JSON-able dict of the results.
+  """
+  rng = np.random.default_rng(seed)
+  states = C.initial_states(tm, params, rng, n, joint_sd=0.02, speed_frac=0.05)
+  batched = W.WalkerParams(
+    np.broadcast_to(np.asarray(params.reflex), (n, 2, W.N_REFLEX)),
+    np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)),
+  )
+  rc = C.RolloutConfig(duration=duration, control_dt=control_dt)
+  runner = C.MjxBatchRunner(tm, rc) if engine == "mjx" else C.BatchRunner(tm, rc, nthread=threads)
+  rec = GaitRecorder(tm, n, control_dt)
+  t0 = time.time()
+  r = runner.run(batched, states, offsets=offsets, on_step=rec)
+  wall = time.time() - t0
+  leg = tm.spring_side if tm.spring_side >= 0 else 0
+  n_strides = np.array([max(len(rec.strikes(w, leg, r.time_alive[w])) - 1, 0) for w in range(n)])
+  walked_ok = n_strides >= strides
+  ms = [rec.metrics(w, r.time_alive[w]) for w in range(n)]
+  cat = lambda k: (
+    np.concatenate([m[k] for m in ms if len(m[k])]) if any(len(m[k]) for m in ms) else np.zeros(0)
+  )
+  speed = r.distance / np.maximum(r.time_alive, 1e-3)
+  step_p, step_o = cat(f"step_{leg}"), cat(f"step_{1 - leg}")
+  sl_p, sl_o = (
+    float(np.mean(step_p)) if len(step_p) else float("nan"),
+    float(np.mean(step_o)) if len(step_o) else float("nan"),
+  )
+  res = dict(
+    walkers=n,
+    strides_required=strides,
+    walked_fraction=float(np.mean(walked_ok)),
+    fell_fraction=float(np.mean(r.fell)),
+    median_strides=float(np.median(n_strides)),
+    speed_mean=float(np.mean(speed[walked_ok])) if walked_ok.any() else float(np.mean(speed)),
+    speed_sd=float(np.std(speed[walked_ok])) if walked_ok.any() else float(np.std(speed)),
+    speed_in_band_fraction=float(np.mean(walked_ok & (speed >= 0.9) & (speed <= 1.4))),
+    stride_time_mean=[
+      float(np.mean(cat(f"stride_{i}"))) if len(cat(f"stride_{i}")) else None for i in range(2)
+    ],
+    stride_time_sd=[
+      float(np.std(cat(f"stride_{i}"))) if len(cat(f"stride_{i}")) else None for i in range(2)
+    ],
+    stance_fraction=[
+      float(np.mean(cat(f"stance_{i}"))) if len(cat(f"stance_{i}")) else None for i in range(2)
+    ],
+    step_length=[sl_p, sl_o],
+    step_length_asymmetry_pct=float(200 * (sl_p - sl_o) / (sl_p + sl_o)),
+    legs_order="[spring/right side, other side]" if leg == 0 else "[left, right]",
+    wall_s=round(wall, 1),
+    physics_steps_per_s=float(np.sum(r.time_alive) / tm.model.opt.timestep / wall),
+  )
+  # Knee reaction peaks (BW) and offset-load relation on a few walkers, from sensors.read_mujoco.
+  k = min(knee_walkers, n)
+  if k > 0:
+    runner_k = C.BatchRunner(
+      tm, C.RolloutConfig(duration=min(duration, 20.0), control_dt=control_dt), nthread=threads
+    )
+    sub = W.WalkerParams(batched.reflex[:k], batched.init[:k])
+    rk = runner_k.run(sub, states[:k], offsets=offsets, log=True)
+    bw = tm.sensors.total_weight
+    peaks = {0: [], 1: [], 2: [], 3: []}
+    for w in range(k):
+      T = int(rk.time_alive[w] / control_dt)
+      ch, chans = D.channel_samples(tm, rk.log["state"][w, :T], rk.log["ctrl"][w, :T])
+      names = [c[0] for c in chans]
+      kr = np.stack(
+        [ch[:, names.index(f"knee_reaction_vertical_{s}")] for s in M.SIDES]
+        + [ch[:, names.index(f"knee_contact_vertical_{s}")] for s in M.SIDES],
+        1,
+      )
+      idx = tm.sensors
+      load = (
+        rk.log["sensordata"][w, :T, idx.heel[leg]] + rk.log["sensordata"][w, :T, idx.toe[leg]]
+      ) / idx.total_weight
+      strikes = list(
+        D.heel_strikes(
+          load, hold=int(round(0.1 / control_dt)), min_gap=int(round(0.3 / control_dt))
+        )
+      )
+      for a, b in zip(strikes[1:-1], strikes[2:]):
+        for s in range(4):
+          peaks[s].append(kr[a:b, s].max() / bw)
+    res["knee_reaction_peak_bw"] = [
+      float(np.mean(peaks[0])) if peaks[0] else None,
+      float(np.mean(peaks[1])) if peaks[1] else None,
+    ]
+    res["knee_contact_peak_bw"] = [
+      float(np.mean(peaks[2])) if peaks[2] else None,
+      float(np.mean(peaks[3])) if peaks[3] else None,
+    ]
+    res["knee_peak_strides"] = len(peaks[0])
+    res["knee_reaction_legs"] = "[r, l]"
+  return res
