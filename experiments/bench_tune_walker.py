@@ -1,7 +1,7 @@
 """Walker-tuning candidate evaluations per second: plain-MuJoCo threads vs one MJX program.
 
-One CMA-ES generation of ``tune_walker.py`` (``--popsize`` candidates x ``--rollouts`` starts,
-``--duration`` s each, the cost of ``tune_walker.evaluate``) around the committed amputee walker,
+One CMA-ES generation of the walker tuner (``--popsize`` candidates x ``--rollouts`` starts,
+``--duration`` s each, the cost of ``mpipjax.tune.evaluate``) around the committed amputee walker,
 scored side by side in one run by:
 
 * ``mujoco``, 1 thread: ``continuation.BatchRunner`` (the baseline);
@@ -23,20 +23,21 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import sys
 import time
 
+import jax
+import mujoco
 import numpy as np
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, HERE)
-sys.path.insert(0, os.path.join(HERE, ".."))
+from mpipjax.tune import stages
+from mpipjax.tune.config import TuneConfig
+from mpipjax.tune.evaluate import evaluate
 
-import jax  # noqa: E402
-import mujoco  # noqa: E402
-import tune_walker as TW  # noqa: E402
+HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def main(argv=None):
@@ -71,32 +72,23 @@ def main(argv=None):
       raise ValueError(f"--{name}: needs >= 1, got {getattr(a, name)}")
   if not a.duration > 0:
     raise ValueError(f"--duration: needs > 0 s, got {a.duration}")
-  base = [
-    "--start",
-    a.start,
-    "--out",
-    "/tmp/unused",
-    "--popsize",
-    str(max(a.popsize, 4)),
-    "--rollouts",
-    str(a.rollouts),
-    "--duration",
-    str(a.duration),
-    "--chunk-seconds",
-    str(a.chunk_seconds),
-    "--final-rollouts",
-    "0",
-  ]
-  start = TW.load_start(a.start)
+  base = TuneConfig(
+    start=a.start,
+    out_dir="/tmp/unused",
+    population=max(a.popsize, 4),
+    rollouts=a.rollouts,
+    duration=a.duration,
+    chunk_seconds=a.chunk_seconds,
+    final_rollouts=0,
+  )
+  start = stages.load_start(a.start)
   rows, costs = [], {}
   plan = [] if a.skip_cpu else [("mujoco", 1), ("mujoco", a.threads)]
   plan.append(("mjx", None))
   for engine, threads in plan:
-    args = TW.parser().parse_args(
-      base + ["--engine", engine] + (["--threads", str(threads)] if threads else [])
-    )
-    stage = TW.Stage(a.stage, args)
-    x0 = TW.encode(start, stage.symmetric)
+    cfg = dataclasses.replace(base, engine=engine, threads=threads)
+    stage = stages.make_stage(a.stage, cfg)
+    x0 = stages.encode(start, stage.symmetric)
     P = a.popsize if engine == "mjx" else (a.cpu_popsize or a.popsize)
     # the same candidates for every engine (the MuJoCo rows may take the first P of them)
     xs = x0 + a.sigma * np.random.default_rng(0).standard_normal((a.popsize, x0.size)).astype(
@@ -107,7 +99,7 @@ def main(argv=None):
     first = None
     if engine == "mjx":
       t0 = time.perf_counter()
-      TW.evaluate(stage, xs, args, gen_seed=1)
+      evaluate(stage, xs, cfg, gen_seed=1)
       first = time.perf_counter() - t0
     # The MuJoCo rows keep their vmapped walker step on the host CPU, as tune_walker.py does
     # (a default_device context changes jit's cache key, so the MJX row runs without one).
@@ -116,7 +108,7 @@ def main(argv=None):
     )
     with ctx:
       t0 = time.perf_counter()
-      cost, info = TW.evaluate(stage, xs, args, gen_seed=1)
+      cost, info = evaluate(stage, xs, cfg, gen_seed=1)
       wall = time.perf_counter() - t0
     evals = P * a.rollouts
     row = dict(

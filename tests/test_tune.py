@@ -3,6 +3,7 @@ resuming one from its checkpoint."""
 
 import ast
 import dataclasses
+import importlib.util
 import json
 import os
 
@@ -62,6 +63,15 @@ def _field(cfg, path: str):
   return cfg
 
 
+def _script():
+  """experiments/tune_walker.py as a module (it is a script, not a package module)."""
+  path = os.path.join(ROOT, "experiments", "tune_walker.py")
+  spec = importlib.util.spec_from_file_location("tune_walker_script", path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod
+
+
 # ---- config ----------------------------------------------------------------------------------
 def test_config_defaults_are_the_old_flag_defaults():
   cfg = TuneConfig()
@@ -70,6 +80,17 @@ def test_config_defaults_are_the_old_flag_defaults():
     if dest == "stages":
       new = ",".join(new)
     assert new == old and type(new) is type(old), (dest, path, new, old)
+  # the script's flags: the same defaults, mapped onto the same config
+  script = _script()
+  args = script.parser().parse_args(["--start", "s.json", "--out", "o"])
+  for dest, (_, old) in OLD_DEFAULTS.items():
+    assert getattr(args, dest) == old, dest
+  assert script.config_from_args(args) == TuneConfig(start="s.json", out_dir="o")
+  flags = ["--start", "s.json", "--out", "o", "--popsize", "8", "--stages", "intact,cont:0.5"]
+  flags += ["--knee-weight", "2", "--asym-target", "0.1", "--keep-ok", "--threads", "3"]
+  cfg = script.config_from_args(script.parser().parse_args(flags))
+  assert cfg.population == 8 and cfg.stages == ("intact", "cont:0.5") and cfg.keep_ok
+  assert cfg.cost.weights.knee_load == 2.0 and cfg.cost.asym_target == 0.1 and cfg.threads == 3
 
 
 @pytest.mark.parametrize(
