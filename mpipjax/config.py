@@ -44,6 +44,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mpipjax.tune.config import TuneConfig
+
 # Cost terms of `mpipjax.costs` (literal here so that reading a config needs no JAX).
 COST_TERMS = (
   "knee_force_reduction",
@@ -712,7 +714,7 @@ class Config:
     seed: seed of the controllers' PRNG keys in closed loop.
     x64: run JAX in float64 (the device runtime always computes in float64).
     threads: MuJoCo threads of the plain-MuJoCo engine (none: every core).
-    world, walker, demos, ip, filter, mpc, eval, export, sweep: the sections.
+    world, walker, demos, ip, filter, mpc, eval, tune, export, sweep: the sections.
   """
 
   name: str = "default"
@@ -727,6 +729,7 @@ class Config:
   filter: FilterSection = FilterSection()
   mpc: MPCSection = MPCSection()
   eval: EvalConfig = EvalConfig()
+  tune: TuneConfig = TuneConfig()
   export: ExportConfig = ExportConfig()
   sweep: SweepConfig = SweepConfig()
 
@@ -842,7 +845,20 @@ def from_dict(cls, data: dict, prefix: str = ""):
   try:
     return cls(**kwargs)
   except ValueError as e:
-    raise ValueError(f"{prefix}: {e}" if prefix else str(e)) from None
+    raise ValueError(_qualified(str(e), prefix, fields)) from None
+
+
+def _qualified(message: str, prefix: str, fields: Sequence[str]) -> str:
+  """`message` of a section's own check, with the key spelled out from the root."""
+  if not prefix:
+    return message
+  last = prefix.rsplit(".", 1)[-1]
+  head = message.split(":", 1)[0]
+  if head.startswith(last + "."):  # "basis.kind: ..." in [ip.fit.basis]
+    return prefix[: len(prefix) - len(last)] + message
+  if head in fields:  # "ridge: ..." in [ip.fit]
+    return f"{prefix}.{message}"
+  return f"{prefix}: {message}"
 
 
 def to_dict(cfg) -> dict:
