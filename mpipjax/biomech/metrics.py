@@ -1,4 +1,4 @@
-"""Per-stride gait metrics (DESIGN.md §6) as pure JAX functions, and their host-side summaries.
+"""Per-stride gait metrics as pure JAX functions, and their host-side summaries.
 
 Everything in the first part is a function of **one walker**: time-major arrays of a fixed-length
 recording sampled every ``dt`` seconds, and a :class:`StrideWindows` of fixed length ``S`` that
