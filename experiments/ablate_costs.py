@@ -191,7 +191,7 @@ def main(argv=None):
     cfg = table1.load_config("configs/table1_sim.toml")
     n_w = args.walkers or cfg.eval.walkers
     cl_cfg = dataclasses.replace(
-      table1.closed_loop_config(cfg), walkers=n_w, duration=args.duration or cfg.eval.duration
+      closed_loop.config_for(cfg), walkers=n_w, duration=args.duration or cfg.eval.duration
     )
     walkers = closed_loop.make_walkers(cl_cfg)
     rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)

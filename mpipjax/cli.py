@@ -57,7 +57,7 @@ class Progress:
 
 
 def _default_out(cfg, *parts):
-  return os.path.join(cfg.out_dir, cfg.name, *parts)
+  return os.path.join(cfg.run_dir, *parts)
 
 
 def _config_path_for(result: str) -> str:
@@ -109,6 +109,11 @@ def cmd_simulate(args, cfg) -> int:
   if source == "file":
     raise ValueError(
       "demos.source: 'file' reads demonstrations; simulate makes them ('synthetic' or 'walker')"
+    )
+  if source == "walker":
+    d = cfg.demos
+    print(
+      f"simulate (walker): {d.walkers} walkers x {d.duration:g} s ...", file=sys.stderr, flush=True
     )
   t0 = time.perf_counter()
   demos = demonstrations.from_config(cfg, out=out, source=source)
@@ -334,7 +339,7 @@ def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = 
 
   model = checkpoint.load_model(checkpoint_path).model
   e = cfg.eval
-  cl = table1.closed_loop_config(cfg)
+  cl = closed_loop.config_for(cfg)
   walkers = closed_loop.make_walkers(cl)
   rate = 1.0 / (walkers.control_dt * e.prosthesis_every)
   mpc_config, mpc_params = cfg.mpc.build(model)

@@ -41,7 +41,7 @@ from mpipjax import controllers as controllers_lib
 from mpipjax import enkf
 from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.biomech import strides as strides_lib
-from mpipjax.config import WorldConfig
+from mpipjax.config import Config, WorldConfig
 from mpipjax.controllers import Controller, FilterControllerState
 from mpipjax.primitives import IPModel
 from mpipjax.sim import continuation as C
@@ -153,6 +153,22 @@ class Walkers(NamedTuple):
   control_dt: float
   slay: sensors_lib.SensorLayout
   copies: int = 1
+
+
+def config_for(cfg: Config) -> ClosedLoopConfig:
+  """The closed-loop walks of ``[eval]`` on ``[walker]`` in ``[world]``."""
+  e = cfg.eval
+  return ClosedLoopConfig(
+    walker=cfg.walker.params,
+    walkers=e.walkers,
+    duration=e.duration,
+    prosthesis_every=e.prosthesis_every,
+    seed=e.seed,
+    threads=cfg.threads,
+    engine=e.engine,
+    chunk_seconds=e.chunk_seconds,
+    world=cfg.world,
+  )
 
 
 def controller_keys(walkers: Walkers, seed: int) -> jax.Array:

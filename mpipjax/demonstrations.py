@@ -7,7 +7,6 @@ demos = data.select_channels(demos, cfg.ip.channels)   # what the IP models
 from __future__ import annotations
 
 import os
-import sys
 
 from mpipjax.config import Config
 from mpipjax.data import Demonstrations
@@ -35,11 +34,6 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
   elif source == "walker":
     from mpipjax.sim import demos as walks
 
-    print(
-      f"demonstrations: {d.walkers} walkers x {d.duration:g} s ({cfg.walker.params})",
-      file=sys.stderr,
-      flush=True,
-    )
     return walks.simulate(
       walks.SimulateConfig(
         params=cfg.walker.params,

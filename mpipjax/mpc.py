@@ -175,9 +175,8 @@ class MPCParams(NamedTuple):
 
 
 DEFAULT_COST = CostWeights().as_dict()  # knee-force reduction, a small control-change term
-# Defaults of the traced scalars of ``MPCParams`` (the one place they are written; the
-# ``[mpc]`` section of ``mpipjax.config`` reads them from here).
-# config.MPCSection's numbers: what a config file without [mpc] runs.
+# Defaults of the traced scalars of ``MPCParams``: config.MPCSection's, what a config file
+# without [mpc] runs.
 PARAM_DEFAULTS = MPCSection().param_values()
 
 
@@ -230,15 +229,7 @@ def check_params(params: MPCParams, config: MPCConfig) -> None:
         f"{name}: expected shape ({n},) for terms {list(config.cost.term_names)}, "
         f"got {jnp.shape(getattr(params, name))}"
       )
-  for name in (
-    "signal_horizon",
-    "control_horizon",
-    "learning_rate",
-    "final_learning_rate",
-    "shrinkage",
-    "ridge",
-    "prior_blend",
-  ):
+  for name in PARAM_DEFAULTS:
     if jnp.shape(getattr(params, name)) != ():
       raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(getattr(params, name))}")
   check_values(params)

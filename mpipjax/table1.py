@@ -151,22 +151,6 @@ def knee_channel(cfg: config_lib.Config) -> str:
   return cfg.mpc.cost.knee_channels[0]
 
 
-def closed_loop_config(cfg: config_lib.Config) -> closed_loop.ClosedLoopConfig:
-  """The closed-loop walks of ``[eval]`` on ``[walker]`` in ``[world]``."""
-  e = cfg.eval
-  return closed_loop.ClosedLoopConfig(
-    walker=cfg.walker.params,
-    walkers=e.walkers,
-    duration=e.duration,
-    prosthesis_every=e.prosthesis_every,
-    seed=e.seed,
-    threads=cfg.threads,
-    engine=e.engine,
-    chunk_seconds=e.chunk_seconds,
-    world=cfg.world,
-  )
-
-
 def derived_values(run: closed_loop.ClosedLoopRun) -> tuple[tuple[str, ...], np.ndarray]:
   """The run's channels plus ``muscle_groups_{r,l}``."""
   return data_lib.with_derived_channels(run.channels, run.values)
@@ -403,7 +387,7 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
       f"({', '.join(results) or 'none'}), {len(todo)} to walk"
     )
   if todo:
-    cl_cfg = closed_loop_config(cfg)
+    cl_cfg = closed_loop.config_for(cfg)
     walkers = closed_loop.make_walkers(cl_cfg)
     control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
     ctrls = build_controllers(
