@@ -58,6 +58,7 @@ Best parameters per stage go to ``OUT/walker_<stage>.json`` (with command, seed,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
@@ -65,18 +66,34 @@ import sys
 import jax
 import mujoco
 
+from mpipjax import config as config_lib
 from mpipjax import tune
 from mpipjax.sim import continuation as C
 from mpipjax.sim import model as M
 from mpipjax.tune import bar, stages
-from mpipjax.tune.config import TuneConfig, TuneCostConfig, TuneCostWeights
+from mpipjax.tune.config import TuneConfig
 
 
-def parser() -> argparse.ArgumentParser:
-  """The tuner's flags; the defaults are ``TuneConfig``'s."""
-  D = TuneConfig()
+def parser(D: TuneConfig = TuneConfig()) -> argparse.ArgumentParser:
+  """The tuner's flags; their defaults are `D`'s (``TuneConfig()``, or a config's ``[tune]``)."""
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-  ap.add_argument("--start", required=True, help="initial multipliers (.json or MyoAssist .txt)")
+  ap.add_argument(
+    "--config",
+    help="a config file whose [tune] section gives the defaults of the flags below",
+  )
+  ap.add_argument(
+    "--set",
+    action="append",
+    default=[],
+    metavar="KEY=VALUE",
+    help="override a config value, e.g. --set tune.population=32 (before the flags apply)",
+  )
+  ap.add_argument(
+    "--start",
+    required=not D.start,
+    default=D.start or None,
+    help="initial multipliers (.json or MyoAssist .txt)",
+  )
   ap.add_argument(
     "--start-scale",
     default=D.start_scale,
@@ -84,7 +101,7 @@ def parser() -> argparse.ArgumentParser:
     "by F before the first stage, e.g. 1_VAS_FG=0.6",
   )
   ap.add_argument("--stages", default=",".join(D.stages))
-  ap.add_argument("--out", required=True)
+  ap.add_argument("--out", required=not D.out_dir, default=D.out_dir or None)
   ap.add_argument("--popsize", type=int, default=D.population)
   ap.add_argument("--rollouts", type=int, default=D.rollouts)
   ap.add_argument("--sigma", type=float, default=D.sigma)
@@ -155,6 +172,7 @@ def parser() -> argparse.ArgumentParser:
   ap.add_argument(
     "--keep-ok",
     action="store_true",
+    default=D.keep_ok,
     help="the stage's best (and the final re-score's pick) only among candidates whose "
     "rollouts all pass, when any does (a load cost can otherwise favour a late fall)",
   )
@@ -169,9 +187,10 @@ def parser() -> argparse.ArgumentParser:
   return ap
 
 
-def config_from_args(args: argparse.Namespace) -> TuneConfig:
-  """The ``TuneConfig`` of parsed ``parser()`` flags."""
-  return TuneConfig(
+def config_from_args(args: argparse.Namespace, D: TuneConfig = TuneConfig()) -> TuneConfig:
+  """The ``TuneConfig`` of parsed ``parser(D)`` flags (`D`'s values where no flag exists)."""
+  return dataclasses.replace(
+    D,
     start=args.start,
     start_scale=args.start_scale,
     stages=tuple(args.stages.split(",")),
@@ -193,8 +212,10 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
     speed_frac=args.speed_frac,
     qp_amplitude=args.qp_amplitude,
     random_offset=args.random_offset,
-    cost=TuneCostConfig(
-      weights=TuneCostWeights(
+    cost=dataclasses.replace(
+      D.cost,
+      weights=dataclasses.replace(
+        D.cost.weights,
         knee_load=args.knee_weight,
         grf=args.grf_weight,
         asymmetry=args.asym_weight,
@@ -216,7 +237,14 @@ def config_from_args(args: argparse.Namespace) -> TuneConfig:
 
 
 def main(argv=None):
-  cfg = config_from_args(parser().parse_args(argv))
+  pre = argparse.ArgumentParser(add_help=False)
+  pre.add_argument("--config")
+  pre.add_argument("--set", action="append", default=[])
+  known, _ = pre.parse_known_args(argv)
+  defaults = TuneConfig()
+  if known.config or known.set:
+    defaults = config_lib.load(known.config, known.set).tune
+  cfg = config_from_args(parser(defaults).parse_args(argv), defaults)
   if cfg.engine == "mujoco":
     jax.config.update("jax_platforms", "cpu")  # the walker's per-step update stays on the host
   return tune.run(cfg)

@@ -20,6 +20,7 @@ evaluate) share one config.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -75,10 +76,17 @@ def _sha256_file(path: str) -> str:
   return h.hexdigest()
 
 
-def _setup_jax(cfg) -> None:
+def _precision(args, cfg):
+  """JAX's float precision for the command: ``x64`` of the config, for the commands that compute
+  with JAX (train, export, sweep, closed-loop evaluate), set for the command alone."""
+  jax_command = args.command in ("train", "export", "sweep") or (
+    args.command == "evaluate" and cfg.eval.mode == "closed_loop"
+  )
+  if not jax_command:
+    return contextlib.nullcontext()
   import jax
 
-  jax.config.update("jax_enable_x64", bool(cfg.x64))
+  return jax.enable_x64(bool(cfg.x64))
 
 
 def _write_json(path: str, obj) -> None:
@@ -126,7 +134,6 @@ def cmd_simulate(args, cfg) -> int:
 
 
 def cmd_train(args, cfg) -> int:
-  _setup_jax(cfg)
   from mpipjax import checkpoint
   from mpipjax.data import Demonstrations, select_channels
   from mpipjax.primitives import fit, reconstruction_report
@@ -194,7 +201,6 @@ def build_controller(cfg, model, metadata=None):
 
 
 def cmd_export(args, cfg) -> int:
-  _setup_jax(cfg)
   from mpipjax import checkpoint
 
   ckpt_path = args.checkpoint or _default_out(cfg, "checkpoint")
@@ -382,7 +388,6 @@ def cmd_evaluate(args, cfg) -> int:
   os.makedirs(out_dir, exist_ok=True)
   config_lib.save_resolved(cfg, os.path.join(out_dir, "config.json"))
   if cfg.eval.mode == "closed_loop":
-    _setup_jax(cfg)
     result = evaluate_closed_loop(
       cfg, args.checkpoint or _default_out(cfg, "checkpoint"), out_dir, quiet=args.quiet
     )
@@ -439,7 +444,6 @@ def cmd_bench(args, cfg) -> int:
 
 def cmd_sweep(args, cfg) -> int:
   """Resumable sweeps of filter / MPC settings (``mpipjax.sweep``; values in ``[sweep]``)."""
-  _setup_jax(cfg)
   from mpipjax import sweep
 
   path = sweep.run(cfg)
@@ -594,7 +598,8 @@ def main(argv=None) -> int:
       cfg = table1.load_config(None, args.set)
     else:
       cfg = config_lib.load(args.config, args.set)
-    return int(args.fn(args, cfg) or 0)
+    with _precision(args, cfg) if cfg is not None else contextlib.nullcontext():
+      return int(args.fn(args, cfg) or 0)
   except ValueError as e:  # bad configs, files, checkpoints: one line, no traceback
     print(f"mpipjax {args.command}: error: {e}", file=sys.stderr)
     return 2

@@ -145,13 +145,20 @@ class ClosedLoopRun(NamedTuple):
 
 class Walkers(NamedTuple):
   """The simulated population shared by every controller of an evaluation (`copies` > 1: that
-  many copies of a population of ``len(states) // copies``, from ``tile_walkers``)."""
+  many copies of a population of ``len(states) // copies``, from ``tile_walkers``).
+
+  ``mjx_start`` holds what the MJX engine builds once per population and every controller's run
+  reuses (its model, initial physics and human state, then the first run's initial rollout
+  state); it belongs to this population alone (``make_walkers`` and ``tile_walkers`` give each
+  population its own, empty).
+  """
 
   tm: C.TuningModel
   params: walker_lib.WalkerParams
   states: np.ndarray
   control_dt: float
   slay: sensors_lib.SensorLayout
+  mjx_start: dict
   copies: int = 1
 
 
@@ -201,7 +208,7 @@ def make_walkers(config: ClosedLoopConfig) -> Walkers:
     speed_frac=config.speed_frac,
   )
   return Walkers(
-    tm, batched, states, control_dt, sensors_lib.sensor_layout(tm.model, tm.model_config)
+    tm, batched, states, control_dt, sensors_lib.sensor_layout(tm.model, tm.model_config), {}
   )
 
 
@@ -274,6 +281,7 @@ class _ControllerPolicy:
     self.calls = 0
     self.command = np.zeros(n)
     self.commands, self.forecasts, self.velocity = [], [], []
+    self.last_forecast = self.last_velocity = None  # until the first filter tick
     self.controller_s = 0.0
 
   def observe(self, t, sd, state, ctrl, alive) -> None:
@@ -293,7 +301,7 @@ class _ControllerPolicy:
       self.controller_s += time.perf_counter() - t0
     self.calls += 1
     self.commands.append(self.command.copy())
-    if self._forecast is not None and hasattr(self, "last_forecast"):
+    if self.last_forecast is not None:
       self.forecasts.append(self.last_forecast.copy())
       self.velocity.append(self.last_velocity.copy())
     return self.command
@@ -371,6 +379,7 @@ def tile_walkers(walkers: Walkers, k: int) -> Walkers:
   return walkers._replace(
     params=walker_lib.WalkerParams(*map(tile, walkers.params)),
     states=tile(walkers.states),
+    mjx_start={},
     copies=walkers.copies * int(k),
   )
 
@@ -494,19 +503,16 @@ def _record_mujoco(
   return reader.names, values, res.time_alive, res.fell, commands, forecasts, velocity
 
 
-_MJX_CACHE: dict = {}
-
-
 def _mjx_start(walkers: Walkers):
   """The MJX model of `walkers`, their initial physics and their initial human state.
 
   Every controller of a comparison starts from the same physics and walker (human) state, so
-  these are built once per population (cached; call inside ``jax.enable_x64``): the walkers'
-  ``mjx.forward`` and initial reflex state are one ~25 s program to trace and compile on CPU,
-  which each controller's run repeated before.
+  these are built once per population (kept in ``walkers.mjx_start``; call inside
+  ``jax.enable_x64``): the walkers' ``mjx.forward`` and initial reflex state are one ~25 s
+  program to trace and compile on CPU.
 
   Returns:
-    ``(m, mx, human_params, qpos, qvel, act, human_state)``; ``_MJX_CACHE["state"]`` then holds
+    ``(m, mx, human_params, qpos, qvel, act, human_state)``; ``walkers.mjx_start["state"]`` holds
     the first run's initial :class:`~mpipjax.sim.rollout.RolloutState` (for the next runs to
     reuse with their own prosthesis state), None until then.
   """
@@ -514,10 +520,10 @@ def _mjx_start(walkers: Walkers):
 
   from mpipjax.sim import model as model_lib
 
-  key = (walkers.control_dt,)
-  # the cache holds the states array, so its identity is not reused while cached
-  if _MJX_CACHE.get("states") is walkers.states and _MJX_CACHE.get("key") == key:
-    return _MJX_CACHE["value"]
+  cache = walkers.mjx_start
+  # a population made by ``_replace`` with other starts shares the dict: rebuild for it
+  if cache.get("states") is walkers.states:
+    return cache["value"]
   cfg = walkers.tm.model_config
   m = model_lib.build_model(cfg)  # the tuning model without the walker's MuJoCo sensors
   tm = walkers.tm.model
@@ -546,10 +552,8 @@ def _mjx_start(walkers: Walkers):
   h_state = jax.jit(jax.vmap(human_init))(
     params, jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(act)
   )
-  _MJX_CACHE.update(
-    states=walkers.states, key=key, state=None, value=(m, mx, params, qpos, qvel, act, h_state)
-  )
-  return _MJX_CACHE["value"]
+  cache.update(states=walkers.states, state=None, value=(m, mx, params, qpos, qvel, act, h_state))
+  return cache["value"]
 
 
 def _record_mjx(
@@ -601,10 +605,10 @@ def _record_mjx(
     ro = rollout_lib.make_rollout(
       m, cfg, human_step, prosthesis_step, rc, mx=mx, prosthesis_record=record_fn
     )
-    start = _MJX_CACHE["state"]
+    start = walkers.mjx_start["state"]
     if start is None:
       start = rollout_lib.init_state(ro, m, qpos, qvel, h_state, c_state, act=act, theta_ref=0.0)
-      _MJX_CACHE["state"] = start
+      walkers.mjx_start["state"] = start
     state = start._replace(walkers=start.walkers._replace(prosthesis=c_state))
     t_len = int(round(config.duration / walkers.control_dt))
     state, rec = rollout_lib.run(

@@ -854,6 +854,8 @@ def _qualified(message: str, prefix: str, fields: Sequence[str]) -> str:
     return message
   last = prefix.rsplit(".", 1)[-1]
   head = message.split(":", 1)[0]
+  if head == prefix or head.startswith(prefix + "."):  # already spelled from the root
+    return message
   if head.startswith(last + "."):  # "basis.kind: ..." in [ip.fit.basis]
     return prefix[: len(prefix) - len(last)] + message
   if head in fields:  # "ridge: ..." in [ip.fit]

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import jax
+import numpy as np
 import pytest
 
 from mpipjax import checkpoint, cli, config
@@ -34,7 +35,11 @@ def test_simulate_train_export_evaluate_end_to_end(tmp_path, restore_x64, capsys
   assert _run("simulate", "--synthetic", *base) == 0
   assert (run / "demos.npz").is_file() and (run / "demos.config.json").is_file()
 
+  before = jax.config.jax_enable_x64
   assert _run("train", *base) == 0
+  assert jax.config.jax_enable_x64 == before  # x64 held for the command alone
+  with jax.enable_x64(True):  # tiny.toml: x64 = true, the fit ran in float64
+    assert checkpoint.load_model(run / "checkpoint").model.weight_mean.dtype == np.float64
   ck = checkpoint.load_model(run / "checkpoint")
   assert ck.model.layout.n_basis == 6 and ck.model.basis.kind == "vonmises"  # from tiny.toml
   assert ck.config["ip"]["fit"]["basis"]["n_basis"] == 6

@@ -97,14 +97,16 @@ def test_mjx_engine_reuses_the_walkers_start_for_the_next_controller(runs):
   # built once (the human init is a program as slow to compile as a chunk), and the next run
   # starts from the very same state, so it repeats the first run's samples exactly.
   ctrl, walkers, cfg = runs["parts"]
-  start, value = closed_loop._MJX_CACHE["state"], closed_loop._MJX_CACHE["value"]
+  start, value = walkers.mjx_start["state"], walkers.mjx_start["value"]
   assert start is not None
   short = dataclasses.replace(cfg, duration=2.0)
   again = closed_loop.run(
     "reactive_ip", ctrl, walkers, short, model=runs["model"], latent=LATENT, progress=False
   )
   # a rebuild would have replaced both (the state with the next run's)
-  assert closed_loop._MJX_CACHE["state"] is start and closed_loop._MJX_CACHE["value"] is value
+  assert walkers.mjx_start["state"] is start and walkers.mjx_start["value"] is value
+  # another population (here: two copies of it) has its own start, built anew
+  assert closed_loop.tile_walkers(walkers, 2).mjx_start == {}
   np.testing.assert_array_equal(again.values, runs["mjx"].values[:, : again.values.shape[1]])
 
 

@@ -51,6 +51,18 @@ def test_overrides_are_parsed_to_the_field_type():
   assert config.load(None, ["seed=1", "seed=2"]).seed == 2
 
 
+def test_nested_section_errors_name_the_key_once():
+  for override, key in [
+    ("mpc.cost.weights.control_change=-1", "mpc.cost.weights.control_change"),
+    ("ip.fit.basis.n_basis=0", "ip.fit.basis.n_basis"),
+    ("ip.fit.ridge=-1", "ip.fit.ridge"),
+    ("demos.n_demos=0", "demos.n_demos"),
+  ]:
+    with pytest.raises(ValueError) as e:
+      config.load(None, [override])
+    assert str(e.value).startswith(key + ": ") and str(e.value).count(key) == 1, str(e.value)
+
+
 @pytest.mark.parametrize(
   "override, message",
   [

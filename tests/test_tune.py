@@ -93,6 +93,23 @@ def test_config_defaults_are_the_old_flag_defaults():
   assert cfg.cost.weights.knee_load == 2.0 and cfg.cost.asym_target == 0.1 and cfg.threads == 3
 
 
+def test_script_reads_the_config_trees_tune_section(tmp_path, monkeypatch):
+  """``tune_walker.py --config F`` takes its defaults from ``[tune]``; flags still win."""
+  script = _script()
+  path = tmp_path / "t.toml"
+  path.write_text(
+    '[tune]\nstart = "s.json"\nout_dir = "o"\npopulation = 12\nkeep_ok = true\n'
+    "[tune.cost.weights]\nalive = 50.0\n"
+  )
+  seen = []
+  monkeypatch.setattr(script.tune, "run", seen.append)
+  monkeypatch.setattr(script.jax.config, "update", lambda *a: None)  # no platform switch here
+  script.main(["--config", str(path), "--set", "tune.rollouts=2", "--sigma", "0.3"])
+  cfg = seen[0]
+  assert (cfg.start, cfg.out_dir, cfg.population, cfg.rollouts) == ("s.json", "o", 12, 2)
+  assert cfg.keep_ok and cfg.sigma == 0.3 and cfg.cost.weights.alive == 50.0
+
+
 @pytest.mark.parametrize(
   "kwargs, message",
   [

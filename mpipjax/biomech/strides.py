@@ -9,7 +9,8 @@ demonstrations (``sim.demos``) and the closed-loop evaluation (``closed_loop``) 
   above it for the next ``hold`` seconds (the strike sample included), at least ``min_gap``
   seconds after the previous strike. A toe tap in swing shorter than ``hold`` is no strike, but
   chatter across ``on`` at touch-down delays the strike until the load stays up. The
-  demonstrations use it (``sim.demos.stride_cut``), as does the walker's tuning.
+  demonstrations use it (``sim.demos.stride_cut``), as does the walker's tuner
+  (``tune.evaluate.STRIDE_CUT``).
 * ``"hysteresis"``: :func:`mpipjax.biomech.events.detect`: contact from above ``on`` until below
   ``off``, contact and swing runs shorter than ``min_stance`` / ``min_swing`` seconds dropped;
   a strike is the first sample of a contact run (not sample 0). Load noise near one threshold

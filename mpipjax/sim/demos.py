@@ -188,14 +188,14 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
   )
   trajs = []
   channels = None
+  cut = stride_cut(config)
+  idx, side = tm.sensors, tm.spring_side
   for w in range(n):
-    idx = tm.sensors
-    side = tm.spring_side
     load = (
       res.log["sensordata"][w, :, idx.heel[side]] + res.log["sensordata"][w, :, idx.toe[side]]
     ) / idx.total_weight
     start, stop = strides_lib.cut_strides(
-      load, control_dt, stride_cut(config), t_alive=res.time_alive[w], duration=config.duration
+      load, control_dt, cut, t_alive=res.time_alive[w], duration=config.duration
     )
     bounds = [(int(a), int(b)) for a, b in zip(start, stop)]
     if not bounds:

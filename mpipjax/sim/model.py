@@ -99,8 +99,8 @@ class ModelConfig:
     planar: sagittal-plane model (root x, z, pitch; hip flexion, knee, ankle, mtp) if True,
       3D free root and all hip dofs if False.
     timestep: physics step (s). The published reflex parameter sets ran at 1 kHz.
-    ankle_stiffness: prosthesis spring ``k`` (N·m/rad); osim-rl's 225 was set for a 72 kg
-      model, see notes/walker-feasibility.md for why stiffer may be needed.
+    ankle_stiffness: prosthesis spring ``k`` (N·m/rad); osim-rl's 225 was set for its 72 kg
+      model (``config.WorldConfig.spring_stiffness`` sets another).
     ankle_damping: prosthesis damping ``b`` (N·m·s/rad).
     offset_bounds: ``(lo, hi)`` bounds of the spring offset ``theta_ref`` (rad), the control.
     prosthetic_shank_mass: mass of ``pros_tibia_r`` (kg), osim-rl 1.854.

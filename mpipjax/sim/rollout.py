@@ -27,9 +27,8 @@ under ``vmap``, not a select). A chunk of ``chunk_steps`` physics steps is one j
 XLA CPU: batched MJX programs of 32 or more walkers never returned on a 2-core machine (jax
 0.10.2, mujoco-mjx 3.17; float64 from 32 walkers on, float32 intermittently at 64: every thread
 parked on a futex, the host waiting for a result no worker computed). XLA CPU's
-concurrency-optimized scheduler is what hangs: with it off the same programs run (2026-12-15:
-10 of 10 float64 runs at 32 or 64 walkers hung with it on; 6 of 6 ran with it off, up to 128
-walkers). :func:`mpipjax.xla_flags.configure` turns it off before JAX starts (the ``mpipjax``
+concurrency-optimized scheduler is what hangs: with it off the same programs run.
+:func:`mpipjax.xla_flags.configure` turns it off before JAX starts (the ``mpipjax``
 command calls it first thing); :func:`make_rollout` calls it too and warns on CPU when it came
 too late.
 
@@ -62,7 +61,7 @@ from mpipjax.sim.model import ModelConfig
 __all__ = [
   "RolloutConfig",
   "StepInput",
-  "WalkerState",
+  "WalkerRolloutState",
   "RolloutState",
   "Recording",
   "Rollout",
@@ -139,7 +138,7 @@ HumanStep = Callable[[Any, Any, StepInput], tuple[Any, jnp.ndarray]]
 ProsthesisStep = Callable[[Any, StepInput], tuple[Any, jnp.ndarray]]
 
 
-class WalkerState(NamedTuple):
+class WalkerRolloutState(NamedTuple):
   """Per-walker state (every leaf has a leading walker axis in a batch).
 
   Attributes:
@@ -160,7 +159,7 @@ class WalkerState(NamedTuple):
 class RolloutState(NamedTuple):
   """Batched walkers plus the shared physics-step counter."""
 
-  walkers: WalkerState
+  walkers: WalkerRolloutState
   step: jnp.ndarray
 
 
@@ -355,7 +354,7 @@ def make_rollout(
     fallen = w0.fallen | new_fall
     fall_time = jnp.where(new_fall, w0.data.time + dt, w0.fall_time)
     keep = ~fallen  # fallen walkers keep their last state before the fall (finite)
-    w_out = WalkerState(
+    w_out = WalkerRolloutState(
       data=_where_tree(keep, d1, w0.data),
       human=_where_tree(keep, w.human, w0.human),
       prosthesis=_where_tree(keep, w.prosthesis, w0.prosthesis),
@@ -492,7 +491,7 @@ def init_state(
     jnp.asarray(act, dtype),
     jnp.asarray(ctrl, dtype),
   )
-  walkers = WalkerState(
+  walkers = WalkerRolloutState(
     data, human_state, prosthesis_state, jnp.zeros(B, bool), -jnp.ones(B, dtype)
   )
   return RolloutState(walkers, jnp.zeros((), jnp.int32))

@@ -18,11 +18,13 @@ from mpipjax.sim import continuation as C
 from mpipjax.sim import demos as D
 from mpipjax.sim import model as M
 from mpipjax.sim import walker as W
+from mpipjax.tune.evaluate import STRIDE_CUT
 
 
 class GaitRecorder:
   """Per-walker foot loads and foot positions of both legs at every control step; heel strikes
-  (load > 0.1 BW held for 0.1 s, >= 0.3 s apart: no toe taps or chatter) and toe-offs after."""
+  (:data:`STRIDE_CUT`) and toe-offs after. Call :meth:`stack` once the rollouts end, before
+  :meth:`strikes` and :meth:`metrics`."""
 
   def __init__(self, tm: C.TuningModel, n: int, control_dt: float):
     self.idx, self.n, self.dt = tm.sensors, n, control_dt
@@ -35,14 +37,18 @@ class GaitRecorder:
     )
     self.fx.append(np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1))  # heel sphere x
 
+  def stack(self) -> None:
+    """The recorded steps as ``(T, n, 2)`` arrays (once: each walker and leg reads them)."""
+    self.load, self.fx = np.array(self.load), np.array(self.fx)
+
   def strikes(self, w: int, leg: int, t_alive: float) -> np.ndarray:
-    load = np.array(self.load)[: int(t_alive / self.dt), w, leg]
-    return St.heel_strikes(load, self.dt, St.StrideCut(detector="hold", on=W.CONTACT_LOAD))
+    load = self.load[: int(t_alive / self.dt), w, leg]
+    return St.heel_strikes(load, self.dt, STRIDE_CUT)
 
   def metrics(self, w: int, t_alive: float, skip: int = 3):
     """Stride time, stance fraction and step length per leg for walker w."""
-    load = np.array(self.load)[:, w]
-    fx = np.array(self.fx)[:, w]
+    load = self.load[:, w]
+    fx = self.fx[:, w]
     out = {}
     for i in range(2):
       hs = self.strikes(w, i, t_alive)[skip:]
@@ -103,6 +109,7 @@ def evaluate_bar(
   t0 = time.time()
   r = runner.run(batched, states, offsets=offsets, on_step=rec)
   wall = time.time() - t0
+  rec.stack()
   leg = tm.spring_side if tm.spring_side >= 0 else 0
   n_strides = np.array([max(len(rec.strikes(w, leg, r.time_alive[w])) - 1, 0) for w in range(n)])
   walked_ok = n_strides >= strides
@@ -163,9 +170,7 @@ def evaluate_bar(
       load = (
         rk.log["sensordata"][w, :T, idx.heel[leg]] + rk.log["sensordata"][w, :T, idx.toe[leg]]
       ) / idx.total_weight
-      strikes = list(
-        St.heel_strikes(load, control_dt, St.StrideCut(detector="hold", on=W.CONTACT_LOAD))
-      )
+      strikes = list(St.heel_strikes(load, control_dt, STRIDE_CUT))
       for a, b in zip(strikes[1:-1], strikes[2:]):
         for s in range(4):
           peaks[s].append(kr[a:b, s].max() / bw)

@@ -22,11 +22,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from mpipjax.biomech import strides as St
 from mpipjax.sim import continuation as C
 from mpipjax.sim import walker as W
 from mpipjax.tune import cost as cost_lib
 from mpipjax.tune.config import TuneConfig
 from mpipjax.tune.stages import Stage, decode
+
+# How the tuner cuts strides: the walker's contact load held for 0.1 s, strikes >= 0.3 s apart
+# (no toe taps or chatter; ``biomech.strides``' hold detector). The bar applies it to recorded
+# loads (``tune.bar``); ``LoadRecorder`` applies the same rule online during the rollouts.
+STRIDE_CUT = St.StrideCut(detector="hold", on=W.CONTACT_LOAD)
 
 
 class LoadRecorder:
@@ -55,10 +61,10 @@ class LoadRecorder:
       self.t.append(t)
       self.knee.append(np.where(keep, C.knee_muscle_load(sd, idx), np.nan))
       self.grf.append(np.where(keep, load, np.nan))
-    contact = load > W.CONTACT_LOAD
+    contact = load > STRIDE_CUT.on
     pending = np.isfinite(self.pending_t)
     self.pending_t[pending & ~contact] = np.nan  # lifted before the hold: a toe tap
-    done = pending & contact & (t - self.pending_t >= 0.1 - 1e-9)
+    done = pending & contact & (t - self.pending_t >= STRIDE_CUT.hold - 1e-9)
     if done.any():
       use = done & (self.last >= self.t_half) & alive[:, None]
       dt = np.where(use, self.pending_t - self.last, 0.0)
@@ -69,7 +75,11 @@ class LoadRecorder:
       self.step_n += late
       self.pending_t[done] = np.nan
     rise = (
-      contact & ~self.prev & (t - self.last >= 0.3) & alive[:, None] & ~np.isfinite(self.pending_t)
+      contact
+      & ~self.prev
+      & (t - self.last >= STRIDE_CUT.min_gap)
+      & alive[:, None]
+      & ~np.isfinite(self.pending_t)
     )
     if rise.any():
       hx = np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1)
