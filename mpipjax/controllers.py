@@ -124,6 +124,11 @@ class ControllerConfig:
 
 def _control_indices(layout: ChannelLayout, names: Sequence[str] | None) -> tuple[int, ...]:
   valid = [layout.names[i] for i in layout.channels("control")]
+  if not valid:
+    raise ValueError(
+      f"model: this IP has no control channel (channels {list(layout.names)}); it predicts "
+      "(enkf.filter, enkf.forecast) but no controller can command with it"
+    )
   if names is None:
     return layout.channels("control")
   out = []

@@ -23,6 +23,8 @@ from typing import NamedTuple
 import numpy as np
 
 GROUPS = ("observed", "latent", "control")
+# An IP without a control channel predicts (filter and forecast) but commands nothing.
+REQUIRED_GROUPS = ("observed", "latent")
 NPZ_FORMAT = "mpipjax.demonstrations"
 NPZ_VERSION = 1
 
@@ -37,7 +39,8 @@ class Channel(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Schema:
-  """An ordered set of channels; every group must hold at least one channel."""
+  """An ordered set of channels; "observed" and "latent" hold at least one channel each, and
+  "control" may be empty (an IP for prediction alone: no controller or MPC can use it)."""
 
   channels: tuple[Channel, ...]
 
@@ -60,7 +63,7 @@ class Schema:
         )
       if not isinstance(c.unit, str):
         raise ValueError(f"schema: channel {c.name!r} unit must be a string, got {c.unit!r}")
-    for g in GROUPS:
+    for g in REQUIRED_GROUPS:
       if not any(c.group == g for c in channels):
         raise ValueError(f"schema: group {g!r} has no channel (channels: {names})")
 

@@ -113,13 +113,16 @@ class FilterState(NamedTuple):
 
 
 class Diagnostics(NamedTuple):
-  """Per-step outputs: circular phase mean and std, predicted observation mean, and the mask
-  actually used (after NaNs were treated as missing)."""
+  """Per-step outputs: circular phase mean and std, predicted observation mean, the mask
+  actually used (after NaNs were treated as missing), and whether the step ran (False for the
+  padding past a sequence's ``length`` in :func:`filter`: there the state is held and the other
+  fields describe the held state)."""
 
   phase_mean: jax.Array
   phase_std: jax.Array
   predicted_observation: jax.Array
   used_mask: jax.Array
+  active: jax.Array
 
 
 def default_params(model: IPModel, **overrides) -> FilterParams:
@@ -317,7 +320,7 @@ def step(
   _, used = _clean(model, obs, mask)
   state = update(model, params, state, obs, mask, k_upd, method)
   phase_mean, phase_std = phase_stats(model, state)
-  return state, Diagnostics(phase_mean, phase_std, y_pred, used)
+  return state, Diagnostics(phase_mean, phase_std, y_pred, used, jnp.ones((), bool))
 
 
 def filter(
@@ -330,9 +333,16 @@ def filter(
   *,
   method: str = FilterSection.update,
   dt_steps=1.0,
+  length=None,
 ):
   """Run `step` over a `(T, D)` sequence with `lax.scan`. Returns `(final_state, Diagnostics)`
-  with `(T, ...)` leaves. `masks` is `(T, D)` bool or `None` (every finite value observed)."""
+  with `(T, ...)` leaves. `masks` is `(T, D)` bool or `None` (every finite value observed).
+
+  `length` (an int, may be traced): only the first `length` steps run; the state is held from
+  there on, so the final state is the state after `length` steps, and ``Diagnostics.active``
+  marks the steps that ran. With it, sequences of different lengths padded to one `T` filter in
+  one vmapped program (:func:`filter_sequences`).
+  """
   observations = jnp.asarray(observations)
   d = model.layout.n_channels
   if observations.ndim != 2 or observations.shape[1] != d:
@@ -349,7 +359,135 @@ def filter(
     y, m, k = inp
     return step(model, params, s, y, m, k, method=method, dt_steps=dt_steps)
 
-  return jax.lax.scan(body, state, (observations, masks, keys))
+  if length is None:
+    return jax.lax.scan(body, state, (observations, masks, keys))
+  _check_length(length, observations.shape[0])
+  steps = jnp.arange(observations.shape[0])
+
+  def held(s, inp):
+    t, y, m, k = inp
+    new, diag = body(s, (y, m, k))
+    run = t < length
+    s = jax.tree.map(lambda a, b: jnp.where(run, a, b), new, s)
+    phase_mean, phase_std = phase_stats(model, s)
+    y_held = observe(model, s.ensemble).mean(axis=0)
+    return s, Diagnostics(
+      jnp.where(run, diag.phase_mean, phase_mean),
+      jnp.where(run, diag.phase_std, phase_std),
+      jnp.where(run, diag.predicted_observation, y_held),
+      diag.used_mask & run,
+      run,
+    )
+
+  return jax.lax.scan(held, state, (steps, observations, masks, keys))
+
+
+def _check_length(length, t_steps: int) -> None:
+  if isinstance(length, jax.core.Tracer):
+    return
+  a = np.asarray(length)
+  if a.ndim != 0 or not np.issubdtype(a.dtype, np.integer) or not 0 <= int(a) <= t_steps:
+    raise ValueError(f"length: expected an integer in [0, {t_steps}], got {length!r}")
+
+
+def filter_sequences(
+  model: IPModel,
+  params: FilterParams,
+  states: FilterState,
+  observations,
+  masks,
+  lengths,
+  keys: jax.Array,
+  *,
+  method: str = FilterSection.update,
+  dt_steps=1.0,
+):
+  """:func:`filter` over a batch of `N` sequences of different lengths in one vmapped program.
+
+  Args:
+    states: initial states with a leading `(N,)` axis (e.g. ``jax.vmap(init)`` over keys, or
+      :func:`from_ensemble` stacked).
+    observations: `(N, T, D)`, each sequence padded to the longest `T` (any value past its
+      length).
+    masks: `(N, T, D)` bool, or None.
+    lengths: `(N,)` integers in `[0, T]`.
+    keys: `(N,)` PRNG keys.
+
+  Returns:
+    `(final_states, Diagnostics)` with leading `(N,)` and `(N, T)` axes; the final state of
+    sequence `n` is its state after `lengths[n]` steps (with the stochastic update or phase
+    process noise, its random draws are those of its key split over the padded `T` steps).
+  """
+  observations = jnp.asarray(observations)
+  if observations.ndim != 3:
+    raise ValueError(f"observations: expected shape (N, T, D), got {observations.shape}")
+  n, t_steps = observations.shape[:2]
+  masks = jnp.ones(observations.shape, bool) if masks is None else jnp.asarray(masks)
+  if masks.shape != observations.shape:
+    raise ValueError(f"masks: expected shape {observations.shape}, got {masks.shape}")
+  if isinstance(lengths, jax.core.Tracer):  # checked where the values are known
+    if lengths.shape != (n,) or not jnp.issubdtype(lengths.dtype, jnp.integer):
+      raise ValueError(f"lengths: expected ({n},) integers, got {lengths.shape} {lengths.dtype}")
+  else:
+    a = np.asarray(lengths)
+    if (
+      a.shape != (n,)
+      or not np.issubdtype(a.dtype, np.integer)
+      or (a < 0).any()
+      or (a > t_steps).any()
+    ):
+      raise ValueError(f"lengths: expected ({n},) integers in [0, {t_steps}], got {a.tolist()!r}")
+  if jax.tree.leaves(states)[0].shape[0] != n or jnp.shape(keys)[0] != n:
+    raise ValueError(f"states, keys: expected a leading axis of {n} (one per sequence)")
+
+  def one(s, o, m, length, k):
+    return filter(model, params, s, o, m, k, method=method, dt_steps=dt_steps, length=length)
+
+  return jax.vmap(one)(states, observations, masks, jnp.asarray(lengths), keys)
+
+
+def from_ensemble(
+  model: IPModel, phase, phase_velocity, weights, prior_weights=None
+) -> FilterState:
+  """A filter state from given members (e.g. another run's, or members drawn elsewhere).
+
+  Args:
+    phase, phase_velocity: `(E,)` per member (the phase is wrapped for cyclic models).
+    weights: `(E, W)` basis weights, ``W = model.weight_mean.shape[0]``.
+    prior_weights: `(E, W)` the members' prior weights (what ``wrap_pull`` pulls toward at
+      the wrap); default `weights`.
+
+  Raises:
+    ValueError: a shape that does not fit the model or the ensemble, fewer than 2 members, or
+      non-finite values.
+  """
+  dtype = model.weight_mean.dtype
+  w_dim = model.weight_mean.shape[0]
+  weights = jnp.asarray(weights, dtype)
+  if weights.ndim != 2 or weights.shape[1] != w_dim or weights.shape[0] < 2:
+    raise ValueError(f"weights: expected shape (E >= 2, {w_dim}), got {weights.shape}")
+  e = weights.shape[0]
+  prior = weights if prior_weights is None else jnp.asarray(prior_weights, dtype)
+  if prior.shape != weights.shape:
+    raise ValueError(f"prior_weights: expected shape {weights.shape}, got {prior.shape}")
+  cols = []
+  for name, v in (("phase", phase), ("phase_velocity", phase_velocity)):
+    v = jnp.asarray(v, dtype)
+    if v.shape != (e,):
+      raise ValueError(f"{name}: expected shape ({e},) (one per member), got {v.shape}")
+    cols.append(v)
+  for name, v in (
+    ("phase", cols[0]),
+    ("phase_velocity", cols[1]),
+    ("weights", weights),
+    ("prior_weights", prior),
+  ):
+    if not isinstance(v, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(v))):
+      raise ValueError(f"{name}: expected finite values")
+  ensemble = jnp.concatenate(
+    [_wrap_phase(model, cols[0])[:, None], cols[1][:, None], weights], axis=1
+  )
+  return FilterState(ensemble, prior)
 
 
 def phase_stats(model: IPModel, state: FilterState):

@@ -328,3 +328,100 @@ def test_bad_inputs():
     enkf.default_params(model, noise=1.0)
   with pytest.raises(ValueError, match="update"):
     enkf.FilterConfig(update="ekf")
+
+
+# ---- beyond the paper's setup: given ensembles, sequences of different lengths, no control ----
+
+
+def _stream(model, n=3, t_steps=70, seed=1):
+  obs, _ = synthetic.stream(2, seed=seed, length=40)
+  obs = jnp.asarray(obs[:t_steps], model.weight_mean.dtype)
+  mask = jnp.zeros(obs.shape, bool).at[:, OBSERVED].set(True)
+  return obs, mask
+
+
+def test_from_ensemble_rebuilds_a_state_and_names_bad_members():
+  model = _model(False)
+  params = enkf.default_params(model, initial_phase_std=0.2)
+  s0 = enkf.init(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
+  again = enkf.from_ensemble(model, s0.phase, s0.phase_velocity, s0.weights, s0.prior_weights)
+  np.testing.assert_array_equal(again.ensemble, s0.ensemble)
+  np.testing.assert_array_equal(again.prior_weights, s0.prior_weights)
+  # a filter started from the given members runs as from init
+  obs, mask = _stream(model)
+  a, _ = enkf.filter(model, params, s0, obs, mask)
+  b, _ = enkf.filter(model, params, again, obs, mask)
+  np.testing.assert_array_equal(a.ensemble, b.ensemble)
+  shifted = enkf.from_ensemble(model, s0.phase + 1.25, s0.phase_velocity, s0.weights)
+  np.testing.assert_allclose(shifted.phase, np.mod(np.asarray(s0.phase) + 1.25, 1.0), atol=1e-6)
+  w = s0.weights
+  with pytest.raises(ValueError, match=r"weights: expected shape \(E >= 2, "):
+    enkf.from_ensemble(model, s0.phase[:1], s0.phase_velocity[:1], w[:1])
+  with pytest.raises(ValueError, match=r"phase_velocity: expected shape \(30,\)"):
+    enkf.from_ensemble(model, s0.phase, s0.phase_velocity[:3], w)
+  with pytest.raises(ValueError, match="weights: expected finite values"):
+    enkf.from_ensemble(model, s0.phase, s0.phase_velocity, w.at[0, 0].set(jnp.nan))
+  with pytest.raises(ValueError, match="prior_weights: expected shape"):
+    enkf.from_ensemble(model, s0.phase, s0.phase_velocity, w, w[:, :3])
+
+
+def test_sequences_of_different_lengths_filter_as_each_alone(x64):
+  model = _model(True)  # float64: vmapped and single programs round alike
+  params = enkf.default_params(model, initial_phase_std=0.1)
+  obs, mask = _stream(model)
+  t_steps, lengths = obs.shape[0], [70, 33, 0]
+  keys = jax.random.split(jax.random.PRNGKey(3), 3)
+  states = jax.vmap(lambda k: enkf.init(model, enkf.FilterConfig(), params, k))(keys)
+  batch_obs = jnp.stack([obs, obs[::-1], obs])
+  batch_mask = jnp.stack([mask] * 3)
+  run = jax.jit(
+    lambda s, o, m, n, k: enkf.filter_sequences(model, params, s, o, m, n, k, dt_steps=1.0)
+  )
+  final, diag = run(states, batch_obs, batch_mask, np.array(lengths), keys)
+  assert diag.phase_mean.shape == (3, t_steps)
+  for i, n in enumerate(lengths):
+    s_i = jax.tree.map(lambda x: x[i], states)
+    alone, d_alone = enkf.filter(model, params, s_i, batch_obs[i, :n], batch_mask[i, :n], keys[i])
+    if n == 0:
+      alone = s_i
+    # the state after its own length, held over the padding
+    np.testing.assert_allclose(final.ensemble[i], alone.ensemble, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(diag.active[i], np.arange(t_steps) < n)
+    assert not np.asarray(diag.used_mask[i, n:]).any()
+    if n:
+      np.testing.assert_allclose(diag.phase_mean[i, :n], d_alone.phase_mean, atol=1e-9)
+    # past the length the diagnostics describe the held state
+    held_phase, _ = enkf.phase_stats(model, alone)
+    np.testing.assert_allclose(diag.phase_mean[i, n:], held_phase, atol=1e-9)
+  # other lengths: the same program
+  run(states, batch_obs, batch_mask, np.array([5, 6, 7]), keys)
+  assert run._cache_size() == 1
+  # jit == no-jit
+  eager, _ = enkf.filter_sequences(
+    model, params, states, batch_obs, batch_mask, np.array(lengths), keys
+  )
+  np.testing.assert_allclose(eager.ensemble, final.ensemble, rtol=1e-9, atol=1e-9)
+  with pytest.raises(ValueError, match=r"lengths: expected \(3,\) integers in \[0, 70\]"):
+    enkf.filter_sequences(model, params, states, batch_obs, batch_mask, [70, 71, 0], keys)
+  with pytest.raises(ValueError, match=r"length: expected an integer in \[0, 70\]"):
+    enkf.filter(model, params, jax.tree.map(lambda x: x[0], states), obs, mask, length=2.5)
+
+
+def test_an_ip_without_a_control_channel_predicts():
+  from mpipjax import controllers
+
+  demos = synthetic.cyclic_demos(12, seed=0)
+  keep = [n for n, g in zip(demos.schema.names, demos.schema.groups) if g != "control"]
+  model = fit(demos.select(keep), FitConfig(basis=BasisConfig("vonmises", 6)))
+  assert "control" not in model.layout.groups
+  params = enkf.default_params(model)
+  s0 = enkf.init(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
+  obs = jnp.asarray(demos.select(keep).trajectories[0], jnp.float32)
+  mask = jnp.zeros(obs.shape, bool).at[:, OBSERVED].set(True)
+  state, diag = enkf.filter(model, params, s0, obs, mask)
+  assert np.isfinite(np.asarray(diag.phase_mean)).all()
+  assert abs(float(diag.phase_mean[-1]) - 1.0) % 1.0 < 0.1  # tracked to the stride's end
+  mean, var = enkf.forecast(model, state, jnp.asarray([0.1, 0.2]))
+  assert mean.shape == (2, len(keep)) and np.isfinite(np.asarray(mean)).all()
+  with pytest.raises(ValueError, match="model: this IP has no control channel"):
+    controllers.reactive_ip(model, enkf.FilterConfig(), params)
