@@ -159,10 +159,11 @@ class WalkerParams(NamedTuple):
 
   reflex: Float[Array, "2 51"], one row per leg (r, l); a symmetric walker has equal rows.
   init: Float[Array, "26"], initial posture, pelvis speed and activations (``INIT_NAMES``).
+  Host code (tuning, demonstrations, continuation) holds them as NumPy arrays.
   """
 
-  reflex: jax.Array
-  init: jax.Array
+  reflex: jax.Array | np.ndarray
+  init: jax.Array | np.ndarray
 
 
 class WalkerSensors(NamedTuple):
