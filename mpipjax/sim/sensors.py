@@ -114,7 +114,7 @@ class SensorLayout(NamedTuple):
 class SensorInputs(NamedTuple):
   """The simulator arrays the channels are computed from (one state, after forward dynamics
   and ``rne_postconstraint``). Built from MJX by :func:`inputs_from_mjx` and from MuJoCo by
-  :func:`inputs_from_mujoco`; the channel math (:func:`compute`) is shared.
+  :func:`inputs_from_mujoco` (NumPy arrays); the channel math (:func:`compute`) is shared.
 
   Attributes:
     qpos, qvel, ctrl: ``(nq,)``, ``(nv,)``, ``(nu,)``.
@@ -126,20 +126,20 @@ class SensorInputs(NamedTuple):
     sphere_point: ``(4, 3)`` contact point (sphere bottom when not in contact).
   """
 
-  qpos: jnp.ndarray
-  qvel: jnp.ndarray
-  ctrl: jnp.ndarray
-  xmat: jnp.ndarray
-  xanchor: jnp.ndarray
-  subtree_com: jnp.ndarray
-  cvel: jnp.ndarray
-  cfrc_int: jnp.ndarray
-  actuator_force: jnp.ndarray
-  qfrc_actuator: jnp.ndarray
-  site_xpos: jnp.ndarray
-  sphere_force: jnp.ndarray
-  sphere_normal: jnp.ndarray
-  sphere_point: jnp.ndarray
+  qpos: jnp.ndarray | np.ndarray
+  qvel: jnp.ndarray | np.ndarray
+  ctrl: jnp.ndarray | np.ndarray
+  xmat: jnp.ndarray | np.ndarray
+  xanchor: jnp.ndarray | np.ndarray
+  subtree_com: jnp.ndarray | np.ndarray
+  cvel: jnp.ndarray | np.ndarray
+  cfrc_int: jnp.ndarray | np.ndarray
+  actuator_force: jnp.ndarray | np.ndarray
+  qfrc_actuator: jnp.ndarray | np.ndarray
+  site_xpos: jnp.ndarray | np.ndarray
+  sphere_force: jnp.ndarray | np.ndarray
+  sphere_normal: jnp.ndarray | np.ndarray
+  sphere_point: jnp.ndarray | np.ndarray
 
 
 OBSERVED = (
@@ -357,19 +357,19 @@ def inputs_from_mujoco(m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout) 
     [d.geom_xpos[g] - np.array([0.0, 0.0, m.geom_size[g, 0]]) for g in slay.spheres]
   )
   sf, sn, sp = _sphere_arrays(geom, frame, pos, force_cf, slay.spheres, bottoms, xp=np)
-  c = lambda x: np.array(x, dtype=float)
+  f = lambda x: np.array(x, dtype=float)
   return SensorInputs(
-    qpos=c(d.qpos),
-    qvel=c(d.qvel),
-    ctrl=c(d.ctrl),
-    xmat=c(d.xmat).reshape(-1, 3, 3),
-    xanchor=c(d.xanchor),
-    subtree_com=c(d.subtree_com),
-    cvel=c(d.cvel),
+    qpos=f(d.qpos),
+    qvel=f(d.qvel),
+    ctrl=f(d.ctrl),
+    xmat=f(d.xmat).reshape(-1, 3, 3),
+    xanchor=f(d.xanchor),
+    subtree_com=f(d.subtree_com),
+    cvel=f(d.cvel),
     cfrc_int=cfrc_int,
-    actuator_force=c(d.actuator_force),
-    qfrc_actuator=c(d.qfrc_actuator),
-    site_xpos=c(d.site_xpos),
+    actuator_force=f(d.actuator_force),
+    qfrc_actuator=f(d.qfrc_actuator),
+    site_xpos=f(d.site_xpos),
     sphere_force=np.asarray(sf),
     sphere_normal=np.asarray(sn),
     sphere_point=np.asarray(sp),
