@@ -129,10 +129,11 @@ class RolloutConfig:
 
 class StepInput(NamedTuple):
   """What a controller sees at its tick: the walker's ``mjx.Data`` after forward dynamics at the
-  current state, and the observed + control channel vector (``sensors.OBSERVED`` order)."""
+  current state, and the observed + control channel vector (``sensors.OBSERVED`` order); the MuJoCo
+  reference rollout passes ``data=None`` and a NumPy vector."""
 
   data: Any
-  observed: jnp.ndarray
+  observed: jnp.ndarray | np.ndarray
 
 
 HumanStep = Callable[[Any, Any, StepInput], tuple[Any, jnp.ndarray]]
@@ -738,13 +739,15 @@ def tracked_motion_mujoco(
         continue
       held.append((qa[s], da[s], *g[key], f"{jn}_{'rl'[s]}"))
   n = int(round(duration / mj_model.opt.timestep))
-  T = {k: [] for k in ("time", "values", "xipos", "ximat", "xanchor", "sf", "sp", "con")}
+  T: dict[str, list[Any]] = {
+    k: [] for k in ("time", "values", "xipos", "ximat", "xanchor", "sf", "sp", "con")
+  }
   for _ in range(n):
     tg = targets(d.time)
     d.qfrc_applied[:] = 0.0
-    for qa, da, kp, kv, name in held:
-      ref = float(tg.get(name, q0[qa]))
-      d.qfrc_applied[da] = -kp * (d.qpos[qa] - ref) - kv * d.qvel[da]
+    for q_adr, v_adr, kp, kv, name in held:
+      ref = float(tg.get(name, q0[q_adr]))
+      d.qfrc_applied[v_adr] = -kp * (d.qpos[q_adr] - ref) - kv * d.qvel[v_adr]
     kp, kv = g["pitch"]
     d.qfrc_applied[lay.root_pitch_dof] = (
       -kp * d.qpos[lay.root_pitch_qpos] - kv * d.qvel[lay.root_pitch_dof]
