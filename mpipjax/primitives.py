@@ -117,11 +117,14 @@ def fit(demos: Demonstrations, config: FitConfig = FitConfig()) -> IPModel:
   if not isinstance(demos, Demonstrations):
     raise ValueError(f"demos: expected Demonstrations, got {type(demos).__name__}")
   demos.check_length(basis_lib.min_samples(config.basis))
-  b64 = basis_lib.make_basis(config.basis, dtype=np.float64 if jax.config.jax_enable_x64 else None)
+  # jax.config declares its options at run time (_HAS_DYNAMIC_ATTRIBUTES), which mypy cannot see
+  x64 = jax.config.jax_enable_x64  # type: ignore[attr-defined]
+  b64 = basis_lib.make_basis(config.basis, dtype=np.float64 if x64 else None)
   n_basis = config.basis.n_basis
   d_count = len(demos.schema)
 
-  weights, sq_err, counts, sums, sq_sums = [], np.zeros(d_count), 0, 0.0, 0.0
+  rows: list[np.ndarray] = []
+  sq_err, counts, sums, sq_sums = np.zeros(d_count), 0, 0.0, 0.0
   for y in demos.trajectories:
     t = y.shape[0]
     phi = np.linspace(0.0, 1.0, t)
@@ -132,8 +135,8 @@ def fit(demos: Demonstrations, config: FitConfig = FitConfig()) -> IPModel:
     counts += t
     sums = sums + y.sum(axis=0)
     sq_sums = sq_sums + (y**2).sum(axis=0)
-    weights.append(w.T.reshape(-1))  # channel-major
-  weights = np.stack(weights)  # (N, W)
+    rows.append(w.T.reshape(-1))  # channel-major
+  weights = np.stack(rows)  # (N, W)
   mse = sq_err / counts
   channel_var = np.maximum(sq_sums / counts - (sums / counts) ** 2, 0.0)
 
