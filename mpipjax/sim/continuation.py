@@ -22,7 +22,8 @@ import dataclasses
 import math
 import os
 import time
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -479,13 +480,15 @@ class BatchRunner:
     dist = np.zeros(n)
     effort = np.zeros(n)
     strikes = np.zeros(n, np.int64)
-    strike_times = [[] for _ in range(n)]
+    strike_times: list[list[float]] = [[] for _ in range(n)]
     leg = self.tm.spring_side if self.tm.spring_side >= 0 else 0
     idx = self.tm.sensors
     prev_contact = np.ones(n, bool) if leg == 1 else np.zeros(n, bool)
     hs = np.zeros(n, bool)
     last_strike = np.full(n, -1.0)
-    logs = {"sensordata": [], "ctrl": [], "qpos": [], "state": []} if log else None
+    logs: dict[str, list[np.ndarray]] | None = (
+      {"sensordata": [], "ctrl": [], "qpos": [], "state": []} if log else None
+    )
     sd = sd0
     state = states.copy()
     qz = 1 + self.tm.layout.root_z_qpos
@@ -506,7 +509,7 @@ class BatchRunner:
         state[live] = out_state[:, -1]
         sd = sd.copy()
         sd[live] = out_sd[:, -1]
-        if log:
+        if logs is not None:  # i.e. log
           logs["sensordata"].append(sd.astype(np.float32))
           logs["ctrl"].append(ctrl.astype(np.float32))
           logs["qpos"].append(state[:, 1 : 1 + m.nq].astype(np.float32))
@@ -528,8 +531,8 @@ class BatchRunner:
         hs = contact & ~prev_contact & alive & (t + self.rc.control_dt - last_strike >= 0.3)
         last_strike = np.where(hs, t + self.rc.control_dt, last_strike)
         strikes += hs
-        for i in np.nonzero(hs)[0]:
-          strike_times[i].append(t + self.rc.control_dt)
+        for j in np.nonzero(hs)[0]:
+          strike_times[j].append(t + self.rc.control_dt)
         prev_contact = contact
         if on_step is not None:
           on_step(t + self.rc.control_dt, sd, state, ctrl, alive)
@@ -543,7 +546,7 @@ class BatchRunner:
       effort / steps_alive,
       strikes,
       strike_times,
-      {k: np.stack(v, 1) for k, v in logs.items()} if log else None,
+      {k: np.stack(v, 1) for k, v in logs.items()} if logs is not None else None,
     )
 
 
@@ -694,7 +697,7 @@ class MjxBatchRunner:
       shapes = jax.eval_shape(lambda d: mjx.step(self.mx, d), d0)
       self._d0 = jax.tree_util.tree_map(lambda x, s: jnp.asarray(x, s.dtype), d0, shapes)
     self._chunk = jax.jit(self._make_chunk(), static_argnames=("policy",))
-    self._init = None
+    self._init: Callable[..., Any] | None = None  # jitted _walker_init, built on first use
 
   def _make_chunk(self):
     from mujoco import mjx
@@ -899,7 +902,7 @@ class MjxBatchRunner:
           r=jax.random.uniform(jax.random.PRNGKey(p.seed + 1), (n,), jnp.float64, -1.0, 1.0)
           * p.amp,
         )
-      strike_times = [[] for _ in range(n)]
+      strike_times: list[list[float]] = [[] for _ in range(n)]
       for k0 in range(0, self.steps, self.chunk):
         carry, (sd, st, ctrl, alive, hs) = self._chunk(params, carry, k0, pol_values, policy=policy)
         hs = np.asarray(hs)
