@@ -26,7 +26,8 @@ class GaitRecorder:
 
   def __init__(self, tm: C.TuningModel, n: int, control_dt: float):
     self.idx, self.n, self.dt = tm.sensors, n, control_dt
-    self.load, self.fx = [], []
+    self.load: list[np.ndarray] = []
+    self.fx: list[np.ndarray] = []
 
   def __call__(self, t, sd, state, ctrl, alive):
     idx = self.idx
@@ -148,8 +149,9 @@ def evaluate_bar(
     )
     sub = W.WalkerParams(batched.reflex[:k], batched.init[:k])
     rk = runner_k.run(sub, states[:k], offsets=offsets, log=True)
+    assert rk.log is not None  # log=True
     bw = tm.sensors.total_weight
-    peaks = {0: [], 1: [], 2: [], 3: []}
+    peaks: dict[int, list[float]] = {0: [], 1: [], 2: [], 3: []}
     for w in range(k):
       T = int(rk.time_alive[w] / control_dt)
       ch, chans = D.channel_samples(tm, rk.log["state"][w, :T], rk.log["ctrl"][w, :T])

@@ -76,7 +76,7 @@ def _cma_es():
   return CMA_ES
 
 
-def rank(cost: float, ok, keep_ok: bool) -> tuple[int, float]:
+def rank(cost: float | np.ndarray, ok, keep_ok: bool) -> tuple[int, float]:
   """Sort key of a candidate: with ``keep_ok``, candidates whose rollouts all pass come first."""
   return (0 if (not keep_ok or bool(np.all(ok))) else 1, float(cost))
 

@@ -146,10 +146,11 @@ def total(values: dict[str, np.ndarray], weights: TuneCostWeights) -> np.ndarray
   """
   if set(values) != set(TERM_NAMES):
     raise ValueError(f"values: expected the terms {list(TERM_NAMES)}, got {sorted(values)}")
-  out = None
+  out: np.ndarray | None = None
   for name in TERM_NAMES:
     t = getattr(weights, name) * values[name]
     out = t if out is None else out + t
+  assert out is not None  # TERM_NAMES is not empty
   return out
 
 

@@ -37,7 +37,9 @@ class LoadRecorder:
 
   def __init__(self, tm: C.TuningModel, n: int, t_half: float):
     self.idx, self.t_half = tm.sensors, t_half
-    self.t, self.knee, self.grf = [], [], []
+    self.t: list[float] = []
+    self.knee: list[np.ndarray] = []
+    self.grf: list[np.ndarray] = []
     self.prev = np.ones((n, 2), bool)
     self.last = np.full((n, 2), -1.0)
     self.pending_t = np.full((n, 2), np.nan)  # a strike waiting for its 0.1 s hold

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 
@@ -133,7 +133,7 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
     )
     tm = C.tuning_model(mc, continuation_side="r")
     base = C.tuning_model(mc, continuation_side="r").model
-    C.set_continuation(tm, a, base)
+    C.set_continuation(tm, cast(float, a), base)  # parse_stage gives cont a float a
     symmetric = False
   else:
     tm = C.tuning_model(
@@ -154,6 +154,7 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
         mask=mask,
       )
   rc = C.RolloutConfig(duration=cfg.duration, control_dt=cfg.control_dt)
+  runner: C.BatchRunner | C.MjxBatchRunner
   if cfg.engine == "mjx":  # after set_continuation: the MJX model copies the blended one
     batch = max(cfg.population * cfg.rollouts, 2 * cfg.final_rollouts)
     runner = C.MjxBatchRunner(tm, rc, chunk_seconds=cfg.chunk_seconds, batch_size=batch)
