@@ -186,6 +186,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     log=True,
     on_step=C.progress_printer("demonstrations", config.duration),
   )
+  assert res.log is not None  # log=True
   trajs = []
   channels = None
   for w in range(n):
@@ -212,6 +213,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
       f"(time alive {np.round(res.time_alive, 1).tolist()}); the walker set "
       f"{config.params!r} does not walk well enough for demonstrations"
     )
+  assert channels is not None  # set by each walker with strides, and there were some
   schema = data_lib.Schema(tuple(data_lib.Channel(*c) for c in channels))
   demos = data_lib.Demonstrations(schema, tuple(trajs), 1.0 / control_dt)
   if config.out:
@@ -247,7 +249,7 @@ def offset_load_correlation(demos: data_lib.Demonstrations, side: str = "r") -> 
     f"knee_contact_peak_{side}": f"knee_contact_vertical_{side}",
     f"knee_contact_peak_{other}": f"knee_contact_vertical_{other}",
   }
-  out = {"strides": int(len(off)), "offset_sd": float(np.std(off))}
+  out: dict[str, int | float | None] = {"strides": int(len(off)), "offset_sd": float(np.std(off))}
   for key, ch in loads.items():
     peak = np.array([np.max(a[:, names.index(ch)]) for a in demos.trajectories])
     out[key] = float(np.corrcoef(off, peak)[0, 1]) if np.std(off) > 0 and np.std(peak) > 0 else None
