@@ -273,7 +273,9 @@ class _ControllerPolicy:
     self.ctrl = np.zeros((n, self.walkers.tm.model.nu))
     self.calls = 0
     self.command = np.zeros(n)
-    self.commands, self.forecasts, self.velocity = [], [], []
+    self.commands: list[np.ndarray] = []
+    self.forecasts: list[np.ndarray] = []
+    self.velocity: list[np.ndarray] = []
     self.controller_s = 0.0
 
   def observe(self, t, sd, state, ctrl, alive) -> None:
@@ -407,7 +409,7 @@ def run(
     controllers_lib.with_mpc_params(shapes, mpc_params)
   t0 = time.perf_counter()
   record = _record_mjx if config.engine == "mjx" else _record_mujoco
-  chunk_s = []
+  chunk_s: list[float] = []
   names, values, time_alive, fell, commands, forecasts, velocity = record(
     name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params
   )

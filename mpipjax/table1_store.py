@@ -286,9 +286,11 @@ def load_result(path: str, fingerprint: str) -> ControllerResult:
     meta = json.loads(str(data["meta"]))
     slots = int(meta["stride_slots"])
     fields = metrics_lib.StrideMetrics._fields
-    metrics = metrics_lib.StrideMetrics(
-      **{f: _pad(data[f"metrics/{f}"], slots) if f"metrics/{f}" in data else None for f in fields}
-    )
+    # a field the file lacks is None: the medial impulses of a planar model
+    stored: dict[str, Any] = {
+      f: _pad(data[f"metrics/{f}"], slots) if f"metrics/{f}" in data else None for f in fields
+    }
+    metrics = metrics_lib.StrideMetrics(**stored)
     extra = {k[len("extra/") :]: _pad(v, slots) for k, v in data.items() if k.startswith("extra/")}
     forecast = (
       None

@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -112,7 +112,8 @@ class MetricUnavailable(ValueError):
 
 
 class StrideWindows(NamedTuple):
-  """Fixed-length stride windows of one recording (sample indices; JAX, traced).
+  """Fixed-length stride windows of one recording (sample indices; JAX, traced; the closed loop
+  builds them as NumPy arrays on the host).
 
   Unlike :class:`mpipjax.biomech.strides.Strides` (host-side, resampled cycles of the strides
   that exist), these are ``S`` fixed slots of a padded recording, so metrics vmap over walkers.
@@ -123,9 +124,9 @@ class StrideWindows(NamedTuple):
     valid: Bool[Array, "S"], False for padding (and strides the caller excludes, e.g. a fall).
   """
 
-  start: jnp.ndarray
-  stop: jnp.ndarray
-  valid: jnp.ndarray
+  start: jnp.ndarray | np.ndarray
+  stop: jnp.ndarray | np.ndarray
+  valid: jnp.ndarray | np.ndarray
 
 
 def windows_from_heel_strikes(heel_strikes, n_heel_strikes) -> StrideWindows:
@@ -495,7 +496,7 @@ def gait_signals(
   if v.shape[-1] != len(names):
     raise ValueError(f"values: last axis {v.shape[-1]} != {len(names)} channel names")
   take = lambda cols: v[..., np.array([pos[c] for c in cols])]
-  out = {k: take(c) for k, c in wanted.items()}
+  out: dict[str, Any] = {k: take(c) for k, c in wanted.items()}  # GaitSignals' fields
   for k in ("prosthesis_torque", "ankle_angle", "pelvis_x"):
     out[k] = out[k][..., 0]
   m = take(muscles)
@@ -508,33 +509,34 @@ class StrideMetrics(NamedTuple):
   """Per-stride metrics of one walker, each ``(S,)`` (0 at invalid strides); see the module
   docstring for definitions. Suffix ``_r`` / ``_l``: side. ``medial_knee_impulse_*`` is ``None``
   for a planar model (n/a). ``valid`` marks real strides; ``steps_found`` marks strides with a
-  contralateral heel strike (the step-length fields are meaningful only there)."""
+  contralateral heel strike (the step-length fields are meaningful only there). JAX arrays from
+  :func:`stride_metrics`, NumPy arrays when loaded from a Table 1 result file."""
 
-  vertical_knee_impulse_r: jnp.ndarray  # N·s
-  vertical_knee_impulse_l: jnp.ndarray  # N·s
-  medial_knee_impulse_r: jnp.ndarray | None  # N·m·s, None: planar model
-  medial_knee_impulse_l: jnp.ndarray | None  # N·m·s, None: planar model
-  muscle_impulse_r: jnp.ndarray  # N·s
-  muscle_impulse_l: jnp.ndarray  # N·s
-  prosthetic_torque_impulse: jnp.ndarray  # N·m·s
-  prosthetic_grf_impulse: jnp.ndarray  # N·s
-  peak_heel_force_r: jnp.ndarray  # body weights
-  peak_heel_force_l: jnp.ndarray
-  peak_toe_force_r: jnp.ndarray
-  peak_toe_force_l: jnp.ndarray
-  peak_knee_force_r: jnp.ndarray
-  peak_knee_force_l: jnp.ndarray
-  impact_ankle_angle: jnp.ndarray  # deg
-  stride_time: jnp.ndarray  # s
-  walking_speed: jnp.ndarray  # m/s
-  stance_time_r: jnp.ndarray  # s
-  stance_time_l: jnp.ndarray  # s
-  stance_time_symmetry: jnp.ndarray  # SI
-  step_length_r: jnp.ndarray  # m
-  step_length_l: jnp.ndarray  # m
-  step_length_symmetry: jnp.ndarray  # SI
-  valid: jnp.ndarray  # bool
-  steps_found: jnp.ndarray  # bool
+  vertical_knee_impulse_r: jnp.ndarray | np.ndarray  # N·s
+  vertical_knee_impulse_l: jnp.ndarray | np.ndarray  # N·s
+  medial_knee_impulse_r: jnp.ndarray | np.ndarray | None  # N·m·s, None: planar model
+  medial_knee_impulse_l: jnp.ndarray | np.ndarray | None  # N·m·s, None: planar model
+  muscle_impulse_r: jnp.ndarray | np.ndarray  # N·s
+  muscle_impulse_l: jnp.ndarray | np.ndarray  # N·s
+  prosthetic_torque_impulse: jnp.ndarray | np.ndarray  # N·m·s
+  prosthetic_grf_impulse: jnp.ndarray | np.ndarray  # N·s
+  peak_heel_force_r: jnp.ndarray | np.ndarray  # body weights
+  peak_heel_force_l: jnp.ndarray | np.ndarray
+  peak_toe_force_r: jnp.ndarray | np.ndarray
+  peak_toe_force_l: jnp.ndarray | np.ndarray
+  peak_knee_force_r: jnp.ndarray | np.ndarray
+  peak_knee_force_l: jnp.ndarray | np.ndarray
+  impact_ankle_angle: jnp.ndarray | np.ndarray  # deg
+  stride_time: jnp.ndarray | np.ndarray  # s
+  walking_speed: jnp.ndarray | np.ndarray  # m/s
+  stance_time_r: jnp.ndarray | np.ndarray  # s
+  stance_time_l: jnp.ndarray | np.ndarray  # s
+  stance_time_symmetry: jnp.ndarray | np.ndarray  # SI
+  step_length_r: jnp.ndarray | np.ndarray  # m
+  step_length_l: jnp.ndarray | np.ndarray  # m
+  step_length_symmetry: jnp.ndarray | np.ndarray  # SI
+  valid: jnp.ndarray | np.ndarray  # bool
+  steps_found: jnp.ndarray | np.ndarray  # bool
 
 
 UNITS = {
@@ -628,7 +630,7 @@ def stride_metrics(
   peak = peak / bw
 
   step_p, step_o, found = step_lengths(foot_x[:, p], foot_x[:, o], in_contact[:, o], strides)
-  step = [None, None]
+  step: list[Any] = [None, None]  # (r, l), both filled here
   step[p], step[o] = step_p, step_o
   stride_time = jnp.where(
     strides.valid, (strides.stop - strides.start) * jnp.asarray(dt, integ.dtype), 0.0
