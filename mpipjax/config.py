@@ -766,7 +766,7 @@ def _type_name(tp) -> str:
   if tp is type(None):
     return "none"
   if dataclasses.is_dataclass(tp):
-    return f"table [{tp.__name__}]"
+    return f"table [{typing.cast(type, tp).__name__}]"  # a section's class, not an instance
   return getattr(tp, "__name__", str(tp))
 
 

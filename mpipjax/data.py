@@ -320,7 +320,8 @@ def select_channels(
   if not channels:
     return demos
   names = list(demos.schema.names)
-  cols, sources = [], []
+  cols: list[Channel] = []
+  sources: list[int | list[int]] = []  # a column, or the columns summed into a derived one
   for c in channels:
     if c in names:
       cols.append(demos.schema.channels[names.index(c)])

@@ -71,7 +71,7 @@ ablations are ``vmap``s and never recompile.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Literal, NamedTuple
 
 import jax
@@ -239,7 +239,7 @@ def check_values(params: MPCParams) -> None:
   """ValueError naming the field for values out of range (concrete fields only; any shape, so a
   batch of settings is checked element by element, and the message names the index of each of
   the first bad entries: for a batch of walkers, the leading index is the walker's)."""
-  checks = [
+  checks: list[tuple[str, Callable[[np.ndarray], np.ndarray], str]] = [
     ("cost_weights", np.isfinite, "finite"),
     ("term_scales", lambda x: (x > 0) & np.isfinite(x), "finite and > 0"),
     ("signal_horizon", lambda x: (0 < x) & (x <= 1), "in (0, 1] (phase units)"),

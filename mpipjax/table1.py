@@ -483,7 +483,7 @@ def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
   def measure(name, key):
     return extra[name][key] if key in extra[name] else np.asarray(getattr(metrics[name], key))
 
-  vs = {}
+  vs: dict[str, dict[str, metrics_lib.Summary]] = {}
   for second in SECOND_BASELINES:
     vs[second] = {}
     for name in ("mpip_knee", "mpip_muscle"):

@@ -146,7 +146,7 @@ def heel_strikes(load, dt: float, cut: StrideCut, body_weight: float = 1.0) -> n
   if cut.detector == "hold":
     hold, min_gap = _samples(cut.hold, dt), _samples(cut.min_gap, dt)
     on = f > cut.on * body_weight
-    out = []
+    out: list[int] = []
     for i in np.nonzero(on[1:] & ~on[:-1])[0] + 1:
       if i + hold <= len(on) and on[i : i + hold].all() and (not out or i - out[-1] >= min_gap):
         out.append(int(i))

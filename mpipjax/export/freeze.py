@@ -72,8 +72,8 @@ def keys(key: jax.Array):
 def channel_ranges(model: IPModel, grid: int = _RANGE_GRID):
   """Per-channel min and max over the demonstrations' fitted trajectories, `(D,)` each."""
   phi = jnp.linspace(0.0, 1.0, grid, dtype=model.weight_mean.dtype)
-  traj = jax.vmap(lambda w: model.trajectory(w, phi))(model.demo_weights)  # (N, G, D)
-  traj = np.asarray(traj, np.float64)
+  traj: jax.Array | np.ndarray = jax.vmap(lambda w: model.trajectory(w, phi))(model.demo_weights)
+  traj = np.asarray(traj, np.float64)  # (N, G, D)
   return traj.min(axis=(0, 1)), traj.max(axis=(0, 1))
 
 

@@ -35,6 +35,7 @@ import json
 import math
 import os
 import zipfile
+from typing import Any
 
 import numpy as np
 
@@ -88,7 +89,8 @@ def write(path, header: dict, arrays: dict) -> None:
   header["header_sha256"] = header_sha256(header)
   blob = json.dumps(header, sort_keys=True, allow_nan=False).encode()
   with open(path, "wb") as f:
-    np.savez(f, **{HEADER_KEY: np.frombuffer(blob, np.uint8)}, **arrays)
+    # numpy's stub lets a **dict reach savez's allow_pickle: bool; these are all arrays
+    np.savez(f, **{HEADER_KEY: np.frombuffer(blob, np.uint8)}, **arrays)  # type: ignore[arg-type]
 
 
 def read(path) -> tuple[dict, dict]:
@@ -217,7 +219,7 @@ class _Basis:
 
 
 # The clip ufunc itself (np.clip adds a Python-level wrapper that costs more than the work).
-_clip = getattr(getattr(np, "_core", None), "umath", None)
+_clip: Any = getattr(getattr(np, "_core", None), "umath", None)
 _clip = getattr(_clip, "clip", None) or np.clip
 
 COUNTERS = (

@@ -48,7 +48,7 @@ import dataclasses
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import mujoco
 import numpy as np
@@ -732,7 +732,7 @@ def layout(model: mujoco.MjModel, config: ModelConfig = ModelConfig()) -> ModelL
   pa = need(A, f"prosthesis_ankle_{pros}") if pros else -1
   return ModelLayout(
     *root,
-    **{k: tuple(v) for k, v in per.items()},
+    **cast(dict[str, Any], {k: tuple(v) for k, v in per.items()}),  # the per-side fields
     pelvis_body=need(B, "pelvis"),
     torso_body=need(B, "torso"),
     prosthesis_actuator=pa,

@@ -612,7 +612,7 @@ class NumpyReflexWalker:
     self.hist = deque([raw] * config.buffer_length, maxlen=config.buffer_length)
     act = np.asarray(initial_activations(params, config, np), np.float64)
     g = self.g
-    self.alpha_hist = [deque(maxlen=config.buffer_length) for _ in range(2)]
+    self.alpha_hist: list[deque[float]] = [deque(maxlen=config.buffer_length) for _ in range(2)]
     for i in range(2):
       c = 1 - i
       a0 = (
