@@ -330,10 +330,10 @@ def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = 
 
   try:
     from mpipjax import closed_loop
-  except ImportError as e:
+  except ImportError as err:
     raise SystemExit(
       f"error: the closed-loop evaluation (mpipjax.closed_loop) is not available "
-      f"({e}); use eval.mode='stream'"
+      f"({err}); use eval.mode='stream'"
     ) from None
   from mpipjax import checkpoint, controllers, table1
 
