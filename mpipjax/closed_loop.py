@@ -280,8 +280,11 @@ class _ControllerPolicy:
     self.ctrl = np.zeros((n, self.walkers.tm.model.nu))
     self.calls = 0
     self.command = np.zeros(n)
-    self.commands, self.forecasts, self.velocity = [], [], []
-    self.last_forecast = self.last_velocity = None  # until the first filter tick
+    self.commands: list[np.ndarray] = []
+    self.forecasts: list[np.ndarray] = []
+    self.velocity: list[np.ndarray] = []
+    # the latest forecast and phase velocity, none until the first filter tick
+    self.last_forecast: tuple[np.ndarray, np.ndarray] | None = None
     self.controller_s = 0.0
 
   def observe(self, t, sd, state, ctrl, alive) -> None:
@@ -297,13 +300,13 @@ class _ControllerPolicy:
       self.command = np.asarray(cmd, np.float64)[:, 0]
       if self._forecast is not None and isinstance(self.state, FilterControllerState):
         f, v = self._forecast(self.state)
-        self.last_forecast, self.last_velocity = np.asarray(f), np.asarray(v)
+        self.last_forecast = np.asarray(f), np.asarray(v)
       self.controller_s += time.perf_counter() - t0
     self.calls += 1
     self.commands.append(self.command.copy())
     if self.last_forecast is not None:
-      self.forecasts.append(self.last_forecast.copy())
-      self.velocity.append(self.last_velocity.copy())
+      self.forecasts.append(self.last_forecast[0].copy())
+      self.velocity.append(self.last_forecast[1].copy())
     return self.command
 
 
@@ -416,7 +419,7 @@ def run(
     controllers_lib.with_mpc_params(shapes, mpc_params)
   t0 = time.perf_counter()
   record = _record_mjx if config.engine == "mjx" else _record_mujoco
-  chunk_s = []
+  chunk_s: list[float] = []
   names, values, time_alive, fell, commands, forecasts, velocity = record(
     name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params
   )

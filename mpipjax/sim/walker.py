@@ -159,10 +159,11 @@ class WalkerParams(NamedTuple):
 
   reflex: Float[Array, "2 51"], one row per leg (r, l); a symmetric walker has equal rows.
   init: Float[Array, "26"], initial posture, pelvis speed and activations (``INIT_NAMES``).
+  Host code (tuning, demonstrations, continuation) holds them as NumPy arrays.
   """
 
-  reflex: jax.Array
-  init: jax.Array
+  reflex: jax.Array | np.ndarray
+  init: jax.Array | np.ndarray
 
 
 class WalkerSensors(NamedTuple):
@@ -611,7 +612,7 @@ class NumpyReflexWalker:
     self.hist = deque([raw] * config.buffer_length, maxlen=config.buffer_length)
     act = np.asarray(initial_activations(params, config, np), np.float64)
     g = self.g
-    self.alpha_hist = [deque(maxlen=config.buffer_length) for _ in range(2)]
+    self.alpha_hist: list[deque[float]] = [deque(maxlen=config.buffer_length) for _ in range(2)]
     for i in range(2):
       c = 1 - i
       a0 = (

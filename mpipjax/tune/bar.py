@@ -28,18 +28,20 @@ class GaitRecorder:
 
   def __init__(self, tm: C.TuningModel, n: int, control_dt: float):
     self.idx, self.n, self.dt = tm.sensors, n, control_dt
-    self.load, self.fx = [], []
+    self._load_steps: list[np.ndarray] = []
+    self._fx_steps: list[np.ndarray] = []
+    self.load = self.fx = np.zeros((0, n, 2))  # (T, n, 2) once stacked
 
   def __call__(self, t, sd, state, ctrl, alive):
     idx = self.idx
-    self.load.append(
+    self._load_steps.append(
       np.stack([(sd[:, idx.heel[i]] + sd[:, idx.toe[i]]) / idx.total_weight for i in range(2)], 1)
     )
-    self.fx.append(np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1))  # heel sphere x
+    self._fx_steps.append(np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1))  # heel x
 
   def stack(self) -> None:
     """The recorded steps as ``(T, n, 2)`` arrays (once: each walker and leg reads them)."""
-    self.load, self.fx = np.array(self.load), np.array(self.fx)
+    self.load, self.fx = np.array(self._load_steps), np.array(self._fx_steps)
 
   def strikes(self, w: int, leg: int, t_alive: float) -> np.ndarray:
     load = self.load[: int(t_alive / self.dt), w, leg]
@@ -155,8 +157,9 @@ def evaluate_bar(
     )
     sub = W.WalkerParams(batched.reflex[:k], batched.init[:k])
     rk = runner_k.run(sub, states[:k], offsets=offsets, log=True)
+    assert rk.log is not None  # log=True
     bw = tm.sensors.total_weight
-    peaks = {0: [], 1: [], 2: [], 3: []}
+    peaks: dict[int, list[float]] = {0: [], 1: [], 2: [], 3: []}
     for w in range(k):
       T = int(rk.time_alive[w] / control_dt)
       ch, chans = D.channel_samples(tm, rk.log["state"][w, :T], rk.log["ctrl"][w, :T])
