@@ -31,8 +31,8 @@ import numpy as np
 from mpipjax import costs, enkf, mpc, synthetic
 from mpipjax.basis import BasisConfig
 from mpipjax.data import Demonstrations, select_channels
+from mpipjax.paper.table1 import DEFAULT_CHANNELS
 from mpipjax.primitives import FitConfig, fit
-from mpipjax.table1 import DEFAULT_CHANNELS
 
 
 def main(argv=None):
@@ -186,7 +186,10 @@ def main(argv=None):
     print("plot skipped:", e, file=sys.stderr)
 
   if args.closed_loop and args.demos:
-    from mpipjax import closed_loop, controllers, table1
+    from mpipjax import controllers
+    from mpipjax.eval import closed_loop
+    from mpipjax.eval import results as results_lib
+    from mpipjax.paper import table1
 
     cfg = table1.load_config("configs/table1_sim.toml")
     n_w = args.walkers or cfg.eval.walkers
@@ -219,8 +222,8 @@ def main(argv=None):
       model=model,
       mpc_params=per_walker,
     )
-    m, nm, vals = table1.run_metrics(r)
-    kn = table1.stride_integral(vals, nm, knee, r.strides, r.dt)
+    m, nm, vals = results_lib.run_metrics(r)
+    kn = results_lib.stride_integral(vals, nm, knee, r.strides, r.dt)
     valid, muscle_imp = np.asarray(m.valid), np.asarray(m.muscle_impulse_r)
     out = []
     for j, i in enumerate(points):

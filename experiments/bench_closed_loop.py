@@ -1,6 +1,6 @@
 """Closed-loop strides per second with the MPIP controller (filter + MPC every control tick).
 
-Side by side in one run, on the simulated amputee (``mpipjax.closed_loop``, the committed walker):
+Side by side in one run, on the simulated amputee (``mpipjax.eval.closed_loop``, the committed walker):
 
 * baseline: one walker, plain MuJoCo on one CPU thread, the MPIP controller called per tick;
 * batched: `--walkers` walkers, MuJoCo stepped in `--threads` threads, the controller vmapped;
@@ -30,8 +30,9 @@ xla_flags.configure()  # before JAX starts: the MJX engine's CPU scheduler flag
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mpipjax import closed_loop, table1  # noqa: E402
 from mpipjax.data import Demonstrations, select_channels  # noqa: E402
+from mpipjax.eval import closed_loop  # noqa: E402
+from mpipjax.paper import table1  # noqa: E402
 
 
 def main(argv=None):

@@ -5,7 +5,7 @@ controller jitted and called one tick at a time (the same settings, so the same 
 Models: "synthetic" (the 7-channel synthetic strides, 20 demos, 8 von Mises bases: E = 20,
 W = 56) and "table1" (14 channels like the Table 1 IP, 40 demos, 10 bases: E = 40, W = 140).
 MPC settings: "device" (8 candidates x 40 Adam iterations, configs/device.toml), "table1"
-(16 x 100, mpipjax.table1's) and "default" (mpc.MPCConfig(): 32 x 200).
+(16 x 100, mpipjax.paper.table1's) and "default" (mpc.MPCConfig(): 32 x 200).
 
 Single core: BLAS/OpenMP threads are set to 1 before NumPy loads, the process is pinned to one
 core, and XLA's CPU client is limited to one thread. Each figure is the median over repeated

@@ -6,7 +6,7 @@ For 1, 2, 4 (, 8) devices of one host, the batch is split with ``jax.sharding``
 * MPIP strides/s: walkers' MPIP controllers (filter update + MPC every tick) replaying a
   recorded walk for `ticks` control ticks (the controller side of the closed loop; one stride =
   `ticks_per_stride` ticks);
-* sweep settings/s: ``mpipjax.sweep.evaluate_group`` over a batch of traced settings.
+* sweep settings/s: ``mpipjax.paper.sweep.evaluate_group`` over a batch of traced settings.
 
 Every sharded result is checked against the one-device result. Scaling efficiency =
 rate(k) / (k rate(1)). On a GPU host the devices are the GPUs; on CPU, host devices can be
@@ -34,9 +34,10 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mpipjax import config as config_lib  # noqa: E402
-from mpipjax import controllers, enkf, mpc, parallel, sweep, synthetic
+from mpipjax import controllers, enkf, mpc, parallel, synthetic  # noqa: E402
 from mpipjax.basis import BasisConfig
 from mpipjax.costs import CostConfig
+from mpipjax.paper import sweep
 from mpipjax.primitives import FitConfig, fit
 
 

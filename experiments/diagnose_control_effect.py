@@ -24,9 +24,12 @@ import os
 import jax.numpy as jnp
 import numpy as np
 
-from mpipjax import closed_loop, controllers, mpc, table1
+from mpipjax import controllers, mpc
 from mpipjax.basis import BasisConfig
 from mpipjax.data import Demonstrations, select_channels
+from mpipjax.eval import closed_loop
+from mpipjax.eval import results as results_lib
+from mpipjax.paper import table1
 from mpipjax.primitives import FitConfig, fit
 
 
@@ -101,10 +104,10 @@ def main(argv=None):
       cfg,
       model=model,
     )
-    names, values = table1.derived_values(r)
+    names, values = results_lib.derived_values(r)
     valid = np.asarray(r.strides.valid)
     for c in channels:
-      imp = table1.stride_integral(values, names, c, r.strides, r.dt)
+      imp = results_lib.stride_integral(values, names, c, r.strides, r.dt)
       causal_pts[c].append(float(imp[valid].mean()))
   causal = {c: float(np.polyfit(offsets, causal_pts[c], 1)[0]) for c in channels}
   print(

@@ -85,7 +85,7 @@ table)
   # comparisons first, should no second call come); the last call, in the config's order, gives
   # the table its row order
   order=()
-  [ -n "${4:-}" ] && order=(--set "controllers=[\"${4//,/\",\"}\"]")
+  [ -n "${4:-}" ] && order=(--set "eval.controllers=[\"${4//,/\",\"}\"]")
   # the parts so far, packed every 15 s: should the device end the call first, they come back
   ( while sleep 15; do
       tar cf /tmp/t1_parts.tar -C /tmp/t1 parts config.json 2>/dev/null \
@@ -93,7 +93,7 @@ table)
     done ) &
   packer=$!
   timeout -k 10 "$limit" python3 -m mpipjax.cli reproduce --config configs/table1_sim_large.toml \
-    --set out_dir=\"/tmp/t1\" "${order[@]}" --resume 2>&1 | quiet | tee "$OUT/table1_large.log"
+    --set out_dir=\"/tmp\" --set name=t1 "${order[@]}" --resume 2>&1 | quiet | tee "$OUT/table1_large.log"
   rc=${PIPESTATUS[0]}
   kill "$packer" 2>/dev/null; wait "$packer" 2>/dev/null
   rm -f "$OUT/t1_parts.tar.part"

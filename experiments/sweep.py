@@ -1,4 +1,4 @@
-"""Sweep filter and MPC settings on held-out strides (see mpipjax/sweep.py for what is measured).
+"""Sweep filter and MPC settings on held-out strides (see mpipjax/paper/sweep.py for what is measured).
 
     python experiments/sweep.py --config configs/sweep.toml
     python experiments/sweep.py --set sweep.n_basis=[8,12]        # synthetic strides, quick

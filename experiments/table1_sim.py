@@ -1,4 +1,4 @@
-"""The paper's simulation experiment (Table 1, Figs. 4-5); see mpipjax/table1.py.
+"""The paper's simulation experiment (Table 1, Figs. 4-5); see mpipjax/paper/table1.py.
 
     python experiments/table1_sim.py --config configs/table1_sim.toml        # CPU, < 10 min
     python experiments/table1_sim.py --config configs/table1_sim_large.toml  # >= 10k strides

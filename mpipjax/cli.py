@@ -7,8 +7,8 @@
     mpipjax evaluate --config configs/tiny.toml --controller runs/tiny/controller.npz \\
                      --out runs/tiny/eval
     mpipjax bench runtime -- --ticks 2000
-    mpipjax reproduce                 (the paper's Table 1: mpipjax.table1)
-    mpipjax sweep --config configs/sweep.toml    (mpipjax.sweep)
+    mpipjax reproduce                 (the paper's Table 1: mpipjax.paper.table1)
+    mpipjax sweep --config configs/sweep.toml    (mpipjax.paper.sweep)
 
 Every subcommand but ``bench`` reads one config tree (``mpipjax.config.Config``): ``--config
 FILE`` (TOML, or a resolved ``config.json``) and any number of ``--set section.key=value``
@@ -326,7 +326,7 @@ def evaluate_stream(controller_path: str, cfg, quiet: bool = False) -> dict:
 
 
 def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = False) -> dict:
-  """Closed loop on the simulated amputee walkers (``mpipjax.closed_loop``), imported on use.
+  """Closed loop on the simulated amputee walkers (``mpipjax.eval.closed_loop``), imported on use.
 
   The walkers are driven by the JAX twin of the exported controller: ``controllers.mpip`` built
   from the checkpoint with the config's filter, MPC and cost settings (the frozen NumPy runtime
@@ -335,13 +335,14 @@ def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = 
   import numpy as np
 
   try:
-    from mpipjax import closed_loop
+    from mpipjax.eval import closed_loop
   except ImportError as err:
     raise SystemExit(
-      f"error: the closed-loop evaluation (mpipjax.closed_loop) is not available "
+      f"error: the closed-loop evaluation (mpipjax.eval.closed_loop) is not available "
       f"({err}); use eval.mode='stream'"
     ) from None
-  from mpipjax import checkpoint, controllers, table1
+  from mpipjax import checkpoint, controllers
+  from mpipjax.eval import results
 
   model = checkpoint.load_model(checkpoint_path).model
   e = cfg.eval
@@ -361,7 +362,7 @@ def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = 
   latent = [n for n, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
   run = closed_loop.run("mpip", ctl, walkers, cl, model=model, latent=latent, progress=not quiet)
   commands = run.commands[np.isfinite(run.commands)]
-  names, values = table1.derived_values(run)  # muscle_groups_{r,l} as Table 1 computes them
+  names, values = results.derived_values(run)  # muscle_groups_{r,l} as Table 1 computes them
   return {
     "mode": "closed loop (simulated amputee walkers, JAX twin of the exported controller)",
     "checkpoint": os.path.abspath(checkpoint_path),
@@ -443,8 +444,8 @@ def cmd_bench(args, cfg) -> int:
 
 
 def cmd_sweep(args, cfg) -> int:
-  """Resumable sweeps of filter / MPC settings (``mpipjax.sweep``; values in ``[sweep]``)."""
-  from mpipjax import sweep
+  """Resumable sweeps of filter / MPC settings (``mpipjax.paper.sweep``; values in ``[sweep]``)."""
+  from mpipjax.paper import sweep
 
   path = sweep.run(cfg)
   print(f"sweep: -> {path}")
@@ -452,9 +453,9 @@ def cmd_sweep(args, cfg) -> int:
 
 
 def cmd_reproduce(args, cfg) -> int:
-  """The paper's simulation experiment: ``mpipjax.table1`` (Table 1, Figs. 4-5)."""
-  from mpipjax import table1
+  """The paper's simulation experiment: ``mpipjax.paper.table1`` (Table 1, Figs. 4-5)."""
   from mpipjax.data import Demonstrations
+  from mpipjax.paper import table1
 
   demos = Demonstrations.load_npz(args.demos) if args.demos else None
   table1.run(cfg, demos, resume=args.resume)
@@ -528,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     description="Evaluate an exported controller: eval.mode='stream' runs it "
     "open loop on a held-out synthetic walk (phase, latent-channel estimates, "
     "command statistics, safety counters, tick times); 'closed_loop' drives the "
-    "simulated amputee walkers (mpipjax.closed_loop) with the JAX twin of the "
+    "simulated amputee walkers (mpipjax.eval.closed_loop) with the JAX twin of the "
     "exported controller built from --checkpoint.",
   )
   p.add_argument(
@@ -546,7 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     parents=[common],
     help="sweep filter / MPC settings",
     description="Sweep filter and MPC settings on held-out strides "
-    "(mpipjax.sweep; resumable from its orbax checkpoint): [sweep] holds the values "
+    "(mpipjax.paper.sweep; resumable from its orbax checkpoint): [sweep] holds the values "
     "visited, [demos], [ip], [filter] and [mpc] the fixed settings.",
   )
   p.set_defaults(fn=cmd_sweep)
@@ -555,9 +556,9 @@ def build_parser() -> argparse.ArgumentParser:
     "reproduce",
     parents=[common],
     help="the paper's Table 1 experiment",
-    description="Run the paper's simulation experiment (mpipjax.table1: "
+    description="Run the paper's simulation experiment (mpipjax.paper.table1: "
     "demonstrations, fit, closed-loop evaluation of every controller, Table 1, "
-    "Figs. 4-5). Without --config: mpipjax.table1.default_config(), the settings "
+    "Figs. 4-5). Without --config: mpipjax.paper.table1.default_config(), the settings "
     "configs/table1_sim.toml writes out.",
   )
   p.add_argument(
@@ -593,7 +594,7 @@ def main(argv=None) -> int:
     if args.command == "bench":  # the benchmark scripts parse their own arguments
       cfg = None
     elif args.command == "reproduce" and args.config is None:
-      from mpipjax import table1
+      from mpipjax.paper import table1
 
       cfg = table1.load_config(None, args.set)
     else:

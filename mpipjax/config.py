@@ -636,7 +636,7 @@ SWEEP_TRACED_KEYS = (
 
 @dataclasses.dataclass(frozen=True)
 class SweepConfig:
-  """The values a sweep of filter and MPC settings visits (``mpipjax.sweep``).
+  """The values a sweep of filter and MPC settings visits (``mpipjax.paper.sweep``).
 
   Every other setting (demonstrations, IP channels, basis kind, filter, MPC solver, cost
   channels) comes from the rest of the tree.

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpipjax import closed_loop
 from mpipjax.biomech import events as E
 from mpipjax.biomech import strides as S
+from mpipjax.eval import closed_loop
 from mpipjax.sim import demos as D
 
 DT = 0.01

@@ -106,7 +106,7 @@ def test_every_subcommand_has_help(command, capsys):
 
 
 def test_reproduce_runs_the_table_with_overrides_and_resume(monkeypatch):
-  from mpipjax import table1
+  from mpipjax.paper import table1
 
   seen = []
   monkeypatch.setattr(table1, "run", lambda cfg, demos, resume: seen.append((cfg, demos, resume)))

@@ -6,9 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mpipjax import closed_loop, controllers, enkf
+from mpipjax import controllers, enkf
 from mpipjax.basis import BasisConfig
 from mpipjax.data import select_channels
+from mpipjax.eval import closed_loop
 from mpipjax.primitives import FitConfig, fit
 from mpipjax.sim import demos as demos_lib
 

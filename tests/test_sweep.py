@@ -5,7 +5,8 @@ import csv
 import numpy as np
 import pytest
 
-from mpipjax import config, sweep
+from mpipjax import config
+from mpipjax.paper import sweep
 
 
 def _cfg(tmp_path, **kw):

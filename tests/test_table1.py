@@ -10,7 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mpipjax import config, table1
+from mpipjax import config
+from mpipjax.eval import closed_loop, report
+from mpipjax.eval import results as results_lib
+from mpipjax.paper import table1
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +127,7 @@ def test_resume_reuses_every_part(result, monkeypatch):
   def refuse(*a, **k):
     raise AssertionError("a resumed run with every part present must not simulate")
 
-  monkeypatch.setattr(table1.closed_loop, "run", refuse)
+  monkeypatch.setattr(closed_loop, "run", refuse)
   monkeypatch.setattr(table1, "fit", refuse)
   from mpipjax.sim import demos as demos_lib
 
@@ -135,7 +138,7 @@ def test_resume_reuses_every_part(result, monkeypatch):
   assert [r["forecast_nrmse"] for r in again["rows"]] == [
     r["forecast_nrmse"] for r in summary["rows"]
   ]
-  for second in table1.SECOND_BASELINES:
+  for second in report.SECOND_BASELINES:
     assert again[f"vs_{second}"] == summary[f"vs_{second}"]
 
 
@@ -143,9 +146,9 @@ def test_resume_walks_only_the_missing_controller(result, monkeypatch, tmp_path)
   cfg, summary, out = result
   shutil.copytree(out / "parts", tmp_path / "parts")
   os.remove(tmp_path / "parts" / "quasi_passive.npz")
-  walked, real = [], table1.closed_loop.run
+  walked, real = [], closed_loop.run
   monkeypatch.setattr(
-    table1.closed_loop, "run", lambda name, *a, **k: walked.append(name) or real(name, *a, **k)
+    closed_loop, "run", lambda name, *a, **k: walked.append(name) or real(name, *a, **k)
   )
   again = table1.run(
     dataclasses.replace(cfg, out_dir=str(tmp_path.parent), name=tmp_path.name), resume=True
@@ -180,7 +183,7 @@ def test_resume_refuses_parts_of_another_config(result, tmp_path):
 
 def test_mpc_ablation_reuses_the_baselines_parts(result, tmp_path):
   cfg, _, out = result
-  from mpipjax import table1_store as store
+  from mpipjax.eval import store
 
   model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
   ablation = dataclasses.replace(
@@ -214,7 +217,7 @@ def test_mpc_ablation_reuses_the_baselines_parts(result, tmp_path):
 
 def test_part_files_roundtrip_and_bad_files(result, tmp_path):
   cfg, _, out = result
-  from mpipjax import table1_store as store
+  from mpipjax.eval import store
 
   model, correlation = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
   fp = store.result_fingerprint(cfg, model, "mpip_knee")
@@ -254,7 +257,7 @@ def test_lyapunov_batched_equals_per_walker_reference():
   rng = np.random.default_rng(0)
   per, n_str, slots, k = 100, 14, 16, 10
   t = np.arange(per * n_str + 1) / per
-  names = ("other",) + table1.LDS_CHANNELS[::-1]  # the state is picked by name, not position
+  names = ("other",) + results_lib.LDS_CHANNELS[::-1]  # the state is picked by name, not position
   values = np.stack(
     [
       np.stack(
@@ -275,9 +278,9 @@ def test_lyapunov_batched_equals_per_walker_reference():
   valid[0, :n_str] = True
   valid[1, : k - 2] = True  # too few
   strides = StrideWindows(start, stop, valid)
-  got = table1.lyapunov(values, names, strides, k)
+  got = results_lib.lyapunov(values, names, strides, k)
   ref = stability.stride_lyapunov(
-    jnp.asarray(values[0][:, [names.index(c) for c in table1.LDS_CHANNELS]]),
+    jnp.asarray(values[0][:, [names.index(c) for c in results_lib.LDS_CHANNELS]]),
     StrideWindows(*(jnp.asarray(x[0]) for x in strides)),
     stability.LyapunovConfig(),
     k,
@@ -287,14 +290,13 @@ def test_lyapunov_batched_equals_per_walker_reference():
   np.testing.assert_allclose(got[0], float(ref.exponent), rtol=5e-3)
   assert np.isnan(got[1])
   # more strides than there are stride slots: every walker left out (no compile needed)
-  assert np.isnan(table1.lyapunov(values, names, strides, slots + 1)).all()
+  assert np.isnan(results_lib.lyapunov(values, names, strides, slots + 1)).all()
 
 
 def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
   # Three copies of one walker: the knee cost, the knee cost again, the muscle cost (one program).
   cfg, _, out = result
-  from mpipjax import closed_loop
-  from mpipjax import table1_store as store
+  from mpipjax.eval import closed_loop, store
 
   model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
   cl_cfg = closed_loop.ClosedLoopConfig(

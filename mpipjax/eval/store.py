@@ -2,7 +2,7 @@
 
 A closed-loop run records every channel at every step (``(walkers, T, C)``: gigabytes at the
 large config's 1024 walkers); the table and the figures need only stride-level numbers. A
-:class:`ControllerResult` holds those. :mod:`mpipjax.table1` writes one file per controller
+:class:`ControllerResult` holds those. :mod:`mpipjax.paper.table1` writes one file per controller
 under ``<out_dir>/parts/`` as soon as that controller's walk is done, plus the fitted IP. With
 ``--resume`` a later run reuses the parts whose fingerprint matches and computes only the rest.
 An experiment cut short by a time limit then loses at most the controller in progress, and the

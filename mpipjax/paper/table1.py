@@ -1,0 +1,259 @@
+"""The paper's simulation experiment (Table 1, Figs. 4-5) on the simulated transtibial amputee.
+
+1. Demonstrations: the reflex walker on the amputee model with the quasi-passive prosthesis plus
+   low-frequency random offsets, strides segmented at prosthetic heel strike
+   (:func:`mpipjax.sim.demos.simulate`).
+2. Fit the IP on the configured channels (observed sensors, latent knee forces and the summed
+   prosthetic-side muscle groups, the control).
+3. Evaluate passive, reactive IP, MPIP knee-force reduction, MPIP muscle-force reduction and the
+   impedance FSM on the same walkers (same perturbed starts) in closed loop
+   (:mod:`mpipjax.eval.closed_loop`).
+4. Per-stride metrics, mean ± sd, paired differences against passive with 95% CIs, local dynamic
+   stability, forecast quality of the latent channels, figures; CSV + Markdown + JSON under
+   ``out_dir``.
+
+Knee force: the cost and the main "vertical knee impulse" use the channel named in
+``mpc.knee_channel`` (default ``knee_contact_vertical_r``: the bone-on-bone estimate, reaction
+plus the muscles crossing the knee, which is the paper's "sum of all external forces ...
+including ... muscle forces"); the metrics module's vertical knee impulse integrates the
+intersegmental reaction (``knee_reaction_vertical_*``); both are reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Sequence
+
+from mpipjax import config as config_lib
+from mpipjax import controllers, demonstrations
+from mpipjax import data as data_lib
+from mpipjax.biomech import stability
+from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION
+from mpipjax.data import Demonstrations
+from mpipjax.eval import closed_loop, report, store
+from mpipjax.eval import results as results_lib
+from mpipjax.primitives import IPModel, fit, reconstruction_report
+
+PROSTHETIC_MUSCLES = "muscle_groups_r"
+DEFAULT_CHANNELS = (
+  "heel_force_r",
+  "toe_force_r",
+  "heel_force_l",
+  "toe_force_l",
+  "thigh_angle_r",
+  "thigh_angle_l",
+  "thigh_velocity_r",
+  "thigh_velocity_l",
+  "prosthesis_ankle_angle",
+  "prosthesis_ankle_velocity",
+  "knee_contact_vertical_r",
+  "knee_contact_vertical_l",
+  PROSTHETIC_MUSCLES,
+  "prosthesis_offset",
+)
+CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
+
+
+def default_config() -> config_lib.Config:
+  """The CPU-sized experiment (``configs/table1_sim.toml`` writes the same settings out)."""
+  base = config_lib.Config()
+  cost = dataclasses.replace(
+    base.mpc.cost,
+    weights=config_lib.CostWeights(control_change=0.1),
+    knee_channels=("knee_contact_vertical_r",),
+    muscle_channels=(PROSTHETIC_MUSCLES,),
+    prosthesis_ankle="prosthesis_ankle_angle",
+    control=("prosthesis_offset",),
+  )
+  return dataclasses.replace(
+    base,
+    name="table1_sim",
+    out_dir="experiments/results",
+    demos=config_lib.DemosConfig(source="walker", walkers=64, duration=30.0),
+    ip=config_lib.IPConfig(
+      channels=DEFAULT_CHANNELS,
+      fit=config_lib.FitConfig(basis=config_lib.BasisConfig("vonmises", 10)),
+    ),
+    filter=dataclasses.replace(base.filter, initial_phase_std=0.25, phase_process_noise=1e-9),
+    mpc=dataclasses.replace(
+      base.mpc,
+      n_candidates=8,
+      iterations=50,
+      signal_horizon=0.3,
+      control_horizon=0.3,
+      learning_rate=0.1,
+      cost=cost,
+    ),
+    eval=dataclasses.replace(
+      base.eval, mode="closed_loop", walkers=8, duration=20.0, prosthesis_every=4, seed=100
+    ),
+  )
+
+
+def load_config(path: str | None = None, overrides: Sequence[str] = ()) -> config_lib.Config:
+  """`path` (TOML or a resolved JSON) with `overrides`; without a path, :func:`default_config`
+  with the overrides."""
+  if path is None:
+    return config_lib.load_onto(default_config(), overrides)
+  return config_lib.load(path, overrides)
+
+
+def check_config(cfg: config_lib.Config) -> None:
+  """What the experiment needs of a config, checked before anything walks.
+
+  Raises:
+    ValueError: naming the key.
+  """
+  if cfg.demos.source == "synthetic":
+    raise ValueError("demos.source: Table 1 needs 'walker' demonstrations (or a 'file' of them)")
+  if not cfg.mpc.cost.knee_channels or not cfg.mpc.cost.muscle_channels:
+    raise ValueError("mpc.cost: Table 1 needs a knee channel and a muscle channel")
+  for what, chans in (
+    ("mpc.cost.knee_channels", cfg.mpc.cost.knee_channels[:1]),
+    ("mpc.cost.muscle_channels", cfg.mpc.cost.muscle_channels[:1]),
+  ):
+    if cfg.ip.channels and chans[0] not in cfg.ip.channels:
+      raise ValueError(f"{what}: {chans[0]!r} is not among ip.channels")
+  lc = stability.LyapunovConfig()
+  if cfg.eval.lds_strides * lc.samples_per_stride < lc.min_points():
+    need = -(-lc.min_points() // lc.samples_per_stride)
+    raise ValueError(
+      f"eval.lds_strides: the Lyapunov exponent needs >= {need} strides "
+      f"({lc.min_points()} samples at {lc.samples_per_stride} per stride), got "
+      f"{cfg.eval.lds_strides}"
+    )
+
+
+def build_controllers(
+  model: IPModel,
+  cfg: config_lib.Config,
+  control_rate: float,
+  body_weight: float = 800.0,
+  names: Sequence[str] | None = None,
+):
+  """The controllers `names` (default: ``cfg.eval.controllers``) by name, each for one walker."""
+  names = tuple(cfg.eval.controllers if names is None else names)
+  bad = [c for c in names if c not in CONTROLLERS]
+  if bad:
+    raise ValueError(f"names: unknown controllers {bad}; valid: {list(CONTROLLERS)}")
+  ctrl_cfg = controllers.ControllerConfig(control=("prosthesis_offset",), control_rate=control_rate)
+  fcfg, fparams = cfg.filter.build(model)
+  out = {}
+  for name in names:
+    if name == "passive":
+      out[name] = controllers.passive(model.layout, cfg.eval.passive_offset, ctrl_cfg, model)
+    elif name == "quasi_passive":
+      qp = controllers.QuasiPassiveConfig(
+        amplitude=cfg.demos.quasi_passive, load_channels=("heel_force_r", "toe_force_r")
+      )
+      out[name] = controllers.quasi_passive(model.layout, qp, body_weight, ctrl_cfg, model)
+    elif name == "reactive_ip":
+      out[name] = controllers.reactive_ip(model, fcfg, fparams, ctrl_cfg)
+    elif name == "impedance":
+      fsm = controllers.ImpedanceConfig(
+        load_channels=("heel_force_r", "toe_force_r"),
+        ankle_channel="prosthesis_ankle_angle",
+        ankle_velocity_channel="prosthesis_ankle_velocity",
+      )
+      out[name] = controllers.impedance(
+        model.layout, fsm, controllers.default_impedance_params(body_weight), ctrl_cfg, model
+      )
+    else:
+      mcfg, mparams = mpc_setup(model, cfg, name)
+      out[name] = controllers.mpip(
+        model, mcfg, mparams, fcfg, fparams, dataclasses.replace(ctrl_cfg, control=None)
+      )
+  return out
+
+
+def mpc_setup(model: IPModel, cfg: config_lib.Config, name: str):
+  """``(MPCConfig, MPCParams)`` of the MPIP row `name`: its own term (knee or muscle force
+  reduction) at weight 1 plus ``[mpc.cost.weights]``'s control-change term."""
+  term = KNEE_FORCE_REDUCTION if name == "mpip_knee" else MUSCLE_FORCE_REDUCTION
+  return cfg.mpc.build(model, {term: 1.0, CONTROL_CHANGE: cfg.mpc.cost.weights.control_change})
+
+
+# ---- the experiment -----------------------------------------------------------------------------
+
+
+def _progress(msg):
+  print(msg, file=sys.stderr, flush=True)
+
+
+def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: bool = False) -> dict:
+  """Run the whole experiment; write results under ``cfg.run_dir``; return the summary dict.
+
+  Each controller's stride-level result is written to ``<out_dir>/parts/<controller>.npz`` as
+  soon as its walk ends, and the fitted IP to ``parts/ip.npz`` (:mod:`mpipjax.eval.store`).
+  With `resume`, the parts already there are reused (their fingerprint must match this run's)
+  and only the missing controllers walk: a run cut short resumes, and one table can be built
+  over several calls.
+  """
+  from mpipjax.sim import demos as demos_lib
+
+  check_config(cfg)
+  t_start = time.perf_counter()
+  os.makedirs(cfg.run_dir, exist_ok=True)
+  config_lib.save_resolved(cfg, os.path.join(cfg.run_dir, "config.json"))
+  parts = os.path.join(cfg.run_dir, "parts")
+  if demos is None and cfg.demos.source == "file":
+    demos = demonstrations.from_config(cfg)
+  ip_path, ip_fp = os.path.join(parts, "ip.npz"), store.ip_fingerprint(cfg, demos)
+  if resume and os.path.exists(ip_path):
+    model, correlation = store.load_ip(ip_path, ip_fp)
+    _progress(f"[1-2/4] resumed the IP from {ip_path}")
+  else:
+    if demos is None:
+      _progress(f"[1/4] demonstrations: {cfg.demos.walkers} walkers x {cfg.demos.duration:.0f} s")
+      demos = demonstrations.from_config(cfg, out=os.path.join(cfg.run_dir, "demos.npz"))
+    correlation = demos_lib.offset_load_correlation(demos)
+    ipd = data_lib.select_channels(demos, cfg.ip.channels)
+    _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
+    model = fit(ipd, cfg.ip.fit)
+    store.save_ip(ip_path, model, correlation, ip_fp)
+  results, todo = {}, []
+  for name in cfg.eval.controllers:
+    path, fp = os.path.join(parts, f"{name}.npz"), store.result_fingerprint(cfg, model, name)
+    if resume and os.path.exists(path):
+      results[name] = store.load_result(path, fp)
+    else:
+      todo.append((name, path, fp))
+  if resume:
+    _progress(
+      f"resume: {len(results)} controllers from {parts} "
+      f"({', '.join(results) or 'none'}), {len(todo)} to walk"
+    )
+  if todo:
+    cl_cfg = closed_loop.config_for(cfg)
+    walkers = closed_loop.make_walkers(cl_cfg)
+    control_rate = 1.0 / (walkers.control_dt * cfg.eval.prosthesis_every)
+    ctrls = build_controllers(
+      model, cfg, control_rate, walkers.tm.sensors.total_weight, names=[name for name, _, _ in todo]
+    )
+    latent = [c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"]
+    _progress(
+      f"[3/4] closed loop: {len(todo)} controllers x {cfg.eval.walkers} walkers x "
+      f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz"
+    )
+    for name, path, fp in todo:
+      r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
+      results[name] = results_lib.controller_result(cfg, model, name, r)
+      store.save_result(path, results[name], fp)
+      del r  # the full recording is large; the part keeps what the table needs
+  results = {name: results[name] for name in cfg.eval.controllers}
+  _progress("[4/4] metrics, table, figures")
+  summary = report.tabulate(cfg, results, correlation)
+  summary["fit_rmse"] = reconstruction_report(model)
+  summary["wall_s"] = time.perf_counter() - t_start
+  with open(os.path.join(cfg.run_dir, "summary.json"), "w") as f:
+    json.dump(summary, f, indent=1, default=float)
+  try:
+    report.figures(cfg, model, results, mpc_setup(model, cfg, "mpip_knee"))
+  except ImportError as e:  # matplotlib is a dependency; say so if an install lacks it
+    _progress(f"figures skipped: {e}")
+  _progress(f"done in {summary['wall_s']:.0f} s; results in {cfg.run_dir}")
+  return summary
