@@ -23,7 +23,7 @@ excitation. The last four are realism terms, off by default (weights 0: the cost
 q(.) is the ``--load-percentile`` (98th: a per-stride-peak-like value) of a per-control-step
 signal over the second half of the rollout (all of it after 1 s for a walker that falls before
 the half); L = sum of the tensions of the leg's knee-crossing muscles (HAM, RF, VAS, BFSH, GAS;
-``continuation.knee_muscle_load``) in body weights, the muscle part of the bone-on-bone knee
+``world.knee_muscle_load``) in body weights, the muscle part of the bone-on-bone knee
 load, ``--knee-weight`` w_k per BW over ``--knee-target`` L_t; G = that foot's load (heel + toe
 touch sensors) in body weights, which the intersegmental knee reaction follows,
 ``--grf-weight`` w_g over ``--grf-target`` G_t; A = 2 (s_p - s_o) / (s_p + s_o) the step-length
@@ -40,8 +40,8 @@ so that the realism terms cannot buy a late fall. ``--start-scale`` scales named
 multipliers of the start set (a hand-made first step, e.g. ``1_VAS_FG=0.6``).
 
 Engines (``--engine``): ``mujoco`` steps every candidate's rollouts as plain-MuJoCo ``MjData``
-in threads with the JAX walker vmapped once per control step (``continuation.BatchRunner``, CPU);
-``mjx`` runs them as one batched float64 MJX program (``continuation.MjxBatchRunner``, for a GPU;
+in threads with the JAX walker vmapped once per control step (``engines.MujocoEngine``, CPU);
+``mjx`` runs them as one batched float64 MJX program (``engines.MjxEngine``, for a GPU;
 the same cost, the random training offsets drawn by ``jax.random``). ``bench_tune_walker.py``
 measures both side by side.
 
@@ -68,8 +68,9 @@ import mujoco
 
 from mpipjax import config as config_lib
 from mpipjax import tune
-from mpipjax.sim import continuation as C
 from mpipjax.sim import model as M
+from mpipjax.sim import world as world_lib
+from mpipjax.sim.prosthesis import StrideOffsetPolicy
 from mpipjax.tune import bar, stages
 from mpipjax.tune.config import TuneConfig
 
@@ -278,7 +279,7 @@ def evaluate_main(argv=None):
   if args.engine == "mujoco":
     jax.config.update("jax_platforms", "cpu")
   params = stages.load_start(args.params)
-  tm = C.tuning_model(
+  tm = world_lib.make_world(
     M.ModelConfig(
       variant=args.model,
       visual_meshes=False,
@@ -288,7 +289,7 @@ def evaluate_main(argv=None):
   )
   offsets = None
   if args.offsets == "training":
-    offsets = C.StrideOffsetPolicy(
+    offsets = StrideOffsetPolicy(
       quasi_passive=args.qp_amplitude,
       random=args.random_offset,
       seed=args.seed,

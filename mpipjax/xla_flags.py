@@ -2,7 +2,7 @@
 
 XLA CPU's concurrency-optimized scheduler deadlocks batched MJX programs: on a 2-core machine
 (jax 0.10.2, mujoco-mjx 3.17) rollouts of 32 or more walkers never returned, every XLA thread
-parked on a futex (see :mod:`mpipjax.sim.rollout`). With the scheduler off they run. The setting
+parked on a futex (see :mod:`mpipjax.sim.engines.mjx`). With the scheduler off they run. The setting
 is a process-wide flag that JAX reads once, when it starts its CPU backend; passed per program
 (``jax.jit(..., compiler_options=...)``) it did not stop the hang. Importing mpipjax changes no
 setting: :func:`configure` adds
@@ -11,7 +11,7 @@ setting: :func:`configure` adds
 
 to ``XLA_FLAGS`` unless ``XLA_FLAGS`` already sets that flag (either value: the user decides).
 It takes effect only before JAX starts a backend, so the ``mpipjax`` command and the benchmark
-scripts call it first thing, and :func:`mpipjax.sim.rollout.make_rollout` calls it and warns on
+scripts call it first thing, and :class:`mpipjax.sim.engines.MjxEngine` calls it and warns on
 CPU when it came too late. A Python user who runs the MJX engine on CPU calls
 ``mpipjax.xla_flags.configure()`` before anything else uses JAX (or sets ``XLA_FLAGS`` in the
 shell). The flag only changes how XLA CPU orders independent operations, not what they

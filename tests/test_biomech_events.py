@@ -8,7 +8,7 @@ import pytest
 from mpipjax.biomech import events as E
 from mpipjax.biomech import strides as St
 from mpipjax.sim import model as M
-from mpipjax.sim import rollout as R
+from mpipjax.sim import tracked_motion as R
 
 
 def _square(T=400, period=100, duty=0.6, amp=600.0, seed=0):

@@ -5,7 +5,7 @@ import pytest
 
 from mpipjax.biomech import inverse_dynamics as ID
 from mpipjax.sim import model as M
-from mpipjax.sim import rollout as R
+from mpipjax.sim import tracked_motion as R
 
 LATERAL = np.array([0.0, -1.0, 0.0])
 

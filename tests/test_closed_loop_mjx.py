@@ -1,8 +1,6 @@
 """The MJX closed-loop engine (float64 MJX physics + reflex walker + a filter controller, one
 jitted program per chunk) against the plain-MuJoCo engine the walker was tuned on."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -93,22 +91,23 @@ def test_mjx_engine_records_commands_and_forecasts(runs):
     assert all(v is not None and 0 < v < 3 for v in nrmse[ch].values()), nrmse
 
 
-def test_mjx_engine_reuses_the_walkers_start_for_the_next_controller(runs):
-  # A comparison's controllers share one population: its MJX model and initial human state are
-  # built once (the human init is a program as slow to compile as a chunk), and the next run
-  # starts from the very same state, so it repeats the first run's samples exactly.
+def test_mjx_engine_is_built_once_per_population_and_repeats_its_walk(runs):
+  # A comparison's controllers share one population and its engine: the MJX model and compiled
+  # chunk are built once, and the next run of the same controller repeats the walk exactly.
   ctrl, walkers, cfg = runs["parts"]
-  start, value = walkers.mjx_start["state"], walkers.mjx_start["value"]
-  assert start is not None
-  short = dataclasses.replace(cfg, duration=2.0)
+  from mpipjax.sim import engines
+
+  built = lambda: [e for e in walkers.engines.values() if isinstance(e, engines.MjxEngine)]
+  (engine,) = built()
+  programs = dict(engine._programs)
   again = closed_loop.run(
-    "reactive_ip", ctrl, walkers, short, model=runs["model"], latent=LATENT, progress=False
+    "reactive_ip", ctrl, walkers, cfg, model=runs["model"], latent=LATENT, progress=False
   )
-  # a rebuild would have replaced both (the state with the next run's)
-  assert walkers.mjx_start["state"] is start and walkers.mjx_start["value"] is value
-  # another population (here: two copies of it) has its own start, built anew
-  assert closed_loop.tile_walkers(walkers, 2).mjx_start == {}
-  np.testing.assert_array_equal(again.values, runs["mjx"].values[:, : again.values.shape[1]])
+  assert built() == [engine] and engine._programs == programs
+  # another population (here: two copies of it) builds its own
+  assert closed_loop.tile_walkers(walkers, 2).engines == {}
+  np.testing.assert_array_equal(again.values, runs["mjx"].values)
+  np.testing.assert_array_equal(again.commands, runs["mjx"].commands)
 
 
 def test_bad_engine():

@@ -242,7 +242,7 @@ def _load_stream(dt, strikes, stance=0.6, n=None, bw=700.0):
 
 
 def test_quasi_passive_matches_the_training_policy():
-  from mpipjax.sim.continuation import StrideOffsetPolicy
+  from mpipjax.sim.prosthesis import StrideOffsetPolicy
 
   model = _model()
   dt, bw = 1.0 / model.layout.sample_rate, 700.0

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from mpipjax import data as data_lib
-from mpipjax.sim import continuation as C
 from mpipjax.sim import demos as D
+from mpipjax.sim import prosthesis as P
 
 
 def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
-  pol = C.StrideOffsetPolicy(quasi_passive=0.0, random=0.1, bounds=(-0.2, 0.2), seed=3)
+  pol = P.StrideOffsetPolicy(quasi_passive=0.0, random=0.1, bounds=(-0.2, 0.2), seed=3)
   pol.reset(3)
   none = np.zeros(3, bool)
   first = pol(0.0, none)
@@ -25,12 +25,12 @@ def test_stride_offset_policy_is_bounded_and_resamples_per_stride():
   assert len(np.unique(vals[:, 0])) == 1 + 399 // 110
   assert len(np.unique(vals[:, 2])) == 1 + 399 // 90
   with pytest.raises(ValueError, match="random"):
-    C.StrideOffsetPolicy(random=-1.0)
+    P.StrideOffsetPolicy(random=-1.0)
 
 
 def test_stride_offset_policy_knots_vary_within_the_stride_and_stay_continuous():
   K = 4
-  pol = C.StrideOffsetPolicy(
+  pol = P.StrideOffsetPolicy(
     quasi_passive=0.0, random=0.1, bounds=(-0.2, 0.2), seed=1, first_stride=1.0, knots=K
   )
   pol.reset(2)
@@ -49,17 +49,17 @@ def test_stride_offset_policy_knots_vary_within_the_stride_and_stay_continuous()
   # Walker 1 never strikes: after its first stride (phase 1) its offset holds the last knot.
   assert np.ptp(vals[101:, 1]) == 0.0
   # knots = 0 draws exactly the per-stride constants of before (same random stream).
-  a, b = C.StrideOffsetPolicy(random=0.1, seed=4), C.StrideOffsetPolicy(random=0.1, seed=4, knots=0)
+  a, b = P.StrideOffsetPolicy(random=0.1, seed=4), P.StrideOffsetPolicy(random=0.1, seed=4, knots=0)
   a.reset(3), b.reset(3)
   np.testing.assert_array_equal(a(0.0, np.ones(3, bool)), b(0.0, np.ones(3, bool)))
   with pytest.raises(ValueError, match="knots"):
-    C.StrideOffsetPolicy(knots=-1)
+    P.StrideOffsetPolicy(knots=-1)
   with pytest.raises(ValueError, match="random_knots"):
     D.SimulateConfig(random_knots=1.5)
 
 
 def test_quasi_passive_curve_pushes_off_in_late_stance():
-  pol = C.StrideOffsetPolicy(quasi_passive=0.15, random=0.0, bounds=(-0.2, 0.2), first_stride=1.0)
+  pol = P.StrideOffsetPolicy(quasi_passive=0.15, random=0.0, bounds=(-0.2, 0.2), first_stride=1.0)
   pol.reset(1)
   pol(0.0, np.array([True]))
   offs = np.array([pol(k * 0.01, np.array([False]))[0] for k in range(1, 100)])

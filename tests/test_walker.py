@@ -182,13 +182,15 @@ def test_bad_input_raises():
 @pytest.mark.parametrize("name,variant", [("intact", "intact"), ("amputee", "amputee")])
 def test_committed_params_keep_walking_on_cpu(name, variant):
   """A short closed-loop rollout with the committed set walks a few strides on this MuJoCo."""
-  from mpipjax.sim import continuation as C
+  from mpipjax.sim import engines as E
   from mpipjax.sim import model as M
+  from mpipjax.sim import step as St
+  from mpipjax.sim import world as Wd
 
   params, meta = W.load_params(name)
   assert meta["model"] == variant
   assert meta["mujoco"] and meta["command"] and "seed" in meta
-  tm = C.tuning_model(
+  tm = Wd.make_world(
     M.ModelConfig(
       variant=variant,
       visual_meshes=False,
@@ -197,9 +199,9 @@ def test_committed_params_keep_walking_on_cpu(name, variant):
     )
   )
   batched = W.WalkerParams(np.asarray(params.reflex)[None], np.asarray(params.init)[None])
-  states = C.initial_states(tm, batched, None, 1)
-  runner = C.BatchRunner(
-    tm, C.RolloutConfig(duration=6.0, control_dt=meta["control_dt"]), nthread=1
+  states = Wd.initial_states(tm, batched, None, 1)
+  runner = E.MujocoEngine(
+    tm, St.RolloutConfig(duration=6.0, control_dt=meta["control_dt"]), nthread=1
   )
   r = runner.run(batched, states)
   assert not r.fell[0]
@@ -212,10 +214,11 @@ def test_continuation_blends_ankle_from_muscles_to_spring():
 
   from mpipjax.sim import continuation as C
   from mpipjax.sim import model as M
+  from mpipjax.sim import world as Wd
 
   cfg = M.ModelConfig(variant="intact", visual_meshes=False)
-  tm = C.tuning_model(cfg, continuation_side="r")
-  base = C.tuning_model(cfg, continuation_side="r").model
+  tm = Wd.make_world(cfg, continuation_side="r")
+  base = Wd.make_world(cfg, continuation_side="r").model
   sol = mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_ACTUATOR, "soleus_r")
   sol_l = mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_ACTUATOR, "soleus_l")
   tib = mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_BODY, "tibia_r")
@@ -237,71 +240,3 @@ def test_continuation_blends_ankle_from_muscles_to_spring():
   assert d.actuator_force[tm.spring_actuator] == pytest.approx(-cfg.ankle_stiffness * 0.1, rel=1e-3)
   with pytest.raises(ValueError, match="a:"):
     C.set_continuation(tm, 1.5, base)
-
-
-@pytest.mark.parametrize("variant", ["intact", "amputee"])
-def test_mjx_sensor_adapter_matches_mujoco_sensors(variant):
-  """sensors_from_mjx (from data arrays) equals the MuJoCo-sensor path used in tuning."""
-  import mujoco
-
-  from mpipjax.sim import continuation as C
-  from mpipjax.sim import model as M
-
-  cfg = M.ModelConfig(variant=variant, visual_meshes=False)
-  tm = C.tuning_model(cfg)
-  params = W.default_params()
-  st = C.initial_states(
-    tm, W.WalkerParams(np.asarray(params.reflex)[None], np.asarray(params.init)[None]), None, 1
-  )[0]
-  m = tm.model
-  d = mujoco.MjData(m)
-  mujoco.mj_setState(m, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-  d.qvel[:] += 0.3 * np.random.default_rng(0).standard_normal(m.nv)
-  d.ctrl[tm.layout.muscle_ctrl[0]] = 0.5
-  for _ in range(20):
-    mujoco.mj_step(m, d)
-  mujoco.mj_forward(m, d)
-  ref = C.walker_sensors(np.array(d.sensordata), tm.sensors, np)
-  init_fn, human_step = W.make_rollout_human(m, cfg)
-  idx = tm.sensors
-  loads = np.array([d.sensordata[idx.heel[i]] + d.sensordata[idx.toe[i]] for i in range(2)])
-  lay = tm.layout
-  # Rebuild the adapter's arguments the way make_rollout_human does.
-  fmax = np.array([[f for _, f in idx.muscle[i]] for i in range(2)])
-  ids = np.array(
-    [
-      [
-        mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{W.MYOLEG_MUSCLES[k]}_{s}")
-        for k in W.FORCE_FEEDBACK
-      ]
-      for s in W.LEGS
-    ]
-  )
-  pros = cfg.prosthesis_side if cfg.amputee else None
-  feet = [lay.foot_body[i] if W.LEGS[i] == pros else lay.talus_body[i] for i in range(2)]
-  got = W.sensors_from_mjx(
-    d, lay, fmax, ids, feet, idx.total_weight, loads, int(m.body_rootid[lay.pelvis_body])
-  )
-  for name in W.WalkerSensors._fields:
-    np.testing.assert_allclose(
-      np.asarray(getattr(got, name)),
-      np.asarray(getattr(ref, name)),
-      rtol=1e-5,
-      atol=1e-6,
-      err_msg=name,
-    )
-  # And the rollout human produces one excitation per muscle in muscle_ctrl order.
-  obs = np.array(
-    [
-      d.sensordata[idx.heel[0]],
-      d.sensordata[idx.toe[0]],
-      d.sensordata[idx.heel[1]],
-      d.sensordata[idx.toe[1]],
-    ]
-  )
-  from mpipjax.sim.rollout import StepInput
-
-  state = init_fn(params, d, obs)
-  _, exc = human_step(params, state, StepInput(d, obs))
-  assert exc.shape == (len(lay.muscle_ctrl),)
-  assert np.all((np.asarray(exc) >= 0) & (np.asarray(exc) <= 1))

@@ -39,13 +39,11 @@ SCRIPT = textwrap.dedent("""
     jax.devices()  # JAX's backend starts before mpipjax is imported
   from mpipjax import xla_flags
   configured = xla_flags.configure() if sys.argv[1] == "configure_first" else None
-  from mpipjax.sim import model as M
-  from mpipjax.sim import rollout as R
-  m = M.build_model(M.ModelConfig())
+  from mpipjax.sim import engines, model, step, world
+  w = world.make_world(model.ModelConfig(visual_meshes=False))
   with warnings.catch_warnings(record=True) as caught:
     warnings.simplefilter("always")
-    R.make_rollout(m, M.ModelConfig(), R.constant_human, R.constant_prosthesis,
-                   R.RolloutConfig(chunk_steps=4, record_every=2))
+    engines.MjxEngine(w, step.RolloutConfig(duration=0.02))
   warned = any("concurrency-optimized scheduler" in str(w.message) for w in caught)
   print("RESULT", os.environ.get("XLA_FLAGS", "-"), configured, warned)
 """)

@@ -130,7 +130,7 @@ def detect(
 
   Args: as :func:`contact_state`. Defaults: 10 N on, 5 N off, 5 samples minimum (50 ms at the
   rollouts' 100 Hz recording rate). With these, on the tracked marching motion of
-  ``sim.rollout.tracked_motion_mujoco`` the detected events equal the simulator's contact
+  ``sim.tracked_motion.tracked_motion_mujoco`` the detected events equal the simulator's contact
   transitions at 100 Hz and lie within 1 sample at 500 Hz; 20 N thresholds lagged gentle
   touch-downs by up to 4 samples.
   """

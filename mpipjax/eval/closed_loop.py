@@ -1,17 +1,14 @@
 """Closed-loop evaluation of prosthesis controllers on the simulated amputee walker.
 
-Two engines (``ClosedLoopConfig.engine``):
+Two engines (``ClosedLoopConfig.engine``, :mod:`mpipjax.sim.engines`) run the same walker step
+in the same world with the same fall criterion (pelvis below 0.6 m or pitched beyond 1 rad, or a
+diverged state):
 
-* ``"mujoco"`` (default): plain MuJoCo stepped in threads (``continuation.BatchRunner``: the
-  reflex walker is the JAX step vmapped over walkers once per walker control step, 10 ms), the
-  one the walker was tuned on. Suits CPUs.
+* ``"mujoco"`` (default): plain MuJoCo stepped in threads, the reflex walker vmapped once per
+  walker control step (10 ms); the engine the walker was tuned on. Suits CPUs.
 * ``"mjx"``: the whole loop (physics, walker, prosthesis controller, every channel) is one
-  jitted MJX program per chunk (:mod:`mpipjax.sim.rollout`), batched over walkers and sharded
-  over every visible device: thousands of walkers on a GPU. It runs in float64 (inside
-  ``jax.enable_x64``): in float32 MJX the tuned walker falls within seconds (see
-  ``walker.make_rollout_human``). Differences from the MuJoCo engine: the walker senses the
-  current physics state instead of one physics step old, and samples are the state at the tick;
-  falls are judged alike (pelvis below 0.6 m or pitched beyond 1 rad, or a diverged state).
+  jitted MJX program per chunk, batched over walkers and sharded over every visible device:
+  thousands of walkers on a GPU. It runs in float64: in float32 MJX the tuned walker falls.
 
 The prosthesis controller (any :class:`mpipjax.controllers.Controller`) is vmapped over the
 walkers and called every ``prosthesis_every`` walker control steps; between ticks the last command
@@ -19,14 +16,15 @@ holds. At a tick it sees the observed channels of :mod:`mpipjax.sim.sensors` com
 walker's current physics state (exactly the channels the demonstrations were made of), in the IP's
 channel order with NaN where a channel is not observed (latent and control channels).
 
-Every walker control step is recorded (100 Hz); after the run every channel of
-:mod:`mpipjax.sim.sensors` is computed from the recorded states for the metrics. Walkers, their
+Every channel of :mod:`mpipjax.sim.sensors` is recorded at every walker control step (100 Hz)
+for the metrics. Walkers, their
 perturbed initial states and seeds are the same for every controller evaluated with the same
 config, so strides can be paired across controllers.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from collections.abc import Sequence
@@ -34,7 +32,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from mpipjax import controllers as controllers_lib
@@ -44,10 +41,13 @@ from mpipjax.biomech import strides as strides_lib
 from mpipjax.config import Config, WorldConfig
 from mpipjax.controllers import Controller, FilterControllerState
 from mpipjax.primitives import IPModel
-from mpipjax.sim import continuation as C
 from mpipjax.sim import demos as demos_lib
+from mpipjax.sim import engines
 from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import walker as walker_lib
+from mpipjax.sim import world as world_lib
+from mpipjax.sim.prosthesis import ControlledProsthesis
+from mpipjax.sim.step import RolloutConfig
 
 FORECAST_AHEAD = (0.1, 0.2, 0.3)
 ENGINES = ("mujoco", "mjx")
@@ -147,18 +147,17 @@ class Walkers(NamedTuple):
   """The simulated population shared by every controller of an evaluation (`copies` > 1: that
   many copies of a population of ``len(states) // copies``, from ``tile_walkers``).
 
-  ``mjx_start`` holds what the MJX engine builds once per population and every controller's run
-  reuses (its model, initial physics and human state, then the first run's initial rollout
-  state); it belongs to this population alone (``make_walkers`` and ``tile_walkers`` give each
-  population its own, empty).
+  ``engines`` holds the engines built for this population (:func:`engine_for`), which every
+  controller's run reuses; it belongs to this population alone (``make_walkers`` and
+  ``tile_walkers`` give each population its own, empty).
   """
 
-  tm: C.TuningModel
+  tm: world_lib.World
   params: walker_lib.WalkerParams
   states: np.ndarray
   control_dt: float
   slay: sensors_lib.SensorLayout
-  mjx_start: dict
+  engines: dict
   copies: int = 1
 
 
@@ -193,13 +192,13 @@ def make_walkers(config: ClosedLoopConfig) -> Walkers:
       "closed-loop evaluation needs an amputee walker"
     )
   control_dt = float(meta.get("control_dt", 0.01))
-  tm = C.tuning_model(demos_lib.model_config_for(meta, config.world))
+  tm = world_lib.make_world(demos_lib.model_config_for(meta, config.world))
   n = config.walkers
   batched = walker_lib.WalkerParams(
     np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
     np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)),
   )
-  states = C.initial_states(
+  states = world_lib.initial_states(
     tm,
     batched,
     np.random.default_rng(config.seed),
@@ -210,104 +209,6 @@ def make_walkers(config: ClosedLoopConfig) -> Walkers:
   return Walkers(
     tm, batched, states, control_dt, sensors_lib.sensor_layout(tm.model, tm.model_config), {}
   )
-
-
-class _ChannelReader:
-  """Sensor channels of many physics states (plain MuJoCo, one jitted channel program)."""
-
-  def __init__(self, walkers: Walkers):
-    self.m = walkers.tm.model
-    self.slay = walkers.slay
-    self.d = mujoco.MjData(self.m)
-    self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    slay = self.slay
-    self._observed = jax.jit(jax.vmap(lambda x: sensors_lib.compute_observed(x, slay)))
-    self._all = jax.jit(jax.vmap(lambda x: sensors_lib.compute(x, slay)))
-    self.names = tuple(c[0] for c in sensors_lib.channels(slay))
-    self.observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
-
-  def _inputs(self, states, ctrls):
-    out = []
-    for s, u in zip(states, ctrls):
-      mujoco.mj_setState(self.m, self.d, s, self.spec)
-      self.d.ctrl[:] = u
-      mujoco.mj_forward(self.m, self.d)
-      out.append(sensors_lib.inputs_from_mujoco(self.m, self.d, self.slay))
-    return jax.tree.map(lambda *x: jnp.asarray(np.stack(x), jnp.float32), *out)
-
-  def observed(self, states, ctrls) -> np.ndarray:
-    return np.asarray(self._observed(self._inputs(states, ctrls)), np.float64)
-
-  def all(self, states, ctrls, chunk: int = 512) -> np.ndarray:
-    parts = []
-    for i in range(0, len(states), chunk):
-      batch = self._inputs(states[i : i + chunk], ctrls[i : i + chunk])
-      n = len(states[i : i + chunk])
-      if n < chunk and len(states) > chunk:  # pad: one compiled shape
-        batch = jax.tree.map(
-          lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk - n, 0)]), batch
-        )
-      parts.append(np.asarray(self._all(batch), np.float64)[:n])
-    return np.concatenate(parts, 0)
-
-
-class _ControllerPolicy:
-  """Adapts a vmapped :class:`Controller` to ``BatchRunner``'s offset-policy protocol."""
-
-  def __init__(
-    self,
-    controller: Controller,
-    model: IPModel | None,
-    reader: _ChannelReader,
-    walkers: Walkers,
-    every: int,
-    seed: int,
-    latent: Sequence[str],
-    mpc_params=None,
-  ):
-    self.reader, self.walkers, self.every, self.seed = reader, walkers, every, seed
-    self.model, self.mpc_params = model, mpc_params
-    self.obs_index, self.obs_mask = _observation_map(model)
-    self._init = jax.jit(jax.vmap(controller.init))
-    self._step = jax.jit(jax.vmap(controller.step))
-    self.latent = tuple(latent)
-    fc = _forecast_fn(model, self.latent)
-    self._forecast = None if fc is None else jax.jit(jax.vmap(fc))
-
-  def reset(self, n: int) -> None:
-    self.state = _with_params(self._init(controller_keys(self.walkers, self.seed)), self.mpc_params)
-    self.phys = self.walkers.states.copy()
-    self.ctrl = np.zeros((n, self.walkers.tm.model.nu))
-    self.calls = 0
-    self.command = np.zeros(n)
-    self.commands: list[np.ndarray] = []
-    self.forecasts: list[np.ndarray] = []
-    self.velocity: list[np.ndarray] = []
-    # the latest forecast and phase velocity, none until the first filter tick
-    self.last_forecast: tuple[np.ndarray, np.ndarray] | None = None
-    self.controller_s = 0.0
-
-  def observe(self, t, sd, state, ctrl, alive) -> None:
-    self.phys, self.ctrl = state, ctrl
-
-  def __call__(self, t: float, strike) -> np.ndarray:
-    if self.calls % self.every == 0:
-      t0 = time.perf_counter()
-      observed = self.reader.observed(self.phys, self.ctrl)  # (n, n_observed)
-      obs = np.where(self.obs_mask, observed[:, np.maximum(self.obs_index, 0)], np.nan)
-      mask = np.broadcast_to(self.obs_mask, obs.shape)
-      self.state, cmd, _ = self._step(self.state, jnp.asarray(obs, jnp.float32), mask)
-      self.command = np.asarray(cmd, np.float64)[:, 0]
-      if self._forecast is not None and isinstance(self.state, FilterControllerState):
-        f, v = self._forecast(self.state)
-        self.last_forecast = np.asarray(f), np.asarray(v)
-      self.controller_s += time.perf_counter() - t0
-    self.calls += 1
-    self.commands.append(self.command.copy())
-    if self.last_forecast is not None:
-      self.forecasts.append(self.last_forecast[0].copy())
-      self.velocity.append(self.last_forecast[1].copy())
-    return self.command
 
 
 def stride_cut(config: ClosedLoopConfig) -> strides_lib.StrideCut:
@@ -382,7 +283,7 @@ def tile_walkers(walkers: Walkers, k: int) -> Walkers:
   return walkers._replace(
     params=walker_lib.WalkerParams(*map(tile, walkers.params)),
     states=tile(walkers.states),
-    mjx_start={},
+    engines={},
     copies=walkers.copies * int(k),
   )
 
@@ -418,9 +319,8 @@ def run(
       raise ValueError(f"mpc_params: controller {name!r} is not an mpip controller")
     controllers_lib.with_mpc_params(shapes, mpc_params)
   t0 = time.perf_counter()
-  record = _record_mjx if config.engine == "mjx" else _record_mujoco
   chunk_s: list[float] = []
-  names, values, time_alive, fell, commands, forecasts, velocity = record(
+  names, values, time_alive, fell, commands, forecasts, velocity = _record(
     name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params
   )
   n, t_len = values.shape[:2]
@@ -466,174 +366,87 @@ def run(
     commands,
     fc,
     velocity,
-    float(walkers.tm.sensors.total_weight / C.GRAVITY),
+    float(walkers.tm.sensors.total_weight / world_lib.GRAVITY),
     time.perf_counter() - t0,
     tuple(chunk_s),
   )
 
 
-def _record_mujoco(
-  name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None
-):
-  """The plain-MuJoCo engine: (names, values (n, T, C), time_alive, fell, commands (n, T),
-  forecasts (n, T, L, A) or None, phase velocity (n, T))."""
-  reader = _ChannelReader(walkers)
-  policy = _ControllerPolicy(
-    controller, model, reader, walkers, config.prosthesis_every, config.seed + 7, latent, mpc_params
-  )
-  runner = C.BatchRunner(
-    walkers.tm,
-    C.RolloutConfig(duration=config.duration, control_dt=walkers.control_dt),
-    nthread=config.threads,
-  )
-  show = C.progress_printer(name, config.duration) if progress else None
-
-  def on_step(t, sd, state, ctrl, alive):
-    policy.observe(t, sd, state, ctrl, alive)
-    if show is not None:
-      show(t, sd, state, ctrl, alive)
-
-  res = runner.run(walkers.params, walkers.states, offsets=policy, log=True, on_step=on_step)
-  states, ctrls = res.log["state"], res.log["ctrl"]  # (n, T, nstate), (n, T, nu)
-  n, t_len = states.shape[:2]
-  values = reader.all(states.reshape(n * t_len, -1), ctrls.reshape(n * t_len, -1))
-  values = values.reshape(n, t_len, -1)
-  commands = np.stack(policy.commands, 1)[:, :t_len]
-  forecasts, velocity = None, None
-  if policy.forecasts:
-    forecasts = np.stack(policy.forecasts, 1)[:, :t_len]  # (n, T, n_latent, n_ahead)
-    velocity = np.stack(policy.velocity, 1)[:, :t_len]
-  return reader.names, values, res.time_alive, res.fell, commands, forecasts, velocity
+def engine_for(walkers: Walkers, config: ClosedLoopConfig):
+  """The engine ``config.engine`` of ``walkers``' world for ``config``'s walks, built once per
+  population and setting (kept in ``walkers.engines``: an MJX engine compiles its programs
+  once, and every controller of a comparison reuses them)."""
+  key = (config.engine, config.duration, config.chunk_seconds, config.threads)
+  if key not in walkers.engines:
+    rc = RolloutConfig(duration=config.duration, control_dt=walkers.control_dt)
+    kwargs: dict = {"nthread": config.threads}
+    if config.engine == "mjx":
+      kwargs["chunk_seconds"] = config.chunk_seconds
+    walkers.engines[key] = engines.make(config.engine, walkers.tm, rc, **kwargs)
+  return walkers.engines[key]
 
 
-def _mjx_start(walkers: Walkers):
-  """The MJX model of `walkers`, their initial physics and their initial human state.
+def _prosthesis_fns(walkers: Walkers, controller: Controller, model, latent: tuple):
+  """The engine-side step and record functions of ``controller`` reading ``model``'s channels,
+  made once per (controller, model, latent) and population (``walkers.engines`` keeps them and
+  the objects they were made for): an engine compiles one program per function, so the next
+  run of the same controller reuses it."""
+  key = ("prosthesis", id(controller), id(model), latent)
+  hit = walkers.engines.get(key)
+  if hit is not None and hit[0] is controller and hit[1] is model:
+    return hit[2], hit[3]
+  obs_index, obs_mask = _observation_map(model)
+  take, mask = jnp.asarray(np.maximum(obs_index, 0)), jnp.asarray(obs_mask)
+  dtype = model.weight_mean.dtype if model is not None else jnp.float32
 
-  Every controller of a comparison starts from the same physics and walker (human) state, so
-  these are built once per population (kept in ``walkers.mjx_start``; call inside
-  ``jax.enable_x64``): the walkers' ``mjx.forward`` and initial reflex state are one ~25 s
-  program to trace and compile on CPU.
+  def step(c, observed):
+    obs = jnp.where(mask, observed[take], jnp.nan).astype(dtype)
+    c, cmd, _ = controller.step(c, obs, mask)
+    return c, cmd[0]
 
-  Returns:
-    ``(m, mx, human_params, qpos, qvel, act, human_state)``; ``walkers.mjx_start["state"]`` holds
-    the first run's initial :class:`~mpipjax.sim.rollout.RolloutState` (for the next runs to
-    reuse with their own prosthesis state), None until then.
-  """
-  from mujoco import mjx
+  fc = _forecast_fn(model, latent)
+  record = None
+  if fc is not None:
 
-  from mpipjax.sim import model as model_lib
+    def record(c):
+      f, v = fc(c)
+      return jnp.concatenate([f.reshape(-1), v.reshape(1)])
 
-  cache = walkers.mjx_start
-  # a population made by ``_replace`` with other starts shares the dict: rebuild for it
-  if cache.get("states") is walkers.states:
-    return cache["value"]
-  cfg = walkers.tm.model_config
-  m = model_lib.build_model(cfg)  # the tuning model without the walker's MuJoCo sensors
-  tm = walkers.tm.model
-  if (m.nq, m.nv, m.na, m.nu) != (tm.nq, tm.nv, tm.na, tm.nu):
-    raise ValueError("walkers: the simulation model and the tuning model differ in size")
-  d = mujoco.MjData(tm)
-  q, v, a = [], [], []
-  for st in walkers.states:
-    mujoco.mj_setState(tm, d, st, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-    q.append(d.qpos.copy())
-    v.append(d.qvel.copy())
-    a.append(d.act.copy())
-  qpos, qvel, act = np.array(q), np.array(v), np.array(a)
-  mx = mjx.put_model(m, impl="jax")
-  slay = sensors_lib.sensor_layout(m, cfg)
-  init_fn, _ = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
-  params = walker_lib.WalkerParams(
-    jnp.asarray(walkers.params.reflex, jnp.float32), jnp.asarray(walkers.params.init, jnp.float32)
-  )
-  d0 = mjx.make_data(mx, impl="jax")
-
-  def human_init(p, q, v, a):
-    d = mjx.forward(mx, d0.replace(qpos=q, qvel=v, act=a))
-    return init_fn(p, d, sensors_lib.observed_mjx(mx, d, slay))
-
-  h_state = jax.jit(jax.vmap(human_init))(
-    params, jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(act)
-  )
-  cache.update(states=walkers.states, state=None, value=(m, mx, params, qpos, qvel, act, h_state))
-  return cache["value"]
+  walkers.engines[key] = (controller, model, step, record)
+  return step, record
 
 
-def _record_mjx(
-  name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None
-):
-  """The MJX engine (float64): the same outputs as :func:`_record_mujoco`."""
-  from mpipjax.sim import rollout as rollout_lib
-
-  with jax.enable_x64(True):
-    m, mx, params, qpos, qvel, act, h_state = _mjx_start(walkers)
-    cfg = walkers.tm.model_config
-    dt = float(m.opt.timestep)
-    per_tick = int(round(walkers.control_dt / dt))
-    if abs(per_tick * dt - walkers.control_dt) > 1e-9:
-      raise ValueError(
-        f"walkers: control_dt {walkers.control_dt} is not a multiple of the physics step {dt}"
-      )
-    chunk = max(per_tick, int(round(config.chunk_seconds / walkers.control_dt)) * per_tick)
-    obs_index, obs_mask = _observation_map(model)
-    take, mask = jnp.asarray(np.maximum(obs_index, 0)), jnp.asarray(obs_mask)
-    fc = _forecast_fn(model, latent)
-    n = len(walkers.states)
-    keys = controller_keys(walkers, config.seed + 7)
-    c_state = _with_params(jax.vmap(controller.init)(keys), mpc_params)
-    dtype = model.weight_mean.dtype if model is not None else jnp.float32
-
-    def prosthesis_step(c, inputs):
-      obs = jnp.where(mask, inputs.observed[take], jnp.nan).astype(dtype)
-      c, cmd, _ = controller.step(c, obs, mask)
-      return c, cmd[0]
-
-    record_fn = None
-    if fc is not None and isinstance(c_state, FilterControllerState):
-
-      def record_fn(c):
-        f, v = fc(c)
-        return jnp.concatenate([f.reshape(-1), v.reshape(1)])
-
-    _, human_step = walker_lib.make_rollout_human(m, cfg, control_dt=walkers.control_dt)
-    walker_rc = C.RolloutConfig()  # the MuJoCo engine's fall criteria
-    rc = rollout_lib.RolloutConfig(
-      chunk_steps=chunk,
-      record_every=per_tick,
-      human_every=per_tick,
-      prosthesis_every=per_tick * config.prosthesis_every,
-      fall_height=walker_rc.min_pelvis_height,
-      max_pitch=walker_rc.max_pitch,
+def _record(name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None):
+  """Walk ``controller`` on every walker: (names, values (n, T, C), time_alive, fell, commands
+  (n, T), forecasts (n, T, L, A) or None, phase velocity (n, T) or None)."""
+  engine = engine_for(walkers, config)
+  step, record = _prosthesis_fns(walkers, controller, model, tuple(latent))
+  # The MJX engine runs in float64 (its controller state is made there too, as its program
+  # will see it); the MuJoCo engine in the caller's precision.
+  x64 = jax.enable_x64(True) if config.engine == "mjx" else contextlib.nullcontext()
+  with x64:
+    init = _with_params(
+      jax.vmap(controller.init)(controller_keys(walkers, config.seed + 7)), mpc_params
     )
-    ro = rollout_lib.make_rollout(
-      m, cfg, human_step, prosthesis_step, rc, mx=mx, prosthesis_record=record_fn
+  if not isinstance(init, FilterControllerState):
+    record = None
+  prosthesis = ControlledProsthesis(init, step, config.prosthesis_every, record)
+  show = engines.progress_printer(name, config.duration) if progress else None
+  with x64:
+    res = engine.run(
+      walkers.params, walkers.states, prosthesis=prosthesis, channels=True, progress=show
     )
-    start = walkers.mjx_start["state"]
-    if start is None:
-      start = rollout_lib.init_state(ro, m, qpos, qvel, h_state, c_state, act=act, theta_ref=0.0)
-      walkers.mjx_start["state"] = start
-    state = start._replace(walkers=start.walkers._replace(prosthesis=c_state))
-    t_len = int(round(config.duration / walkers.control_dt))
-    state, rec = rollout_lib.run(
-      ro, params, state, t_len * per_tick, progress=progress, chunk_seconds=chunk_s
-    )
-    if progress:
-      print(
-        f"[{name}] {n} walkers x {config.duration:.0f} s on {jax.default_backend()}", flush=True
-      )
-  values = np.swapaxes(np.asarray(rec.values, np.float64), 0, 1)[:, :t_len]  # (n, T, C)
-  fall_time = np.asarray(state.walkers.fall_time, np.float64)
-  fell = np.asarray(state.walkers.fallen) & (fall_time <= config.duration)
-  time_alive = np.where(fell, fall_time, config.duration)
-  names = list(rec.channel_names)
-  commands = values[:, :, names.index("prosthesis_offset")].copy()
+  chunk_s.extend(res.chunk_s)
+  assert res.channels is not None and res.commands is not None
+  n, t_len = res.channels.shape[:2]
   forecasts = velocity = None
-  if rec.extra is not None:
-    extra = np.swapaxes(np.asarray(rec.extra, np.float64), 0, 1)[:, :t_len]
+  if res.records is not None:
     n_l, n_a = len(latent), len(FORECAST_AHEAD)
+    extra = np.asarray(res.records, np.float64)
     forecasts = extra[:, :, : n_l * n_a].reshape(n, t_len, n_l, n_a)
     velocity = extra[:, :, -1]
-  return tuple(names), values, time_alive, fell, commands, forecasts, velocity
+  values = np.asarray(res.channels, np.float64)
+  return res.channel_names, values, res.time_alive, res.fell, res.commands, forecasts, velocity
 
 
 def forecast_nrmse(

@@ -1,7 +1,7 @@
 """Training demonstrations as the paper made them: the reflex walker on the amputee model with the
 quasi-passive prosthesis plus low-frequency random offsets, segmented into strides.
 
-The prosthesis (``continuation.StrideOffsetPolicy``) sets the spring offset
+The prosthesis (``prosthesis.StrideOffsetPolicy``) sets the spring offset
 
     theta_ref(t) = clip(A_qp c(phi(t)) + r_k, lo, hi),   r_k ~ U(-A_r, A_r) resampled per stride,
 
@@ -22,18 +22,17 @@ import dataclasses
 import json
 import os
 
-import jax
-import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from mpipjax import data as data_lib
 from mpipjax.biomech import strides as strides_lib
 from mpipjax.config import WorldConfig
-from mpipjax.sim import continuation as C
+from mpipjax.sim import engines
 from mpipjax.sim import model as model_lib
-from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import walker as walker_lib
+from mpipjax.sim import world as world_lib
+from mpipjax.sim.prosthesis import StrideOffsetPolicy
+from mpipjax.sim.step import RolloutConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +45,7 @@ class SimulateConfig:
   quasi_passive: amplitude A_qp of the push-off offset curve (rad).
   random_offset: half-width A_r of the per-stride random offset (rad).
   random_knots: 0: one constant random offset per stride; K >= 1: a continuous piecewise-linear
-    random offset with K segments per stride (``continuation.StrideOffsetPolicy``), which also
+    random offset with K segments per stride (``prosthesis.StrideOffsetPolicy``), which also
     varies the offset's shape within the stride.
   skip_strides: strides dropped at the start of each walker (start-up transient).
   min_stride, max_stride: strides outside this duration (s) are dropped (contact chatter, stumbles).
@@ -103,22 +102,11 @@ def model_config_for(meta: dict, world: WorldConfig = WorldConfig()) -> model_li
 
 
 def channel_samples(
-  tm: C.TuningModel, states: np.ndarray, ctrls: np.ndarray
+  tm: world_lib.World, states: np.ndarray, ctrls: np.ndarray
 ) -> tuple[np.ndarray, tuple]:
   """All :mod:`sensors` channels for physics states (T, nstate) with ctrl (T, nu): (T, D), channels."""
-  m = tm.model
-  slay = sensors_lib.sensor_layout(m, tm.model_config)
-  d = mujoco.MjData(m)
-  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-  inputs = []
-  for s, u in zip(states, ctrls):
-    mujoco.mj_setState(m, d, s, spec)
-    d.ctrl[:] = u
-    mujoco.mj_forward(m, d)
-    inputs.append(sensors_lib.inputs_from_mujoco(m, d, slay))
-  batch = jax.tree.map(lambda *x: jnp.asarray(np.stack(x)), *inputs)
-  out = jax.jit(jax.vmap(lambda x: sensors_lib.compute(x, slay)))(batch)
-  return np.asarray(out, np.float64), sensors_lib.channels(slay)
+  reader = engines.ChannelReader(tm, dtype=None)
+  return reader.all(states, ctrls, chunk=max(1, len(states))), reader.channels
 
 
 def stride_cut(config: SimulateConfig) -> strides_lib.StrideCut:
@@ -160,15 +148,15 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
       "demonstrations need an amputee walker"
     )
   control_dt = float(meta.get("control_dt", 0.01))
-  tm = C.tuning_model(model_config_for(meta, config.world))
+  tm = world_lib.make_world(model_config_for(meta, config.world))
   n = config.walkers
   rng = np.random.default_rng(config.seed)
   batched = walker_lib.WalkerParams(
     np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
     np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)),
   )
-  states = C.initial_states(tm, batched, rng, n, joint_sd=0.02, speed_frac=0.05)
-  policy = C.StrideOffsetPolicy(
+  states = world_lib.initial_states(tm, batched, rng, n, joint_sd=0.02, speed_frac=0.05)
+  policy = StrideOffsetPolicy(
     quasi_passive=config.quasi_passive,
     random=config.random_offset,
     bounds=tm.model_config.offset_bounds,
@@ -176,15 +164,15 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     seed=config.seed + 1,
     knots=config.random_knots,
   )
-  runner = C.BatchRunner(
-    tm, C.RolloutConfig(duration=config.duration, control_dt=control_dt), nthread=config.threads
+  runner = engines.MujocoEngine(
+    tm, RolloutConfig(duration=config.duration, control_dt=control_dt), nthread=config.threads
   )
   res = runner.run(
     batched,
     states,
-    offsets=policy,
+    prosthesis=policy,
     log=True,
-    on_step=C.progress_printer("demonstrations", config.duration),
+    progress=engines.progress_printer("demonstrations", config.duration),
   )
   assert res.log is not None  # log=True
   trajs = []

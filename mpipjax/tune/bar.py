@@ -14,10 +14,12 @@ import time
 import numpy as np
 
 from mpipjax.biomech import strides as St
-from mpipjax.sim import continuation as C
 from mpipjax.sim import demos as D
+from mpipjax.sim import engines
 from mpipjax.sim import model as M
 from mpipjax.sim import walker as W
+from mpipjax.sim import world as world_lib
+from mpipjax.sim.step import RolloutConfig
 from mpipjax.tune.evaluate import STRIDE_CUT
 
 
@@ -26,7 +28,7 @@ class GaitRecorder:
   (:data:`STRIDE_CUT`) and toe-offs after. Call :meth:`stack` once the rollouts end, before
   :meth:`strikes` and :meth:`metrics`."""
 
-  def __init__(self, tm: C.TuningModel, n: int, control_dt: float):
+  def __init__(self, tm: world_lib.World, n: int, control_dt: float):
     self.idx, self.n, self.dt = tm.sensors, n, control_dt
     self._load_steps: list[np.ndarray] = []
     self._fx_steps: list[np.ndarray] = []
@@ -67,7 +69,7 @@ class GaitRecorder:
 
 
 def evaluate_bar(
-  tm: C.TuningModel,
+  tm: world_lib.World,
   params: W.WalkerParams,
   n: int,
   strides: int,
@@ -88,7 +90,7 @@ def evaluate_bar(
     n: walkers.
     strides: strides a walker must walk to pass.
     duration: simulated seconds per walker.
-    offsets: the prosthesis offsets (None, or a ``continuation.StrideOffsetPolicy``).
+    offsets: the prosthesis offsets (None, or a ``prosthesis.StrideOffsetPolicy``).
     seed: seed of the perturbed starts.
     threads: MuJoCo threads (None: one per core).
     control_dt: walker control period (s).
@@ -100,16 +102,16 @@ def evaluate_bar(
     A JSON-able dict of the results.
   """
   rng = np.random.default_rng(seed)
-  states = C.initial_states(tm, params, rng, n, joint_sd=0.02, speed_frac=0.05)
+  states = world_lib.initial_states(tm, params, rng, n, joint_sd=0.02, speed_frac=0.05)
   batched = W.WalkerParams(
     np.broadcast_to(np.asarray(params.reflex), (n, 2, W.N_REFLEX)),
     np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)),
   )
-  rc = C.RolloutConfig(duration=duration, control_dt=control_dt)
-  runner = C.MjxBatchRunner(tm, rc) if engine == "mjx" else C.BatchRunner(tm, rc, nthread=threads)
+  rc = RolloutConfig(duration=duration, control_dt=control_dt)
+  runner = engines.make(engine, tm, rc, nthread=threads)
   rec = GaitRecorder(tm, n, control_dt)
   t0 = time.time()
-  r = runner.run(batched, states, offsets=offsets, on_step=rec)
+  r = runner.run(batched, states, prosthesis=offsets, on_step=rec)
   wall = time.time() - t0
   rec.stack()
   leg = tm.spring_side if tm.spring_side >= 0 else 0
@@ -152,11 +154,11 @@ def evaluate_bar(
   # Knee reaction peaks (BW) and offset-load relation on a few walkers, from sensors.read_mujoco.
   k = min(knee_walkers, n)
   if k > 0:
-    runner_k = C.BatchRunner(
-      tm, C.RolloutConfig(duration=min(duration, 20.0), control_dt=control_dt), nthread=threads
+    runner_k = engines.MujocoEngine(
+      tm, RolloutConfig(duration=min(duration, 20.0), control_dt=control_dt), nthread=threads
     )
     sub = W.WalkerParams(batched.reflex[:k], batched.init[:k])
-    rk = runner_k.run(sub, states[:k], offsets=offsets, log=True)
+    rk = runner_k.run(sub, states[:k], prosthesis=offsets, log=True)
     assert rk.log is not None  # log=True
     bw = tm.sensors.total_weight
     peaks: dict[int, list[float]] = {0: [], 1: [], 2: [], 3: []}

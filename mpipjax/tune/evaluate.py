@@ -23,8 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from mpipjax.biomech import strides as St
-from mpipjax.sim import continuation as C
 from mpipjax.sim import walker as W
+from mpipjax.sim import world as world_lib
 from mpipjax.tune import cost as cost_lib
 from mpipjax.tune.config import TuneConfig
 from mpipjax.tune.stages import Stage, decode
@@ -41,7 +41,7 @@ class LoadRecorder:
   stride time at every heel strike of either leg in the second half (foot load rising above
   ``walker.CONTACT_LOAD`` and held for 0.1 s, >= 0.3 s after that leg's last strike)."""
 
-  def __init__(self, tm: C.TuningModel, n: int, t_half: float):
+  def __init__(self, tm: world_lib.World, n: int, t_half: float):
     self.idx, self.t_half = tm.sensors, t_half
     self.t: list[float] = []
     self.knee: list[np.ndarray] = []
@@ -61,7 +61,7 @@ class LoadRecorder:
     if t >= 1.0:
       keep = alive[:, None]
       self.t.append(t)
-      self.knee.append(np.where(keep, C.knee_muscle_load(sd, idx), np.nan))
+      self.knee.append(np.where(keep, world_lib.knee_muscle_load(sd, idx), np.nan))
       self.grf.append(np.where(keep, load, np.nan))
     contact = load > STRIDE_CUT.on
     pending = np.isfinite(self.pending_t)
@@ -131,7 +131,7 @@ def start_states(stage: Stage, params: W.WalkerParams, cfg: TuneConfig, n: int, 
     sub = W.WalkerParams(params.reflex[j::k], params.init[j::k])
     rng = np.random.default_rng([seed, j]) if j > 0 else None
     states.append(
-      C.initial_states(
+      world_lib.initial_states(
         stage.tm,
         sub,
         rng,
@@ -180,7 +180,7 @@ def evaluate(
       x_half[:] = state[:, qx]
     loads(t, sd, state, ctrl, alive)
 
-  r = stage.runner.run(params, states, offsets=offsets, on_step=at_half)
+  r = stage.runner.run(params, states, prosthesis=offsets, on_step=at_half)
   # Speed: steady state (the second half) for walkers that survive, average before a fall
   # otherwise, so the start-up momentum does not count.
   v = np.where(

@@ -10,7 +10,7 @@ Stages (``TuneConfig.stages``, run in order, each from the last one's best walke
 * ``amputee``: the transtibial amputee model (`mpipjax.sim.model`), passive prosthesis
   (offset 0), asymmetric;
 * ``robust``: the amputee with the training prosthesis (quasi-passive curve + random offsets
-  resampled per stride, `continuation.StrideOffsetPolicy`) on its odd rollouts, asymmetric.
+  resampled per stride, `prosthesis.StrideOffsetPolicy`) on its odd rollouts, asymmetric.
 
 A stage's search vector is the reflex multipliers (one row shared by both legs when symmetric,
 both rows otherwise) followed by the initial-state multipliers (`encode` / `decode`).
@@ -18,15 +18,19 @@ both rows otherwise) followed by the initial-state multipliers (`encode` / `deco
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Callable
 from typing import NamedTuple, cast
 
 import numpy as np
 
-from mpipjax.sim import continuation as C
+from mpipjax.sim import continuation, engines
 from mpipjax.sim import model as M
 from mpipjax.sim import walker as W
+from mpipjax.sim import world as world_lib
+from mpipjax.sim.prosthesis import StrideOffsetPolicy
+from mpipjax.sim.step import RolloutConfig
 from mpipjax.tune.config import TuneConfig, parse_stage
 
 __all__ = [
@@ -101,16 +105,16 @@ class Stage(NamedTuple):
     name: the stage name (``"cont:0.5"``).
     tm: its tuning model (for ``cont:<a>``, blended to ``a``).
     symmetric: whether both legs share one reflex row in the search vector.
-    runner: a ``continuation.BatchRunner`` or ``MjxBatchRunner`` over ``tm``.
+    runner: a ``MujocoEngine`` or ``MjxEngine`` over ``tm``.
     offset_policy: ``robust``: ``(seed, mask) -> StrideOffsetPolicy`` of the training
       prosthesis on the walkers in ``mask``; None where the prosthesis is passive.
   """
 
   name: str
-  tm: C.TuningModel
+  tm: world_lib.World
   symmetric: bool
-  runner: C.BatchRunner | C.MjxBatchRunner
-  offset_policy: Callable[[int, np.ndarray], C.StrideOffsetPolicy] | None
+  runner: engines.MujocoEngine | engines.MjxEngine
+  offset_policy: Callable[[int, np.ndarray], StrideOffsetPolicy] | None
 
 
 def make_stage(name: str, cfg: TuneConfig) -> Stage:
@@ -122,7 +126,9 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
   kind, a = parse_stage(name)
   offset_policy = None
   if kind == "intact":
-    tm = C.tuning_model(M.ModelConfig(variant="intact", visual_meshes=False, timestep=cfg.timestep))
+    tm = world_lib.make_world(
+      M.ModelConfig(variant="intact", visual_meshes=False, timestep=cfg.timestep)
+    )
     symmetric = True
   elif kind == "cont":
     mc = M.ModelConfig(
@@ -131,12 +137,12 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
       timestep=cfg.timestep,
       ankle_stiffness=cfg.stiffness,
     )
-    tm = C.tuning_model(mc, continuation_side="r")
-    base = C.tuning_model(mc, continuation_side="r").model
-    C.set_continuation(tm, cast(float, a), base)  # parse_stage gives cont a float a
+    tm = world_lib.make_world(mc, continuation_side="r")
+    base = copy.deepcopy(tm.model)  # the unblended masses and forces
+    continuation.set_continuation(tm, cast(float, a), base)  # parse_stage gives cont a float a
     symmetric = False
   else:
-    tm = C.tuning_model(
+    tm = world_lib.make_world(
       M.ModelConfig(
         variant="amputee",
         visual_meshes=False,
@@ -146,18 +152,18 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
     )
     symmetric = False
     if kind == "robust":
-      offset_policy = lambda seed, mask: C.StrideOffsetPolicy(
+      offset_policy = lambda seed, mask: StrideOffsetPolicy(
         quasi_passive=cfg.qp_amplitude,
         random=cfg.random_offset,
         seed=seed,
         control_dt=cfg.control_dt,
         mask=mask,
       )
-  rc = C.RolloutConfig(duration=cfg.duration, control_dt=cfg.control_dt)
-  runner: C.BatchRunner | C.MjxBatchRunner
+  rc = RolloutConfig(duration=cfg.duration, control_dt=cfg.control_dt)
+  runner: engines.MujocoEngine | engines.MjxEngine
   if cfg.engine == "mjx":  # after set_continuation: the MJX model copies the blended one
     batch = max(cfg.population * cfg.rollouts, 2 * cfg.final_rollouts)
-    runner = C.MjxBatchRunner(tm, rc, chunk_seconds=cfg.chunk_seconds, batch_size=batch)
+    runner = engines.MjxEngine(tm, rc, chunk_seconds=cfg.chunk_seconds, batch_size=batch)
   else:
-    runner = C.BatchRunner(tm, rc, nthread=cfg.threads)
+    runner = engines.MujocoEngine(tm, rc, nthread=cfg.threads)
   return Stage(name, tm, symmetric, runner, offset_policy)

@@ -1,0 +1,62 @@
+"""Two engines behind one interface: plain MuJoCo in threads (CPUs) and MJX (GPUs).
+
+Both take a :class:`~mpipjax.sim.world.World` and a :class:`~mpipjax.sim.step.RolloutConfig` and
+run the same control step (:mod:`mpipjax.sim.step`) with the same fall criterion::
+
+    engine = engines.make("mujoco" | "mjx", world, rollout_config)
+    result = engine.run(params, states, prosthesis=..., channels=True, progress=printer)
+
+``prosthesis`` is one of :mod:`mpipjax.sim.prosthesis`'s kinds; ``result`` a
+:class:`~mpipjax.sim.step.RolloutResult`. The MuJoCo engine alone keeps per-step logs
+(``log=True``, for demonstrations).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from mpipjax.sim.engines.mjx import MjxEngine
+from mpipjax.sim.engines.mujoco import ChannelReader, MujocoEngine
+from mpipjax.sim.step import RolloutConfig
+from mpipjax.sim.world import World
+
+__all__ = ["ENGINES", "ChannelReader", "MjxEngine", "MujocoEngine", "make", "progress_printer"]
+
+ENGINES = {"mujoco": MujocoEngine, "mjx": MjxEngine}
+
+
+def make(
+  name: str, world: World, rollout_config: RolloutConfig = RolloutConfig(), **kwargs
+) -> MujocoEngine | MjxEngine:
+  """The engine ``name`` ("mujoco" or "mjx") on ``world``; ``kwargs`` go to its constructor."""
+  if name not in ENGINES:
+    raise ValueError(f"engine: expected one of {sorted(ENGINES)}, got {name!r}")
+  return ENGINES[name](world, rollout_config, **kwargs)
+
+
+def progress_printer(label: str, duration: float, every_s: float = 5.0):
+  """A ``progress(t, alive)`` callback for an engine's ``run`` that prints a bar to stderr every
+  ``every_s`` wall seconds (and at the end): simulated time and walkers still walking."""
+  t0 = time.perf_counter()
+  last = [t0]
+
+  def progress(t, alive):
+    now = time.perf_counter()
+    done = t >= duration - 1e-9
+    if now - last[0] > every_s or done:
+      last[0] = now
+      bar = "#" * int(30 * min(t / duration, 1.0))
+      print(
+        f"\r  {label:<22s} [{bar:<30s}] {t:5.1f}/{duration:.0f} s sim, "
+        f"{int(np.sum(alive))}/{len(alive)} walking, {now - t0:5.0f} s",
+        end="",
+        file=sys.stderr,
+        flush=True,
+      )
+      if done:
+        print(file=sys.stderr)
+
+  return progress

@@ -1,0 +1,301 @@
+"""The plain-MuJoCo engine: many ``MjData`` stepped in threads by ``mujoco.rollout``, the JAX
+walker step vmapped over walkers once per control step. The engine the walker was tuned on;
+suits CPUs.
+
+A prosthesis controller (:class:`~mpipjax.sim.prosthesis.ControlledProsthesis`) is vmapped and
+jitted once and called from the host at its ticks; its observed channels are computed from each
+walker's physics state (``mj_forward`` per walker, then one jitted channel program).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mpipjax.sim import sensors as sensors_lib
+from mpipjax.sim import step as step_lib
+from mpipjax.sim import walker as walker_lib
+from mpipjax.sim.prosthesis import ControlledProsthesis, StrideOffsetPolicy
+from mpipjax.sim.step import RolloutConfig, RolloutResult
+from mpipjax.sim.world import World
+
+__all__ = ["ChannelReader", "MujocoEngine"]
+
+_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+class ChannelReader:
+  """Sensor channels of many plain-MuJoCo physics states (one jitted channel program).
+
+  ``dtype``: the channel math's float type (None: JAX's default, float64 under x64).
+  """
+
+  def __init__(self, world: World, dtype=jnp.float32):
+    self.dtype = dtype
+    self.m = world.model
+    self.slay = sensors_lib.sensor_layout(world.model, world.model_config)
+    self.d = mujoco.MjData(self.m)
+    slay = self.slay
+    self._observed = jax.jit(jax.vmap(lambda x: sensors_lib.compute_observed(x, slay)))
+    self._all = jax.jit(jax.vmap(lambda x: sensors_lib.compute(x, slay)))
+    self.channels = sensors_lib.channels(slay)
+    self.names = tuple(c[0] for c in self.channels)
+    self.observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
+
+  def _inputs(self, states, ctrls):
+    out = []
+    for s, u in zip(states, ctrls):
+      mujoco.mj_setState(self.m, self.d, s, _STATE)
+      self.d.ctrl[:] = u
+      mujoco.mj_forward(self.m, self.d)
+      out.append(sensors_lib.inputs_from_mujoco(self.m, self.d, self.slay))
+    return jax.tree.map(lambda *x: jnp.asarray(np.stack(x), self.dtype), *out)
+
+  def observed(self, states, ctrls) -> np.ndarray:
+    """``(n, nstate), (n, nu) -> (n, n_observed)``: observed + control channels."""
+    return np.asarray(self._observed(self._inputs(states, ctrls)), np.float64)
+
+  def all(self, states, ctrls, chunk: int = 512) -> np.ndarray:
+    """``(N, nstate), (N, nu) -> (N, C)``: every channel, in chunks of one compiled shape."""
+    parts = []
+    for i in range(0, len(states), chunk):
+      batch = self._inputs(states[i : i + chunk], ctrls[i : i + chunk])
+      n = len(states[i : i + chunk])
+      if n < chunk and len(states) > chunk:  # pad: one compiled shape
+        batch = jax.tree.map(
+          lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk - n, 0)]), batch
+        )
+      parts.append(np.asarray(self._all(batch), np.float64)[:n])
+    return np.concatenate(parts, 0)
+
+
+class _HostController:
+  """A :class:`ControlledProsthesis` called from the host at its ticks."""
+
+  def __init__(self, p: ControlledProsthesis, reader: ChannelReader):
+    self.p, self.reader = p, reader
+    self.state = p.init
+    self._step = jax.jit(jax.vmap(p.step))
+    self._record = None if p.record is None else jax.jit(jax.vmap(p.record))
+    self.command: np.ndarray | None = None
+    self.calls = 0
+
+  def __call__(self, states, ctrls) -> np.ndarray:
+    if self.calls % self.p.every == 0:
+      observed = self.reader.observed(states, ctrls)
+      self.state, cmd = self._step(self.state, jnp.asarray(observed))
+      self.command = np.asarray(cmd, np.float64).reshape(-1)
+    self.calls += 1
+    assert self.command is not None
+    return self.command
+
+  def record(self) -> np.ndarray | None:
+    return None if self._record is None else np.asarray(self._record(self.state))
+
+
+class MujocoEngine:
+  """Closed-loop rollouts of many walkers: plain MuJoCo in threads + the vmapped JAX walker.
+
+  Args:
+    world: the compiled world (:func:`mpipjax.sim.world.make_world`).
+    rollout_config: duration, control period, fall criterion.
+    nthread: MuJoCo threads (default: every CPU).
+  """
+
+  name = "mujoco"
+
+  def __init__(
+    self,
+    world: World,
+    rollout_config: RolloutConfig = RolloutConfig(),
+    nthread: int | None = None,
+  ):
+    self.world = world
+    self.rc = rollout_config
+    self.nsub = step_lib.control_substeps(world, rollout_config)
+    self.nthread = nthread or max(1, (os.cpu_count() or 1))
+    self.datas = [mujoco.MjData(world.model) for _ in range(self.nthread)]
+    self.wc = step_lib.walker_config(world, rollout_config)
+    self._init = jax.jit(jax.vmap(step_lib.walker_init(world, self.wc)))
+    self._step = jax.jit(jax.vmap(step_lib.walker_step(world, self.wc)))
+    self._reader: ChannelReader | None = None
+
+  @property
+  def reader(self) -> ChannelReader:
+    """The channel reader of this engine's world (built on first use)."""
+    if self._reader is None:
+      self._reader = ChannelReader(self.world)
+    return self._reader
+
+  def run(
+    self,
+    params: walker_lib.WalkerParams,
+    states: np.ndarray,
+    prosthesis=None,
+    log: bool = False,
+    on_step=None,
+    channels: bool = False,
+    progress: Callable[[float, np.ndarray], None] | None = None,
+  ) -> RolloutResult:
+    """Roll out walkers from physics ``states`` (n, nstate) with batched ``params`` (leading n).
+
+    Args:
+      params: walker parameters with a leading walker axis.
+      states: full-physics states (``mjSTATE_FULLPHYSICS``), one row per walker.
+      prosthesis: see :mod:`mpipjax.sim.prosthesis` (None, constant offsets (n,), a
+        :class:`StrideOffsetPolicy` or a :class:`ControlledProsthesis`).
+      log: keep per-step sensordata, ctrl, qpos and state (for demonstrations).
+      on_step: ``on_step(t, sensordata, state, ctrl, alive)`` after every control step.
+      channels: compute every sensor channel of the state after each control step.
+      progress: ``progress(t, alive)`` after every control step (e.g. :func:`progress_printer`).
+
+    Fallen walkers stop being stepped; their state stays as it was at the fall.
+    """
+    from mujoco import rollout as mj_rollout
+
+    w, m = self.world, self.world.model
+    states = np.asarray(states, np.float64)
+    n = _check_states(states, m)
+    sd0 = np.zeros((n, m.nsensordata))
+    d = self.datas[0]
+    for i in range(n):
+      mujoco.mj_setState(m, d, states[i], _STATE)
+      mujoco.mj_forward(m, d)
+      sd0[i] = d.sensordata
+    params = walker_lib.WalkerParams(
+      jnp.asarray(params.reflex, jnp.float32), jnp.asarray(params.init, jnp.float32)
+    )
+    wstate = self._init(params, jnp.asarray(sd0, jnp.float32))
+    policy, controller = None, None
+    const = np.zeros(n)
+    if isinstance(prosthesis, StrideOffsetPolicy):
+      policy = prosthesis
+      policy.reset(n)
+    elif isinstance(prosthesis, ControlledProsthesis):
+      prosthesis.check(n)
+      controller = _HostController(prosthesis, self.reader)
+    elif prosthesis is not None:
+      const = _constant_offsets(prosthesis, n)
+    rc = self.rc
+    alive = np.ones(n, bool)
+    t_alive = np.full(n, rc.duration)
+    nq, nv, na = m.nq, m.nv, m.na
+    x0 = states[:, 1 + w.layout.root_x_qpos].copy()  # state = [time, qpos, qvel, act, ...]
+    dist = np.zeros(n)
+    effort = np.zeros(n)
+    strikes = np.zeros(n, np.int64)
+    strike_times: list[list[float]] = [[] for _ in range(n)]
+    prev_contact = np.full(n, step_lib.strike_leg(w) == 1)
+    hs = np.zeros(n, bool)
+    last_strike = np.full(n, -1.0)
+    keep_states = log or channels
+    logs: dict[str, list[np.ndarray]] = {"sensordata": [], "ctrl": [], "qpos": [], "state": []}
+    commands, records = [], []
+    sd = sd0
+    state = states.copy()
+    ctrl = np.zeros((n, m.nu))
+    qx = 1 + w.layout.root_x_qpos
+    with mj_rollout.Rollout(nthread=self.nthread) as ro:
+      for k in range(rc.steps):
+        t = k * rc.control_dt
+        if policy is not None:
+          off = np.asarray(policy(t, hs), float)
+        elif controller is not None:
+          off = controller(state, ctrl)
+          rec = controller.record()
+          if rec is not None:
+            records.append(rec)
+        else:
+          off = const
+        commands.append(np.array(off, np.float64))
+        wstate, ctrl_j, eff = self._step(
+          params, wstate, jnp.asarray(sd, jnp.float32), jnp.asarray(off, jnp.float32)
+        )
+        ctrl = np.asarray(ctrl_j, np.float64)
+        live = np.nonzero(alive)[0]
+        out_state, out_sd = ro.rollout(
+          m, self.datas, state[live], ctrl[live, None, :], nstep=self.nsub
+        )
+        state[live] = out_state[:, -1]
+        sd = sd.copy()
+        sd[live] = out_sd[:, -1]
+        if keep_states:
+          logs["sensordata"].append(sd.astype(np.float32))
+          logs["ctrl"].append(ctrl.astype(np.float32))
+          logs["qpos"].append(state[:, 1 : 1 + nq].astype(np.float32))
+          logs["state"].append(state.copy())
+        q = state[:, 1 : 1 + nq]
+        bad = step_lib.fell(
+          q, state[:, 1 + nq : 1 + nq + nv], state[:, 1 + nq + nv : 1 + nq + nv + na], w, rc, np
+        )
+        t_next = t + rc.control_dt
+        newly = alive & bad
+        t_alive[newly] = t_next
+        alive &= ~bad
+        dist = np.where(alive, state[:, qx] - x0, dist)
+        effort += np.where(alive, np.asarray(eff), 0.0)
+        hs, prev_contact = step_lib.heel_strike(sd, prev_contact, last_strike, t_next, alive, w, np)
+        last_strike = np.where(hs, t_next, last_strike)
+        strikes += hs
+        for j in np.nonzero(hs)[0]:
+          strike_times[j].append(t_next)
+        if on_step is not None:
+          on_step(t_next, sd, state, ctrl, alive)
+        if progress is not None:
+          progress(t_next, alive)
+        if not alive.any():
+          break
+    steps_alive = np.maximum(t_alive / rc.control_dt, 1)
+    stacked = {k: np.stack(v, 1) for k, v in logs.items()} if keep_states else {}
+    values: np.ndarray | None = None
+    names: tuple[str, ...] = ()
+    if channels:
+      st, u = stacked["state"], stacked["ctrl"]
+      t_len = st.shape[1]
+      values = self.reader.all(st.reshape(n * t_len, -1), u.reshape(n * t_len, -1))
+      values = values.reshape(n, t_len, -1)
+      names = self.reader.names
+    return RolloutResult(
+      t_alive,
+      dist,
+      ~alive,
+      effort / steps_alive,
+      strikes,
+      strike_times,
+      stacked if log else None,
+      np.stack(commands, 1),
+      np.stack(records, 1) if records else None,
+      values,
+      names,
+    )
+
+
+def _check_states(states: np.ndarray, m: mujoco.MjModel) -> int:
+  size = mujoco.mj_stateSize(m, _STATE)
+  if states.ndim != 2 or states.shape[1] != size:
+    raise ValueError(f"states: expected (n, {size}) full-physics states, got {states.shape}")
+  if not np.all(np.isfinite(states)):
+    raise ValueError("states: must be finite")
+  return states.shape[0]
+
+
+def _constant_offsets(prosthesis, n: int) -> np.ndarray:
+  if hasattr(prosthesis, "reset") or callable(prosthesis):
+    raise ValueError(
+      "prosthesis: expected None, constant offsets (n,), a StrideOffsetPolicy or a "
+      f"ControlledProsthesis, got {type(prosthesis).__name__}"
+    )
+  try:
+    const = np.broadcast_to(np.asarray(prosthesis, np.float64), (n,))
+  except (ValueError, TypeError):
+    raise ValueError(
+      f"prosthesis: constant offsets must broadcast to ({n},), got shape {np.shape(prosthesis)}"
+    ) from None
+  if not np.all(np.isfinite(const)):
+    raise ValueError("prosthesis: constant offsets must be finite")
+  return const

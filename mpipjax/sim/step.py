@@ -1,0 +1,198 @@
+"""One walker's control step, the one rollout config and the one fall criterion.
+
+Both engines (:mod:`mpipjax.sim.engines`: plain MuJoCo in threads, and MJX) run the same loop, one
+walker control step (``control_dt``, 10 ms) at a time::
+
+    offset           = prosthesis(t, strike, observed)      # the prosthesis' command
+    wstate, ctrl, e  = walker_step(params, wstate, sensordata, offset)   # reflexes -> ctrl
+    physics          = control_dt / timestep physics steps with ctrl held
+    fallen          |= fell(qpos, qvel, act)                # the one fall criterion
+    strike           = heel_strike(sensordata, ...)         # the spring side's heel strike
+
+:func:`walker_step` is pure and written for one walker; each engine ``vmap``s it once. The walker
+senses ``sensordata`` of the last physics step (one physics step old, as any reading of MuJoCo
+data after a step), and its excitations act from the next physics step on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mpipjax.sim import walker as walker_lib
+from mpipjax.sim.world import World, walker_sensors
+
+__all__ = [
+  "RolloutConfig",
+  "RolloutResult",
+  "control_substeps",
+  "fell",
+  "heel_strike",
+  "walker_config",
+  "walker_init",
+  "walker_step",
+]
+
+# A heel strike needs this long since the last one (s): load chatter at contact is ignored.
+MIN_STRIKE_INTERVAL = 0.3
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+  """What a rollout runs and when a walker has fallen (static: changing one recompiles).
+
+  Attributes:
+    duration: simulated seconds.
+    control_dt: the walker's control period (s), a multiple of the physics step.
+    delayed: the walker's neural delays (``walker.WalkerConfig.delayed``).
+    min_pelvis_height: a walker whose pelvis drops below this (m) has fallen (standing: ~0.92).
+    max_pitch: a walker whose pelvis pitch exceeds this (rad) in magnitude has fallen.
+    max_qvel: a walker any of whose joint speeds exceeds this (rad/s or m/s) has diverged and is
+      treated as fallen (explicit integration blow-ups stay finite for a few steps).
+  """
+
+  duration: float = 10.0
+  control_dt: float = 0.01
+  delayed: bool = False
+  min_pelvis_height: float = 0.6
+  max_pitch: float = 1.0
+  max_qvel: float = 500.0
+
+  def __post_init__(self):
+    for name in ("duration", "control_dt", "min_pelvis_height", "max_pitch", "max_qvel"):
+      v = getattr(self, name)
+      if not (isinstance(v, (int, float, np.number)) and math.isfinite(v) and v > 0):
+        raise ValueError(f"RolloutConfig.{name}: must be a finite number > 0, got {v!r}")
+    if self.duration < self.control_dt:
+      raise ValueError(
+        f"RolloutConfig.duration: must be at least control_dt ({self.control_dt}), "
+        f"got {self.duration!r}"
+      )
+
+  @property
+  def steps(self) -> int:
+    """Control steps in ``duration``."""
+    return int(round(self.duration / self.control_dt))
+
+
+class RolloutResult(NamedTuple):
+  """What a rollout of ``n`` walkers returns (NumPy).
+
+  Attributes:
+    time_alive: ``(n,)`` s walked before a fall (``duration`` if none).
+    distance: ``(n,)`` pelvis distance (m).
+    fell: ``(n,)`` bool.
+    effort: ``(n,)`` mean squared excitation per control step alive.
+    strikes: ``(n,)`` spring-side (or right) heel strikes.
+    strike_times: per walker, the list of their times (s).
+    log: with ``log=True`` (MuJoCo engine): per control step ``sensordata``, ``ctrl``, ``qpos``
+      and the full physics ``state``, each ``(n, T, ...)``.
+    commands: ``(n, T)`` the prosthesis offset commanded at each control step (rad).
+    records: ``(n, T, P)`` a ``ControlledProsthesis.record`` of its state at each control step.
+    channels: with ``channels=True``: ``(n, T, C)`` every channel of :mod:`mpipjax.sim.sensors`
+      of the state after each control step.
+    channel_names: their names.
+    chunk_s: wall seconds of each jitted chunk (MJX engine; the first includes compilation).
+  """
+
+  time_alive: np.ndarray
+  distance: np.ndarray
+  fell: np.ndarray
+  effort: np.ndarray
+  strikes: np.ndarray
+  strike_times: list
+  log: dict | None = None
+  commands: np.ndarray | None = None
+  records: np.ndarray | None = None
+  channels: np.ndarray | None = None
+  channel_names: tuple[str, ...] = ()
+  chunk_s: tuple[float, ...] = ()
+
+
+def control_substeps(world: World, rc: RolloutConfig) -> int:
+  """Physics steps per control step; ``rc.control_dt`` must be a whole number of them."""
+  dt = float(world.model.opt.timestep)
+  nsub = rc.control_dt / dt
+  if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
+    raise ValueError(
+      f"rollout_config.control_dt: must be a multiple of the physics step {dt}, got {rc.control_dt}"
+    )
+  return int(round(nsub))
+
+
+def walker_config(world: World, rc: RolloutConfig) -> walker_lib.WalkerConfig:
+  """The reflex walker's static configuration in ``world`` under ``rc``."""
+  mc = world.model_config
+  return walker_lib.WalkerConfig(
+    control_dt=rc.control_dt,
+    delayed=rc.delayed,
+    prosthesis_side=mc.prosthesis_side if mc.amputee else None,
+  )
+
+
+def walker_init(world: World, wc: walker_lib.WalkerConfig):
+  """``(params, sensordata) -> walker state`` for one walker."""
+  idx = world.sensors
+  return lambda params, sd: walker_lib.init_state(params, walker_sensors(sd, idx), wc)
+
+
+def walker_step(world: World, wc: walker_lib.WalkerConfig):
+  """One control step of one walker, ``(params, state, sensordata, offset) -> (state, ctrl,
+  mean squared excitation)``: the reflex step, its excitations scattered into ``ctrl`` (float32,
+  undriven actuators 0) and the spring offset set. The new state keeps the old one's dtypes."""
+  idx, nu = world.sensors, world.model.nu
+  mm = jnp.asarray(np.where(world.muscle_map >= 0, world.muscle_map, nu))
+  spring = world.spring_actuator
+
+  def step(params, wstate, sd, offset):
+    new, exc = walker_lib.step(params, wstate, walker_sensors(sd, idx), wc)
+    new = jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype), new, wstate)
+    ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
+    if spring >= 0:
+      ctrl = ctrl.at[spring].set(offset)
+    return new, ctrl, jnp.mean(exc**2)
+
+  return step
+
+
+def fell(qpos, qvel, act, world: World, rc: RolloutConfig, xp=jnp):
+  """The fall criterion, ``(..., nq), (..., nv), (..., na) -> (...,)`` bool: a non-finite state,
+  the pelvis below ``min_pelvis_height``, pitched beyond ``max_pitch`` or a joint faster than
+  ``max_qvel`` (NaN fails every comparison, so it counts as fallen)."""
+  lay = world.layout
+  finite = (
+    xp.all(xp.isfinite(qpos), axis=-1)
+    & xp.all(xp.isfinite(qvel), axis=-1)
+    & xp.all(xp.isfinite(act), axis=-1)
+  )
+  ok = (
+    finite
+    & (qpos[..., lay.root_z_qpos] >= rc.min_pelvis_height)
+    & (xp.abs(qpos[..., lay.root_pitch_qpos]) <= rc.max_pitch)
+    & xp.all(xp.abs(qvel) < rc.max_qvel, axis=-1)
+  )
+  return ~ok
+
+
+def strike_leg(world: World) -> int:
+  """The leg whose heel strikes are counted: the spring's side, else the right leg."""
+  return world.spring_side if world.spring_side >= 0 else 0
+
+
+def heel_strike(sd, prev_contact, last_strike, t_next, alive, world: World, xp=jnp):
+  """The counted leg's heel strike at the end of a control step (ending at ``t_next``).
+
+  The foot loads (heel + toe touch above ``walker.CONTACT_LOAD`` body weights) after being
+  unloaded, at least ``MIN_STRIKE_INTERVAL`` s after the last strike. Returns ``(strike,
+  contact)``; the caller keeps ``contact`` as the next ``prev_contact``.
+  """
+  idx, leg = world.sensors, strike_leg(world)
+  load = (sd[..., idx.heel[leg]] + sd[..., idx.toe[leg]]) / idx.total_weight
+  contact = load > walker_lib.CONTACT_LOAD
+  strike = contact & ~prev_contact & alive & (t_next - last_strike >= MIN_STRIKE_INTERVAL)
+  return strike, contact

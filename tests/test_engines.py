@@ -1,0 +1,256 @@
+"""The two engines (plain MuJoCo in threads, MJX) on one walker step: the same walks from the
+same starts and prosthesis, sharding, the fall criterion, heel strikes, the prosthesis kinds."""
+
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpipjax.sim import engines as E
+from mpipjax.sim import model as M
+from mpipjax.sim import prosthesis as P
+from mpipjax.sim import step as St
+from mpipjax.sim import walker as W
+from mpipjax.sim import world as Wd
+
+DURATION = 1.0
+
+
+@pytest.fixture(scope="module")
+def setup():
+  params, meta = W.load_params("amputee")
+  tm = Wd.make_world(
+    M.ModelConfig(
+      variant="amputee", visual_meshes=False, ankle_stiffness=meta.get("ankle_stiffness", 225.0)
+    )
+  )
+  n = 3
+  reflex = np.repeat(np.asarray(params.reflex)[None], n, 0).copy()
+  reflex[2] = 0.0  # no reflexes: no muscle drive, the walker collapses within the second
+  batched = W.WalkerParams(reflex, np.repeat(np.asarray(params.init)[None], n, 0))
+  states = Wd.initial_states(
+    tm, batched, np.random.default_rng(5), n, joint_sd=0.02, speed_frac=0.05
+  )
+  # walker 1 wears the quasi-passive curve (deterministic: no random offsets), the others 0
+  policy = lambda: P.StrideOffsetPolicy(
+    quasi_passive=0.1, random=0.0, seed=0, mask=[False, True, False]
+  )
+  rc = St.RolloutConfig(duration=DURATION, control_dt=0.01)
+  out = {}
+  for name, runner in (
+    ("mujoco", E.MujocoEngine(tm, rc, nthread=1)),
+    ("mjx", E.MjxEngine(tm, rc, chunk_seconds=0.5, batch_size=4)),
+  ):
+    steps = []
+    res = runner.run(
+      batched,
+      states,
+      prosthesis=policy(),
+      on_step=lambda t, sd, st, ctrl, alive: steps.append(
+        (t, np.array(sd), np.array(st[:, : 1 + tm.model.nq]), np.array(ctrl), np.array(alive))
+      ),
+    )
+    out[name] = (res, steps)
+  return tm, out
+
+
+def test_mjx_engine_matches_mujoco_runner(setup):
+  tm, out = setup
+  a, b = out["mujoco"][0], out["mjx"][0]
+  assert a.fell.tolist() == [False, False, True] and b.fell.tolist() == a.fell.tolist()
+  np.testing.assert_allclose(b.time_alive, a.time_alive, atol=0.0101)  # within one control step
+  np.testing.assert_allclose(b.distance[:2], a.distance[:2], atol=2e-3)
+  np.testing.assert_allclose(b.effort[:2], a.effort[:2], rtol=1e-3)
+  assert b.strikes.tolist() == a.strikes.tolist()
+  for sa, sb in zip(a.strike_times[:2], b.strike_times[:2]):
+    np.testing.assert_allclose(sb, sa, atol=1e-9)
+
+
+def test_mjx_engine_on_step_sees_the_same_walk(setup):
+  tm, out = setup
+  sa, sb = out["mujoco"][1], out["mjx"][1]
+  assert len(sb) == len(sa) == int(round(DURATION / 0.01))
+  idx = tm.sensors
+  for k in (0, 49, 99):
+    ta, sda, sta, ca, aa = sa[k]
+    tb, sdb, stb, cb, ab = sb[k]
+    assert tb == pytest.approx(ta)
+    assert sdb.shape == sda.shape == (3, tm.model.nsensordata)
+    for col in idx.heel + idx.toe:  # foot loads within 2 % of body weight (walkers 0, 1)
+      np.testing.assert_allclose(sdb[:2, col], sda[:2, col], atol=0.02 * idx.total_weight)
+    np.testing.assert_allclose(stb[:2], sta[:2], atol=5e-3)  # time and qpos
+    np.testing.assert_allclose(cb[:2], ca[:2], atol=1e-3)  # excitations and the offset
+  # the prosthesis: walker 1 follows the quasi-passive curve, walkers 0 and 2 stay at 0
+  offs_a = np.array([s[3][:, tm.spring_actuator] for s in sa])
+  offs_b = np.array([s[3][:, tm.spring_actuator] for s in sb])
+  assert np.all(offs_b[:, [0, 2]] == 0.0) and offs_b[:, 1].min() < -0.05
+  np.testing.assert_allclose(offs_b[:, 1], offs_a[:, 1], atol=1e-6)
+  assert all(np.isfinite(s[1]).all() and np.isfinite(s[2]).all() for s in sb)
+
+
+def test_mjx_engine_bad_input(setup):
+  tm, _ = setup
+  rc = St.RolloutConfig(duration=DURATION, control_dt=0.01)
+  with pytest.raises(ValueError, match="chunk_seconds"):
+    E.MjxEngine(tm, rc, chunk_seconds=0.0)
+  with pytest.raises(ValueError, match="batch_size"):
+    E.MjxEngine(tm, rc, batch_size=0)
+  with pytest.raises(ValueError, match="control_dt"):
+    E.MjxEngine(tm, St.RolloutConfig(duration=1.0, control_dt=0.003))
+  with pytest.raises(ValueError, match="mask"):
+    P.StrideOffsetPolicy(mask=[True, False]).reset(3)
+
+
+def test_mjx_engine_bad_run_input(setup):
+  tm, _ = setup
+  params, _ = W.load_params("amputee")
+  states = Wd.initial_states(tm, params, None, 3)
+  batched = W.WalkerParams(
+    np.repeat(np.asarray(params.reflex)[None], 3, 0), np.repeat(np.asarray(params.init)[None], 3, 0)
+  )
+  r = E.MjxEngine(tm, St.RolloutConfig(duration=DURATION, control_dt=0.01), batch_size=2)
+  with pytest.raises(ValueError, match="batch_size"):
+    r.run(batched, states)
+  with pytest.raises(ValueError, match="log"):
+    r.run(batched, states, log=True)
+  with pytest.raises(ValueError, match="states"):
+    r.run(batched, states[:, :5])
+  bad = states.copy()
+  bad[0, 3] = np.nan
+  with pytest.raises(ValueError, match="finite"):
+    r.run(batched, bad)
+
+
+def test_run_refuses_a_prosthesis_it_cannot_run(setup):
+  tm, _ = setup
+  params, _ = W.load_params("amputee")
+  states = Wd.initial_states(tm, params, None, 2)
+  batched = W.WalkerParams(
+    np.repeat(np.asarray(params.reflex)[None], 2, 0), np.repeat(np.asarray(params.init)[None], 2, 0)
+  )
+  eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.02, control_dt=0.01), nthread=1)
+  with pytest.raises(ValueError, match="prosthesis: expected None"):
+    eng.run(batched, states, prosthesis=lambda t, s: 0.0)
+  with pytest.raises(ValueError, match=r"broadcast to \(2,\)"):
+    eng.run(batched, states, prosthesis=np.zeros(3))
+  with pytest.raises(ValueError, match="finite"):
+    eng.run(batched, states, prosthesis=np.array([0.0, np.nan]))
+  bad_init = P.ControlledProsthesis(jnp.zeros(3), lambda c, o: (c, 0.0))
+  with pytest.raises(ValueError, match="prosthesis.init"):
+    eng.run(batched, states, prosthesis=bad_init)
+  with pytest.raises(ValueError, match="prosthesis.every"):
+    eng.run(batched, states, prosthesis=bad_init._replace(init=jnp.zeros(2), every=0))
+  # a constant offset reaches the spring's ctrl, and the commands are recorded
+  r = eng.run(batched, states, prosthesis=np.array([0.05, -0.05]), log=True)
+  np.testing.assert_array_equal(r.commands, [[0.05, 0.05], [-0.05, -0.05]])
+  np.testing.assert_allclose(r.log["ctrl"][:, :, tm.spring_actuator], r.commands, atol=1e-7)
+
+
+def test_controlled_prosthesis_ticks_at_its_rate_on_the_mujoco_engine(setup):
+  tm, _ = setup
+  params, _ = W.load_params("amputee")
+  states = Wd.initial_states(tm, params, None, 2)
+  batched = W.WalkerParams(
+    np.repeat(np.asarray(params.reflex)[None], 2, 0), np.repeat(np.asarray(params.init)[None], 2, 0)
+  )
+  eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.06, control_dt=0.01), nthread=1)
+  # a controller that counts its ticks and commands -0.01 rad per tick; it records its count
+  step = lambda c, obs: (c + 1.0, -0.01 * (c + 1.0) + 0.0 * obs[0])
+  p = P.ControlledProsthesis(jnp.zeros(2), step, every=3, record=lambda c: c[None])
+  r = eng.run(batched, states, prosthesis=p, channels=True)
+  np.testing.assert_allclose(r.commands[0], [-0.01, -0.01, -0.01, -0.02, -0.02, -0.02])
+  np.testing.assert_allclose(r.records[0, :, 0], [1, 1, 1, 2, 2, 2])
+  assert r.channels.shape == (2, 6, len(r.channel_names))
+  i = r.channel_names.index("prosthesis_offset")
+  np.testing.assert_allclose(r.channels[0, :, i], r.commands[0], atol=1e-7)
+
+
+def _world_stub():
+  """The fields of a World that the fall criterion and the heel strike read."""
+  tm = Wd.make_world(M.ModelConfig(variant="amputee", visual_meshes=False))
+  return tm
+
+
+def test_fall_criterion_and_heel_strike():
+  tm = _world_stub()
+  rc = St.RolloutConfig()
+  lay = tm.layout
+  q = np.zeros((6, tm.model.nq))
+  q[:, lay.root_z_qpos] = 0.9
+  v = np.zeros((6, tm.model.nv))
+  a = np.zeros((6, tm.model.na))
+  q[1, lay.root_z_qpos] = 0.59  # below min_pelvis_height
+  q[2, lay.root_pitch_qpos] = -1.01  # pitched over
+  v[3, 0] = 501.0  # diverged
+  a[4, 0] = np.nan  # non-finite
+  q[5, 0] = np.inf
+  want = [False, True, True, True, True, True]
+  assert St.fell(q, v, a, tm, rc, np).tolist() == want
+  assert (
+    np.asarray(St.fell(jnp.asarray(q), jnp.asarray(v), jnp.asarray(a), tm, rc)).tolist() == want
+  )
+  idx, leg = tm.sensors, St.strike_leg(tm)
+  sd = np.zeros((4, tm.model.nsensordata))
+  sd[:, idx.heel[leg]] = 0.5 * idx.total_weight  # every foot loaded
+  prev = np.array([False, True, False, False])  # walker 1 was loaded already
+  last = np.array([-1.0, -1.0, 0.9, -1.0])  # walker 2 struck 0.1 s ago
+  alive = np.array([True, True, True, False])  # walker 3 has fallen
+  strike, contact = St.heel_strike(sd, prev, last, 1.0, alive, tm, np)
+  assert strike.tolist() == [True, False, False, False] and contact.all()
+
+
+def test_stride_offset_policy_in_program_matches_numpy():
+  """With no random part the in-program policy (MJX) commands the NumPy policy's offsets."""
+  import jax
+
+  pol = P.StrideOffsetPolicy(quasi_passive=0.1, random=0.0, bounds=(-0.2, 0.2), first_stride=1.0)
+  pol.reset(2)
+  with jax.enable_x64(True):
+    s = pol.jax_start(2)
+    for k in range(150):
+      t = k * 0.01
+      strike = np.array([k in (20, 130), k == 60])
+      got, s = P.StrideOffsetPolicy.jax_step(s, jnp.float64(t), jnp.asarray(strike))
+      np.testing.assert_allclose(np.asarray(got), pol(t, strike), atol=1e-12, err_msg=str(k))
+  with pytest.raises(ValueError, match="knots"):
+    P.StrideOffsetPolicy(knots=2).jax_start(2)
+
+
+SHARDED_SCRIPT = """
+import jax, numpy as np
+from mpipjax import parallel
+from mpipjax.sim import engines as E, model as M, step as St, walker as W, world as Wd
+assert len(jax.devices()) == 2
+params, meta = W.load_params("amputee")
+tm = Wd.make_world(M.ModelConfig(variant="amputee", visual_meshes=False))
+n = 3  # padded to 4 for two devices
+batched = W.WalkerParams(np.repeat(np.asarray(params.reflex)[None], n, 0),
+                         np.repeat(np.asarray(params.init)[None], n, 0))
+states = Wd.initial_states(tm, batched, np.random.default_rng(1), n, joint_sd=0.02)
+rc = St.RolloutConfig(duration=0.05, control_dt=0.01)
+out = []
+for mesh in (parallel.batch_mesh(), parallel.batch_mesh(jax.devices()[:1])):
+  steps = []
+  r = E.MjxEngine(tm, rc, chunk_seconds=0.05, mesh=mesh).run(
+    batched, states, prosthesis=np.array([0.0, 0.05, -0.05]),
+    on_step=lambda t, sd, st, c, a: steps.append(np.array(st)))
+  out.append((r, np.array(steps)))
+(a, sa), (b, sb) = out
+assert sa.shape == (5, 3, 1 + tm.model.nq)
+np.testing.assert_allclose(sa, sb, rtol=1e-9, atol=1e-12)
+np.testing.assert_allclose(a.distance, b.distance, rtol=1e-9, atol=1e-12)
+assert np.ptp(sa[-1, :, 1 + tm.layout.root_x_qpos]) > 1e-6  # the walkers differ
+print("SHARDED_OK")
+"""
+
+
+def test_mjx_engine_sharded_over_two_devices_equals_one_device():
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+  res = subprocess.run(
+    [sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True, env=env, timeout=900
+  )
+  assert res.returncode == 0, res.stderr[-3000:]
+  assert "SHARDED_OK" in res.stdout
