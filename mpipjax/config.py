@@ -44,6 +44,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mpipjax import config_checks as check
 from mpipjax.tune.config import TuneConfig
 
 # Cost terms of `mpipjax.costs` (literal here so that reading a config needs no JAX).
@@ -56,34 +57,6 @@ COST_TERMS = (
 )
 # Controllers of the closed-loop evaluation (`mpipjax.paper.table1`); passive is the baseline.
 CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
-
-
-def _positive(obj, section: str, *names):
-  for n in names:
-    v = getattr(obj, n)
-    if not v > 0:
-      raise ValueError(f"{section}.{n}: expected a positive value, got {v!r}")
-
-
-def _nonnegative(obj, section: str, *names):
-  for n in names:
-    v = getattr(obj, n)
-    if not v >= 0:
-      raise ValueError(f"{section}.{n}: expected a value >= 0, got {v!r}")
-
-
-def _finite(obj, section: str, *names):
-  for n in names:
-    v = getattr(obj, n)
-    if v is not None and not math.isfinite(v):
-      raise ValueError(f"{section}.{n}: expected a finite number, got {v!r}")
-
-
-def _fraction(obj, section: str, *names):
-  for n in names:
-    v = getattr(obj, n)
-    if not 0.0 <= v <= 1.0:
-      raise ValueError(f"{section}.{n}: expected a number in [0, 1], got {v!r}")
 
 
 # ---- the simulated world -------------------------------------------------------------------
@@ -186,9 +159,9 @@ class DemosConfig:
   noise: float = 0.01
 
   def __post_init__(self):
-    _positive(self, "demos", "walkers", "duration", "n_demos", "mean_length")
-    _nonnegative(self, "demos", "random_offset", "random_knots", "quasi_passive", "noise")
-    _finite(self, "demos", "random_offset", "quasi_passive", "duration", "noise")
+    check.positive(self, "demos", "walkers", "duration", "n_demos", "mean_length")
+    check.nonnegative(self, "demos", "random_offset", "random_knots", "quasi_passive", "noise")
+    check.finite(self, "demos", "random_offset", "quasi_passive", "duration", "noise")
     if self.source == "file" and not self.path:
       raise ValueError("demos.path: source = 'file' needs the path of a demonstrations NPZ")
 
@@ -325,8 +298,8 @@ class FilterSection:
       raise ValueError(
         f"filter.ensemble_size: expected an integer >= 2 or none, got {self.ensemble_size!r}"
       )
-    _finite(self, "filter", *self._PARAMS)
-    _nonnegative(
+    check.finite(self, "filter", *self._PARAMS)
+    check.nonnegative(
       self,
       "filter",
       "noise_scale",
@@ -334,7 +307,7 @@ class FilterSection:
       "initial_phase_std",
       "phase_velocity_std_scale",
     )
-    _fraction(self, "filter", "wrap_pull")
+    check.fraction(self, "filter", "wrap_pull")
 
   def param_values(self) -> dict[str, float]:
     """The traced numbers by ``enkf.FilterParams`` field."""
@@ -367,8 +340,8 @@ class CostWeights:
   control_change: float = 0.1
 
   def __post_init__(self):
-    _finite(self, "mpc.cost.weights", *COST_TERMS)
-    _nonnegative(self, "mpc.cost.weights", *COST_TERMS)
+    check.finite(self, "mpc.cost.weights", *COST_TERMS)
+    check.nonnegative(self, "mpc.cost.weights", *COST_TERMS)
 
   def as_dict(self) -> dict[str, float]:
     """The non-zero weights (a zero-weight term needs no channels)."""
@@ -475,7 +448,7 @@ class MPCSection:
   )
 
   def __post_init__(self):
-    _positive(
+    check.positive(
       self,
       "mpc",
       "n_candidates",
@@ -485,14 +458,14 @@ class MPCSection:
       "grid_size",
       "unroll",
     )
-    _nonnegative(self, "mpc", "control_subspace", "ridge")
-    _finite(self, "mpc", *self._PARAMS)
+    check.nonnegative(self, "mpc", "control_subspace", "ridge")
+    check.finite(self, "mpc", *self._PARAMS)
     for name in ("signal_horizon", "control_horizon"):
       v = getattr(self, name)
       if not 0.0 < v <= 1.0:
         raise ValueError(f"mpc.{name}: expected a phase horizon in (0, 1], got {v!r}")
-    _positive(self, "mpc", "learning_rate", "final_learning_rate")
-    _fraction(self, "mpc", "shrinkage", "prior_blend")
+    check.positive(self, "mpc", "learning_rate", "final_learning_rate")
+    check.fraction(self, "mpc", "shrinkage", "prior_blend")
 
   def static_values(self) -> dict[str, Any]:
     """The static fields by ``mpc.MPCConfig`` field (the cost apart)."""
@@ -566,7 +539,7 @@ class EvalConfig:
   lds_strides: int = 12
 
   def __post_init__(self):
-    _positive(
+    check.positive(
       self,
       "eval",
       "n_cycles",
@@ -577,9 +550,9 @@ class EvalConfig:
       "chunk_seconds",
       "lds_strides",
     )
-    _nonnegative(self, "eval", "noise")
-    _finite(self, "eval", "offset", "noise", "passive_offset", "duration")
-    _fraction(self, "eval", "dropout", "nan_rate")
+    check.nonnegative(self, "eval", "noise")
+    check.finite(self, "eval", "offset", "noise", "passive_offset", "duration")
+    check.fraction(self, "eval", "dropout", "nan_rate")
     bad = [c for c in self.controllers if c not in CONTROLLERS]
     if bad:
       raise ValueError(f"eval.controllers: unknown {bad}; valid: {list(CONTROLLERS)}")
@@ -617,8 +590,8 @@ class ExportConfig:
       )
     if not self.sensor_gate > 0:
       raise ValueError(f"export.sensor_gate: expected a positive number, got {self.sensor_gate!r}")
-    _nonnegative(self, "export", "command_margin")
-    _finite(self, "export", "command_margin")
+    check.nonnegative(self, "export", "command_margin")
+    check.finite(self, "export", "command_margin")
 
 
 # Sweep settings that change shapes (looped) and those that are traced (vmapped in one call).

@@ -195,19 +195,27 @@ def _imports(path: str, top_level_only: bool) -> set[str]:
   for node in nodes:
     if isinstance(node, ast.Import):
       out |= {a.name for a in node.names}
+    elif isinstance(node, ast.ImportFrom) and node.module == "mpipjax":  # its modules by name
+      out |= {f"mpipjax.{a.name}" for a in node.names}
     elif isinstance(node, ast.ImportFrom):
       out.add(node.module)
   return out
 
 
 def test_config_module_imports_only_the_standard_library():
-  # a config reader imports mpipjax.tune.config (and so mpipjax.tune) without JAX or MuJoCo
+  # a config reader imports mpipjax.tune.config (and so mpipjax.tune) without JAX or MuJoCo;
+  # its value checks live in mpipjax.config_checks, a leaf module of the standard library
   tune_dir = os.path.join(ROOT, "mpipjax", "tune")
   assert _imports(os.path.join(tune_dir, "config.py"), False) <= {
     "__future__",
     "dataclasses",
     "math",
     "typing",
+    "mpipjax.config_checks",
+  }
+  assert _imports(os.path.join(ROOT, "mpipjax", "config_checks.py"), False) <= {
+    "__future__",
+    "math",
   }
   assert _imports(os.path.join(tune_dir, "__init__.py"), True) <= {
     "__future__",

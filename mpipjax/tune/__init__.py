@@ -6,8 +6,8 @@
 
 Modules:
 
-* `mpipjax.tune.config`: ``TuneConfig`` and its cost section (standard library only, so that a
-  config reader imports it without JAX or MuJoCo);
+* `mpipjax.tune.config`: ``TuneConfig`` and its cost section (standard library and
+  `mpipjax.config_checks` only, so that a config reader imports it without JAX or MuJoCo);
 * `mpipjax.tune.cost`: the rollout cost as named terms of a rollout summary times weights;
 * `mpipjax.tune.stages`: the stages (which model, which search vector), the start sets;
 * `mpipjax.tune.evaluate`: a generation's rollouts and their summary and cost;

@@ -6,7 +6,9 @@ named terms (``TuneCostWeights``, see `mpipjax.tune.cost`). Values are checked w
 built: a bad one raises ``ValueError`` naming the field (``tune.population: ...``).
 
 The field types are those `mpipjax.config.from_dict` maps TOML onto, and this module imports
-only the standard library, so a config reader can import it without JAX or MuJoCo:
+only the standard library and `mpipjax.config_checks` (the value checks it shares with
+`mpipjax.config`, itself standard library only), so a config reader can import it without JAX
+or MuJoCo:
 
     cfg = mpipjax.config.from_dict(TuneConfig, {"stages": ["intact"], "population": 8})
 """
@@ -16,6 +18,8 @@ from __future__ import annotations
 import dataclasses
 import math
 from typing import Literal
+
+from mpipjax import config_checks as check
 
 # Stage kinds without a parameter; ``cont:<a>`` is the fourth (see `parse_stage`).
 STAGE_KINDS = ("intact", "amputee", "robust")
@@ -45,23 +49,6 @@ def parse_stage(name: str) -> tuple[str, float | None]:
   raise ValueError(
     f"stage {name!r}: expected one of {', '.join(STAGE_KINDS)} or cont:<a> (a in [0, 1])"
   )
-
-
-def _check_int(obj, prefix: str, name: str, minimum: int) -> None:
-  v = getattr(obj, name)
-  if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
-    what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
-    raise ValueError(f"{prefix}.{name}: expected {what}, got {v!r}")
-
-
-def _check_float(obj, prefix: str, name: str, *, positive: bool = False) -> None:
-  """A finite real number (> 0 with ``positive``, else >= 0)."""
-  v = getattr(obj, name)
-  ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-  ok = ok and (v > 0 if positive else v >= 0)
-  if not ok:
-    what = "a positive number" if positive else "a number >= 0"
-    raise ValueError(f"{prefix}.{name}: expected {what}, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,10 +84,7 @@ class TuneCostWeights:
   stride_sd: float = 0.0
 
   def __post_init__(self):
-    for f in dataclasses.fields(self):
-      v = getattr(self, f.name)
-      if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"tune.cost.weights.{f.name}: expected a finite number, got {v!r}")
+    check.finite_number(self, "tune.cost.weights", *(f.name for f in dataclasses.fields(self)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,14 +120,14 @@ class TuneCostConfig:
     p = "tune.cost"
     if not isinstance(self.weights, TuneCostWeights):
       raise ValueError(f"{p}.weights: expected a TuneCostWeights, got {self.weights!r}")
-    _check_float(self, p, "v_lo", positive=True)
-    _check_float(self, p, "v_hi", positive=True)
+    check.number(self, p, "v_lo", positive=True)
+    check.number(self, p, "v_hi", positive=True)
     if not self.v_hi > self.v_lo:
       raise ValueError(f"{p}.v_hi: expected a speed above v_lo ({self.v_lo!r}), got {self.v_hi!r}")
-    _check_float(self, p, "speed_scale", positive=True)
+    check.number(self, p, "speed_scale", positive=True)
     for name in ("cadence_max", "knee_target", "grf_target", "asym_target", "stride_sd_target"):
-      _check_float(self, p, name)
-    _check_float(self, p, "load_percentile")
+      check.number(self, p, name)
+    check.number(self, p, "load_percentile")
     if not self.load_percentile <= 100:
       raise ValueError(
         f"{p}.load_percentile: expected a percentile in [0, 100], got {self.load_percentile!r}"
@@ -245,20 +229,20 @@ class TuneConfig:
         parse_stage(s)
       except ValueError as e:
         raise ValueError(f"{p}.stages: {e}") from None
-    _check_int(self, p, "population", 4)
-    _check_int(self, p, "rollouts", 1)
-    _check_int(self, p, "max_generations", 0)
-    _check_int(self, p, "min_generations", 0)
-    _check_int(self, p, "checkpoint_every", 1)
-    _check_int(self, p, "final_rollouts", 0)
+    check.integer(self, p, "population", 4)
+    check.integer(self, p, "rollouts", 1)
+    check.integer(self, p, "max_generations", 0)
+    check.integer(self, p, "min_generations", 0)
+    check.integer(self, p, "checkpoint_every", 1)
+    check.integer(self, p, "final_rollouts", 0)
     if self.threads is not None:
-      _check_int(self, p, "threads", 1)
+      check.integer(self, p, "threads", 1)
     if isinstance(self.seed, bool) or not isinstance(self.seed, int):
       raise ValueError(f"{p}.seed: expected an integer, got {self.seed!r}")
     for name in ("sigma", "duration", "time_budget", "chunk_seconds", "timestep", "control_dt"):
-      _check_float(self, p, name, positive=True)
+      check.number(self, p, name, positive=True)
     for name in ("stiffness", "joint_sd", "speed_frac", "qp_amplitude", "random_offset"):
-      _check_float(self, p, name)
+      check.number(self, p, name)
     nsub = self.control_dt / self.timestep
     if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
       raise ValueError(
