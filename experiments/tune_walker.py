@@ -62,6 +62,7 @@ import dataclasses
 import json
 import shlex
 import sys
+from typing import Any
 
 import jax
 import mujoco
@@ -73,9 +74,146 @@ from mpipjax.sim import model as M
 from mpipjax.tune import bar, stages
 from mpipjax.tune.config import TuneConfig
 
+# The tuner's flags, each onto one TuneConfig field (a dotted path into its sections): the
+# flag's default is the field's value in the defaults given (``TuneConfig()``, or a config's
+# ``[tune]``), and its value goes back to that field.
+FLAGS: tuple[tuple[str, str, dict[str, Any]], ...] = (
+  ("--start", "start", dict(help="initial multipliers (.json or MyoAssist .txt)")),
+  (
+    "--start-scale",
+    "start_scale",
+    dict(
+      help="NAME=F[,NAME=F...]: multiply these reflex multipliers (both legs) of --start "
+      "by F before the first stage, e.g. 1_VAS_FG=0.6"
+    ),
+  ),
+  ("--stages", "stages", {}),
+  ("--out", "out_dir", {}),
+  ("--popsize", "population", dict(type=int)),
+  ("--rollouts", "rollouts", dict(type=int)),
+  ("--sigma", "sigma", dict(type=float)),
+  ("--duration", "duration", dict(type=float)),
+  ("--max-generations", "max_generations", dict(type=int)),
+  ("--min-generations", "min_generations", dict(type=int)),
+  ("--time-budget", "time_budget", dict(type=float, help="stop cleanly after this (s)")),
+  ("--threads", "threads", dict(type=int)),
+  (
+    "--engine",
+    "engine",
+    dict(
+      choices=("mujoco", "mjx"),
+      help="candidate rollouts: plain MuJoCo threads (CPU) or one MJX program (GPU)",
+    ),
+  ),
+  (
+    "--chunk-seconds",
+    "chunk_seconds",
+    dict(type=float, help="--engine mjx: simulated seconds per jitted chunk"),
+  ),
+  ("--timestep", "timestep", dict(type=float)),
+  ("--control-dt", "control_dt", dict(type=float)),
+  ("--stiffness", "stiffness", dict(type=float)),
+  ("--v-lo", "cost.v_lo", dict(type=float)),
+  ("--v-hi", "cost.v_hi", dict(type=float)),
+  ("--joint-sd", "joint_sd", dict(type=float)),
+  ("--speed-frac", "speed_frac", dict(type=float)),
+  ("--qp-amplitude", "qp_amplitude", dict(type=float)),
+  ("--random-offset", "random_offset", dict(type=float)),
+  (
+    "--knee-weight",
+    "cost.weights.knee_load",
+    dict(
+      type=float,
+      help="w_k: cost per BW of knee-crossing muscle load above --knee-target per leg",
+    ),
+  ),
+  ("--knee-target", "cost.knee_target", dict(type=float, help="L_t (BW)")),
+  (
+    "--grf-weight",
+    "cost.weights.grf",
+    dict(type=float, help="w_g: cost per BW of foot load above --grf-target per leg"),
+  ),
+  ("--grf-target", "cost.grf_target", dict(type=float, help="G_t (BW)")),
+  (
+    "--load-percentile",
+    "cost.load_percentile",
+    dict(type=float, help="percentile of the per-step loads over the second half of a rollout"),
+  ),
+  (
+    "--asym-weight",
+    "cost.weights.asymmetry",
+    dict(type=float, help="w_a: cost per unit of |step-length asymmetry| above --asym-target"),
+  ),
+  ("--asym-target", "cost.asym_target", dict(type=float, help="A_t (fraction, 0.2 = 20 %%)")),
+  (
+    "--stride-sd-weight",
+    "cost.weights.stride_sd",
+    dict(
+      type=float,
+      help="w_s: cost per second of stride-time sd above --stride-sd-target per leg",
+    ),
+  ),
+  ("--stride-sd-target", "cost.stride_sd_target", dict(type=float, help="S_t (s)")),
+  (
+    "--keep-ok",
+    "keep_ok",
+    dict(
+      action="store_true",
+      help="the stage's best (and the final re-score's pick) only among candidates whose "
+      "rollouts all pass, when any does (a load cost can otherwise favour a late fall)",
+    ),
+  ),
+  ("--seed", "seed", dict(type=int)),
+  ("--checkpoint-every", "checkpoint_every", dict(type=int)),
+  (
+    "--final-rollouts",
+    "final_rollouts",
+    dict(
+      type=int,
+      help="fresh starts to re-score the best sample and the CMA-ES mean at stage end",
+    ),
+  ),
+)
+# Fields without a default: their flag is required unless the defaults given set them.
+REQUIRED = ("start", "out_dir")
+
+
+def _dest(flag: str) -> str:
+  return flag.lstrip("-").replace("-", "_")
+
+
+def _field(cfg, path: str):
+  for part in path.split("."):
+    cfg = getattr(cfg, part)
+  return cfg
+
+
+def _to_flag(path: str, value):
+  """A field's value as its flag's default (stages: comma-separated; unset required: None)."""
+  if path == "stages":
+    return ",".join(value)
+  if path in REQUIRED:
+    return value or None
+  return value
+
+
+def _replaced(cfg, values: dict[str, Any]):
+  """`cfg` with `values` (dotted field path -> value), one ``dataclasses.replace`` per section
+  (innermost first), so that checks across fields see the new values together."""
+  own, inner = {}, {}
+  for path, v in values.items():
+    head, _, rest = path.partition(".")
+    if rest:
+      inner.setdefault(head, {})[rest] = v
+    else:
+      own[head] = v
+  own.update({k: _replaced(getattr(cfg, k), v) for k, v in inner.items()})
+  return dataclasses.replace(cfg, **own)
+
 
 def parser(D: TuneConfig = TuneConfig()) -> argparse.ArgumentParser:
-  """The tuner's flags; their defaults are `D`'s (``TuneConfig()``, or a config's ``[tune]``)."""
+  """The tuner's flags (:data:`FLAGS`); their defaults are `D`'s (``TuneConfig()``, or a
+  config's ``[tune]``)."""
   ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
   ap.add_argument(
     "--config",
@@ -88,152 +226,18 @@ def parser(D: TuneConfig = TuneConfig()) -> argparse.ArgumentParser:
     metavar="KEY=VALUE",
     help="override a config value, e.g. --set tune.population=32 (before the flags apply)",
   )
-  ap.add_argument(
-    "--start",
-    required=not D.start,
-    default=D.start or None,
-    help="initial multipliers (.json or MyoAssist .txt)",
-  )
-  ap.add_argument(
-    "--start-scale",
-    default=D.start_scale,
-    help="NAME=F[,NAME=F...]: multiply these reflex multipliers (both legs) of --start "
-    "by F before the first stage, e.g. 1_VAS_FG=0.6",
-  )
-  ap.add_argument("--stages", default=",".join(D.stages))
-  ap.add_argument("--out", required=not D.out_dir, default=D.out_dir or None)
-  ap.add_argument("--popsize", type=int, default=D.population)
-  ap.add_argument("--rollouts", type=int, default=D.rollouts)
-  ap.add_argument("--sigma", type=float, default=D.sigma)
-  ap.add_argument("--duration", type=float, default=D.duration)
-  ap.add_argument("--max-generations", type=int, default=D.max_generations)
-  ap.add_argument("--min-generations", type=int, default=D.min_generations)
-  ap.add_argument(
-    "--time-budget", type=float, default=D.time_budget, help="stop cleanly after this (s)"
-  )
-  ap.add_argument("--threads", type=int, default=D.threads)
-  ap.add_argument(
-    "--engine",
-    choices=("mujoco", "mjx"),
-    default=D.engine,
-    help="candidate rollouts: plain MuJoCo threads (CPU) or one MJX program (GPU)",
-  )
-  ap.add_argument(
-    "--chunk-seconds",
-    type=float,
-    default=D.chunk_seconds,
-    help="--engine mjx: simulated seconds per jitted chunk",
-  )
-  ap.add_argument("--timestep", type=float, default=D.timestep)
-  ap.add_argument("--control-dt", type=float, default=D.control_dt)
-  ap.add_argument("--stiffness", type=float, default=D.stiffness)
-  ap.add_argument("--v-lo", type=float, default=D.cost.v_lo)
-  ap.add_argument("--v-hi", type=float, default=D.cost.v_hi)
-  ap.add_argument("--joint-sd", type=float, default=D.joint_sd)
-  ap.add_argument("--speed-frac", type=float, default=D.speed_frac)
-  ap.add_argument("--qp-amplitude", type=float, default=D.qp_amplitude)
-  ap.add_argument("--random-offset", type=float, default=D.random_offset)
-  ap.add_argument(
-    "--knee-weight",
-    type=float,
-    default=D.cost.weights.knee_load,
-    help="w_k: cost per BW of knee-crossing muscle load above --knee-target per leg",
-  )
-  ap.add_argument("--knee-target", type=float, default=D.cost.knee_target, help="L_t (BW)")
-  ap.add_argument(
-    "--grf-weight",
-    type=float,
-    default=D.cost.weights.grf,
-    help="w_g: cost per BW of foot load above --grf-target per leg",
-  )
-  ap.add_argument("--grf-target", type=float, default=D.cost.grf_target, help="G_t (BW)")
-  ap.add_argument(
-    "--load-percentile",
-    type=float,
-    default=D.cost.load_percentile,
-    help="percentile of the per-step loads over the second half of a rollout",
-  )
-  ap.add_argument(
-    "--asym-weight",
-    type=float,
-    default=D.cost.weights.asymmetry,
-    help="w_a: cost per unit of |step-length asymmetry| above --asym-target",
-  )
-  ap.add_argument(
-    "--asym-target", type=float, default=D.cost.asym_target, help="A_t (fraction, 0.2 = 20 %%)"
-  )
-  ap.add_argument(
-    "--stride-sd-weight",
-    type=float,
-    default=D.cost.weights.stride_sd,
-    help="w_s: cost per second of stride-time sd above --stride-sd-target per leg",
-  )
-  ap.add_argument("--stride-sd-target", type=float, default=D.cost.stride_sd_target, help="S_t (s)")
-  ap.add_argument(
-    "--keep-ok",
-    action="store_true",
-    default=D.keep_ok,
-    help="the stage's best (and the final re-score's pick) only among candidates whose "
-    "rollouts all pass, when any does (a load cost can otherwise favour a late fall)",
-  )
-  ap.add_argument("--seed", type=int, default=D.seed)
-  ap.add_argument("--checkpoint-every", type=int, default=D.checkpoint_every)
-  ap.add_argument(
-    "--final-rollouts",
-    type=int,
-    default=D.final_rollouts,
-    help="fresh starts to re-score the best sample and the CMA-ES mean at stage end",
-  )
+  for flag, path, kwargs in FLAGS:
+    default = _to_flag(path, _field(D, path))
+    extra = dict(required=default is None) if path in REQUIRED else {}
+    ap.add_argument(flag, default=default, **extra, **kwargs)
   return ap
 
 
 def config_from_args(args: argparse.Namespace, D: TuneConfig = TuneConfig()) -> TuneConfig:
   """The ``TuneConfig`` of parsed ``parser(D)`` flags (`D`'s values where no flag exists)."""
-  return dataclasses.replace(
-    D,
-    start=args.start,
-    start_scale=args.start_scale,
-    stages=tuple(args.stages.split(",")),
-    out_dir=args.out,
-    population=args.popsize,
-    rollouts=args.rollouts,
-    sigma=args.sigma,
-    duration=args.duration,
-    max_generations=args.max_generations,
-    min_generations=args.min_generations,
-    time_budget=args.time_budget,
-    threads=args.threads,
-    engine=args.engine,
-    chunk_seconds=args.chunk_seconds,
-    timestep=args.timestep,
-    control_dt=args.control_dt,
-    stiffness=args.stiffness,
-    joint_sd=args.joint_sd,
-    speed_frac=args.speed_frac,
-    qp_amplitude=args.qp_amplitude,
-    random_offset=args.random_offset,
-    cost=dataclasses.replace(
-      D.cost,
-      weights=dataclasses.replace(
-        D.cost.weights,
-        knee_load=args.knee_weight,
-        grf=args.grf_weight,
-        asymmetry=args.asym_weight,
-        stride_sd=args.stride_sd_weight,
-      ),
-      v_lo=args.v_lo,
-      v_hi=args.v_hi,
-      knee_target=args.knee_target,
-      grf_target=args.grf_target,
-      asym_target=args.asym_target,
-      stride_sd_target=args.stride_sd_target,
-      load_percentile=args.load_percentile,
-    ),
-    keep_ok=args.keep_ok,
-    seed=args.seed,
-    checkpoint_every=args.checkpoint_every,
-    final_rollouts=args.final_rollouts,
-  )
+  values = {path: getattr(args, _dest(flag)) for flag, path, _ in FLAGS}
+  values["stages"] = tuple(values["stages"].split(","))
+  return _replaced(D, values)
 
 
 def main(argv=None):

@@ -93,6 +93,38 @@ def test_config_defaults_are_the_old_flag_defaults():
   assert cfg.cost.weights.knee_load == 2.0 and cfg.cost.asym_target == 0.1 and cfg.threads == 3
 
 
+def test_script_flags_map_onto_their_fields_once():
+  """One table (``FLAGS``) gives each flag its default and its field: parsing no flags over any
+  defaults gives those defaults back, and each flag sets its own field alone."""
+  script = _script()
+  paths = [path for _, path, _ in script.FLAGS]
+  assert len(set(paths)) == len(paths) and set(paths) == {p for p, _ in OLD_DEFAULTS.values()} | {
+    "start",
+    "out_dir",
+  }
+  d = TuneConfig(
+    start="s.json",
+    out_dir="o",
+    stages=("intact", "robust"),
+    population=12,
+    threads=2,
+    keep_ok=True,
+    cost=TuneCostConfig(v_lo=0.9, weights=TuneCostWeights(grf=2.0)),
+  )
+  assert script.config_from_args(script.parser(d).parse_args([]), d) == d
+  args = script.parser(d).parse_args(["--grf-weight", "3", "--v-hi", "1.6"])
+  assert script.config_from_args(args, d) == dataclasses.replace(
+    d,
+    cost=dataclasses.replace(
+      d.cost, v_hi=1.6, weights=dataclasses.replace(d.cost.weights, grf=3.0)
+    ),
+  )
+  # fields checked against each other see the new values together
+  args = script.parser(d).parse_args(["--timestep", "0.001", "--control-dt", "0.005"])
+  cfg = script.config_from_args(args, d)
+  assert (cfg.timestep, cfg.control_dt) == (0.001, 0.005)
+
+
 def test_script_reads_the_config_trees_tune_section(tmp_path, monkeypatch):
   """``tune_walker.py --config F`` takes its defaults from ``[tune]``; flags still win."""
   script = _script()
