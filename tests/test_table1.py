@@ -248,6 +248,65 @@ def test_part_files_roundtrip_and_bad_files(result, tmp_path):
     store.load_result(str(tmp_path / "missing.npz"), fp)
 
 
+def _tiny_result():
+  from mpipjax.biomech.metrics import StrideMetrics
+  from mpipjax.eval import store
+
+  rng = np.random.default_rng(0)
+  fields = {
+    f: None if f in store.OPTIONAL_METRICS else rng.random((2, 5)) for f in StrideMetrics._fields
+  }
+  fields["valid"] = fields["steps_found"] = np.array([[True] * 3 + [False] * 2] * 2)
+  return store.ControllerResult(
+    name="passive",
+    metrics=StrideMetrics(**fields),
+    extra={k: rng.random((2, 5)) for k in store.EXTRA_FIELDS},
+    fell=np.array([False, True]),
+    lds=np.array([0.5, np.nan]),
+    forecast={"knee_contact_vertical_r": {0.1: 0.5, 0.2: None}},
+    knee_curve=rng.random((2, 11)),
+    knee_strides=6,
+    fig4_observations=None,
+    body_mass=80.0,
+  )
+
+
+def _without(src, dst, key=None, meta_key=None):
+  """A copy of the part file `src` at `dst` lacking the entry `key` or the meta entry."""
+  with np.load(src) as z:
+    data = {k: z[k] for k in z.files if k != key}
+  if meta_key is not None:
+    meta = json.loads(str(data["meta"]))
+    del meta[meta_key]
+    data["meta"] = np.asarray(json.dumps(meta))
+  np.savez(dst, **data)
+  return str(dst)
+
+
+def test_a_part_lacking_a_field_is_refused_by_name(tmp_path):
+  """No field of a stored result is filled in: a file without one is refused, naming the file
+  and the field, but for the metrics a model does not define (the planar medial impulses) and
+  Fig. 4's observations (MPIP knee only)."""
+  from mpipjax.eval import store
+
+  res, fp = _tiny_result(), "f" * 64
+  path = str(tmp_path / "passive.npz")
+  store.save_result(path, res, fp)
+  back = store.load_result(path, fp)
+  assert back.metrics.medial_knee_impulse_r is None and back.fig4_observations is None
+  assert back.metrics.valid.shape == (2, 5) and set(back.extra) == set(store.EXTRA_FIELDS)
+  with np.load(path) as z:
+    assert "metrics/medial_knee_impulse_r" not in z.files and "fig4_observations" not in z.files
+  for key in ("metrics/walking_speed", "extra/offset_command", "lds", "knee_curve", "meta"):
+    bad = _without(path, tmp_path / "bad.npz", key=key)
+    with pytest.raises(ValueError, match=rf"bad.npz: no '{key}' field .*rebuild it"):
+      store.load_result(bad, fp)
+  for key in ("body_mass", "stride_slots", "forecast"):
+    bad = _without(path, tmp_path / "bad.npz", meta_key=key)
+    with pytest.raises(ValueError, match=rf"bad.npz: no 'meta/{key}' field .*rebuild it"):
+      store.load_result(bad, fp)
+
+
 def test_lyapunov_batched_equals_per_walker_reference():
   """The jitted, walker-mapped exponent equals stability.stride_lyapunov walker by walker;
   a walker with fewer counted strides than asked is left out (NaN)."""

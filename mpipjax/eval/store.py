@@ -18,8 +18,10 @@ stamped with a SHA-256 fingerprint of everything that decides their numbers:
   version;
 - the IP's arrays;
 - the controller's name.
-Reusing a part with another fingerprint is an error, never a silent mix. Code changes are not in
-the fingerprint: after changing the simulator or a controller, run without ``--resume``.
+Reusing a part with another fingerprint is an error, never a silent mix; so is loading one that
+lacks a field (none is filled in: rebuild the file), but for the metrics a model does not define
+(``OPTIONAL_METRICS``) and Fig. 4's observations, which only MPIP knee has. Code changes are not
+in the fingerprint: after changing the simulator or a controller, run without ``--resume``.
 Per-stride arrays are stored up to the last stride slot any walker uses and padded back on load.
 """
 
@@ -45,6 +47,14 @@ FORMAT = 1
 _NOT_FINGERPRINTED = ("name", "out_dir", "threads", "tune", "export", "sweep")
 # controllers that never run the MPC: their parts serve every MPC ablation of the same table
 MPC_FREE = ("passive", "quasi_passive", "reactive_ip", "impedance")
+# Stride metrics a result may lack (None: not defined for the model; `save_result` stores no
+# entry): the medial knee impulses of the planar model. Any other missing field refuses the file.
+OPTIONAL_METRICS = ("medial_knee_impulse_r", "medial_knee_impulse_l")
+# The per-stride measures beside the metrics that Table 1 reads (`eval.report.tabulate`), as
+# `eval.results.controller_result` computes them.
+EXTRA_FIELDS = ("knee_cost_impulse", "knee_contact_impulse_l", "offset_command")
+# The entries of a result's JSON ``meta`` (`save_result`).
+_META_FIELDS = ("name", "forecast", "knee_strides", "body_mass", "stride_slots")
 
 
 class ControllerResult(NamedTuple):
@@ -280,34 +290,62 @@ def _pad(a: np.ndarray, slots: int) -> np.ndarray:
   return out
 
 
+def _required(path: str, data: Mapping, key: str, label: str = ""):
+  """`data[key]`, or a ValueError naming the file and the missing field (``label + key``)."""
+  if key not in data:
+    raise ValueError(
+      f"{path}: no {label + key!r} field (written by an older mpipjax, or damaged); rebuild "
+      f"it: run without --resume (or remove the file)"
+    )
+  return data[key]
+
+
 def load_result(path: str, fingerprint: str) -> ControllerResult:
+  """A controller's result saved by :func:`save_result`.
+
+  Every field must be in the file, but those that may legitimately be absent: the metrics in
+  :data:`OPTIONAL_METRICS` (None: not defined for the model) and ``fig4_observations`` (only
+  MPIP knee has them). Extras beyond :data:`EXTRA_FIELDS` are loaded as well.
+
+  Raises:
+    ValueError: another fingerprint or format, a field missing (the message names the file and
+      the field, and that the file must be rebuilt), or a malformed value.
+  """
   data = _open(path, "controller result", fingerprint)
   try:
-    meta = json.loads(str(data["meta"]))
-    slots = int(meta["stride_slots"])
-    fields = metrics_lib.StrideMetrics._fields
-    # a field the file lacks is None: the medial impulses of a planar model
-    stored: dict[str, Any] = {
-      f: _pad(data[f"metrics/{f}"], slots) if f"metrics/{f}" in data else None for f in fields
-    }
-    metrics = metrics_lib.StrideMetrics(**stored)
+    meta = json.loads(str(_required(path, data, "meta")))
+    if not isinstance(meta, dict):
+      raise TypeError(f"meta is {type(meta).__name__}, not an object")
+  except (json.JSONDecodeError, TypeError) as e:
+    raise ValueError(f"{path}: malformed controller result file ({e})") from None
+  m = {k: _required(path, meta, k, "meta/") for k in _META_FIELDS}
+  arrays = {k: _required(path, data, k) for k in ("fell", "lds", "knee_curve")}
+  for name in EXTRA_FIELDS:
+    _required(path, data, f"extra/{name}")
+  metrics: dict[str, Any] = {}
+  for f in metrics_lib.StrideMetrics._fields:
+    key = f"metrics/{f}"
+    metrics[f] = None if f in OPTIONAL_METRICS and key not in data else _required(path, data, key)
+  try:
+    slots = int(m["stride_slots"])
+    padded: dict[str, Any] = {f: None if v is None else _pad(v, slots) for f, v in metrics.items()}
     extra = {k[len("extra/") :]: _pad(v, slots) for k, v in data.items() if k.startswith("extra/")}
     forecast = (
       None
-      if meta["forecast"] is None
-      else {ch: {float(k): v for k, v in pairs} for ch, pairs in meta["forecast"].items()}
+      if m["forecast"] is None
+      else {ch: {float(k): v for k, v in pairs} for ch, pairs in m["forecast"].items()}
     )
     return ControllerResult(
-      name=meta["name"],
-      metrics=metrics,
+      name=m["name"],
+      metrics=metrics_lib.StrideMetrics(**padded),
       extra=extra,
-      fell=data["fell"],
-      lds=data["lds"],
+      fell=arrays["fell"],
+      lds=arrays["lds"],
       forecast=forecast,
-      knee_curve=data["knee_curve"],
-      knee_strides=int(meta["knee_strides"]),
+      knee_curve=arrays["knee_curve"],
+      knee_strides=int(m["knee_strides"]),
       fig4_observations=data.get("fig4_observations"),
-      body_mass=float(meta["body_mass"]),
+      body_mass=float(m["body_mass"]),
     )
-  except (KeyError, ValueError, TypeError) as e:
+  except (AttributeError, ValueError, TypeError, IndexError) as e:
     raise ValueError(f"{path}: malformed controller result file ({e})") from None
