@@ -24,14 +24,11 @@ import contextlib
 import hashlib
 import json
 import os
-import subprocess
 import sys
 import time
 
+from mpipjax import bench, xla_flags
 from mpipjax import config as config_lib
-from mpipjax import xla_flags
-
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 class Progress:
@@ -94,16 +91,6 @@ def _write_json(path: str, obj) -> None:
   with open(path, "w") as f:
     json.dump(obj, f, indent=2)
     f.write("\n")
-
-
-def _experiment(name: str) -> str:
-  for base in (os.path.join(ROOT, "experiments"), os.path.join(os.getcwd(), "experiments")):
-    path = os.path.join(base, name)
-    if os.path.isfile(path):
-      return path
-  raise SystemExit(
-    f"error: experiments/{name} is not available (looked in {ROOT} and the current directory)"
-  )
 
 
 # ---- subcommands -----------------------------------------------------------------------------
@@ -422,25 +409,12 @@ def cmd_evaluate(args, cfg) -> int:
 
 
 def cmd_bench(args, cfg) -> int:
-  name = args.name
-  script = f"bench_{name}.py"
-  try:
-    _experiment(script)
-  except SystemExit:
-    found = (
-      sorted(
-        p[6:-3]
-        for p in os.listdir(os.path.join(ROOT, "experiments"))
-        if p.startswith("bench_") and p.endswith(".py")
-      )
-      if os.path.isdir(os.path.join(ROOT, "experiments"))
-      else []
-    )
-    raise SystemExit(f"error: no benchmark {name!r}; available: {found}") from None
-  path = _experiment(script)
-  cmd = [sys.executable, path] + [a for a in args.rest if a != "--"]
-  print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
-  return subprocess.call(cmd)
+  """A benchmark of ``mpipjax.bench`` by name; the arguments after NAME (and ``--``) are its own."""
+  if args.name is None:
+    raise SystemExit(f"error: name a benchmark; available: {bench.names()}")
+  if args.name not in bench.BENCHMARKS:
+    raise SystemExit(f"error: no benchmark {args.name!r}; available: {bench.names()}")
+  return int(bench.main(args.name)([a for a in args.rest if a != "--"]) or 0)
 
 
 def cmd_sweep(args, cfg) -> int:
@@ -574,12 +548,15 @@ def build_parser() -> argparse.ArgumentParser:
 
   p = sub.add_parser(
     "bench",
-    help="run experiments/bench_NAME.py",
-    description="Run a benchmark script experiments/bench_NAME.py; arguments "
-    "after NAME go to the script.",
+    help="run a benchmark (mpipjax.bench)",
+    description="Run a benchmark of mpipjax.bench (experiments/bench_NAME.py runs the same).\n"
+    "Arguments after NAME (or after --) go to the benchmark; mpipjax bench NAME -- --help\n"
+    "lists them. Results go to experiments/results/ of the current directory (or --out).\n\n"
+    + "\n".join(f"  {n:12s} {bench.BENCHMARKS[n]}" for n in bench.names()),
+    formatter_class=argparse.RawDescriptionHelpFormatter,
   )
-  p.add_argument("name", help="benchmark name, e.g. runtime, enkf")
-  p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the script")
+  p.add_argument("name", nargs="?", help=f"benchmark name: {', '.join(bench.names())}")
+  p.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the benchmark")
   p.set_defaults(fn=cmd_bench, config=None, set=[])
   return ap
 
@@ -591,7 +568,7 @@ def main(argv=None) -> int:
   ap = build_parser()
   args = ap.parse_args(argv)
   try:
-    if args.command == "bench":  # the benchmark scripts parse their own arguments
+    if args.command == "bench":  # the benchmarks parse their own arguments
       cfg = None
     elif args.command == "reproduce" and args.config is None:
       from mpipjax.paper import table1

@@ -10,8 +10,9 @@ setting: :func:`configure` adds
     --xla_cpu_enable_concurrency_optimized_scheduler=false
 
 to ``XLA_FLAGS`` unless ``XLA_FLAGS`` already sets that flag (either value: the user decides).
-It takes effect only before JAX starts a backend, so the ``mpipjax`` command and the benchmark
-scripts call it first thing, and :func:`mpipjax.sim.rollout.make_rollout` calls it and warns on
+It takes effect only before JAX starts a backend, so the ``mpipjax`` command and the benchmarks
+(``mpipjax.bench``, as their ``main`` starts) call it first thing, and
+:func:`mpipjax.sim.rollout.make_rollout` calls it and warns on
 CPU when it came too late. A Python user who runs the MJX engine on CPU calls
 ``mpipjax.xla_flags.configure()`` before anything else uses JAX (or sets ``XLA_FLAGS`` in the
 shell). The flag only changes how XLA CPU orders independent operations, not what they

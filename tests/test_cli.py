@@ -3,6 +3,7 @@ errors that name the key."""
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -10,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from mpipjax import checkpoint, cli, config
+from mpipjax import bench, checkpoint, cli, config
 from mpipjax.export import Controller
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -118,8 +119,59 @@ def test_reproduce_runs_the_table_with_overrides_and_resume(monkeypatch):
 
 
 def test_bench_names_the_available_benchmarks(capsys):
-  with pytest.raises(SystemExit, match=r"no benchmark 'nope'; available: \[.*'runtime'"):
+  names = bench.names()
+  assert {"closed_loop", "enkf", "mpc", "runtime", "scaling", "sim", "tune_walker"} <= set(names)
+  with pytest.raises(SystemExit, match=re.escape(f"no benchmark 'nope'; available: {names}")):
     cli.main(["bench", "nope"])
+  with pytest.raises(SystemExit, match=re.escape(f"name a benchmark; available: {names}")):
+    cli.main(["bench"])
+
+
+@pytest.mark.parametrize("name", bench.names())
+def test_each_benchmark_parses_help_without_running(name, capsys, monkeypatch):
+  """Every registered benchmark's ``main`` imports and parses its own flags (``--help`` exits 0
+  before anything runs), from the CLI and alone; its script in experiments/ only calls it."""
+  monkeypatch.chdir(ROOT)
+  main = bench.main(name)
+  with pytest.raises(SystemExit) as e:
+    main(["--help"])
+  assert e.value.code == 0
+  assert capsys.readouterr().out.startswith(f"usage: mpipjax bench {name}")
+  with pytest.raises(SystemExit) as e:
+    cli.main(["bench", name, "--", "--help"])
+  assert e.value.code == 0
+  assert capsys.readouterr().out.startswith(f"usage: mpipjax bench {name}")
+  script = open(os.path.join(ROOT, "experiments", f"bench_{name}.py")).read()
+  assert f"from mpipjax.bench import {name}\n" in script
+  assert f"sys.exit({name}.main(sys.argv[1:]))" in script and "sys.path" not in script
+
+
+def test_runtime_benchmark_runs_in_a_fresh_process_once_numpy_is_loaded(monkeypatch):
+  """Its single-thread settings act only before NumPy and JAX load: loaded here (as in the
+  mpipjax command), its main hands the same flags to ``python -m mpipjax.bench.runtime``."""
+  from mpipjax.bench import runtime
+
+  seen = []
+  monkeypatch.setattr(runtime.subprocess, "call", lambda cmd, env: seen.append((cmd, env)) or 3)
+  assert cli.main(["bench", "runtime", "--", "--ticks", "5", "--models", "synthetic"]) == 3
+  cmd, env = seen[0]
+  assert cmd == [sys.executable, "-m", "mpipjax.bench.runtime", "--ticks", "5", "--models"] + [
+    "synthetic"
+  ]
+  assert env["PYTHONPATH"].split(os.pathsep)[0] == ROOT
+
+
+def test_benchmark_script_runs_without_path_edits():
+  env = dict(os.environ, PYTHONPATH=os.pathsep.join([ROOT, os.environ.get("PYTHONPATH", "")]))
+  out = subprocess.run(
+    [sys.executable, os.path.join(ROOT, "experiments", "bench_runtime.py"), "--help"],
+    capture_output=True,
+    text=True,
+    timeout=120,
+    env=env,
+  )
+  assert out.returncode == 0, out.stderr
+  assert out.stdout.startswith("usage: mpipjax bench runtime") and "--ticks" in out.stdout
 
 
 def test_entry_point_runs_as_a_module():

@@ -10,7 +10,7 @@ import shlex
 
 import pytest
 
-from mpipjax import cli, config
+from mpipjax import bench, cli, config
 from mpipjax.paper import table1
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -52,7 +52,8 @@ def test_the_documented_commands_are_found():
 def test_documented_command_parses_and_resolves(where, argv, monkeypatch):
   monkeypatch.chdir(ROOT)
   args = cli.build_parser().parse_args(argv)
-  if args.command == "bench":
+  if args.command == "bench":  # a registered benchmark, and its script
+    assert args.name in bench.BENCHMARKS, (args.name, bench.names())
     assert os.path.isfile(os.path.join(ROOT, "experiments", f"bench_{args.name}.py"))
     return
   if args.config:

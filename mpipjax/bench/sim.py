@@ -1,0 +1,244 @@
+"""Physics throughput of the walker: plain MuJoCo (1 thread) vs batched MJX rollouts.
+
+    mpipjax bench sim                          # (a) MuJoCo 1 thread + (b) MJX on this CPU
+    python experiments/bench_sim.py            # the same
+    python experiments/bench_sim.py --gpu      # (a) + (c) MJX on the GPU at 1024/4096/16384
+    python experiments/bench_sim.py --gpu --x64 --walkers 1024 4096   # float64 MJX physics
+
+The reflex walker needs float64 MJX physics (it falls within seconds in float32: see
+``walker.make_rollout_human``), so ``--x64`` measures the precision the closed-loop ``"mjx"``
+engine runs at; its results go to ``bench_sim_<backend>_x64.*``.
+
+Each MJX measurement is the full closed-loop rollout of ``mpipjax.sim.rollout`` (amputee planar
+model, 2 ms steps, a constant-excitation stand-in human and a passive prosthesis, sensors, fall
+detection, all channels recorded at 100 Hz), timed over whole chunks after a warm-up chunk
+(compile + first chunk reported separately; one compile per batch size). Steps/s counts
+walker-steps (walkers x physics steps) per wall second. Walkers fall after ~0.5 s with this stand-in and are then frozen;
+a frozen walker costs the same as a live one (uniform batched work), so the numbers hold for
+walking. MuJoCo resets a fallen walker to standing.
+
+Results go to ``experiments/results/bench_sim_<backend>.json`` and ``.csv`` (under the current
+directory, or in ``--out-dir``) with the device name, versions and the resolved settings. The
+issue's goal: 10,000 strides (~5.5 M steps) in < 1 min on one H100, i.e. >= 92k steps/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mpipjax import xla_flags
+from mpipjax.bench import RESULTS
+
+GOAL_STEPS_PER_S = 5.5e6 / 60.0
+
+
+def bench_mujoco(seconds: float) -> dict:
+  import mujoco
+
+  from mpipjax.sim import model as M
+
+  cfg = M.ModelConfig()
+  m = M.build_model(cfg)
+  lay = M.layout(m, cfg)
+  q0, v0 = M.initial_state(m, cfg)
+  d = mujoco.MjData(m)
+  d.qpos[:], d.qvel[:] = q0, v0
+  muscles = list(lay.muscle_ctrl)
+  n, resets = 0, 0
+  t0 = time.perf_counter()
+  while time.perf_counter() - t0 < seconds:
+    for _ in range(500):
+      d.ctrl[muscles] = 0.1
+      mujoco.mj_step(m, d)
+      if d.qpos[lay.root_z_qpos] < 0.6:
+        d.qpos[:], d.qvel[:], d.act[:] = q0, v0, 0.0
+        resets += 1
+    n += 500
+  el = time.perf_counter() - t0
+  return dict(
+    kind="mujoco_1thread", walkers=1, steps=n, seconds=el, steps_per_s=n / el, resets=resets
+  )
+
+
+_PARTIAL: list[dict] = []
+_WRITE = None
+
+
+def _give_up(B, timeout_s):
+  print(
+    f"  MJX B={B}: no result after {timeout_s:.0f} s (hung or too slow); writing what was "
+    "measured and exiting",
+    flush=True,
+  )
+  if _WRITE is not None:
+    _WRITE(
+      _PARTIAL + [dict(kind="timeout", walkers=B, steps=0, seconds=timeout_s, steps_per_s=0.0)]
+    )
+  os._exit(3)
+
+
+def bench_mjx(
+  walkers: list[int], chunk_steps: int, chunks: int, timeout_s: float = 600.0
+) -> list[dict]:
+  """Time the rollout for each batch size (one compile per size, sequential)."""
+  import jax
+  import jax.numpy as jnp
+
+  from mpipjax.sim import model as M
+  from mpipjax.sim import rollout as R
+
+  cfg = M.ModelConfig()
+  m = M.build_model(cfg)
+  lay = M.layout(m, cfg)
+  q, v = M.initial_state(m, cfg)
+  rc = R.RolloutConfig(chunk_steps=chunk_steps, record_every=5, human_every=5, prosthesis_every=5)
+  ro = R.make_rollout(m, cfg, R.constant_human, R.constant_prosthesis, rc)
+  out = []
+  deadline = time.perf_counter() + timeout_s
+  for B in walkers:
+    # watchdog: the MJX part gets timeout_s in all; a batch size still running at the deadline
+    # ends the run with what was measured (a hung XLA execution cannot be interrupted otherwise)
+    left = max(deadline - time.perf_counter(), 1.0)
+    timer = threading.Timer(left, _give_up, args=(B, left))
+    timer.daemon = True
+    timer.start()
+    params = jnp.full((B, len(lay.muscle_ctrl)), 0.1)
+    st = R.init_state(ro, m, q, v, jnp.zeros(B), jnp.zeros(B))
+    t0 = time.perf_counter()
+    st, rec = ro.chunk(params, st)  # compile + warm-up chunk
+    jax.block_until_ready(st)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(chunks):
+      st, rec = ro.chunk(params, st)
+    jax.block_until_ready((st, rec.values))
+    el = time.perf_counter() - t0
+    steps = B * chunk_steps * chunks
+    assert np.all(np.isfinite(np.asarray(rec.values))), "non-finite recording"
+    r = dict(
+      kind=f"mjx_{jax.default_backend()}",
+      walkers=B,
+      steps=steps,
+      seconds=el,
+      steps_per_s=steps / el,
+      compile_and_first_chunk_s=compile_s,
+      chunk_steps=chunk_steps,
+      chunks=chunks,
+      fallen_fraction=float(np.mean(np.asarray(st.walkers.fallen))),
+    )
+    print(
+      f"  MJX {jax.default_backend()} B={B}: {r['steps_per_s']:,.0f} steps/s "
+      f"(compile + first chunk {compile_s:.1f} s)",
+      flush=True,
+    )
+    out.append(r)
+    _PARTIAL.append(r)
+    timer.cancel()
+  return out
+
+
+def parser() -> argparse.ArgumentParser:
+  ap = argparse.ArgumentParser(prog="mpipjax bench sim", description=(__doc__ or "").split("\n")[0])
+  ap.add_argument("--gpu", action="store_true", help="run (c) on the GPU instead of (b) on the CPU")
+  ap.add_argument("--walkers", type=int, nargs="*", help="override the batch sizes")
+  ap.add_argument("--mujoco-seconds", type=float, default=5.0)
+  ap.add_argument("--x64", action="store_true", help="float64 MJX physics (jax_enable_x64)")
+  ap.add_argument("--chunk-steps", type=int, default=None)
+  ap.add_argument("--chunks", type=int, default=None)
+  ap.add_argument(
+    "--timeout",
+    type=float,
+    default=None,
+    help="seconds for the whole MJX part (default 215 on GPU, so that --gpu ends in "
+    "< 4 min); at the deadline partial results are written and the run exits",
+  )
+  ap.add_argument(
+    "--out-dir",
+    default=RESULTS,
+    help="folder of bench_sim_<backend>[_x64].json and .csv (default experiments/results)",
+  )
+  return ap
+
+
+def main(argv=None):
+  argv = sys.argv[1:] if argv is None else list(argv)
+  args = parser().parse_args(argv)
+  xla_flags.configure()  # before JAX starts: the MJX engine's CPU scheduler flag
+  import jax
+  import mujoco
+
+  if not args.gpu:  # JAX on the CPU unless JAX_PLATFORMS says otherwise (read at jax's import)
+    jax.config.update("jax_platforms", os.environ.setdefault("JAX_PLATFORMS", "cpu"))
+
+  if args.x64:
+    jax.config.update("jax_enable_x64", True)
+  backend = jax.default_backend()
+  if args.gpu and backend != "gpu":
+    sys.exit(f"--gpu: JAX backend is {backend!r}, no GPU found")
+  # CPU: 64 walkers intermittently deadlocked in XLA CPU here (see sim.rollout's docstring)
+  walkers = args.walkers or ([1024, 4096, 16384] if args.gpu else [16, 32])
+  timeout_s = args.timeout or (215.0 if args.gpu else 1200.0)
+  chunk_steps = args.chunk_steps or (250 if args.gpu else 100)
+  chunks = args.chunks or (2 if args.gpu else 1)
+  device = jax.devices()[0].device_kind
+  print(f"backend {backend} ({device}), {os.cpu_count()} CPU cores", flush=True)
+
+  print("(a) plain MuJoCo, one thread", flush=True)
+  res = [bench_mujoco(args.mujoco_seconds)]
+  base = res[0]["steps_per_s"]
+  print(f"  MuJoCo: {base:,.0f} steps/s", flush=True)
+  print(f"({'c' if args.gpu else 'b'}) MJX rollouts on {backend}", flush=True)
+  meta = dict(
+    backend=backend,
+    device=device,
+    cpu_count=os.cpu_count(),
+    platform=platform.platform(),
+    jax=jax.__version__,
+    mujoco=mujoco.__version__,
+    timestep=0.002,
+    model="amputee planar",
+    mjx_dtype="float64" if args.x64 else "float32",
+    argv=argv,
+    time=time.strftime("%Y-%m-%d %H:%M:%S"),
+  )
+  global _WRITE
+  _WRITE = lambda mjx_res: write(res + mjx_res, base, meta, args.out_dir)
+  res += bench_mjx(walkers, chunk_steps, chunks, timeout_s)
+  write(res, base, meta, args.out_dir)
+
+
+def write(res, base, meta, out_dir=RESULTS):
+  for r in res:
+    r["ratio_vs_mujoco_1thread"] = r["steps_per_s"] / base
+    r["seconds_for_5.5M_steps"] = 5.5e6 / r["steps_per_s"] if r["steps_per_s"] > 0 else float("inf")
+  print("\nkind               walkers      steps/s   x MuJoCo-1T   s per 5.5M steps")
+  for r in res:
+    print(
+      f"{r['kind']:<18} {r['walkers']:>7} {r['steps_per_s']:>12,.0f} {r['ratio_vs_mujoco_1thread']:>12.2f}"
+      f" {r['seconds_for_5.5M_steps']:>18.1f}"
+    )
+  best = max(r["steps_per_s"] for r in res)
+  print(
+    f"goal (5.5M steps < 60 s): {'met' if best >= GOAL_STEPS_PER_S else 'not met'} "
+    f"(best {best:,.0f} steps/s, need {GOAL_STEPS_PER_S:,.0f})"
+  )
+  Path(out_dir).mkdir(parents=True, exist_ok=True)
+  stem = (
+    Path(out_dir) / f"bench_sim_{meta['backend']}{'_x64' if meta['mjx_dtype'] == 'float64' else ''}"
+  )
+  stem.with_suffix(".json").write_text(json.dumps(dict(meta=meta, results=res), indent=2))
+  with open(stem.with_suffix(".csv"), "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=sorted({k for r in res for k in r}))
+    w.writeheader()
+    w.writerows(res)
+  print(f"wrote {stem}.json, {stem}.csv", flush=True)
