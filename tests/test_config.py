@@ -229,3 +229,33 @@ def test_world_stiffness_reaches_the_actuator():
   assert -450.0 in m.actuator_biasprm[:, 1]
   # none keeps the stiffness the walker set was tuned on
   assert walks.model_config_for(meta).ankle_stiffness == float(meta.get("ankle_stiffness", 225.0))
+
+
+RESULT_CONFIGS = sorted(glob.glob(os.path.join(ROOT, "experiments", "results", "*", "config.json")))
+
+
+def test_result_configs_are_found():
+  names = {os.path.basename(os.path.dirname(p)) for p in RESULT_CONFIGS}
+  assert {"table1_sim", "table1_sim_large", "table1_sim_control_change_0"} <= names
+
+
+@pytest.mark.parametrize(
+  "path", RESULT_CONFIGS, ids=[os.path.basename(os.path.dirname(p)) for p in RESULT_CONFIGS]
+)
+def test_every_result_config_loads(path, monkeypatch):
+  """Every resolved config.json under experiments/results/ loads into the current tree and names
+  its own folder as the run's (``out_dir/name``); a Table 1 one passes the experiment's checks."""
+  from mpipjax.paper import table1
+
+  monkeypatch.chdir(ROOT)
+  cfg = config.load(path)
+  assert os.path.normpath(cfg.run_dir) == os.path.relpath(os.path.dirname(path), ROOT)
+  if os.path.basename(os.path.dirname(path)).startswith("table1_"):
+    table1.check_config(cfg)
+
+
+def test_the_committed_tables_configs_are_their_toml_files():
+  """The CPU default and the large table were made with configs/table1_sim{,_large}.toml."""
+  for name in ("table1_sim", "table1_sim_large"):
+    made = config.load(os.path.join(ROOT, "experiments", "results", name, "config.json"))
+    assert made == config.load(os.path.join(ROOT, "configs", f"{name}.toml")), name
