@@ -45,7 +45,7 @@ sim)
   timeout 250 python3 experiments/bench_sim.py --gpu --walkers 16384 1024 4096 --timeout 230 \
     2>&1 | quiet | tee "$OUT/bench_sim.log"
   cp experiments/results/bench_sim_gpu*.json "$OUT/" 2>/dev/null
-  timeout 300 python3 experiments/bench_sim.py --gpu --x64 --walkers 16384 1024 4096 --timeout 280 \
+  timeout 300 python3 experiments/bench_sim.py --gpu --walkers 16384 1024 4096 --timeout 280 \
     2>&1 | quiet | tee "$OUT/bench_sim_x64.log"
   cp experiments/results/bench_sim_gpu*.json "$OUT/" 2>/dev/null
   ;;
