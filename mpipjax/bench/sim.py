@@ -20,6 +20,7 @@ issue's goal: 10,000 strides (~5.5 M steps) in < 1 min on one H100, i.e. >= 92k 
 
 from __future__ import annotations
 
+import argparse
 import csv
 import json
 import os
@@ -120,7 +121,7 @@ def bench_mjx(
     compile_s, timed = res.chunk_s[0], res.chunk_s[1:]
     el = float(np.sum(timed))
     steps = B * engine.chunk * engine.nsub * len(timed)
-    assert np.all(np.isfinite(res.channels)), "non-finite recording"
+    assert res.channels is not None and np.all(np.isfinite(res.channels)), "non-finite recording"
     r = dict(
       kind=f"mjx_{__import__('jax').default_backend()}",
       walkers=B,
@@ -140,6 +141,28 @@ def bench_mjx(
     _PARTIAL.append(r)
     timer.cancel()
   return out
+
+
+def parser() -> argparse.ArgumentParser:
+  ap = argparse.ArgumentParser(prog="mpipjax bench sim", description=(__doc__ or "").split("\n")[0])
+  ap.add_argument("--gpu", action="store_true", help="run (c) on the GPU instead of (b) on the CPU")
+  ap.add_argument("--walkers", type=int, nargs="*", help="override the batch sizes")
+  ap.add_argument("--mujoco-seconds", type=float, default=5.0)
+  ap.add_argument("--chunk-steps", type=int, default=None)
+  ap.add_argument("--chunks", type=int, default=None)
+  ap.add_argument(
+    "--timeout",
+    type=float,
+    default=None,
+    help="seconds for the whole MJX part (default 215 on GPU, so that --gpu ends in "
+    "< 4 min); at the deadline partial results are written and the run exits",
+  )
+  ap.add_argument(
+    "--out-dir",
+    default=RESULTS,
+    help="folder of bench_sim_<backend>_x64.json and .csv (default experiments/results)",
+  )
+  return ap
 
 
 def main(argv=None):
