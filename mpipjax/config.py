@@ -54,6 +54,8 @@ COST_TERMS = (
   "ankle_symmetry",
   "control_change",
 )
+# Where the walker demonstrations' knee loads come from (`mpipjax.biomech.augment`).
+KNEE_LOADS = ("simulator", "inverse_dynamics")
 # Controllers of the closed-loop evaluation (`mpipjax.paper.table1`); passive is the baseline.
 CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
 

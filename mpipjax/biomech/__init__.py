@@ -1,11 +1,13 @@
-"""Biomechanics: gait events, stride segmentation, Newton–Euler inverse dynamics, statistics."""
+"""Biomechanics: gait events, stride segmentation, Newton–Euler inverse dynamics (and the
+demonstrations' knee loads estimated by it), statistics."""
 
-from mpipjax.biomech import events, inverse_dynamics, stats, strides
+from mpipjax.biomech import augment, events, inverse_dynamics, stats, strides
 from mpipjax.biomech.events import GaitEvents, detect, gait_events
 from mpipjax.biomech.inverse_dynamics import JointLoads, foot_shank, kinematics, segments
 from mpipjax.biomech.strides import StrideCut, Strides, cut_strides, resample, segment
 
 __all__ = [
+  "augment",
   "events",
   "inverse_dynamics",
   "stats",
