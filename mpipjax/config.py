@@ -170,6 +170,15 @@ class DemosConfig:
     quasi_passive: amplitude of the training prosthesis's push-off offset curve (rad; walker).
     walkers: walkers in parallel (walker), each from a perturbed start.
     duration: simulated seconds per walker (walker).
+    knee_load: where the walker's knee-load channels come from (walker): ``"simulator"`` (the
+      simulator's own intersegmental knee force and moment) or ``"inverse_dynamics"`` (estimated,
+      as the paper does and a gait lab would, by Newton–Euler inverse dynamics of foot and shank
+      from the recorded GRF and COP and the segments' kinematics sampled at the demonstration
+      rate, finite differences; ``mpipjax.biomech.augment``). It replaces
+      ``knee_reaction_{vertical,ap,axial}_{r,l}`` and ``knee_moment_{r,l}``, and
+      ``knee_contact_{vertical,axial}_{r,l}`` as that force plus the model's muscle pull; every
+      other channel stays the simulator's. ``augment.cross_check_walker`` measures the
+      difference.
     n_demos: strides (synthetic).
     mean_length: mean stride length in samples (synthetic).
     noise: sensor noise relative to each channel's peak (synthetic).
@@ -183,6 +192,7 @@ class DemosConfig:
   quasi_passive: float = 0.1
   walkers: int = 8
   duration: float = 30.0
+  knee_load: Literal["simulator", "inverse_dynamics"] = "simulator"
   n_demos: int = 20
   mean_length: int = 100
   noise: float = 0.01
@@ -193,6 +203,16 @@ class DemosConfig:
     _finite(self, "demos", "random_offset", "quasi_passive", "duration", "noise")
     if self.source == "file" and not self.path:
       raise ValueError("demos.path: source = 'file' needs the path of a demonstrations NPZ")
+    if self.knee_load not in KNEE_LOADS:
+      raise ValueError(
+        f"demos.knee_load: expected one of {', '.join(map(repr, KNEE_LOADS))}, "
+        f"got {self.knee_load!r}"
+      )
+    if self.knee_load != "simulator" and self.source != "walker":
+      raise ValueError(
+        f"demos.knee_load: {self.knee_load!r} needs source = 'walker' (the walker's recorded "
+        f"states), got source = {self.source!r}"
+      )
 
 
 @dataclasses.dataclass(frozen=True)

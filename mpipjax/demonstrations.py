@@ -16,11 +16,16 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
   """The demonstrations ``cfg.demos`` describes (`source` overrides ``cfg.demos.source``).
 
   ``"walker"`` walks ``cfg.walker`` in ``cfg.world`` with the training prosthesis (plain MuJoCo
-  threads, ``mpipjax.sim.demos``); ``"synthetic"`` makes gait-like strides; ``"file"`` reads
+  threads, ``mpipjax.sim.demos``), its knee loads the simulator's or estimated by inverse
+  dynamics (``cfg.demos.knee_load``); ``"synthetic"`` makes gait-like strides; ``"file"`` reads
   ``cfg.demos.path``. With `out`, the demonstrations are also written there (NPZ).
   """
   d = cfg.demos
   source = source or d.source
+  if d.knee_load != "simulator" and source != "walker":
+    raise ValueError(
+      f"demos.knee_load: {d.knee_load!r} needs walker demonstrations, got source {source!r}"
+    )
   if source == "file":
     if not os.path.isfile(d.path):
       raise ValueError(f"demos.path: no such demonstrations file {d.path!r}")
@@ -45,6 +50,7 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
         seed=d.seed,
         threads=cfg.threads,
         world=cfg.world,
+        knee_load=d.knee_load,
         out=out,
       )
     )

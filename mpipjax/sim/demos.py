@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from mpipjax import data as data_lib
+from mpipjax.biomech import augment
 from mpipjax.biomech import strides as strides_lib
 from mpipjax.config import WorldConfig
 from mpipjax.sim import continuation as C
@@ -53,6 +54,9 @@ class SimulateConfig:
   seed: random seed (starts and offsets).
   threads: MuJoCo threads (None: all cores).
   world: the prosthesis (``config.WorldConfig``: spring stiffness, damping, offset bounds).
+  knee_load: ``"simulator"``: the knee channels are the simulator's own knee force;
+    ``"inverse_dynamics"``: estimated from the recorded GRF, COP and kinematics as a gait lab
+    would (``biomech.augment``).
   out: NPZ path to write (None: don't write).
   """
 
@@ -68,9 +72,11 @@ class SimulateConfig:
   seed: int = 0
   threads: int | None = None
   world: WorldConfig = WorldConfig()
+  knee_load: str = "simulator"
   out: str | None = None
 
   def __post_init__(self):
+    augment.check_knee_load(self.knee_load)
     if not (isinstance(self.walkers, int) and self.walkers >= 1):
       raise ValueError(f"walkers: must be an int >= 1, got {self.walkers!r}")
     if not (self.duration > 0):
@@ -204,6 +210,10 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     lo, hi = bounds[0][0], bounds[-1][1]
     samples, channels = channel_samples(
       tm, res.log["state"][w, lo : hi + 1], res.log["ctrl"][w, lo : hi + 1]
+    )
+    names = [c[0] for c in channels]
+    samples = augment.with_knee_loads(
+      config.knee_load, tm.model, tm.layout, res.log["state"][w], samples, names, control_dt, lo
     )
     for a, b in bounds:
       trajs.append(samples[a - lo : b - lo])
