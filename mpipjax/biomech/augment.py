@@ -29,14 +29,23 @@ The channels it replaces (:data:`ESTIMATED`, both sides), with the meanings of
 Every other channel stays the simulator's. :func:`cross_check` reports, per channel, how far
 the estimate is from the simulator's own value on the same demonstrations;
 :func:`cross_check_walker` simulates the same walkers both ways (``simulate`` is deterministic
-for a seed) and compares them.
+for a config) and compares them.
+
+Accuracy (``tests/test_biomech_augment.py``): sampled at every physics step the estimate
+reproduces the simulator's forces to 0.04-0.35 % RMS and its moments to ~2 %; with the
+simulator's own accelerations at the demonstration samples, to 1e-7 (forces). At the 100 Hz
+demonstration rate the finite differences cannot follow a foot landing or leaving between two
+samples: on walker demonstrations the vertical knee force is within 1.5-1.7 % RMS of the
+simulator's on the prosthetic side and 3-5 % on the intact side (correlation > 0.998), the
+knee contact force within 0.5-1.4 %, the AP force and the sagittal moment within 16-21 %
+(correlation ~0.98).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
@@ -55,6 +64,7 @@ __all__ = [
   "with_knee_loads",
   "cross_check",
   "cross_check_walker",
+  "WalkerCheck",
 ]
 
 
@@ -265,16 +275,23 @@ def cross_check(
   return out
 
 
-def cross_check_walker(config) -> tuple[dict[str, dict[str, float]], Demonstrations]:
-  """Simulate `config` (a ``sim.demos.SimulateConfig``) with the simulator's knee loads and with
-  inverse dynamics, and :func:`cross_check` them.
+class WalkerCheck(NamedTuple):
+  """:func:`cross_check_walker`'s result: the per-channel ``report`` (:func:`cross_check`), the
+  demonstrations with the simulator's knee loads (``reference``) and with inverse dynamics
+  (``estimate``)."""
 
-  Returns:
-    the per-channel report and the inverse-dynamics demonstrations.
-  """
+  report: dict[str, dict[str, float]]
+  reference: Demonstrations
+  estimate: Demonstrations
+
+
+def cross_check_walker(config) -> WalkerCheck:
+  """Simulate `config` (a ``sim.demos.SimulateConfig``; its ``knee_load`` and ``out`` are
+  ignored) with the simulator's knee loads and with inverse dynamics, and :func:`cross_check`
+  them. ``simulate`` is deterministic for a config, so both are the same strides."""
   from mpipjax.sim import demos as demos_lib  # sim.demos calls into this module
 
   base = dataclasses.replace(config, out=None)
-  sim = demos_lib.simulate(dataclasses.replace(base, knee_load="simulator"))
+  ref = demos_lib.simulate(dataclasses.replace(base, knee_load="simulator"))
   est = demos_lib.simulate(dataclasses.replace(base, knee_load="inverse_dynamics"))
-  return cross_check(sim, est), est
+  return WalkerCheck(cross_check(ref, est), ref, est)
