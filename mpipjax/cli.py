@@ -229,9 +229,9 @@ def evaluate_stream(controller_path: str, cfg, quiet: bool = False) -> dict:
   import numpy as np
 
   from mpipjax import synthetic
-  from mpipjax.export.runtime import Controller
+  from mpipjax.export.runtime import DeviceController
 
-  ctl = Controller.load(controller_path)
+  ctl = DeviceController.load(controller_path)
   e = cfg.eval
   obs, phase = synthetic.stream(
     e.n_cycles, seed=e.seed, length=e.length, offset=e.offset, noise=e.noise

@@ -109,7 +109,7 @@ class WorldConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class WalkerConfig:
+class WalkerSection:
   """The reflex walker (Song & Geyer 2015) that plays the human.
 
   Attributes:
@@ -718,7 +718,7 @@ class Config:
   x64: bool = True
   threads: int | None = None
   world: WorldConfig = WorldConfig()
-  walker: WalkerConfig = WalkerConfig()
+  walker: WalkerSection = WalkerSection()
   demos: DemosConfig = DemosConfig()
   ip: IPConfig = IPConfig()
   filter: FilterSection = FilterSection()

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from mpipjax import bench, checkpoint, cli, config
-from mpipjax.export import Controller
+from mpipjax.export import DeviceController
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = os.path.join(ROOT, "configs", "tiny.toml")
@@ -51,7 +51,7 @@ def test_simulate_train_export_evaluate_end_to_end(tmp_path, restore_x64, capsys
   assert _run("train", *base, "--overwrite") == 0  # ... unless asked
 
   assert _run("export", *base) == 0
-  ctl = Controller.load(run / "controller.npz")
+  ctl = DeviceController.load(run / "controller.npz")
   assert ctl.header["mpc"]["iterations"] == 30 and ctl.header["mpc"]["n_candidates"] == 8
   assert ctl.header["metadata"]["checkpoint_step"] == 0
   assert ctl.observed == ("heel_force", "toe_force", "thigh_angle", "ankle_angle")

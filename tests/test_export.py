@@ -22,7 +22,7 @@ from mpipjax import controllers, enkf, mpc, synthetic
 from mpipjax.basis import BasisConfig
 from mpipjax.costs import CostConfig
 from mpipjax.export import freeze, keys, runtime
-from mpipjax.export.runtime import Controller, ControllerFileError
+from mpipjax.export.runtime import ControllerFileError, DeviceController
 from mpipjax.primitives import FitConfig, fit
 
 RUNTIME_FILE = os.path.abspath(runtime.__file__)
@@ -55,7 +55,7 @@ def _settings(model, n_candidates=12, iterations=40):
   )
 
 
-def _closed_loop_recording(ctl: Controller, n_ticks: int, seed: int = 5):
+def _closed_loop_recording(ctl: DeviceController, n_ticks: int, seed: int = 5):
   """Sensors of a synthetic walker whose prosthesis control is the controller's command.
 
   The stream's control channel follows the last command, and the ankle angle follows the
@@ -283,7 +283,7 @@ def test_saved_file_loads_and_behaves_like_the_frozen_one(tmp_path):
   assert header["channels"]["names"][:2] == ["heel_force", "toe_force"]
   assert header["channels"]["units"][0] == "N" and header["rates"]["sample_rate"] == 100.0
   assert all(len(s["sha256"]) == 64 for s in header["arrays"].values())
-  a, b = Controller.load(path), _fuzz_controller(5.0).controller()
+  a, b = DeviceController.load(path), _fuzz_controller(5.0).controller()
   for o in synthetic.stream(1, seed=2, length=60)[0][:30, :4]:
     np.testing.assert_array_equal(a.step(o), b.step(o))
 
@@ -299,7 +299,7 @@ def test_corrupted_files_are_refused_with_the_reason(tmp_path):
   flipped[at] ^= 0x01
   (tmp_path / "flipped.npz").write_bytes(bytes(flipped))
   with pytest.raises(ControllerFileError, match="corrupt|checksum mismatch"):
-    Controller.load(tmp_path / "flipped.npz")
+    DeviceController.load(tmp_path / "flipped.npz")
 
   # An array changed and the zip rewritten consistently: only the SHA-256 catches it.
   def bump(arrays):
@@ -307,34 +307,34 @@ def test_corrupted_files_are_refused_with_the_reason(tmp_path):
 
   _rewrite(path, tmp_path / "bumped.npz", edit_arrays=bump)
   with pytest.raises(ControllerFileError, match="checksum mismatch for array 'command_hi'"):
-    Controller.load(tmp_path / "bumped.npz")
+    DeviceController.load(tmp_path / "bumped.npz")
   # A changed version.
   _rewrite(path, tmp_path / "v2.npz", edit_header=lambda h: h.update(schema_version=2))
   with pytest.raises(ControllerFileError, match="schema version 2, this runtime reads version 1"):
-    Controller.load(tmp_path / "v2.npz")
+    DeviceController.load(tmp_path / "v2.npz")
   # An edited setting in the header.
   _rewrite(path, tmp_path / "edited.npz", edit_header=lambda h: h["mpc"].update(iterations=1))
   with pytest.raises(ControllerFileError, match="header checksum mismatch"):
-    Controller.load(tmp_path / "edited.npz")
+    DeviceController.load(tmp_path / "edited.npz")
   # A missing array, a foreign format, a broken header, not a zip at all.
   _rewrite(path, tmp_path / "missing.npz", edit_arrays=lambda a: a.pop("learning_rates"))
   with pytest.raises(ControllerFileError, match="differ from the header"):
-    Controller.load(tmp_path / "missing.npz")
+    DeviceController.load(tmp_path / "missing.npz")
   _rewrite(path, tmp_path / "foreign.npz", edit_header=lambda h: h.update(format="other"))
   with pytest.raises(ControllerFileError, match="format 'other'"):
-    Controller.load(tmp_path / "foreign.npz")
+    DeviceController.load(tmp_path / "foreign.npz")
   _rewrite(path, tmp_path / "json.npz", raw_header=b"{not json")
   with pytest.raises(ControllerFileError, match="not valid JSON"):
-    Controller.load(tmp_path / "json.npz")
+    DeviceController.load(tmp_path / "json.npz")
   # A consistent file (checksums recomputed) with settings this runtime does not implement.
   header, arrays = runtime.read(path)
   header["mpc"]["optimizer"] = "lion"
   runtime.write(tmp_path / "lion.npz", header, arrays)
   with pytest.raises(ControllerFileError, match="inconsistent controller file.*optimizer 'lion'"):
-    Controller.load(tmp_path / "lion.npz")
+    DeviceController.load(tmp_path / "lion.npz")
   (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 definitely not a controller")
   with pytest.raises(ControllerFileError, match="unreadable or corrupt"):
-    Controller.load(tmp_path / "junk.npz")
+    DeviceController.load(tmp_path / "junk.npz")
 
 
 def test_freeze_refuses_what_the_runtime_cannot_reproduce(x64):
@@ -379,7 +379,7 @@ _DEVICE_SCRIPT = textwrap.dedent("""
     sys.modules["jax"] = None  # any "import jax" now raises ImportError
     {import_line}
     import numpy as np
-    ctl = Controller.load(sys.argv[1])
+    ctl = DeviceController.load(sys.argv[1])
     rng = np.random.default_rng(0)
     out = [ctl.step(rng.normal(300.0, 100.0, 4))[0] for _ in range(50)]
     assert all(np.isfinite(out))
@@ -396,10 +396,12 @@ def test_runtime_runs_with_jax_unimportable(tmp_path, how):
     device = tmp_path / "device"
     device.mkdir()
     shutil.copy(RUNTIME_FILE, device / "mpip_runtime.py")
-    script = _DEVICE_SCRIPT.format(import_line="from mpip_runtime import Controller")
+    script = _DEVICE_SCRIPT.format(import_line="from mpip_runtime import DeviceController")
     cwd, env["PYTHONPATH"] = device, str(device)
   else:
-    script = _DEVICE_SCRIPT.format(import_line="from mpipjax.export.runtime import Controller")
+    script = _DEVICE_SCRIPT.format(
+      import_line="from mpipjax.export.runtime import DeviceController"
+    )
     cwd = os.path.dirname(os.path.dirname(RUNTIME_FILE))
     env["PYTHONPATH"] = os.path.dirname(cwd)
   out = subprocess.run(

@@ -1,18 +1,18 @@
 """Export to the device: ``freeze`` (JAX side) and the NumPy-only ``runtime``.
 
 ``runtime`` needs only NumPy. Where JAX is not installed (the prosthesis computer) this package
-offers the runtime alone, so ``from mpipjax.export.runtime import Controller`` works there; the
+offers the runtime alone, so ``from mpipjax.export.runtime import DeviceController`` works there; the
 usual deployment is to copy ``runtime.py`` by itself.
 """
 
 from mpipjax.export.runtime import (
   FORMAT,
   SCHEMA_VERSION,
-  Controller,
   ControllerFileError,
+  DeviceController,
 )
 
-__all__ = ["FORMAT", "SCHEMA_VERSION", "Controller", "ControllerFileError"]
+__all__ = ["FORMAT", "SCHEMA_VERSION", "DeviceController", "ControllerFileError"]
 
 try:
   import jax as _jax  # noqa: F401

@@ -5,7 +5,7 @@ observations: the initial (prior) ensemble, the observation noise, the control-w
 cost coefficients, the learning-rate schedule, the random candidate starts of the MPC (in
 box-normalised coordinates), quadrature nodes, the trained command range and the sensor gates.
 ``FrozenController.save`` writes them with ``runtime.write`` (a versioned ``.npz``, no pickle,
-SHA-256 of every array and of the header); ``mpipjax.export.runtime.Controller.load`` reads them
+SHA-256 of every array and of the header); ``mpipjax.export.runtime.DeviceController.load`` reads them
 back without JAX.
 
 The runtime reproduces the JAX controller exactly when the JAX side uses the same settings:
@@ -54,9 +54,9 @@ class FrozenController(NamedTuple):
     runtime.write(path, self.header, self.arrays)
     return str(path)
 
-  def controller(self) -> runtime.Controller:
+  def controller(self) -> runtime.DeviceController:
     """The NumPy runtime controller of these arrays, in this process (no file)."""
-    return runtime.Controller(self.header, {k: np.asarray(v) for k, v in self.arrays.items()})
+    return runtime.DeviceController(self.header, {k: np.asarray(v) for k, v in self.arrays.items()})
 
 
 def keys(key: jax.Array):

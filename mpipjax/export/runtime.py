@@ -3,7 +3,7 @@
 This file is self-contained: copy it alone next to a controller file written by
 ``mpipjax.export.freeze(...).save(path)`` and run
 
-    ctl = Controller.load("controller.npz")
+    ctl = DeviceController.load("controller.npz")
     ctl.reset()
     command = ctl.step(sensors)          # every control tick; sensors in ctl.observed order
 
@@ -232,7 +232,7 @@ COUNTERS = (
 )
 
 
-class Controller:
+class DeviceController:
   """The frozen MPIP controller (see the module docstring).
 
   Attributes:
@@ -304,7 +304,7 @@ class Controller:
   # -- construction ----------------------------------------------------------------------------
 
   @classmethod
-  def load(cls, path) -> Controller:
+  def load(cls, path) -> DeviceController:
     """Read, verify and prepare a controller file (raises ``ControllerFileError``)."""
     header, arrays = read(path)
     try:
