@@ -166,6 +166,11 @@ def test_controlled_prosthesis_ticks_at_its_rate_on_the_mujoco_engine(setup):
   assert r.channels.shape == (2, 6, len(r.channel_names))
   i = r.channel_names.index("prosthesis_offset")
   np.testing.assert_allclose(r.channels[0, :, i], r.commands[0], atol=1e-7)
+  # a run does not depend on the engine's earlier runs (its readings start afresh)
+  eng.run(batched, states, prosthesis=np.array([0.1, -0.1]), channels=True)
+  again = eng.run(batched, states, prosthesis=p, channels=True)
+  np.testing.assert_array_equal(again.channels, r.channels)
+  np.testing.assert_array_equal(again.commands, r.commands)
 
 
 def _world_stub():

@@ -352,12 +352,6 @@ def test_lyapunov_batched_equals_per_walker_reference():
   assert np.isnan(results_lib.lyapunov(values, names, strides, slots + 1)).all()
 
 
-@pytest.mark.xfail(
-  strict=True,
-  reason="issue #19, open: since the engines share one walker step, the run with mpc_params "
-  "equal to the controller's own numbers differs from the run without (channels by up to 1e-4 "
-  "relative from the first sample, commands by 2.4e-6 rad within 2 s); bit-identical before",
-)
 def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
   # Three copies of one walker: the knee cost, the knee cost again, the muscle cost (one program).
   cfg, _, out = result
@@ -380,12 +374,10 @@ def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
   assert not r.fell.any()
   # the copies share starts and filter draws: with the same numbers they walk alike
   np.testing.assert_allclose(own.commands[1:], own.commands[:2], atol=1e-6)
-  # the copies given the controller's own numbers walk as without mpc_params, to 1e-5 rad (a
-  # 2.5e-5 part of the offset range) and 1e-4 relative: in float32 the runs with and without
-  # mpc_params are not bit-identical, and the walk amplifies last-digit differences (measured:
-  # 2.4e-6 rad within 2 s); the muscle copy commands otherwise, by more than 1e-3 rad
-  np.testing.assert_allclose(r.commands[:2], own.commands[:2], atol=1e-5)
-  np.testing.assert_allclose(r.values[:2], own.values[:2], rtol=1e-4, atol=1e-4)
+  # the copies given the controller's own numbers walk as without mpc_params; the muscle copy
+  # commands otherwise
+  np.testing.assert_allclose(r.commands[:2], own.commands[:2], atol=1e-6)
+  np.testing.assert_allclose(r.values[:2], own.values[:2], atol=1e-6)
   assert np.max(np.abs(r.commands[2] - own.commands[2])) > 1e-3
   with pytest.raises(ValueError, match=r"params.cost_weights: expected shape \(3, "):
     closed_loop.run("mpip", ctrl, three, cl_cfg, model=model, mpc_params=knee, progress=False)

@@ -33,6 +33,11 @@ class ChannelReader:
   """Sensor channels of many plain-MuJoCo physics states (one jitted channel program).
 
   ``dtype``: the channel math's float type (None: JAX's default, float64 under x64).
+
+  Readings are ``mj_forward`` passes on one ``MjData`` in the order given, and the constraint
+  solver of each starts from the last one's accelerations (``qacc_warmstart``), which moves the
+  contact forces at the solver's tolerance. :meth:`reset` starts afresh, so that a run does not
+  depend on what was read before it.
   """
 
   def __init__(self, world: World, dtype=jnp.float32):
@@ -46,6 +51,10 @@ class ChannelReader:
     self.channels = sensors_lib.channels(slay)
     self.names = tuple(c[0] for c in self.channels)
     self.observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
+
+  def reset(self) -> None:
+    """Forget the previous readings (the solver's warm start)."""
+    mujoco.mj_resetData(self.m, self.d)
 
   def _inputs(self, states, ctrls):
     out = []
@@ -162,7 +171,7 @@ class MujocoEngine:
     states = np.asarray(states, np.float64)
     n = _check_states(states, m)
     sd0 = np.zeros((n, m.nsensordata))
-    d = self.datas[0]
+    d = mujoco.MjData(m)  # fresh: the first readings do not depend on an earlier run
     for i in range(n):
       mujoco.mj_setState(m, d, states[i], _STATE)
       mujoco.mj_forward(m, d)
@@ -181,6 +190,8 @@ class MujocoEngine:
       controller = _HostController(prosthesis, self.reader)
     elif prosthesis is not None:
       const = _constant_offsets(prosthesis, n)
+    if controller is not None or channels:
+      self.reader.reset()
     rc = self.rc
     alive = np.ones(n, bool)
     t_alive = np.full(n, rc.duration)
