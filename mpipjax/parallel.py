@@ -36,24 +36,48 @@ def batch_size(tree) -> int:
   return sizes.pop()
 
 
+def pad_to(tree, size: int):
+  """Pad the leading axis of every leaf to `size` by repeating the last element (NumPy leaves
+  stay NumPy, others become JAX arrays); a batch already of `size` is returned as it is."""
+  n = batch_size(tree)
+  if n > size:
+    raise ValueError(f"batch: {n} elements exceed the padded size {size}")
+  if n == size:
+    return tree
+
+  def _pad(x):
+    xp = np if isinstance(x, np.ndarray) else jnp
+    x = xp.asarray(x)
+    return xp.concatenate([x, xp.repeat(x[-1:], size - n, axis=0)], axis=0)
+
+  return jax.tree_util.tree_map(_pad, tree)
+
+
 def pad_batch(tree, multiple: int):
   """Pad the leading axis to a multiple of `multiple` by repeating the last element."""
   n = batch_size(tree)
-  pad = (-n) % multiple
-  if pad == 0:
+  if n % multiple == 0:
     return tree, n
-
-  def _pad(x):
-    x = jnp.asarray(x)
-    return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)], axis=0)
-
-  return jax.tree_util.tree_map(_pad, tree), n
+  return pad_to(jax.tree_util.tree_map(jnp.asarray, tree), n + (-n) % multiple), n
 
 
 def shard_batch(tree, mesh: Mesh):
   """Place a (padded) batched pytree with its leading axis split over the mesh."""
   sharding = NamedSharding(mesh, PartitionSpec(AXIS))
   return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def place_batch(tree, mesh: Mesh, size: int):
+  """Place leaves with a leading axis of `size` split over the mesh and the others replicated
+  (explicit shardings also keep a compiled program's cache key fixed between calls)."""
+  batched = NamedSharding(mesh, PartitionSpec(AXIS))
+  replicated = NamedSharding(mesh, PartitionSpec())
+
+  def put(x):
+    big = np.ndim(x) > 0 and np.shape(x)[0] == size
+    return jax.device_put(x, batched if big else replicated)
+
+  return jax.tree_util.tree_map(put, tree)
 
 
 def sharded_vmap(fn: Callable, mesh: Mesh | None = None, in_axes=0) -> Callable:

@@ -19,6 +19,15 @@ from mpipjax.sim import world as Wd
 DURATION = 1.0
 
 
+def _population(tm, n):
+  """``n`` copies of the committed amputee walker from its nominal start."""
+  params, _ = W.load_params("amputee")
+  batched = W.WalkerParams(
+    np.repeat(np.asarray(params.reflex)[None], n, 0), np.repeat(np.asarray(params.init)[None], n, 0)
+  )
+  return batched, Wd.initial_states(tm, batched, None, n)
+
+
 @pytest.fixture(scope="module")
 def setup():
   params, meta = W.load_params("amputee")
@@ -106,11 +115,7 @@ def test_mjx_engine_bad_input(setup):
 
 def test_mjx_engine_bad_run_input(setup):
   tm, _ = setup
-  params, _ = W.load_params("amputee")
-  states = Wd.initial_states(tm, params, None, 3)
-  batched = W.WalkerParams(
-    np.repeat(np.asarray(params.reflex)[None], 3, 0), np.repeat(np.asarray(params.init)[None], 3, 0)
-  )
+  batched, states = _population(tm, 3)
   r = E.MjxEngine(tm, St.RolloutConfig(duration=DURATION, control_dt=0.01), batch_size=2)
   with pytest.raises(ValueError, match="batch_size"):
     r.run(batched, states)
@@ -126,11 +131,7 @@ def test_mjx_engine_bad_run_input(setup):
 
 def test_run_refuses_a_prosthesis_it_cannot_run(setup):
   tm, _ = setup
-  params, _ = W.load_params("amputee")
-  states = Wd.initial_states(tm, params, None, 2)
-  batched = W.WalkerParams(
-    np.repeat(np.asarray(params.reflex)[None], 2, 0), np.repeat(np.asarray(params.init)[None], 2, 0)
-  )
+  batched, states = _population(tm, 2)
   eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.02, control_dt=0.01), nthread=1)
   with pytest.raises(ValueError, match="prosthesis: expected None"):
     eng.run(batched, states, prosthesis=lambda t, s: 0.0)
@@ -151,11 +152,7 @@ def test_run_refuses_a_prosthesis_it_cannot_run(setup):
 
 def test_controlled_prosthesis_ticks_at_its_rate_on_the_mujoco_engine(setup):
   tm, _ = setup
-  params, _ = W.load_params("amputee")
-  states = Wd.initial_states(tm, params, None, 2)
-  batched = W.WalkerParams(
-    np.repeat(np.asarray(params.reflex)[None], 2, 0), np.repeat(np.asarray(params.init)[None], 2, 0)
-  )
+  batched, states = _population(tm, 2)
   eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.06, control_dt=0.01), nthread=1)
   # a controller that counts its ticks and commands -0.01 rad per tick; it records its count
   step = lambda c, obs: (c + 1.0, -0.01 * (c + 1.0) + 0.0 * obs[0])
@@ -173,14 +170,8 @@ def test_controlled_prosthesis_ticks_at_its_rate_on_the_mujoco_engine(setup):
   np.testing.assert_array_equal(again.commands, r.commands)
 
 
-def _world_stub():
-  """The fields of a World that the fall criterion and the heel strike read."""
-  tm = Wd.make_world(M.ModelConfig(variant="amputee", visual_meshes=False))
-  return tm
-
-
 def test_fall_criterion_and_heel_strike():
-  tm = _world_stub()
+  tm = Wd.make_world(M.ModelConfig(variant="amputee", visual_meshes=False))
   rc = St.RolloutConfig()
   lay = tm.layout
   q = np.zeros((6, tm.model.nq))

@@ -156,7 +156,6 @@ class Walkers(NamedTuple):
   params: walker_lib.WalkerParams
   states: np.ndarray
   control_dt: float
-  slay: sensors_lib.SensorLayout
   engines: dict
   copies: int = 1
 
@@ -206,9 +205,7 @@ def make_walkers(config: ClosedLoopConfig) -> Walkers:
     joint_sd=config.joint_sd,
     speed_frac=config.speed_frac,
   )
-  return Walkers(
-    tm, batched, states, control_dt, sensors_lib.sensor_layout(tm.model, tm.model_config), {}
-  )
+  return Walkers(tm, batched, states, control_dt, {})
 
 
 def stride_cut(config: ClosedLoopConfig) -> strides_lib.StrideCut:

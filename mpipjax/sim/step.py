@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 from mpipjax.sim import walker as walker_lib
@@ -30,6 +31,9 @@ from mpipjax.sim.world import World, walker_sensors
 __all__ = [
   "RolloutConfig",
   "RolloutResult",
+  "Starts",
+  "check_states",
+  "constant_offsets",
   "control_substeps",
   "fell",
   "heel_strike",
@@ -112,6 +116,67 @@ class RolloutResult(NamedTuple):
   channels: np.ndarray | None = None
   channel_names: tuple[str, ...] = ()
   chunk_s: tuple[float, ...] = ()
+
+
+class Starts(NamedTuple):
+  """What both engines read off the start states (after ``mj_forward``), one row per walker."""
+
+  qpos: np.ndarray
+  qvel: np.ndarray
+  act: np.ndarray
+  time: np.ndarray
+  sensordata: np.ndarray
+
+
+_FULL = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+
+def check_states(states: np.ndarray, model: mujoco.MjModel) -> int:
+  """The number of walkers in ``states``, which must be finite full-physics states (n, nstate)."""
+  size = mujoco.mj_stateSize(model, _FULL)
+  if states.ndim != 2 or states.shape[1] != size:
+    raise ValueError(f"states: expected (n, {size}) full-physics states, got {states.shape}")
+  if not np.all(np.isfinite(states)):
+    raise ValueError("states: must be finite")
+  return states.shape[0]
+
+
+def read_starts(world: World, states: np.ndarray) -> Starts:
+  """``mj_forward`` of every start state on a fresh ``MjData`` (so that the readings do not
+  depend on an earlier run): the physics and the walker sensors each engine starts from."""
+  m = world.model
+  d = mujoco.MjData(m)
+  rows = []
+  for st in states:
+    mujoco.mj_setState(m, d, st, _FULL)
+    mujoco.mj_forward(m, d)
+    rows.append((d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.time, d.sensordata.copy()))
+  return Starts(*(np.array(col) for col in zip(*rows)))
+
+
+def walker_params32(params: walker_lib.WalkerParams) -> walker_lib.WalkerParams:
+  """The walker's parameters as the engines run them (float32 JAX arrays)."""
+  return walker_lib.WalkerParams(
+    jnp.asarray(params.reflex, jnp.float32), jnp.asarray(params.init, jnp.float32)
+  )
+
+
+def constant_offsets(prosthesis, n: int) -> np.ndarray:
+  """``prosthesis`` as a constant offset per walker (n,), or ``ValueError``."""
+  if hasattr(prosthesis, "reset") or callable(prosthesis):
+    raise ValueError(
+      "prosthesis: expected None, constant offsets (n,), a StrideOffsetPolicy or a "
+      f"ControlledProsthesis, got {type(prosthesis).__name__}"
+    )
+  try:
+    const = np.broadcast_to(np.asarray(prosthesis, np.float64), (n,))
+  except (ValueError, TypeError):
+    raise ValueError(
+      f"prosthesis: constant offsets must broadcast to ({n},), got shape {np.shape(prosthesis)}"
+    ) from None
+  if not np.all(np.isfinite(const)):
+    raise ValueError("prosthesis: constant offsets must be finite")
+  return const
 
 
 def control_substeps(world: World, rc: RolloutConfig) -> int:

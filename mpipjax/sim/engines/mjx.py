@@ -34,21 +34,17 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from mpipjax import parallel, xla_flags
 from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import step as step_lib
 from mpipjax.sim import walker as walker_lib
-from mpipjax.sim.engines.mujoco import _check_states, _constant_offsets
 from mpipjax.sim.prosthesis import ControlledProsthesis, StrideOffsetPolicy
 from mpipjax.sim.step import RolloutConfig, RolloutResult
 from mpipjax.sim.world import World
 
 __all__ = ["MjxEngine"]
-
-_STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
 
 
 def _where_walkers(pred, a, b):
@@ -127,6 +123,13 @@ class MjxEngine:
     x = sensors_lib.inputs_from_mjx(self.mx, d, self.slay, postconstraint=channels)
     obs = sensors_lib.compute_observed(x, self.slay)
     return obs, (sensors_lib.compute(x, self.slay) if channels else None)
+
+  def _first_sense(self, channels: bool):
+    """The jitted, walker-mapped :meth:`_sense` of the start states (compiled once)."""
+    key = ("sense", channels)
+    if key not in self._programs:
+      self._programs[key] = jax.jit(jax.vmap(lambda d: self._sense(d, channels)))
+    return self._programs[key]
 
   def _program(self, kind: str, controller: ControlledProsthesis | None, channels: bool, trace):
     fns = None if controller is None else (controller.step, controller.record)
@@ -235,7 +238,7 @@ class MjxEngine:
       )
     m = self.world.model
     states = np.asarray(states, np.float64)
-    n = _check_states(states, m)
+    n = step_lib.check_states(states, m)
     if self.batch_size is not None and n > self.batch_size:
       raise ValueError(f"states: {n} walkers exceed the engine's batch_size {self.batch_size}")
     size = self.batch_size or n
@@ -247,33 +250,25 @@ class MjxEngine:
       if mask.shape != (n,):
         raise ValueError(f"prosthesis.mask: expected shape ({n},), got {mask.shape}")
       with jax.enable_x64(True):
-        start["pol"] = prosthesis.with_mask(_grow(mask, size, False)).jax_start(size)
+        start["pol"] = prosthesis.with_mask(parallel.pad_to(mask, size)).jax_start(size)
     elif isinstance(prosthesis, ControlledProsthesis):
       prosthesis.check(n)
       kind, controller = "controller", prosthesis
-      start["pstate"] = jax.tree_util.tree_map(lambda x: _grow_jax(x, size), prosthesis.init)
+      start["pstate"] = parallel.pad_to(prosthesis.init, size)
     else:
-      const = np.zeros(n) if prosthesis is None else _constant_offsets(prosthesis, n)
-      start["const"] = _grow(const, size)
-    states = _grow(states, size)
-    params = walker_lib.WalkerParams(
-      _grow(np.broadcast_to(params.reflex, (n,) + np.shape(params.reflex)[-2:]), size),
-      _grow(np.broadcast_to(params.init, (n,) + np.shape(params.init)[-1:]), size),
+      const = np.zeros(n) if prosthesis is None else step_lib.constant_offsets(prosthesis, n)
+      start["const"] = parallel.pad_to(const, size)
+    states = parallel.pad_to(states, size)
+    params = parallel.pad_to(
+      walker_lib.WalkerParams(
+        np.broadcast_to(params.reflex, (n,) + np.shape(params.reflex)[-2:]),
+        np.broadcast_to(params.init, (n,) + np.shape(params.init)[-1:]),
+      ),
+      size,
     )
-    d = mujoco.MjData(m)
-    q, v, a, t0, sd0 = [], [], [], [], []
-    for st in states:
-      mujoco.mj_setState(m, d, st, _STATE)
-      mujoco.mj_forward(m, d)
-      q.append(d.qpos.copy())
-      v.append(d.qvel.copy())
-      a.append(d.act.copy())
-      t0.append(d.time)
-      sd0.append(d.sensordata.copy())
-    params = walker_lib.WalkerParams(
-      jnp.asarray(params.reflex, jnp.float32), jnp.asarray(params.init, jnp.float32)
-    )
-    wstate = self._init(params, jnp.asarray(np.array(sd0), jnp.float32))
+    s0 = step_lib.read_starts(self.world, states)
+    params = step_lib.walker_params32(params)
+    wstate = self._init(params, jnp.asarray(s0.sensordata, jnp.float32))
     trace = on_step is not None
     program = self._program(kind, controller, channels, trace)
     leg = step_lib.strike_leg(self.world)
@@ -283,17 +278,14 @@ class MjxEngine:
     chunk_s = []
     with jax.enable_x64(True):
       dx = jax.vmap(lambda q_, v_, a_, t_: self._d0.replace(qpos=q_, qvel=v_, act=a_, time=t_))(
-        jnp.asarray(np.array(q)),
-        jnp.asarray(np.array(v)),
-        jnp.asarray(np.array(a)),
-        jnp.asarray(np.array(t0)),
+        *(jnp.asarray(x) for x in (s0.qpos, s0.qvel, s0.act, s0.time))
       )
       carry = dict(
         d=dx,
         d_start=dx,
         q=dx.qpos,
         time=dx.time,
-        sd=jnp.asarray(np.array(sd0)),
+        sd=jnp.asarray(s0.sensordata),
         wstate=wstate,
         alive=jnp.ones(size, bool),
         t_alive=jnp.full(size, rc.duration),
@@ -307,12 +299,12 @@ class MjxEngine:
         **start,
       )
       if kind == "controller" or channels:
-        obs, chans = jax.jit(jax.vmap(lambda d: self._sense(d, channels)))(dx)
+        obs, chans = self._first_sense(channels)(dx)
         if kind == "controller":
           carry.update(obs=obs, cmd=jnp.zeros(size))
         if channels:
           carry["chans"] = chans
-      params, carry = _place((params, carry), self.mesh, size)
+      params, carry = parallel.place_batch((params, carry), self.mesh, size)
       strike_times: list[list[float]] = [[] for _ in range(n)]
       for k0 in range(0, rc.steps, self.chunk):
         tic = time.perf_counter()
@@ -349,32 +341,3 @@ class MjxEngine:
       self.channel_names if channels else (),
       tuple(chunk_s),
     )
-
-
-def _grow(x, size: int, fill=None):
-  """Pad the leading axis to ``size`` with copies of the first row (or ``fill``)."""
-  x = np.asarray(x)
-  pad = size - x.shape[0]
-  if pad <= 0:
-    return x
-  extra = np.repeat(x[:1], pad, 0) if fill is None else np.full((pad,) + x.shape[1:], fill)
-  return np.concatenate([x, extra.astype(x.dtype)])
-
-
-def _grow_jax(x, size: int):
-  """:func:`_grow` for a JAX array (kept on its device and dtype)."""
-  pad = size - x.shape[0]
-  return x if pad <= 0 else jnp.concatenate([x, jnp.repeat(x[:1], pad, 0)])
-
-
-def _place(tree, mesh, size: int):
-  """Leaves with a leading walker axis of ``size`` split over ``mesh``, the others replicated
-  (explicit shardings also keep the compiled program's cache key fixed between chunks)."""
-  batched = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(parallel.AXIS))
-  replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-
-  def put(x):
-    big = np.ndim(x) > 0 and np.shape(x)[0] == size
-    return jax.device_put(x, batched if big else replicated)
-
-  return jax.tree_util.tree_map(put, tree)

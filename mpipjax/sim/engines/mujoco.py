@@ -92,6 +92,7 @@ class _HostController:
     self._step = jax.jit(jax.vmap(p.step))
     self._record = None if p.record is None else jax.jit(jax.vmap(p.record))
     self.command: np.ndarray | None = None
+    self.record: np.ndarray | None = None  # of the state after the last tick
     self.calls = 0
 
   def __call__(self, states, ctrls) -> np.ndarray:
@@ -99,12 +100,11 @@ class _HostController:
       observed = self.reader.observed(states, ctrls)
       self.state, cmd = self._step(self.state, jnp.asarray(observed))
       self.command = np.asarray(cmd, np.float64).reshape(-1)
+      if self._record is not None:
+        self.record = np.asarray(self._record(self.state))
     self.calls += 1
     assert self.command is not None
     return self.command
-
-  def record(self) -> np.ndarray | None:
-    return None if self._record is None else np.asarray(self._record(self.state))
 
 
 class MujocoEngine:
@@ -169,16 +169,9 @@ class MujocoEngine:
 
     w, m = self.world, self.world.model
     states = np.asarray(states, np.float64)
-    n = _check_states(states, m)
-    sd0 = np.zeros((n, m.nsensordata))
-    d = mujoco.MjData(m)  # fresh: the first readings do not depend on an earlier run
-    for i in range(n):
-      mujoco.mj_setState(m, d, states[i], _STATE)
-      mujoco.mj_forward(m, d)
-      sd0[i] = d.sensordata
-    params = walker_lib.WalkerParams(
-      jnp.asarray(params.reflex, jnp.float32), jnp.asarray(params.init, jnp.float32)
-    )
+    n = step_lib.check_states(states, m)
+    sd0 = step_lib.read_starts(w, states).sensordata
+    params = step_lib.walker_params32(params)
     wstate = self._init(params, jnp.asarray(sd0, jnp.float32))
     policy, controller = None, None
     const = np.zeros(n)
@@ -189,7 +182,7 @@ class MujocoEngine:
       prosthesis.check(n)
       controller = _HostController(prosthesis, self.reader)
     elif prosthesis is not None:
-      const = _constant_offsets(prosthesis, n)
+      const = step_lib.constant_offsets(prosthesis, n)
     if controller is not None or channels:
       self.reader.reset()
     rc = self.rc
@@ -218,9 +211,8 @@ class MujocoEngine:
           off = np.asarray(policy(t, hs), float)
         elif controller is not None:
           off = controller(state, ctrl)
-          rec = controller.record()
-          if rec is not None:
-            records.append(rec)
+          if controller.record is not None:
+            records.append(controller.record)
         else:
           off = const
         commands.append(np.array(off, np.float64))
@@ -284,29 +276,3 @@ class MujocoEngine:
       values,
       names,
     )
-
-
-def _check_states(states: np.ndarray, m: mujoco.MjModel) -> int:
-  size = mujoco.mj_stateSize(m, _STATE)
-  if states.ndim != 2 or states.shape[1] != size:
-    raise ValueError(f"states: expected (n, {size}) full-physics states, got {states.shape}")
-  if not np.all(np.isfinite(states)):
-    raise ValueError("states: must be finite")
-  return states.shape[0]
-
-
-def _constant_offsets(prosthesis, n: int) -> np.ndarray:
-  if hasattr(prosthesis, "reset") or callable(prosthesis):
-    raise ValueError(
-      "prosthesis: expected None, constant offsets (n,), a StrideOffsetPolicy or a "
-      f"ControlledProsthesis, got {type(prosthesis).__name__}"
-    )
-  try:
-    const = np.broadcast_to(np.asarray(prosthesis, np.float64), (n,))
-  except (ValueError, TypeError):
-    raise ValueError(
-      f"prosthesis: constant offsets must broadcast to ({n},), got shape {np.shape(prosthesis)}"
-    ) from None
-  if not np.all(np.isfinite(const)):
-    raise ValueError("prosthesis: constant offsets must be finite")
-  return const
