@@ -423,7 +423,7 @@ def _record(name, controller, walkers, config, model, latent, progress, chunk_s,
   x64 = jax.enable_x64(True) if config.engine == "mjx" else contextlib.nullcontext()
   with x64:
     init = _with_params(
-      jax.vmap(controller.init)(controller_keys(walkers, config.seed + 7)), mpc_params
+      jax.jit(jax.vmap(controller.init))(controller_keys(walkers, config.seed + 7)), mpc_params
     )
   if not isinstance(init, FilterControllerState):
     record = None
