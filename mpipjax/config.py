@@ -58,7 +58,29 @@ COST_TERMS = (
 # Where the walker demonstrations' knee loads come from (`mpipjax.biomech.augment`).
 KNEE_LOADS = ("simulator", "inverse_dynamics")
 # Controllers of the closed-loop evaluation (`mpipjax.paper.table1`); passive is the baseline.
-CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
+CONTROLLERS = (
+  "passive",
+  "quasi_passive",
+  "reactive_ip",
+  "best_fixed_knee",
+  "best_fixed_muscle",
+  "best_fixed_intact_knee",
+  "mpip_knee",
+  "mpip_muscle",
+  "mpip_intact_knee",
+  "mpip_knee_increase",
+  "mpip_symmetry",
+  "impedance",
+)
+# The rows of the CPU-default Table 1 before the best-fixed-curve and other cost rows came.
+PAPER_CONTROLLERS = (
+  "passive",
+  "quasi_passive",
+  "reactive_ip",
+  "mpip_knee",
+  "mpip_muscle",
+  "impedance",
+)
 
 
 # ---- the simulated world -------------------------------------------------------------------
@@ -551,7 +573,7 @@ class EvalConfig:
   dropout: float = 0.0
   nan_rate: float = 0.0
   observed: tuple[str, ...] = ()
-  controllers: tuple[str, ...] = CONTROLLERS
+  controllers: tuple[str, ...] = PAPER_CONTROLLERS
   walkers: int = 8
   duration: float = 20.0
   prosthesis_every: int = 2
@@ -580,6 +602,39 @@ class EvalConfig:
       raise ValueError(f"eval.controllers: unknown {bad}; valid: {list(CONTROLLERS)}")
     if "passive" not in self.controllers:
       raise ValueError("eval.controllers: 'passive' is the baseline of the paired differences")
+
+
+@dataclasses.dataclass(frozen=True)
+class YardstickConfig:
+  """The best-fixed-curve search (``mpipjax.eval.best_curve``): CMA-ES over a five-number family
+  of offset curves, each candidate walking ``walkers`` training walkers in closed loop.
+
+  Attributes:
+    walkers: training walkers per candidate (their own starts: ``seed``).
+    duration: simulated seconds per training walk.
+    seed: seed of the training walkers' starts and of CMA-ES; must differ from ``eval.seed``
+      (the evaluation walkers exist to report, never to choose).
+    population: candidates per CMA-ES generation (walked together in one run).
+    generations: CMA-ES generations after the start.
+    sigma: CMA-ES's initial step in the search space (``best_curve.decode``'s units).
+    per: the search minimises the cost per "stride" or per "second".
+    engine: "mujoco" (threads, CPU) or "mjx" (GPU) for the training walks.
+  """
+
+  walkers: int = 8
+  duration: float = 12.0
+  seed: int = 300
+  population: int = 12
+  generations: int = 12
+  sigma: float = 0.5
+  per: Literal["stride", "second"] = "stride"
+  engine: Literal["mujoco", "mjx"] = "mujoco"
+
+  def __post_init__(self):
+    check.positive(self, "yardstick", "walkers", "duration", "generations", "sigma")
+    check.finite(self, "yardstick", "duration", "sigma")
+    if not (isinstance(self.population, int) and self.population >= 2):
+      raise ValueError(f"yardstick.population: expected an int >= 2, got {self.population!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -709,7 +764,7 @@ class Config:
     seed: seed of the controllers' PRNG keys in closed loop.
     x64: run JAX in float64 (the device runtime always computes in float64).
     threads: MuJoCo threads of the plain-MuJoCo engine (none: every core).
-    world, walker, demos, ip, filter, mpc, eval, tune, export, sweep: the sections.
+    world, walker, demos, ip, filter, mpc, eval, yardstick, tune, export, sweep: the sections.
   """
 
   name: str = "default"
@@ -724,6 +779,7 @@ class Config:
   filter: FilterSection = FilterSection()
   mpc: MPCSection = MPCSection()
   eval: EvalConfig = EvalConfig()
+  yardstick: YardstickConfig = YardstickConfig()
   tune: TuneConfig = TuneConfig()
   export: ExportConfig = ExportConfig()
   sweep: SweepConfig = SweepConfig()

@@ -22,6 +22,8 @@ Controllers:
   prosthesis", the controller the IP clones): a push-off curve over the stride,
   `u = -A exp(-((phi - 0.5) / 0.07)^2)`, with `phi` the time since the last prosthetic heel
   strike over the previous stride's duration (heel strikes from the foot-load channels).
+* ``fixed_curve``: any fixed offset curve over the stride phase (tabulated, interpolated) on
+  the quasi-passive controller's heel-strike clock: the best-fixed-curve yardstick.
 * ``impedance``: the Open Source Leg ankle's four-state impedance FSM (early stance, late stance,
   swing flexion, swing extension). Our prosthesis is a fixed spring with an adjustable offset,
   so each state only sets the spring's equilibrium angle (the offset); transitions fire on foot
@@ -294,6 +296,22 @@ class QuasiPassiveState(NamedTuple):
   key: jax.Array
 
 
+def _stride_clock(q, threshold, load_idx, dt, dtype, state, obs, mask):
+  """One tick of the heel-strike clock of ``quasi_passive`` and ``fixed_curve``: the next
+  :class:`QuasiPassiveState` and the stride phase ``phi`` of this tick."""
+  obs = jnp.asarray(obs, dtype)
+  ok = jnp.asarray(mask, bool) & jnp.isfinite(obs)
+  load_ok = jnp.all(ok[load_idx])
+  load = jnp.sum(jnp.where(ok, obs, 0.0)[load_idx])
+  loaded = jnp.where(load_ok, load > threshold, state.loaded)
+  strike = load_ok & loaded & ~state.loaded & ((state.since_strike >= q.min_stride) | ~state.struck)
+  in_range = (state.since_strike > q.stride_range[0]) & (state.since_strike < q.stride_range[1])
+  period = jnp.where(strike & in_range, state.since_strike, state.period)
+  since = jnp.where(strike, 0.0, state.since_strike)
+  phi = jnp.clip(since / period, 0.0, 1.0)
+  return QuasiPassiveState(since + dt, period, loaded, state.struck | strike, state.key), phi
+
+
 def quasi_passive(
   layout: ChannelLayout,
   qp_config: QuasiPassiveConfig = QuasiPassiveConfig(),
@@ -333,30 +351,103 @@ def quasi_passive(
 
   def step(state, obs, mask):
     _check_obs(layout, obs, mask)
-    obs = jnp.asarray(obs, dtype)
-    ok = jnp.asarray(mask, bool) & jnp.isfinite(obs)
-    load_ok = jnp.all(ok[load_idx])
-    load = jnp.sum(jnp.where(ok, obs, 0.0)[load_idx])
-    loaded = jnp.where(load_ok, load > threshold, state.loaded)
-    strike = (
-      load_ok & loaded & ~state.loaded & ((state.since_strike >= q.min_stride) | ~state.struck)
-    )
-    in_range = (state.since_strike > q.stride_range[0]) & (state.since_strike < q.stride_range[1])
-    period = jnp.where(strike & in_range, state.since_strike, state.period)
-    since = jnp.where(strike, 0.0, state.since_strike)
-    phi = jnp.clip(since / period, 0.0, 1.0)
+    clock, phi = _stride_clock(q, threshold, load_idx, dt, dtype, state, obs, mask)
     raw = jnp.broadcast_to(
       -q.amplitude * jnp.exp(-(((phi - q.center) / q.width) ** 2)), (len(control),)
     ).astype(dtype)
     cmd, clipped = _clip(raw, lo, hi)
     info = StepInfo(phi, raw, clipped, zero, jnp.zeros((), jnp.int32))
-    return (
-      QuasiPassiveState(since + dt, period, loaded, state.struck | strike, state.key),
-      cmd,
-      info,
-    )
+    return clock, cmd, info
 
   return Controller(init, step)
+
+
+class FixedCurveState(NamedTuple):
+  """The heel-strike clock (:class:`QuasiPassiveState`) and the curve ``(G,)``: offsets at the
+  stride phases ``linspace(0, 1, G)``. The curve is state, not a constant of the step, so that
+  walkers walking different curves are one program (``with_curves``)."""
+
+  clock: QuasiPassiveState
+  curve: jax.Array
+
+
+def fixed_curve(
+  layout: ChannelLayout,
+  curve,
+  clock: QuasiPassiveConfig = QuasiPassiveConfig(),
+  body_weight: float = 700.0,
+  config: ControllerConfig = ControllerConfig(),
+  model: IPModel | None = None,
+) -> Controller:
+  """A fixed offset curve over the stride phase (the best-fixed-curve yardstick, or any curve).
+
+  The stride phase ``phi`` comes from the same heel-strike clock as ``quasi_passive`` (its
+  ``clock`` settings: load channels, contact load, stride limits; the curve fields of ``clock``
+  are not used); the command is the curve ``(G,)``, tabulated at ``linspace(0, 1, G)``,
+  linearly interpolated at ``phi`` and clipped to the offset bounds. With the quasi-passive
+  curve tabulated finely it is the quasi-passive controller up to the interpolation.
+
+  Raises:
+    ValueError: if ``curve`` is not a finite 1-D array of >= 2 offsets, or on unknown channels.
+  """
+  curve = np.asarray(curve, np.float64)
+  if curve.ndim != 1 or len(curve) < 2 or not np.isfinite(curve).all():
+    raise ValueError(
+      f"curve: expected a finite 1-D array of >= 2 offsets (rad), got shape {curve.shape}"
+    )
+  for n in clock.load_channels:
+    if n not in layout.names:
+      raise ValueError(
+        f"load_channels: unknown channel {n!r}; valid channels: {list(layout.names)}"
+      )
+  if not (np.isfinite(body_weight) and body_weight > 0):
+    raise ValueError(f"body_weight: expected a positive weight in N, got {body_weight!r}")
+  load_idx = np.asarray([layout.names.index(n) for n in clock.load_channels])
+  control = _control_indices(layout, config.control)
+  dtype = jnp.asarray(0.0).dtype if model is None else model.weight_mean.dtype
+  lo, hi = _bounds_or_unbounded(config, control, model, dtype)
+  dt = 1.0 / (config.control_rate or layout.sample_rate)
+  threshold = clock.contact_load * body_weight
+  zero = jnp.zeros((), dtype)
+  grid = jnp.linspace(0.0, 1.0, len(curve), dtype=dtype)
+  values = jnp.asarray(curve, dtype)
+
+  def init(key):
+    return FixedCurveState(
+      QuasiPassiveState(
+        zero, jnp.asarray(clock.first_stride, dtype), jnp.zeros((), bool), jnp.zeros((), bool), key
+      ),
+      values,
+    )
+
+  def step(state, obs, mask):
+    _check_obs(layout, obs, mask)
+    c, phi = _stride_clock(clock, threshold, load_idx, dt, dtype, state.clock, obs, mask)
+    raw = jnp.broadcast_to(jnp.interp(phi, grid, state.curve), (len(control),)).astype(dtype)
+    cmd, clipped = _clip(raw, lo, hi)
+    info = StepInfo(phi, raw, clipped, zero, jnp.zeros((), jnp.int32))
+    return FixedCurveState(c, state.curve), cmd, info
+
+  return Controller(init, step)
+
+
+def with_curves(state: FixedCurveState, curves) -> FixedCurveState:
+  """A batch of ``fixed_curve`` states (leading walker axis) walking ``curves`` ``(n, G)``.
+
+  Raises:
+    ValueError: if ``state`` is not a fixed-curve state or ``curves`` has another shape.
+  """
+  if not isinstance(state, FixedCurveState):
+    raise ValueError(
+      f"curves: the controller is not a fixed_curve controller ({type(state).__name__})"
+    )
+  curves = np.asarray(curves)
+  if curves.shape != tuple(np.shape(state.curve)) or not np.isfinite(curves).all():
+    raise ValueError(
+      f"curves: expected finite offsets of shape {tuple(np.shape(state.curve))} (walkers, "
+      f"curve points), got {curves.shape}"
+    )
+  return state._replace(curve=jnp.asarray(curves, state.curve.dtype))
 
 
 # ---- reactive IP and MPIP ---------------------------------------------------------------

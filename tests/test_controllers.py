@@ -295,3 +295,55 @@ def test_quasi_passive_matches_the_training_policy():
     ctl.quasi_passive(
       model.layout, ctl.QuasiPassiveConfig(load_channels=("heel_force",)), body_weight=-1.0
     )
+
+
+def test_fixed_curve_follows_its_curve_on_the_quasi_passive_clock():
+  from mpipjax.eval import best_curve
+
+  model = _model()
+  dt, bw = 1.0 / model.layout.sample_rate, 700.0
+  t, load = _load_stream(dt, [0.1, 1.05, 2.15, 3.05, 4.40, 4.55, 5.45], bw=bw)
+  obs = np.full((len(t), model.layout.n_channels), np.nan)
+  obs[:, :2] = load
+  mask = np.zeros(obs.shape, bool)
+  mask[:, :2] = True
+  clock = ctl.QuasiPassiveConfig(amplitude=0.1, load_channels=("heel_force", "toe_force"))
+  qp = ctl.quasi_passive(model.layout, clock, body_weight=bw)
+  _, ref, ref_info = ctl.run(qp, jax.random.PRNGKey(0), obs, mask)
+  # The quasi-passive curve tabulated finely: the quasi-passive controller up to interpolation.
+  fine = best_curve.curve(best_curve.quasi_passive_shape(0.1), points=2001)
+  fc = ctl.fixed_curve(model.layout, fine, clock, body_weight=bw)
+  run = jax.jit(lambda k, o, m: ctl.run(fc, k, o, m))
+  _, cmds, info = run(jax.random.PRNGKey(0), obs, mask)
+  np.testing.assert_array_equal(np.asarray(info.phase), np.asarray(ref_info.phase))
+  np.testing.assert_allclose(np.asarray(cmds), np.asarray(ref), atol=2e-4)
+  # jit == eager
+  _, eager, _ = ctl.run(fc, jax.random.PRNGKey(0), obs, mask)
+  np.testing.assert_allclose(np.asarray(eager), np.asarray(cmds), atol=1e-7)
+  # Per-walker curves (with_curves) under vmap equal one controller per curve (vmap == loop),
+  # and the curve is linearly interpolated between its points.
+  curves = np.stack([np.linspace(-0.1, 0.1, 5), np.array([0.0, 0.05, 0.0, -0.05, 0.0])])
+  base = ctl.fixed_curve(model.layout, np.zeros(5), clock, body_weight=bw)
+  keys = jax.random.split(jax.random.PRNGKey(0), 2)
+  states = ctl.with_curves(jax.vmap(base.init)(keys), curves)
+
+  def walk(s):
+    def body(s, inp):
+      s, c, i = base.step(s, *inp)
+      return s, (c, i.phase)
+
+    return jax.lax.scan(body, s, (jnp.asarray(obs), jnp.asarray(mask)))[1]
+
+  both, phase = jax.jit(jax.vmap(walk))(states)
+  for i, c in enumerate(curves):
+    one = ctl.run(ctl.fixed_curve(model.layout, c, clock, body_weight=bw), keys[i], obs, mask)
+    np.testing.assert_allclose(np.asarray(both[i]), np.asarray(one[1]), atol=1e-7)
+    np.testing.assert_allclose(
+      np.asarray(both[i])[:, 0], np.interp(np.asarray(phase[i]), np.linspace(0, 1, 5), c), atol=1e-6
+    )
+  with pytest.raises(ValueError, match="curves: expected finite offsets of shape"):
+    ctl.with_curves(jax.vmap(base.init)(keys), curves[:, :3])
+  with pytest.raises(ValueError, match="curve: expected a finite 1-D array"):
+    ctl.fixed_curve(model.layout, [0.0, np.nan], clock)
+  with pytest.raises(ValueError, match="not a fixed_curve controller"):
+    ctl.with_curves(jax.vmap(qp.init)(keys), curves)

@@ -40,7 +40,7 @@ from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.biomech import strides as strides_lib
 from mpipjax.config import Config, WorldConfig
 from mpipjax.controllers import Controller, FilterControllerState
-from mpipjax.primitives import IPModel
+from mpipjax.primitives import ChannelLayout, IPModel
 from mpipjax.sim import demos as demos_lib
 from mpipjax.sim import engines
 from mpipjax.sim import sensors as sensors_lib
@@ -233,18 +233,22 @@ def stride_cut(config: ClosedLoopConfig) -> strides_lib.StrideCut:
   )
 
 
+def sensor_layout(sample_rate: float) -> ChannelLayout:
+  """The channels a controller built without an IP sees (``run(..., model=None)``): those of
+  :data:`sensors.OBSERVED` (the observed sensors and the control ``prosthesis_offset``)."""
+  names, groups, units = (tuple(c[i] for c in sensors_lib.OBSERVED) for i in range(3))
+  return ChannelLayout(names, groups, units, 1, float(sample_rate), True)
+
+
 def _observation_map(model: IPModel | None) -> tuple[np.ndarray, np.ndarray]:
   """For each of the controller's channels, its position in :data:`sensors.OBSERVED` (-1 where
   it is not observed: latent and control channels), and the observation mask."""
   observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
-  names = model.layout.names if model is not None else observed_names + ("prosthesis_offset",)
-  groups = (
-    model.layout.groups if model is not None else ("observed",) * len(observed_names) + ("control",)
-  )
+  layout = model.layout if model is not None else sensor_layout(1.0)
   index = np.array(
     [
       observed_names.index(n) if (g == "observed" and n in observed_names) else -1
-      for n, g in zip(names, groups)
+      for n, g in zip(layout.names, layout.groups)
     ]
   )
   return index, index >= 0
@@ -266,8 +270,10 @@ def _forecast_fn(model: IPModel | None, latent: Sequence[str]):
   return fc
 
 
-def _with_params(state, mpc_params):
-  return state if mpc_params is None else controllers_lib.with_mpc_params(state, mpc_params)
+def _with_settings(state, mpc_params, curves):
+  if mpc_params is not None:
+    state = controllers_lib.with_mpc_params(state, mpc_params)
+  return state if curves is None else controllers_lib.with_curves(state, curves)
 
 
 def tile_walkers(walkers: Walkers, k: int) -> Walkers:
@@ -294,6 +300,7 @@ def run(
   latent: Sequence[str] = (),
   progress: bool = True,
   mpc_params=None,
+  curves=None,
 ) -> ClosedLoopRun:
   """Run `controller` on every walker for `config.duration` seconds and record everything.
 
@@ -308,6 +315,8 @@ def run(
     mpc_params: per-walker MPC numbers of an ``mpip`` controller (``mpc.MPCParams`` whose leaves
       have a leading walker axis; see ``controllers.with_mpc_params``): the walkers walk
       different settings, e.g. cost weights, in one program. None: the controller's own.
+    curves: per-walker offset curves ``(n, G)`` of a ``fixed_curve`` controller
+      (``controllers.with_curves``): the walkers walk different curves in one program.
   """
   if mpc_params is not None:  # checked before any walking, on the states' shapes
     keys = jax.random.split(jax.random.PRNGKey(0), len(walkers.states))
@@ -315,10 +324,13 @@ def run(
     if not isinstance(shapes, FilterControllerState) or shapes.mpc is None:
       raise ValueError(f"mpc_params: controller {name!r} is not an mpip controller")
     controllers_lib.with_mpc_params(shapes, mpc_params)
+  if curves is not None:
+    keys = jax.random.split(jax.random.PRNGKey(0), len(walkers.states))
+    controllers_lib.with_curves(jax.eval_shape(jax.vmap(controller.init), keys), curves)
   t0 = time.perf_counter()
   chunk_s: list[float] = []
   names, values, time_alive, fell, commands, forecasts, velocity = _record(
-    name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params
+    name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params, curves
   )
   n, t_len = values.shape[:2]
   # A fallen walker's samples from its fall on (a frozen, possibly non-finite state) hold the
@@ -413,7 +425,9 @@ def _prosthesis_fns(walkers: Walkers, controller: Controller, model, latent: tup
   return step, record
 
 
-def _record(name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None):
+def _record(
+  name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None, curves=None
+):
   """Walk ``controller`` on every walker: (names, values (n, T, C), time_alive, fell, commands
   (n, T), forecasts (n, T, L, A) or None, phase velocity (n, T) or None)."""
   engine = engine_for(walkers, config)
@@ -422,8 +436,10 @@ def _record(name, controller, walkers, config, model, latent, progress, chunk_s,
   # will see it); the MuJoCo engine in the caller's precision.
   x64 = jax.enable_x64(True) if config.engine == "mjx" else contextlib.nullcontext()
   with x64:
-    init = _with_params(
-      jax.jit(jax.vmap(controller.init))(controller_keys(walkers, config.seed + 7)), mpc_params
+    init = _with_settings(
+      jax.jit(jax.vmap(controller.init))(controller_keys(walkers, config.seed + 7)),
+      mpc_params,
+      curves,
     )
   if not isinstance(init, FilterControllerState):
     record = None

@@ -46,7 +46,15 @@ FORMAT = 1
 # Settings that do not change a number of the table.
 _NOT_FINGERPRINTED = ("name", "out_dir", "threads", "tune", "export", "sweep")
 # controllers that never run the MPC: their parts serve every MPC ablation of the same table
-MPC_FREE = ("passive", "quasi_passive", "reactive_ip", "impedance")
+MPC_FREE = (
+  "passive",
+  "quasi_passive",
+  "reactive_ip",
+  "impedance",
+  "best_fixed_knee",
+  "best_fixed_muscle",
+  "best_fixed_intact_knee",
+)
 # Stride metrics a result may lack (None: not defined for the model; `save_result` stores no
 # entry): the medial knee impulses of the planar model. Any other missing field refuses the file.
 OPTIONAL_METRICS = ("medial_knee_impulse_r", "medial_knee_impulse_l")
@@ -114,8 +122,10 @@ def walker_digest(name: str) -> str:
   return h.hexdigest()
 
 
-def _config_json(cfg, sections=None, mpc_free=False) -> str:
+def _config_json(cfg, sections=None, mpc_free=False, yardstick=False) -> str:
   d = config_lib.to_dict(cfg)
+  if not yardstick:  # the best-fixed-curve search's settings change only the best_fixed rows
+    d.pop("yardstick", None)
   keep = {
     k: v
     for k, v in d.items()
@@ -167,7 +177,25 @@ def result_fingerprint(cfg, model: IPModel, name: str) -> str:
   the controllers in :data:`MPC_FREE` the ``[mpc]`` settings other than ``knee_channel`` (their
   knee-cost column and Fig. 5 curve) are left out."""
   return _sha(
-    f"result/{FORMAT}", _config_json(cfg, mpc_free=name in MPC_FREE), model_digest(model), name
+    f"result/{FORMAT}",
+    _config_json(cfg, mpc_free=name in MPC_FREE, yardstick=name.startswith("best_fixed_")),
+    model_digest(model),
+    name,
+  )
+
+
+def yardstick_fingerprint(cfg, cost: str) -> str:
+  """What decides a best-fixed-curve search: the world, walker, the closed loop's settings
+  (``[eval]`` other than its walkers, which the search never sees), ``[yardstick]``, the
+  quasi-passive amplitude it is measured against and the cost."""
+  d = json.loads(_config_json(cfg, ("world", "walker", "eval", "yardstick"), yardstick=True))
+  d["eval"] = {k: v for k, v in d["eval"].items() if k in ("prosthesis_every", "engine")}
+  return _sha(
+    f"yardstick/{FORMAT}",
+    json.dumps(d, sort_keys=True),
+    repr(cfg.demos.quasi_passive),
+    repr(cfg.mpc.cost.knee_channels[0]),
+    cost,
   )
 
 

@@ -28,13 +28,21 @@ import sys
 import time
 from collections.abc import Sequence
 
+import numpy as np
+
 from mpipjax import config as config_lib
 from mpipjax import controllers, demonstrations
 from mpipjax import data as data_lib
 from mpipjax.biomech import stability
-from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION
+from mpipjax.costs import (
+  ANKLE_SYMMETRY,
+  CONTROL_CHANGE,
+  KNEE_FORCE_INCREASE,
+  KNEE_FORCE_REDUCTION,
+  MUSCLE_FORCE_REDUCTION,
+)
 from mpipjax.data import Demonstrations
-from mpipjax.eval import closed_loop, report, store
+from mpipjax.eval import best_curve, closed_loop, report, store
 from mpipjax.eval import results as results_lib
 from mpipjax.primitives import IPModel, fit, reconstruction_report
 
@@ -55,7 +63,22 @@ DEFAULT_CHANNELS = (
   PROSTHETIC_MUSCLES,
   "prosthesis_offset",
 )
-CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_muscle", "impedance")
+CONTROLLERS = config_lib.CONTROLLERS
+# The MPIP rows: the cost term at weight 1 and the knee channel it acts on (None: the config's
+# ``mpc.cost.knee_channels[0]``).
+MPIP_ROWS = {
+  "mpip_knee": (KNEE_FORCE_REDUCTION, None),
+  "mpip_muscle": (MUSCLE_FORCE_REDUCTION, None),
+  "mpip_intact_knee": (KNEE_FORCE_REDUCTION, "knee_contact_vertical_l"),
+  "mpip_knee_increase": (KNEE_FORCE_INCREASE, None),
+  "mpip_symmetry": (ANKLE_SYMMETRY, None),
+}
+# The best-fixed-curve rows and the cost each one's curve minimises (``eval.best_curve``).
+BEST_FIXED_ROWS = {
+  "best_fixed_knee": "knee",
+  "best_fixed_muscle": "muscle",
+  "best_fixed_intact_knee": "intact_knee",
+}
 
 
 def default_config() -> config_lib.Config:
@@ -118,6 +141,26 @@ def check_config(cfg: config_lib.Config) -> None:
   ):
     if cfg.ip.channels and chans[0] not in cfg.ip.channels:
       raise ValueError(f"{what}: {chans[0]!r} is not among ip.channels")
+  for name in cfg.eval.controllers:
+    need = []
+    if name in MPIP_ROWS and MPIP_ROWS[name][1] is not None:
+      need.append(("eval.controllers", MPIP_ROWS[name][1]))
+    if name == "mpip_symmetry":
+      for key in ("prosthesis_ankle", "intact_ankle"):
+        ch = getattr(cfg.mpc.cost, key)
+        if ch is None:
+          raise ValueError(f"mpc.cost.{key}: the mpip_symmetry row needs an ankle angle channel")
+        need.append((f"mpc.cost.{key}", ch))
+    for what, ch in need:
+      if cfg.ip.channels and ch not in cfg.ip.channels:
+        raise ValueError(f"{what}: row {name!r} needs channel {ch!r} among ip.channels")
+  if (
+    any(n in BEST_FIXED_ROWS for n in cfg.eval.controllers) and cfg.yardstick.seed == cfg.eval.seed
+  ):
+    raise ValueError(
+      f"yardstick.seed: the best fixed curve is chosen on training walkers; their seed must "
+      f"differ from eval.seed ({cfg.eval.seed}), whose walkers exist to report"
+    )
   lc = stability.LyapunovConfig()
   if cfg.eval.lds_strides * lc.samples_per_stride < lc.min_points():
     need = -(-lc.min_points() // lc.samples_per_stride)
@@ -162,6 +205,8 @@ def build_controllers(
       out[name] = controllers.impedance(
         model.layout, fsm, controllers.default_impedance_params(body_weight), ctrl_cfg, model
       )
+    elif name in BEST_FIXED_ROWS:
+      continue  # built by `run` from its search on the training walkers
     else:
       mcfg, mparams = mpc_setup(model, cfg, name)
       out[name] = controllers.mpip(
@@ -171,13 +216,41 @@ def build_controllers(
 
 
 def mpc_setup(model: IPModel, cfg: config_lib.Config, name: str):
-  """``(MPCConfig, MPCParams)`` of the MPIP row `name`: its own term (knee or muscle force
-  reduction) at weight 1 plus ``[mpc.cost.weights]``'s control-change term."""
-  term = KNEE_FORCE_REDUCTION if name == "mpip_knee" else MUSCLE_FORCE_REDUCTION
-  return cfg.mpc.build(model, {term: 1.0, CONTROL_CHANGE: cfg.mpc.cost.weights.control_change})
+  """``(MPCConfig, MPCParams)`` of the MPIP row `name` (:data:`MPIP_ROWS`): its own term at
+  weight 1 (on its knee channel, if the row names one) plus ``[mpc.cost.weights]``'s
+  control-change term."""
+  if name not in MPIP_ROWS:
+    raise ValueError(f"name: {name!r} is not an MPIP row; valid: {list(MPIP_ROWS)}")
+  term, knee = MPIP_ROWS[name]
+  section = cfg.mpc
+  if knee is not None:
+    section = dataclasses.replace(
+      section, cost=dataclasses.replace(section.cost, knee_channels=(knee,))
+    )
+  return section.build(model, {term: 1.0, CONTROL_CHANGE: cfg.mpc.cost.weights.control_change})
 
 
 # ---- the experiment -----------------------------------------------------------------------------
+
+
+def best_fixed_curve(cfg: config_lib.Config, name: str, path: str, resume: bool = False) -> dict:
+  """The search result of row ``name`` (:data:`BEST_FIXED_ROWS`): read from ``path`` when
+  resuming and its settings match, else searched on ``[yardstick]``'s training walkers and
+  written there."""
+  fp = store.yardstick_fingerprint(cfg, BEST_FIXED_ROWS[name])
+  if resume and os.path.exists(path):
+    found = best_curve.load(path)
+    if found.get("fingerprint") == fp:
+      _progress(f"resumed the {name} curve from {path}")
+      return found
+  found = best_curve.search(cfg, BEST_FIXED_ROWS[name], log=_progress)
+  found["fingerprint"] = fp
+  best_curve.save(path, found)
+  _progress(
+    f"{name}: {found['training_percent']:+.2f}% vs quasi-passive on the training walkers "
+    f"({found['evaluations']} curves, {found['wall_s']:.0f} s)"
+  )
+  return found
 
 
 def _progress(msg):
@@ -240,6 +313,13 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
       f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz"
     )
     for name, path, fp in todo:
+      if name in BEST_FIXED_ROWS:
+        found = best_fixed_curve(cfg, name, os.path.join(parts, f"{name}.json"), resume)
+        ctrl = best_curve.make_controller(cfg, walkers, np.asarray(found["curve"]))
+        r = closed_loop.run(name, ctrl, walkers, cl_cfg)
+        results[name] = results_lib.controller_result(cfg, model, name, r)
+        store.save_result(path, results[name], fp)
+        continue
       r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
       results[name] = results_lib.controller_result(cfg, model, name, r)
       store.save_result(path, results[name], fp)

@@ -49,6 +49,8 @@ Latent (no device measures them):
   rectus femoris, iliopsoas, gluteus maximus), summed tensions, both sides.
 * ``pelvis_x`` (m), ``pelvis_z`` (m), ``pelvis_vx`` (m/s): pelvis origin position and forward
   velocity (for speed and fall metrics).
+* ``ankle_angle_{s}`` (rad): each ankle hinge's angle (dorsiflexion positive; on the prosthetic
+  side the same as ``prosthesis_ankle_angle``): the intact ankle of the symmetry cost.
 
 Use :func:`channels` for the ordered ``(name, group, unit)`` triples (the same triple as
 ``mpipjax.data.Channel``), :func:`read_mjx` / :func:`read_mujoco` for all channels, and
@@ -180,6 +182,7 @@ def _latent(lay: ModelLayout) -> tuple[tuple[str, str, str], ...]:
     for g in PAPER_MUSCLE_GROUPS:
       out.append((f"group_{g}_{s}", "latent", "N"))
   out += [("pelvis_x", "latent", "m"), ("pelvis_z", "latent", "m"), ("pelvis_vx", "latent", "m/s")]
+  out += [(f"ankle_angle_{s}", "latent", "rad") for s in SIDES]
   return tuple(out)
 
 
@@ -469,6 +472,7 @@ def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
     for ids in lay.group_ids[s]:
       groups.append(jnp.sum(tension[np.array(ids, dtype=np.int32)]))
   pelvis = [x.qpos[lay.root_x_qpos], x.qpos[lay.root_z_qpos], x.qvel[lay.root_x_dof]]
+  ankles = [x.qpos[lay.ankle_qpos[s]] for s in range(2)]
   return jnp.concatenate(
     [
       compute_observed(x, slay),
@@ -476,6 +480,7 @@ def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
       forces,
       jnp.stack(groups),
       jnp.stack(pelvis),
+      jnp.stack(ankles),
     ]
   )
 

@@ -66,7 +66,8 @@ PROGRESS_COLUMNS = (
 _say = functools.partial(print, flush=True)
 
 
-def _cma_es():
+def cma_es_class():
+  """evosax's CMA-ES class (an ImportError naming the extra where evosax is missing)."""
   try:
     from evosax.algorithms import CMA_ES
   except ImportError as e:
@@ -186,7 +187,7 @@ def run_stage(
 
   t_start = time.time() if t_start is None else t_start
   name = stage.name
-  es = _cma_es()(population_size=cfg.population, solution=jnp.zeros(x0.shape[0]))
+  es = cma_es_class()(population_size=cfg.population, solution=jnp.zeros(x0.shape[0]))
   es_params = es.default_params.replace(std_init=cfg.sigma)
   ask, tell = jax.jit(es.ask), jax.jit(es.tell)
   state = es.init(jax.random.key(cfg.seed + si), jnp.asarray(x0), es_params)
@@ -362,7 +363,7 @@ def run(
     raise ValueError("tune.out_dir: expected a results directory")
   import orbax.checkpoint as ocp
 
-  _cma_es()  # fail before any rollout where evosax is missing
+  cma_es_class()  # fail before any rollout where evosax is missing
   command = command_line() if command is None else command
   out = cfg.out_dir
   os.makedirs(out, exist_ok=True)
