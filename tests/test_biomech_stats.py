@@ -1,6 +1,7 @@
 """t quantiles, paired and walker-level (cluster) confidence intervals against SciPy."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -108,3 +109,128 @@ def test_bad_arguments():
     st.mean_ci(np.zeros((2, 2)))
   with pytest.raises(ValueError, match="cluster"):
     st.cluster_paired_ci([1.0, 2.0], [0.0, 1.0], [0])
+
+
+# ---- walker-level values (unpaired strides) and the Fieller ratio ---------------------------------
+
+
+def _strided(rng, n_walkers, slots, walker_effect, drop=()):
+  """(W, S) per-stride values and stride times with unequal counted strides per walker; the
+  walkers in `drop` have none."""
+  counts = rng.integers(1, slots + 1, n_walkers)
+  counts[list(drop)] = 0
+  valid = np.arange(slots)[None, :] < counts[:, None]
+  valid = np.take_along_axis(
+    valid, rng.permuted(np.tile(np.arange(slots), (n_walkers, 1)), axis=1), 1
+  )
+  values = walker_effect[:, None] + rng.normal(0.0, 30.0, (n_walkers, slots))
+  values[~valid] = np.where(rng.random((~valid).sum()) < 0.5, np.nan, 1e9)  # never read
+  time = rng.uniform(0.9, 1.3, (n_walkers, slots))
+  return values, valid, time
+
+
+def test_walker_values_are_the_hand_computed_means_and_rates():
+  rng = np.random.default_rng(3)
+  values, valid, time = _strided(rng, 5, 7, rng.normal(1000.0, 80.0, 5), drop=(2,))
+  mean = st.walker_values(values, valid)
+  rate = st.walker_values(values, valid, time)
+  for w in range(5):
+    if w == 2:
+      assert math.isnan(mean[w]) and math.isnan(rate[w])
+      continue
+    v = [values[w, k] for k in range(7) if valid[w, k]]
+    t = [time[w, k] for k in range(7) if valid[w, k]]
+    assert mean[w] == pytest.approx(sum(v) / len(v), rel=1e-12)
+    assert rate[w] == pytest.approx(sum(v) / sum(t), rel=1e-12)
+    assert rate[w] != pytest.approx(mean[w] / np.mean(time[w]), rel=1e-6)  # not mean / mean time
+  with pytest.raises(ValueError, match="time"):
+    st.walker_values(values, valid, np.zeros_like(time))
+  with pytest.raises(ValueError, match="non-finite"):
+    st.walker_values(np.where(valid, np.nan, 0.0), valid)
+
+
+@pytest.mark.parametrize("level", [0.95, 0.9])
+def test_walker_paired_ci_equals_scipy_on_walker_means(level):
+  rng = np.random.default_rng(5)
+  n = 9
+  effect = rng.normal(1000.0, 120.0, n)
+  x, xv, xt = _strided(rng, n, 12, effect - 40.0 + rng.normal(0.0, 25.0, n), drop=(1,))
+  b, bv, bt = _strided(rng, n, 10, effect, drop=(4, 1))
+  for time in (None, (xt, bt)):
+    xm = st.walker_values(x, xv, None if time is None else time[0])
+    bm = st.walker_values(b, bv, None if time is None else time[1])
+    ci = st.walker_paired_ci(xm, bm, level)
+    keep = [w for w in range(n) if w not in (1, 4)]
+    ref_x = np.array(
+      [np.sum(x[w][xv[w]]) / (xv[w].sum() if time is None else np.sum(xt[w][xv[w]])) for w in keep]
+    )
+    ref_b = np.array(
+      [np.sum(b[w][bv[w]]) / (bv[w].sum() if time is None else np.sum(bt[w][bv[w]])) for w in keep]
+    )
+    ref = scipy_stats.ttest_rel(ref_x, ref_b).confidence_interval(level)
+    d = ref_x - ref_b
+    lo, hi = scipy_stats.t.interval(level, d.size - 1, loc=d.mean(), scale=scipy_stats.sem(d))
+    assert ci.n == n - 2 and ci.dropped == 2 and ci.level == level
+    assert ci.mean == pytest.approx(d.mean(), rel=1e-12)
+    for a, r in ((ci.ci_low, ref.low), (ci.ci_high, ref.high), (ci.ci_low, lo), (ci.ci_high, hi)):
+      assert a == pytest.approx(r, rel=1e-12, abs=1e-9)
+    assert ci.baseline_mean == pytest.approx(ref_b.mean(), rel=1e-12)
+    assert ci.percent == pytest.approx(100 * d.mean() / ref_b.mean(), rel=1e-12)
+  with pytest.raises(ValueError, match="baseline"):
+    st.walker_paired_ci(np.zeros(3), np.zeros(4))
+
+
+def _fieller_grid(a, b, level, grid):
+  """The grid's rho for which the paired t test of a - rho b does not reject (brute force)."""
+  d = a[None, :] - grid[:, None] * b[None, :]
+  p = scipy_stats.ttest_1samp(d, 0.0, axis=1).pvalue
+  return p >= 1 - level
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_ratio_ci_bounded_matches_the_grid_of_non_rejected_ratios(seed):
+  rng = np.random.default_rng(seed)
+  n = 8 + 4 * seed
+  b = rng.normal(-40.0, 15.0, n)  # the yardstick's reduction: clearly nonzero
+  a = 0.6 * b + rng.normal(0.0, 10.0, n)
+  r = st.ratio_ci(a, b)
+  assert r.bounded and r.reason == "" and r.n == n
+  assert r.estimate == pytest.approx(a.mean() / b.mean(), rel=1e-12)
+  step = 1e-4
+  grid = np.arange(-3.0, 3.0, step)
+  ok = _fieller_grid(a, b, 0.95, grid)
+  inside = grid[ok]
+  assert r.ci_low < r.estimate < r.ci_high
+  assert abs(inside.min() - r.ci_low) <= step and abs(inside.max() - r.ci_high) <= step
+  assert ok[(grid >= inside.min()) & (grid <= inside.max())].all()  # one interval
+  assert not ok[0] and not ok[-1]
+
+
+def test_ratio_ci_unbounded_sets_are_reported_not_numbers():
+  rng = np.random.default_rng(7)
+  n = 10
+  grid = np.arange(-200.0, 200.0, 1e-2)
+  # b not significantly nonzero, a clearly nonzero: two rays (an exclusive set)
+  b = rng.normal(0.0, 20.0, n)
+  b -= b.mean() - 2.0
+  a = rng.normal(-30.0, 5.0, n)
+  r = st.ratio_ci(a, b)
+  assert not r.bounded and math.isnan(r.ci_low) and math.isnan(r.ci_high)
+  assert "not significantly nonzero" in r.reason and "not an interval" in r.reason
+  ok = _fieller_grid(a, b, 0.95, grid)
+  assert ok[0] and ok[-1] and not ok.all()  # both tails accepted, a gap between
+  rays = re.search(r"\(-inf, (\S+)\] and \[(\S+), inf\)", r.reason)
+  assert rays is not None, r.reason
+  r1, r2 = float(rays[1]), float(rays[2])
+  gap = grid[~ok]
+  assert abs(gap.min() - r1) < 0.02 and abs(gap.max() - r2) < 0.02
+  # neither significantly nonzero: every ratio is accepted
+  a2 = rng.normal(0.0, 5.0, n)
+  a2 -= a2.mean()
+  r = st.ratio_ci(a2, b)
+  assert not r.bounded and "every real number" in r.reason
+  assert _fieller_grid(a2, b, 0.95, grid).all()
+  one = st.ratio_ci([1.0], [2.0])
+  assert one.estimate == 0.5 and not one.bounded and "at least 2" in one.reason
+  with pytest.raises(ValueError, match="pairs"):
+    st.ratio_ci([1.0, 2.0], [1.0])
