@@ -350,7 +350,7 @@ def ratio_ci(a, b, level: float = 0.95) -> RatioCI:
   t_b = abs(my) / math.sqrt(sbb / n) if sbb > 0 else math.inf
   why = (
     f"mean(b) is not significantly nonzero at {level:g} (|t| = {t_b:.3g} <= {t:.3g}), so the "
-    "confidence set is "
+    "confidence set of the ratio is "
   )
   if qa < 0 and disc > 0:
     r1, r2 = sorted(((qb - math.sqrt(disc)) / qa, (qb + math.sqrt(disc)) / qa))

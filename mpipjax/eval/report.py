@@ -1,9 +1,24 @@
-"""Table 1 from the controllers' stride-level results: Markdown, CSV and the summary dict, with
-paired differences against passive (and the MPIP rows against the second baselines); Figs. 4-5.
+"""Table 1 from the controllers' stride-level results: Markdown, CSV and the summary dict; Figs. 4-5.
+
+Statistics. A cell shows the unpaired mean ± sd over a controller's counted strides. Its Δ is
+**walker-level**: each walker's mean over its counted strides under the controller and under the
+baseline, the paired difference across the walkers with a counted stride under both (the others
+are dropped; the cell says how many walkers it uses), and the t-interval with walkers - 1 degrees
+of freedom (:func:`mpipjax.biomech.stats.walker_paired_ci`). Strides of one walker are
+correlated, so the stride-level interval (strides paired by walker and stride index,
+:func:`mpipjax.biomech.metrics.summarize`) is too narrow; it stays in the CSV and the summary
+dict, named so. For the impulse columns the same is done per second as well: a walker's value is
+its summed impulse over its summed stride time, since some controllers change the stride time.
+Every row is paired against ``passive`` and, when present, ``quasi_passive`` (the paper's
+passive prosthesis); the MPIP rows also against :data:`SECOND_BASELINES` on their cost's measure.
+A walker that fell counts with its strides before the fall. :data:`CAPTURED` gives the fraction
+of a best fixed curve's reduction against quasi-passive that an MPIP row captures
+(:func:`mpipjax.biomech.stats.ratio_ci`, Fieller's interval).
 """
 
 from __future__ import annotations
 
+import csv as csv_lib
 import math
 import os
 import sys
@@ -15,12 +30,28 @@ import numpy as np
 from mpipjax import config as config_lib
 from mpipjax import enkf, mpc
 from mpipjax.biomech import metrics as metrics_lib
+from mpipjax.biomech import stats as stats_lib
 from mpipjax.eval.results import KNEE_CURVE_POINTS, knee_channel
 from mpipjax.primitives import IPModel
 
+BASELINES = ("passive", "quasi_passive")  # every row is paired against these (when present)
 # Second baselines the MPIP rows are also paired against: the IP's clone of the training
 # prosthesis, and the training prosthesis itself (its curve without the random offsets).
 SECOND_BASELINES = ("reactive_ip", "quasi_passive")
+# The measure each MPIP row's cost reduces (its pairing against the second baselines).
+COST_MEASURES = {
+  "mpip_knee": "knee_cost_impulse",
+  "mpip_muscle": "muscle_impulse_r",
+  "mpip_intact_knee": "knee_contact_impulse_l",
+}
+# (controller, yardstick, measure): the fraction of the yardstick's (the best fixed curve's)
+# reduction of the measure against quasi-passive that the controller captures.
+CAPTURED = (
+  ("mpip_knee", "best_fixed_knee", "knee_cost_impulse"),
+  ("mpip_muscle", "best_fixed_muscle", "muscle_impulse_r"),
+  ("mpip_intact_knee", "best_fixed_intact_knee", "knee_contact_impulse_l"),
+)
+CAPTURED_BASELINE = "quasi_passive"
 
 COLUMNS = (
   ("medial_knee_impulse_r", "Medial knee impulse (N·m·s)"),
@@ -36,15 +67,85 @@ COLUMNS = (
   ("step_length_symmetry", "Step-length SI"),
   ("stance_time_symmetry", "Stance-time SI"),
 )
+# The columns integrated over a stride: also compared per second (impulse / stride time).
+IMPULSE_COLUMNS = (
+  "medial_knee_impulse_r",
+  "knee_cost_impulse",
+  "vertical_knee_impulse_r",
+  "vertical_knee_impulse_l",
+  "knee_contact_impulse_l",
+  "muscle_impulse_r",
+  "prosthetic_torque_impulse",
+  "prosthetic_grf_impulse",
+)
+
+
+def _column(res, key):
+  """``(values, valid)`` of one column of a :class:`ControllerResult` (values ``None``: n/a)."""
+  m = res.metrics
+  if key in res.extra:
+    return np.asarray(res.extra[key]), np.asarray(m.valid)
+  v = getattr(m, key)
+  mask = "steps_found" if key.startswith("step_length") else "valid"
+  return (None if v is None else np.asarray(v)), np.asarray(getattr(m, mask))
+
+
+def walker_values(res, key: str, per_second: bool = False) -> np.ndarray | None:
+  """``(walkers,)`` each walker's mean of a column over its counted strides (NaN: none), or with
+  ``per_second`` its summed value over its summed stride time; ``None`` for an n/a column."""
+  vals, valid = _column(res, key)
+  if vals is None:
+    return None
+  time = np.asarray(res.metrics.stride_time) if per_second else None
+  return stats_lib.walker_values(vals, valid, time)
+
+
+def walker_difference(res, base, key: str) -> dict | None:
+  """Walker-level paired difference of one column, ``res - base``: ``{"per_stride":
+  WalkerCI, "per_second": WalkerCI or None}`` (per second for :data:`IMPULSE_COLUMNS` only);
+  ``None`` for an n/a column."""
+  x, b = walker_values(res, key), walker_values(base, key)
+  if x is None or b is None:
+    return None
+  per_second = None
+  if key in IMPULSE_COLUMNS:
+    per_second = stats_lib.walker_paired_ci(
+      walker_values(res, key, True), walker_values(base, key, True)
+    )
+  return {"per_stride": stats_lib.walker_paired_ci(x, b), "per_second": per_second}
+
+
+def captured(res, yardstick, base, key: str) -> dict:
+  """The fraction of the yardstick's reduction (against ``base``) of a column that ``res``
+  captures: per walker ``a = res - base`` and ``b = yardstick - base`` over the walkers with a
+  counted stride under all three, ``mean(a) / mean(b)`` with Fieller's 95% interval, per stride
+  and per second: ``{"per_stride": RatioCI, "per_second": RatioCI}`` (ratios; x100 for %)."""
+  out = {}
+  for label, per_second in (("per_stride", False), ("per_second", True)):
+    x, y, b = (walker_values(r, key, per_second) for r in (res, yardstick, base))
+    if x is None or y is None or b is None:
+      raise ValueError(f"captured: {key!r} is not available")
+    keep = ~np.isnan(x) & ~np.isnan(y) & ~np.isnan(b)
+    out[label] = stats_lib.ratio_ci(x[keep] - b[keep], y[keep] - b[keep])
+  return out
 
 
 def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
-  """Table 1 from the controllers' :class:`ControllerResult` (``"passive"`` among them)."""
+  """Table 1 from the controllers' :class:`ControllerResult` (``"passive"`` among them).
+
+  Returns:
+    the summary dict: ``rows`` (per controller: counts, falls, and per column a
+    :class:`metrics.Summary`, mean ± sd over strides with the *stride-level* paired difference
+    against passive; ``paired``: baseline -> column -> :func:`walker_difference`, walker-level);
+    ``vs_<second>`` (stride-level) and ``walker_vs_<second>`` (walker-level, with the measure)
+    for the MPIP rows against :data:`SECOND_BASELINES`; ``captured``: one entry per
+    :data:`CAPTURED` triple whose rows are all present (:func:`captured`).
+  """
   base = "passive"
   rows, table = [], {}
   n = cfg.eval.walkers
   metrics = {name: res.metrics for name, res in results.items()}
-  extra = {name: res.extra for name, res in results.items()}
+  baselines = [b for b in BASELINES if b in results]
   for name, res in results.items():
     m = metrics[name]
     row = {
@@ -57,20 +158,16 @@ def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
       ),
     }
     for key, _ in COLUMNS:
-      if key in extra[name]:
-        vals, valid = extra[name][key], np.asarray(m.valid)
-        bvals, bvalid = extra[base][key], np.asarray(metrics[base].valid)
-      else:
-        v = getattr(m, key)
-        vals = None if v is None else np.asarray(v)
-        mask = "steps_found" if key.startswith("step_length") else "valid"
-        valid = np.asarray(getattr(m, mask))
-        bv = getattr(metrics[base], key)
-        bvals = None if bv is None else np.asarray(bv)
-        bvalid = np.asarray(getattr(metrics[base], mask))
+      vals, valid = _column(res, key)
+      bvals, bvalid = _column(results[base], key)
       note = metrics_lib.PLANAR_MEDIAL_REASON if key.startswith("medial") else ""
       s = metrics_lib.summarize(vals, valid, bvals if name != base else None, bvalid, note=note)
       row[key] = s
+    row["paired"] = {
+      b: {key: walker_difference(res, results[b], key) for key, _ in COLUMNS}
+      for b in baselines
+      if b != name
+    }
     finite = np.isfinite(res.lds)
     row["lds"] = (
       metrics_lib.summarize(res.lds, finite)
@@ -84,41 +181,77 @@ def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
     table[name] = row
 
   # The MPIP rows against the second baselines as well (paired, on the cost's own measure).
-  def measure(name, key):
-    return extra[name][key] if key in extra[name] else np.asarray(getattr(metrics[name], key))
-
   vs: dict[str, dict[str, metrics_lib.Summary]] = {}
+  walker_vs: dict[str, dict[str, dict]] = {}
   for second in SECOND_BASELINES:
-    vs[second] = {}
-    for name in ("mpip_knee", "mpip_muscle"):
+    vs[second], walker_vs[second] = {}, {}
+    for name, key in COST_MEASURES.items():
       if name in results and second in results:
-        key = "knee_cost_impulse" if name == "mpip_knee" else "muscle_impulse_r"
-        vs[second][name] = metrics_lib.summarize(
-          measure(name, key),
-          np.asarray(metrics[name].valid),
-          measure(second, key),
-          np.asarray(metrics[second].valid),
-        )
-  write_tables(cfg, rows, vs, correlation)
+        vals, valid = _column(results[name], key)
+        bvals, bvalid = _column(results[second], key)
+        vs[second][name] = metrics_lib.summarize(vals, valid, bvals, bvalid)
+        pair = walker_difference(results[name], results[second], key)
+        if pair is not None:
+          walker_vs[second][name] = {"measure": key, **pair}
+  caught = [
+    {
+      "controller": name,
+      "yardstick": yard,
+      "measure": key,
+      "baseline": CAPTURED_BASELINE,
+      **captured(results[name], results[yard], results[CAPTURED_BASELINE], key),
+    }
+    for name, yard, key in CAPTURED
+    if name in results and yard in results and CAPTURED_BASELINE in results
+  ]
+  write_tables(cfg, rows, walker_vs, correlation, caught)
   return {
     "rows": [_plain(row) for row in rows],
     **{f"vs_{second}": _plain(vs[second]) for second in SECOND_BASELINES},
+    **{f"walker_vs_{second}": _plain(walker_vs[second]) for second in SECOND_BASELINES},
+    "captured": _plain(caught),
     "offset_load_correlation": correlation,
     "lds_strides": cfg.eval.lds_strides,
   }
 
 
 def _plain(obj):
-  """NamedTuples (Summary, PairedDifference) to dicts, recursively (for JSON)."""
+  """NamedTuples (Summary, PairedDifference, WalkerCI, RatioCI) to dicts, recursively (JSON)."""
   if hasattr(obj, "_asdict"):
     return {k: _plain(v) for k, v in obj._asdict().items()}
   if isinstance(obj, dict):
     return {k: _plain(v) for k, v in obj.items()}
+  if isinstance(obj, list):
+    return [_plain(v) for v in obj]
   return obj
 
 
 def _cell(s, digits=3):
   return metrics_lib.format_cell(s, digits) if s is not None else ""
+
+
+def _delta(d, label="Δ"):
+  """``"Δ mean [lo, hi] (pct%, n w)"`` of a :class:`WalkerCI`."""
+  pct = f"{d.percent:+.1f}%, " if math.isfinite(d.percent) else ""  # baseline mean 0
+  return f"{label} {d.mean:.3g} [{d.ci_low:.3g}, {d.ci_high:.3g}] ({pct}{d.n} w)"
+
+
+def _delta_cell(pair):
+  """The Δ lines of a cell from a :func:`walker_difference` (``""`` for none)."""
+  if pair is None:
+    return ""
+  c = _delta(pair["per_stride"])
+  if pair["per_second"] is not None:
+    c += "<br>" + _delta(pair["per_second"], "Δ/s")
+  return c
+
+
+def _ratio(r):
+  """``"X% [lo, hi]"`` of a :class:`RatioCI`, or the reason its set is not an interval."""
+  est = f"{100 * r.estimate:.1f}%" if math.isfinite(r.estimate) else "n/a"
+  if r.bounded:
+    return f"{est} [{100 * r.ci_low:.1f}, {100 * r.ci_high:.1f}]%"
+  return f"{est} (no bounded 95% CI: {r.reason})"
 
 
 SECOND_BASELINE_TITLES = {
@@ -127,64 +260,131 @@ SECOND_BASELINE_TITLES = {
   "random offsets, which the paper calls the passive prosthesis):",
 }
 
+WALKER_STATS = (
+  "Δ: paired over walkers, 95% CI, n walkers (w): each walker's mean over its counted strides, "
+  "controller - {base}, then the t-interval across the walkers with a counted stride under "
+  "both (walkers - 1 degrees of freedom; a walker that fell counts with its strides before the "
+  "fall), with % of the {base} walker mean; Δ/s: the same per second (a walker's summed impulse "
+  "over its summed stride time)."
+)
 
-def write_tables(cfg, rows, vs, correlation):
+
+def _csv_header():
+  head = ["controller", "metric", "mean", "sd", "n"]
+  for b in BASELINES:
+    for per in ("walker", "walker_per_s"):
+      head += [f"{b}_{per}_{f}" for f in ("diff", "ci_low", "ci_high", "percent", "walkers")]
+  head += [
+    f"passive_stride_{f}" for f in ("diff_mean", "diff_ci_low", "diff_ci_high", "percent", "pairs")
+  ]
+  head += ["captured_yardstick"]
+  for per in ("", "per_s_"):
+    head += [f"captured_{per}{f}" for f in ("percent", "ci_low", "ci_high", "walkers", "note")]
+  return head
+
+
+def _walker_csv(d):
+  if d is None:
+    return [""] * 5
+  return [d.mean, d.ci_low, d.ci_high, d.percent, d.n]
+
+
+def _captured_csv(c):
+  if c is None:
+    return [""] * 11
+  out = [c["yardstick"]]
+  for per in ("per_stride", "per_second"):
+    r = c[per]
+    out += [100 * r.estimate, 100 * r.ci_low, 100 * r.ci_high, r.n, r.reason]
+  return out
+
+
+def write_tables(cfg, rows, walker_vs, correlation, caught=()):
+  """``table1.md`` and ``table1.csv`` under ``cfg.run_dir`` (and the Markdown to stdout)."""
   knee = knee_channel(cfg)
   heads = [h.format(knee=knee) for _, h in COLUMNS]
+  table_head = [
+    "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
+    "|" + "---|" * (len(heads) + 4),
+  ]
   md = [
     f"# {cfg.name}: closed-loop simulation (Table 1)",
     "",
     f"Planar MyoLeg26 transtibial amputee (prosthesis right), reflex walker "
     f"`{cfg.walker.params}`; {cfg.eval.walkers} walkers x {cfg.eval.duration:.0f} s per controller, "
-    "same starts; mean ± sd over strides (n); Δ vs passive: paired mean [95% CI] (%).",
+    "same starts; mean ± sd over strides (n); " + WALKER_STATS.format(base="passive"),
     "",
-    "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
-    "|" + "---|" * (len(heads) + 4),
+    *table_head,
   ]
-  csv = ["controller,metric,mean,sd,n,diff_mean,diff_ci_low,diff_ci_high,diff_percent"]
+  caught_by = {(c["controller"], c["measure"]): c for c in caught}
+  csv = [_csv_header()]
   for row in rows:
     cells = []
     for key, _ in COLUMNS:
       s = row[key]
       c = _cell(s)
-      if s.difference is not None and s.available:
-        d = s.difference
-        pct = f" ({d.percent:+.1f}%)" if math.isfinite(d.percent) else ""  # baseline mean 0
-        c += f"<br>Δ {d.mean:.3g} [{d.ci_low:.3g}, {d.ci_high:.3g}]{pct}"
+      pair = row["paired"].get("passive", {}).get(key)
+      if pair is not None and s.available:
+        c += "<br>" + _delta_cell(pair)
       cells.append(c)
       d = s.difference
-      csv.append(
-        ",".join(
-          str(x)
-          for x in [
-            row["controller"],
-            key,
-            s.mean,
-            s.sd,
-            s.n,
-            d.mean if d else "",
-            d.ci_low if d else "",
-            d.ci_high if d else "",
-            d.percent if d else "",
-          ]
-        )
-      )
-    csv.append(f"{row['controller']},lds,{row['lds'].mean},{row['lds'].sd},{row['lds'].n},,,,")
-    csv.append(f"{row['controller']},falls,{row['falls']},,{row['walkers']},,,,")
+      line = [row["controller"], key, s.mean, s.sd, s.n]
+      for b in BASELINES:
+        pair = row["paired"].get(b, {}).get(key)
+        line += _walker_csv(pair and pair["per_stride"])
+        line += _walker_csv(pair and pair["per_second"])
+      line += [d.mean, d.ci_low, d.ci_high, d.percent, d.n] if d else [""] * 5
+      line += _captured_csv(caught_by.get((row["controller"], key)))
+      csv.append(line)
+    blank = [""] * (len(csv[0]) - 5)
+    csv.append([row["controller"], "lds", row["lds"].mean, row["lds"].sd, row["lds"].n, *blank])
+    csv.append([row["controller"], "falls", row["falls"], "", row["walkers"], *blank])
     md.append(
       f"| {row['controller']} | {row['strides']} | {row['falls']}/{row['walkers']} | "
       + " | ".join(cells)
       + f" | {_cell(row['lds'])} |"
     )
-  for second, pairs in vs.items():
+  if any("quasi_passive" in row["paired"] for row in rows):
+    md += [
+      "",
+      SECOND_BASELINE_TITLES["quasi_passive"],
+      WALKER_STATS.format(base="quasi-passive"),
+      "",
+    ]
+    md += table_head
+    for row in rows:
+      if "quasi_passive" not in row["paired"]:
+        continue
+      cells = [
+        _delta_cell(row["paired"]["quasi_passive"][key]) if row[key].available else "n/a"
+        for key, _ in COLUMNS
+      ]
+      md.append(
+        f"| {row['controller']} | {row['strides']} | {row['falls']}/{row['walkers']} | "
+        + " | ".join(cells)
+        + " | |"
+      )
+  for second, pairs in walker_vs.items():
     if not pairs:
       continue
-    md += ["", SECOND_BASELINE_TITLES[second], ""]
-    for name, s in pairs.items():
-      d = s.difference
+    title = SECOND_BASELINE_TITLES[second].rstrip(":")
+    md += ["", f"{title}, each MPIP row on its cost's measure, paired over walkers:", ""]
+    for name, p in pairs.items():
+      md.append(f"- {name}, {p['measure']}: " + _delta_cell(p).replace("<br>", "; "))
+  if caught:
+    md += [
+      "",
+      "Fraction of the achievable reduction captured: per walker, a = controller - "
+      "quasi-passive and b = best fixed curve - quasi-passive over the walkers with counted "
+      "strides under all three; mean(a) / mean(b) with Fieller's 95% CI:",
+      "",
+    ]
+    for c in caught:
+      r = c["per_stride"]
       md.append(
-        f"- {name}: Δ {d.mean:.4g} [{d.ci_low:.4g}, {d.ci_high:.4g}] ({d.percent:+.1f}%), "
-        f"n = {d.n} pairs"
+        f"- {c['controller']}, {c['measure']}: captured: {_ratio(r)} of the best fixed "
+        f"curve's ({c['yardstick']}) reduction against quasi-passive per stride; "
+        f"{_ratio(c['per_second'])} per second; {r.n} walkers"
       )
   md += [
     "",
@@ -211,8 +411,8 @@ def write_tables(cfg, rows, vs, correlation):
   ]
   with open(os.path.join(cfg.run_dir, "table1.md"), "w") as f:
     f.write("\n".join(md) + "\n")
-  with open(os.path.join(cfg.run_dir, "table1.csv"), "w") as f:
-    f.write("\n".join(csv) + "\n")
+  with open(os.path.join(cfg.run_dir, "table1.csv"), "w", newline="") as f:
+    csv_lib.writer(f, lineterminator="\n").writerows(csv)
   print("\n".join(md))
 
 

@@ -1,0 +1,263 @@
+"""Table 1's statistics on synthetic controller results: walker-level paired differences per
+stride and per second, the stride-level ones kept, and the fraction of a reduction captured."""
+
+import csv
+import dataclasses
+import math
+import re
+
+import numpy as np
+import pytest
+from scipy import stats as scipy_stats
+
+from mpipjax import config
+from mpipjax.biomech import metrics as metrics_lib
+from mpipjax.biomech import stats as st
+from mpipjax.eval import report
+from mpipjax.eval.store import ControllerResult
+
+W, S = 7, 9  # walkers, stride slots
+
+
+def _counts(rng):
+  return rng.integers(3, S + 1, W)  # unequal counted strides per walker
+
+
+def _result(name, walker_level, scale, time_scale, counts, rng, fell=()):
+  """A ControllerResult whose impulses are `walker_level * scale` plus stride noise; strides
+  last `time_scale` times a walker's base stride time. A walker in `fell` falls after 2
+  strides (its later strides are not counted); a walker with count 0 has none."""
+  counts = np.array(counts)
+  for w in fell:
+    counts[w] = min(counts[w], 2)
+  valid = np.arange(S)[None, :] < counts[:, None]
+  fields = {}
+  for f in metrics_lib.StrideMetrics._fields:
+    fields[f] = (walker_level[:, None] * scale + rng.normal(0.0, 20.0, (W, S))) * valid
+  fields["medial_knee_impulse_r"] = fields["medial_knee_impulse_l"] = None
+  base_time = 1.0 + 0.05 * np.arange(W)[:, None]
+  fields["stride_time"] = base_time * time_scale * rng.uniform(0.97, 1.03, (W, S)) * valid
+  fields["valid"] = fields["steps_found"] = valid
+  extra = {
+    "knee_cost_impulse": (walker_level[:, None] * scale + rng.normal(0.0, 20.0, (W, S))) * valid,
+    "knee_contact_impulse_l": (walker_level[:, None] * scale + rng.normal(0.0, 20.0, (W, S)))
+    * valid,
+    "offset_command": rng.normal(-0.02, 0.005, (W, S)) * valid,
+  }
+  return ControllerResult(
+    name=name,
+    metrics=metrics_lib.StrideMetrics(**fields),
+    extra=extra,
+    fell=np.isin(np.arange(W), list(fell)),
+    lds=np.full(W, np.nan),
+    forecast=None,
+    knee_curve=np.zeros((2, 11)),
+    knee_strides=0,
+    fig4_observations=None,
+    body_mass=70.0,
+  )
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory):
+  out = tmp_path_factory.mktemp("report")
+  rng = np.random.default_rng(0)
+  level = rng.normal(1000.0, 150.0, W)  # strong walker effect
+  counts = _counts(rng)
+  no_strides = np.array(counts)
+  no_strides[3] = 0  # walker 3 has no counted stride under mpip_muscle
+  spec = {  # name: (impulse scale, stride-time scale, counts, fell)
+    "passive": (1.0, 1.0, counts, ()),
+    "quasi_passive": (1.04, 1.0, _counts(rng), ()),
+    "reactive_ip": (1.05, 1.0, _counts(rng), ()),
+    "mpip_knee": (1.02, 1.04, _counts(rng), (5,)),
+    "best_fixed_knee": (0.98, 1.015, _counts(rng), ()),
+    "mpip_muscle": (1.0, 1.06, no_strides, ()),
+    "best_fixed_muscle": (0.97, 1.0, _counts(rng), ()),
+    "mpip_intact_knee": (1.03, 1.0, _counts(rng), ()),
+    "best_fixed_intact_knee": (1.04, 1.0, _counts(rng), ()),  # no reduction to capture
+  }
+  results = {
+    name: _result(name, level, sc, ts, c, rng, fell) for name, (sc, ts, c, fell) in spec.items()
+  }
+  cfg = config.Config()
+  cfg = dataclasses.replace(
+    cfg, out_dir=str(out), name="t", eval=dataclasses.replace(cfg.eval, walkers=W)
+  )
+  (out / "t").mkdir()
+  summary = report.tabulate(cfg, results, {"r": 0.5})
+  md = (out / "t" / "table1.md").read_text()
+  with open(out / "t" / "table1.csv") as f:
+    rows = list(csv.DictReader(f))
+  return results, summary, md, rows
+
+
+def _hand_walker(res, key, per_second):
+  """Per-walker values by loops: mean over counted strides, or summed impulse / summed time."""
+  vals = res.extra[key] if key in res.extra else getattr(res.metrics, key)
+  out = []
+  for w in range(W):
+    v = [vals[w, k] for k in range(S) if res.metrics.valid[w, k]]
+    t = [res.metrics.stride_time[w, k] for k in range(S) if res.metrics.valid[w, k]]
+    out.append(math.nan if not v else sum(v) / (sum(t) if per_second else len(v)))
+  return np.array(out)
+
+
+def _rows(summary):
+  return {r["controller"]: r for r in summary["rows"]}
+
+
+@pytest.mark.parametrize(
+  "name, base, key",
+  [
+    ("mpip_knee", "passive", "knee_cost_impulse"),
+    ("mpip_muscle", "passive", "muscle_impulse_r"),
+    ("mpip_muscle", "quasi_passive", "muscle_impulse_r"),
+    ("reactive_ip", "quasi_passive", "knee_contact_impulse_l"),
+  ],
+)
+def test_walker_level_differences_equal_scipy(table, name, base, key):
+  results, summary, _, _ = table
+  pair = _rows(summary)[name]["paired"][base][key]
+  for per_second, label in ((False, "per_stride"), (True, "per_second")):
+    x = _hand_walker(results[name], key, per_second)
+    b = _hand_walker(results[base], key, per_second)
+    keep = ~np.isnan(x) & ~np.isnan(b)
+    ref = scipy_stats.ttest_rel(x[keep], b[keep]).confidence_interval(0.95)
+    d = x[keep] - b[keep]
+    lo, hi = scipy_stats.t.interval(0.95, d.size - 1, loc=d.mean(), scale=scipy_stats.sem(d))
+    got = pair[label]
+    assert got["n"] == keep.sum() == (W - 1 if name == "mpip_muscle" else W)
+    assert got["dropped"] == W - keep.sum()
+    assert got["mean"] == pytest.approx(d.mean(), rel=1e-10)
+    for a, r in ((got["ci_low"], ref.low), (got["ci_high"], ref.high)):
+      assert a == pytest.approx(r, rel=1e-10)
+    assert got["ci_low"] == pytest.approx(lo, rel=1e-10)
+    assert got["ci_high"] == pytest.approx(hi, rel=1e-10)
+    assert got["percent"] == pytest.approx(100 * d.mean() / b[keep].mean(), rel=1e-10)
+
+
+def test_per_second_differs_from_per_stride_when_strides_lengthen(table):
+  _, summary, _, _ = table
+  pair = _rows(summary)["mpip_muscle"]["paired"]["passive"]["muscle_impulse_r"]
+  # the same impulses per stride on 6% longer strides: per second about 6% less
+  assert abs(pair["per_stride"]["percent"]) < 3.0
+  assert -9.0 < pair["per_second"]["percent"] < -3.0
+  assert _rows(summary)["mpip_knee"]["paired"]["passive"]["walking_speed"]["per_second"] is None
+
+
+def test_stride_level_difference_is_kept_and_narrower(table):
+  results, summary, _, rows = table
+  r = _rows(summary)["quasi_passive"]
+  stride = r["knee_cost_impulse"]["difference"]  # strides paired by walker and stride index
+  walker = r["paired"]["passive"]["knee_cost_impulse"]["per_stride"]
+  assert stride["n"] > walker["n"] == W
+  assert walker["ci_high"] - walker["ci_low"] > stride["ci_high"] - stride["ci_low"]
+  line = next(
+    x for x in rows if x["controller"] == "quasi_passive" and x["metric"] == "knee_cost_impulse"
+  )
+  assert float(line["passive_stride_diff_mean"]) == pytest.approx(stride["mean"], rel=1e-12)
+  assert int(line["passive_stride_pairs"]) == stride["n"]
+  assert float(line["passive_walker_diff"]) == pytest.approx(walker["mean"], rel=1e-12)
+  assert int(line["passive_walker_walkers"]) == W
+  assert line["quasi_passive_walker_diff"] == ""  # not against itself
+  assert "passive" not in _rows(summary)["passive"]["paired"]
+
+
+def test_csv_has_both_baselines_per_stride_and_per_second(table):
+  _, summary, _, rows = table
+  pair = _rows(summary)["mpip_knee"]["paired"]
+  line = next(
+    x for x in rows if x["controller"] == "mpip_knee" and x["metric"] == "muscle_impulse_r"
+  )
+  for b in ("passive", "quasi_passive"):
+    for per, label in (("walker", "per_stride"), ("walker_per_s", "per_second")):
+      d = pair[b]["muscle_impulse_r"][label]
+      assert float(line[f"{b}_{per}_diff"]) == pytest.approx(d["mean"], rel=1e-12)
+      assert float(line[f"{b}_{per}_ci_low"]) == pytest.approx(d["ci_low"], rel=1e-12)
+      assert float(line[f"{b}_{per}_percent"]) == pytest.approx(d["percent"], rel=1e-12)
+  # the second baselines, walker-level, on the cost's measure
+  for second in report.SECOND_BASELINES:
+    got = summary[f"walker_vs_{second}"]["mpip_knee"]
+    assert got["measure"] == "knee_cost_impulse"
+    x = _hand_walker(_table_results(table)["mpip_knee"], "knee_cost_impulse", False)
+    b = _hand_walker(_table_results(table)[second], "knee_cost_impulse", False)
+    assert got["per_stride"]["mean"] == pytest.approx(np.mean(x - b), rel=1e-10)
+
+
+def _table_results(table):
+  return table[0]
+
+
+def test_markdown_says_walker_level_and_counts_walkers(table):
+  _, summary, md, _ = table
+  assert "paired over walkers, 95% CI, n walkers" in md
+  line = next(x for x in md.splitlines() if x.startswith("| mpip_muscle "))
+  d = _rows(summary)["mpip_muscle"]["paired"]["passive"]["muscle_impulse_r"]["per_stride"]
+  assert (
+    f"Δ {d['mean']:.3g} [{d['ci_low']:.3g}, {d['ci_high']:.3g}] ({d['percent']:+.1f}%, {W - 1} w)"
+    in line
+  )
+  assert "Δ/s " in line
+  # the quasi-passive table and the fall: mpip_knee's walker 5 fell, its strides before count
+  assert "Paired against quasi-passive" in md
+  assert _rows(summary)["mpip_knee"]["falls"] == 1
+  assert (
+    _rows(summary)["mpip_knee"]["paired"]["passive"]["knee_cost_impulse"]["per_stride"]["n"] == W
+  )
+
+
+def test_captured_fraction_matches_ratio_ci(table):
+  results, summary, md, rows = table
+  caught = {c["controller"]: c for c in summary["captured"]}
+  assert set(caught) == {"mpip_knee", "mpip_muscle", "mpip_intact_knee"}
+  for name, yard, key in report.CAPTURED:
+    for per_second, label in ((False, "per_stride"), (True, "per_second")):
+      x, y, b = (_hand_walker(results[r], key, per_second) for r in (name, yard, "quasi_passive"))
+      keep = ~np.isnan(x) & ~np.isnan(y) & ~np.isnan(b)
+      ref = st.ratio_ci(x[keep] - b[keep], y[keep] - b[keep])
+      got = caught[name][label]
+      assert got["n"] == keep.sum()
+      assert got["estimate"] == pytest.approx(
+        np.mean((x - b)[keep]) / np.mean((y - b)[keep]), rel=1e-10
+      )
+      assert got["bounded"] == ref.bounded
+      if ref.bounded:
+        assert got["ci_low"] == pytest.approx(ref.ci_low, rel=1e-10)
+  k = caught["mpip_knee"]["per_stride"]
+  assert k["bounded"]
+  want = f"captured: {100 * k['estimate']:.1f}% [{100 * k['ci_low']:.1f}, {100 * k['ci_high']:.1f}]% of the best fixed curve's"
+  assert want in md
+  line = next(
+    x for x in rows if x["controller"] == "mpip_knee" and x["metric"] == "knee_cost_impulse"
+  )
+  assert line["captured_yardstick"] == "best_fixed_knee"
+  assert float(line["captured_percent"]) == pytest.approx(100 * k["estimate"], rel=1e-12)
+  assert float(line["captured_per_s_percent"]) == pytest.approx(
+    100 * caught["mpip_knee"]["per_second"]["estimate"], rel=1e-12
+  )
+  # a yardstick with no real reduction: no bounded interval, said in words
+  i = caught["mpip_intact_knee"]["per_stride"]
+  assert not i["bounded"] and math.isnan(i["ci_low"])
+  assert re.search(
+    r"mpip_intact_knee, knee_contact_impulse_l: captured: \S+% \(no bounded 95% CI: mean\(b\) is not significantly nonzero",
+    md,
+  )
+
+
+def test_without_the_captured_rows_nothing_is_captured(tmp_path):
+  rng = np.random.default_rng(1)
+  level = rng.normal(1000.0, 150.0, W)
+  results = {n: _result(n, level, 1.0, 1.0, _counts(rng), rng) for n in ("passive", "mpip_knee")}
+  cfg = config.Config()
+  cfg = dataclasses.replace(
+    cfg, out_dir=str(tmp_path), name="t", eval=dataclasses.replace(cfg.eval, walkers=W)
+  )
+  (tmp_path / "t").mkdir()
+  summary = report.tabulate(cfg, results, {})
+  assert summary["captured"] == []
+  assert summary["walker_vs_quasi_passive"] == {} and summary["walker_vs_reactive_ip"] == {}
+  assert set(_rows(summary)["mpip_knee"]["paired"]) == {"passive"}
+  md = (tmp_path / "t" / "table1.md").read_text()
+  assert "captured:" not in md and "Paired against quasi-passive" not in md
+  assert "Δ " in md
