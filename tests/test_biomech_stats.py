@@ -230,6 +230,14 @@ def test_ratio_ci_unbounded_sets_are_reported_not_numbers():
   r = st.ratio_ci(a2, b)
   assert not r.bounded and "every real number" in r.reason
   assert _fieller_grid(a2, b, 0.95, grid).all()
+  zero = st.ratio_ci([1.0, 1.1, 1.2], [0.0, 0.0, 0.0])  # b all 0: no ratio at all
+  assert (
+    math.isnan(zero.estimate)
+    and not zero.bounded
+    and "|t| = 0 " in zero.reason
+    and "empty" in zero.reason
+  )
+  assert not _fieller_grid(np.array([1.0, 1.1, 1.2]), np.zeros(3), 0.95, grid).any()
   one = st.ratio_ci([1.0], [2.0])
   assert one.estimate == 0.5 and not one.bounded and "at least 2" in one.reason
   with pytest.raises(ValueError, match="pairs"):

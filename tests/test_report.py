@@ -3,6 +3,7 @@ stride and per second, the stride-level ones kept, and the fraction of a reducti
 
 import csv
 import dataclasses
+import json
 import math
 import re
 
@@ -209,6 +210,7 @@ def test_markdown_says_walker_level_and_counts_walkers(table):
 
 def test_captured_fraction_matches_ratio_ci(table):
   results, summary, md, rows = table
+  assert json.loads(json.dumps(summary, default=float))["captured"][0]["measure"]  # summary.json
   caught = {c["controller"]: c for c in summary["captured"]}
   assert set(caught) == {"mpip_knee", "mpip_muscle", "mpip_intact_knee"}
   for name, yard, key in report.CAPTURED:

@@ -347,7 +347,7 @@ def ratio_ci(a, b, level: float = 0.95) -> RatioCI:
   if qa > 0:  # then disc >= 0 (the set holds mean(a)/mean(b)); clip round-off
     root = math.sqrt(max(disc, 0.0))
     return RatioCI(estimate, (qb - root) / qa, (qb + root) / qa, level, n, True, "")
-  t_b = abs(my) / math.sqrt(sbb / n) if sbb > 0 else math.inf
+  t_b = abs(my) / math.sqrt(sbb / n) if sbb > 0 else (math.inf if my else 0.0)
   why = (
     f"mean(b) is not significantly nonzero at {level:g} (|t| = {t_b:.3g} <= {t:.3g}), so the "
     "confidence set of the ratio is "
@@ -357,6 +357,10 @@ def ratio_ci(a, b, level: float = 0.95) -> RatioCI:
     why += f"(-inf, {r1:.4g}] and [{r2:.4g}, inf), not an interval"
   elif qa < 0:
     why += "every real number"
-  else:  # qa == 0: a half-line (or everything)
-    why += "unbounded"
+  elif qb > 0:  # qa == 0: -2 B rho + C <= 0, a half-line
+    why += f"[{qc / (2 * qb):.4g}, inf)"
+  elif qb < 0:
+    why += f"(-inf, {qc / (2 * qb):.4g}]"
+  else:
+    why += "every real number" if qc <= 0 else "empty (a - rho b does not depend on rho)"
   return RatioCI(estimate, math.nan, math.nan, level, n, False, why)
