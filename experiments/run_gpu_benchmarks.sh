@@ -9,6 +9,7 @@
 #                                                   # the table until LIMIT s, then 16384 walkers until END s
 #   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh mpip4096", carry=[".whl"]) # ~5 min
+#   run(command="bash experiments/run_gpu_benchmarks.sh curves", carry=[".whl"])   # <= 9 min, host CPUs
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
 # filter: bench_enkf (1024/16384) and bench_mpc --quick;
@@ -132,10 +133,21 @@ loop)
     --mjx-walkers ${3:-1024} --duration 8 --chunk-seconds 2 --out "$OUT/bench_closed_loop_gpu.json" \
     2>&1 | quiet | tee "$OUT/bench_closed_loop.log"
   ;;
+curves)
+  # the CPU-default Table 1's best fixed curves (configs/table1_sim.toml's [yardstick], MuJoCo
+  # threads), the three costs in parallel on the host's cores; $2: time limit (s, default 540).
+  # Copy each best_fixed_<cost>.json to experiments/results/table1_sim/parts/ for 'reproduce --resume'.
+  for c in knee muscle intact_knee; do
+    timeout "${2:-540}" python3 -m mpipjax.cli best-curve --config configs/table1_sim.toml \
+      --cost $c --set threads=5 --out "$OUT/best_fixed_$c.json" > "$OUT/best_curve_$c.log" 2>&1 &
+  done
+  wait
+  tail -n 3 "$OUT"/best_curve_*.log
+  ;;
 mpip4096)
   timeout "${2:-540}" python3 experiments/bench_closed_loop.py --skip-cpu --threads 16 \
     --mjx-walkers 4096 --mjx-controllers mpip_knee --duration 8 --chunk-seconds 2 \
     --out "$OUT/bench_closed_loop_gpu_4096.json" 2>&1 | quiet | tee "$OUT/bench_closed_loop_4096.log"
   ;;
-*) echo "mode: sim, sim16k, filter, table, tune, loop or mpip4096, got $mode"; exit 2 ;;
+*) echo "mode: sim, sim16k, filter, table, tune, loop, curves or mpip4096, got $mode"; exit 2 ;;
 esac

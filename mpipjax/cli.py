@@ -436,6 +436,24 @@ def cmd_reproduce(args, cfg) -> int:
   return 0
 
 
+def cmd_best_curve(args, cfg) -> int:
+  """The best fixed curve of a cost on ``[yardstick]``'s training walkers
+  (``mpipjax.eval.best_curve``), written where ``reproduce --resume`` finds it."""
+  import os
+
+  from mpipjax.paper import table1
+
+  name = f"best_fixed_{args.cost}"
+  path = args.out or os.path.join(cfg.run_dir, "parts", f"{name}.json")
+  found = table1.best_fixed_curve(cfg, name, path, resume=args.resume)
+  shape = ", ".join(f"{k} {v:+.3f}" for k, v in found["shape"].items())
+  print(
+    f"best-curve {args.cost}: {found['training_percent']:+.2f}% vs quasi-passive per "
+    f"{found['per']} on the training walkers ({shape}) -> {path}"
+  )
+  return 0
+
+
 # ---- parser ----------------------------------------------------------------------------------
 
 
@@ -547,6 +565,25 @@ def build_parser() -> argparse.ArgumentParser:
   p.set_defaults(fn=cmd_reproduce)
 
   p = sub.add_parser(
+    "best-curve",
+    parents=[common],
+    help="search the best fixed offset curve of a cost",
+    description="Search the fixed offset curve over the stride phase that minimises a cost "
+    "(prosthetic knee, intact knee or muscle impulse, per stride or per second: "
+    "[yardstick].per) by CMA-ES on [yardstick]'s training walkers (mpipjax.eval.best_curve). "
+    "The result goes to <out_dir>/<name>/parts/best_fixed_<cost>.json, where "
+    "'reproduce --resume' takes it for its best_fixed_<cost> row.",
+  )
+  p.add_argument("--cost", required=True, choices=["knee", "muscle", "intact_knee"])
+  p.add_argument(
+    "--out", help="result JSON (default <out_dir>/<name>/parts/best_fixed_<cost>.json)"
+  )
+  p.add_argument(
+    "--resume", action="store_true", help="keep a finished result of the same settings"
+  )
+  p.set_defaults(fn=cmd_best_curve)
+
+  p = sub.add_parser(
     "bench",
     help="run a benchmark (mpipjax.bench)",
     description="Run a benchmark of mpipjax.bench (experiments/bench_NAME.py runs the same).\n"
@@ -570,7 +607,7 @@ def main(argv=None) -> int:
   try:
     if args.command == "bench":  # the benchmarks parse their own arguments
       cfg = None
-    elif args.command == "reproduce" and args.config is None:
+    elif args.command in ("reproduce", "best-curve") and args.config is None:
       from mpipjax.paper import table1
 
       cfg = table1.load_config(None, args.set)

@@ -25,7 +25,11 @@ def result(tmp_path_factory):
       f"out_dir={out.parent}",
       f"name={out.name}",
       "threads=2",
-      'eval.controllers=["passive","quasi_passive","reactive_ip","mpip_knee"]',
+      'eval.controllers=["passive","quasi_passive","reactive_ip","best_fixed_knee","mpip_knee"]',
+      "yardstick.walkers=2",
+      "yardstick.duration=4.0",
+      "yardstick.population=2",
+      "yardstick.generations=1",
       "demos.walkers=2",
       "demos.duration=7.0",
       "eval.walkers=2",
@@ -52,7 +56,13 @@ def test_table_files_and_rows(result):
   ):
     assert os.path.getsize(out / name) > 0, name
   rows = {r["controller"]: r for r in summary["rows"]}
-  assert set(rows) == {"passive", "quasi_passive", "reactive_ip", "mpip_knee"}
+  assert set(rows) == {"passive", "quasi_passive", "reactive_ip", "best_fixed_knee", "mpip_knee"}
+  # The best fixed curve was searched on the training walkers (1 start + 2 candidates) and
+  # walked the evaluation walkers as a row.
+  found = json.loads((out / "parts" / "best_fixed_knee.json").read_text())
+  assert found["evaluations"] == 3 and found["cost"] == "knee" and len(found["curve"]) == 101
+  assert found["settings"]["seed"] != cfg.eval.seed and np.isfinite(found["training_percent"])
+  assert rows["best_fixed_knee"]["strides"] >= 1
   for name, r in rows.items():
     assert r["strides"] >= 1, name
     s = r["knee_cost_impulse"]
@@ -89,7 +99,12 @@ def test_forecasts_logged_for_filter_controllers(result):
   rows = {r["controller"]: r for r in summary["rows"]}
   assert rows["passive"]["forecast_nrmse"] is None
   f = rows["reactive_ip"]["forecast_nrmse"]
-  assert set(f) == {"knee_contact_vertical_r", "knee_contact_vertical_l", "muscle_groups_r"}
+  assert set(f) == {
+    "knee_contact_vertical_r",
+    "knee_contact_vertical_l",
+    "muscle_groups_r",
+    "ankle_angle_l",
+  }
 
 
 def test_bad_table_config():

@@ -63,6 +63,7 @@ COLUMNS = (
   ("prosthetic_torque_impulse", "Prosthetic impulse (N·m·s)"),
   ("prosthetic_grf_impulse", "Prosthetic foot GRF impulse (N·s)"),
   ("offset_command", "Offset command, stride mean (rad)"),
+  ("ankle_asymmetry", "Ankle-angle asymmetry, RMS (deg)"),
   ("walking_speed", "Speed (m/s)"),
   ("step_length_symmetry", "Step-length SI"),
   ("stance_time_symmetry", "Stance-time SI"),

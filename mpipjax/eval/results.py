@@ -103,6 +103,27 @@ def lyapunov(values, names, strides, k: int) -> np.ndarray:
 KNEE_CURVE_POINTS = 101
 
 
+def ankle_asymmetry(values, names, strides, prosthetic="prosthesis_ankle_angle", intact=None):
+  """Per-stride ankle-angle asymmetry (deg), ``(n, S)``, 0 at uncounted strides: the RMS over
+  the stride of ``a_p(phi) - a_i((phi + 1/2) mod 1)``, both resampled at 101 phases of the
+  stride (the prosthetic ankle against the intact one half a cycle later: the quantity the
+  ``ankle_symmetry`` cost penalises). ``intact``: the other side's ``ankle_angle_*``."""
+  names = list(names)
+  if intact is None:
+    intact = "ankle_angle_l" if "ankle_angle_l" in names else "ankle_angle_r"
+  p, i = names.index(prosthetic), names.index(intact)
+  grid = np.linspace(0.0, 1.0, KNEE_CURVE_POINTS)
+  start, stop, valid = (np.asarray(x) for x in strides)
+  out = np.zeros(valid.shape)
+  for w, s in zip(*np.nonzero(valid)):
+    a, b = int(start[w, s]), int(stop[w, s])
+    t = np.linspace(0.0, 1.0, b - a + 1)
+    ap = np.interp(grid, t, values[w, a : b + 1, p])
+    ai = np.interp((grid + 0.5) % 1.0, t, values[w, a : b + 1, i])
+    out[w, s] = np.degrees(np.sqrt(np.mean((ap - ai) ** 2)))
+  return out
+
+
 def knee_curve(values, names, strides, channel, body_mass) -> tuple[np.ndarray, int]:
   """Mean and sd ``(2, 101)`` of `channel` (body weights) over the gait cycle of the counted
   strides (the paper's Fig. 5), and how many strides."""
@@ -153,6 +174,7 @@ def controller_result(
       values, names, "knee_contact_vertical_l", run.strides, run.dt
     ),
     "offset_command": stride_mean(run.commands, run.strides, run.dt),
+    "ankle_asymmetry": ankle_asymmetry(values, names, run.strides),
   }
   curve, count = knee_curve(values, names, run.strides, knee, run.body_mass)
   return ControllerResult(

@@ -42,7 +42,8 @@ from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.data import Demonstrations
 from mpipjax.primitives import IPModel
 
-FORMAT = 1
+FORMAT = 2  # 2: ankle_asymmetry among the extra fields
+YARDSTICK_FORMAT = 1  # of the best-fixed-curve searches' fingerprint
 # Settings that do not change a number of the table.
 _NOT_FINGERPRINTED = ("name", "out_dir", "threads", "tune", "export", "sweep")
 # controllers that never run the MPC: their parts serve every MPC ablation of the same table
@@ -60,7 +61,7 @@ MPC_FREE = (
 OPTIONAL_METRICS = ("medial_knee_impulse_r", "medial_knee_impulse_l")
 # The per-stride measures beside the metrics that Table 1 reads (`eval.report.tabulate`), as
 # `eval.results.controller_result` computes them.
-EXTRA_FIELDS = ("knee_cost_impulse", "knee_contact_impulse_l", "offset_command")
+EXTRA_FIELDS = ("knee_cost_impulse", "knee_contact_impulse_l", "offset_command", "ankle_asymmetry")
 # The entries of a result's JSON ``meta`` (`save_result`).
 _META_FIELDS = ("name", "forecast", "knee_strides", "body_mass", "stride_slots")
 
@@ -185,13 +186,19 @@ def result_fingerprint(cfg, model: IPModel, name: str) -> str:
 
 
 def yardstick_fingerprint(cfg, cost: str) -> str:
-  """What decides a best-fixed-curve search: the world, walker, the closed loop's settings
-  (``[eval]`` other than its walkers, which the search never sees), ``[yardstick]``, the
-  quasi-passive amplitude it is measured against and the cost."""
+  """What decides a best-fixed-curve search: the world, the walker, the prosthesis tick and
+  engine of ``[eval]`` (its walkers the search never sees), ``[yardstick]``, the quasi-passive
+  amplitude it is measured against, the knee channel and the cost. Settings at 0, false or none
+  (features switched off, as a later option's default is) are left out, so adding such an
+  option keeps the searches already made."""
   d = json.loads(_config_json(cfg, ("world", "walker", "eval", "yardstick"), yardstick=True))
   d["eval"] = {k: v for k, v in d["eval"].items() if k in ("prosthesis_every", "engine")}
+  d = {
+    k: {kk: vv for kk, vv in v.items() if vv not in (0, None, False)} if isinstance(v, dict) else v
+    for k, v in d.items()
+  }
   return _sha(
-    f"yardstick/{FORMAT}",
+    f"yardstick/{YARDSTICK_FORMAT}",
     json.dumps(d, sort_keys=True),
     repr(cfg.demos.quasi_passive),
     repr(cfg.mpc.cost.knee_channels[0]),

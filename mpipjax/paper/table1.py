@@ -61,6 +61,7 @@ DEFAULT_CHANNELS = (
   "knee_contact_vertical_r",
   "knee_contact_vertical_l",
   PROSTHETIC_MUSCLES,
+  "ankle_angle_l",
   "prosthesis_offset",
 )
 CONTROLLERS = config_lib.CONTROLLERS
@@ -90,6 +91,7 @@ def default_config() -> config_lib.Config:
     knee_channels=("knee_contact_vertical_r",),
     muscle_channels=(PROSTHETIC_MUSCLES,),
     prosthesis_ankle="prosthesis_ankle_angle",
+    intact_ankle="ankle_angle_l",
     control=("prosthesis_offset",),
   )
   return dataclasses.replace(
@@ -112,7 +114,16 @@ def default_config() -> config_lib.Config:
       cost=cost,
     ),
     eval=dataclasses.replace(
-      base.eval, mode="closed_loop", walkers=8, duration=20.0, prosthesis_every=4, seed=100
+      base.eval,
+      mode="closed_loop",
+      controllers=CONTROLLERS,
+      walkers=8,
+      duration=20.0,
+      prosthesis_every=4,
+      seed=100,
+    ),
+    yardstick=config_lib.YardstickConfig(
+      walkers=6, duration=10.0, seed=300, population=8, generations=6
     ),
   )
 
