@@ -619,6 +619,9 @@ class YardstickConfig:
     sigma: CMA-ES's initial step in the search space (``best_curve.decode``'s units).
     per: the search minimises the cost per "stride" or per "second".
     engine: "mujoco" (threads, CPU) or "mjx" (GPU) for the training walks.
+    identify_directions: principal control directions of Table 1's identification table
+      (``mpipjax.eval.identification``; 0: no table), measured on the same training walkers.
+    identify_step: the identification's step along each direction (rad RMS of the curve).
   """
 
   walkers: int = 8
@@ -629,10 +632,14 @@ class YardstickConfig:
   sigma: float = 0.5
   per: Literal["stride", "second"] = "stride"
   engine: Literal["mujoco", "mjx"] = "mujoco"
+  identify_directions: int = 3
+  identify_step: float = 0.03
 
   def __post_init__(self):
     check.positive(self, "yardstick", "walkers", "duration", "generations", "sigma")
-    check.finite(self, "yardstick", "duration", "sigma")
+    check.positive(self, "yardstick", "identify_step")
+    check.nonnegative(self, "yardstick", "identify_directions")
+    check.finite(self, "yardstick", "duration", "sigma", "identify_step")
     if not (isinstance(self.population, int) and self.population >= 2):
       raise ValueError(f"yardstick.population: expected an int >= 2, got {self.population!r}")
 

@@ -30,6 +30,7 @@ def result(tmp_path_factory):
       "yardstick.duration=4.0",
       "yardstick.population=2",
       "yardstick.generations=1",
+      "yardstick.identify_directions=1",
       "demos.walkers=2",
       "demos.duration=7.0",
       "eval.walkers=2",
@@ -63,6 +64,13 @@ def test_table_files_and_rows(result):
   assert found["evaluations"] == 3 and found["cost"] == "knee" and len(found["curve"]) == 101
   assert found["settings"]["seed"] != cfg.eval.seed and np.isfinite(found["training_percent"])
   assert rows["best_fixed_knee"]["strides"] >= 1
+  # The identification table: the top principal direction and the best curve's direction.
+  ident = json.loads((out / "identification.json").read_text())
+  assert [r["direction"] for r in ident["rows"]] == ["pc1", "best_fixed_knee"]
+  for r in ident["rows"]:
+    e = r["channels"]["knee_contact_vertical_r"]
+    assert np.isfinite(e["predicted"]) and e["measured"]["walkers"] + e["measured"]["dropped"] == 2
+  assert "| pc1 |" in (out / "identification.md").read_text()
   for name, r in rows.items():
     assert r["strides"] >= 1, name
     s = r["knee_cost_impulse"]

@@ -240,28 +240,13 @@ def walker_measures(run: closed_loop.ClosedLoopRun, knee: str = COSTS["knee"]) -
   return out
 
 
-class Objective:
-  """The closed-loop objective of a curve search on a population of training walkers.
+class TrainingWalkers:
+  """The training walkers of ``cfg.yardstick`` (its seed, walkers, duration and engine; the
+  world, walker and prosthesis tick of ``cfg``), walking fixed curves: :meth:`measure`."""
 
-  ``self(xs (P, 5))`` walks the P decoded curves on ``P`` copies of the walkers in one run and
-  returns ``(cost (P,), admissible (P,))``: cost = 100 (mean over walkers of the per-walker mean
-  measure / the quasi-passive curve's - 1) %, plus :data:`PENALTY` per walker fallen beyond the
-  quasi-passive curve's falls on the same walkers.
-  """
-
-  def __init__(
-    self,
-    cfg: config_lib.Config,
-    cost: str,
-    per: str = "stride",
-    log: Callable[[str], None] | None = None,
-  ):
-    if cost not in COSTS:
-      raise ValueError(f"cost: expected one of {list(COSTS)}, got {cost!r}")
-    if per not in PER:
-      raise ValueError(f"per: expected one of {PER}, got {per!r}")
+  def __init__(self, cfg: config_lib.Config):
     ys = cfg.yardstick
-    self.cfg, self.cost, self.per, self.log = cfg, cost, per, log
+    self.cfg = cfg
     self.cl = dataclasses.replace(
       closed_loop.config_for(cfg),
       walkers=ys.walkers,
@@ -274,18 +259,17 @@ class Objective:
     self.knee = results_lib.knee_channel(cfg)
     self.controller = make_controller(cfg, self.walkers, curve(quasi_passive_shape(0.0)))
     self.tiled: dict[int, closed_loop.Walkers] = {}
-    qp = self.measure(np.stack([curve(quasi_passive_shape(cfg.demos.quasi_passive), self.bounds)]))
-    self.reference_falls = int(qp["fell"][0].sum())
-    self.reference = float(np.nanmean(qp[cost][per][0]))
-    self.calls = 0
+    self.walked = 0  # curves walked so far
 
   def measure(self, curves: np.ndarray) -> dict:
-    """Walk ``curves`` (P, G), each on a copy of the walkers: per-copy walker measures (P, n)."""
+    """Walk ``curves`` (P, G), each on a copy of the walkers, in one run: ``{cost: {per:
+    (P, n)}}`` walker measures (:func:`walker_measures`), ``"fell"`` and ``"strides"`` (P, n)."""
+    curves = np.asarray(curves, np.float64)
     p, n = len(curves), len(self.walkers.states)
     if p not in self.tiled:
       self.tiled[p] = closed_loop.tile_walkers(self.walkers, p) if p > 1 else self.walkers
     run = closed_loop.run(
-      "best_curve_search",
+      "training_walkers",
       self.controller,
       self.tiled[p],
       self.cl,
@@ -293,15 +277,39 @@ class Objective:
       curves=np.repeat(curves, n, axis=0),
     )
     m = walker_measures(run, self.knee)
-    out = {c: {k: m[c][k].reshape(p, n) for k in PER} for c in COSTS if isinstance(m.get(c), dict)}
+    out: dict = {c: {k: m[c][k].reshape(p, n) for k in PER} for c in COSTS}
     out["fell"] = np.asarray(run.fell, bool).reshape(p, n)
     out["strides"] = m["strides"].reshape(p, n)
+    self.walked += p
     return out
+
+
+class Objective:
+  """The closed-loop objective of a curve search on the training walkers.
+
+  ``self(xs (P, 5))`` walks the P decoded curves on ``P`` copies of the walkers in one run and
+  returns ``(cost (P,), admissible (P,))``: cost = 100 (mean over walkers of the per-walker mean
+  measure / the quasi-passive curve's - 1) %, plus :data:`PENALTY` per walker fallen beyond the
+  quasi-passive curve's falls on the same walkers.
+  """
+
+  def __init__(self, cfg: config_lib.Config, cost: str, per: str = "stride", walkers=None):
+    if cost not in COSTS:
+      raise ValueError(f"cost: expected one of {list(COSTS)}, got {cost!r}")
+    if per not in PER:
+      raise ValueError(f"per: expected one of {PER}, got {per!r}")
+    self.cost, self.per = cost, per
+    self.training = TrainingWalkers(cfg) if walkers is None else walkers
+    self.bounds = self.training.bounds
+    qp = self.training.measure(
+      curve(quasi_passive_shape(cfg.demos.quasi_passive), self.bounds)[None]
+    )
+    self.reference_falls = int(qp["fell"][0].sum())
+    self.reference = float(np.nanmean(qp[cost][per][0]))
 
   def __call__(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     curves = np.stack([curve(decode(x), self.bounds) for x in xs])
-    m = self.measure(curves)
-    self.calls += 1
+    m = self.training.measure(curves)
     mean = np.nanmean(np.where(m["strides"] > 0, m[self.cost][self.per], np.nan), axis=1)
     pct = 100.0 * (mean / self.reference - 1.0)
     extra = m["fell"].sum(1) - self.reference_falls
@@ -335,7 +343,7 @@ def search(cfg: config_lib.Config, cost: str, per: str | None = None, log=None) 
   per = ys.per if per is None else per
   say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
   t0 = time.perf_counter()
-  obj = Objective(cfg, cost, per, log=say)
+  obj = Objective(cfg, cost, per)
   say(
     f"best fixed curve ({cost}, per {per}): {ys.walkers} training walkers x {ys.duration:.0f} s, "
     f"population {ys.population}, {ys.generations} generations"

@@ -193,6 +193,7 @@ def yardstick_fingerprint(cfg, cost: str) -> str:
   option keeps the searches already made."""
   d = json.loads(_config_json(cfg, ("world", "walker", "eval", "yardstick"), yardstick=True))
   d["eval"] = {k: v for k, v in d["eval"].items() if k in ("prosthesis_every", "engine")}
+  d["yardstick"] = {k: v for k, v in d["yardstick"].items() if not k.startswith("identify_")}
   d = {
     k: {kk: vv for kk, vv in v.items() if vv not in (0, None, False)} if isinstance(v, dict) else v
     for k, v in d.items()
@@ -203,6 +204,18 @@ def yardstick_fingerprint(cfg, cost: str) -> str:
     repr(cfg.demos.quasi_passive),
     repr(cfg.mpc.cost.knee_channels[0]),
     cost,
+  )
+
+
+def identification_fingerprint(cfg, ip_fp: str, curves) -> str:
+  """What decides the identification table: the IP, the training walkers' settings (as a
+  search's) and the best curves whose directions it measures."""
+  return _sha(
+    f"identification/{YARDSTICK_FORMAT}",
+    ip_fp,
+    yardstick_fingerprint(cfg, "identification"),
+    repr((cfg.yardstick.identify_directions, cfg.yardstick.identify_step)),
+    json.dumps([[float(x) for x in c] for c in curves]),
   )
 
 

@@ -42,7 +42,7 @@ from mpipjax.costs import (
   MUSCLE_FORCE_REDUCTION,
 )
 from mpipjax.data import Demonstrations
-from mpipjax.eval import best_curve, closed_loop, report, store
+from mpipjax.eval import best_curve, closed_loop, identification, report, store
 from mpipjax.eval import results as results_lib
 from mpipjax.primitives import IPModel, fit, reconstruction_report
 
@@ -244,6 +244,46 @@ def mpc_setup(model: IPModel, cfg: config_lib.Config, name: str):
 # ---- the experiment -----------------------------------------------------------------------------
 
 
+def identification_table(cfg, model: IPModel, path: str, ip_fp: str, resume: bool) -> dict:
+  """The identification table (``eval.identification``) of ``model`` on the training walkers
+  of ``[yardstick]``: its principal control directions and the direction of every best fixed
+  curve of this run, about the quasi-passive curve; written to ``cfg.run_dir`` and ``path``."""
+  import json as json_lib
+
+  found = {}
+  for name in BEST_FIXED_ROWS:
+    f = os.path.join(os.path.dirname(path), f"{name}.json")
+    if name in cfg.eval.controllers and os.path.exists(f):
+      found[name] = best_curve.load(f)
+  fp = store.identification_fingerprint(cfg, ip_fp, [found[n]["curve"] for n in sorted(found)])
+  if resume and os.path.exists(path):
+    with open(path) as fh:
+      old = json_lib.load(fh)
+    if old.get("fingerprint") == fp:
+      identification.save(cfg.run_dir, old)
+      _progress(f"resumed the identification table from {path}")
+      return old
+  ys = cfg.yardstick
+  _progress(
+    f"identification: {ys.identify_directions} principal directions + {len(found)} best "
+    f"curves, +-{ys.identify_step} rad on {ys.walkers} training walkers"
+  )
+  training = best_curve.TrainingWalkers(cfg)
+  base = best_curve.curve(best_curve.quasi_passive_shape(cfg.demos.quasi_passive), training.bounds)
+  m = training.measure(base[None])
+  ok = m["strides"][0] > 0
+  stride_time = float(np.mean(m["knee"]["stride"][0][ok] / m["knee"]["second"][0][ok]))
+  extra = [(n, np.asarray(f["curve"]) - base) for n, f in found.items()]
+  res = identification.identify(
+    model, training, base, stride_time, ys.identify_directions, ys.identify_step, extra
+  )
+  res["fingerprint"] = fp
+  identification.save(cfg.run_dir, res)
+  with open(path, "w") as fh:
+    json_lib.dump(res, fh, indent=1, default=float)
+  return res
+
+
 def best_fixed_curve(cfg: config_lib.Config, name: str, path: str, resume: bool = False) -> dict:
   """The search result of row ``name`` (:data:`BEST_FIXED_ROWS`): read from ``path`` when
   resuming and its settings match, else searched on ``[yardstick]``'s training walkers and
@@ -336,6 +376,8 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
       store.save_result(path, results[name], fp)
       del r  # the full recording is large; the part keeps what the table needs
   results = {name: results[name] for name in cfg.eval.controllers}
+  if cfg.yardstick.identify_directions:
+    identification_table(cfg, model, os.path.join(parts, "identification.json"), ip_fp, resume)
   _progress("[4/4] metrics, table, figures")
   summary = report.tabulate(cfg, results, correlation)
   summary["fit_rmse"] = reconstruction_report(model)
