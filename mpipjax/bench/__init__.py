@@ -34,6 +34,7 @@ BENCHMARKS = {
   "scaling": "MPIP controllers and sweep settings per second over 1, 2, 4 (, 8) devices",
   "sim": "walker physics steps/s: plain MuJoCo on one thread vs batched MJX rollouts",
   "tune_walker": "walker-tuning candidate evaluations/s: MuJoCo threads vs one MJX program",
+  "yardstick": "best-fixed-curve search evaluations/s and demonstration strides/s: MuJoCo vs MJX",
 }
 
 # Where results go by default, relative to the current directory.
