@@ -54,6 +54,7 @@ COST_TERMS = (
   "knee_force_increase",
   "ankle_symmetry",
   "control_change",
+  "control_mahalanobis",
 )
 # Where the walker demonstrations' knee loads come from (`mpipjax.biomech.augment`).
 KNEE_LOADS = ("simulator", "inverse_dynamics")
@@ -352,7 +353,9 @@ class FilterSection:
 class CostWeights:
   """Weights `alpha_l` of the built-in cost terms (``mpipjax.costs``); 0 switches a term off.
 
-  The default is the paper's knee-force reduction with a small control-change penalty.
+  The default is the paper's knee-force reduction with a small control-change penalty;
+  ``control_mahalanobis`` (the squared Mahalanobis distance of the control weights from the
+  demonstrated ones, ``costs.control_prior``) is off.
   """
 
   knee_force_reduction: float = 1.0
@@ -360,6 +363,7 @@ class CostWeights:
   knee_force_increase: float = 0.0
   ankle_symmetry: float = 0.0
   control_change: float = 0.1
+  control_mahalanobis: float = 0.0
 
   def __post_init__(self):
     check.finite(self, "mpc.cost.weights", *COST_TERMS)
@@ -427,6 +431,13 @@ class MPCSection:
     shrinkage: shrinkage of the posterior covariance toward its diagonal, in [0, 1].
     ridge: ridge on the diagonal relative to each channel's mean weight variance.
     prior_blend: weight of the IP prior covariance in the covariance blend, in [0, 1].
+    mahalanobis_floor: floor on the eigenvalues of the prior control-weight covariance, relative
+      to the largest, in [0, 1] (``costs.control_prior``; the Mahalanobis term and the trust
+      region).
+    mahalanobis_ridge: ridge on that covariance relative to its largest eigenvalue, >= 0.
+    trust_region: hard trust region: the control weights stay within this Mahalanobis radius of
+      the prior mean (in prior standard deviations), enforced by the projection; 0 = off. > 0
+      also switches the static ``mpc.MPCConfig.use_trust_region`` on.
     cost: the cost (``[mpc.cost]``, ``[mpc.cost.weights]``).
   """
 
@@ -446,6 +457,9 @@ class MPCSection:
   shrinkage: float = 0.1
   ridge: float = 1e-6
   prior_blend: float = 0.5
+  mahalanobis_floor: float = 1e-3
+  mahalanobis_ridge: float = 0.0
+  trust_region: float = 0.0
   cost: CostSection = CostSection()
 
   _STATIC = (
@@ -467,6 +481,9 @@ class MPCSection:
     "shrinkage",
     "ridge",
     "prior_blend",
+    "mahalanobis_floor",
+    "mahalanobis_ridge",
+    "trust_region",
   )
 
   def __post_init__(self):
@@ -480,14 +497,14 @@ class MPCSection:
       "grid_size",
       "unroll",
     )
-    check.nonnegative(self, "mpc", "control_subspace", "ridge")
+    check.nonnegative(self, "mpc", "control_subspace", "ridge", "mahalanobis_ridge", "trust_region")
     check.finite(self, "mpc", *self._PARAMS)
     for name in ("signal_horizon", "control_horizon"):
       v = getattr(self, name)
       if not 0.0 < v <= 1.0:
         raise ValueError(f"mpc.{name}: expected a phase horizon in (0, 1], got {v!r}")
     check.positive(self, "mpc", "learning_rate", "final_learning_rate")
-    check.fraction(self, "mpc", "shrinkage", "prior_blend")
+    check.fraction(self, "mpc", "shrinkage", "prior_blend", "mahalanobis_floor")
 
   def static_values(self) -> dict[str, Any]:
     """The static fields by ``mpc.MPCConfig`` field (the cost apart)."""
@@ -501,7 +518,9 @@ class MPCSection:
     """The static ``mpc.MPCConfig``."""
     from mpipjax import mpc
 
-    return mpc.MPCConfig(cost=self.cost.cost_config(), **self.static_values())
+    return mpc.MPCConfig(
+      cost=self.cost.cost_config(), use_trust_region=self.trust_region > 0, **self.static_values()
+    )
 
   def build(self, model, weights: Mapping[str, float] | None = None):
     """``(mpc.MPCConfig, mpc.MPCParams)`` for `model`; `weights` (term name -> weight) replace

@@ -23,6 +23,10 @@ with `alpha_l` the cost weight of term `l` and `s_l` its normalising scale (both
 * ``ankle_symmetry``:         `∫ (a_p(phi) - a_i(phi + 1/2))^2`  (Gauss–Legendre quadrature),
 * ``control_change``:         `∫_{[phi, phi + H_u]} (Phi_u^T (v - mu_u))^2` (closed form; `mu_u`
   is the posterior mean of the control weights: the reactive IP's control),
+* ``control_mahalanobis``:    `(v - mu_c)^T Sigma_c'^{-1} (v - mu_c)`, the squared Mahalanobis
+  distance of the control weights from the demonstrated ones (``control_prior``: `mu_c`,
+  `Sigma_c` the IP prior's mean and covariance of the control weights, `Sigma_c'` regularised);
+  no horizon: it keeps the command where the data are,
 
 and user-defined terms `fn(trajectories (Q, D), phases (Q,)) -> (Q,)`, integrated by quadrature
 over the signal horizon: `∫ fn dphi ≈ sum_q omega_q fn_q`. Closed-form terms use
@@ -53,12 +57,14 @@ MUSCLE_FORCE_REDUCTION = "muscle_force_reduction"
 KNEE_FORCE_INCREASE = "knee_force_increase"
 ANKLE_SYMMETRY = "ankle_symmetry"
 CONTROL_CHANGE = "control_change"
+CONTROL_MAHALANOBIS = "control_mahalanobis"
 BUILTIN_TERMS = (
   KNEE_FORCE_REDUCTION,
   MUSCLE_FORCE_REDUCTION,
   KNEE_FORCE_INCREASE,
   ANKLE_SYMMETRY,
   CONTROL_CHANGE,
+  CONTROL_MAHALANOBIS,
 )
 
 
@@ -267,6 +273,39 @@ def shift_phase(phases, shift, cyclic: bool):
 # ---- the terms --------------------------------------------------------------------------
 
 
+def control_prior(model: IPModel, control_index, floor, ridge):
+  """Mean `(U,)` and regularised precision `(U, U)` of the IP prior over the control weights.
+
+  With `Sigma_c = V diag(lam) V^T` the prior covariance of the control weights (``model.
+  weight_cov`` restricted to `control_index`) and `lam_max` its largest eigenvalue,
+
+      lam'_i = max(lam_i, f lam_max) + r lam_max,     Sigma_c'^{-1} = V diag(1 / lam'_i) V^T,
+
+  `f` = `floor` (a floor on the eigenvalues relative to the largest, in the principal basis) and
+  `r` = `ridge` (`Sigma_c + r lam_max I`); both relative to `lam_max`, so they are unitless.
+  With `f = r = 0` a singular `Sigma_c` is floored at the dtype's epsilon times `lam_max`.
+
+  Args:
+    model: the fitted IP.
+    control_index: `(U,)` static indices of the control weights.
+    floor: `f` in [0, 1] (traced).
+    ridge: `r >= 0` (traced).
+
+  Returns:
+    `(mu_c (U,), precision (U, U))`.
+  """
+  iu = np.asarray(control_index)
+  cov = model.weight_cov[np.ix_(iu, iu)]
+  lam, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))
+  lam = jnp.maximum(lam, 0.0)
+  tiny = jnp.finfo(cov.dtype).tiny
+  top = jnp.maximum(lam[-1], tiny)
+  lam = jnp.maximum(lam, floor * top) + ridge * top
+  lam = jnp.maximum(lam, jnp.finfo(cov.dtype).eps * top)
+  precision = (vecs / lam) @ vecs.T
+  return model.weight_mean[iu], 0.5 * (precision + precision.T)
+
+
 class QuadraticTerms(NamedTuple):
   """Every term as `T_l(v) = v^T H_l v + 2 g_l^T v + c_l` (zeros for user terms).
 
@@ -313,6 +352,8 @@ def quadratic_terms(
   control_horizon,
   nodes,
   node_weights,
+  prior_control_mean=None,
+  prior_control_precision=None,
 ) -> QuadraticTerms:
   """The quadratic forms of every term (built-in ones; user terms get zeros).
 
@@ -329,6 +370,9 @@ def quadratic_terms(
     control_horizon: `H_u` in phase units, in (0, 1].
     nodes: `(Q,)` quadrature phases over the signal horizon (``horizon_nodes``).
     node_weights: `(Q,)` their weights.
+    prior_control_mean: `(U,)` `mu_c` of the Mahalanobis term (``control_prior``); None
+      (with ``prior_control_precision``) gives that term zeros.
+    prior_control_precision: `(U, U)` `Sigma_c'^{-1}`.
 
   Returns:
     ``QuadraticTerms`` with `L = config.n_terms` rows.
@@ -359,14 +403,19 @@ def quadratic_terms(
     )
   else:
     sym = (jnp.zeros((u, u), dtype), jnp.zeros((u,), dtype), jnp.zeros((), dtype))
+  zero = (jnp.zeros((u, u), dtype), jnp.zeros((u,), dtype), jnp.zeros((), dtype))
+  mahalanobis = zero
+  if prior_control_precision is not None:
+    prec, mu_c = prior_control_precision, prior_control_mean
+    mahalanobis = (prec, -prec @ mu_c, mu_c @ prec @ mu_c)
   built = {
     KNEE_FORCE_REDUCTION: knee,
     MUSCLE_FORCE_REDUCTION: muscle,
     KNEE_FORCE_INCREASE: tuple(-x for x in knee),
     ANKLE_SYMMETRY: sym,
     CONTROL_CHANGE: change,
+    CONTROL_MAHALANOBIS: mahalanobis,
   }
-  zero = (jnp.zeros((u, u), dtype), jnp.zeros((u,), dtype), jnp.zeros((), dtype))
   rows = [built.get(n, zero) for n in config.term_names]
   return QuadraticTerms(
     jnp.stack([r[0] for r in rows]),
@@ -408,9 +457,11 @@ def term_scales(model: IPModel, config: CostConfig, grid: int = 200) -> jax.Arra
   Force terms are divided by the prior mean square of their channels over a cycle,
   `E_phi E_w[y^2] = mean_phi (Phi^T mu)^2 + Phi^T Sigma Phi` (summed over the term's channels),
   the symmetry term and the control change by the prior variance over a cycle of the
-  prosthesis ankle and the control channels, `mean_phi Phi^T Sigma Phi`; user terms get 1. So
-  a weight of 1 means "one prior mean square per unit phase", and weights of terms in
-  different units are comparable. Pass all ones in ``MPCParams.term_scales`` for raw terms.
+  prosthesis ankle and the control channels, `mean_phi Phi^T Sigma Phi`; the Mahalanobis term
+  by the number `U` of control weights (its prior mean `E[(w_u - mu_c)^T Sigma_c^{-1}
+  (w_u - mu_c)] = U` unregularised; it has no horizon); user terms get 1. So a weight of 1
+  means "one prior mean square per unit phase" (one prior-typical distance for the
+  Mahalanobis term), and weights of terms in different units are comparable. Pass all ones in ``MPCParams.term_scales`` for raw terms.
   """
   ch = resolve(config, model.layout)
   phi = jnp.linspace(0.0, 1.0, grid, endpoint=not model.layout.cyclic)
@@ -441,5 +492,6 @@ def term_scales(model: IPModel, config: CostConfig, grid: int = 200) -> jax.Arra
     MUSCLE_FORCE_REDUCTION: total(mean_square, ch.muscle),
     ANKLE_SYMMETRY: total(var, (ch.prosthesis_ankle,) if ch.prosthesis_ankle is not None else ()),
     CONTROL_CHANGE: total(var, ch.control),
+    CONTROL_MAHALANOBIS: jnp.asarray(float(len(ch.control) * model.layout.n_basis), cov.dtype),
   }
   return jnp.stack([scales.get(n, jnp.ones((), cov.dtype)) for n in config.term_names])

@@ -63,6 +63,21 @@ slightly off the subspace; the command never leaves the box). On the simulated a
 the prior control-weight variance lies along one (uniform-shift) direction, and the conditional's
 gains along the others are fitted to tiny, confounded variation.
 
+Staying where the data are. The box admits control shapes the demonstrations never varied (see
+above); two tools keep the control weights near the demonstrated distribution `N(mu_c,
+Sigma_c)` (the IP prior's control block, regularised by ``costs.control_prior``):
+
+* the cost term ``control_mahalanobis``, `(v - mu_c)^T Sigma_c'^{-1} (v - mu_c)` (weight 0 by
+  default), a soft penalty in closed form like the other quadratic terms;
+* a hard trust region (``MPCConfig.use_trust_region``, radius ``MPCParams.trust_region`` = `rho`
+  in prior standard deviations): the feasible set becomes the box intersected with the
+  ellipsoid `(v - mu_c)^T Sigma_c'^{-1} (v - mu_c) <= rho^2`. Every iterate is made feasible by
+  alternating projections (ellipsoid, box; with a control subspace: subspace, ellipsoid, box),
+  the ellipsoid's the exact Euclidean projection in the box-normalised coordinates (Newton on
+  the secular equation, ``project_ellipsoid``), then pulled radially toward `mu_c` into the
+  ellipsoid (``shrink_into_ellipsoid``); `mu_c` lies in the box (the box is the demonstrations'
+  min / max, widened), so the result lies in both. A point already in both is left alone.
+
 Static settings (shapes, iteration counts, optimiser, quadrature) live in ``MPCConfig``; traced
 numbers (cost weights, scales, horizons, learning rate, shrinkage) in ``MPCParams``, so sweeps and
 ablations are ``vmap``s and never recompile.
@@ -112,6 +127,9 @@ class MPCConfig:
     unroll: ``lax.scan`` unroll of the solver loop (speed only).
     control_subspace: 0: the control weights move freely in their box; `r >= 1`: only along
       the `r` principal directions of the IP prior's control-weight covariance (see above).
+    use_trust_region: project onto the Mahalanobis trust region too (radius
+      ``MPCParams.trust_region``; a radius of 0 there then switches it off per setting). Off:
+      the projection is the box's alone, as without a trust region.
   """
 
   cost: CostConfig = CostConfig()
@@ -124,6 +142,7 @@ class MPCConfig:
   grid_size: int = MPCSection.grid_size
   unroll: int = MPCSection.unroll
   control_subspace: int = MPCSection.control_subspace
+  use_trust_region: bool = MPCSection.trust_region > 0
 
   def __post_init__(self):
     if not isinstance(self.cost, CostConfig):
@@ -146,6 +165,8 @@ class MPCConfig:
     v = self.control_subspace
     if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 0:
       raise ValueError(f"control_subspace: expected an integer >= 0 (0 = no subspace), got {v!r}")
+    if not isinstance(self.use_trust_region, (bool, np.bool_)):
+      raise ValueError(f"use_trust_region: expected a bool, got {self.use_trust_region!r}")
 
 
 class MPCParams(NamedTuple):
@@ -161,6 +182,11 @@ class MPCParams(NamedTuple):
     shrinkage: `s` in [0, 1], shrinkage of the posterior covariance toward its diagonal.
     ridge: `r >= 0`, ridge on the diagonal relative to each channel's mean weight variance.
     prior_blend: `lam` in [0, 1], weight of the IP prior covariance in the covariance blend.
+    mahalanobis_floor: `f` in [0, 1], eigenvalue floor of the prior control-weight covariance
+      relative to its largest eigenvalue (``costs.control_prior``).
+    mahalanobis_ridge: `r >= 0`, ridge on that covariance relative to its largest eigenvalue.
+    trust_region: `rho >= 0`, the trust region's Mahalanobis radius (prior standard deviations);
+      used with ``MPCConfig.use_trust_region`` only; 0 = off.
   """
 
   cost_weights: jax.Array
@@ -172,6 +198,9 @@ class MPCParams(NamedTuple):
   shrinkage: jax.Array
   ridge: jax.Array
   prior_blend: jax.Array
+  mahalanobis_floor: jax.Array
+  mahalanobis_ridge: jax.Array
+  trust_region: jax.Array
 
 
 DEFAULT_COST = CostWeights().as_dict()  # knee-force reduction, a small control-change term
@@ -233,6 +262,13 @@ def check_params(params: MPCParams, config: MPCConfig) -> None:
     if jnp.shape(getattr(params, name)) != ():
       raise ValueError(f"{name}: expected a scalar, got shape {jnp.shape(getattr(params, name))}")
   check_values(params)
+  if not config.use_trust_region and _concrete(params.trust_region):
+    if np.any(np.asarray(params.trust_region) != 0):
+      raise ValueError(
+        f"trust_region: a radius > 0 ({np.asarray(params.trust_region)}) needs "
+        "MPCConfig(use_trust_region=True) (the projection is static; a config file with "
+        "mpc.trust_region > 0 sets it)"
+      )
 
 
 def check_values(params: MPCParams) -> None:
@@ -249,6 +285,9 @@ def check_values(params: MPCParams) -> None:
     ("shrinkage", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
     ("ridge", lambda x: np.isfinite(x) & (x >= 0), ">= 0"),
     ("prior_blend", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
+    ("mahalanobis_floor", lambda x: (0 <= x) & (x <= 1), "in [0, 1]"),
+    ("mahalanobis_ridge", lambda x: np.isfinite(x) & (x >= 0), ">= 0"),
+    ("trust_region", lambda x: np.isfinite(x) & (x >= 0), ">= 0 (0 = off)"),
   ]
   for name, ok, what in checks:
     v = getattr(params, name)
@@ -381,6 +420,8 @@ class Problem(NamedTuple):
     node_gain: `(Q, D, U)` its derivative in `v` (trajectories at the nodes are affine in `v`).
     directions: `(U, r)` orthonormal directions the control weights may move along (through
       ``control_mean``), or ``None``: every direction (``MPCConfig.control_subspace``).
+    trust: the Mahalanobis trust region (``TrustRegion``), or ``None``: none
+      (``MPCConfig.use_trust_region``).
   """
 
   phase: jax.Array
@@ -396,6 +437,86 @@ class Problem(NamedTuple):
   node_offset: jax.Array
   node_gain: jax.Array
   directions: jax.Array | None = None
+  trust: TrustRegion | None = None
+
+
+class TrustRegion(NamedTuple):
+  """The ellipsoid `(v - c)^T P (v - c) <= rho^2` in the metric of the box-normalised coordinates.
+
+  With `u = (v - c) / s` (`s` the box widths, 1 where a weight is fixed) the ellipsoid is
+  `u^T M u <= rho^2`, `M = S P S = Q diag(d) Q^T`.
+
+  Attributes:
+    center: `(U,)` `c` = `mu_c`, the prior mean of the control weights.
+    scale: `(U,)` `s`.
+    vectors: `(U, U)` `Q`.
+    values: `(U,)` `d > 0`.
+    radius: `()` `rho` (inf: no trust region; a radius of 0 in ``MPCParams`` means that).
+  """
+
+  center: jax.Array
+  scale: jax.Array
+  vectors: jax.Array
+  values: jax.Array
+  radius: jax.Array
+
+
+def trust_region(center, precision, lower, upper, radius) -> TrustRegion:
+  """The ``TrustRegion`` of `(v - center)^T precision (v - center) <= radius^2` for the box
+  `[lower, upper]` (whose widths set the projection's metric); `radius <= 0` means none."""
+  span = upper - lower
+  s = jnp.where(span > 0, span, 1.0)
+  m = s[:, None] * precision * s[None, :]
+  d, q = jnp.linalg.eigh(0.5 * (m + m.T))
+  d = jnp.maximum(d, jnp.finfo(d.dtype).tiny)
+  r = jnp.where(radius > 0, radius, jnp.inf)
+  return TrustRegion(center, s, q, d, r)
+
+
+_NEWTON_STEPS = 12  # Newton steps of the ellipsoid projection's secular equation
+
+
+def _trust_coords(trust: TrustRegion, v):
+  """`y = Q^T (v - c) / s` (..., U) and the squared radius `sum d y^2` (...)."""
+  y = ((v - trust.center) / trust.scale) @ trust.vectors
+  return y, jnp.sum(trust.values * y**2, axis=-1)
+
+
+def project_ellipsoid(trust: TrustRegion, v):
+  """Euclidean projection of `v` (..., U) onto the trust region's ellipsoid, in the metric of
+  the box-normalised coordinates: `argmin ||(x - v) / s||^2` over the ellipsoid.
+
+  In the eigenbasis the solution is `y_i / (1 + mu d_i)`, with `mu >= 0` the root of the secular
+  equation `1 / ||y(mu)||_d - 1 / rho = 0` (concave in `mu`, so Newton from `mu = 0` increases
+  monotonically to the root; ``_NEWTON_STEPS`` fixed steps). Inside the ellipsoid `v` itself.
+  The last few ulps may lie outside: ``shrink_into_ellipsoid`` ends every feasibility step.
+  """
+  y, r2 = _trust_coords(trust, v)
+  d = trust.values
+  dtype = y.dtype
+  tiny = jnp.finfo(dtype).tiny
+  outside = r2 > trust.radius**2
+  inv_rho = jnp.where(jnp.isfinite(trust.radius), 1.0 / trust.radius, 0.0)
+  y_safe = jnp.where(outside[..., None], y, 1.0)  # finite Newton steps (and gradients) inside
+
+  def newton(_, mu):
+    den = 1.0 + mu[..., None] * d
+    q = jnp.maximum(jnp.sum(d * y_safe**2 / den**2, axis=-1), tiny)
+    dq = jnp.maximum(jnp.sum(d**2 * y_safe**2 / den**3, axis=-1), tiny)
+    return jnp.maximum(mu + (q**1.5 * inv_rho - q) / dq, 0.0)
+
+  mu = jax.lax.fori_loop(0, _NEWTON_STEPS, newton, jnp.zeros(y.shape[:-1], dtype))
+  z = (y_safe / (1.0 + mu[..., None] * d)) @ trust.vectors.T
+  return jnp.where(outside[..., None], trust.center + trust.scale * z, v)
+
+
+def shrink_into_ellipsoid(trust: TrustRegion, v):
+  """`v` (..., U) pulled radially toward the centre onto the ellipsoid where it is outside:
+  `c + t (v - c)`, `t = min(1, rho / ||v - c||_P)` (inside: `v` itself)."""
+  _, r2 = _trust_coords(trust, v)
+  outside = r2 > trust.radius**2
+  t = jnp.where(outside, trust.radius / jnp.sqrt(jnp.where(outside, r2, 1.0)), 1.0)
+  return jnp.where(outside[..., None], trust.center + t[..., None] * (v - trust.center), v)
 
 
 def principal_control_directions(model: IPModel, control_index, r: int) -> jax.Array:
@@ -418,6 +539,9 @@ def prepare(
   mean, cov = shrunk_posterior(model, state, params.shrinkage, params.ridge, params.prior_blend)
   offset, gain = predictive_map(mean, cov, iu, config.prediction)
   mu_u = mean[iu]
+  mu_c, precision = costs_lib.control_prior(
+    model, iu, params.mahalanobis_floor, params.mahalanobis_ridge
+  )
   nodes, node_w = costs_lib.horizon_nodes(
     phase, params.signal_horizon, layout.cyclic, config.quadrature_order, config.quadrature_panels
   )
@@ -434,6 +558,8 @@ def prepare(
     params.control_horizon,
     nodes,
     node_w,
+    mu_c,
+    precision,
   )
   feats = model.basis(nodes)  # (Q, B)
   d, b = layout.n_channels, layout.n_basis
@@ -445,10 +571,16 @@ def prepare(
     if config.control_subspace
     else None
   )
+  lower, upper = model.weight_lo[iu], model.weight_hi[iu]
+  trust = (
+    trust_region(mu_c, precision, lower, upper, params.trust_region)
+    if config.use_trust_region
+    else None
+  )
   return Problem(
     phase,
-    model.weight_lo[iu],
-    model.weight_hi[iu],
+    lower,
+    upper,
     mu_u,
     starts,
     terms,
@@ -459,6 +591,7 @@ def prepare(
     node_offset,
     node_gain,
     directions,
+    trust,
   )
 
 
@@ -508,6 +641,9 @@ def qp_params(dtype=None, **overrides) -> MPCParams:
     shrinkage=0.0,
     ridge=0.0,
     prior_blend=0.0,
+    mahalanobis_floor=0.0,
+    mahalanobis_ridge=0.0,
+    trust_region=0.0,
   )
   base.update(overrides)
   return MPCParams(**{k: jnp.asarray(v, dtype) for k, v in base.items()})
@@ -547,6 +683,10 @@ class Solution(NamedTuple):
     candidate_weights: `(K, U)` where each ended.
     candidate_costs: `(K,)` their final costs (inf where non-finite).
     stats: ``SolverStats``.
+    reference_cost: `()` `J(v_ref)` of the reference control weights `v_ref`: the posterior mean
+      `mu_u` clipped into the box, the un-optimised (reactive IP's) control, not projected
+      onto a subspace or trust region. ``cost - reference_cost`` is the predicted change.
+    reference_term_values: `(L,)` raw term values `T_l(v_ref)`.
   """
 
   control_weights: jax.Array
@@ -557,6 +697,8 @@ class Solution(NamedTuple):
   candidate_weights: jax.Array
   candidate_costs: jax.Array
   stats: SolverStats
+  reference_cost: jax.Array
+  reference_term_values: jax.Array
 
 
 def _optimizer(name: str) -> optax.GradientTransformation:
@@ -571,16 +713,23 @@ _SUBSPACE_ROUNDS = 4  # alternating projections subspace -> box per feasibility 
 
 
 def _feasible(problem: Problem, v):
-  """``v`` (..., U) into the box; with ``problem.directions``, first alternately onto the
-  subspace through ``control_mean`` and the box, ending in the box."""
+  """``v`` (..., U) into the box; with ``problem.directions`` and / or ``problem.trust``, first
+  alternately onto the subspace through ``control_mean``, the trust region's ellipsoid and the
+  box, ending in the box (with a trust region: pulled radially into the ellipsoid, then
+  clipped into the box, which moves it by rounding only)."""
   lo, hi = problem.lower, problem.upper
-  b = problem.directions
-  if b is None:
+  b, trust = problem.directions, problem.trust
+  if b is None and trust is None:
     return projection_box(v, lo, hi)
   a = problem.control_mean
   for _ in range(_SUBSPACE_ROUNDS):
-    v = a + (v - a) @ b @ b.T
+    if b is not None:
+      v = a + (v - a) @ b @ b.T
+    if trust is not None:
+      v = project_ellipsoid(trust, v)
     v = jnp.clip(v, lo, hi)
+  if trust is not None:
+    v = jnp.clip(shrink_into_ellipsoid(trust, v), lo, hi)
   return v
 
 
@@ -656,12 +805,16 @@ def solve_problem(
     grad = lambda v: 2 * (h @ v + g)
 
   b = problem.directions
+  if problem.trust is None:
+    project = lambda v: projection_box(v, lo, hi)
+  else:
+    project = lambda v: _feasible(problem, v)
 
   def run(v0):
     def body(carry, rate):
       v, s = carry
       d, s = opt.update(grad(v) * span, s, v)  # a step in z = (v - lo) / span
-      return (projection_box(v + rate * span * d, lo, hi), s), None
+      return (project(v + rate * span * d), s), None
 
     (v, _), _ = jax.lax.scan(body, (v0, opt.init(v0)), rates, unroll=config.unroll)
     return v
@@ -697,7 +850,11 @@ def solve_problem(
     gv = gv @ b @ b.T
   gz = gv * span
   z = jnp.where(span > 0, (v_best - lo) / jnp.where(span > 0, span, 1.0), 0.0)
-  pg = jnp.where(span > 0, jnp.clip(z - gz, 0.0, 1.0) - z, 0.0)
+  if problem.trust is None:
+    pg = jnp.where(span > 0, jnp.clip(z - gz, 0.0, 1.0) - z, 0.0)
+  else:  # the step's projection onto the whole feasible set, in box-normalised units
+    moved = _feasible(problem, v_best - span * gz) - v_best
+    pg = jnp.where(span > 0, moved / jnp.where(span > 0, span, 1.0), 0.0)
   stats = SolverStats(
     status=jnp.where(ok, STATUS_OK, STATUS_FALLBACK).astype(jnp.int32),
     best_index=best.astype(jnp.int32),
@@ -705,7 +862,19 @@ def solve_problem(
     start_cost=objective(starts[best]),
     projected_gradient_norm=jax.lax.stop_gradient(jnp.linalg.norm(pg)),
   )
-  return Solution(v_best, objective(v_best), vals, contrib, starts, finals, final_costs, stats)
+  v_ref = projection_box(problem.control_mean, lo, hi)
+  return Solution(
+    v_best,
+    objective(v_best),
+    vals,
+    contrib,
+    starts,
+    finals,
+    final_costs,
+    stats,
+    objective(v_ref),
+    term_values(problem, config, v_ref),
+  )
 
 
 # ---- the full MPC step ------------------------------------------------------------------
@@ -731,6 +900,9 @@ class MPCResult(NamedTuple):
     candidate_weights: `(K, U)` every candidate's final weights (the paper's Fig. 4).
     candidate_costs: `(K,)` their costs.
     stats: ``SolverStats``.
+    reference_cost: `()` `J(v_ref)`, `v_ref` the box-clipped posterior mean control weights
+      (``Solution.reference_cost``); ``cost - reference_cost`` is the predicted change.
+    reference_term_values: `(L,)` raw term values at `v_ref`.
   """
 
   control_weights: jax.Array
@@ -745,6 +917,8 @@ class MPCResult(NamedTuple):
   candidate_weights: jax.Array
   candidate_costs: jax.Array
   stats: SolverStats
+  reference_cost: jax.Array
+  reference_term_values: jax.Array
 
 
 def predicted_weights(problem: Problem, control_weights) -> jax.Array:
@@ -814,6 +988,8 @@ def solve(
     sol.candidate_weights,
     sol.candidate_costs,
     sol.stats,
+    sol.reference_cost,
+    sol.reference_term_values,
   )
 
 

@@ -49,7 +49,7 @@ def test_cost_dict_to_fixed_order_vector_and_back():
   w = costs.weight_vector(
     cfg, {"knee_force_reduction": 2.0, "peak_toe": 0.5, "ankle_symmetry": 1.0}
   )
-  np.testing.assert_array_equal(w, [2.0, 0.0, 0.0, 1.0, 0.0, 0.5])
+  np.testing.assert_array_equal(w, [2.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.5])
   d = costs.as_dict(cfg, jnp.stack([w, 2 * w]))  # works on batches (ablations)
   np.testing.assert_array_equal(d["peak_toe"], [0.5, 1.0])
   assert list(d) == list(cfg.term_names)
@@ -69,7 +69,7 @@ def test_cost_dict_to_fixed_order_vector_and_back():
     costs.CostConfig(user_terms=(("x", 3.0),))
   with pytest.raises(ValueError, match="control: expected at least one"):
     costs.CostConfig(control=())
-  with pytest.raises(ValueError, match="expected a last axis of 6 terms"):
+  with pytest.raises(ValueError, match="expected a last axis of 7 terms"):
     costs.as_dict(cfg, jnp.zeros(5))
 
 

@@ -1,5 +1,6 @@
 """MPC: exact box-QP references, Gram vs quadrature, dense conditionals, control direction,
-vmap over cost weights, no recompiles, gradients through the solver, input errors."""
+vmap over cost weights, no recompiles, gradients through the solver, input errors; the
+Mahalanobis term and the trust region."""
 
 import functools
 
@@ -357,7 +358,8 @@ def test_vmap_over_16_cost_weight_vectors_equals_loop_and_params_never_recompile
     dict(learning_rate=0.05),
     dict(shrinkage=0.3, ridge=1e-4, prior_blend=0.9),
     dict(final_learning_rate=0.1),
-    dict(term_scales=np.ones(5)),
+    dict(term_scales=np.ones(cfg.cost.n_terms)),
+    dict(mahalanobis_floor=0.05, mahalanobis_ridge=0.01),
   ):
     out = single(state, mpc.default_params(model, cfg, **over), jax.random.PRNGKey(1))
     assert np.isfinite(float(out.cost))
@@ -541,3 +543,233 @@ def test_control_subspace_from_the_prior_and_its_errors():
 
   with pytest.raises(ValueError, match="control_subspace"):
     freeze(model, mpc_config=cfg)
+
+
+# ---- staying where the data are: the Mahalanobis term and the trust region ---------------
+
+
+def _np_precision(model, iu, floor, ridge):
+  """NumPy float64 reference of ``costs.control_prior``."""
+  cov = np.asarray(model.weight_cov, np.float64)[np.ix_(iu, iu)]
+  lam, vecs = np.linalg.eigh(0.5 * (cov + cov.T))
+  lam = np.maximum(lam, 0.0)
+  top = lam[-1]
+  lam = np.maximum(lam, floor * top) + ridge * top
+  return np.asarray(model.weight_mean, np.float64)[iu], (vecs / lam) @ vecs.T
+
+
+def test_mahalanobis_term_value_gradient_and_scale(x64):
+  model = _model(True)
+  state = _state(True)
+  cfg = mpc.MPCConfig()
+  iu = mpc.control_weight_indices(model, cfg)
+  i = cfg.cost.term_names.index(costs.CONTROL_MAHALANOBIS)
+  lo, hi = np.asarray(model.weight_lo)[iu], np.asarray(model.weight_hi)[iu]
+  rng = np.random.default_rng(0)
+  value = jax.jit(lambda p, v: mpc.term_values(mpc.prepare(model, state, cfg, p), cfg, v)[i])
+  grad = jax.jit(jax.grad(value, argnums=1))
+  for floor, ridge in ((1e-3, 0.0), (0.0, 1e-2), (0.1, 0.05)):
+    params = mpc.default_params(model, cfg, mahalanobis_floor=floor, mahalanobis_ridge=ridge)
+    mu, prec = _np_precision(model, iu, floor, ridge)
+    for _ in range(3):
+      v = lo + (hi - lo) * rng.uniform(size=iu.size)
+      np.testing.assert_allclose(value(params, v), (v - mu) @ prec @ (v - mu), rtol=1e-8)
+      g = np.asarray(grad(params, v))
+      h = 1e-6 * (hi - lo)
+      fd = np.array(
+        [
+          (
+            value(params, v + h[k] * np.eye(iu.size)[k])
+            - value(params, v - h[k] * np.eye(iu.size)[k])
+          )
+          / (2 * h[k])
+          for k in range(iu.size)
+        ]
+      )
+      np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-8 * np.abs(g).max())
+    np.testing.assert_allclose(value(params, mu), 0.0, atol=1e-9)
+  # weight 0 by default; scale = the number of control weights
+  params = mpc.default_params(model, cfg)
+  assert float(params.cost_weights[i]) == 0.0
+  assert float(params.term_scales[i]) == iu.size
+  # a weight vector naming it
+  w = costs.weight_vector(cfg.cost, {"control_mahalanobis": 2.0})
+  assert float(w[i]) == 2.0 and float(w.sum()) == 2.0
+
+
+def test_large_mahalanobis_weight_pulls_the_solution_to_the_prior_mean():
+  model = _model(False)
+  state = _state(False)
+  cfg = mpc.MPCConfig()
+  iu = mpc.control_weight_indices(model, cfg)
+  mu, prec = _np_precision(model, iu, 1e-3, 0.0)
+  solve = _solver(False)
+  dist = []
+  for w in (0.0, 1.0, 1e4):
+    params = mpc.default_params(
+      model, cfg, {"knee_force_reduction": 1.0, "control_change": 0.0, "control_mahalanobis": w}
+    )
+    v = np.asarray(solve(state, params, jax.random.PRNGKey(0)).control_weights, np.float64)
+    dist.append(float(np.sqrt((v - mu) @ prec @ (v - mu))))
+  print("Mahalanobis distance of the solution from mu_c, weights 0, 1, 1e4:", dist)
+  assert dist[0] > dist[1] > dist[2]
+  assert dist[2] < 0.02 * dist[0] and dist[2] < 0.05
+
+
+def _trust_problem(model, cfg, state, radius):
+  params = mpc.default_params(
+    model, cfg, {"knee_force_reduction": 1.0, "control_change": 0.0}, trust_region=radius
+  )
+  return mpc.prepare(model, state, cfg, params), params
+
+
+def test_trust_region_projection_lands_in_ellipsoid_and_box_and_is_idempotent(x64):
+  model = _model(True)
+  state = _state(True)
+  cfg = mpc.MPCConfig(use_trust_region=True)
+  iu = mpc.control_weight_indices(model, cfg)
+  mu, prec = _np_precision(model, iu, 1e-3, 0.0)
+  rng = np.random.default_rng(3)
+  for radius in (0.5, 2.0, 6.0):
+    prob, _ = _trust_problem(model, cfg, state, radius)
+    lo, hi = np.asarray(prob.lower), np.asarray(prob.upper)
+    span = hi - lo
+    # points inside the box, and far outside it
+    pts = np.concatenate(
+      [lo + span * rng.uniform(size=(20, iu.size)), mu + 3 * span * rng.normal(size=(20, iu.size))]
+    )
+    feas = jax.jit(lambda v: mpc._feasible(prob, v))
+    out = np.asarray(feas(pts))
+    r = np.sqrt(np.einsum("ku,uv,kv->k", out - mu, prec, out - mu))
+    assert np.all(r <= radius * (1 + 1e-9)), r.max()
+    assert np.all(out >= lo) and np.all(out <= hi)
+    np.testing.assert_allclose(feas(out), out, rtol=0, atol=1e-12 * span.max())  # idempotent
+    inside = mu + 0.3 * (out - mu)  # strictly inside both: untouched
+    np.testing.assert_array_equal(feas(inside), inside)
+    # the ellipsoid projection alone is the exact Euclidean projection in z = v / span
+    # coordinates: a NumPy reference by bisection on the multiplier
+    tr = prob.trust
+    proj = np.asarray(jax.jit(lambda v: mpc.project_ellipsoid(tr, v))(pts))
+    s = np.asarray(tr.scale)
+    m = s[:, None] * prec * s[None, :]
+    d, q = np.linalg.eigh(m)
+    for x, p in zip(pts, proj):
+      y = q.T @ ((x - mu) / s)
+      if d @ y**2 <= radius**2:
+        np.testing.assert_array_equal(p, x)
+        continue
+      a, b = 0.0, 1.0
+      while np.sum(d * (y / (1 + b * d)) ** 2) > radius**2:
+        b *= 2
+      for _ in range(200):
+        c = 0.5 * (a + b)
+        a, b = (c, b) if np.sum(d * (y / (1 + c * d)) ** 2) > radius**2 else (a, c)
+      ref = mu + s * (q @ (y / (1 + b * d)))
+      np.testing.assert_allclose(p, ref, rtol=0, atol=1e-9 * span.max())
+
+
+def test_trust_region_solve_stays_inside_and_a_huge_radius_changes_nothing(x64):
+  model = _model(True)
+  state = _state(True)
+  small = dict(n_candidates=6, iterations=60)
+  cfg = mpc.MPCConfig(use_trust_region=True, **small)
+  free_cfg = mpc.MPCConfig(**small)
+  iu = mpc.control_weight_indices(model, cfg)
+  mu, prec = _np_precision(model, iu, 1e-3, 0.0)
+  key = jax.random.PRNGKey(0)
+  _, free_params = _trust_problem(model, free_cfg, state, 0.0)
+  free = mpc.solve(model, state, free_cfg, free_params, key)
+  v_free = np.asarray(free.control_weights)
+  r_free = float(np.sqrt((v_free - mu) @ prec @ (v_free - mu)))
+  for radius in (0.5 * r_free, 0.0, 1e6):
+    _, params = _trust_problem(model, cfg, state, radius)
+    res = jax.jit(lambda p: mpc.solve(model, state, cfg, p, key))(params)
+    eager = mpc.solve(model, state, cfg, params, key)  # jit == no jit
+    np.testing.assert_allclose(eager.control_weights, res.control_weights, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(eager.cost, res.cost, rtol=1e-10)
+    v = np.asarray(res.control_weights)
+    if radius == 0.5 * r_free:
+      r = float(np.sqrt((v - mu) @ prec @ (v - mu)))
+      assert r <= radius * (1 + 1e-9) and r > 0.9 * radius  # the bound is active
+      assert float(res.cost) > float(free.cost)
+      assert np.all(v >= np.asarray(model.weight_lo)[iu]) and np.all(
+        v <= np.asarray(model.weight_hi)[iu]
+      )
+    else:  # 0 = off, or a radius no iterate reaches: the box-only solution
+      np.testing.assert_allclose(v, v_free, rtol=0, atol=1e-8 * np.abs(v_free).max())
+      np.testing.assert_allclose(res.cost, free.cost, rtol=1e-10)
+  assert np.isfinite(float(res.stats.projected_gradient_norm))
+
+
+def test_trust_region_and_mahalanobis_weight_are_traced_numbers_one_program():
+  model = _model(False)
+  state = _state(False)
+  cfg = mpc.MPCConfig(use_trust_region=True, n_candidates=4, iterations=20)
+  traces = []
+
+  @jax.jit
+  def run(params):
+    traces.append(1)
+    return mpc.solve(model, state, cfg, params, jax.random.PRNGKey(0))
+
+  i = cfg.cost.term_names.index(costs.CONTROL_MAHALANOBIS)
+  base = mpc.default_params(model, cfg, trust_region=2.0)
+  outs = []
+  for over in (
+    dict(),
+    dict(cost_weights=base.cost_weights.at[i].set(5.0)),
+    dict(trust_region=0.7),
+    dict(trust_region=0.0),
+    dict(mahalanobis_floor=0.1, mahalanobis_ridge=0.01),
+  ):
+    outs.append(run(base._replace(**{k: jnp.asarray(v, jnp.float32) for k, v in over.items()})))
+  assert len(traces) == 1, "changing the Mahalanobis weight / trust region recompiled"
+  assert all(np.isfinite(float(o.cost)) for o in outs)
+  assert not np.allclose(outs[0].control_weights, outs[1].control_weights)
+  # a batch of radii is one vmap
+  radii = jnp.asarray([0.5, 1.0, 3.0], jnp.float32)
+  batch = jax.jit(
+    jax.vmap(
+      lambda r: mpc.solve(model, state, cfg, base._replace(trust_region=r), jax.random.PRNGKey(0))
+    )
+  )(radii)
+  assert batch.cost.shape == (3,) and np.all(np.isfinite(np.asarray(batch.cost)))
+  assert float(batch.cost[2]) <= float(batch.cost[0]) + 1e-6 * abs(float(batch.cost[0]))
+
+
+def test_trust_region_and_mahalanobis_config_keys_and_errors():
+  from mpipjax import config
+
+  model = _model(False)
+  cfg = config.load(
+    None,
+    [
+      "mpc.trust_region=1.5",
+      "mpc.mahalanobis_floor=0.01",
+      "mpc.cost.weights.control_mahalanobis=0.3",
+    ],
+  )
+  mcfg, params = cfg.mpc.build(model)
+  assert mcfg.use_trust_region and float(params.trust_region) == 1.5
+  assert float(params.mahalanobis_floor) == pytest.approx(0.01)
+  i = mcfg.cost.term_names.index(costs.CONTROL_MAHALANOBIS)
+  assert float(params.cost_weights[i]) == pytest.approx(0.3)
+  default_cfg, default_params = config.load(None).mpc.build(model)
+  assert not default_cfg.use_trust_region and float(default_params.trust_region) == 0.0
+  assert float(default_params.cost_weights[i]) == 0.0
+  for key, value, match in (
+    ("mpc.trust_region", "-1.0", r"mpc\.trust_region: expected a value >= 0"),
+    ("mpc.mahalanobis_floor", "2.0", r"mpc\.mahalanobis_floor: expected a number in \[0, 1\]"),
+    ("mpc.mahalanobis_ridge", "-0.1", r"mpc\.mahalanobis_ridge: expected a value >= 0"),
+    ("mpc.cost.weights.control_mahalanobis", "-1.0", r"control_mahalanobis"),
+  ):
+    with pytest.raises(ValueError, match=match):
+      config.load(None, [f"{key}={value}"])
+  with pytest.raises(ValueError, match=r"trust_region: a radius > 0 .* needs MPCConfig\(use_trust"):
+    mpc.default_params(model, mpc.MPCConfig(), trust_region=1.0)
+  with pytest.raises(ValueError, match="trust_region: expected >= 0"):
+    mpc.default_params(model, mpc.MPCConfig(use_trust_region=True), trust_region=-1.0)
+  with pytest.raises(ValueError, match="mahalanobis_floor: expected in"):
+    mpc.default_params(model, mpc.MPCConfig(), mahalanobis_floor=1.5)
+  with pytest.raises(ValueError, match="use_trust_region: expected a bool"):
+    mpc.MPCConfig(use_trust_region=1)
