@@ -362,19 +362,87 @@ def quasi_passive(
 # ---- reactive IP and MPIP ---------------------------------------------------------------
 
 
+class MPIPLog(NamedTuple):
+  """What an MPIP controller's last tick predicted, for calibration (``eval.calibration``).
+
+  Attributes:
+    tick: `()` int32, ticks so far (0 before the first; a new value marks a new tick).
+    cost: `()` the MPC's predicted cost `J(v*)` of its chosen control weights.
+    reference_cost: `()` the predicted cost `J(v_ref)` of the reference control weights `v_ref`
+      (the posterior mean clipped into the box: the un-optimised, reactive IP's control;
+      ``mpc.Solution.reference_cost``). `cost - reference_cost` is the predicted change.
+    term_values: `(L,)` raw term values `T_l(v*)` (e.g. the knee term `∫ y_knee^2 dphi` over
+      the signal horizon, in channel units^2 x phase).
+    reference_term_values: `(L,)` `T_l(v_ref)`.
+    phase: `()` the phase `phi` the horizons start at (filter's circular mean).
+    phase_velocity: `()` the filter's mean phase velocity, phase per second.
+    signal_horizon: `()` `H_x` (phase) of the tick's solve.
+    control_horizon: `()` `H_u` (phase).
+  """
+
+  tick: jax.Array
+  cost: jax.Array
+  reference_cost: jax.Array
+  term_values: jax.Array
+  reference_term_values: jax.Array
+  phase: jax.Array
+  phase_velocity: jax.Array
+  signal_horizon: jax.Array
+  control_horizon: jax.Array
+
+
+# The scalars of ``MPIPLog`` in the order of ``mpip_log_vector``; the term values follow.
+MPIP_LOG_SCALARS = (
+  "tick",
+  "cost",
+  "reference_cost",
+  "phase",
+  "phase_velocity",
+  "signal_horizon",
+  "control_horizon",
+)
+
+
+def mpip_log_vector(log: MPIPLog) -> jax.Array:
+  """`(7 + 2 L,)` one vector of a log: ``MPIP_LOG_SCALARS``, ``term_values``,
+  ``reference_term_values`` (the tick as a number of the log's dtype)."""
+  dtype = log.cost.dtype
+  scalars = jnp.stack([jnp.asarray(getattr(log, n)).astype(dtype) for n in MPIP_LOG_SCALARS])
+  return jnp.concatenate([scalars, log.term_values, log.reference_term_values])
+
+
+def mpip_log_dict(vectors, term_names) -> dict:
+  """The fields of ``mpip_log_vector`` outputs `(..., 7 + 2 L)` by name, as NumPy arrays
+  (`(...)` scalars, `(..., L)` term values), with ``term_names`` (the `L` names)."""
+  v = np.asarray(vectors)
+  n, names = len(MPIP_LOG_SCALARS), tuple(term_names)
+  if v.shape[-1] != n + 2 * len(names):
+    raise ValueError(
+      f"vectors: expected a last axis of {n + 2 * len(names)} ({n} scalars and 2 x "
+      f"{len(names)} term values), got shape {v.shape}"
+    )
+  out: dict = {k: v[..., i] for i, k in enumerate(MPIP_LOG_SCALARS)}
+  out["term_values"] = v[..., n : n + len(names)]
+  out["reference_term_values"] = v[..., n + len(names) :]
+  out["term_names"] = names
+  return out
+
+
 class FilterControllerState(NamedTuple):
   """State of the IP / MPIP controllers: the filter ensemble, the key, the last command and,
-  for MPIP, the MPC's numbers.
+  for MPIP, the MPC's numbers and the last tick's log.
 
   `mpc` is state rather than a constant of the step so that MPIP controllers that differ only in
   their numbers (cost weights, horizons, learning rate) are one program, and a batch of walkers
-  can walk a batch of cost weights in one call (``with_mpc_params``). None for the reactive IP.
+  can walk a batch of cost weights in one call (``with_mpc_params``). None for the reactive IP;
+  so is `log` (``MPIPLog``: the predicted costs of the last tick, for calibration).
   """
 
   filter: enkf.FilterState
   key: jax.Array
   command: jax.Array
   mpc: mpc_lib.MPCParams | None = None
+  log: MPIPLog | None = None
 
 
 def _filter_tick(model, filter_config, filter_params, config, control, state, obs, mask):
@@ -449,7 +517,9 @@ def mpip(
   """MPIP: filter step, then an MPC solve over the control weights; `u = Phi_u(phi)^T v*`.
 
   If the solver finds no finite candidate (``mpc.STATUS_FALLBACK``) it returns the posterior
-  mean control weights, so the command falls back to the IP's.
+  mean control weights, so the command falls back to the IP's. The state's ``log``
+  (``MPIPLog``) holds the last tick's predicted costs of the chosen and the reference command,
+  its phase, phase velocity and horizons.
   """
   mpc_lib.validate(model, mpc_config, mpc_params)
   if config.control is not None and tuple(config.control) != mpc_config.cost.control:
@@ -465,12 +535,16 @@ def mpip(
 
   # the model's dtype, strongly typed: states with other numbers are then the same program's input
   mpc_params = jax.tree.map(lambda x: jnp.asarray(x, dtype), mpc_params)
+  n_terms = mpc_config.cost.n_terms
+  sample_rate = float(model.layout.sample_rate)
 
   def init(key):
     k_init, key = jax.random.split(key)
     fstate = enkf.init(model, filter_config, filter_params, k_init)
     cmd, _ = _clip(_ip_command(model, fstate, control), lo, hi)
-    return FilterControllerState(fstate, key, cmd, mpc_params)
+    z, zl = jnp.zeros((), dtype), jnp.zeros((n_terms,), dtype)
+    log = MPIPLog(jnp.zeros((), jnp.int32), z, z, zl, zl, z, z, z, z)
+    return FilterControllerState(fstate, key, cmd, mpc_params, log)
 
   def step(state, obs, mask):
     fstate, diag, key, k_solve = _filter_tick(
@@ -479,7 +553,19 @@ def mpip(
     result = mpc_lib.solve(model, fstate, mpc_config, state.mpc, k_solve)
     cmd, clipped = _clip(result.command, lo, hi)
     info = StepInfo(result.phase, result.command, clipped, result.cost, result.stats.status)
-    return FilterControllerState(fstate, key, cmd, state.mpc), cmd, info
+    as_dtype = lambda x: jnp.asarray(x).astype(dtype)
+    log = MPIPLog(
+      (state.log.tick + 1).astype(jnp.int32),
+      as_dtype(result.cost),
+      as_dtype(result.reference_cost),
+      as_dtype(result.term_values),
+      as_dtype(result.reference_term_values),
+      as_dtype(result.phase),
+      as_dtype(jnp.mean(fstate.phase_velocity) * sample_rate),
+      as_dtype(state.mpc.signal_horizon),
+      as_dtype(state.mpc.control_horizon),
+    )
+    return FilterControllerState(fstate, key, cmd, state.mpc, log), cmd, info
 
   return Controller(init, step)
 

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mpipjax import controllers as controllers_lib
+from mpipjax import costs as costs_lib
 from mpipjax import enkf
 from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.biomech import strides as strides_lib
@@ -126,6 +127,11 @@ class ClosedLoopRun(NamedTuple):
     wall_s: wall time of the run (s).
     chunk_s: ``"mjx"`` engine: wall seconds of each jitted chunk (the first includes the
       compilation); empty for ``"mujoco"``.
+    mpc_log: an ``mpip`` controller's per-tick predictions at every step (held between ticks;
+      ``controllers.mpip_log_dict``: "tick", "cost", "reference_cost", "phase",
+      "phase_velocity" (phase/s), "signal_horizon", "control_horizon" (n, T), "term_values",
+      "reference_term_values" (n, T, L), "term_names"); None for other controllers. Read it
+      with ``eval.calibration.tick_log``.
   """
 
   name: str
@@ -141,6 +147,7 @@ class ClosedLoopRun(NamedTuple):
   body_mass: float
   wall_s: float
   chunk_s: tuple = ()
+  mpc_log: dict | None = None
 
 
 class Walkers(NamedTuple):
@@ -317,7 +324,7 @@ def run(
     controllers_lib.with_mpc_params(shapes, mpc_params)
   t0 = time.perf_counter()
   chunk_s: list[float] = []
-  names, values, time_alive, fell, commands, forecasts, velocity = _record(
+  names, values, time_alive, fell, commands, forecasts, velocity, mpc_log = _record(
     name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params
   )
   n, t_len = values.shape[:2]
@@ -366,6 +373,7 @@ def run(
     float(walkers.tm.sensors.total_weight / world_lib.GRAVITY),
     time.perf_counter() - t0,
     tuple(chunk_s),
+    mpc_log,
   )
 
 
@@ -402,12 +410,19 @@ def _prosthesis_fns(walkers: Walkers, controller: Controller, model, latent: tup
     return c, cmd[0]
 
   fc = _forecast_fn(model, latent)
+  shapes = jax.eval_shape(controller.init, jax.random.PRNGKey(0))
+  logs = isinstance(shapes, FilterControllerState) and shapes.log is not None  # an mpip's
   record = None
-  if fc is not None:
+  if fc is not None or logs:
 
     def record(c):
-      f, v = fc(c)
-      return jnp.concatenate([f.reshape(-1), v.reshape(1)])
+      parts = []
+      if fc is not None:
+        f, v = fc(c)
+        parts += [f.reshape(-1), v.reshape(1)]
+      if logs:
+        parts.append(controllers_lib.mpip_log_vector(c.log))
+      return jnp.concatenate(parts)
 
   walkers.engines[key] = (controller, model, step, record)
   return step, record
@@ -415,7 +430,7 @@ def _prosthesis_fns(walkers: Walkers, controller: Controller, model, latent: tup
 
 def _record(name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params=None):
   """Walk ``controller`` on every walker: (names, values (n, T, C), time_alive, fell, commands
-  (n, T), forecasts (n, T, L, A) or None, phase velocity (n, T) or None)."""
+  (n, T), forecasts (n, T, L, A) or None, phase velocity (n, T) or None, MPC log or None)."""
   engine = engine_for(walkers, config)
   step, record = _prosthesis_fns(walkers, controller, model, tuple(latent))
   # The MJX engine runs in float64 (its controller state is made there too, as its program
@@ -436,14 +451,37 @@ def _record(name, controller, walkers, config, model, latent, progress, chunk_s,
   chunk_s.extend(res.chunk_s)
   assert res.channels is not None and res.commands is not None
   n, t_len = res.channels.shape[:2]
-  forecasts = velocity = None
+  forecasts = velocity = mpc_log = None
   if res.records is not None:
     n_l, n_a = len(latent), len(FORECAST_AHEAD)
     extra = np.asarray(res.records, np.float64)
-    forecasts = extra[:, :, : n_l * n_a].reshape(n, t_len, n_l, n_a)
-    velocity = extra[:, :, -1]
+    n_fc = n_l * n_a + 1 if model is not None and n_l else 0  # forecasts and phase velocity
+    if n_fc:
+      forecasts = extra[:, :, : n_l * n_a].reshape(n, t_len, n_l, n_a)
+      velocity = extra[:, :, n_l * n_a]
+    if extra.shape[-1] > n_fc:  # an mpip controller's log follows
+      mpc_log = controllers_lib.mpip_log_dict(
+        extra[:, :, n_fc:], _term_names(extra.shape[-1] - n_fc)
+      )
   values = np.asarray(res.channels, np.float64)
-  return res.channel_names, values, res.time_alive, res.fell, res.commands, forecasts, velocity
+  return (
+    res.channel_names,
+    values,
+    res.time_alive,
+    res.fell,
+    res.commands,
+    forecasts,
+    velocity,
+    mpc_log,
+  )
+
+
+def _term_names(width: int) -> tuple[str, ...]:
+  """The cost's term names of an MPIP log vector of `width` numbers: the built-in terms, then
+  user terms (whose names the record does not carry: "user_0", ...)."""
+  n_terms = (width - len(controllers_lib.MPIP_LOG_SCALARS)) // 2
+  extra = n_terms - len(costs_lib.BUILTIN_TERMS)
+  return costs_lib.BUILTIN_TERMS[:n_terms] + tuple(f"user_{i}" for i in range(max(extra, 0)))
 
 
 def forecast_nrmse(
