@@ -224,3 +224,37 @@ def test_short_closed_loop_records_finite_mpc_logs_of_the_right_shape(short_loop
   path = calibration.plot(ticks, tmp_path / "calibration.png")
   with open(path, "rb") as f:
     assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_mpip_walks_a_batch_of_trust_radii_and_mahalanobis_weights_in_one_program():
+  model = fit(synthetic.cyclic_demos(12, seed=0), FitConfig(basis=BasisConfig("vonmises", 6)))
+  cfg = mpc.MPCConfig(n_candidates=4, iterations=20, use_trust_region=True)
+  i = cfg.cost.term_names.index(costs.CONTROL_MAHALANOBIS)
+  base = mpc.default_params(model, cfg, trust_region=0.0)
+  settings = [
+    base,
+    base._replace(trust_region=jnp.asarray(0.5, base.trust_region.dtype)),
+    base._replace(cost_weights=base.cost_weights.at[i].set(10.0)),
+  ]
+  ctrl = controllers.mpip(model, cfg, base)
+  obs, _ = synthetic.stream(1, seed=3, offset=0.02)
+  mask = np.zeros(obs.shape, bool)
+  mask[:, :4] = True
+  obs, mask = jnp.asarray(np.where(mask, obs, np.nan)[:40]), jnp.asarray(mask[:40])
+
+  def walk(state):
+    def body(s, inp):
+      s, c, _ = ctrl.step(s, *inp)
+      return s, (c, s.log.cost)
+
+    return jax.lax.scan(body, state, (obs, mask))[1]
+
+  batch = jax.jit(jax.vmap(walk))
+  keys = jnp.stack([jax.random.PRNGKey(1)] * 3)
+  stacked = jax.tree.map(lambda *x: jnp.stack(x), *settings)
+  state = controllers.with_mpc_params(jax.vmap(ctrl.init)(keys), stacked)
+  cmds, cost = (np.asarray(a) for a in batch(state))
+  assert np.all(np.isfinite(cmds)) and np.all(np.isfinite(cost))
+  assert np.max(np.abs(cmds[1] - cmds[0])) > 1e-4 and np.max(np.abs(cmds[2] - cmds[0])) > 1e-4
+  batch(controllers.with_mpc_params(state, jax.tree.map(lambda x: x[::-1], stacked)))
+  assert batch._cache_size() == 1
