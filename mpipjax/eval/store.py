@@ -42,17 +42,26 @@ from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.data import Demonstrations
 from mpipjax.primitives import IPModel
 
-FORMAT = 1
+FORMAT = 2  # 2: ankle_asymmetry among the extra fields
+YARDSTICK_FORMAT = 1  # of the best-fixed-curve searches' fingerprint
 # Settings that do not change a number of the table.
 _NOT_FINGERPRINTED = ("name", "out_dir", "threads", "tune", "export", "sweep")
 # controllers that never run the MPC: their parts serve every MPC ablation of the same table
-MPC_FREE = ("passive", "quasi_passive", "reactive_ip", "impedance")
+MPC_FREE = (
+  "passive",
+  "quasi_passive",
+  "reactive_ip",
+  "impedance",
+  "best_fixed_knee",
+  "best_fixed_muscle",
+  "best_fixed_intact_knee",
+)
 # Stride metrics a result may lack (None: not defined for the model; `save_result` stores no
 # entry): the medial knee impulses of the planar model. Any other missing field refuses the file.
 OPTIONAL_METRICS = ("medial_knee_impulse_r", "medial_knee_impulse_l")
 # The per-stride measures beside the metrics that Table 1 reads (`eval.report.tabulate`), as
 # `eval.results.controller_result` computes them.
-EXTRA_FIELDS = ("knee_cost_impulse", "knee_contact_impulse_l", "offset_command")
+EXTRA_FIELDS = ("knee_cost_impulse", "knee_contact_impulse_l", "offset_command", "ankle_asymmetry")
 # The entries of a result's JSON ``meta`` (`save_result`).
 _META_FIELDS = ("name", "forecast", "knee_strides", "body_mass", "stride_slots")
 
@@ -114,8 +123,10 @@ def walker_digest(name: str) -> str:
   return h.hexdigest()
 
 
-def _config_json(cfg, sections=None, mpc_free=False) -> str:
+def _config_json(cfg, sections=None, mpc_free=False, yardstick=False) -> str:
   d = config_lib.to_dict(cfg)
+  if not yardstick:  # the best-fixed-curve search's settings change only the best_fixed rows
+    d.pop("yardstick", None)
   keep = {
     k: v
     for k, v in d.items()
@@ -167,7 +178,44 @@ def result_fingerprint(cfg, model: IPModel, name: str) -> str:
   the controllers in :data:`MPC_FREE` the ``[mpc]`` settings other than ``knee_channel`` (their
   knee-cost column and Fig. 5 curve) are left out."""
   return _sha(
-    f"result/{FORMAT}", _config_json(cfg, mpc_free=name in MPC_FREE), model_digest(model), name
+    f"result/{FORMAT}",
+    _config_json(cfg, mpc_free=name in MPC_FREE, yardstick=name.startswith("best_fixed_")),
+    model_digest(model),
+    name,
+  )
+
+
+def yardstick_fingerprint(cfg, cost: str) -> str:
+  """What decides a best-fixed-curve search: the world, the walker, the prosthesis tick and
+  engine of ``[eval]`` (its walkers the search never sees), ``[yardstick]``, the quasi-passive
+  amplitude it is measured against, the knee channel and the cost. Settings at 0, false or none
+  (features switched off, as a later option's default is) are left out, so adding such an
+  option keeps the searches already made."""
+  d = json.loads(_config_json(cfg, ("world", "walker", "eval", "yardstick"), yardstick=True))
+  d["eval"] = {k: v for k, v in d["eval"].items() if k in ("prosthesis_every", "engine")}
+  d["yardstick"] = {k: v for k, v in d["yardstick"].items() if not k.startswith("identify_")}
+  d = {
+    k: {kk: vv for kk, vv in v.items() if vv not in (0, None, False)} if isinstance(v, dict) else v
+    for k, v in d.items()
+  }
+  return _sha(
+    f"yardstick/{YARDSTICK_FORMAT}",
+    json.dumps(d, sort_keys=True),
+    repr(cfg.demos.quasi_passive),
+    repr(cfg.mpc.cost.knee_channels[0]),
+    cost,
+  )
+
+
+def identification_fingerprint(cfg, ip_fp: str, curves) -> str:
+  """What decides the identification table: the IP, the training walkers' settings (as a
+  search's) and the best curves whose directions it measures."""
+  return _sha(
+    f"identification/{YARDSTICK_FORMAT}",
+    ip_fp,
+    yardstick_fingerprint(cfg, "identification"),
+    repr((cfg.yardstick.identify_directions, cfg.yardstick.identify_step)),
+    json.dumps([[float(x) for x in c] for c in curves]),
   )
 
 
