@@ -1,6 +1,7 @@
 """Frozen controller: parity with the JAX MPIP controller, safety under garbage input, the file
 format's refusals, and the runtime running with JAX unimportable."""
 
+import dataclasses
 import functools
 import json
 import os
@@ -428,3 +429,14 @@ def test_runtime_source_imports_only_numpy_and_the_standard_library():
       names.add((node.module or "").split(".")[0])
   stdlib = set(sys.stdlib_module_names)
   assert names - stdlib == {"numpy"}, names - stdlib
+
+
+def test_freeze_refuses_what_the_runtime_does_not_implement():
+  model = _model(True)
+  fc, fp, cfg, _ = _settings(model)
+  mahal = dict(WEIGHTS, control_mahalanobis=0.5)
+  with pytest.raises(ValueError, match="control_mahalanobis has weight 0.5"):
+    freeze(model, fc, fp, cfg, mpc.default_params(model, cfg, mahal))
+  trust = dataclasses.replace(cfg, use_trust_region=True)
+  with pytest.raises(ValueError, match="mpc_config.trust_region"):
+    freeze(model, fc, fp, trust)

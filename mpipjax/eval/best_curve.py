@@ -86,7 +86,7 @@ def swing_window(phi, xp=np):
 
 
 def curve(
-  shape: CurveShape, bounds: tuple[float, float] = (-np.inf, np.inf), points: int = CURVE_POINTS
+  shape: CurveShape, bounds: tuple[float, ...] = (-np.inf, np.inf), points: int = CURVE_POINTS
 ) -> np.ndarray:
   """The offsets ``(points,)`` of ``shape`` at ``linspace(0, 1, points)``, clipped to ``bounds``."""
   phi = np.linspace(0.0, 1.0, points)
@@ -98,7 +98,8 @@ def curve(
     + (s.swing - s.stance) * swing_window(phi)
     + s.bump * np.exp(-(((phi - s.centre) / s.width) ** 2))
   )
-  return np.clip(u, *bounds)
+  lo, hi = bounds
+  return np.clip(u, lo, hi)
 
 
 def decode(x) -> CurveShape:

@@ -152,6 +152,11 @@ def freeze(
       f"mpc_config.control_subspace: the device runtime moves the control weights "
       f"freely in their box (0); got {mpc_config.control_subspace}"
     )
+  if getattr(mpc_config, "use_trust_region", False):
+    raise ValueError(
+      "mpc_config.trust_region: the device runtime has no trust region on the control "
+      "weights; freeze with mpc.trust_region = 0"
+    )
   if mpc_params is None:
     mpc_params = mpc_lib.default_params(model, mpc_config, cost)
   mpc_lib.validate(model, mpc_config, mpc_params)
@@ -160,6 +165,11 @@ def freeze(
   weights = np.asarray(mpc_params.cost_weights, np.float64)
   scales = np.asarray(mpc_params.term_scales, np.float64)
   for name, w in zip(names, weights):
+    if name == costs_lib.CONTROL_MAHALANOBIS and w != 0.0:
+      raise ValueError(
+        f"mpc_params.cost_weights: {name} has weight {w}; the device runtime does not "
+        "implement the Mahalanobis term yet (freeze with weight 0)"
+      )
     if name not in costs_lib.BUILTIN_TERMS and w != 0.0:
       raise ValueError(
         f"mpc_params.cost_weights: user term {name!r} has weight {w}; the device "

@@ -37,6 +37,7 @@ from mpipjax.biomech import stability
 from mpipjax.costs import (
   ANKLE_SYMMETRY,
   CONTROL_CHANGE,
+  CONTROL_MAHALANOBIS,
   KNEE_FORCE_INCREASE,
   KNEE_FORCE_REDUCTION,
   MUSCLE_FORCE_REDUCTION,
@@ -153,18 +154,18 @@ def check_config(cfg: config_lib.Config) -> None:
     if cfg.ip.channels and chans[0] not in cfg.ip.channels:
       raise ValueError(f"{what}: {chans[0]!r} is not among ip.channels")
   for name in cfg.eval.controllers:
-    need = []
+    needs: list[tuple[str, str]] = []
     if name in MPIP_ROWS and MPIP_ROWS[name][1] is not None:
-      need.append(("eval.controllers", MPIP_ROWS[name][1]))
+      needs.append(("eval.controllers", str(MPIP_ROWS[name][1])))
     if name == "mpip_symmetry":
       for key in ("prosthesis_ankle", "intact_ankle"):
         ch = getattr(cfg.mpc.cost, key)
         if ch is None:
           raise ValueError(f"mpc.cost.{key}: the mpip_symmetry row needs an ankle angle channel")
-        need.append((f"mpc.cost.{key}", ch))
-    for what, ch in need:
-      if cfg.ip.channels and ch not in cfg.ip.channels:
-        raise ValueError(f"{what}: row {name!r} needs channel {ch!r} among ip.channels")
+        needs.append((f"mpc.cost.{key}", ch))
+    for what, channel in needs:
+      if cfg.ip.channels and channel not in cfg.ip.channels:
+        raise ValueError(f"{what}: row {name!r} needs channel {channel!r} among ip.channels")
   if (
     any(n in BEST_FIXED_ROWS for n in cfg.eval.controllers) and cfg.yardstick.seed == cfg.eval.seed
   ):
@@ -229,7 +230,7 @@ def build_controllers(
 def mpc_setup(model: IPModel, cfg: config_lib.Config, name: str):
   """``(MPCConfig, MPCParams)`` of the MPIP row `name` (:data:`MPIP_ROWS`): its own term at
   weight 1 (on its knee channel, if the row names one) plus ``[mpc.cost.weights]``'s
-  control-change term."""
+  control-change and control-Mahalanobis terms."""
   if name not in MPIP_ROWS:
     raise ValueError(f"name: {name!r} is not an MPIP row; valid: {list(MPIP_ROWS)}")
   term, knee = MPIP_ROWS[name]
@@ -238,7 +239,11 @@ def mpc_setup(model: IPModel, cfg: config_lib.Config, name: str):
     section = dataclasses.replace(
       section, cost=dataclasses.replace(section.cost, knee_channels=(knee,))
     )
-  return section.build(model, {term: 1.0, CONTROL_CHANGE: cfg.mpc.cost.weights.control_change})
+  w = cfg.mpc.cost.weights
+  return section.build(
+    model,
+    {term: 1.0, CONTROL_CHANGE: w.control_change, CONTROL_MAHALANOBIS: w.control_mahalanobis},
+  )
 
 
 # ---- the experiment -----------------------------------------------------------------------------
