@@ -127,6 +127,74 @@ class WalkerSection:
 # ---- demonstrations and the IP -------------------------------------------------------------
 
 
+# Excitations of the training prosthesis (`mpipjax.sim.prosthesis.StrideOffsetPolicy`).
+EXCITATIONS = ("offset", "shape")
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapeExcitation:
+  """The ``"shape"`` excitation of the training prosthesis (``[demos.shape]``): at every
+  prosthetic heel strike, independent random parameters of the stride's offset curve
+
+      theta_ref(phi) = clip(A b(phi; m, w) + (1 - ramp(phi)) s_st + ramp(phi) s_sw + n(phi), lo, hi)
+
+  with the push-off bump ``b(phi; m, w) = -exp(-((phi - m) / w)^2)``, ``A = A_qp +
+  U(-amplitude, amplitude)`` (A_qp: ``demos.quasi_passive``), ``m = 0.5 + U(-timing, timing)``,
+  ``w = 0.07 exp(U(-log_width, log_width))``, ``s_st ~ U(-stance, stance)``, ``s_sw ~
+  U(-swing, swing)`` and ``ramp`` a raised cosine from 0 to 1 over ``toe_off -+ transition /
+  2``. ``knots`` K >= 1 adds slow noise ``n`` within the stride: piecewise linear through K + 1
+  knots ~ U(-knot_amplitude, knot_amplitude), the first equal to the previous stride's last
+  (``mpipjax.sim.prosthesis``); K = 0: ``n = 0``.
+
+  The mean curve over draws is ``A_qp`` times the bump averaged over the timing and width
+  jitter (exactly the quasi-passive ``A_qp c(phi)`` with ``timing = log_width = 0``) wherever
+  the bounds do not clip; ``prosthesis.shape_mean_curve`` computes it.
+
+  Attributes:
+    amplitude: half-range of the push-off bump's amplitude around A_qp (rad).
+    timing: half-range of the bump centre's shift (gait phase), < 0.5.
+    log_width: half-range of the log of the bump width's factor.
+    stance: half-range of the early-stance level (rad).
+    swing: half-range of the swing level (rad).
+    toe_off: gait phase of the stance-to-swing ramp's midpoint, in (0, 1).
+    transition: the ramp's width in gait phase; ``toe_off -+ transition / 2`` lies in [0, 1].
+    knots: segments of the within-stride noise (0: none).
+    knot_amplitude: half-range of the noise's knots (rad); > 0 needs ``knots`` >= 1.
+  """
+
+  amplitude: float = 0.1
+  timing: float = 0.03
+  log_width: float = 0.3
+  stance: float = 0.05
+  swing: float = 0.05
+  toe_off: float = 0.6
+  transition: float = 0.1
+  knots: int = 0
+  knot_amplitude: float = 0.0
+
+  def __post_init__(self):
+    names = ("amplitude", "timing", "log_width", "stance", "swing", "knot_amplitude")
+    check.finite(self, "demos.shape", *names, "toe_off", "transition")
+    check.nonnegative(self, "demos.shape", *names)
+    if isinstance(self.knots, bool) or not isinstance(self.knots, (int, np.integer)):
+      raise ValueError(f"demos.shape.knots: expected an integer >= 0, got {self.knots!r}")
+    check.nonnegative(self, "demos.shape", "knots")
+    if not self.timing < 0.5:
+      raise ValueError(f"demos.shape.timing: expected a value < 0.5, got {self.timing!r}")
+    if not 0.0 < self.toe_off < 1.0:
+      raise ValueError(f"demos.shape.toe_off: expected a phase in (0, 1), got {self.toe_off!r}")
+    half = self.transition / 2
+    if not (self.transition > 0 and self.toe_off - half >= 0 and self.toe_off + half <= 1):
+      raise ValueError(
+        f"demos.shape.transition: expected > 0 with toe_off -+ transition / 2 in [0, 1], got "
+        f"{self.transition!r} (toe_off {self.toe_off!r})"
+      )
+    if self.knot_amplitude > 0 and self.knots == 0:
+      raise ValueError(
+        f"demos.shape.knot_amplitude: {self.knot_amplitude!r} needs knots >= 1, got knots = 0"
+      )
+
+
 @dataclasses.dataclass(frozen=True)
 class DemosConfig:
   """Where the training demonstrations come from.
@@ -137,9 +205,14 @@ class DemosConfig:
       ``"file"`` (a demonstrations NPZ, ``path``).
     path: the NPZ of ``source = "file"``.
     seed: seed of the strides (synthetic) or of the walkers' starts and random offsets.
+    excitation: what the training prosthesis varies from stride to stride (walker):
+      ``"offset"`` (the paper's: one random offset per stride, ``random_offset``,
+      ``random_knots``) or ``"shape"`` (the push-off bump's amplitude, timing and width and the
+      stance and swing levels, ``[demos.shape]``; ``random_offset`` is then unused).
     random_offset: half-range of the training prosthesis's random offsets (rad): one constant
       per stride (``random_knots = 0``) or a piecewise-linear curve of ``random_knots`` segments.
-    random_knots: see ``random_offset``.
+    random_knots: see ``random_offset`` (``excitation = "offset"`` only).
+    shape: the ``"shape"`` excitation's ranges (:class:`ShapeExcitation`).
     quasi_passive: amplitude of the training prosthesis's push-off offset curve (rad; walker).
     walkers: walkers in parallel (walker), each from a perturbed start.
     duration: simulated seconds per walker (walker).
@@ -160,8 +233,10 @@ class DemosConfig:
   source: Literal["synthetic", "walker", "file"] = "synthetic"
   path: str = ""
   seed: int = 0
+  excitation: Literal["offset", "shape"] = "offset"
   random_offset: float = 0.05
   random_knots: int = 0
+  shape: ShapeExcitation = ShapeExcitation()
   quasi_passive: float = 0.1
   walkers: int = 8
   duration: float = 30.0
@@ -174,6 +249,18 @@ class DemosConfig:
     check.positive(self, "demos", "walkers", "duration", "n_demos", "mean_length")
     check.nonnegative(self, "demos", "random_offset", "random_knots", "quasi_passive", "noise")
     check.finite(self, "demos", "random_offset", "quasi_passive", "duration", "noise")
+    if self.excitation not in EXCITATIONS:
+      raise ValueError(
+        f"demos.excitation: expected one of {', '.join(map(repr, EXCITATIONS))}, "
+        f"got {self.excitation!r}"
+      )
+    if not isinstance(self.shape, ShapeExcitation):
+      raise ValueError(f"demos.shape: expected a ShapeExcitation, got {type(self.shape).__name__}")
+    if self.excitation == "shape" and self.random_knots:
+      raise ValueError(
+        f"demos.random_knots: {self.random_knots} is for excitation = 'offset'; the shape "
+        "excitation's within-stride noise is demos.shape.knots"
+      )
     if self.source == "file" and not self.path:
       raise ValueError("demos.path: source = 'file' needs the path of a demonstrations NPZ")
     if self.knee_load not in KNEE_LOADS:

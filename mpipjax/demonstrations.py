@@ -16,7 +16,7 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
   """The demonstrations ``cfg.demos`` describes (`source` overrides ``cfg.demos.source``).
 
   ``"walker"`` walks ``cfg.walker`` in ``cfg.world`` with the training prosthesis (plain MuJoCo
-  threads, ``mpipjax.sim.demos``), its knee loads the simulator's or estimated by inverse
+  threads, ``mpipjax.sim.demos``; its excitation ``cfg.demos.excitation``), its knee loads the simulator's or estimated by inverse
   dynamics (``cfg.demos.knee_load``); ``"synthetic"`` makes gait-like strides; ``"file"`` reads
   ``cfg.demos.path``. With `out`, the demonstrations are also written there (NPZ).
   """
@@ -47,6 +47,8 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
         quasi_passive=d.quasi_passive,
         random_offset=d.random_offset,
         random_knots=d.random_knots,
+        excitation=d.excitation,
+        shape=d.shape,
         seed=d.seed,
         threads=cfg.threads,
         world=cfg.world,

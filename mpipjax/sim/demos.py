@@ -5,7 +5,11 @@ The prosthesis (``prosthesis.StrideOffsetPolicy``) sets the spring offset
 
     theta_ref(t) = clip(A_qp c(phi(t)) + r_k, lo, hi),   r_k ~ U(-A_r, A_r) resampled per stride,
 
-an intact-ankle-like push-off bump over the gait phase ``phi`` plus a per-stride random offset.
+an intact-ankle-like push-off bump over the gait phase ``phi`` plus a per-stride random offset;
+with ``excitation = "shape"`` it draws the bump's amplitude, timing and width and an early-stance
+and a swing level per stride instead (``config.ShapeExcitation``), so that the IP's control
+weights vary in shape, not only by a uniform shift (:func:`control_variance_fractions` measures
+which).
 Strides run from one prosthetic heel strike to the next; each becomes one demonstration (a
 ``(T_n, D)`` array at the control rate) with every channel of :mod:`mpipjax.sim.sensors`
 (observed: foot forces, thigh angles and rates, prosthesis ankle; control: the offset; latent:
@@ -25,11 +29,13 @@ import os
 import numpy as np
 
 from mpipjax import data as data_lib
+from mpipjax import primitives
 from mpipjax.biomech import augment
 from mpipjax.biomech import strides as strides_lib
-from mpipjax.config import WorldConfig
+from mpipjax.config import EXCITATIONS, FitConfig, ShapeExcitation, WorldConfig
 from mpipjax.sim import engines
 from mpipjax.sim import model as model_lib
+from mpipjax.sim import prosthesis as prosthesis_lib
 from mpipjax.sim import walker as walker_lib
 from mpipjax.sim import world as world_lib
 from mpipjax.sim.prosthesis import StrideOffsetPolicy
@@ -44,10 +50,14 @@ class SimulateConfig:
   walkers: parallel walkers (each from a perturbed start: joint sd 0.02 rad, speed +-5 %).
   duration: simulated seconds per walker.
   quasi_passive: amplitude A_qp of the push-off offset curve (rad).
+  excitation: ``"offset"``: the quasi-passive curve plus a random offset per stride
+    (``random_offset``, ``random_knots``); ``"shape"``: a random shape of the curve per stride
+    (``shape``; ``random_offset`` unused).
   random_offset: half-width A_r of the per-stride random offset (rad).
   random_knots: 0: one constant random offset per stride; K >= 1: a continuous piecewise-linear
     random offset with K segments per stride (``prosthesis.StrideOffsetPolicy``), which also
-    varies the offset's shape within the stride.
+    varies the offset's shape within the stride. ``excitation = "offset"`` only.
+  shape: the shape excitation's ranges (``config.ShapeExcitation``).
   skip_strides: strides dropped at the start of each walker (start-up transient).
   min_stride, max_stride: strides outside this duration (s) are dropped (contact chatter, stumbles).
   seed: random seed (starts and offsets).
@@ -65,6 +75,8 @@ class SimulateConfig:
   quasi_passive: float = 0.1
   random_offset: float = 0.05
   random_knots: int = 0
+  excitation: str = "offset"
+  shape: ShapeExcitation = ShapeExcitation()
   skip_strides: int = 2
   min_stride: float = 0.4
   max_stride: float = 2.0
@@ -92,6 +104,17 @@ class SimulateConfig:
       raise ValueError(f"random_knots: must be an int >= 0, got {self.random_knots!r}")
     if self.skip_strides < 0:
       raise ValueError(f"skip_strides: must be >= 0, got {self.skip_strides!r}")
+    if self.excitation not in EXCITATIONS:
+      raise ValueError(
+        f"excitation: expected one of {', '.join(map(repr, EXCITATIONS))}, got {self.excitation!r}"
+      )
+    if not isinstance(self.shape, ShapeExcitation):
+      raise ValueError(f"shape: expected a config.ShapeExcitation, got {type(self.shape).__name__}")
+    if self.excitation == "shape" and self.random_knots:
+      raise ValueError(
+        f"random_knots: {self.random_knots} is for excitation 'offset'; the shape excitation's "
+        "knots are shape.knots"
+      )
 
 
 def model_config_for(meta: dict, world: WorldConfig = WorldConfig()) -> model_lib.ModelConfig:
@@ -169,6 +192,8 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     control_dt=control_dt,
     seed=config.seed + 1,
     knots=config.random_knots,
+    excitation=config.excitation,
+    shape=config.shape,
   )
   runner = engines.MujocoEngine(
     tm, RolloutConfig(duration=config.duration, control_dt=control_dt), nthread=config.threads
@@ -224,6 +249,8 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
           walker_results=meta.get("results"),
           strides=len(trajs),
           time_alive=np.round(res.time_alive, 2).tolist(),
+          excitation=excitation_summary(config, tm.model_config.offset_bounds),
+          control_variance=control_variance_fractions(demos),
           correlation=offset_load_correlation(demos),
         ),
         f,
@@ -258,3 +285,81 @@ def offset_load_correlation(demos: data_lib.Demonstrations, side: str = "r") -> 
       float(np.corrcoef(off, peak)[0, 1]) if np.std(off) > 0 and np.std(peak) > 0 else None
     )
   return out
+
+
+def excitation_summary(config: SimulateConfig, bounds: tuple[float, float]) -> dict:
+  """What the training prosthesis varied (the demonstrations' sidecar records it).
+
+  ``"offset"``: the per-stride offset's half-width and knots. ``"shape"``: the ranges
+  (``config.ShapeExcitation``), the curve's reach over all draws (``reach``, before the offset
+  `bounds`; ``clipped`` whether the bounds can clip a draw), and how far the mean curve over
+  draws lies from the quasi-passive ``A_qp c(phi)`` (``mean_curve_max_deviation``, rad, over
+  the phase; ``mean_curve_peak``: the mean's value at phase 0.5, ``-A_qp`` without jitter).
+  """
+  if config.excitation == "offset":
+    return dict(mode="offset", random_offset=config.random_offset, knots=config.random_knots)
+  qp, shape = config.quasi_passive, config.shape
+  phi = np.linspace(0.0, 1.0, 1001)
+  mean = prosthesis_lib.shape_mean_curve(phi, qp, shape)
+  reach = prosthesis_lib.shape_reach(qp, shape)
+  return dict(
+    mode="shape",
+    quasi_passive=qp,
+    **dataclasses.asdict(shape),
+    reach=[float(reach[0]), float(reach[1])],
+    clipped=bool(reach[0] < bounds[0] or reach[1] > bounds[1]),
+    mean_curve_max_deviation=float(
+      np.max(np.abs(mean - qp * prosthesis_lib.stride_offset_curve(phi)))
+    ),
+    mean_curve_peak=float(prosthesis_lib.shape_mean_curve(0.5, qp, shape)),
+  )
+
+
+def control_variance_fractions(
+  source: primitives.IPModel | data_lib.Demonstrations,
+  fit: FitConfig = FitConfig(),
+  channels: tuple[str, ...] | None = None,
+) -> dict:
+  """How the control weights' variance over strides splits into principal directions.
+
+  `source` is a fitted IP (its demonstrations' weights, ``IPModel.demo_weights``, of the
+  control channels) or demonstrations (fitted here with `fit`, ``primitives.fit``: each
+  stride's channels projected onto the basis; a channel's weights depend on that channel only,
+  so they equal those of an IP fitted on other channels besides). `channels`: the channels whose weights count
+  (default: the control group; ``prosthesis_offset`` in the walker's demonstrations).
+
+  Returns a JSON-able dict: ``fractions``, the eigenvalues of the weights' sample covariance
+  over its trace, largest first; ``uniform_shift``, the fraction of the variance along the
+  weights of a constant offset (the direction the ``"offset"`` excitation excites);
+  ``strides``; ``channels``.
+  """
+  if isinstance(source, data_lib.Demonstrations):
+    model = primitives.fit(source, fit)
+  elif isinstance(source, primitives.IPModel):
+    model = source
+  else:
+    raise ValueError(f"source: expected an IPModel or Demonstrations, got {type(source).__name__}")
+  layout = model.layout
+  chans = layout.channels("control") if channels is None else tuple(map(layout.index, channels))
+  channels = tuple(layout.names[i] for i in chans)
+  idx = layout.weight_indices(chans)
+  if not channels:
+    raise ValueError("channels: no control channels to measure")
+  w = np.asarray(model.demo_weights, np.float64)[:, idx]
+  if len(w) < 2:
+    raise ValueError(f"source: needs at least 2 strides, got {len(w)}")
+  cov = np.atleast_2d(np.cov(w, rowvar=False))
+  total = float(np.trace(cov))
+  eig = np.sort(np.linalg.eigvalsh(cov))[::-1]
+  # the weights of a constant 1 in every measured channel (least squares on a fine phase grid)
+  phi = np.linspace(0.0, 1.0, 1001)
+  feats = np.asarray(model.basis(phi), np.float64)
+  const = np.linalg.lstsq(feats, np.ones_like(phi), rcond=None)[0]
+  shift = np.tile(const, len(channels))
+  shift /= np.linalg.norm(shift)
+  return dict(
+    fractions=[float(e) for e in eig / total] if total > 0 else [0.0] * len(eig),
+    uniform_shift=float(shift @ cov @ shift / total) if total > 0 else 0.0,
+    strides=int(len(w)),
+    channels=list(channels),
+  )

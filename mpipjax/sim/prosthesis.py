@@ -5,7 +5,8 @@ An engine (:mod:`mpipjax.sim.engines`) takes as ``prosthesis``:
 * ``None``: offset 0 (the passive prosthesis);
 * an array ``(n,)``: a constant offset per walker;
 * a :class:`StrideOffsetPolicy`: the paper's training prosthesis (a quasi-passive curve over the
-  gait cycle plus a random offset per stride), for demonstrations and the walker's tuning;
+  gait cycle plus a random offset per stride, or with ``excitation = "shape"`` a random shape of
+  that curve per stride), for demonstrations and the walker's tuning;
 * a :class:`ControlledProsthesis`: a JAX controller of the observed sensor channels (the
   evaluation's MPIP, impedance or passive controllers), vmapped over walkers.
 """
@@ -19,7 +20,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["ControlledProsthesis", "StrideOffsetPolicy", "stride_offset_curve"]
+from mpipjax.config import EXCITATIONS, ShapeExcitation
+
+__all__ = [
+  "ControlledProsthesis",
+  "StrideOffsetPolicy",
+  "shape_curve",
+  "shape_mean_curve",
+  "shape_params",
+  "shape_values",
+  "stride_offset_curve",
+]
 
 # The quasi-passive curve's push-off bump: centre and width in gait phase.
 BUMP_CENTRE, BUMP_WIDTH = 0.5, 0.07
@@ -30,6 +41,103 @@ PERIOD_RANGE = (0.6, 2.0)
 def stride_offset_curve(phi, xp=np):
   """The quasi-passive shape ``c(phi) = -exp(-((phi - 0.5) / 0.07)^2)`` over the gait phase."""
   return -xp.exp(-(((phi - BUMP_CENTRE) / BUMP_WIDTH) ** 2))
+
+
+# ---- the "shape" excitation: one random curve per stride (config.ShapeExcitation) -----------
+# Columns of a stride's curve parameters: bump amplitude, centre, width, stance and swing level,
+# then the within-stride noise's K + 1 knots (K = shape.knots; none when K = 0).
+AMPLITUDE, CENTRE, WIDTH, STANCE, SWING, KNOT0 = range(6)
+
+
+def shape_values(quasi_passive: float, shape: ShapeExcitation) -> np.ndarray:
+  """The shape excitation's numbers as one float64 vector (what :func:`shape_params` and
+  :func:`shape_curve` read; the in-program policy carries it as a traced array):
+  ``[A_qp, amplitude, timing, log_width, stance, swing, knot_amplitude, toe_off, transition]``."""
+  return np.array(
+    [
+      quasi_passive,
+      shape.amplitude,
+      shape.timing,
+      shape.log_width,
+      shape.stance,
+      shape.swing,
+      shape.knot_amplitude,
+      shape.toe_off,
+      shape.transition,
+    ],
+    np.float64,
+  )
+
+
+def n_shape_params(knots: int) -> int:
+  """Parameters of one stride's curve: 5, plus ``knots + 1`` noise knots when ``knots`` >= 1."""
+  return KNOT0 + (knots + 1 if knots else 0)
+
+
+def shape_params(u, values, xp=np):
+  """One stride's curve parameters ``(..., P)`` from uniform draws ``u`` ``(..., P)`` in [-1, 1]:
+  amplitude ``A_qp + a u``, centre ``0.5 + dc u``, width ``0.07 exp(lw u)``, levels ``s u``,
+  knots ``knot_amplitude u`` (``values``: :func:`shape_values`)."""
+  v = values
+  cols = [
+    v[0] + v[1] * u[..., AMPLITUDE],
+    BUMP_CENTRE + v[2] * u[..., CENTRE],
+    BUMP_WIDTH * xp.exp(v[3] * u[..., WIDTH]),
+    v[4] * u[..., STANCE],
+    v[5] * u[..., SWING],
+  ]
+  return xp.concatenate([xp.stack(cols, -1), v[6] * u[..., KNOT0:]], -1)
+
+
+def shape_curve(phi, p, values, xp=np):
+  """The shape excitation's offset before the bounds: phase ``phi`` ``(n,)``, curve parameters
+  ``p`` ``(n, P)`` (:func:`shape_params`) -> ``(n,)``.
+
+      A b(phi; m, w) + (1 - ramp(phi)) s_st + ramp(phi) s_sw + noise(phi),
+
+  ``b(phi; m, w) = -exp(-((phi - m) / w)^2)``, ``ramp`` the raised cosine
+  ``(1 - cos(pi x)) / 2``, ``x = clip((phi - toe_off) / transition + 1 / 2, 0, 1)``, and the
+  noise piecewise linear through the knots at phases ``0, 1/K, ..., 1``.
+  """
+  bump = -p[:, AMPLITUDE] * xp.exp(-(((phi - p[:, CENTRE]) / p[:, WIDTH]) ** 2))
+  x = xp.clip((phi - values[7]) / values[8] + 0.5, 0.0, 1.0)
+  ramp = 0.5 - 0.5 * xp.cos(np.pi * x)
+  out = bump + (1.0 - ramp) * p[:, STANCE] + ramp * p[:, SWING]
+  knots = p.shape[-1] - KNOT0 - 1
+  if knots > 0:
+    k = p[:, KNOT0:]
+    y = phi * knots
+    i = xp.minimum(xp.floor(y).astype(np.int32), knots - 1)
+    f = y - i
+    at = lambda j: xp.take_along_axis(k, j[:, None], axis=1)[:, 0]
+    out = out + (1 - f) * at(i) + f * at(i + 1)
+  return out
+
+
+def shape_mean_curve(phi, quasi_passive: float, shape: ShapeExcitation, order: int = 24):
+  """The mean over draws of the shape excitation's curve before the bounds, at phases ``phi``.
+
+  The amplitude is independent of the timing and width, the levels and knots are zero-mean, so
+  the mean is ``A_qp E[b(phi; 0.5 + dc u1, 0.07 exp(lw u2))]`` (``u1, u2 ~ U(-1, 1)``): the
+  quasi-passive ``A_qp c(phi)`` exactly when ``timing = log_width = 0``, else that bump smoothed
+  by the jitter (Gauss–Legendre quadrature of ``order`` points per axis). Where the bounds clip
+  a draw the commanded mean differs from this.
+  """
+  x, wq = np.polynomial.legendre.leggauss(order)
+  phi = np.asarray(phi, np.float64)[..., None, None]
+  m = BUMP_CENTRE + shape.timing * x[:, None]
+  w = BUMP_WIDTH * np.exp(shape.log_width * x[None, :])
+  b = -np.exp(-(((phi - m) / w) ** 2))
+  return quasi_passive * np.einsum("...ij,i,j->...", b, wq, wq) / 4.0
+
+
+def shape_reach(quasi_passive: float, shape: ShapeExcitation) -> tuple[float, float]:
+  """``(min, max)`` bounds of the shape excitation's curve over every draw and phase (before
+  the offset bounds): inside the world's offset bounds, clipping never acts and the commanded
+  mean is :func:`shape_mean_curve`."""
+  level = max(shape.stance, shape.swing) + shape.knot_amplitude
+  a_hi, a_lo = quasi_passive + shape.amplitude, quasi_passive - shape.amplitude
+  return -max(a_hi, 0.0) - level, max(-a_lo, 0.0) + level
 
 
 class ControlledProsthesis(NamedTuple):
@@ -77,6 +185,14 @@ class StrideOffsetPolicy:
   K = 0 (default) it is the constant r_k, which excites only a uniform shift of the control: an
   IP fitted on such strides sees almost no variation of the offset's shape within a stride.
 
+  ``excitation = "shape"`` varies the curve's shape instead (``random`` and ``knots`` unused):
+  at every heel strike each walker draws the parameters of :func:`shape_curve` (the push-off
+  bump's amplitude around A_qp, its timing and width, an early-stance and a swing level, and
+  optionally slow noise within the stride; ranges ``shape``, a ``config.ShapeExcitation``), so
+  that an IP fitted on the strides sees the push-off's shape vary, not only a uniform shift:
+
+      theta_ref(t) = clip(shape_curve(phi, p_k), lo, hi),   p_k = shape_params(u_k), u_k ~ U(-1, 1)
+
   ``mask`` (n,) bool, if given, applies the policy to those walkers only; the others get offset
   0 (the passive prosthesis), e.g. to score one candidate with and without offsets.
   """
@@ -91,7 +207,20 @@ class StrideOffsetPolicy:
     first_stride: float = 1.1,
     mask=None,
     knots: int = 0,
+    excitation: str = "offset",
+    shape: ShapeExcitation = ShapeExcitation(),
   ):
+    if excitation not in EXCITATIONS:
+      raise ValueError(
+        f"excitation: expected one of {', '.join(map(repr, EXCITATIONS))}, got {excitation!r}"
+      )
+    if not isinstance(shape, ShapeExcitation):
+      raise ValueError(f"shape: expected a config.ShapeExcitation, got {type(shape).__name__}")
+    if excitation == "shape" and knots:
+      raise ValueError(
+        f"knots: {knots!r} is for excitation 'offset'; the shape excitation's knots are shape.knots"
+      )
+    self.excitation, self.shape = excitation, shape
     if not (quasi_passive >= 0 and random >= 0):
       raise ValueError(
         f"quasi_passive, random: amplitudes must be >= 0, got {quasi_passive}, {random}"
@@ -110,10 +239,19 @@ class StrideOffsetPolicy:
     self.n = n
     self.t_strike = np.zeros(n)
     self.period = np.full(n, self.first_stride)
+    self.t = 0.0
+    if self.excitation == "shape":
+      self.values = shape_values(self.qp, self.shape)
+      self.p = self._draw_shape(n)
+      return
     self.r = self.rng.uniform(-self.amp, self.amp, n)
     if self.knots:
       self.k = self.rng.uniform(-self.amp, self.amp, (n, self.knots + 1))
-    self.t = 0.0
+
+  def _draw_shape(self, m: int) -> np.ndarray:
+    """Curve parameters ``(m, P)`` of ``m`` new strides (shape excitation)."""
+    u = self.rng.uniform(-1.0, 1.0, (m, n_shape_params(self.shape.knots)))
+    return shape_params(u, self.values)
 
   def phase(self, t: float) -> np.ndarray:
     return np.clip((t - self.t_strike) / self.period, 0.0, 1.0)
@@ -125,6 +263,9 @@ class StrideOffsetPolicy:
       ok = (dur > PERIOD_RANGE[0]) & (dur < PERIOD_RANGE[1])
       self.period[strike] = np.where(ok, dur, self.period[strike])
       self.t_strike[strike] = t
+    if self.excitation == "shape":
+      return self._shape_call(t, strike)
+    if strike.any():
       self.r[strike] = self.rng.uniform(-self.amp, self.amp, int(strike.sum()))
       if self.knots:
         new = self.rng.uniform(-self.amp, self.amp, (int(strike.sum()), self.knots + 1))
@@ -142,6 +283,16 @@ class StrideOffsetPolicy:
     out = np.clip(self.qp * curve + r, *self.bounds)
     return out if self.mask is None else np.where(self.mask, out, 0.0)
 
+  def _shape_call(self, t: float, strike: np.ndarray) -> np.ndarray:
+    """:meth:`__call__` of the shape excitation, after the strikes' period bookkeeping."""
+    if strike.any():
+      new = self._draw_shape(int(strike.sum()))
+      if self.shape.knots:
+        new[:, KNOT0] = self.p[strike, -1]  # the noise is continuous across the heel strike
+      self.p[strike] = new
+    out = np.clip(shape_curve(self.phase(t), self.p, self.values), *self.bounds)
+    return out if self.mask is None else np.where(self.mask, out, 0.0)
+
   def with_mask(self, mask) -> StrideOffsetPolicy:
     """The same policy applied to the walkers of ``mask`` only."""
     return StrideOffsetPolicy(
@@ -153,10 +304,17 @@ class StrideOffsetPolicy:
       first_stride=self.first_stride,
       mask=mask,
       knots=self.knots,
+      excitation=self.excitation,
+      shape=self.shape,
     )
 
   def jax_start(self, n: int) -> dict:
-    """The in-program policy's state for ``n`` walkers (random offsets from ``jax.random``)."""
+    """The in-program policy's state for ``n`` walkers (random offsets from ``jax.random``).
+
+    With the shape excitation the state also holds each walker's curve parameters ``p``
+    ``(n, P)`` and the excitation's ``shape_values``; :meth:`jax_step` runs the shape excitation
+    when the state has them (a static choice: the state's structure).
+    """
     if self.knots:
       raise ValueError(
         f"prosthesis: the in-program policy (MJX) runs knots = 0 only, got knots = {self.knots}"
@@ -164,6 +322,20 @@ class StrideOffsetPolicy:
     mask = np.ones(n, bool) if self.mask is None else self.mask
     if mask.shape != (n,):
       raise ValueError(f"prosthesis.mask: expected shape ({n},), got {mask.shape}")
+    if self.excitation == "shape":
+      values = shape_values(self.qp, self.shape)
+      size = (n, n_shape_params(self.shape.knots))
+      u0 = jax.random.uniform(jax.random.PRNGKey(self.seed + 1), size, jnp.float64, -1.0, 1.0)
+      return dict(
+        t_strike=jnp.zeros(n),
+        period=jnp.full(n, float(self.first_stride)),
+        count=jnp.zeros(n, jnp.int32),
+        p=shape_params(u0, jnp.asarray(values), jnp),
+        mask=jnp.asarray(mask),
+        key=jax.random.PRNGKey(self.seed),
+        values=jnp.asarray([self.qp, self.amp, self.bounds[0], self.bounds[1]], jnp.float64),
+        shape_values=jnp.asarray(values),
+      )
     r0 = jax.random.uniform(jax.random.PRNGKey(self.seed + 1), (n,), jnp.float64, -1.0, 1.0)
     return dict(
       t_strike=jnp.zeros(n),
@@ -178,8 +350,11 @@ class StrideOffsetPolicy:
   @staticmethod
   def jax_step(s: dict, t, strike):
     """:meth:`__call__` inside a jitted program, ``(state, t, strike (n,)) -> (offsets, state)``:
-    the random offset of walker ``i``'s ``c``-th stride is drawn from ``fold_in(fold_in(key, i),
-    c)``, so the draws differ from the NumPy policy's but not in distribution."""
+    the random offset (or, shape excitation, curve parameters) of walker ``i``'s ``c``-th stride
+    is drawn from ``fold_in(fold_in(key, i), c)``, so the draws differ from the NumPy policy's
+    but not in distribution."""
+    if "p" in s:
+      return StrideOffsetPolicy._jax_step_shape(s, t, strike)
     qp, amp, lo, hi = (s["values"][i] for i in range(4))
     dur = t - s["t_strike"]
     ok = strike & (dur > PERIOD_RANGE[0]) & (dur < PERIOD_RANGE[1])
@@ -195,4 +370,27 @@ class StrideOffsetPolicy:
     phi = jnp.clip((t - t_strike) / period, 0.0, 1.0)
     out = jnp.clip(qp * stride_offset_curve(phi, jnp) + r, lo, hi)
     s = dict(s, t_strike=t_strike, period=period, count=count, r=r)
+    return jnp.where(s["mask"], out, 0.0), s
+
+  @staticmethod
+  def _jax_step_shape(s: dict, t, strike):
+    """:meth:`jax_step` of the shape excitation (:meth:`_shape_call` in the program)."""
+    lo, hi = s["values"][2], s["values"][3]
+    dur = t - s["t_strike"]
+    ok = strike & (dur > PERIOD_RANGE[0]) & (dur < PERIOD_RANGE[1])
+    period = jnp.where(ok, dur, s["period"])
+    t_strike = jnp.where(strike, t, s["t_strike"])
+    count = s["count"] + strike
+    n, size = s["p"].shape
+    keys = jax.vmap(lambda i, c: jax.random.fold_in(jax.random.fold_in(s["key"], i), c))(
+      jnp.arange(n), count
+    )
+    u = jax.vmap(lambda k: jax.random.uniform(k, (size,), jnp.float64, -1.0, 1.0))(keys)
+    new = shape_params(u, s["shape_values"], jnp)
+    if size > KNOT0:  # the noise is continuous across the heel strike
+      new = new.at[:, KNOT0].set(s["p"][:, -1])
+    p = jnp.where(strike[:, None], new, s["p"])
+    phi = jnp.clip((t - t_strike) / period, 0.0, 1.0)
+    out = jnp.clip(shape_curve(phi, p, s["shape_values"], jnp), lo, hi)
+    s = dict(s, t_strike=t_strike, period=period, count=count, p=p)
     return jnp.where(s["mask"], out, 0.0), s
