@@ -148,7 +148,15 @@ class ShapeExcitation:
 
   The mean curve over draws is ``A_qp`` times the bump averaged over the timing and width
   jitter (exactly the quasi-passive ``A_qp c(phi)`` with ``timing = log_width = 0``) wherever
-  the bounds do not clip; ``prosthesis.shape_mean_curve`` computes it.
+  the bounds do not clip; ``prosthesis.shape_mean_curve`` computes it. At the defaults it peaks
+  at -0.0939 rad (A_qp = 0.1: 6 % shallower, slightly wider; at most 0.0061 rad from
+  ``A_qp c(phi)``), and the bounds (-0.2, 0.2) clip 6 % of the strides somewhere, which moves the
+  mean by at most 0.0007 rad.
+
+  The defaults were measured (``experiments/excitation_variance.py``, 16 walkers x 30 s): no
+  walker fell (as with the ``"offset"`` excitation), and the control weights' top principal
+  direction holds 46 % of their variance (``"offset"``: 93 %, nearly all a uniform shift).
+  The amplitude's range reaches a cancelled push-off (A = 0).
 
   Attributes:
     amplitude: half-range of the push-off bump's amplitude around A_qp (rad).
@@ -166,7 +174,7 @@ class ShapeExcitation:
   timing: float = 0.03
   log_width: float = 0.3
   stance: float = 0.05
-  swing: float = 0.05
+  swing: float = 0.06
   toe_off: float = 0.6
   transition: float = 0.1
   knots: int = 0
