@@ -264,7 +264,7 @@ def test_simulate_records_the_shape_excitation(tmp_path):
   meta = json.loads((tmp_path / "demos.json").read_text())
   assert meta["config"]["excitation"] == "shape" and meta["config"]["shape"]["amplitude"] == 0.05
   exc = meta["excitation"]
-  assert exc["mode"] == "shape" and exc["stance"] == 0.03 and exc["clipped"] is False
+  assert exc["mode"] == "shape" and exc["stance"] == 0.03 and exc["may_clip"] is False
   assert exc["mean_curve_peak"] == pytest.approx(-0.1, abs=0.01)
   assert meta["control_variance"]["strides"] == len(demos)
   off = demos.schema.names.index("prosthesis_offset")

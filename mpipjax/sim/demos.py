@@ -291,8 +291,9 @@ def excitation_summary(config: SimulateConfig, bounds: tuple[float, float]) -> d
   """What the training prosthesis varied (the demonstrations' sidecar records it).
 
   ``"offset"``: the per-stride offset's half-width and knots. ``"shape"``: the ranges
-  (``config.ShapeExcitation``), the curve's reach over all draws (``reach``, before the offset
-  `bounds`; ``clipped`` whether the bounds can clip a draw), and how far the mean curve over
+  (``config.ShapeExcitation``), bounds on the curve over all draws (``reach``, before the offset
+  `bounds`, ``prosthesis.shape_reach``; ``may_clip``: the offset bounds lie inside them, so some
+  draws may be clipped), and how far the mean curve over
   draws lies from the quasi-passive ``A_qp c(phi)`` (``mean_curve_max_deviation``, rad, over
   the phase; ``mean_curve_peak``: the mean's value at phase 0.5, ``-A_qp`` without jitter).
   """
@@ -307,7 +308,7 @@ def excitation_summary(config: SimulateConfig, bounds: tuple[float, float]) -> d
     quasi_passive=qp,
     **dataclasses.asdict(shape),
     reach=[float(reach[0]), float(reach[1])],
-    clipped=bool(reach[0] < bounds[0] or reach[1] > bounds[1]),
+    may_clip=bool(reach[0] < bounds[0] or reach[1] > bounds[1]),
     mean_curve_max_deviation=float(
       np.max(np.abs(mean - qp * prosthesis_lib.stride_offset_curve(phi)))
     ),
@@ -325,8 +326,10 @@ def control_variance_fractions(
   `source` is a fitted IP (its demonstrations' weights, ``IPModel.demo_weights``, of the
   control channels) or demonstrations (fitted here with `fit`, ``primitives.fit``: each
   stride's channels projected onto the basis; a channel's weights depend on that channel only,
-  so they equal those of an IP fitted on other channels besides). `channels`: the channels whose weights count
-  (default: the control group; ``prosthesis_offset`` in the walker's demonstrations).
+  so they equal those of an IP fitted on other channels besides). `channels`: the channels
+  whose weights count (default: the control group; ``prosthesis_offset`` in the walker's
+  demonstrations). The fractions are of the weights (what the IP's prior and filter see), not of
+  the curves over the phase.
 
   Returns a JSON-able dict: ``fractions``, the eigenvalues of the weights' sample covariance
   over its trace, largest first; ``uniform_shift``, the fraction of the variance along the

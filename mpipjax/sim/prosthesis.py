@@ -132,9 +132,9 @@ def shape_mean_curve(phi, quasi_passive: float, shape: ShapeExcitation, order: i
 
 
 def shape_reach(quasi_passive: float, shape: ShapeExcitation) -> tuple[float, float]:
-  """``(min, max)`` bounds of the shape excitation's curve over every draw and phase (before
-  the offset bounds): inside the world's offset bounds, clipping never acts and the commanded
-  mean is :func:`shape_mean_curve`."""
+  """``(min, max)`` bounds (conservative: each term at its extreme) of the shape excitation's
+  curve over every draw and phase, before the offset bounds: inside the world's offset bounds,
+  clipping never acts and the commanded mean is :func:`shape_mean_curve`."""
   level = max(shape.stance, shape.swing) + shape.knot_amplitude
   a_hi, a_lo = quasi_passive + shape.amplitude, quasi_passive - shape.amplitude
   return -max(a_hi, 0.0) - level, max(-a_lo, 0.0) + level
