@@ -99,7 +99,12 @@ def default_config() -> config_lib.Config:
     base,
     name="table1_sim",
     out_dir="experiments/results",
-    demos=config_lib.DemosConfig(source="walker", walkers=64, duration=30.0),
+    demos=config_lib.DemosConfig(
+      source="walker",
+      walkers=96,
+      duration=30.0,
+      excitation="shape",
+    ),
     ip=config_lib.IPConfig(
       channels=DEFAULT_CHANNELS,
       fit=config_lib.FitConfig(basis=config_lib.BasisConfig("vonmises", 10)),
