@@ -256,6 +256,8 @@ class DemosConfig:
       ``knee_contact_{vertical,axial}_{r,l}`` as that force plus the model's muscle pull; every
       other channel stays the simulator's. ``augment.cross_check_walker`` measures the
       difference.
+    engine: the walker demonstrations' engine (walker): "mujoco" (plain MuJoCo threads) or
+      "mjx" (one batched MJX program on a GPU; simulator knee loads only).
     n_demos: strides (synthetic).
     mean_length: mean stride length in samples (synthetic).
     noise: sensor noise relative to each channel's peak (synthetic).
@@ -272,6 +274,7 @@ class DemosConfig:
   walkers: int = 8
   duration: float = 30.0
   knee_load: Literal["simulator", "inverse_dynamics"] = "simulator"
+  engine: Literal["mujoco", "mjx"] = "mujoco"
   n_demos: int = 20
   mean_length: int = 100
   noise: float = 0.01
@@ -287,6 +290,11 @@ class DemosConfig:
       )
     if not isinstance(self.shape, ShapeExcitation):
       raise ValueError(f"demos.shape: expected a ShapeExcitation, got {type(self.shape).__name__}")
+    if self.engine == "mjx" and self.knee_load != "simulator":
+      raise ValueError(
+        f"demos.knee_load: {self.knee_load!r} needs the MuJoCo engine's recorded states; "
+        "with demos.engine = 'mjx' the knee loads are the simulator's"
+      )
     if self.excitation == "shape" and self.random_knots:
       raise ValueError(
         f"demos.random_knots: {self.random_knots} is for excitation = 'offset'; the shape "

@@ -53,6 +53,7 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
         threads=cfg.threads,
         world=cfg.world,
         knee_load=d.knee_load,
+        engine=d.engine,
         out=out,
       )
     )

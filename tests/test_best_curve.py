@@ -69,3 +69,35 @@ def test_cma_search_finds_a_known_optimum_and_never_returns_an_inadmissible_curv
   assert res.admissible and bc.decode(res.x).swing < 0.15
   with pytest.raises(ValueError, match="population: expected an int >= 2"):
     bc.cma_search(plant, np.zeros(5), population=1)
+
+
+def test_selection_grid_and_demos_engine_settings_are_checked():
+  from mpipjax import config
+  from mpipjax.paper import select
+  from mpipjax.sim import demos as demos_lib
+
+  grid = select.settings({"control_mahalanobis": [0.0, 1.0], "control_change": [0.1, 0.3]})
+  assert grid == [
+    {"control_mahalanobis": 0.0, "control_change": 0.1},
+    {"control_mahalanobis": 0.0, "control_change": 0.3},
+    {"control_mahalanobis": 1.0, "control_change": 0.1},
+    {"control_mahalanobis": 1.0, "control_change": 0.3},
+  ]
+  with pytest.raises(ValueError, match="'horizon' is not a key of \\[mpc.cost.weights\\]"):
+    select.settings({"horizon": [0.3]})
+  with pytest.raises(ValueError, match="--grid: expected NAME=V1,V2"):
+    select._grid(["control_change"])
+  with pytest.raises(ValueError, match="demos.knee_load: 'inverse_dynamics' needs the MuJoCo"):
+    config.DemosConfig(engine="mjx", knee_load="inverse_dynamics")
+  with pytest.raises(ValueError, match="engine: expected 'mujoco' or 'mjx'"):
+    demos_lib.SimulateConfig(engine="gpu")
+  cfg = config.Config(
+    eval=config.EvalConfig(controllers=("passive", "best_fixed_knee"), seed=300),
+    demos=config.DemosConfig(source="walker"),
+  )
+  from mpipjax.paper import table1
+
+  with pytest.raises(
+    ValueError, match="yardstick.seed: the best fixed curve is chosen on training"
+  ):
+    table1.check_config(cfg)

@@ -36,6 +36,7 @@ from mpipjax.config import EXCITATIONS, FitConfig, ShapeExcitation, WorldConfig
 from mpipjax.sim import engines
 from mpipjax.sim import model as model_lib
 from mpipjax.sim import prosthesis as prosthesis_lib
+from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import walker as walker_lib
 from mpipjax.sim import world as world_lib
 from mpipjax.sim.prosthesis import StrideOffsetPolicy
@@ -63,6 +64,9 @@ class SimulateConfig:
   seed: random seed (starts and offsets).
   threads: MuJoCo threads (None: all cores).
   world: the prosthesis (``config.WorldConfig``: spring stiffness, damping, offset bounds).
+  engine: ``"mujoco"`` (plain MuJoCo threads, CPU) or ``"mjx"`` (one batched float64 MJX
+    program recording every channel: thousands of walkers on a GPU; simulator knee loads only).
+  chunk_seconds: simulated seconds per jitted MJX chunk.
   knee_load: ``"simulator"``: the knee channels are the simulator's own knee force;
     ``"inverse_dynamics"``: estimated from the recorded GRF, COP and kinematics as a gait lab
     would (``biomech.augment``).
@@ -84,10 +88,21 @@ class SimulateConfig:
   threads: int | None = None
   world: WorldConfig = WorldConfig()
   knee_load: str = "simulator"
+  engine: str = "mujoco"
+  chunk_seconds: float = 2.0
   out: str | None = None
 
   def __post_init__(self):
     augment.check_knee_load(self.knee_load)
+    if self.engine not in ("mujoco", "mjx"):
+      raise ValueError(f"engine: expected 'mujoco' or 'mjx', got {self.engine!r}")
+    if self.engine == "mjx" and self.knee_load != "simulator":
+      raise ValueError(
+        f"knee_load: {self.knee_load!r} needs the recorded states of the MuJoCo engine; "
+        "the MJX engine's demonstrations carry the simulator's knee loads"
+      )
+    if not self.chunk_seconds > 0:
+      raise ValueError(f"chunk_seconds: must be > 0 s, got {self.chunk_seconds!r}")
     if not (isinstance(self.walkers, int) and self.walkers >= 1):
       raise ValueError(f"walkers: must be an int >= 1, got {self.walkers!r}")
     if not (self.duration > 0):
@@ -195,41 +210,65 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     excitation=config.excitation,
     shape=config.shape,
   )
-  runner = engines.MujocoEngine(
-    tm, RolloutConfig(duration=config.duration, control_dt=control_dt), nthread=config.threads
-  )
-  res = runner.run(
-    batched,
-    states,
-    prosthesis=policy,
-    log=True,
-    progress=engines.progress_printer("demonstrations", config.duration),
-  )
-  assert res.log is not None  # log=True
+  rc = RolloutConfig(duration=config.duration, control_dt=control_dt)
+  show = engines.progress_printer("demonstrations", config.duration)
   trajs = []
   channels = None
   cut = stride_cut(config)
-  idx, side = tm.sensors, tm.spring_side
-  for w in range(n):
-    load = (
-      res.log["sensordata"][w, :, idx.heel[side]] + res.log["sensordata"][w, :, idx.toe[side]]
-    ) / idx.total_weight
-    start, stop = strides_lib.cut_strides(
-      load, control_dt, cut, t_alive=res.time_alive[w], duration=config.duration
+  if config.engine == "mjx":
+    # One MJX program records every channel at every control step; strides are cut from the
+    # prosthetic foot's normal force channels (MuJoCo: its touch sensors).
+    import jax
+
+    mjx_engine = engines.make("mjx", tm, rc, chunk_seconds=config.chunk_seconds)
+    with jax.enable_x64(True):  # the MJX engine's walker runs in float64 (it falls in float32)
+      res = mjx_engine.run(batched, states, prosthesis=policy, channels=True, progress=show)
+    assert res.channels is not None
+    triples = sensors_lib.channels(sensors_lib.sensor_layout(tm.model, tm.model_config))
+    names = list(res.channel_names)
+    assert names == [c[0] for c in triples]
+    values = np.asarray(res.channels, np.float64)
+    side = "l" if tm.model_config.prosthesis_side == "l" else "r"
+    foot = (
+      values[:, :, names.index(f"heel_force_{side}")]
+      + values[:, :, names.index(f"toe_force_{side}")]
     )
-    bounds = [(int(a), int(b)) for a, b in zip(start, stop)]
-    if not bounds:
-      continue
-    lo, hi = bounds[0][0], bounds[-1][1]
-    samples, channels = channel_samples(
-      tm, res.log["state"][w, lo : hi + 1], res.log["ctrl"][w, lo : hi + 1]
-    )
-    names = [c[0] for c in channels]
-    samples = augment.with_knee_loads(
-      config.knee_load, tm.model, tm.layout, res.log["state"][w], samples, names, control_dt, lo
-    )
-    for a, b in bounds:
-      trajs.append(samples[a - lo : b - lo])
+    for w in range(n):
+      start, stop = strides_lib.cut_strides(
+        foot[w] / tm.sensors.total_weight,
+        control_dt,
+        cut,
+        t_alive=res.time_alive[w],
+        duration=config.duration,
+      )
+      for a, b in zip(start, stop):
+        trajs.append(values[w, int(a) : int(b)])
+    channels = triples
+  else:
+    runner = engines.MujocoEngine(tm, rc, nthread=config.threads)
+    res = runner.run(batched, states, prosthesis=policy, log=True, progress=show)
+    assert res.log is not None  # log=True
+    idx, side_i = tm.sensors, tm.spring_side
+    for w in range(n):
+      load = (
+        res.log["sensordata"][w, :, idx.heel[side_i]] + res.log["sensordata"][w, :, idx.toe[side_i]]
+      ) / idx.total_weight
+      start, stop = strides_lib.cut_strides(
+        load, control_dt, cut, t_alive=res.time_alive[w], duration=config.duration
+      )
+      bounds = [(int(a), int(b)) for a, b in zip(start, stop)]
+      if not bounds:
+        continue
+      lo, hi = bounds[0][0], bounds[-1][1]
+      samples, channels = channel_samples(
+        tm, res.log["state"][w, lo : hi + 1], res.log["ctrl"][w, lo : hi + 1]
+      )
+      names = [c[0] for c in channels]
+      samples = augment.with_knee_loads(
+        config.knee_load, tm.model, tm.layout, res.log["state"][w], samples, names, control_dt, lo
+      )
+      for a, b in bounds:
+        trajs.append(samples[a - lo : b - lo])
   if len(trajs) < 2:
     raise ValueError(
       f"config: only {len(trajs)} clean strides from {n} walkers over {config.duration} s "
