@@ -71,6 +71,10 @@ def test_table_files_and_rows(result):
     e = r["channels"]["knee_contact_vertical_r"]
     assert np.isfinite(e["predicted"]) and e["measured"]["walkers"] + e["measured"]["dropped"] == 2
   assert "| pc1 |" in (out / "identification.md").read_text()
+  # MPIP knee's predicted against realised cost change, regressed over its ticks and plotted.
+  cal = summary["calibration"]["mpip_knee"]
+  assert cal["n"] > 10 and cal["n_clusters"] == 2 and np.isfinite(cal["slope"])
+  assert os.path.getsize(out / "fig_calibration_mpip_knee.png") > 0
   for name, r in rows.items():
     assert r["strides"] >= 1, name
     s = r["knee_cost_impulse"]

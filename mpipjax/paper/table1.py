@@ -43,7 +43,7 @@ from mpipjax.costs import (
   MUSCLE_FORCE_REDUCTION,
 )
 from mpipjax.data import Demonstrations
-from mpipjax.eval import best_curve, closed_loop, identification, report, store
+from mpipjax.eval import best_curve, calibration, closed_loop, identification, report, store
 from mpipjax.eval import results as results_lib
 from mpipjax.primitives import IPModel, fit, reconstruction_report
 
@@ -74,6 +74,13 @@ MPIP_ROWS = {
   "mpip_intact_knee": (KNEE_FORCE_REDUCTION, "knee_contact_vertical_l"),
   "mpip_knee_increase": (KNEE_FORCE_INCREASE, None),
   "mpip_symmetry": (ANKLE_SYMMETRY, None),
+}
+# The MPIP rows whose predicted against realised cost change is logged at every tick and
+# regressed (``eval.calibration``): the channel the row's term acts on (None: the knee channel).
+CALIBRATED = {
+  "mpip_knee": None,
+  "mpip_muscle": "muscle_groups_r",
+  "mpip_intact_knee": "knee_contact_vertical_l",
 }
 # The best-fixed-curve rows and the cost each one's curve minimises (``eval.best_curve``).
 BEST_FIXED_ROWS = {
@@ -254,6 +261,29 @@ def mpc_setup(model: IPModel, cfg: config_lib.Config, name: str):
 # ---- the experiment -----------------------------------------------------------------------------
 
 
+def calibration_part(cfg, name: str, run: closed_loop.ClosedLoopRun, path: str) -> dict:
+  """Row ``name``'s calibration (``eval.calibration``): each tick's predicted against realised
+  change of its cost term, regressed (walker-clustered CI on the slope); written to ``path``
+  and plotted to ``<run_dir>/fig_calibration_<name>.png``."""
+  import json as json_lib
+
+  channel = CALIBRATED[name] or cfg.mpc.cost.knee_channels[0]
+  log = calibration.tick_log(run, channel, term=MPIP_ROWS[name][0])
+  reg = calibration.regress(log.predicted_change, log.realised_change, log.walker)
+  calibration.plot(
+    log, os.path.join(cfg.run_dir, f"fig_calibration_{name}.png"), title=f"{name}: {channel}"
+  )
+  res = dict(row=name, channel=channel, term=log.term, regression=reg._asdict())
+  with open(path, "w") as fh:
+    json_lib.dump(res, fh, indent=1, default=float)
+  _progress(
+    f"{name} calibration: realised = {reg.intercept:.3g} + {reg.slope:.3f} x predicted change "
+    f"(slope CI [{reg.slope_ci[0]:.3f}, {reg.slope_ci[1]:.3f}], r {reg.correlation:.2f}, "
+    f"{reg.n} ticks)"
+  )
+  return res
+
+
 def identification_table(cfg, model: IPModel, path: str, ip_fp: str, resume: bool) -> dict:
   """The identification table (``eval.identification``) of ``model`` on the training walkers
   of ``[yardstick]``: its principal control directions and the direction of every best fixed
@@ -382,6 +412,8 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
         store.save_result(path, results[name], fp)
         continue
       r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
+      if name in CALIBRATED:
+        calibration_part(cfg, name, r, os.path.join(parts, f"calibration_{name}.json"))
       results[name] = results_lib.controller_result(cfg, model, name, r)
       store.save_result(path, results[name], fp)
       del r  # the full recording is large; the part keeps what the table needs
@@ -391,6 +423,12 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
   _progress("[4/4] metrics, table, figures")
   summary = report.tabulate(cfg, results, correlation)
   summary["fit_rmse"] = reconstruction_report(model)
+  summary["calibration"] = {}
+  for name in CALIBRATED:
+    cal = os.path.join(parts, f"calibration_{name}.json")
+    if name in cfg.eval.controllers and os.path.exists(cal):
+      with open(cal) as fh:
+        summary["calibration"][name] = json.load(fh)["regression"]
   summary["wall_s"] = time.perf_counter() - t_start
   with open(os.path.join(cfg.run_dir, "summary.json"), "w") as f:
     json.dump(summary, f, indent=1, default=float)
