@@ -3,7 +3,7 @@
 A config file holds the sections of :class:`Config`, each named after a concept of the paper:
 
     [world]    the simulated amputee: prosthesis spring, damping, offset bounds
-    [walker]   the committed reflex-walker parameter set
+    [walker]   the committed reflex-walker parameter set and its motor and sensory noise
     [demos]    where demonstrations come from: synthetic strides, walker walks, or a file
     [ip]       the interaction primitive: its channels and the fit (``[ip.fit]``,
                ``[ip.fit.basis]``)
@@ -112,16 +112,47 @@ class WorldConfig:
 class WalkerSection:
   """The reflex walker (Song & Geyer 2015) that plays the human.
 
+  Human variability (``mpipjax.sim.walker.WalkerNoise``; all 0: the deterministic walker):
+  ``motor_noise`` and ``sensory_noise`` are Ornstein-Uhlenbeck processes of correlation time
+  ``noise_tau``, one per muscle and per reflex input, drawn per walker from ``noise_seed`` and the
+  walker's index (the same walkers meet the same noise under every controller).
+
   Attributes:
     params: committed parameter set, ``mpipjax/data/walker_<params>.json`` (tuned by
       ``mpipjax.tune`` for one MuJoCo version; its metadata say which).
+    motor_noise: sd of the signal-dependent (multiplicative) noise on every muscle excitation,
+      ``u' = clip(u (1 + motor_noise n), 0, 1)`` (e.g. 0.1: 10 % of the excitation).
+    sensory_noise: sd of the additive noise on every reflex input in its SI unit (joint and
+      trunk angles rad, rates rad/s, positions m, velocities m/s, foot loads body weights,
+      muscle forces F/F_max).
+    noise_tau: correlation time of both noises (s); 0: white at the walker's control rate.
+    noise_seed: seed of the noise.
   """
 
   params: str = "amputee"
+  motor_noise: float = 0.0
+  sensory_noise: float = 0.0
+  noise_tau: float = 0.0
+  noise_seed: int = 0
 
   def __post_init__(self):
     if not self.params:
       raise ValueError("walker.params: expected the name of a committed walker set, got ''")
+    for name in ("motor_noise", "sensory_noise", "noise_tau"):
+      v = getattr(self, name)
+      if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"walker.{name}: expected a finite number >= 0, got {v!r}")
+
+  def noise(self):
+    """The walker's noise (``mpipjax.sim.walker.WalkerNoise``; for ``RolloutConfig.noise``)."""
+    from mpipjax.sim.walker import WalkerNoise
+
+    return WalkerNoise(
+      motor=float(self.motor_noise),
+      sensory=float(self.sensory_noise),
+      tau=float(self.noise_tau),
+      seed=int(self.noise_seed),
+    )
 
 
 # ---- demonstrations and the IP -------------------------------------------------------------

@@ -12,6 +12,13 @@ walker control step (``control_dt``, 10 ms) at a time::
 :func:`walker_step` is pure and written for one walker; each engine ``vmap``s it once. The walker
 senses ``sensordata`` of the last physics step (one physics step old, as any reading of MuJoCo
 data after a step), and its excitations act from the next physics step on.
+
+With ``RolloutConfig.noise`` on (:class:`~mpipjax.sim.walker.WalkerNoise`: motor and sensory
+noise), the walker state is the pair ``(WalkerState, NoiseState)``: the noise is drawn by
+``jax.random`` inside the step from a key per walker (``fold_in(PRNGKey(seed), index)``), so both
+engines draw the same noise for the same walker index and seed, and every controller evaluated
+on the same walkers meets the same noise (common random numbers). Off (the default), the step is
+exactly the noiseless one.
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ import mujoco
 import numpy as np
 
 from mpipjax.sim import walker as walker_lib
+from mpipjax.sim import world as world_lib
 from mpipjax.sim.world import World, walker_sensors
 
 __all__ = [
@@ -37,6 +45,7 @@ __all__ = [
   "control_substeps",
   "fell",
   "heel_strike",
+  "noise_keys",
   "walker_config",
   "walker_init",
   "walker_step",
@@ -54,6 +63,7 @@ class RolloutConfig:
     duration: simulated seconds.
     control_dt: the walker's control period (s), a multiple of the physics step.
     delayed: the walker's neural delays (``walker.WalkerConfig.delayed``).
+    noise: the walker's motor and sensory noise (``walker.WalkerNoise``; default none).
     min_pelvis_height: a walker whose pelvis drops below this (m) has fallen (standing: ~0.92).
     max_pitch: a walker whose pelvis pitch exceeds this (rad) in magnitude has fallen.
     max_qvel: a walker any of whose joint speeds exceeds this (rad/s or m/s) has diverged and is
@@ -63,6 +73,7 @@ class RolloutConfig:
   duration: float = 10.0
   control_dt: float = 0.01
   delayed: bool = False
+  noise: walker_lib.WalkerNoise = walker_lib.WalkerNoise()
   min_pelvis_height: float = 0.6
   max_pitch: float = 1.0
   max_qvel: float = 500.0
@@ -72,6 +83,10 @@ class RolloutConfig:
       v = getattr(self, name)
       if not (isinstance(v, (int, float, np.number)) and math.isfinite(v) and v > 0):
         raise ValueError(f"RolloutConfig.{name}: must be a finite number > 0, got {v!r}")
+    if not isinstance(self.noise, walker_lib.WalkerNoise):
+      raise ValueError(
+        f"RolloutConfig.noise: expected a walker.WalkerNoise, got {type(self.noise).__name__}"
+      )
     if self.duration < self.control_dt:
       raise ValueError(
         f"RolloutConfig.duration: must be at least control_dt ({self.control_dt}), "
@@ -200,22 +215,51 @@ def walker_config(world: World, rc: RolloutConfig) -> walker_lib.WalkerConfig:
   )
 
 
-def walker_init(world: World, wc: walker_lib.WalkerConfig):
-  """``(params, sensordata) -> walker state`` for one walker."""
+def noise_keys(rc: RolloutConfig, n: int, index=None) -> np.ndarray:
+  """The walkers' noise keys (n, 2) uint32: walker ``j`` draws as walker ``index[j]`` (default
+  ``j``); copies of a population that pass the same indices meet the same noise."""
+  index = np.arange(n) if index is None else np.asarray(index).reshape(-1)
+  if index.shape != (n,) or not np.issubdtype(index.dtype, np.integer) or np.any(index < 0):
+    raise ValueError(f"noise_index: expected ({n},) non-negative integers, got {index!r}")
+  return walker_lib.noise_keys(rc.noise.seed, index)
+
+
+def walker_init(world: World, wc: walker_lib.WalkerConfig, noise=walker_lib.WalkerNoise()):
+  """``(params, sensordata, noise key) -> walker state`` for one walker: the reflex state, and
+  with ``noise`` on the pair (reflex state, ``walker.NoiseState``); off, the key is unused."""
   idx = world.sensors
-  return lambda params, sd: walker_lib.init_state(params, walker_sensors(sd, idx), wc)
+
+  def init(params, sd, key):
+    ws = walker_lib.init_state(params, walker_sensors(sd, idx), wc)
+    return (ws, walker_lib.noise_init(key)) if noise.on else ws
+
+  return init
 
 
-def walker_step(world: World, wc: walker_lib.WalkerConfig):
+def walker_step(world: World, wc: walker_lib.WalkerConfig, noise=walker_lib.WalkerNoise()):
   """One control step of one walker, ``(params, state, sensordata, offset) -> (state, ctrl,
   mean squared excitation)``: the reflex step, its excitations scattered into ``ctrl`` (float32,
-  undriven actuators 0) and the spring offset set. The new state keeps the old one's dtypes."""
+  undriven actuators 0) and the spring offset set. The new state keeps the old one's dtypes.
+
+  With ``noise`` on, the walker senses ``sensordata`` plus the sensory noise and its excitations
+  carry the motor noise (``walker.noisy_sensors``, ``walker.noisy_excitation``; the effort is
+  that of the noisy excitations); then the noise processes advance one control step."""
   idx, nu = world.sensors, world.model.nu
   mm = jnp.asarray(np.where(world.muscle_map >= 0, world.muscle_map, nu))
   spring = world.spring_actuator
+  present = world_lib.sensors_present(idx)
+  decay = noise.decay(wc.control_dt)
 
   def step(params, wstate, sd, offset):
-    new, exc = walker_lib.step(params, wstate, walker_sensors(sd, idx), wc)
+    sensors = walker_sensors(sd, idx)
+    if noise.on:
+      ws, ns = wstate
+      sensors = walker_lib.noisy_sensors(sensors, noise, ns, present)
+      new, exc = walker_lib.step(params, ws, sensors, wc)
+      exc = walker_lib.noisy_excitation(exc, noise, ns)
+      new = (new, walker_lib.noise_advance(ns, decay))
+    else:
+      new, exc = walker_lib.step(params, wstate, sensors, wc)
     new = jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype), new, wstate)
     ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
     if spring >= 0:

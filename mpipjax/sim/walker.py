@@ -288,6 +288,128 @@ def flatten_sensors(s: WalkerSensors, xp=jnp):
   return xp.concatenate(body + legs)
 
 
+def sensor_names() -> tuple[str, ...]:
+  """Names of the raw sensor vector's entries (``flatten_sensors`` order; legs ``_r``, ``_l``)."""
+  names = [""] * N_SENSORS
+  for n, i in _SB.items():
+    names[i] = n
+  for n, i in _SL.items():
+    names[i], names[i + 1] = f"{n}_r", f"{n}_l"
+  return tuple(names)
+
+
+def unflatten_sensors(raw) -> WalkerSensors:
+  """The inverse of :func:`flatten_sensors`: a raw vector (``N_SENSORS``,) -> WalkerSensors."""
+  leg = lambda n: raw[_SL[n] : _SL[n] + 2]
+  return WalkerSensors(
+    **{n: raw[i] for n, i in _SB.items()},
+    **{n: leg(n) for n in _LEG[:9]},
+    muscle_force=jnp.stack([leg(f"F_{m}") for m in FORCE_FEEDBACK], axis=1),
+  )
+
+
+# ---- human variability: motor and sensory noise ---------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class WalkerNoise:
+  """Motor and sensory noise of the walker (stride-to-stride variability); all zero: none.
+
+  Both are Ornstein-Uhlenbeck processes (white noise low-passed with time constant ``tau``),
+  sampled exactly at the control period ``dt``, unit stationary variance, one per muscle and
+  per sensor::
+
+      n[0] ~ N(0, 1),   n[k+1] = a n[k] + sqrt(1 - a^2) xi[k],   a = exp(-dt / tau)   (0 if tau = 0)
+
+  * motor: signal-dependent noise (Harris & Wolpert 1998; force sd grows in proportion to the
+    command, Jones, Hamilton & Wolpert 2002), multiplicative on each excitation:
+    ``u' = clip(u (1 + motor n_u), 0, 1)``. Missing muscles (``u = 0``) stay silent.
+  * sensory: additive on every reflex input present (``flatten_sensors``' channels: trunk
+    pitch, joint angles, rates, foot positions and loads, normalised muscle forces),
+    ``s' = s + sensory n_s`` in the input's own unit: rad, rad/s, m, m/s, body weights, F/F_max.
+
+  Attributes:
+    motor: sd of the relative excitation noise (e.g. 0.1: 10 % of the excitation).
+    sensory: sd of the sensor noise in SI units (e.g. 0.01: 0.01 rad, 1 cm, 0.01 BW...).
+    tau: correlation time (s); 0 is white noise at the control rate.
+    seed: seed of the noise; walker ``i`` draws from ``fold_in(PRNGKey(seed), i)`` (the same
+      walker index and seed draw the same noise in every run and in both engines).
+  """
+
+  motor: float = 0.0
+  sensory: float = 0.0
+  tau: float = 0.0
+  seed: int = 0
+
+  def __post_init__(self):
+    for name in ("motor", "sensory", "tau"):
+      v = getattr(self, name)
+      if not (isinstance(v, (int, float, np.number)) and math.isfinite(v) and v >= 0):
+        raise ValueError(f"WalkerNoise.{name}: must be a finite number >= 0, got {v!r}")
+    if not (isinstance(self.seed, (int, np.integer)) and not isinstance(self.seed, bool)):
+      raise ValueError(f"WalkerNoise.seed: must be an int, got {self.seed!r}")
+
+  @property
+  def on(self) -> bool:
+    """Whether there is any noise (if not, the walker runs exactly as without this)."""
+    return self.motor > 0 or self.sensory > 0
+
+  def decay(self, dt: float) -> float:
+    """The OU process's one-step autocorrelation ``a`` at period ``dt``."""
+    return math.exp(-dt / self.tau) if self.tau > 0 else 0.0
+
+
+class NoiseState(NamedTuple):
+  """One walker's noise processes: its PRNG key (raw uint32) and the current unit-variance OU
+  values of the muscles (2 x 11, ``MUSCLES`` order) and the sensors (``N_SENSORS``)."""
+
+  key: jax.Array
+  motor: jax.Array
+  sensory: jax.Array
+
+
+def noise_keys(seed: int, index) -> np.ndarray:
+  """Raw PRNG keys (n, 2) uint32 of the walkers ``index`` (n,): ``fold_in(PRNGKey(seed), i)``."""
+  base = jax.random.PRNGKey(int(seed))
+  index = jnp.asarray(np.asarray(index, np.int64).reshape(-1), jnp.uint32)
+  return np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(index))
+
+
+def _noise_draw(key):
+  """Standard normals for the muscles and the sensors; separate streams, so that turning one
+  kind of noise on does not change the other's draws."""
+  m = jax.random.normal(jax.random.fold_in(key, 0), (2, len(MUSCLES)), jnp.float32)
+  s = jax.random.normal(jax.random.fold_in(key, 1), (N_SENSORS,), jnp.float32)
+  return m, s
+
+
+def noise_init(key) -> NoiseState:
+  """The noise state of one walker at the start (stationary: unit normal values)."""
+  key, sub = jax.random.split(key)
+  m, s = _noise_draw(sub)
+  return NoiseState(key, m, s)
+
+
+def noise_advance(state: NoiseState, a: float) -> NoiseState:
+  """One control step of the OU processes with one-step autocorrelation ``a``."""
+  key, sub = jax.random.split(state.key)
+  m, s = _noise_draw(sub)
+  b = math.sqrt(1.0 - a * a)
+  return NoiseState(key, a * state.motor + b * m, a * state.sensory + b * s)
+
+
+def noisy_sensors(sensors: WalkerSensors, noise: WalkerNoise, state: NoiseState, present=None):
+  """``sensors`` with the additive sensory noise of ``state`` (``present``: (N_SENSORS,) mask of
+  the sensors that exist; an absent one, e.g. a prosthetic foot's muscle force, stays 0)."""
+  z = noise.sensory * state.sensory
+  if present is not None:
+    z = z * jnp.asarray(present, jnp.float32)
+  return unflatten_sensors(flatten_sensors(sensors) + z)
+
+
+def noisy_excitation(excitation, noise: WalkerNoise, state: NoiseState):
+  """Excitations (2, 11) with the signal-dependent motor noise of ``state``, in [0, 1]."""
+  return jnp.clip(excitation * (1.0 + noise.motor * state.motor), 0.0, 1.0)
+
+
 def physical_gains(reflex, xp=jnp):
   """Multipliers (..., 51) -> physical gains and targets (..., 51)."""
   return reflex * xp.asarray(REFLEX_SCALE, dtype=xp.float32) + xp.asarray(

@@ -31,6 +31,7 @@ __all__ = [
   "knee_muscle_load",
   "make_world",
   "sensor_index",
+  "sensors_present",
   "walker_sensors",
 ]
 
@@ -184,6 +185,34 @@ def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
     foot_vx=legs(idx.foot_vx),
     muscle_force=force,
   )
+
+
+def sensors_present(idx: SensorIndex) -> np.ndarray:
+  """``(walker.N_SENSORS,)`` bool: which entries of the walker's raw sensor vector
+  (``walker.sensor_names``) a sensor of the model feeds (absent ones read 0)."""
+  body = dict(
+    trunk_pitch=idx.root_pitch,
+    trunk_pitch_vel=idx.root_pitch_vel,
+    pelvis_x=idx.root_x,
+    pelvis_vx=idx.root_vx,
+  )
+  legs = dict(
+    load=tuple(max(h, t) for h, t in zip(idx.heel, idx.toe)),
+    hip=idx.hip,
+    hip_vel=idx.hip_vel,
+    knee=idx.knee,
+    knee_vel=idx.knee_vel,
+    ankle=idx.ankle,
+    mtp=idx.mtp,
+    foot_x=idx.foot_x,
+    foot_vx=idx.foot_vx,
+  )
+  for j, m in enumerate(walker_lib.FORCE_FEEDBACK):
+    legs[f"F_{m}"] = tuple(idx.muscle[i][j][0] for i in range(2))
+  adr = dict(body)
+  for n, a in legs.items():
+    adr[f"{n}_r"], adr[f"{n}_l"] = a
+  return np.array([adr[n] >= 0 for n in walker_lib.sensor_names()])
 
 
 def knee_muscle_load(sd, idx: SensorIndex, xp=np):

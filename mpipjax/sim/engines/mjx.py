@@ -14,6 +14,8 @@ The prosthesis runs inside the program: a :class:`~mpipjax.sim.prosthesis.Stride
 in distribution) or a :class:`~mpipjax.sim.prosthesis.ControlledProsthesis`, whose ticks are a
 ``lax.cond`` on the (unbatched) step counter and whose observations are the observed channels of
 one ``mjx.forward`` of the state after each control step, as the MuJoCo engine computes them.
+The walker's motor and sensory noise (``RolloutConfig.noise``) is drawn by the walker step
+itself, from the same keys in both engines: the same draws, not only the same distribution.
 
 A fallen walker is stepped on from its (benign) start, not from the fall, whose contacts would
 keep the batch's constraint solver at its iteration limit; its readings freeze. The batch is
@@ -114,7 +116,7 @@ class MjxEngine:
       # the step's output types so that the scan carry keeps one type.
       shapes = jax.eval_shape(lambda d: mjx.step(self.mx, d), d0)
       self._d0 = jax.tree_util.tree_map(lambda x, s: jnp.asarray(x, s.dtype), d0, shapes)
-    self._init = jax.jit(jax.vmap(step_lib.walker_init(world, self.wc)))
+    self._init = jax.jit(jax.vmap(step_lib.walker_init(world, self.wc, rollout_config.noise)))
     self._programs: dict = {}  # compiled chunks, keyed by what the prosthesis runs
 
   # ---- the program ------------------------------------------------------------------------
@@ -143,7 +145,7 @@ class MjxEngine:
 
     w, rc, mx, nsub, dt = self.world, self.rc, self.mx, self.nsub, self.rc.control_dt
     qx = w.layout.root_x_qpos
-    walker_step = step_lib.walker_step(w, self.wc)
+    walker_step = step_lib.walker_step(w, self.wc, rc.noise)
     sense = jax.vmap(lambda d: self._sense(mjx.forward(mx, d), channels))
 
     def physics(d, ctrl):
@@ -228,6 +230,7 @@ class MjxEngine:
     on_step=None,
     channels: bool = False,
     progress: Callable[[float, np.ndarray], None] | None = None,
+    noise_index=None,
   ) -> RolloutResult:
     """As :meth:`MujocoEngine.run` (``log`` unsupported; ``state`` in ``on_step`` is
     ``[time, qpos]``, and ``on_step`` is called for every control step after each chunk).
@@ -258,6 +261,7 @@ class MjxEngine:
     else:
       const = np.zeros(n) if prosthesis is None else step_lib.constant_offsets(prosthesis, n)
       start["const"] = parallel.pad_to(const, size)
+    keys = parallel.pad_to(step_lib.noise_keys(self.rc, n, noise_index), size)
     states = parallel.pad_to(states, size)
     params = parallel.pad_to(
       walker_lib.WalkerParams(
@@ -268,7 +272,7 @@ class MjxEngine:
     )
     s0 = step_lib.read_starts(self.world, states)
     params = step_lib.walker_params32(params)
-    wstate = self._init(params, jnp.asarray(s0.sensordata, jnp.float32))
+    wstate = self._init(params, jnp.asarray(s0.sensordata, jnp.float32), jnp.asarray(keys))
     trace = on_step is not None
     program = self._program(kind, controller, channels, trace)
     leg = step_lib.strike_leg(self.world)

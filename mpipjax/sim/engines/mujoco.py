@@ -130,8 +130,9 @@ class MujocoEngine:
     self.nthread = nthread or max(1, (os.cpu_count() or 1))
     self.datas = [mujoco.MjData(world.model) for _ in range(self.nthread)]
     self.wc = step_lib.walker_config(world, rollout_config)
-    self._init = jax.jit(jax.vmap(step_lib.walker_init(world, self.wc)))
-    self._step = jax.jit(jax.vmap(step_lib.walker_step(world, self.wc)))
+    noise = rollout_config.noise
+    self._init = jax.jit(jax.vmap(step_lib.walker_init(world, self.wc, noise)))
+    self._step = jax.jit(jax.vmap(step_lib.walker_step(world, self.wc, noise)))
     self._reader: ChannelReader | None = None
 
   @property
@@ -150,6 +151,7 @@ class MujocoEngine:
     on_step=None,
     channels: bool = False,
     progress: Callable[[float, np.ndarray], None] | None = None,
+    noise_index=None,
   ) -> RolloutResult:
     """Roll out walkers from physics ``states`` (n, nstate) with batched ``params`` (leading n).
 
@@ -162,6 +164,9 @@ class MujocoEngine:
       on_step: ``on_step(t, sensordata, state, ctrl, alive)`` after every control step.
       channels: compute every sensor channel of the state after each control step.
       progress: ``progress(t, alive)`` after every control step (e.g. :func:`progress_printer`).
+      noise_index: (n,) walker ``j`` meets the motor and sensory noise (``rollout_config.noise``)
+        of walker ``noise_index[j]`` (default ``j``): copies of one population give their copies
+        the same indices to meet the same noise.
 
     Fallen walkers stop being stepped; their state stays as it was at the fall.
     """
@@ -172,7 +177,8 @@ class MujocoEngine:
     n = step_lib.check_states(states, m)
     sd0 = step_lib.read_starts(w, states).sensordata
     params = step_lib.walker_params32(params)
-    wstate = self._init(params, jnp.asarray(sd0, jnp.float32))
+    keys = step_lib.noise_keys(self.rc, n, noise_index)
+    wstate = self._init(params, jnp.asarray(sd0, jnp.float32), jnp.asarray(keys))
     policy, controller = None, None
     const = np.zeros(n)
     if isinstance(prosthesis, StrideOffsetPolicy):

@@ -1,0 +1,164 @@
+"""The walker's motor and sensory noise (human variability): noise off is the committed walker
+exactly; noise on is reproducible, paired by walker index, the same in both engines."""
+
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpipjax import config
+from mpipjax.sim import engines as E
+from mpipjax.sim import model as M
+from mpipjax.sim import prosthesis as P
+from mpipjax.sim import step as St
+from mpipjax.sim import walker as W
+from mpipjax.sim import world as Wd
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# A 2 s walk of the committed amputee walker recorded before the noise existed (MuJoCo engine,
+# one thread, walker 1 on the quasi-passive curve): the starts, results, final states and ctrl.
+GOLDEN = os.path.join(ROOT, "tests", "data", "walker_noise_off.npz")
+
+
+@pytest.fixture(scope="module")
+def world():
+  params, meta = W.load_params("amputee")
+  tm = Wd.make_world(
+    M.ModelConfig(
+      variant="amputee", visual_meshes=False, ankle_stiffness=meta.get("ankle_stiffness", 225.0)
+    )
+  )
+  return tm, params
+
+
+def _population(tm, params, n, rng=5):
+  b = W.WalkerParams(
+    np.repeat(np.asarray(params.reflex)[None], n, 0), np.repeat(np.asarray(params.init)[None], n, 0)
+  )
+  rng = None if rng is None else np.random.default_rng(rng)
+  return b, Wd.initial_states(tm, b, rng, n, joint_sd=0.02, speed_frac=0.05)
+
+
+def _walk(tm, b, states, noise, duration=2.0, mask=(False, True), **kw):
+  pol = P.StrideOffsetPolicy(quasi_passive=0.1, random=0.0, seed=0, mask=list(mask))
+  rc = St.RolloutConfig(duration=duration, control_dt=0.01, noise=noise)
+  return E.MujocoEngine(tm, rc, nthread=1).run(b, states, prosthesis=pol, log=True, **kw)
+
+
+@pytest.mark.parametrize(
+  "noise", [W.WalkerNoise(), W.WalkerNoise(tau=0.05, seed=3)], ids=["default", "zero_amplitude"]
+)
+def test_noise_off_is_the_committed_walk_bit_for_bit(world, noise):
+  tm, params = world
+  g = np.load(GOLDEN)
+  b, states = _population(tm, params, 2)
+  np.testing.assert_array_equal(states, g["states"])
+  res = _walk(tm, b, states, noise)
+  for key in ("time_alive", "distance", "effort", "strikes", "commands"):
+    np.testing.assert_array_equal(getattr(res, key), g[key], err_msg=key)
+  np.testing.assert_array_equal(res.log["state"][:, -1], g["final_state"])
+  np.testing.assert_array_equal(res.log["ctrl"], g["ctrl"])
+
+
+def test_noise_is_reproducible_and_paired_by_walker_index(world):
+  tm, params = world
+  b, states = _population(tm, params, 2, rng=None)  # two identical starts, both passive
+  noise = W.WalkerNoise(motor=0.1, sensory=0.01, tau=0.05, seed=1)
+  walk = lambda noise, **kw: _walk(tm, b, states, noise, 1.0, (False, False), **kw).log["ctrl"]
+  a = walk(noise)
+  np.testing.assert_array_equal(a, walk(noise))
+  # identical walkers meet different noise, unless they are given one noise index
+  assert not np.array_equal(a[0], a[1])
+  same = walk(noise, noise_index=[1, 1])
+  np.testing.assert_array_equal(same[0], same[1])
+  np.testing.assert_array_equal(same[0], a[1])
+  assert not np.array_equal(walk(W.WalkerNoise(motor=0.1, sensory=0.01, tau=0.05, seed=2)), a)
+  with pytest.raises(ValueError, match="noise_index"):
+    walk(noise, noise_index=[0])
+
+
+def test_ou_noise_has_unit_variance_and_the_set_correlation():
+  noise = W.WalkerNoise(motor=0.1, tau=0.05)
+  a = noise.decay(0.01)
+  assert a == pytest.approx(math.exp(-0.2)) and W.WalkerNoise().decay(0.01) == 0.0
+  keys = jnp.asarray(W.noise_keys(0, np.arange(256)))
+
+  def run(key):
+    s0 = W.noise_init(key)
+    return jax.lax.scan(lambda s, _: (W.noise_advance(s, a), s.motor[0, 0]), s0, None, 200)[1]
+
+  x = np.asarray(jax.jit(jax.vmap(run))(keys))  # (256 walkers, 200 steps)
+  assert np.std(x) == pytest.approx(1.0, abs=0.05)
+  lag1 = np.mean(x[:, 1:] * x[:, :-1]) / np.mean(x**2)
+  assert lag1 == pytest.approx(a, abs=0.03)
+  # walker i's keys do not depend on the population size
+  np.testing.assert_array_equal(W.noise_keys(0, [3]), np.asarray(keys[3:4]))
+
+
+def test_motor_noise_is_signal_dependent_and_sensory_noise_spares_absent_sensors(world):
+  tm, _ = world
+  noise = W.WalkerNoise(motor=0.5, sensory=0.1)
+  ns = W.noise_init(jnp.asarray(W.noise_keys(0, [0])[0]))
+  exc = jnp.zeros((2, len(W.MUSCLES))).at[0, :].set(0.6).at[1, 0].set(0.01)
+  out = np.asarray(W.noisy_excitation(exc, noise, ns))
+  assert np.all(out[1, 1:] == 0.0)  # a silent (missing) muscle stays silent
+  assert np.all((out >= 0) & (out <= 1))
+  expected = np.clip(0.6 * (1 + 0.5 * np.asarray(ns.motor[0])), 0, 1)
+  np.testing.assert_allclose(out[0], expected, rtol=1e-6)
+  present = Wd.sensors_present(tm.sensors)
+  names = W.sensor_names()
+  assert len(names) == len(present) == W.N_SENSORS
+  side = tm.model_config.prosthesis_side
+  absent = {names[i] for i in np.nonzero(~present)[0]}
+  assert absent == {f"mtp_{side}", f"F_SOL_{side}", f"F_GAS_{side}", f"F_FDL_{side}"}
+  sd = np.zeros(tm.model.nsensordata, np.float32)
+  clean = Wd.walker_sensors(sd, tm.sensors)
+  noisy = W.flatten_sensors(W.noisy_sensors(clean, noise, ns, present))
+  z = np.asarray(noisy - W.flatten_sensors(clean))
+  np.testing.assert_allclose(z, 0.1 * np.asarray(ns.sensory) * present, rtol=1e-5, atol=1e-7)
+  # unflatten inverts flatten
+  raw = jnp.arange(W.N_SENSORS, dtype=jnp.float32)
+  np.testing.assert_array_equal(W.flatten_sensors(W.unflatten_sensors(raw)), raw)
+
+
+def test_both_engines_draw_the_same_noise(world):
+  tm, params = world
+  b, states = _population(tm, params, 2)
+  noise = W.WalkerNoise(motor=0.2, sensory=0.02, tau=0.03, seed=4)
+  rc = St.RolloutConfig(duration=0.2, control_dt=0.01, noise=noise)
+  ctrls = {}
+  for name, eng in (
+    ("mujoco", E.MujocoEngine(tm, rc, nthread=1)),
+    ("mjx", E.MjxEngine(tm, rc, chunk_seconds=0.1)),
+  ):
+    got = []
+    eng.run(b, states, on_step=lambda t, sd, st, ctrl, alive: got.append(np.array(ctrl)))
+    ctrls[name] = np.stack(got, 1)
+  quiet = _walk(tm, b, states, W.WalkerNoise(), duration=0.2).log["ctrl"]
+  # the noise moves the excitations by far more than the engines differ
+  assert np.max(np.abs(ctrls["mujoco"] - quiet)) > 0.05
+  np.testing.assert_allclose(ctrls["mjx"][:, :5], ctrls["mujoco"][:, :5], atol=1e-4)
+  np.testing.assert_allclose(ctrls["mjx"], ctrls["mujoco"], atol=2e-2)
+
+
+def test_walker_section_maps_to_the_noise_and_checks_it():
+  cfg = config.load(
+    None,
+    [
+      "walker.motor_noise=0.05",
+      "walker.sensory_noise=0.01",
+      "walker.noise_tau=0.04",
+      "walker.noise_seed=7",
+    ],
+  )
+  assert cfg.walker.noise() == W.WalkerNoise(motor=0.05, sensory=0.01, tau=0.04, seed=7)
+  assert not config.Config().walker.noise().on
+  with pytest.raises(ValueError, match="walker.motor_noise"):
+    config.load(None, ["walker.motor_noise=-0.1"])
+  with pytest.raises(ValueError, match="WalkerNoise.tau"):
+    W.WalkerNoise(tau=float("nan"))
+  with pytest.raises(ValueError, match="RolloutConfig.noise"):
+    St.RolloutConfig(noise=0.1)
