@@ -2,7 +2,7 @@
 
 A config file holds the sections of :class:`Config`, each named after a concept of the paper:
 
-    [world]    the simulated amputee: prosthesis spring, damping, offset bounds
+    [world]    the simulated amputee: prosthesis spring, damping, offset bounds, torque limit
     [walker]   the committed reflex-walker parameter set and its motor and sensory noise
     [demos]    where demonstrations come from: synthetic strides, walker walks, or a file
     [ip]       the interaction primitive: its channels and the fit (``[ip.fit]``,
@@ -68,7 +68,8 @@ CONTROLLERS = ("passive", "quasi_passive", "reactive_ip", "mpip_knee", "mpip_mus
 class WorldConfig:
   """The simulated planar MyoLeg26 transtibial amputee (``mpipjax.sim.model.ModelConfig``).
 
-  The prosthesis ankle is a spring with an offset, ``tau = -k (theta - theta_ref) - b thetadot``;
+  The prosthesis ankle is a spring with an offset, ``tau = -k (theta - theta_ref) - b thetadot``,
+  clipped to ``[-torque_limit, torque_limit]`` where a limit is set (a motor's peak torque);
   the controllers command ``theta_ref``.
 
   Attributes:
@@ -76,11 +77,14 @@ class WorldConfig:
       (the paper's prosthesis, osim-rl's ``ankleSpring``: 225).
     spring_damping: ``b`` (N·m·s/rad).
     offset_bounds: ``(lo, hi)`` of the spring offset ``theta_ref`` (rad), the actuator's range.
+    torque_limit: the actuator's peak torque (N·m), its ``forcerange``; ``None`` is unlimited
+      (the passive spring).
   """
 
   spring_stiffness: float | None = None
   spring_damping: float = 1.0
   offset_bounds: tuple[float, ...] = (-0.2, 0.2)
+  torque_limit: float | None = None
 
   def __post_init__(self):
     if self.spring_stiffness is not None and not (
@@ -97,6 +101,12 @@ class WorldConfig:
     b = self.offset_bounds
     if len(b) != 2 or not all(math.isfinite(x) for x in b) or not b[0] < b[1]:
       raise ValueError(f"world.offset_bounds: expected [lo, hi] with lo < hi, got {list(b)}")
+    if self.torque_limit is not None and not (
+      math.isfinite(self.torque_limit) and self.torque_limit > 0
+    ):
+      raise ValueError(
+        f"world.torque_limit: expected a positive number of N·m or none, got {self.torque_limit!r}"
+      )
 
   def model_overrides(self, tuned_stiffness: float) -> dict[str, Any]:
     """Keyword arguments of ``ModelConfig`` for a walker set tuned at `tuned_stiffness`."""
@@ -105,6 +115,7 @@ class WorldConfig:
       ankle_stiffness=float(k),
       ankle_damping=float(self.spring_damping),
       offset_bounds=(float(self.offset_bounds[0]), float(self.offset_bounds[1])),
+      torque_limit=None if self.torque_limit is None else float(self.torque_limit),
     )
 
 

@@ -1,11 +1,13 @@
-"""The walker's motor and sensory noise (human variability): noise off is the committed walker
-exactly; noise on is reproducible, paired by walker index, the same in both engines."""
+"""The walker's motor and sensory noise (human variability) and the powered prosthesis world:
+noise off is the committed walker exactly; noise on is reproducible, paired by walker index, the
+same in both engines; the [world] torque limit reaches the compiled actuator."""
 
 import math
 import os
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -162,3 +164,36 @@ def test_walker_section_maps_to_the_noise_and_checks_it():
     W.WalkerNoise(tau=float("nan"))
   with pytest.raises(ValueError, match="RolloutConfig.noise"):
     St.RolloutConfig(noise=0.1)
+
+
+def test_world_torque_limit_and_spring_reach_the_compiled_actuator(tmp_path):
+  from mpipjax.sim import demos as walks
+
+  path = tmp_path / "powered.toml"
+  path.write_text(
+    "[world]\nspring_stiffness = 450.0\nspring_damping = 2.5\n"
+    "offset_bounds = [-0.25, 0.15]\ntorque_limit = 150.0\n"
+  )
+  cfg = config.load(str(path))
+  _, meta = W.load_params("amputee")
+  tm = Wd.make_world(walks.model_config_for(meta, cfg.world))
+  m, a = tm.model, tm.spring_actuator
+  assert a == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "prosthesis_ankle_r")
+  np.testing.assert_allclose(m.actuator_gainprm[a, 0], 450.0)
+  np.testing.assert_allclose(m.actuator_biasprm[a, :3], [0.0, -450.0, -2.5])
+  np.testing.assert_allclose(m.actuator_ctrlrange[a], [-0.25, 0.15])
+  assert m.actuator_ctrllimited[a] and m.actuator_forcelimited[a]
+  np.testing.assert_allclose(m.actuator_forcerange[a], [-150.0, 150.0])
+  # the limit acts: a deflection asking for 450 * 0.5 N·m gets 150
+  d = mujoco.MjData(m)
+  d.qpos[:], d.qvel[:] = M.initial_state(m, tm.model_config)
+  d.qpos[tm.layout.ankle_qpos[0]], d.ctrl[a] = 0.3, -0.2
+  mujoco.mj_forward(m, d)
+  assert d.actuator_force[a] == pytest.approx(-150.0)
+  # no limit (the default): as before, unlimited
+  free = Wd.make_world(walks.model_config_for(meta, config.Config().world)).model
+  assert not free.actuator_forcelimited[a]
+  with pytest.raises(ValueError, match="world.torque_limit"):
+    config.load(None, ["world.torque_limit=0"])
+  with pytest.raises(ValueError, match="torque_limit"):
+    M.ModelConfig(torque_limit=-1.0)

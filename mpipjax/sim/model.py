@@ -26,7 +26,9 @@ into this repository. :func:`build_spec` edits it in memory:
   .. math:: \\tau = -k\\,(\\theta - \\theta_{ref}) - b\\,\\dot\\theta,
 
   a MuJoCo position actuator (``kp = k``, ``kv = b``) evaluated at the physics rate, whose
-  ``ctrl`` is the offset ``theta_ref`` (the control), ``ctrlrange = offset_bounds``. The
+  ``ctrl`` is the offset ``theta_ref`` (the control), ``ctrlrange = offset_bounds``; with a
+  ``torque_limit`` (a powered prosthesis' motor) its torque is clipped to ``forcerange =
+  [-torque_limit, torque_limit]``, unlimited otherwise. The
   intact variant keeps both anatomical legs.
 * **Contacts.** Two spheres per foot (heel and toe, on the heel / metatarsal-head touch sites of
   MyoLeg, bottoms level with theirs) against a floor plane; every other geom (bone meshes, torso
@@ -103,6 +105,7 @@ class ModelConfig:
       model (``config.WorldConfig.spring_stiffness`` sets another).
     ankle_damping: prosthesis damping ``b`` (N·m·s/rad).
     offset_bounds: ``(lo, hi)`` bounds of the spring offset ``theta_ref`` (rad), the control.
+    torque_limit: peak prosthesis torque (N·m), the actuator's ``forcerange``; None: unlimited.
     prosthetic_shank_mass: mass of ``pros_tibia_r`` (kg), osim-rl 1.854.
     prosthetic_foot_mass: mass of ``pros_foot_r`` (kg), osim-rl 0.426.
     contact_radius: radius of the heel/toe contact spheres (m).
@@ -127,6 +130,7 @@ class ModelConfig:
   ankle_stiffness: float = 225.0
   ankle_damping: float = 1.0
   offset_bounds: tuple[float, float] = (-0.2, 0.2)
+  torque_limit: float | None = None
   prosthetic_shank_mass: float = 1.854
   prosthetic_foot_mass: float = 0.426
   contact_radius: float = 0.02
@@ -166,6 +170,11 @@ class ModelConfig:
         "ModelConfig.offset_bounds must be a pair (lo, hi) of finite angles with lo < hi "
         f"inside the ankle range [-1.134, 0.349] rad, got {ob!r}"
       )
+    tl = self.torque_limit
+    if tl is not None and not (
+      isinstance(tl, (int, float, np.number)) and np.isfinite(tl) and tl > 0.0
+    ):
+      raise ValueError(f"ModelConfig.torque_limit must be None or a finite number > 0, got {tl!r}")
     for name in ("prosthetic_shank_mass", "prosthetic_foot_mass", "contact_radius", "friction"):
       v = getattr(self, name)
       if not (np.isfinite(v) and v > 0.0):
@@ -451,7 +460,11 @@ def _make_prosthesis(spec: mujoco.MjSpec, config: ModelConfig, side: str) -> Non
   act.set_to_position(kp=config.ankle_stiffness, kv=config.ankle_damping)
   act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
   act.ctrlrange = list(config.offset_bounds)
-  act.forcelimited = mujoco.mjtLimited.mjLIMITED_FALSE
+  if config.torque_limit is None:
+    act.forcelimited = mujoco.mjtLimited.mjLIMITED_FALSE
+  else:
+    act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    act.forcerange = [-float(config.torque_limit), float(config.torque_limit)]
 
 
 def build_spec(config: ModelConfig = ModelConfig()) -> mujoco.MjSpec:
