@@ -1,6 +1,6 @@
 """The walker's motor and sensory noise (human variability) and the powered prosthesis world:
 noise off is the committed walker exactly; noise on is reproducible, paired by walker index, the
-same in both engines; the [world] torque limit reaches the compiled actuator."""
+same in both engines; the stride CVs; the [world] torque limit reaches the compiled actuator."""
 
 import math
 import os
@@ -12,10 +12,12 @@ import numpy as np
 import pytest
 
 from mpipjax import config
+from mpipjax.biomech.metrics import StrideWindows
 from mpipjax.sim import engines as E
 from mpipjax.sim import model as M
 from mpipjax.sim import prosthesis as P
 from mpipjax.sim import step as St
+from mpipjax.sim import variability as V
 from mpipjax.sim import walker as W
 from mpipjax.sim import world as Wd
 
@@ -164,6 +166,45 @@ def test_walker_section_maps_to_the_noise_and_checks_it():
     W.WalkerNoise(tau=float("nan"))
   with pytest.raises(ValueError, match="RolloutConfig.noise"):
     St.RolloutConfig(noise=0.1)
+
+
+def test_stride_cv_on_known_strides():
+  dt = 0.01
+  lengths = [[100, 110, 90, 100], [100, 100, 100, 100]]
+  T = 500
+  values = np.zeros((2, T, 1))
+  start, stop = np.zeros((2, 6), np.int32), np.zeros((2, 6), np.int32)
+  valid = np.zeros((2, 6), bool)
+  for w, ls in enumerate(lengths):
+    t = 0
+    for k, n in enumerate(ls):
+      start[w, k], stop[w, k], valid[w, k] = t, t + n, True
+      values[w, t : t + n, 0] = 1000.0 if w == 0 else 500.0 + 100.0 * k
+      t += n
+  out = V.stride_cv(values, ["f"], StrideWindows(start, stop, valid), dt, channel="f")
+  cv0 = np.std([1.0, 1.1, 0.9, 1.0], ddof=1) / 1.0
+  assert out["stride_time_cv_walkers"][0] == pytest.approx(cv0, rel=1e-6)
+  assert out["stride_time_cv_walkers"][1] == 0.0
+  assert out["stride_time_cv"] == pytest.approx(cv0 / 2, rel=1e-6)
+  assert out["strides"] == [4, 4] and out["walkers_counted"] == 2
+  # walker 1's impulses grow with its (equal) strides' force; walker 0's follow its lengths
+  assert out["knee_impulse_cv_walkers"][1] > 0.1
+  with pytest.raises(ValueError, match="channel"):
+    V.stride_cv(values, ["f"], StrideWindows(start, stop, valid), dt)
+
+
+def test_ankle_work_of_a_known_torque():
+  dt, T = 0.01, 200
+  t = np.arange(T) * dt
+  tau = -100.0 * np.sin(np.pi * t) ** 2  # plantarflexing, peak 100 N·m
+  vel = np.full(T, -1.0)  # plantarflexing at 1 rad/s: positive work
+  values = np.stack([tau, vel], -1)[None]
+  win = StrideWindows(np.array([[0]]), np.array([[100]]), np.array([[True]]))
+  out = V.ankle_work(values, ["tau", "vel"], win, dt, 50.0, torque="tau", velocity="vel")
+  assert out["peak_pf_torque"] == pytest.approx(100.0, rel=1e-3)
+  assert out["peak_pf_torque_per_kg"] == pytest.approx(2.0, rel=1e-3)
+  assert out["net_work"] == pytest.approx(50.0, rel=1e-2)  # 100 * mean(sin^2) * 1 s
+  assert out["negative_work"] == 0.0 and out["strides"] == 1
 
 
 def test_world_torque_limit_and_spring_reach_the_compiled_actuator(tmp_path):
