@@ -238,3 +238,28 @@ def test_world_torque_limit_and_spring_reach_the_compiled_actuator(tmp_path):
     config.load(None, ["world.torque_limit=0"])
   with pytest.raises(ValueError, match="torque_limit"):
     M.ModelConfig(torque_limit=-1.0)
+
+
+def test_variability_config_walks_with_noise():
+  cfg = config.load(os.path.join(ROOT, "configs", "table1_sim_variability.toml"))
+  base = config.load(os.path.join(ROOT, "configs", "table1_sim.toml"))
+  assert cfg.name == "table1_sim_variability"
+  assert cfg.walker.noise() == W.WalkerNoise(motor=0.07, sensory=0.0, tau=0.0, seed=0)
+  strip = lambda c: {k: v for k, v in config.to_dict(c).items() if k not in ("name", "walker")}
+  assert strip(cfg) == strip(base)  # only the walker's noise differs
+  assert cfg.walker.params == base.walker.params
+
+
+def test_powered_config():
+  cfg = config.load(os.path.join(ROOT, "configs", "table1_sim_powered.toml"))
+  base = config.load(os.path.join(ROOT, "configs", "table1_sim.toml"))
+  assert cfg.name == "table1_sim_powered"
+  w = cfg.world
+  assert (w.spring_stiffness, w.torque_limit, w.offset_bounds) == (450.0, 150.0, (-0.25, 0.15))
+  assert cfg.demos.quasi_passive == 0.2
+  strip = lambda c: {
+    k: (dict(v, quasi_passive=None) if k == "demos" else v)
+    for k, v in config.to_dict(c).items()
+    if k not in ("name", "world")
+  }
+  assert strip(cfg) == strip(base)  # only the world and the quasi-passive amplitude differ
