@@ -2,8 +2,8 @@
 
 A config file holds the sections of :class:`Config`, each named after a concept of the paper:
 
-    [world]    the simulated amputee: prosthesis spring, damping, offset bounds
-    [walker]   the committed reflex-walker parameter set
+    [world]    the simulated amputee: prosthesis spring, damping, offset bounds, torque limit
+    [walker]   the committed reflex-walker parameter set and its motor and sensory noise
     [demos]    where demonstrations come from: synthetic strides, walker walks, or a file
     [ip]       the interaction primitive: its channels and the fit (``[ip.fit]``,
                ``[ip.fit.basis]``)
@@ -91,7 +91,8 @@ PAPER_CONTROLLERS = (
 class WorldConfig:
   """The simulated planar MyoLeg26 transtibial amputee (``mpipjax.sim.model.ModelConfig``).
 
-  The prosthesis ankle is a spring with an offset, ``tau = -k (theta - theta_ref) - b thetadot``;
+  The prosthesis ankle is a spring with an offset, ``tau = -k (theta - theta_ref) - b thetadot``,
+  clipped to ``[-torque_limit, torque_limit]`` where a limit is set (a motor's peak torque);
   the controllers command ``theta_ref``.
 
   Attributes:
@@ -99,11 +100,14 @@ class WorldConfig:
       (the paper's prosthesis, osim-rl's ``ankleSpring``: 225).
     spring_damping: ``b`` (N·m·s/rad).
     offset_bounds: ``(lo, hi)`` of the spring offset ``theta_ref`` (rad), the actuator's range.
+    torque_limit: the actuator's peak torque (N·m), its ``forcerange``; ``None`` is unlimited
+      (the passive spring).
   """
 
   spring_stiffness: float | None = None
   spring_damping: float = 1.0
   offset_bounds: tuple[float, ...] = (-0.2, 0.2)
+  torque_limit: float | None = None
 
   def __post_init__(self):
     if self.spring_stiffness is not None and not (
@@ -120,6 +124,12 @@ class WorldConfig:
     b = self.offset_bounds
     if len(b) != 2 or not all(math.isfinite(x) for x in b) or not b[0] < b[1]:
       raise ValueError(f"world.offset_bounds: expected [lo, hi] with lo < hi, got {list(b)}")
+    if self.torque_limit is not None and not (
+      math.isfinite(self.torque_limit) and self.torque_limit > 0
+    ):
+      raise ValueError(
+        f"world.torque_limit: expected a positive number of N·m or none, got {self.torque_limit!r}"
+      )
 
   def model_overrides(self, tuned_stiffness: float) -> dict[str, Any]:
     """Keyword arguments of ``ModelConfig`` for a walker set tuned at `tuned_stiffness`."""
@@ -128,6 +138,7 @@ class WorldConfig:
       ankle_stiffness=float(k),
       ankle_damping=float(self.spring_damping),
       offset_bounds=(float(self.offset_bounds[0]), float(self.offset_bounds[1])),
+      torque_limit=None if self.torque_limit is None else float(self.torque_limit),
     )
 
 
@@ -135,16 +146,47 @@ class WorldConfig:
 class WalkerSection:
   """The reflex walker (Song & Geyer 2015) that plays the human.
 
+  Human variability (``mpipjax.sim.walker.WalkerNoise``; all 0: the deterministic walker):
+  ``motor_noise`` and ``sensory_noise`` are Ornstein-Uhlenbeck processes of correlation time
+  ``noise_tau``, one per muscle and per reflex input, drawn per walker from ``noise_seed`` and the
+  walker's index (the same walkers meet the same noise under every controller).
+
   Attributes:
     params: committed parameter set, ``mpipjax/data/walker_<params>.json`` (tuned by
       ``mpipjax.tune`` for one MuJoCo version; its metadata say which).
+    motor_noise: sd of the signal-dependent (multiplicative) noise on every muscle excitation,
+      ``u' = clip(u (1 + motor_noise n), 0, 1)`` (e.g. 0.1: 10 % of the excitation).
+    sensory_noise: sd of the additive noise on every reflex input in its SI unit (joint and
+      trunk angles rad, rates rad/s, positions m, velocities m/s, foot loads body weights,
+      muscle forces F/F_max).
+    noise_tau: correlation time of both noises (s); 0: white at the walker's control rate.
+    noise_seed: seed of the noise.
   """
 
   params: str = "amputee"
+  motor_noise: float = 0.0
+  sensory_noise: float = 0.0
+  noise_tau: float = 0.0
+  noise_seed: int = 0
 
   def __post_init__(self):
     if not self.params:
       raise ValueError("walker.params: expected the name of a committed walker set, got ''")
+    for name in ("motor_noise", "sensory_noise", "noise_tau"):
+      v = getattr(self, name)
+      if not (math.isfinite(v) and v >= 0):
+        raise ValueError(f"walker.{name}: expected a finite number >= 0, got {v!r}")
+
+  def noise(self):
+    """The walker's noise (``mpipjax.sim.walker.WalkerNoise``; for ``RolloutConfig.noise``)."""
+    from mpipjax.sim.walker import WalkerNoise
+
+    return WalkerNoise(
+      motor=float(self.motor_noise),
+      sensory=float(self.sensory_noise),
+      tau=float(self.noise_tau),
+      seed=int(self.noise_seed),
+    )
 
 
 # ---- demonstrations and the IP -------------------------------------------------------------
