@@ -54,6 +54,7 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
         world=cfg.world,
         knee_load=d.knee_load,
         engine=d.engine,
+        noise=cfg.walker.noise(),
         out=out,
       )
     )

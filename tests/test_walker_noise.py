@@ -256,10 +256,11 @@ def test_powered_config():
   assert cfg.name == "table1_sim_powered"
   w = cfg.world
   assert (w.spring_stiffness, w.torque_limit, w.offset_bounds) == (450.0, 150.0, (-0.25, 0.15))
-  assert cfg.demos.quasi_passive == 0.2
+  assert cfg.demos.quasi_passive == 0.2 and cfg.demos.shape.amplitude == 0.05
   strip = lambda c: {
-    k: (dict(v, quasi_passive=None) if k == "demos" else v)
+    k: (dict(v, quasi_passive=None, shape=None) if k == "demos" else v)
     for k, v in config.to_dict(c).items()
     if k not in ("name", "world")
   }
-  assert strip(cfg) == strip(base)  # only the world and the quasi-passive amplitude differ
+  # only the world, the quasi-passive amplitude and the excitation's range about it differ
+  assert strip(cfg) == strip(base)

@@ -73,6 +73,9 @@ class ClosedLoopConfig:
     engine: ``"mujoco"`` (plain MuJoCo threads) or ``"mjx"`` (one batched MJX program, GPU).
     chunk_seconds: simulated seconds per jitted chunk (``"mjx"``: host progress granularity).
     world: the prosthesis (``config.WorldConfig``: spring stiffness, damping, offset bounds).
+    noise: the walkers' motor and sensory noise (``walker.WalkerNoise``; default none). Walker
+      ``i`` meets the same noise under every controller (and in every copy of
+      ``tile_walkers``).
   """
 
   walker: str = "amputee"
@@ -90,6 +93,7 @@ class ClosedLoopConfig:
   engine: str = "mujoco"
   chunk_seconds: float = 1.0
   world: WorldConfig = WorldConfig()
+  noise: walker_lib.WalkerNoise = walker_lib.WalkerNoise()
 
   def __post_init__(self):
     if self.engine not in ENGINES:
@@ -180,6 +184,7 @@ def config_for(cfg: Config) -> ClosedLoopConfig:
     engine=e.engine,
     chunk_seconds=e.chunk_seconds,
     world=cfg.world,
+    noise=cfg.walker.noise(),
   )
 
 
@@ -393,9 +398,9 @@ def engine_for(walkers: Walkers, config: ClosedLoopConfig):
   """The engine ``config.engine`` of ``walkers``' world for ``config``'s walks, built once per
   population and setting (kept in ``walkers.engines``: an MJX engine compiles its programs
   once, and every controller of a comparison reuses them)."""
-  key = (config.engine, config.duration, config.chunk_seconds, config.threads)
+  key = (config.engine, config.duration, config.chunk_seconds, config.threads, config.noise)
   if key not in walkers.engines:
-    rc = RolloutConfig(duration=config.duration, control_dt=walkers.control_dt)
+    rc = RolloutConfig(duration=config.duration, control_dt=walkers.control_dt, noise=config.noise)
     kwargs: dict = {"nthread": config.threads}
     if config.engine == "mjx":
       kwargs["chunk_seconds"] = config.chunk_seconds
@@ -461,8 +466,14 @@ def _record(
   prosthesis = ControlledProsthesis(init, step, config.prosthesis_every, record)
   show = engines.progress_printer(name, config.duration) if progress else None
   with x64:
+    n = len(walkers.states)
     res = engine.run(
-      walkers.params, walkers.states, prosthesis=prosthesis, channels=True, progress=show
+      walkers.params,
+      walkers.states,
+      prosthesis=prosthesis,
+      channels=True,
+      progress=show,
+      noise_index=np.arange(n) % (n // walkers.copies),
     )
   chunk_s.extend(res.chunk_s)
   assert res.channels is not None and res.commands is not None

@@ -67,6 +67,7 @@ class SimulateConfig:
   engine: ``"mujoco"`` (plain MuJoCo threads, CPU) or ``"mjx"`` (one batched float64 MJX
     program recording every channel: thousands of walkers on a GPU; simulator knee loads only).
   chunk_seconds: simulated seconds per jitted MJX chunk.
+  noise: the walkers' motor and sensory noise (``walker.WalkerNoise``; default none).
   knee_load: ``"simulator"``: the knee channels are the simulator's own knee force;
     ``"inverse_dynamics"``: estimated from the recorded GRF, COP and kinematics as a gait lab
     would (``biomech.augment``).
@@ -90,6 +91,7 @@ class SimulateConfig:
   knee_load: str = "simulator"
   engine: str = "mujoco"
   chunk_seconds: float = 2.0
+  noise: walker_lib.WalkerNoise = walker_lib.WalkerNoise()
   out: str | None = None
 
   def __post_init__(self):
@@ -210,7 +212,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     excitation=config.excitation,
     shape=config.shape,
   )
-  rc = RolloutConfig(duration=config.duration, control_dt=control_dt)
+  rc = RolloutConfig(duration=config.duration, control_dt=control_dt, noise=config.noise)
   show = engines.progress_printer("demonstrations", config.duration)
   trajs = []
   channels = None
