@@ -72,7 +72,7 @@ def cma_es_class():
     from evosax.algorithms import CMA_ES
   except ImportError as e:
     raise ImportError(
-      "mpipjax.tune needs evosax for CMA-ES: pip install 'mpipjax[tune]' (or evosax)"
+      "CMA-ES needs evosax, a dependency of mpipjax: pip install evosax"
     ) from e
   return CMA_ES
 
