@@ -148,11 +148,17 @@ def model_config_for(meta: dict, world: WorldConfig = WorldConfig()) -> model_li
 
 
 def channel_samples(
-  tm: world_lib.World, states: np.ndarray, ctrls: np.ndarray
+  tm: world_lib.World, states: np.ndarray, ctrls: np.ndarray, reader=None
 ) -> tuple[np.ndarray, tuple]:
-  """All :mod:`sensors` channels for physics states (T, nstate) with ctrl (T, nu): (T, D), channels."""
-  reader = engines.ChannelReader(tm, dtype=None)
-  return reader.all(states, ctrls, chunk=max(1, len(states))), reader.channels
+  """All :mod:`sensors` channels for physics states (T, nstate) with ctrl (T, nu): (T, D), channels.
+
+  ``reader``: an ``engines.ChannelReader`` of ``tm`` to reuse (its compiled program serves every
+  walker of a run: chunks of 512 samples, the last one padded); it is reset first, so each
+  walker's readings start from a fresh solver state as with a new reader.
+  """
+  reader = engines.ChannelReader(tm, dtype=None) if reader is None else reader
+  reader.reset()
+  return reader.all(states, ctrls, chunk=512), reader.channels
 
 
 def stride_cut(config: SimulateConfig) -> strides_lib.StrideCut:
@@ -248,6 +254,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     channels = triples
   else:
     runner = engines.MujocoEngine(tm, rc, nthread=config.threads)
+    reader = engines.ChannelReader(tm, dtype=None)
     res = runner.run(batched, states, prosthesis=policy, log=True, progress=show)
     assert res.log is not None  # log=True
     idx, side_i = tm.sensors, tm.spring_side
@@ -263,7 +270,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
         continue
       lo, hi = bounds[0][0], bounds[-1][1]
       samples, channels = channel_samples(
-        tm, res.log["state"][w, lo : hi + 1], res.log["ctrl"][w, lo : hi + 1]
+        tm, res.log["state"][w, lo : hi + 1], res.log["ctrl"][w, lo : hi + 1], reader
       )
       names = [c[0] for c in channels]
       samples = augment.with_knee_loads(

@@ -71,9 +71,7 @@ def cma_es_class():
   try:
     from evosax.algorithms import CMA_ES
   except ImportError as e:
-    raise ImportError(
-      "CMA-ES needs evosax, a dependency of mpipjax: pip install evosax"
-    ) from e
+    raise ImportError("CMA-ES needs evosax, a dependency of mpipjax: pip install evosax") from e
   return CMA_ES
 
 
