@@ -10,6 +10,7 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh mpip4096", carry=[".whl"]) # ~5 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh curves", carry=[".whl"])   # <= 9 min, host CPUs
+#   run(command="bash experiments/run_gpu_benchmarks.sh yardstick", carry=[".whl"])  # <= 9 min
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
 # filter: bench_enkf (1024/16384) and bench_mpc --quick;
@@ -144,10 +145,16 @@ curves)
   wait
   tail -n 3 "$OUT"/best_curve_*.log
   ;;
+yardstick)
+  # best-curve evaluations/s and demonstration strides/s: MuJoCo 1 and 16 threads vs MJX (GPU)
+  timeout "${2:-540}" python3 experiments/bench_yardstick.py --population 8 --threads 16 --mjx \
+    --mjx-population 64 --demo-walkers 16 --mjx-demo-walkers 512 --demo-duration 10 \
+    --out "$OUT/bench_yardstick_gpu.json" 2>&1 | quiet | tee "$OUT/bench_yardstick.log"
+  ;;
 mpip4096)
   timeout "${2:-540}" python3 experiments/bench_closed_loop.py --skip-cpu --threads 16 \
     --mjx-walkers 4096 --mjx-controllers mpip_knee --duration 8 --chunk-seconds 2 \
     --out "$OUT/bench_closed_loop_gpu_4096.json" 2>&1 | quiet | tee "$OUT/bench_closed_loop_4096.log"
   ;;
-*) echo "mode: sim, sim16k, filter, table, tune, loop, curves or mpip4096, got $mode"; exit 2 ;;
+*) echo "mode: sim, sim16k, filter, table, tune, loop, curves, yardstick or mpip4096, got $mode"; exit 2 ;;
 esac

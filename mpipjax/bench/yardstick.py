@@ -49,6 +49,9 @@ def parser() -> argparse.ArgumentParser:
   ap.add_argument("--demo-walkers", type=int, default=8)
   ap.add_argument("--demo-duration", type=float, default=10.0)
   ap.add_argument("--skip-demos", action="store_true")
+  ap.add_argument(
+    "--mjx-demo-walkers", type=int, default=None, help="walkers of the MJX demonstrations row"
+  )
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument("--out", default=None)
   return ap
@@ -139,26 +142,36 @@ def main(argv=None):
     say(f"  {r['label']:28s} x{r['ratio_vs_mujoco_1thread']:.2f} vs 1 MuJoCo thread")
   demos = []
   if not a.skip_demos:
-    for threads in sorted({1, a.threads or 1}):
+    runs = [("mujoco", t, a.demo_walkers) for t in sorted({1, a.threads or 1})]
+    if mjx:
+      runs.append(("mjx", None, a.mjx_demo_walkers or a.demo_walkers))
+    for engine, threads, walkers in runs:
       t0 = time.perf_counter()
       d = demos_lib.simulate(
         demos_lib.SimulateConfig(
-          walkers=a.demo_walkers, duration=a.demo_duration, threads=threads, seed=a.seed
+          walkers=walkers,
+          duration=a.demo_duration,
+          threads=threads,
+          seed=a.seed,
+          excitation=cfg.demos.excitation,
+          engine=engine,
         )
       )
       wall = time.perf_counter() - t0
       demos.append(
         dict(
-          engine="mujoco",
+          engine=engine,
           threads=threads,
-          walkers=a.demo_walkers,
+          walkers=walkers,
           duration=a.demo_duration,
           strides=len(d),
           wall_s=wall,
           strides_per_s=len(d) / wall,
         )
       )
-      say(f"demonstrations, mujoco {threads} thread(s): {len(d) / wall:.2f} strides/s")
+      say(f"demonstrations, {engine} ({threads or 'GPU'}): {len(d) / wall:.2f} strides/s")
+    for r in demos:
+      r["ratio_vs_mujoco_1thread"] = r["strides_per_s"] / demos[0]["strides_per_s"]
   out = dict(
     meta=dict(
       backend=backend,

@@ -278,6 +278,17 @@ def save_ip(path: str, model: IPModel, correlation: Mapping, fingerprint: str) -
   )
 
 
+def stored_fingerprint(path: str) -> str:
+  """The fingerprint a part file was written with (to load a file the caller vouches for)."""
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{path}: no such file")
+  try:
+    with np.load(path, allow_pickle=False) as z:
+      return str(z["fingerprint"])
+  except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+    raise ValueError(f"{path}: not a part file ({e})") from None
+
+
 def load_ip(path: str, fingerprint: str) -> tuple[IPModel, dict]:
   data = _open(path, "ip", fingerprint)
   try:

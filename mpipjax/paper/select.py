@@ -140,13 +140,22 @@ def main(argv=None) -> int:
   ap.add_argument("--row", default="mpip_knee", choices=sorted(ROW_MEASURES))
   ap.add_argument("--grid", action="append", default=[], metavar="NAME=V1,V2")
   ap.add_argument("--out", default=None, help="JSON (default <run_dir>/select_<row>.json)")
+  ap.add_argument(
+    "--ip",
+    default=None,
+    help="an IP part file (ip.npz) to use as is, whatever config it was made with (default: "
+    "<run_dir>/parts/ip.npz, which must be this config's)",
+  )
   a = ap.parse_args(argv)
   jax.config.update("jax_enable_x64", True)
   try:
     cfg = table1.load_config(a.config, a.set)
     grid = _grid(a.grid) or {"control_mahalanobis": [0.0, 0.1, 1.0]}
-    path = os.path.join(cfg.run_dir, "parts", "ip.npz")
-    model, _ = store.load_ip(path, store.ip_fingerprint(cfg))
+    if a.ip:
+      model, _ = store.load_ip(a.ip, store.stored_fingerprint(a.ip))
+    else:
+      path = os.path.join(cfg.run_dir, "parts", "ip.npz")
+      model, _ = store.load_ip(path, store.ip_fingerprint(cfg))
     res = select(cfg, model, a.row, grid)
   except (ValueError, FileNotFoundError) as e:
     print(f"select_mpc: error: {e} (run 'mpipjax reproduce' first for the IP)", file=sys.stderr)
