@@ -44,6 +44,7 @@ def _result(name, walker_level, scale, time_scale, counts, rng, fell=()):
     "knee_contact_impulse_l": (walker_level[:, None] * scale + rng.normal(0.0, 20.0, (W, S)))
     * valid,
     "offset_command": rng.normal(-0.02, 0.005, (W, S)) * valid,
+    "ankle_asymmetry": rng.uniform(5.0, 9.0, (W, S)) * valid,
   }
   return ControllerResult(
     name=name,
@@ -226,6 +227,10 @@ def test_captured_fraction_matches_ratio_ci(table):
       assert got["bounded"] == ref.bounded
       if ref.bounded:
         assert got["ci_low"] == pytest.approx(ref.ci_low, rel=1e-10)
+  # mpip_knee made a walker fall that quasi-passive did not: not admissible, said so
+  assert not caught["mpip_knee"]["admissible"] and caught["mpip_muscle"]["admissible"]
+  assert all(c["yardstick_admissible"] for c in caught.values())
+  assert "mpip_knee, knee_cost_impulse: captured" in md and "NOT ADMISSIBLE" in md
   k = caught["mpip_knee"]["per_stride"]
   assert k["bounded"]
   want = f"captured: {100 * k['estimate']:.1f}% [{100 * k['ci_low']:.1f}, {100 * k['ci_high']:.1f}]% of the best fixed curve's"

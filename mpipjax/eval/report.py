@@ -200,6 +200,14 @@ def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
       "yardstick": yard,
       "measure": key,
       "baseline": CAPTURED_BASELINE,
+      # a row that makes more walkers fall than the training prosthesis's curve is not
+      # admissible: its survivors' impulses alone are biased (the yardstick obeys the same rule)
+      "admissible": bool(
+        np.asarray(results[name].fell).sum() <= np.asarray(results[CAPTURED_BASELINE].fell).sum()
+      ),
+      "yardstick_admissible": bool(
+        np.asarray(results[yard].fell).sum() <= np.asarray(results[CAPTURED_BASELINE].fell).sum()
+      ),
       **captured(results[name], results[yard], results[CAPTURED_BASELINE], key),
     }
     for name, yard, key in CAPTURED
@@ -386,6 +394,14 @@ def write_tables(cfg, rows, walker_vs, correlation, caught=()):
         f"- {c['controller']}, {c['measure']}: captured: {_ratio(r)} of the best fixed "
         f"curve's ({c['yardstick']}) reduction against quasi-passive per stride; "
         f"{_ratio(c['per_second'])} per second; {r.n} walkers"
+        + (
+          "" if c["admissible"] else "; NOT ADMISSIBLE: more walkers fell than under quasi-passive"
+        )
+        + (
+          ""
+          if c["yardstick_admissible"]
+          else "; the best fixed curve made more evaluation walkers fall than quasi-passive"
+        )
       )
   md += [
     "",
