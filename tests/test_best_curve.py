@@ -83,7 +83,7 @@ def test_selection_grid_and_demos_engine_settings_are_checked():
     {"control_mahalanobis": 1.0, "control_change": 0.1},
     {"control_mahalanobis": 1.0, "control_change": 0.3},
   ]
-  with pytest.raises(ValueError, match="'horizon' is not a key of \\[mpc.cost.weights\\]"):
+  with pytest.raises(ValueError, match="'horizon' is not a weight an MPIP row takes"):
     select.settings({"horizon": [0.3]})
   with pytest.raises(ValueError, match="--grid: expected NAME=V1,V2"):
     select._grid(["control_change"])

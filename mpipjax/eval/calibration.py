@@ -40,6 +40,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mpipjax import data as data_lib
+
 # Terms whose integrand is (sign x) the sum of squares of their channels over the signal horizon.
 SQUARE_TERMS = {
   "knee_force_reduction": 1.0,
@@ -106,7 +108,8 @@ def tick_log(
   if log is None:
     raise ValueError(f"run: {run.name!r} has no mpc_log (only mpip controllers log predictions)")
   channels = (channels,) if isinstance(channels, str) else tuple(channels)
-  names = list(run.channels)
+  names, values = data_lib.with_derived_channels(run.channels, run.values)  # + muscle_groups_*
+  names = list(names)
   for c in channels:
     if c not in names:
       raise ValueError(f"channels: unknown channel {c!r}; recorded channels: {names}")
@@ -116,7 +119,7 @@ def tick_log(
   if term not in terms:
     raise ValueError(f"term: {term!r} is not in the log's terms {terms}")
   li = terms.index(term)
-  y2 = SQUARE_TERMS[term] * np.sum(run.values[:, :, [names.index(c) for c in channels]] ** 2, -1)
+  y2 = SQUARE_TERMS[term] * np.sum(values[:, :, [names.index(c) for c in channels]] ** 2, -1)
   n_w, t_len = y2.shape
   dt = float(run.dt)
   tick = np.asarray(log["tick"])

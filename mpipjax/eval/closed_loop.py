@@ -75,7 +75,8 @@ class ClosedLoopConfig:
     world: the prosthesis (``config.WorldConfig``: spring stiffness, damping, offset bounds).
     noise: the walkers' motor and sensory noise (``walker.WalkerNoise``; default none). Walker
       ``i`` meets the same noise under every controller (and in every copy of
-      ``tile_walkers``).
+      ``tile_walkers``); populations of other seeds meet other noise
+      (``WalkerNoise.for_population``).
   """
 
   walker: str = "amputee"
@@ -400,7 +401,11 @@ def engine_for(walkers: Walkers, config: ClosedLoopConfig):
   once, and every controller of a comparison reuses them)."""
   key = (config.engine, config.duration, config.chunk_seconds, config.threads, config.noise)
   if key not in walkers.engines:
-    rc = RolloutConfig(duration=config.duration, control_dt=walkers.control_dt, noise=config.noise)
+    rc = RolloutConfig(
+      duration=config.duration,
+      control_dt=walkers.control_dt,
+      noise=config.noise.for_population(config.seed),
+    )
     kwargs: dict = {"nthread": config.threads}
     if config.engine == "mjx":
       kwargs["chunk_seconds"] = config.chunk_seconds

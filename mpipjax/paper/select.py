@@ -30,6 +30,8 @@ from mpipjax.biomech import stats
 from mpipjax.eval import best_curve, closed_loop, store
 from mpipjax.paper import table1
 
+# The [mpc.cost.weights] an MPIP row takes from the config (``table1.mpc_setup``).
+TUNABLE = ("control_change", "control_mahalanobis")
 # The measure (``best_curve.walker_measures``) each MPIP row's cost acts on.
 ROW_MEASURES = {
   "mpip_knee": "knee",
@@ -45,10 +47,14 @@ def settings(grid: Mapping[str, Sequence[float]]) -> list[dict[str, float]]:
   Raises:
     ValueError: on a name that is not a field of ``[mpc.cost.weights]`` or an empty list.
   """
-  fields = {f.name for f in dataclasses.fields(config_lib.CostWeights)}
+  # the row's own term stays at weight 1 (``table1.mpc_setup``): the others are what a row tunes
+  fields = set(TUNABLE)
   for k, v in grid.items():
     if k not in fields:
-      raise ValueError(f"grid: {k!r} is not a key of [mpc.cost.weights]; valid: {sorted(fields)}")
+      raise ValueError(
+        f"grid: {k!r} is not a weight an MPIP row takes from [mpc.cost.weights]; valid: "
+        f"{sorted(fields)}"
+      )
     if not len(v):
       raise ValueError(f"grid: {k!r} has no values")
   keys = list(grid)

@@ -76,10 +76,11 @@ MPIP_ROWS = {
   "mpip_symmetry": (ANKLE_SYMMETRY, None),
 }
 # The MPIP rows whose predicted against realised cost change is logged at every tick and
-# regressed (``eval.calibration``): the channel the row's term acts on (None: the knee channel).
+# regressed (``eval.calibration``): the channel the row's term acts on (None: the knee channel,
+# "muscle": the muscle channel of ``[mpc.cost]``).
 CALIBRATED = {
   "mpip_knee": None,
-  "mpip_muscle": "muscle_groups_r",
+  "mpip_muscle": "muscle",
   "mpip_intact_knee": "knee_contact_vertical_l",
 }
 # The best-fixed-curve rows and the cost each one's curve minimises (``eval.best_curve``).
@@ -268,6 +269,8 @@ def calibration_part(cfg, name: str, run: closed_loop.ClosedLoopRun, path: str) 
   import json as json_lib
 
   channel = CALIBRATED[name] or cfg.mpc.cost.knee_channels[0]
+  if channel == "muscle":
+    channel = cfg.mpc.cost.muscle_channels[0]
   log = calibration.tick_log(run, channel, term=MPIP_ROWS[name][0])
   reg = calibration.regress(log.predicted_change, log.realised_change, log.walker)
   calibration.plot(
@@ -412,10 +415,10 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
         store.save_result(path, results[name], fp)
         continue
       r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
-      if name in CALIBRATED:
-        calibration_part(cfg, name, r, os.path.join(parts, f"calibration_{name}.json"))
       results[name] = results_lib.controller_result(cfg, model, name, r)
       store.save_result(path, results[name], fp)
+      if name in CALIBRATED:  # after the part is saved: a walk is never lost to its analysis
+        calibration_part(cfg, name, r, os.path.join(parts, f"calibration_{name}.json"))
       del r  # the full recording is large; the part keeps what the table needs
   results = {name: results[name] for name in cfg.eval.controllers}
   if cfg.yardstick.identify_directions:

@@ -218,7 +218,9 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     excitation=config.excitation,
     shape=config.shape,
   )
-  rc = RolloutConfig(duration=config.duration, control_dt=control_dt, noise=config.noise)
+  rc = RolloutConfig(
+    duration=config.duration, control_dt=control_dt, noise=config.noise.for_population(config.seed)
+  )
   show = engines.progress_printer("demonstrations", config.duration)
   trajs = []
   channels = None

@@ -352,6 +352,14 @@ class WalkerNoise:
     """Whether there is any noise (if not, the walker runs exactly as without this)."""
     return self.motor > 0 or self.sensory > 0
 
+  def for_population(self, population_seed: int) -> WalkerNoise:
+    """This noise for the population of walkers started from ``population_seed`` (the seed of
+    their perturbed starts): the seed becomes a mix of both, so walker ``i`` of two populations
+    (demonstrations, training walkers, evaluation walkers) meets different noise, while every
+    controller run on one population still meets the same."""
+    mixed = np.random.SeedSequence([int(self.seed), int(population_seed)]).generate_state(1)[0]
+    return dataclasses.replace(self, seed=int(mixed) & 0x7FFFFFFF)
+
   def decay(self, dt: float) -> float:
     """The OU process's one-step autocorrelation ``a`` at period ``dt``."""
     return math.exp(-dt / self.tau) if self.tau > 0 else 0.0
