@@ -264,3 +264,12 @@ def test_powered_config():
   }
   # only the world, the quasi-passive amplitude and the excitation's range about it differ
   assert strip(cfg) == strip(base)
+
+
+def test_each_population_meets_its_own_noise():
+  n = W.WalkerNoise(motor=0.07, seed=3)
+  a, b = n.for_population(100), n.for_population(300)
+  assert a == n.for_population(100) and a.seed != b.seed and a.seed != n.seed
+  assert (a.motor, a.sensory, a.tau) == (n.motor, n.sensory, n.tau)
+  ka, kb = W.noise_keys(a.seed, np.arange(4)), W.noise_keys(b.seed, np.arange(4))
+  assert not np.array_equal(ka, kb)  # walker i of two populations: different noise
