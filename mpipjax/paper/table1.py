@@ -137,7 +137,7 @@ def default_config() -> config_lib.Config:
       seed=100,
     ),
     yardstick=config_lib.YardstickConfig(
-      walkers=6, duration=10.0, seed=300, population=8, generations=6
+      walkers=6, duration=20.0, seed=300, population=8, generations=5
     ),
   )
 
