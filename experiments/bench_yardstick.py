@@ -12,4 +12,4 @@ import sys
 from mpipjax.bench import yardstick
 
 if __name__ == "__main__":
-  sys.exit(0 if yardstick.main(sys.argv[1:]) else 1)
+  sys.exit(yardstick.main(sys.argv[1:]))

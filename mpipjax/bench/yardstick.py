@@ -100,7 +100,8 @@ def _row(label, engine, threads, curves, cfg, log) -> tuple[dict, np.ndarray]:
   return row, cost
 
 
-def main(argv=None):
+def main(argv=None) -> int:
+  """Run the benchmark (module docstring); write its JSON; return 0."""
   a = parser().parse_args(argv)
   jax.config.update("jax_enable_x64", True)
   from mpipjax.paper import table1
@@ -188,4 +189,4 @@ def main(argv=None):
   with open(path, "w") as f:
     json.dump(out, f, indent=1)
   say(f"-> {path}")
-  return out
+  return 0
