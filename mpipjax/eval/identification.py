@@ -263,10 +263,12 @@ def identify(
   (``best_curve.TrainingWalkers``) about the ``base`` curve."""
   dirs, fractions = control_directions(model, k)
   dirs += [curve_direction(model, delta, name) for name, delta in extra]
-  chans = [c for c in MEASURES if c in model.layout.names]
+  # the walkers' "knee" measure is the config's knee channel (``training.knee``)
+  measures = {c: m for c, m in MEASURES.items() if m != "knee" or c == training.knee}
+  chans = [c for c in measures if c in model.layout.names]
   predicted = {d.name: predicted_gains(model, d, chans, stride_time) for d in dirs}
   measured = measured_gains(
-    training.measure, base, dirs, step, [MEASURES[c] for c in chans], training.bounds
+    training.measure, base, dirs, step, [measures[c] for c in chans], training.bounds
   )
   return table(model, dirs, fractions, predicted, measured, stride_time, step)
 

@@ -174,7 +174,12 @@ def controller_result(
       values, names, "knee_contact_vertical_l", run.strides, run.dt
     ),
     "offset_command": stride_mean(run.commands, run.strides, run.dt),
-    "ankle_asymmetry": ankle_asymmetry(values, names, run.strides),
+    "ankle_asymmetry": ankle_asymmetry(
+      values,
+      names,
+      run.strides,
+      intact=cfg.mpc.cost.intact_ankle if cfg.mpc.cost.intact_ankle in names else None,
+    ),
   }
   curve, count = knee_curve(values, names, run.strides, knee, run.body_mass)
   return ControllerResult(
