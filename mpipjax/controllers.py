@@ -296,6 +296,29 @@ class QuasiPassiveState(NamedTuple):
   key: jax.Array
 
 
+def _clock_setup(layout, q, body_weight, config, model):
+  """What ``quasi_passive`` and ``fixed_curve`` need of their heel-strike clock, checked: the
+  load channels' indices, the control indices, the dtype, the offset bounds, the tick period
+  and the contact threshold (N).
+
+  Raises:
+    ValueError: on an unknown load channel or a non-positive body weight.
+  """
+  for n in q.load_channels:
+    if n not in layout.names:
+      raise ValueError(
+        f"load_channels: unknown channel {n!r}; valid channels: {list(layout.names)}"
+      )
+  if not (np.isfinite(body_weight) and body_weight > 0):
+    raise ValueError(f"body_weight: expected a positive weight in N, got {body_weight!r}")
+  load_idx = np.asarray([layout.names.index(n) for n in q.load_channels])
+  control = _control_indices(layout, config.control)
+  dtype = jnp.asarray(0.0).dtype if model is None else model.weight_mean.dtype
+  lo, hi = _bounds_or_unbounded(config, control, model, dtype)
+  dt = 1.0 / (config.control_rate or layout.sample_rate)
+  return load_idx, control, dtype, lo, hi, dt, q.contact_load * body_weight
+
+
 def _stride_clock(q, threshold, load_idx, dt, dtype, state, obs, mask):
   """One tick of the heel-strike clock of ``quasi_passive`` and ``fixed_curve``: the next
   :class:`QuasiPassiveState` and the stride phase ``phi`` of this tick."""
@@ -329,19 +352,10 @@ def quasi_passive(
   0 (as the training policy's), so the first stride is timed from the start, and the first
   heel strike may come at any time.
   """
-  names = list(layout.names)
-  for n in qp_config.load_channels:
-    if n not in layout.names:
-      raise ValueError(f"load_channels: unknown channel {n!r}; valid channels: {names}")
-  if not (np.isfinite(body_weight) and body_weight > 0):
-    raise ValueError(f"body_weight: expected a positive weight in N, got {body_weight!r}")
-  load_idx = np.asarray([layout.names.index(n) for n in qp_config.load_channels])
-  control = _control_indices(layout, config.control)
-  dtype = jnp.asarray(0.0).dtype if model is None else model.weight_mean.dtype
-  lo, hi = _bounds_or_unbounded(config, control, model, dtype)
-  dt = 1.0 / (config.control_rate or layout.sample_rate)
   q = qp_config
-  threshold = q.contact_load * body_weight
+  load_idx, control, dtype, lo, hi, dt, threshold = _clock_setup(
+    layout, q, body_weight, config, model
+  )
   zero = jnp.zeros((), dtype)
 
   def init(key):
@@ -395,19 +409,9 @@ def fixed_curve(
     raise ValueError(
       f"curve: expected a finite 1-D array of >= 2 offsets (rad), got shape {curve.shape}"
     )
-  for n in clock.load_channels:
-    if n not in layout.names:
-      raise ValueError(
-        f"load_channels: unknown channel {n!r}; valid channels: {list(layout.names)}"
-      )
-  if not (np.isfinite(body_weight) and body_weight > 0):
-    raise ValueError(f"body_weight: expected a positive weight in N, got {body_weight!r}")
-  load_idx = np.asarray([layout.names.index(n) for n in clock.load_channels])
-  control = _control_indices(layout, config.control)
-  dtype = jnp.asarray(0.0).dtype if model is None else model.weight_mean.dtype
-  lo, hi = _bounds_or_unbounded(config, control, model, dtype)
-  dt = 1.0 / (config.control_rate or layout.sample_rate)
-  threshold = clock.contact_load * body_weight
+  load_idx, control, dtype, lo, hi, dt, threshold = _clock_setup(
+    layout, clock, body_weight, config, model
+  )
   zero = jnp.zeros((), dtype)
   grid = jnp.linspace(0.0, 1.0, len(curve), dtype=dtype)
   values = jnp.asarray(curve, dtype)
