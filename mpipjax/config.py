@@ -14,6 +14,9 @@ A config file holds the sections of :class:`Config`, each named after a concept 
     [tune]     the reflex-walker tuner (``mpipjax.tune``)
     [export]   the frozen controller for the device
     [sweep]    the values a sweep of filter and MPC settings visits
+    [gaitlab]  ``mpipjax import``: gait-lab trials' signals onto the demonstrations' channels,
+               stride segmentation (``[gaitlab.strides]``), the knee load by inverse dynamics
+               (``[gaitlab.inverse_dynamics]``)
 
 Every key has one default, here; the library's own defaults (``enkf.FilterConfig``,
 ``enkf.default_params``, ``mpc.MPCConfig``, ``mpc.default_params``) read them from these
@@ -922,6 +925,207 @@ class SweepConfig:
       raise ValueError(f"sweep.wrap_pull: values must lie in [0, 1], got {list(self.wrap_pull)}")
 
 
+# ---- gait-lab import -----------------------------------------------------------------------
+
+
+# Groups of the demonstrations' channels (`mpipjax.data.GROUPS`; literal so no import cycle).
+CHANNEL_GROUPS = ("observed", "latent", "control")
+
+
+@dataclasses.dataclass(frozen=True)
+class ImportChannel:
+  """One channel of the imported demonstrations (a ``[[gaitlab.channels]]`` table).
+
+  ``value = scale * convert(signal, source_unit -> unit)``: the trial's signal ``source`` in
+  its unit (the file's, or ``source_unit``), converted to ``unit`` and multiplied by ``scale``.
+
+  Attributes:
+    name: the channel's name in the demonstrations (what ``ip.channels`` and the cost name).
+    group: "observed" (a sensor the device has), "latent" (no device measures it) or
+      "control" (the prosthesis command).
+    source: the trial's signal: a C3D point coordinate ``<label>_x`` / ``_y`` / ``_z``, an
+      analog channel ``<label>``, a force-plate signal ``fp<k>_force_z`` (``_moment_``,
+      ``_cop_``), a ``.mot`` / ``.sto`` or CSV column, or an inverse-dynamics result
+      (``knee_force_id_vertical_<side>``, ``[gaitlab.inverse_dynamics]``).
+    unit: the channel's unit in the demonstrations (SI: N, m, rad, N·m, ...).
+    source_unit: the signal's unit where the file states none or states it wrongly; empty: the
+      file's.
+    scale: multiplies the converted signal (e.g. -1 to flip a sign convention).
+  """
+
+  name: str = ""
+  group: Literal["observed", "latent", "control"] = "observed"
+  source: str = ""
+  unit: str = ""
+  source_unit: str = ""
+  scale: float = 1.0
+
+  def __post_init__(self):
+    if not self.name:
+      raise ValueError("gaitlab.channels: a channel needs a name, got ''")
+    if not self.source:
+      raise ValueError(f"gaitlab.channels: channel {self.name!r} needs a source signal, got ''")
+    if self.group not in CHANNEL_GROUPS:
+      raise ValueError(
+        f"gaitlab.channels: channel {self.name!r} group: expected one of {CHANNEL_GROUPS}, got "
+        f"{self.group!r}"
+      )
+    if not (math.isfinite(self.scale) and self.scale != 0):
+      raise ValueError(
+        f"gaitlab.channels: channel {self.name!r} scale: expected a finite non-zero number, got "
+        f"{self.scale!r}"
+      )
+
+
+@dataclasses.dataclass(frozen=True)
+class StrideSegmentation:
+  """How imported trials are cut into strides (``[gaitlab.strides]``).
+
+  A stride runs from one heel strike of ``side`` to the next, both samples included (as
+  ``mpipjax.biomech.strides.segment`` cuts). Heel strikes come from the file's gait events (C3D
+  ``EVENT`` "Foot Strike" of the side's context) or from the vertical force of the side's foot
+  (``force``): a heel strike is the first sample above ``threshold`` after at least
+  ``min_swing`` s below ``off_threshold`` (``mpipjax.biomech.events``, hysteresis).
+
+  Attributes:
+    events: "file" (the file's events; an error where it has none), "force" (the ``force``
+      signal) or "auto" (the file's events where it has them, else the force).
+    side: "r" or "l": whose heel strikes cut the strides.
+    force: signal of that foot's vertical ground reaction force or insole load (its unit is
+      converted to N); empty: no force segmentation.
+    threshold: force (N) above which a foot is in contact: a heel strike.
+    off_threshold: force (N) below which the contact ends, <= ``threshold``.
+    min_stance, min_swing: contact and swing runs shorter than this (s) are not gait events.
+    min_stride, max_stride: strides shorter or longer than this (s) are left out (counted in
+      the import's summary).
+  """
+
+  events: Literal["auto", "file", "force"] = "auto"
+  side: Literal["r", "l"] = "r"
+  force: str = ""
+  threshold: float = 20.0
+  off_threshold: float = 10.0
+  min_stance: float = 0.1
+  min_swing: float = 0.1
+  min_stride: float = 0.2
+  max_stride: float = 3.0
+
+  def __post_init__(self):
+    check.finite(self, "gaitlab.strides", "threshold", "off_threshold", "max_stride")
+    check.nonnegative(self, "gaitlab.strides", "off_threshold", "min_stance", "min_swing")
+    check.nonnegative(self, "gaitlab.strides", "min_stride")
+    if not 0 <= self.off_threshold <= self.threshold:
+      raise ValueError(
+        f"gaitlab.strides.off_threshold: expected 0 <= off_threshold <= threshold "
+        f"({self.threshold!r} N), got {self.off_threshold!r}"
+      )
+    if not self.min_stride < self.max_stride:
+      raise ValueError(
+        f"gaitlab.strides.max_stride: expected > min_stride ({self.min_stride!r} s), got "
+        f"{self.max_stride!r}"
+      )
+
+
+@dataclasses.dataclass(frozen=True)
+class KneeInverseDynamics:
+  """The knee load of imported trials by Newton–Euler inverse dynamics of foot and shank
+  (``[gaitlab.inverse_dynamics]``; ``mpipjax.gaitlab.knee_load``), for trials without a
+  simulator's knee force: from one foot's GRF and COP and the knee, ankle, heel and toe
+  markers. Each point is three signals ``[x, y, z]`` of a right-handed lab frame whose vertical
+  axis is ``up``. The segments' masses, centres of mass and radii of gyration are fractions of
+  the body mass and of the segment lengths (defaults: Winter's anthropometric table).
+
+  It adds, for ``side`` s, the signals ``knee_force_id_vertical_<s>`` (compressive, N),
+  ``knee_force_id_{x,y,z}_<s>`` (the force the thigh exerts on the shank, z up) and
+  ``knee_moment_id_sagittal_<s>`` (N·m), which ``[[gaitlab.channels]]`` can map.
+
+  Attributes:
+    enabled: compute the knee load.
+    side: "r" or "l": the foot on the force plate.
+    body_mass: kg.
+    up: "z" (C3D labs) or "y" (OpenSim: x forward, y up, z right).
+    grf: ground reaction force on the foot, three signals (N after unit conversion).
+    cop: centre of pressure, three signals (m).
+    knee, ankle: knee and ankle joint centres, three signals each (m).
+    heel, toe: heel and toe markers, three signals each (m): the foot's long axis.
+    cop_threshold: below this vertical force (N) the COP is undefined; the ankle centre is used.
+    foot_mass, shank_mass: segment masses as fractions of ``body_mass``.
+    foot_com: the foot's COM as a fraction of the heel -> toe distance.
+    shank_com: the shank's COM as a fraction of the knee -> ankle distance.
+    foot_gyration, shank_gyration: radius of gyration about the COM (transverse axes) as a
+      fraction of the segment length; the long axis' inertia is neglected.
+  """
+
+  enabled: bool = False
+  side: Literal["r", "l"] = "r"
+  body_mass: float = 75.0
+  up: Literal["z", "y"] = "z"
+  grf: tuple[str, ...] = ()
+  cop: tuple[str, ...] = ()
+  knee: tuple[str, ...] = ()
+  ankle: tuple[str, ...] = ()
+  heel: tuple[str, ...] = ()
+  toe: tuple[str, ...] = ()
+  cop_threshold: float = 20.0
+  foot_mass: float = 0.0145
+  shank_mass: float = 0.0465
+  foot_com: float = 0.5
+  shank_com: float = 0.433
+  foot_gyration: float = 0.475
+  shank_gyration: float = 0.302
+
+  POINTS = ("grf", "cop", "knee", "ankle", "heel", "toe")
+
+  def __post_init__(self):
+    names = ("body_mass", "cop_threshold", "foot_mass", "shank_mass")
+    check.finite(self, "gaitlab.inverse_dynamics", *names)
+    check.positive(self, "gaitlab.inverse_dynamics", "body_mass", "foot_mass", "shank_mass")
+    check.nonnegative(self, "gaitlab.inverse_dynamics", "cop_threshold")
+    check.fraction(self, "gaitlab.inverse_dynamics", "foot_com", "shank_com")
+    check.fraction(self, "gaitlab.inverse_dynamics", "foot_gyration", "shank_gyration")
+    if self.enabled:
+      for p in self.POINTS:
+        v = getattr(self, p)
+        if len(v) != 3:
+          raise ValueError(
+            f"gaitlab.inverse_dynamics.{p}: expected three signals [x, y, z], got {list(v)}"
+          )
+
+
+@dataclasses.dataclass(frozen=True)
+class GaitlabConfig:
+  """``mpipjax import``: gait-lab trials (C3D, OpenSim ``.mot`` / ``.sto``, CSV) into
+  demonstrations (``mpipjax.gaitlab``).
+
+  Attributes:
+    channels: the demonstrations' channels, in order, each mapped from a trial signal
+      (``[[gaitlab.channels]]``, :class:`ImportChannel`).
+    rate: resample every trial to this rate (Hz) by linear interpolation; none keeps the
+      trials' own rate (they must then share one).
+    force_plate_sign: multiplies C3D force-plate forces and moments: ezc3d reports the load
+      on the plate, the subject receives its opposite (-1); 1 where the file stores the
+      reaction.
+    strides: stride segmentation (``[gaitlab.strides]``).
+    inverse_dynamics: the knee load by inverse dynamics (``[gaitlab.inverse_dynamics]``).
+  """
+
+  channels: tuple[ImportChannel, ...] = ()
+  rate: float | None = None
+  force_plate_sign: float = -1.0
+  strides: StrideSegmentation = StrideSegmentation()
+  inverse_dynamics: KneeInverseDynamics = KneeInverseDynamics()
+
+  def __post_init__(self):
+    if self.rate is not None and not (math.isfinite(self.rate) and self.rate > 0):
+      raise ValueError(f"gaitlab.rate: expected a positive number of Hz or none, got {self.rate!r}")
+    if self.force_plate_sign not in (-1.0, 1.0):
+      raise ValueError(f"gaitlab.force_plate_sign: expected -1 or 1, got {self.force_plate_sign!r}")
+    names = [c.name for c in self.channels]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+      raise ValueError(f"gaitlab.channels: duplicate channel names {dup}")
+
+
 # ---- the root ------------------------------------------------------------------------------
 
 
@@ -935,7 +1139,8 @@ class Config:
     seed: seed of the controllers' PRNG keys in closed loop.
     x64: run JAX in float64 (the device runtime always computes in float64).
     threads: MuJoCo threads of the plain-MuJoCo engine (none: every core).
-    world, walker, demos, ip, filter, mpc, eval, yardstick, tune, export, sweep: the sections.
+    world, walker, demos, ip, filter, mpc, eval, yardstick, tune, export, sweep, gaitlab: the
+      sections.
   """
 
   name: str = "default"
@@ -954,6 +1159,7 @@ class Config:
   tune: TuneConfig = TuneConfig()
   export: ExportConfig = ExportConfig()
   sweep: SweepConfig = SweepConfig()
+  gaitlab: GaitlabConfig = GaitlabConfig()
 
   def __post_init__(self):
     if not self.name or os.sep in self.name:
@@ -1093,7 +1299,7 @@ def to_dict(cfg) -> dict:
     if dataclasses.is_dataclass(v):
       v = to_dict(v)
     elif isinstance(v, tuple):
-      v = list(v)
+      v = [to_dict(x) if dataclasses.is_dataclass(x) else x for x in v]
     out[f.name] = v
   return out
 
