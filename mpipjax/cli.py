@@ -6,6 +6,9 @@
                      --out runs/tiny/controller.npz
     mpipjax evaluate --config configs/tiny.toml --controller runs/tiny/controller.npz \\
                      --out runs/tiny/eval
+    mpipjax import   --config configs/gaitlab_example.toml runs/gaitlab_example/trials \\
+                     --out runs/gaitlab_example/demos.npz
+    mpipjax config show --config configs/tiny.toml [--keys]
     mpipjax bench runtime -- --ticks 2000
     mpipjax reproduce                 (the paper's Table 1: mpipjax.paper.table1)
     mpipjax sweep --config configs/sweep.toml    (mpipjax.paper.sweep)
@@ -122,7 +125,7 @@ def cmd_simulate(args, cfg) -> int:
 
 def cmd_train(args, cfg) -> int:
   from mpipjax import checkpoint
-  from mpipjax.data import Demonstrations, select_channels
+  from mpipjax.data import load_demonstrations, select_channels
   from mpipjax.primitives import fit, reconstruction_report
 
   if args.demos:
@@ -132,7 +135,8 @@ def cmd_train(args, cfg) -> int:
   else:
     demos_path = _default_out(cfg, "demos.npz")
   out = args.out or _default_out(cfg, "checkpoint")
-  demos = select_channels(Demonstrations.load_npz(demos_path), cfg.ip.channels)
+  what = "--demos" if args.demos else "demos.path" if cfg.demos.source == "file" else "--demos"
+  demos = select_channels(load_demonstrations(demos_path, what), cfg.ip.channels)
   t0 = time.perf_counter()
   print(
     f"train: fitting {cfg.ip.fit.basis.kind} x {cfg.ip.fit.basis.n_basis} basis to {len(demos)} "
@@ -428,10 +432,10 @@ def cmd_sweep(args, cfg) -> int:
 
 def cmd_reproduce(args, cfg) -> int:
   """The paper's simulation experiment: ``mpipjax.paper.table1`` (Table 1, Figs. 4-5)."""
-  from mpipjax.data import Demonstrations
+  from mpipjax.data import load_demonstrations
   from mpipjax.paper import table1
 
-  demos = Demonstrations.load_npz(args.demos) if args.demos else None
+  demos = load_demonstrations(args.demos, "--demos") if args.demos else None
   table1.run(cfg, demos, resume=args.resume)
   return 0
 
@@ -454,6 +458,51 @@ def cmd_best_curve(args, cfg) -> int:
   return 0
 
 
+def cmd_import(args, cfg) -> int:
+  """Gait-lab trials into a demonstrations NPZ (``mpipjax.gaitlab``, ``[gaitlab]``)."""
+  from mpipjax.gaitlab import importer
+
+  out = args.out or _default_out(cfg, "demos.npz")
+  if not out.endswith(".npz"):
+    raise ValueError(f"--out: expected a file name ending in .npz, got {out!r}")
+  demos, summaries = importer.import_demonstrations(args.inputs, cfg.gaitlab)
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+  demos.save_npz(out)
+  config_lib.save_resolved(cfg, _config_path_for(out))
+  s = cfg.gaitlab.strides
+  for t in summaries:
+    line = f"  {t.source}: {t.samples} samples at {t.rate:g} Hz"
+    if t.segmented_by != "demonstrations":
+      line += f", {t.heel_strikes} {s.side} heel strikes (from {t.segmented_by})"
+    line += f", {t.strides} strides"
+    if t.left_out:
+      line += f" ({t.left_out} outside {s.min_stride:g}-{s.max_stride:g} s left out)"
+    print(line)
+  names = ", ".join(f"{c.name} ({c.group}, {c.unit or '-'})" for c in demos.schema.channels)
+  print(
+    f"import: {len(demos)} strides of {len(demos.schema)} channels at {demos.sample_rate:g} Hz "
+    f"-> {out}\n  channels: {names}"
+  )
+  return 0
+
+
+def cmd_config_show(args, cfg) -> int:
+  """The resolved config as TOML, or (``--keys``) every key with its meaning."""
+  from mpipjax import config_text
+
+  print(config_text.format_keys(cfg) if args.keys else config_text.to_toml(cfg), end="")
+  return 0
+
+
+def _version() -> str:
+  from importlib import metadata
+
+  try:
+    return metadata.version("mpipjax")
+  except metadata.PackageNotFoundError:  # run from a source tree that was never installed
+    return "unknown (not installed)"
+
+
 # ---- parser ----------------------------------------------------------------------------------
 
 
@@ -474,7 +523,44 @@ def build_parser() -> argparse.ArgumentParser:
   ap = argparse.ArgumentParser(
     prog="mpipjax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
   )
+  ap.add_argument("--version", action="version", version=f"mpipjax {_version()}")
   sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+  p = sub.add_parser(
+    "import",
+    parents=[common],
+    help="gait-lab trials (C3D, .mot/.sto, CSV) into demonstrations (NPZ)",
+    description="Read gait-lab trials (C3D through ezc3d, OpenSim .mot/.sto, CSV), map their "
+    "signals onto the demonstrations' channels ([[gaitlab.channels]]), add the knee load by "
+    "inverse dynamics where configured ([gaitlab.inverse_dynamics]), cut strides at heel "
+    "strikes ([gaitlab.strides]) and write the demonstrations NPZ that train --demos reads.",
+  )
+  p.add_argument(
+    "inputs",
+    nargs="+",
+    metavar="INPUT",
+    help="a trial file, files of one trial joined with '+' (ik.mot+grf.mot), or a folder (one "
+    "trial per file; a folder with meta.json: demonstrations CSVs)",
+  )
+  p.add_argument("--out", help="demonstrations NPZ (default OUT_DIR/NAME/demos.npz)")
+  p.set_defaults(fn=cmd_import)
+
+  p = sub.add_parser(
+    "config",
+    help="show the resolved config or every key with its meaning",
+    description="Show the config tree: 'mpipjax config show [--config F] [--set K=V] [--keys]'.",
+  )
+  config_sub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+  q = config_sub.add_parser(
+    "show",
+    parents=[common],
+    help="print the resolved config (TOML)",
+    description="Print the resolved config as TOML (the defaults, --config and --set applied; "
+    "keys whose value is none as comments), or with --keys every key, its type, value and "
+    "meaning (from the config classes' docstrings).",
+  )
+  q.add_argument("--keys", action="store_true", help="every key with its type and meaning")
+  q.set_defaults(fn=cmd_config_show)
 
   p = sub.add_parser(
     "simulate",

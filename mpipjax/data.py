@@ -286,6 +286,40 @@ class Demonstrations:
     return cls(schema, tuple(trajs), meta["sample_rate"])
 
 
+# ---- one demonstrations file, from a command line or a config ------------------------------
+
+# Gait-lab files that `mpipjax import` turns into a demonstrations NPZ.
+_TRIAL_SUFFIXES = (".c3d", ".mot", ".sto", ".csv")
+
+
+def load_demonstrations(path: str | os.PathLike, what: str = "demonstrations") -> Demonstrations:
+  """:meth:`Demonstrations.load_npz` of `path`, after checking that it is an NPZ file at all.
+
+  A missing file, a folder or a file of another kind (a CSV, a C3D, ...) is a one-line
+  ``ValueError`` naming `what` (the argument or config key), saying that a demonstrations NPZ is
+  expected and how ``mpipjax import`` makes one.
+  """
+  p = os.fspath(path)
+  make = "`mpipjax import` makes one from C3D, .mot/.sto or CSV trials"
+  if os.path.isdir(p):
+    raise ValueError(
+      f"{what}: {p!r} is a folder; expected a demonstrations NPZ file: `mpipjax import {p} "
+      "--out demos.npz` turns a folder of trials (or of demonstrations CSVs) into one"
+    )
+  if not os.path.isfile(p):
+    raise ValueError(f"{what}: no such file {p!r}; expected a demonstrations NPZ ({make})")
+  with open(p, "rb") as f:
+    magic = f.read(4)
+  if magic != b"PK\x03\x04":  # an NPZ is a zip archive
+    ext = os.path.splitext(p)[1].lower()
+    kind = f" ({ext} file)" if ext in _TRIAL_SUFFIXES else ""
+    raise ValueError(
+      f"{what}: {p!r} is not an NPZ file{kind}; expected a demonstrations NPZ: "
+      f"`mpipjax import {p} --out demos.npz` reads gait-lab files"
+    )
+  return Demonstrations.load_npz(p)
+
+
 # ---- derived channels ----------------------------------------------------------------------
 
 # Channels computed from others: the summed tensions of the paper's six muscle groups on one

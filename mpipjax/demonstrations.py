@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 
 from mpipjax.config import Config
-from mpipjax.data import Demonstrations
+from mpipjax.data import Demonstrations, load_demonstrations
 
 
 def from_config(cfg: Config, out: str | None = None, source: str | None = None) -> Demonstrations:
@@ -27,9 +27,7 @@ def from_config(cfg: Config, out: str | None = None, source: str | None = None) 
       f"demos.knee_load: {d.knee_load!r} needs walker demonstrations, got source {source!r}"
     )
   if source == "file":
-    if not os.path.isfile(d.path):
-      raise ValueError(f"demos.path: no such demonstrations file {d.path!r}")
-    demos = Demonstrations.load_npz(d.path)
+    demos = load_demonstrations(d.path, "demos.path")
   elif source == "synthetic":
     from mpipjax import synthetic
 
