@@ -13,6 +13,8 @@ The model starts standing (``initial_state``) with the muscles relaxed, so it co
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 import warnings
 
 from mpipjax.sim.model import ModelConfig, build_model, initial_state, save_xml
@@ -28,6 +30,16 @@ def main(argv: list[str] | None = None) -> None:
   parser.add_argument("--stiffness", type=float, default=ModelConfig.ankle_stiffness)
   parser.add_argument("--save", metavar="PATH", help="write the MJCF to PATH and exit")
   args = parser.parse_args(argv)
+  hint = (
+    "save the model with --save PATH instead and open it where there is a display "
+    "(python -m mujoco.viewer --mjcf=PATH)"
+  )
+  if (
+    not args.save
+    and sys.platform.startswith("linux")
+    and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+  ):
+    raise SystemExit(f"python -m mpipjax.sim.view: error: no display (DISPLAY is not set); {hint}")
   config = ModelConfig(
     variant=args.variant,
     prosthesis_side=args.side,
@@ -46,7 +58,12 @@ def main(argv: list[str] | None = None) -> None:
     model = build_model(config)
   data = mujoco.MjData(model)
   data.qpos[:], data.qvel[:] = initial_state(model, config)
-  mujoco.viewer.launch(model, data)
+  try:
+    mujoco.viewer.launch(model, data)
+  except Exception as e:  # GLFW / OpenGL failures of the viewer
+    raise SystemExit(
+      f"python -m mpipjax.sim.view: error: the viewer failed ({e}); {hint}"
+    ) from None
 
 
 if __name__ == "__main__":
