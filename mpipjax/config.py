@@ -1049,6 +1049,9 @@ class KneeInverseDynamics:
     knee, ankle: knee and ankle joint centres, three signals each (m).
     heel, toe: heel and toe markers, three signals each (m): the foot's long axis.
     cop_threshold: below this vertical force (N) the COP is undefined; the ankle centre is used.
+    marker_cutoff: cutoff (Hz) of a zero-lag 4th-order Butterworth low-pass (scipy's
+      ``filtfilt``) on the four points before they are differentiated, as gait labs filter
+      markers (6 Hz is usual); 0: unfiltered.
     foot_mass, shank_mass: segment masses as fractions of ``body_mass``.
     foot_com: the foot's COM as a fraction of the heel -> toe distance.
     shank_com: the shank's COM as a fraction of the knee -> ankle distance.
@@ -1067,6 +1070,7 @@ class KneeInverseDynamics:
   heel: tuple[str, ...] = ()
   toe: tuple[str, ...] = ()
   cop_threshold: float = 20.0
+  marker_cutoff: float = 0.0
   foot_mass: float = 0.0145
   shank_mass: float = 0.0465
   foot_com: float = 0.5
@@ -1077,10 +1081,10 @@ class KneeInverseDynamics:
   POINTS = ("grf", "cop", "knee", "ankle", "heel", "toe")
 
   def __post_init__(self):
-    names = ("body_mass", "cop_threshold", "foot_mass", "shank_mass")
+    names = ("body_mass", "cop_threshold", "marker_cutoff", "foot_mass", "shank_mass")
     check.finite(self, "gaitlab.inverse_dynamics", *names)
     check.positive(self, "gaitlab.inverse_dynamics", "body_mass", "foot_mass", "shank_mass")
-    check.nonnegative(self, "gaitlab.inverse_dynamics", "cop_threshold")
+    check.nonnegative(self, "gaitlab.inverse_dynamics", "cop_threshold", "marker_cutoff")
     check.fraction(self, "gaitlab.inverse_dynamics", "foot_com", "shank_com")
     check.fraction(self, "gaitlab.inverse_dynamics", "foot_gyration", "shank_gyration")
     if self.enabled:

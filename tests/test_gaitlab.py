@@ -2,6 +2,7 @@
 known contents read back to float tolerance, strides cut at known heel strikes (exact indices),
 the inverse-dynamics knee load against closed forms, and one-line errors for bad inputs."""
 
+import dataclasses
 import os
 
 import numpy as np
@@ -426,3 +427,21 @@ def test_knee_load_signals_feed_the_mapping_and_refuse_gaps():
   broken["ankle_z"][9] = np.nan
   with pytest.raises(ValueError, match=r"gaitlab.inverse_dynamics.ankle: 1 sample\(s\) of limb"):
     knee_load.knee_loads(Trial("limb", RATE, broken, trial.units), cfg)
+
+
+def test_marker_low_pass_tames_the_differentiated_noise():
+  trial, cfg = _limb_trial(0.0, n=200)
+  rng = np.random.default_rng(3)
+  noisy = {
+    k: v + (rng.normal(0, 0.5, v.shape) if k.split("_")[0] in ("knee", "ankle") else 0)
+    for k, v in trial.signals.items()
+  }
+  trial = Trial("limb", RATE, noisy, trial.units)
+  want = GRF - (cfg.foot_mass + cfg.shank_mass) * BODY * 9.81
+  raw = knee_load.knee_loads(trial, cfg)["knee_force_id_vertical_r"][0]
+  filtered_cfg = dataclasses.replace(cfg, marker_cutoff=6.0)
+  filtered = knee_load.knee_loads(trial, filtered_cfg)["knee_force_id_vertical_r"][0]
+  err_raw, err_filtered = np.std(raw - want), np.std(filtered[20:-20] - want)
+  assert err_raw > 10.0 and err_filtered < err_raw / 10
+  with pytest.raises(ValueError, match=r"marker_cutoff: expected below half the rate of limb"):
+    knee_load.knee_loads(trial, dataclasses.replace(cfg, marker_cutoff=60.0))

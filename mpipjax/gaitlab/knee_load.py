@@ -12,8 +12,9 @@ From one foot's GRF and COP (force plate) and the knee, ankle, heel and toe mark
   the mean segment length ``L``; the long axis' inertia neglected); each segment's frame has
   its long axis and the lab's lateral (y) axis made orthogonal to it;
 * loads: :func:`mpipjax.biomech.inverse_dynamics.foot_shank` with finite-difference
-  kinematics (:func:`~mpipjax.biomech.inverse_dynamics.kinematics`); where the vertical GRF is
-  below ``cop_threshold`` the COP is undefined and the ankle centre stands in for it.
+  kinematics (:func:`~mpipjax.biomech.inverse_dynamics.kinematics`) of the points, low-pass
+  filtered first where ``marker_cutoff`` > 0; where the vertical GRF is below
+  ``cop_threshold`` the COP is undefined and the ankle centre stands in for it.
 
 Signals added for side ``s`` (:data:`SIGNALS`): ``knee_force_id_vertical_<s>`` (the vertical
 compressive force, ``-F_knee[z]``, N), ``knee_force_id_{x,y,z}_<s>`` (the force the thigh
@@ -70,6 +71,23 @@ def _finite(x: np.ndarray, what: str, trial: Trial) -> None:
     )
 
 
+def _low_pass(x: np.ndarray, cutoff: float, trial: Trial) -> np.ndarray:
+  """Zero-lag 4th-order Butterworth low-pass of `x` ``(T, 3)`` along time."""
+  from scipy import signal
+
+  if not cutoff < trial.rate / 2:
+    raise ValueError(
+      f"gaitlab.inverse_dynamics.marker_cutoff: expected below half the rate of "
+      f"{trial.source} ({trial.rate / 2:g} Hz), got {cutoff!r}"
+    )
+  b, a = signal.butter(2, cutoff / (trial.rate / 2))  # order 2, run forwards and backwards: 4
+  if x.shape[0] <= 3 * max(len(a), len(b)):
+    raise ValueError(
+      f"gaitlab.inverse_dynamics.marker_cutoff: {trial.source} is too short to filter"
+    )
+  return signal.filtfilt(b, a, x, axis=0)
+
+
 def _frames(long_axis: np.ndarray, what: str) -> np.ndarray:
   """``(T, 3, 3)`` rotations, columns (anterior, lateral, long axis)."""
   e3 = long_axis / np.linalg.norm(long_axis, axis=1, keepdims=True)
@@ -91,6 +109,10 @@ def knee_loads(trial: Trial, cfg: KneeInverseDynamics) -> dict[str, tuple[np.nda
   knee, ankle, heel, toe = (_point(trial, cfg, k, "m") for k in ("knee", "ankle", "heel", "toe"))
   for key, x in (("grf", grf), ("knee", knee), ("ankle", ankle), ("heel", heel), ("toe", toe)):
     _finite(x, f"gaitlab.inverse_dynamics.{key}", trial)
+  if cfg.marker_cutoff > 0:
+    knee, ankle, heel, toe = (
+      _low_pass(x, cfg.marker_cutoff, trial) for x in (knee, ankle, heel, toe)
+    )
   unloaded = grf[:, 2] < cfg.cop_threshold
   cop = np.where(unloaded[:, None], ankle, cop)
   _finite(cop, "gaitlab.inverse_dynamics.cop (where the vertical GRF >= cop_threshold)", trial)
