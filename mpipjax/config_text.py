@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 
 from mpipjax import config as config_lib
 
-__all__ = ["to_toml", "keys", "Key", "attribute_docs", "UNDOCUMENTED"]
+__all__ = ["to_toml", "keys", "format_keys", "Key", "attribute_docs", "UNDOCUMENTED"]
 
 UNDOCUMENTED = "(no entry in its section's docstring)"
 
@@ -179,13 +179,7 @@ def format_keys(cfg) -> str:
   """:func:`keys` as text: ``name = value  (type)`` and its meaning on the next line."""
   lines = []
   for k in keys(cfg):
-    value = (
-      "none"
-      if k.value is None
-      else _scalar(k.value)
-      if not isinstance(k.value, list) or all(not dataclasses.is_dataclass(x) for x in k.value)
-      else str(k.value)
-    )
+    value = "none" if k.value is None else _scalar(k.value)
     lines.append(f"{k.name} = {value}  ({k.type})")
     lines.append(f"    {k.meaning}")
   return "\n".join(lines) + "\n"
