@@ -135,7 +135,13 @@ def cmd_train(args, cfg) -> int:
   else:
     demos_path = _default_out(cfg, "demos.npz")
   out = args.out or _default_out(cfg, "checkpoint")
-  what = "--demos" if args.demos else "demos.path" if cfg.demos.source == "file" else "--demos"
+  what = (
+    "--demos"
+    if args.demos
+    else "demos.path"
+    if cfg.demos.source == "file"
+    else "--demos (not given: the run's default)"
+  )
   demos = select_channels(load_demonstrations(demos_path, what), cfg.ip.channels)
   t0 = time.perf_counter()
   print(

@@ -300,7 +300,7 @@ def load_demonstrations(path: str | os.PathLike, what: str = "demonstrations") -
   expected and how ``mpipjax import`` makes one.
   """
   p = os.fspath(path)
-  make = "`mpipjax import` makes one from C3D, .mot/.sto or CSV trials"
+  make = "`mpipjax simulate` makes one, `mpipjax import` one from C3D, .mot/.sto or CSV trials"
   if os.path.isdir(p):
     raise ValueError(
       f"{what}: {p!r} is a folder; expected a demonstrations NPZ file: `mpipjax import {p} "
