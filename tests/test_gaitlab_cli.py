@@ -202,3 +202,20 @@ def test_viewer_without_a_display_points_to_save(monkeypatch):
   assert res.returncode == 1
   assert "no display" in res.stderr and "--save PATH" in res.stderr
   assert "Traceback" not in res.stderr
+
+
+def test_the_readme_example_session_imports_with_its_config(tmp_path, capsys):
+  from mpipjax.data import Demonstrations
+  from mpipjax.gaitlab import example
+
+  example.write_session(tmp_path / "trials", trials=2, strides=3)
+  cfg = os.path.join(ROOT, "configs", "gaitlab_example.toml")
+  out = tmp_path / "demos.npz"
+  assert cli.main(["import", "-c", cfg, str(tmp_path / "trials"), "--out", str(out)]) == 0
+  assert "(from events), 3 strides" in capsys.readouterr().out
+  demos = Demonstrations.load_npz(out)
+  assert len(demos) == 6 and demos.schema.groups.count("latent") == 1
+  knee = np.concatenate(demos.channel("knee_force"))
+  grf = np.concatenate(demos.channel("grf_vertical_r"))
+  # the knee carries the GRF less the foot and shank's weight (~46 N) and inertia
+  assert 0.8 * grf.max() < knee.max() < grf.max()
