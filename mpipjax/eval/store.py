@@ -45,7 +45,7 @@ from mpipjax.primitives import IPModel
 FORMAT = 2  # 2: ankle_asymmetry among the extra fields
 YARDSTICK_FORMAT = 1  # of the best-fixed-curve searches' fingerprint
 # Settings that do not change a number of the table.
-_NOT_FINGERPRINTED = ("name", "out_dir", "threads", "tune", "export", "sweep")
+_NOT_FINGERPRINTED = ("name", "out_dir", "threads", "tune", "export", "sweep", "gaitlab")
 # controllers that never run the MPC: their parts serve every MPC ablation of the same table
 MPC_FREE = (
   "passive",
