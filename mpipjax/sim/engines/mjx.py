@@ -56,6 +56,13 @@ def _where_walkers(pred, a, b):
   )
 
 
+def _strong(x):
+  """``x`` with a strong dtype (a weak-typed array or Python scalar made strong; others as is)."""
+  if isinstance(x, (bool, int, float)) or getattr(x, "weak_type", False):
+    return jnp.asarray(x, dtype=jnp.asarray(x).dtype)
+  return x
+
+
 class MjxEngine:
   """Closed-loop rollouts of many walkers as one MJX program per chunk.
 
@@ -308,11 +315,16 @@ class MjxEngine:
           carry.update(obs=obs, cmd=jnp.zeros(size))
         if channels:
           carry["chans"] = chans
+      # strong dtypes and the same placement before every chunk: a weak-typed start leaf, or the
+      # program's own output sharding (P() on one device), would change its cache key and
+      # compile the chunk a second time at the second chunk
+      carry = jax.tree_util.tree_map(_strong, carry)
       params, carry = parallel.place_batch((params, carry), self.mesh, size)
       strike_times: list[list[float]] = [[] for _ in range(n)]
       for k0 in range(0, rc.steps, self.chunk):
         tic = time.perf_counter()
         carry, out = program(params, carry, k0)
+        carry = parallel.place_batch(carry, self.mesh, size)
         out = {k: np.asarray(x)[:, :n] for k, x in out.items()}
         chunk_s.append(time.perf_counter() - tic)
         for k, x in out.items():
