@@ -71,9 +71,18 @@ from mpipjax import config as config_lib
 from mpipjax import tune
 from mpipjax.sim import model as M
 from mpipjax.sim import world as world_lib
-from mpipjax.sim.prosthesis import StrideOffsetPolicy
 from mpipjax.tune import bar, stages
 from mpipjax.tune.config import TuneConfig
+
+
+def _bounds(text: str) -> tuple[float, float]:
+  """``--offset-bounds LO,HI`` as a pair of floats."""
+  try:
+    lo, hi = (float(x) for x in text.split(","))
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers), got {text!r}") from None
+  return lo, hi
+
 
 # The tuner's flags, each onto one TuneConfig field (a dotted path into its sections): the
 # flag's default is the field's value in the defaults given (``TuneConfig()``, or a config's
@@ -120,6 +129,24 @@ FLAGS: tuple[tuple[str, str, dict[str, Any]], ...] = (
   ("--speed-frac", "speed_frac", dict(type=float)),
   ("--qp-amplitude", "qp_amplitude", dict(type=float)),
   ("--random-offset", "random_offset", dict(type=float)),
+  (
+    "--excitation",
+    "excitation",
+    dict(
+      choices=("offset", "shape"), help="robust: the training prosthesis' per-stride randomness"
+    ),
+  ),
+  ("--shape-amplitude", "shape_amplitude", dict(type=float)),
+  (
+    "--offset-bounds",
+    "offset_bounds",
+    dict(type=_bounds, metavar="LO,HI", help="the prosthesis offset's bounds (rad)"),
+  ),
+  (
+    "--torque-limit",
+    "torque_limit",
+    dict(type=float, help="the prosthesis actuator's peak torque (N·m; default unlimited)"),
+  ),
   (
     "--knee-weight",
     "cost.weights.knee_load",
@@ -270,6 +297,10 @@ def evaluate_main(argv=None):
   ap.add_argument("--stiffness", type=float, default=225.0)
   ap.add_argument("--qp-amplitude", type=float, default=0.1)
   ap.add_argument("--random-offset", type=float, default=0.05)
+  ap.add_argument("--excitation", choices=("offset", "shape"), default="offset")
+  ap.add_argument("--shape-amplitude", type=float, default=0.05)
+  ap.add_argument("--offset-bounds", type=_bounds, default=(-0.2, 0.2), metavar="LO,HI")
+  ap.add_argument("--torque-limit", type=float, default=None)
   ap.add_argument("--knee-walkers", type=int, default=4)
   ap.add_argument("--seed", type=int, default=123)
   ap.add_argument(
@@ -289,15 +320,22 @@ def evaluate_main(argv=None):
       visual_meshes=False,
       timestep=args.timestep,
       ankle_stiffness=args.stiffness,
+      torque_limit=args.torque_limit,
     )
   )
   offsets = None
   if args.offsets == "training":
-    offsets = StrideOffsetPolicy(
-      quasi_passive=args.qp_amplitude,
-      random=args.random_offset,
-      seed=args.seed,
-      control_dt=args.control_dt,
+    offsets = stages.training_prosthesis(
+      TuneConfig(
+        qp_amplitude=args.qp_amplitude,
+        random_offset=args.random_offset,
+        excitation=args.excitation,
+        shape_amplitude=args.shape_amplitude,
+        offset_bounds=args.offset_bounds,
+        control_dt=args.control_dt,
+        timestep=args.timestep,
+      ),
+      args.seed,
     )
   res = bar.evaluate_bar(
     tm,

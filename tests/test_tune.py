@@ -41,6 +41,10 @@ OLD_DEFAULTS = {
   "speed_frac": ("speed_frac", 0.05),
   "qp_amplitude": ("qp_amplitude", 0.1),
   "random_offset": ("random_offset", 0.05),
+  "excitation": ("excitation", "offset"),
+  "shape_amplitude": ("shape_amplitude", 0.05),
+  "offset_bounds": ("offset_bounds", (-0.2, 0.2)),
+  "torque_limit": ("torque_limit", None),
   "knee_weight": ("cost.weights.knee_load", 0.0),
   "knee_target": ("cost.knee_target", 4.0),
   "grf_weight": ("cost.weights.grf", 0.0),
@@ -167,11 +171,49 @@ def test_script_reads_the_config_trees_tune_section(tmp_path, monkeypatch):
     (dict(start_scale="1_VAS_FG=a"), "tune.start_scale: expected NAME=F"),
     (dict(keep_ok=1), "tune.keep_ok: expected true or false"),
     (dict(seed=1.5), "tune.seed: expected an integer"),
+    (dict(excitation="knots"), "tune.excitation: expected 'offset' or 'shape'"),
+    (dict(offset_bounds=(0.1, 0.2)), r"tune.offset_bounds: expected \[lo, hi\] with lo < 0 < hi"),
+    (dict(offset_bounds=(-0.1,)), r"tune.offset_bounds: expected \[lo, hi\]"),
+    (dict(torque_limit=0.0), "tune.torque_limit: expected a positive number"),
+    (dict(shape_amplitude=-0.1), "tune.shape_amplitude: expected a number >= 0"),
   ],
 )
 def test_config_rejects_bad_values_naming_the_field(kwargs, message):
   with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
     TuneConfig(**kwargs)
+
+
+def test_powered_world_settings_reach_the_robust_stage():
+  """``torque_limit``, ``offset_bounds``, ``excitation`` and ``stiffness`` (a powered prosthesis,
+  ``configs/table1_sim_powered.toml``'s ``[tune]``) reach the stage's actuator and its training
+  prosthesis; the script's flags parse onto them."""
+  import mujoco
+
+  from mpipjax.tune import stages
+
+  script = _script()
+  flags = ["--start", "s.json", "--out", "o", "--stiffness", "450", "--torque-limit", "150"]
+  flags += ["--offset-bounds=-0.25,0.15", "--excitation", "shape", "--shape-amplitude", "0.04"]
+  flags += ["--qp-amplitude", "0.2", "--engine", "mujoco", "--stages", "robust", "--threads", "1"]
+  cfg = script.config_from_args(script.parser().parse_args(flags))
+  assert (cfg.torque_limit, cfg.offset_bounds, cfg.excitation) == (150.0, (-0.25, 0.15), "shape")
+  with pytest.raises(SystemExit):
+    script.parser().parse_args(flags + ["--offset-bounds", "0.1"])
+  stage = stages.make_stage("robust", cfg)
+  m, a = stage.tm.model, stage.tm.spring_actuator
+  assert a == mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "prosthesis_ankle_r")
+  np.testing.assert_allclose(m.actuator_gainprm[a, 0], 450.0)
+  assert m.actuator_forcelimited[a]
+  np.testing.assert_allclose(m.actuator_forcerange[a], [-150.0, 150.0])
+  pol = stage.offset_policy(7, None)
+  assert pol.excitation == "shape" and pol.shape.amplitude == 0.04
+  assert tuple(pol.bounds) == (-0.25, 0.15) and pol.qp == 0.2
+  # the paper's passive prosthesis (the defaults): no torque limit, the offset excitation
+  stage = stages.make_stage(
+    "robust", dataclasses.replace(cfg, torque_limit=None, excitation="offset")
+  )
+  assert not stage.tm.model.actuator_forcelimited[stage.tm.spring_actuator]
+  assert stage.offset_policy(7, None).excitation == "offset"
 
 
 @pytest.mark.parametrize(

@@ -168,6 +168,16 @@ class TuneConfig:
       (rad).
     random_offset: ``--random-offset``: ``robust``: half-range of the random offsets resampled
       per stride (rad).
+    excitation: ``--excitation``: ``robust``: the training prosthesis' per-stride randomness,
+      ``"offset"`` (a random constant per stride, ``random_offset``) or ``"shape"`` (a random
+      curve shape per stride, as the demonstrations' ``[demos] excitation = "shape"``, at the
+      ``config.ShapeExcitation`` defaults but for its amplitude).
+    shape_amplitude: ``--shape-amplitude``: ``robust`` with ``excitation = "shape"``: half-range
+      of the push-off bump's amplitude around ``qp_amplitude`` (rad).
+    offset_bounds: ``--offset-bounds LO,HI``: the prosthesis offset's bounds (rad), as
+      ``[world] offset_bounds``.
+    torque_limit: ``--torque-limit``: the prosthesis actuator's peak torque (N·m), as
+      ``[world] torque_limit``; None: unlimited (the paper's passive prosthesis).
     cost: the rollout cost (``--v-lo``, ``--v-hi``, ``--*-weight``, ``--*-target``,
       ``--load-percentile``).
     keep_ok: ``--keep-ok``: rank candidates whose rollouts all pass above any that does not.
@@ -199,6 +209,10 @@ class TuneConfig:
   speed_frac: float = 0.05
   qp_amplitude: float = 0.1
   random_offset: float = 0.05
+  excitation: Literal["offset", "shape"] = "offset"
+  shape_amplitude: float = 0.05
+  offset_bounds: tuple[float, float] = (-0.2, 0.2)
+  torque_limit: float | None = None
   cost: TuneCostConfig = TuneCostConfig()
   keep_ok: bool = False
   seed: int = 0
@@ -241,8 +255,29 @@ class TuneConfig:
       raise ValueError(f"{p}.seed: expected an integer, got {self.seed!r}")
     for name in ("sigma", "duration", "time_budget", "chunk_seconds", "timestep", "control_dt"):
       check.number(self, p, name, positive=True)
-    for name in ("stiffness", "joint_sd", "speed_frac", "qp_amplitude", "random_offset"):
+    for name in (
+      "stiffness",
+      "joint_sd",
+      "speed_frac",
+      "qp_amplitude",
+      "random_offset",
+      "shape_amplitude",
+    ):
       check.number(self, p, name)
+    if self.excitation not in ("offset", "shape"):
+      raise ValueError(f"{p}.excitation: expected 'offset' or 'shape', got {self.excitation!r}")
+    b = self.offset_bounds
+    if (
+      not isinstance(b, (tuple, list))
+      or len(b) != 2
+      or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in b)
+      or not all(math.isfinite(x) for x in b)
+      or not b[0] < 0 < b[1]
+    ):
+      raise ValueError(f"{p}.offset_bounds: expected [lo, hi] with lo < 0 < hi (rad), got {b!r}")
+    object.__setattr__(self, "offset_bounds", (float(b[0]), float(b[1])))
+    if self.torque_limit is not None:
+      check.number(self, p, "torque_limit", positive=True)
     nsub = self.control_dt / self.timestep
     if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
       raise ValueError(

@@ -25,6 +25,7 @@ from typing import NamedTuple, cast
 
 import numpy as np
 
+from mpipjax.config import ShapeExcitation
 from mpipjax.sim import continuation, engines
 from mpipjax.sim import model as M
 from mpipjax.sim import walker as W
@@ -117,6 +118,22 @@ class Stage(NamedTuple):
   offset_policy: Callable[[int, np.ndarray], StrideOffsetPolicy] | None
 
 
+def training_prosthesis(cfg: TuneConfig, seed: int, mask=None) -> StrideOffsetPolicy:
+  """The ``robust`` stage's training prosthesis under `cfg`: the quasi-passive curve
+  (``qp_amplitude``) with its per-stride randomness (``excitation``: ``random_offset`` or a
+  random shape of half-range ``shape_amplitude``), within ``offset_bounds``."""
+  return StrideOffsetPolicy(
+    quasi_passive=cfg.qp_amplitude,
+    random=cfg.random_offset if cfg.excitation == "offset" else 0.0,
+    bounds=cfg.offset_bounds,
+    seed=seed,
+    control_dt=cfg.control_dt,
+    mask=mask,
+    excitation=cfg.excitation,
+    shape=ShapeExcitation(amplitude=cfg.shape_amplitude),
+  )
+
+
 def make_stage(name: str, cfg: TuneConfig) -> Stage:
   """Build stage ``name``'s model and rollout runner under ``cfg``.
 
@@ -148,17 +165,12 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
         visual_meshes=False,
         timestep=cfg.timestep,
         ankle_stiffness=cfg.stiffness,
+        torque_limit=cfg.torque_limit,
       )
     )
     symmetric = False
     if kind == "robust":
-      offset_policy = lambda seed, mask: StrideOffsetPolicy(
-        quasi_passive=cfg.qp_amplitude,
-        random=cfg.random_offset,
-        seed=seed,
-        control_dt=cfg.control_dt,
-        mask=mask,
-      )
+      offset_policy = lambda seed, mask: training_prosthesis(cfg, seed, mask)
   rc = RolloutConfig(duration=cfg.duration, control_dt=cfg.control_dt)
   runner: engines.MujocoEngine | engines.MjxEngine
   if cfg.engine == "mjx":  # after set_continuation: the MJX model copies the blended one
