@@ -268,3 +268,29 @@ def test_without_the_captured_rows_nothing_is_captured(tmp_path):
   md = (tmp_path / "t" / "table1.md").read_text()
   assert "captured:" not in md and "Paired against quasi-passive" not in md
   assert "Δ " in md
+
+
+def test_forest_plot_shows_each_rows_walker_level_change_vs_quasi_passive(table, tmp_path):
+  """The headline figure's numbers are the walker-level paired changes against quasi-passive
+  (SciPy's paired t interval, in % of quasi-passive's mean), per stride and per second; a row
+  with more falls than quasi-passive is flagged not admissible; the figure is written."""
+  results, _, _, _ = table
+  rows = {r["controller"]: r for r in report.forest_rows(results)}
+  assert "quasi_passive" not in rows and list(rows)[0] == "passive"
+  assert not rows["mpip_knee"]["admissible"] and rows["mpip_knee"]["falls"] == 1
+  assert rows["best_fixed_knee"]["admissible"]
+  for name, key in (("mpip_muscle", "muscle_impulse_r"), ("reactive_ip", "knee_contact_impulse_l")):
+    for per_second, label in ((False, "per_stride"), (True, "per_second")):
+      x = _hand_walker(results[name], key, per_second)
+      b = _hand_walker(results["quasi_passive"], key, per_second)
+      keep = ~np.isnan(x) & ~np.isnan(b)
+      ref = scipy_stats.ttest_rel(x[keep], b[keep]).confidence_interval(0.95)
+      scale = 100.0 / b[keep].mean()
+      got = rows[name][key][label]
+      assert got["walkers"] == keep.sum()
+      assert got["percent"] == pytest.approx((x[keep] - b[keep]).mean() * scale, rel=1e-10)
+      assert got["low"] == pytest.approx(ref.low * scale, rel=1e-10)
+      assert got["high"] == pytest.approx(ref.high * scale, rel=1e-10)
+  path = report.figure_forest(results, str(tmp_path / "forest.png"))
+  assert path and (tmp_path / "forest.png").stat().st_size > 10_000
+  assert report.figure_forest({"passive": results["passive"]}, str(tmp_path / "x.png")) is None

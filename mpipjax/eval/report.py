@@ -433,6 +433,113 @@ def write_tables(cfg, rows, walker_vs, correlation, caught=()):
   print("\n".join(md))
 
 
+# The forest plot's panels: (column, title) on the measures the MPIP costs reduce.
+FOREST_PANELS = (
+  ("knee_cost_impulse", "prosthetic knee contact impulse"),
+  ("knee_contact_impulse_l", "intact knee contact impulse"),
+  ("muscle_impulse_r", "prosthetic-side muscle impulse (six groups)"),
+)
+FOREST_BASELINE = "quasi_passive"
+# Figure style: readable at the README's width (one rc context per figure, nothing global).
+STYLE = {
+  "font.size": 10,
+  "axes.titlesize": 11,
+  "axes.labelsize": 10,
+  "legend.fontsize": 8,
+  "xtick.labelsize": 9,
+  "ytick.labelsize": 9,
+}
+
+
+def forest_rows(results: dict, baseline: str = FOREST_BASELINE) -> list[dict]:
+  """The forest plot's numbers: per controller (not the baseline) and per
+  :data:`FOREST_PANELS` column, the walker-level paired change against `baseline` in % of the
+  baseline's mean (per stride and per second) with its 95% interval, and whether the row is
+  admissible (no more falls than the baseline). Rows in the results' order."""
+  base = results[baseline]
+  base_falls = int(np.asarray(base.fell).sum())
+  rows = []
+  for name, res in results.items():
+    if name == baseline:
+      continue
+    row: dict = {
+      "controller": name,
+      "falls": int(np.asarray(res.fell).sum()),
+      "admissible": int(np.asarray(res.fell).sum()) <= base_falls,
+    }
+    for key, _ in FOREST_PANELS:
+      pair = walker_difference(res, base, key)
+      cell = {}
+      for per in ("per_stride", "per_second"):
+        ci = None if pair is None else pair[per]
+        if ci is None or not (ci.n >= 2 and ci.baseline_mean):
+          cell[per] = None
+          continue
+        scale = 100.0 / ci.baseline_mean
+        cell[per] = {
+          "percent": ci.mean * scale,
+          "low": ci.ci_low * scale,
+          "high": ci.ci_high * scale,
+          "walkers": ci.n,
+        }
+      row[key] = cell
+    rows.append(row)
+  return rows
+
+
+def figure_forest(results: dict, path: str, baseline: str = FOREST_BASELINE) -> str | None:
+  """The headline: each controller's paired change against `baseline` on the three cost
+  measures (walker-level 95% CI; filled: per stride, open: per second); rows making more
+  walkers fall than the baseline are drawn in grey and marked "not admissible". Returns the
+  path, or None when `baseline` is not among the results."""
+  if baseline not in results:
+    return None
+  import matplotlib.pyplot as plt
+
+  rows = forest_rows(results, baseline)
+  n_walkers = len(np.asarray(results[baseline].fell))
+  with plt.rc_context(STYLE):
+    fig, axes = plt.subplots(
+      1, len(FOREST_PANELS), figsize=(11, 0.42 * len(rows) + 1.8), sharey=True
+    )
+    y = np.arange(len(rows))[::-1]
+    for ax, (key, title) in zip(axes, FOREST_PANELS):
+      ax.axvline(0.0, color="0.3", lw=0.8)
+      for yi, row in zip(y, rows):
+        color = "C0" if row["admissible"] else "0.6"
+        for per, dy, face in (("per_stride", 0.12, color), ("per_second", -0.12, "white")):
+          c = row[key][per]
+          if c is None:
+            continue
+          ax.errorbar(
+            c["percent"],
+            yi + dy,
+            xerr=[[c["percent"] - c["low"]], [c["high"] - c["percent"]]],
+            fmt="o",
+            ms=5,
+            color=color,
+            mfc=face,
+            capsize=2,
+            lw=1.2,
+          )
+      ax.set_title(title)
+      ax.set_xlabel(f"change vs {baseline} (%)")
+      ax.grid(axis="x", color="0.9")
+    labels = [
+      r["controller"] + ("" if r["admissible"] else f"\n(not admissible: {r['falls']} fell)")
+      for r in rows
+    ]
+    axes[0].set_yticks(y, labels)
+    fig.suptitle(
+      f"Paired change against {baseline}, walker-level 95% CI ({n_walkers} walkers); "
+      "filled: per stride, open: per second",
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+  return path
+
+
 def figures(cfg: config_lib.Config, model: IPModel, results: dict, knee_mpc=None) -> None:
   """Fig. 5 (the knee force over the gait cycle, every controller) and, with `knee_mpc` (the
   MPIP knee row's ``(MPCConfig, MPCParams)``), Fig. 4 (its MPC's candidates at one tick)."""
@@ -441,31 +548,54 @@ def figures(cfg: config_lib.Config, model: IPModel, results: dict, knee_mpc=None
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
+  figure_forest(results, os.path.join(cfg.run_dir, "fig_forest.png"))
   knee = knee_channel(cfg)
-  fig, ax = plt.subplots(figsize=(6, 4))
   grid = np.linspace(0, 100, KNEE_CURVE_POINTS)
-  for name, res in results.items():
-    if res.knee_strides:
-      mean, sd = res.knee_curve
-      ax.plot(grid, mean, label=f"{name} (n={res.knee_strides})")
-      ax.fill_between(grid, mean - sd, mean + sd, alpha=0.15)
-  ax.set_xlabel("gait cycle (%) from prosthetic heel strike")
-  ax.set_ylabel(f"{knee} (body weights)")
-  ax.legend(fontsize=7)
-  ax.set_title("Knee force over the gait cycle (cf. paper Fig. 5)")
-  fig.tight_layout()
-  fig.savefig(os.path.join(cfg.run_dir, "fig5_knee_force.png"), dpi=120)
-  plt.close(fig)
+  with plt.rc_context(STYLE):
+    fig, ax = plt.subplots(figsize=(9.5, 4.5))
+    colors = plt.get_cmap("tab20").colors  # 20 distinct: Table 1 has up to 12 rows
+    for i, (name, res) in enumerate(results.items()):
+      if res.knee_strides:
+        mean, sd = res.knee_curve
+        color = colors[(2 * i) % 20 + (2 * i) // 20 % 2]
+        ls = "-" if name.startswith("mpip") else "--"
+        ax.plot(
+          grid, mean, lw=1.3, ls=ls, color=color, label=f"{name} ({res.knee_strides} strides)"
+        )
+        ax.fill_between(grid, mean - sd, mean + sd, color=color, alpha=0.10, lw=0)
+    ax.set_xlabel("gait cycle (%), 0 = prosthetic heel strike")
+    ax.set_ylabel(f"{knee} (body weights)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), title="solid: MPIP rows")
+    ax.set_title("Knee force over the gait cycle (cf. paper Fig. 5)")
+    fig.text(
+      0.01,
+      0.01,
+      "Lines: mean over counted strides (all walkers); bands: ±1 sd across those strides.",
+      fontsize=8,
+      color="0.3",
+    )
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    fig.savefig(os.path.join(cfg.run_dir, "fig5_knee_force.png"), dpi=120)
+    plt.close(fig)
   if "mpip_knee" in results and knee_mpc is not None:
     if results["mpip_knee"].fig4_observations is None:
       print("fig4 skipped: no walker has a counted stride", file=sys.stderr, flush=True)
     else:
-      figure_candidates(cfg, model, results["mpip_knee"].fig4_observations, *knee_mpc)
+      figure_candidates(
+        cfg,
+        model,
+        results["mpip_knee"].fig4_observations,
+        *knee_mpc,
+        body_mass=results["mpip_knee"].body_mass,
+      )
 
 
-def figure_candidates(cfg, model, obs, mcfg, mparams):
+def figure_candidates(cfg, model, obs, mcfg, mparams, body_mass=None):
   """Fig. 4: the MPC's candidates at one tick (the filter replayed on `obs`, the sensors of
-  the first walker with a counted stride up to its early stance)."""
+  the first walker with a counted stride up to its early stance): each candidate's start
+  (thin, translucent) and where its projected gradient ended (dashed), the chosen one (red) and
+  the IP's mean control (black), as the predicted knee force (body weights, as Fig. 5, with
+  `body_mass`; else N) and the prosthesis command over the horizon."""
   import matplotlib.pyplot as plt
 
   every = cfg.eval.prosthesis_every
@@ -483,22 +613,42 @@ def figure_candidates(cfg, model, obs, mcfg, mparams):
   )
   res = mpc.solve(model, state, mcfg, mparams, jax.random.PRNGKey(2))
   problem = mpc.prepare(model, state, mcfg, mparams)
-  k = model.layout.index(knee_channel(cfg))
-  grid = np.asarray(res.grid_phases)
-  traj = jax.vmap(lambda v: mpc.trajectories(model, problem, v, res.grid_phases))(
-    res.candidate_weights
-  )
-  fig, ax = plt.subplots(figsize=(6, 4))
-  x = np.arange(len(grid)) / (len(grid) - 1) * float(mparams.signal_horizon)
-  for i in range(traj.shape[0]):
-    ax.plot(x, np.asarray(traj[i, :, k]), color="0.7", lw=0.8)
-  ax.plot(x, np.asarray(res.trajectories[:, k]), color="C3", lw=2, label="chosen (min cost)")
-  ip_traj = mpc.trajectories(model, problem, problem.control_mean, res.grid_phases)
-  ax.plot(x, np.asarray(ip_traj[:, k]), "k--", label="IP mean control")
-  ax.set_xlabel(f"phase ahead of {float(res.phase):.2f}")
-  ax.set_ylabel(f"predicted {knee_channel(cfg)} (N)")
-  ax.set_title("MPC candidates (grey) and the chosen one (cf. paper Fig. 4)")
-  ax.legend(fontsize=7)
-  fig.tight_layout()
-  fig.savefig(os.path.join(cfg.run_dir, "fig4_mpc_candidates.png"), dpi=120)
-  plt.close(fig)
+  knee = knee_channel(cfg)
+  k = model.layout.index(knee)
+  u = model.layout.index(mcfg.cost.control[0])
+  scale, unit = (1.0 / (body_mass * 9.81), "body weights") if body_mass else (1.0, "N")
+  phase = float(res.phase)
+  x = 100 * (phase + np.linspace(0.0, float(mparams.signal_horizon), len(res.grid_phases)))
+
+  def curves(weights):
+    t = jax.vmap(lambda v: mpc.trajectories(model, problem, v, res.grid_phases))(weights)
+    return np.asarray(t[:, :, k]) * scale, np.asarray(t[:, :, u])
+
+  starts, ends = curves(res.candidate_starts), curves(res.candidate_weights)
+  chosen = np.asarray(res.trajectories[:, k]) * scale, np.asarray(res.trajectories[:, u])
+  mean = curves(problem.control_mean[None])
+  costs = np.asarray(res.candidate_costs)
+  with plt.rc_context(STYLE):
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for j, (ax, label) in enumerate(
+      zip(axes, (f"predicted {knee} ({unit})", f"{mcfg.cost.control[0]} command (rad)"))
+    ):
+      for i in range(starts[j].shape[0]):
+        ax.plot(x, starts[j][i], color=f"C{i % 10}", lw=0.9, alpha=0.45)
+        ax.plot(x, ends[j][i], color=f"C{i % 10}", lw=0.9, ls="--", alpha=0.6)
+      ax.plot(x, mean[j][0], "k-", lw=1.5, label="IP mean control")
+      ax.plot(x, chosen[j], color="C3", lw=2.4, label="chosen (least cost)")
+      ax.plot([], [], color="0.5", lw=0.9, alpha=0.6, label=f"{len(costs)} candidates: start")
+      ax.plot([], [], color="0.5", lw=0.9, ls="--", label="candidates: after the solver")
+      ax.set_xlabel("gait cycle (%), 0 = prosthetic heel strike")
+      ax.set_ylabel(label)
+      ax.grid(color="0.92")
+    axes[0].legend()
+    spread = float(costs.max() - costs.min()) if len(costs) else 0.0
+    fig.suptitle(
+      f"MPIP knee's MPC at phase {phase:.2f} (cf. paper Fig. 4): candidate cost spread after "
+      f"the solver {spread:.3g}"
+    )
+    fig.tight_layout()
+    fig.savefig(os.path.join(cfg.run_dir, "fig4_mpc_candidates.png"), dpi=120)
+    plt.close(fig)

@@ -221,28 +221,39 @@ def run(cfg: config_lib.Config, progress: bool = True) -> str:
 
 
 def plot(cfg, groups, traced, names, results):
+  """``sweep_summary.png``: each shown metric (rows) against each swept setting (columns),
+  averaged over the other settings' values."""
   import matplotlib
 
   matplotlib.use("Agg")
   import matplotlib.pyplot as plt
 
+  from mpipjax.eval.report import STYLE
+
   keys = [k for k in SHAPE_KEYS + TRACED_KEYS if len(getattr(cfg.sweep, k)) > 1]
   shown = [m for m in names if m == "phase_error" or m.endswith("_0.2") or m.startswith("mpc_")]
-  fig, axes = plt.subplots(
-    len(shown), max(len(keys), 1), figsize=(3 * max(len(keys), 1), 2.2 * len(shown)), squeeze=False
-  )
   flat = [(g, t) for g in groups for t in traced]
   res = results.reshape(len(flat), len(names))
-  for c, key in enumerate(keys):
-    vals = [dict(zip(SHAPE_KEYS + TRACED_KEYS, g + t))[key] for g, t in flat]
-    uniq = sorted(set(vals))
-    for r, m in enumerate(shown):
-      j = names.index(m)
-      ys = [np.nanmean([res[i, j] for i in range(len(flat)) if vals[i] == u]) for u in uniq]
-      axes[r, c].plot([str(u) for u in uniq], ys, "o-")
-      axes[r, c].set_xlabel(key, fontsize=7)
-      axes[r, c].set_ylabel(m, fontsize=6)
-      axes[r, c].tick_params(labelsize=6)
-  fig.tight_layout()
-  fig.savefig(os.path.join(cfg.run_dir, "sweep_summary.png"), dpi=110)
-  plt.close(fig)
+  with plt.rc_context(STYLE):
+    fig, axes = plt.subplots(
+      len(shown),
+      max(len(keys), 1),
+      figsize=(3.6 * max(len(keys), 1), 2.6 * len(shown) + 0.8),
+      squeeze=False,
+    )
+    for c, key in enumerate(keys):
+      vals = [dict(zip(SHAPE_KEYS + TRACED_KEYS, g + t))[key] for g, t in flat]
+      uniq = sorted(set(vals))
+      for r, m in enumerate(shown):
+        j = names.index(m)
+        ys = [np.nanmean([res[i, j] for i in range(len(flat)) if vals[i] == u]) for u in uniq]
+        axes[r, c].plot([str(u) for u in uniq], ys, "o-")
+        axes[r, c].set_xlabel(key)
+        axes[r, c].set_ylabel(m)
+        axes[r, c].grid(color="0.92")
+    fig.suptitle(
+      f"Sweep {cfg.name}: {len(flat)} settings; each point the mean over the other settings"
+    )
+    fig.tight_layout()
+    fig.savefig(os.path.join(cfg.run_dir, "sweep_summary.png"), dpi=110)
+    plt.close(fig)
