@@ -100,6 +100,9 @@ def cmd_simulate(args, cfg) -> int:
   from mpipjax import demonstrations
 
   out = args.out or _default_out(cfg, "demos.npz")
+  if not out.endswith(".npz"):  # NumPy would append it: print and record the path written
+    out += ".npz"
+  os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   source = "synthetic" if args.synthetic else cfg.demos.source
   if source == "file":
     raise ValueError(
@@ -373,20 +376,30 @@ def evaluate_closed_loop(cfg, checkpoint_path: str, out_dir: str, quiet: bool = 
 def cmd_evaluate(args, cfg) -> int:
   controller = args.controller or _default_out(cfg, "controller.npz")
   out_dir = args.out or _default_out(cfg, "evaluation")
+  twin = cfg.eval.mode == "closed_loop" and args.checkpoint and not args.controller
+  if not twin and not os.path.isfile(controller):
+    raise ValueError(
+      f"--controller: no controller file at {controller!r}; write one with `mpipjax export` "
+      "(with the same --config) or name it with --controller"
+    )
   os.makedirs(out_dir, exist_ok=True)
   config_lib.save_resolved(cfg, os.path.join(out_dir, "config.json"))
-  if cfg.eval.mode == "closed_loop":
-    result = evaluate_closed_loop(
-      cfg, args.checkpoint or _default_out(cfg, "checkpoint"), out_dir, quiet=args.quiet
-    )
+  if twin:
+    result = evaluate_closed_loop(cfg, args.checkpoint, out_dir, quiet=args.quiet)
+  elif cfg.eval.mode == "closed_loop":
+    from mpipjax.eval import device_loop
+
+    result = device_loop.evaluate(cfg, controller, out_dir, progress=not args.quiet)
   else:
     result = evaluate_stream(controller, cfg, quiet=args.quiet)
   _write_json(os.path.join(out_dir, "evaluation.json"), result)
-  if cfg.eval.mode == "closed_loop":
+  if twin:
     print(
       f"evaluate ({result['mode']}): {result['strides']} strides, {result['falls']} falls, "
       f"commands {result['commands']}, forecast NRMSE {result['forecast_nrmse']}"
     )
+  elif cfg.eval.mode == "closed_loop":
+    _print_device_evaluation(result)
   else:
     print(
       f"evaluate ({result['mode']}): {result['ticks']} ticks, phase RMSE "
@@ -406,6 +419,45 @@ def cmd_evaluate(args, cfg) -> int:
     print(f"  counters {result['counters']}")
   print(f"evaluate: -> {os.path.join(out_dir, 'evaluation.json')}")
   return 0
+
+
+def _print_device_evaluation(result: dict) -> None:
+  """A few lines: falls and strides, each paired change against passive with its CI."""
+  f, n = result["falls"], result["strides"]
+  print(
+    f"evaluate ({result['mode']}): {result['walkers']} walkers x {result['duration_s']:.0f} s; "
+    f"exported {n['exported']} strides, {f['exported']} fell; passive {n['passive']} strides, "
+    f"{f['passive']} fell"
+  )
+  if result.get("engine_note"):
+    print(f"  note: {result['engine_note']}")
+  for key, pair in result["paired_vs_passive"].items():
+    if not pair or not pair.get("per_stride"):
+      continue
+    ci = pair["per_stride"]
+    line = (
+      f"  {key:26s} {ci['percent']:+6.1f}% vs passive per stride "
+      f"[{100 * ci['ci_low'] / ci['baseline_mean']:+.1f}, "
+      f"{100 * ci['ci_high'] / ci['baseline_mean']:+.1f}] ({ci['n']} walkers)"
+    )
+    if pair.get("per_second"):
+      line += f"; per second {pair['per_second']['percent']:+.1f}%"
+    print(line)
+  c = result["commands"]
+  print(
+    f"  command mean {c['mean']:.4g} sd {c['sd']:.4g} in [{c['min']:.4g}, {c['max']:.4g}] "
+    f"(bounds {c['bounds']}); counters {result['counters']}"
+  )
+  for name, v in result["estimate_nrmse"].items():
+    flag = "  <- worse than predicting the mean" if v > 1.0 else ""
+    print(f"  estimate of {name}: NRMSE {v:.2f}{flag}")
+  if result["estimates_worse_than_mean"]:
+    print(
+      "warning: the controller's estimates of "
+      f"{', '.join(result['estimates_worse_than_mean'])} are worse than their mean (NRMSE > 1)",
+      file=sys.stderr,
+    )
+  print(f"  Table 1 for these two rows: {result['table']}")
 
 
 def cmd_bench(args, cfg) -> int:
@@ -521,14 +573,17 @@ def build_parser() -> argparse.ArgumentParser:
     description="Evaluate an exported controller: eval.mode='stream' runs it "
     "open loop on a held-out synthetic walk (phase, latent-channel estimates, "
     "command statistics, safety counters, tick times); 'closed_loop' drives the "
-    "simulated amputee walkers (mpipjax.eval.closed_loop) with the JAX twin of the "
-    "exported controller built from --checkpoint.",
+    "simulated amputee walkers with the exported file itself (the NumPy runtime, one per "
+    "walker, MuJoCo engine; mpipjax.eval.device_loop) and the passive prosthesis on the same "
+    "walkers, and reports Table 1's metrics paired against passive. With --checkpoint and no "
+    "--controller, closed loop walks the JAX twin built from the checkpoint instead.",
   )
   p.add_argument(
-    "--controller", help="controller file (stream mode; default OUT_DIR/NAME/controller.npz)"
+    "--controller", help="exported controller file (default OUT_DIR/NAME/controller.npz)"
   )
   p.add_argument(
-    "--checkpoint", help="checkpoint (closed-loop mode; default OUT_DIR/NAME/checkpoint)"
+    "--checkpoint",
+    help="closed loop only: walk the JAX twin built from this checkpoint instead of a file",
   )
   p.add_argument("--out", help="result folder (default OUT_DIR/NAME/evaluation)")
   p.add_argument("--quiet", action="store_true", help="no progress lines")

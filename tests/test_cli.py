@@ -86,6 +86,10 @@ def test_overrides_reach_the_run_and_bad_ones_name_the_key(tmp_path, restore_x64
   assert "fit.ridge: expected float, got 'lots'" in capsys.readouterr().err
   assert _run("export", "-c", TINY, "--checkpoint", tmp_path / "nowhere") == 2
   assert "no such directory" in capsys.readouterr().err
+  assert _run("evaluate", "-c", TINY, "--controller", tmp_path / "missing.npz") == 2
+  err = capsys.readouterr().err
+  assert err.count("\n") == 1 and "--controller: no controller file at" in err
+  assert "mpipjax export" in err
   assert _run("evaluate", "-c", TINY, "--controller", out) == 2  # a demos file is no controller
   assert (
     "format 'mpipjax.demonstrations', expected 'mpipjax.frozen_controller'"

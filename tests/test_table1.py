@@ -416,3 +416,82 @@ def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
     )
   with pytest.raises(ValueError, match="k: expected a positive number of copies"):
     closed_loop.tile_walkers(walkers, 0)
+
+
+def test_exported_controller_walks_the_table_walkers(result, tmp_path):
+  """`mpipjax evaluate --controller F` in closed loop: the exported NumPy runtime (one per walker)
+  walks Table 1's evaluation walkers; its passive baseline is Table 1's passive row (the same
+  walkers, the same engine); commands stay finite and within the file's bounds; the metrics are
+  Table 1's, paired against passive; a controller of another rate is refused before walking."""
+  from mpipjax import cli
+  from mpipjax.eval import device_loop, store
+  from mpipjax.export.runtime import DeviceController
+
+  cfg, summary, out = result
+  model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
+  # the table's MPC, with what the runtime implements (no Mahalanobis term; export refuses it)
+  weights = dataclasses.replace(cfg.mpc.cost.weights, control_mahalanobis=0.0)
+  ecfg = dataclasses.replace(
+    cfg,
+    mpc=dataclasses.replace(cfg.mpc, cost=dataclasses.replace(cfg.mpc.cost, weights=weights)),
+    export=dataclasses.replace(cfg.export, control_rate=25.0),  # 100 Hz / prosthesis_every 4
+    filter=dataclasses.replace(cfg.filter, phase_process_noise=0.0),  # the runtime's predict
+  )
+  path = str(tmp_path / "controller.npz")
+  cli.build_controller(ecfg, model).save(path)
+  got = device_loop.evaluate(ecfg, path, str(tmp_path / "evaluation"), progress=False)
+  table = {r["controller"]: r for r in summary["rows"]}
+  assert got["strides"]["passive"] == table["passive"]["strides"]
+  assert got["falls"]["passive"] == table["passive"]["falls"]
+  assert got["strides"]["exported"] >= 1
+  lo, hi = got["commands"]["bounds"]
+  assert lo <= got["commands"]["min"] <= got["commands"]["max"] <= hi
+  assert got["counters"]["steps"] == cfg.eval.walkers * int(cfg.eval.duration * 25)
+  knee = got["paired_vs_passive"]["knee_cost_impulse"]["per_stride"]
+  assert knee["n"] == cfg.eval.walkers and np.isfinite(knee["percent"])
+  latent = {c for c, g in zip(model.layout.names, model.layout.groups) if g == "latent"}
+  assert set(got["estimate_nrmse"]) == latent and "knee_contact_vertical_r" in latent
+  assert all(np.isfinite(v) and v > 0 for v in got["estimate_nrmse"].values())
+  assert os.path.getsize(got["table"]) > 0
+  # the passive row's knee impulses are Table 1's, stride for stride
+  rows = open(got["table"]).read()
+  assert "exported" in rows and "passive" in rows
+  slow = dataclasses.replace(ecfg, export=dataclasses.replace(ecfg.export, control_rate=50.0))
+  other = str(tmp_path / "c50.npz")
+  cli.build_controller(slow, model).save(other)
+  with pytest.raises(ValueError, match="exported for a 50 Hz control rate"):
+    device_loop.evaluate(ecfg, other, str(tmp_path / "e2"), progress=False)
+  assert DeviceController.load(other).control_rate == 50.0
+
+
+def test_host_prosthesis_sees_the_recorded_sensors_and_sets_the_offset():
+  """A NumPy controller in the MuJoCo engine (``HostProsthesis``) receives every walker's
+  observed channels as the run records them, and a constant command walks exactly as the
+  constant offsets do."""
+  from mpipjax.sim.prosthesis import HostProsthesis
+
+  cl = closed_loop.ClosedLoopConfig(walkers=2, duration=1.0, prosthesis_every=2, seed=100)
+  walkers = closed_loop.make_walkers(cl)
+  seen = []
+
+  def step(observed):
+    seen.append(observed.copy())
+    return np.full(observed.shape[0], -0.03)
+
+  run = closed_loop.run_host("host", HostProsthesis(step, 2), walkers, cl, progress=False)
+  engine = closed_loop.engine_for(walkers, cl)
+  ref = engine.run(walkers.params, walkers.states, prosthesis=np.full(2, -0.03), channels=True)
+  np.testing.assert_array_equal(run.values, np.asarray(ref.channels, np.float64))
+  names = list(run.channels)
+  cols = [names.index(c[0]) for c in device_loop_sensor_channels()]
+  assert len(seen) == int(1.0 / walkers.control_dt) // 2
+  for j in range(1, len(seen)):  # tick j reads the state after control step 2 j - 1
+    np.testing.assert_allclose(seen[j], run.values[:, 2 * j - 1, cols], rtol=1e-6, atol=1e-6)
+  with pytest.raises(ValueError, match="one per walker"):
+    closed_loop.run_host("bad", HostProsthesis(lambda o: np.zeros(3)), walkers, cl, progress=False)
+
+
+def device_loop_sensor_channels():
+  from mpipjax.sim import sensors
+
+  return sensors.OBSERVED

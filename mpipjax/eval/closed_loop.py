@@ -47,7 +47,7 @@ from mpipjax.sim import engines
 from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import walker as walker_lib
 from mpipjax.sim import world as world_lib
-from mpipjax.sim.prosthesis import ControlledProsthesis
+from mpipjax.sim.prosthesis import ControlledProsthesis, HostProsthesis
 from mpipjax.sim.step import RolloutConfig
 
 FORECAST_AHEAD = (0.1, 0.2, 0.3)
@@ -342,9 +342,57 @@ def run(
     controllers_lib.with_curves(jax.eval_shape(jax.vmap(controller.init), keys), curves)
   t0 = time.perf_counter()
   chunk_s: list[float] = []
-  names, values, time_alive, fell, commands, forecasts, velocity, mpc_log = _record(
+  recorded = _record(
     name, controller, walkers, config, model, latent, progress, chunk_s, mpc_params, curves
   )
+  return _assemble(name, walkers, config, recorded, latent, t0, chunk_s)
+
+
+def run_host(
+  name: str,
+  prosthesis: HostProsthesis,
+  walkers: Walkers,
+  config: ClosedLoopConfig,
+  progress: bool = True,
+) -> ClosedLoopRun:
+  """:func:`run` for a controller that runs on the host in NumPy (a :class:`HostProsthesis`,
+  e.g. the exported device runtime: ``mpipjax.eval.device_loop``), in the MuJoCo engine:
+  the same walkers, recording, stride cutting and fall handling, so its result enters the same
+  metrics as every Table 1 row. No forecasts or MPC log are recorded."""
+  if config.engine != "mujoco":
+    raise ValueError(
+      f"config.engine: a host (NumPy) controller walks in the MuJoCo engine, got {config.engine!r}"
+    )
+  t0 = time.perf_counter()
+  engine = engine_for(walkers, config)
+  show = engines.progress_printer(name, config.duration) if progress else None
+  n = len(walkers.states)
+  res = engine.run(
+    walkers.params,
+    walkers.states,
+    prosthesis=prosthesis,
+    channels=True,
+    progress=show,
+    noise_index=np.arange(n) % (n // walkers.copies),
+  )
+  assert res.channels is not None and res.commands is not None
+  recorded = (
+    res.channel_names,
+    np.asarray(res.channels, np.float64),
+    res.time_alive,
+    res.fell,
+    res.commands,
+    None,
+    None,
+    None,
+  )
+  return _assemble(name, walkers, config, recorded, (), t0, list(res.chunk_s))
+
+
+def _assemble(name, walkers, config, recorded, latent, t0, chunk_s) -> ClosedLoopRun:
+  """The :class:`ClosedLoopRun` of one walk's recording (:func:`_record`'s tuple): fallen
+  walkers' samples frozen, strides cut on the prosthetic foot's load."""
+  names, values, time_alive, fell, commands, forecasts, velocity, mpc_log = recorded
   n, t_len = values.shape[:2]
   # A fallen walker's samples from its fall on (a frozen, possibly non-finite state) hold the
   # last sample before the fall: no stride is counted there, and no NaN reaches any metric.

@@ -22,6 +22,7 @@ import csv as csv_lib
 import math
 import os
 import sys
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -131,7 +132,7 @@ def captured(res, yardstick, base, key: str) -> dict:
   return out
 
 
-def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
+def tabulate(cfg: config_lib.Config, results: dict, correlation, echo: bool = True) -> dict:
   """Table 1 from the controllers' :class:`ControllerResult` (``"passive"`` among them).
 
   Returns:
@@ -213,7 +214,7 @@ def tabulate(cfg: config_lib.Config, results: dict, correlation) -> dict:
     for name, yard, key in CAPTURED
     if name in results and yard in results and CAPTURED_BASELINE in results
   ]
-  write_tables(cfg, rows, walker_vs, correlation, caught)
+  write_tables(cfg, rows, walker_vs, correlation, caught, echo)
   return {
     "rows": [_plain(row) for row in rows],
     **{f"vs_{second}": _plain(vs[second]) for second in SECOND_BASELINES},
@@ -308,7 +309,7 @@ def _captured_csv(c):
   return out
 
 
-def write_tables(cfg, rows, walker_vs, correlation, caught=()):
+def write_tables(cfg, rows, walker_vs, correlation, caught=(), echo: bool = True):
   """``table1.md`` and ``table1.csv`` under ``cfg.run_dir`` (and the Markdown to stdout)."""
   knee = knee_channel(cfg)
   heads = [h.format(knee=knee) for _, h in COLUMNS]
@@ -430,7 +431,8 @@ def write_tables(cfg, rows, walker_vs, correlation, caught=()):
     f.write("\n".join(md) + "\n")
   with open(os.path.join(cfg.run_dir, "table1.csv"), "w", newline="") as f:
     csv_lib.writer(f, lineterminator="\n").writerows(csv)
-  print("\n".join(md))
+  if echo:
+    print("\n".join(md))
 
 
 # The forest plot's panels: (column, title) on the measures the MPIP costs reduce.
@@ -441,7 +443,7 @@ FOREST_PANELS = (
 )
 FOREST_BASELINE = "quasi_passive"
 # Figure style: readable at the README's width (one rc context per figure, nothing global).
-STYLE = {
+STYLE: Any = {  # a plain dict for plt.rc_context
   "font.size": 10,
   "axes.titlesize": 11,
   "axes.labelsize": 10,
@@ -469,7 +471,7 @@ def forest_rows(results: dict, baseline: str = FOREST_BASELINE) -> list[dict]:
     }
     for key, _ in FOREST_PANELS:
       pair = walker_difference(res, base, key)
-      cell = {}
+      cell: dict[str, dict | None] = {}
       for per in ("per_stride", "per_second"):
         ci = None if pair is None else pair[per]
         if ci is None or not (ci.n >= 2 and ci.baseline_mean):
@@ -553,7 +555,7 @@ def figures(cfg: config_lib.Config, model: IPModel, results: dict, knee_mpc=None
   grid = np.linspace(0, 100, KNEE_CURVE_POINTS)
   with plt.rc_context(STYLE):
     fig, ax = plt.subplots(figsize=(9.5, 4.5))
-    colors = plt.get_cmap("tab20").colors  # 20 distinct: Table 1 has up to 12 rows
+    colors = [plt.get_cmap("tab20")(k) for k in range(20)]  # Table 1 has up to 12 rows
     for i, (name, res) in enumerate(results.items()):
       if res.knee_strides:
         mean, sd = res.knee_curve
@@ -581,11 +583,13 @@ def figures(cfg: config_lib.Config, model: IPModel, results: dict, knee_mpc=None
     if results["mpip_knee"].fig4_observations is None:
       print("fig4 skipped: no walker has a counted stride", file=sys.stderr, flush=True)
     else:
+      mcfg, mparams = knee_mpc
       figure_candidates(
         cfg,
         model,
         results["mpip_knee"].fig4_observations,
-        *knee_mpc,
+        mcfg,
+        mparams,
         body_mass=results["mpip_knee"].body_mass,
       )
 

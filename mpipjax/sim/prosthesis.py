@@ -170,6 +170,30 @@ class ControlledProsthesis(NamedTuple):
       )
 
 
+class HostProsthesis(NamedTuple):
+  """A prosthesis controller run on the host in NumPy, e.g. the exported device runtime
+  (``mpipjax.export.runtime``), one call for every walker at its ticks. The MuJoCo engine
+  runs it; the MJX engine (one jitted program) cannot.
+
+  Attributes:
+    step: ``observed (n, C) -> offsets (n,)``: ``observed`` are the observed + control channels
+      of :mod:`mpipjax.sim.sensors` (``sensors.OBSERVED`` order, then ``prosthesis_offset``) of
+      every walker after the last control step; fallen walkers' rows are included (their
+      offsets are ignored).
+    every: the controller ticks every ``every`` control steps; the last offsets hold between.
+  """
+
+  step: Callable[[np.ndarray], np.ndarray]
+  every: int = 1
+
+  def check(self) -> None:
+    """Raise ``ValueError`` unless ``every`` is an int >= 1 and ``step`` is callable."""
+    if not (isinstance(self.every, (int, np.integer)) and self.every >= 1):
+      raise ValueError(f"prosthesis.every: must be an int >= 1, got {self.every!r}")
+    if not callable(self.step):
+      raise ValueError(f"prosthesis.step: expected a callable, got {type(self.step).__name__}")
+
+
 class StrideOffsetPolicy:
   """The paper's training prosthesis: a quasi-passive offset curve over the gait cycle plus a
   low-frequency random offset resampled at every prosthetic heel strike, both bounded.

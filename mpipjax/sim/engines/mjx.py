@@ -42,7 +42,7 @@ from mpipjax import parallel, xla_flags
 from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import step as step_lib
 from mpipjax.sim import walker as walker_lib
-from mpipjax.sim.prosthesis import ControlledProsthesis, StrideOffsetPolicy
+from mpipjax.sim.prosthesis import ControlledProsthesis, HostProsthesis, StrideOffsetPolicy
 from mpipjax.sim.step import RolloutConfig, RolloutResult
 from mpipjax.sim.world import World
 
@@ -247,6 +247,11 @@ class MjxEngine:
     size = self.batch_size or n
     size = -(-size // self.mesh.devices.size) * self.mesh.devices.size
     kind, start, controller = "const", {}, None
+    if isinstance(prosthesis, HostProsthesis):
+      raise ValueError(
+        "prosthesis: a HostProsthesis (a NumPy controller, e.g. an exported file) runs on the "
+        "host between steps; use the MuJoCo engine (eval.engine = 'mujoco')"
+      )
     if isinstance(prosthesis, StrideOffsetPolicy):
       kind = "policy"
       mask = np.ones(n, bool) if prosthesis.mask is None else prosthesis.mask

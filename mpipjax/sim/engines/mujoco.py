@@ -20,7 +20,7 @@ import numpy as np
 from mpipjax.sim import sensors as sensors_lib
 from mpipjax.sim import step as step_lib
 from mpipjax.sim import walker as walker_lib
-from mpipjax.sim.prosthesis import ControlledProsthesis, StrideOffsetPolicy
+from mpipjax.sim.prosthesis import ControlledProsthesis, HostProsthesis, StrideOffsetPolicy
 from mpipjax.sim.step import RolloutConfig, RolloutResult
 from mpipjax.sim.world import World
 
@@ -107,6 +107,30 @@ class _HostController:
     return self.command
 
 
+class _HostCallback:
+  """A :class:`HostProsthesis` (NumPy) called at its ticks, as :class:`_HostController`."""
+
+  def __init__(self, p: HostProsthesis, reader: ChannelReader):
+    self.p, self.reader = p, reader
+    self.command: np.ndarray | None = None
+    self.record = None
+    self.calls = 0
+
+  def __call__(self, states, ctrls) -> np.ndarray:
+    if self.calls % self.p.every == 0:
+      observed = np.asarray(self.reader.observed(states, ctrls), np.float64)
+      cmd = np.asarray(self.p.step(observed), np.float64).reshape(-1)
+      if cmd.shape != (observed.shape[0],):
+        raise ValueError(
+          f"prosthesis.step: expected {observed.shape[0]} offsets (one per walker), got "
+          f"shape {cmd.shape}"
+        )
+      self.command = cmd
+    self.calls += 1
+    assert self.command is not None
+    return self.command
+
+
 class MujocoEngine:
   """Closed-loop rollouts of many walkers: plain MuJoCo in threads + the vmapped JAX walker.
 
@@ -159,7 +183,8 @@ class MujocoEngine:
       params: walker parameters with a leading walker axis.
       states: full-physics states (``mjSTATE_FULLPHYSICS``), one row per walker.
       prosthesis: see :mod:`mpipjax.sim.prosthesis` (None, constant offsets (n,), a
-        :class:`StrideOffsetPolicy` or a :class:`ControlledProsthesis`).
+        :class:`StrideOffsetPolicy`, a :class:`ControlledProsthesis` or a
+        :class:`HostProsthesis`, e.g. the exported NumPy runtime).
       log: keep per-step sensordata, ctrl, qpos and state (for demonstrations).
       on_step: ``on_step(t, sensordata, state, ctrl, alive)`` after every control step.
       channels: compute every sensor channel of the state after each control step.
@@ -179,7 +204,8 @@ class MujocoEngine:
     params = step_lib.walker_params32(params)
     keys = step_lib.noise_keys(self.rc, n, noise_index)
     wstate = self._init(params, jnp.asarray(sd0, jnp.float32), jnp.asarray(keys))
-    policy, controller = None, None
+    policy = None
+    controller: _HostController | _HostCallback | None = None
     const = np.zeros(n)
     if isinstance(prosthesis, StrideOffsetPolicy):
       policy = prosthesis
@@ -187,6 +213,9 @@ class MujocoEngine:
     elif isinstance(prosthesis, ControlledProsthesis):
       prosthesis.check(n)
       controller = _HostController(prosthesis, self.reader)
+    elif isinstance(prosthesis, HostProsthesis):
+      prosthesis.check()
+      controller = _HostCallback(prosthesis, self.reader)
     elif prosthesis is not None:
       const = step_lib.constant_offsets(prosthesis, n)
     if controller is not None or channels:
