@@ -228,3 +228,22 @@ def test_layout_mismatch_raises(intact):
   _, m = intact
   with pytest.raises(ValueError, match="pros_tibia_r"):
     M.layout(m, M.ModelConfig())
+
+
+def test_the_empty_prefix_warning_is_silenced_and_nothing_else(capfd):
+  """MuJoCo's harmless "Attaching a spec with an empty prefix" (C stderr and a Python warning)
+  is not shown when a world is built; other output on fd 2 inside the guard still is."""
+  import os
+  import warnings
+
+  from mpipjax.sim import world as world_lib
+
+  with warnings.catch_warnings(record=True) as seen:
+    warnings.simplefilter("always")
+    world_lib.make_world(M.ModelConfig(visual_meshes=False))
+  err = capfd.readouterr().err
+  assert "empty prefix" not in err
+  assert not [w for w in seen if "empty prefix" in str(w.message)]
+  with M.quiet_empty_prefix():
+    os.write(2, b"WARNING: Attaching a spec with an empty prefix may ...\nsomething else\n")
+  assert capfd.readouterr().err == "something else\n"

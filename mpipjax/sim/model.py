@@ -46,7 +46,11 @@ ran at 1 kHz physics, so walker tuning may want ``timestep=0.001``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
+import sys
+import tempfile
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -276,12 +280,38 @@ def _subtree_names(body) -> set[str]:
   return names
 
 
+EMPTY_PREFIX = "empty prefix"  # MuJoCo: "Attaching a spec with an empty prefix may prevent ..."
+
+
+@contextlib.contextmanager
+def quiet_empty_prefix():
+  """Silence MuJoCo's "Attaching a spec with an empty prefix ..." while the MyoLeg model is
+  loaded and compiled: harmless here (:func:`save_xml` names the nested defaults it warns
+  about), and printed twice per model, by the C library on file descriptor 2 and as a Python
+  warning. Only lines naming it are dropped; anything else written to fd 2 is passed on."""
+  sys.stderr.flush()
+  saved = os.dup(2)
+  with tempfile.TemporaryFile() as tmp:
+    os.dup2(tmp.fileno(), 2)
+    try:
+      with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=f".*{EMPTY_PREFIX}.*")
+        yield
+    finally:
+      os.dup2(saved, 2)
+      os.close(saved)
+      tmp.seek(0)
+      text = tmp.read().decode(errors="replace")
+      kept = [ln for ln in text.splitlines() if ln.strip() and EMPTY_PREFIX not in ln]
+      if kept:
+        sys.stderr.write("\n".join(kept) + "\n")
+
+
 def _load_myolegs26() -> mujoco.MjSpec:
   """The installed MyoLeg26 (legs + passive torso) as an editable spec."""
   import myo_sim  # imported here so that importing mpipjax.sim needs no model files
 
-  with warnings.catch_warnings():
-    warnings.filterwarnings("ignore", message=".*empty prefix.*")
+  with quiet_empty_prefix():
     return myo_sim.load_spec("myolegs26")
 
 
@@ -592,8 +622,7 @@ def _rotate_inv(quat: np.ndarray, v: np.ndarray) -> list[float]:
 def build_model(config: ModelConfig = ModelConfig()) -> mujoco.MjModel:
   """Compile :func:`build_spec` (``config``) into an ``MjModel``."""
   spec = build_spec(config)
-  with warnings.catch_warnings():
-    warnings.filterwarnings("ignore", message=".*empty prefix.*")
+  with quiet_empty_prefix():
     return spec.compile()
 
 
@@ -603,8 +632,7 @@ def save_xml(config: ModelConfig, path: str) -> str:
   Mesh files are referenced by absolute path into the installed ``myo_sim`` package.
   """
   spec = build_spec(config)
-  with warnings.catch_warnings():
-    warnings.filterwarnings("ignore", message=".*empty prefix.*")
+  with quiet_empty_prefix():
     spec.compile()
     xml = _name_nested_defaults(spec.to_xml())
   with open(path, "w") as f:

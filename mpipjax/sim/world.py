@@ -276,7 +276,8 @@ def make_world(config: model_lib.ModelConfig, continuation_side: str | None = No
   if continuation_side is not None:
     continuation.add_spring(spec, config, continuation_side)
   add_walker_sensors(spec, config)
-  m = spec.compile()
+  with model_lib.quiet_empty_prefix():
+    m = spec.compile()
   lay = model_lib.layout(m, config)
   if continuation_side is not None:
     spring = continuation.spring_actuator(m, continuation_side)
