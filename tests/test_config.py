@@ -2,6 +2,7 @@
 
 import glob
 import inspect
+import dataclasses
 import os
 import subprocess
 import sys
@@ -267,4 +268,7 @@ def test_the_committed_tables_configs_are_their_toml_files():
     ):
       continue  # the large table is re-measured on a GPU; its previous setup's results are kept
     made = config.load(os.path.join(ROOT, "experiments", "results", name, "config.json"))
-    assert made == config.load(os.path.join(ROOT, "configs", f"{name}.toml")), name
+    toml = config.load(os.path.join(ROOT, "configs", f"{name}.toml"))
+    # runs go to runs/<name>/; the reference was written with out_dir = "experiments/results"
+    assert toml.out_dir == "runs" and made.out_dir == "experiments/results", name
+    assert dataclasses.replace(made, out_dir=toml.out_dir) == toml, name

@@ -5,6 +5,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import re
 
 import numpy as np
@@ -294,3 +295,46 @@ def test_forest_plot_shows_each_rows_walker_level_change_vs_quasi_passive(table,
   path = report.figure_forest(results, str(tmp_path / "forest.png"))
   assert path and (tmp_path / "forest.png").stat().st_size > 10_000
   assert report.figure_forest({"passive": results["passive"]}, str(tmp_path / "x.png")) is None
+
+
+def test_headline_compares_a_run_with_its_reference(table, tmp_path):
+  """headline.json holds the forest rows and the captured fractions; a run compared with itself
+  is within every bounded reference interval with zero difference; a value moved outside the
+  reference's interval is flagged; an unbounded interval judges nothing."""
+  import copy
+
+  from mpipjax.eval import headline
+
+  results, summary, _, _ = table
+  head = headline.headline(results, summary)
+  path = str(tmp_path / "headline.json")
+  headline.save(path, head)
+  back = headline.load(path)
+  assert back == json.loads(json.dumps(head))  # NaN survives as NaN in both
+  assert headline.load(str(tmp_path / "none.json")) is None
+  (tmp_path / "bad.json").write_text('{"version": 99}')
+  with pytest.raises(ValueError, match="headline version 99, expected 1"):
+    headline.load(str(tmp_path / "bad.json"))
+  same = headline.compare(back, back)
+  assert same and all(r["difference"] == 0.0 for r in same)
+  assert all(r["within_reference_ci"] in (True, None) for r in same)
+  moved = copy.deepcopy(back)
+  cell = next(r for r in moved["rows"] if r["controller"] == "best_fixed_knee")
+  c = cell["knee_cost_impulse"]["per_stride"]
+  c["percent"] = c["high"] + 1.0
+  rows = headline.compare(moved, back)
+  hit = [
+    r
+    for r in rows
+    if (r["controller"], r["measure"], r["per"])
+    == ("best_fixed_knee", "knee_cost_impulse", "per_stride")
+  ]
+  assert len(hit) == 1 and hit[0]["within_reference_ci"] is False
+  assert hit[0]["difference"] == pytest.approx(c["percent"] - hit[0]["reference"])
+  lines = headline.format_comparison(rows)
+  assert any("best_fixed_knee" in ln and "OUTSIDE" in ln for ln in lines)
+  judged = [r for r in rows if r["within_reference_ci"] is not None]
+  assert lines[-1].startswith(f"  {len(judged) - 1} of {len(judged)} headline numbers")
+  assert headline.reference_dir("table1_sim").endswith(
+    os.path.join("experiments", "results", "table1_sim")
+  )

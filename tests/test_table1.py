@@ -55,6 +55,7 @@ def test_table_files_and_rows(result):
     "fig5_knee_force.png",
     "fig4_mpc_candidates.png",
     "fig_forest.png",
+    "headline.json",
   ):
     assert os.path.getsize(out / name) > 0, name
   rows = {r["controller"]: r for r in summary["rows"]}

@@ -10,7 +10,10 @@
    (:mod:`mpipjax.eval.closed_loop`).
 4. Per-stride metrics, mean ± sd, paired differences against passive with 95% CIs, local dynamic
    stability, forecast quality of the latent channels, figures; CSV + Markdown + JSON under
-   ``out_dir``.
+   ``out_dir/name`` (``runs/`` by default; the committed reference results in
+   ``experiments/results/<name>/`` are compared with, never written, unless ``out_dir`` names
+   them), and a few closing lines: the headline numbers and their comparison with the reference
+   (:mod:`mpipjax.eval.headline`).
 
 Knee force: the cost and the main "vertical knee impulse" use the channel named in
 ``mpc.knee_channel`` (default ``knee_contact_vertical_r``: the bone-on-bone estimate, reaction
@@ -44,6 +47,7 @@ from mpipjax.costs import (
 )
 from mpipjax.data import Demonstrations
 from mpipjax.eval import best_curve, calibration, closed_loop, identification, report, store
+from mpipjax.eval import headline as headline_lib
 from mpipjax.eval import results as results_lib
 from mpipjax.primitives import IPModel, fit, reconstruction_report
 
@@ -106,7 +110,7 @@ def default_config() -> config_lib.Config:
   return dataclasses.replace(
     base,
     name="table1_sim",
-    out_dir="experiments/results",
+    out_dir="runs",
     demos=config_lib.DemosConfig(
       source="walker",
       walkers=96,
@@ -351,6 +355,22 @@ def _progress(msg):
   print(msg, file=sys.stderr, flush=True)
 
 
+def _walk_one(cfg, model, name, path, fp, walkers, cl_cfg, ctrls, latent, parts, resume, results):
+  """Walk one controller of the table and save its part (``results[name]`` set)."""
+  if name in BEST_FIXED_ROWS:
+    found = best_fixed_curve(cfg, name, os.path.join(parts, f"{name}.json"), resume)
+    ctrl = best_curve.make_controller(cfg, walkers, np.asarray(found["curve"]))
+    r = closed_loop.run(name, ctrl, walkers, cl_cfg)
+    results[name] = results_lib.controller_result(cfg, model, name, r)
+    store.save_result(path, results[name], fp)
+    return
+  r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
+  results[name] = results_lib.controller_result(cfg, model, name, r)
+  store.save_result(path, results[name], fp)
+  if name in CALIBRATED:  # after the part is saved: a walk is never lost to its analysis
+    calibration_part(cfg, name, r, os.path.join(parts, f"calibration_{name}.json"))
+
+
 def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: bool = False) -> dict:
   """Run the whole experiment; write results under ``cfg.run_dir``; return the summary dict.
 
@@ -406,25 +426,21 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
       f"[3/4] closed loop: {len(todo)} controllers x {cfg.eval.walkers} walkers x "
       f"{cfg.eval.duration:.0f} s, prosthesis at {control_rate:.0f} Hz"
     )
-    for name, path, fp in todo:
-      if name in BEST_FIXED_ROWS:
-        found = best_fixed_curve(cfg, name, os.path.join(parts, f"{name}.json"), resume)
-        ctrl = best_curve.make_controller(cfg, walkers, np.asarray(found["curve"]))
-        r = closed_loop.run(name, ctrl, walkers, cl_cfg)
-        results[name] = results_lib.controller_result(cfg, model, name, r)
-        store.save_result(path, results[name], fp)
-        continue
-      r = closed_loop.run(name, ctrls[name], walkers, cl_cfg, model=model, latent=latent)
-      results[name] = results_lib.controller_result(cfg, model, name, r)
-      store.save_result(path, results[name], fp)
-      if name in CALIBRATED:  # after the part is saved: a walk is never lost to its analysis
-        calibration_part(cfg, name, r, os.path.join(parts, f"calibration_{name}.json"))
-      del r  # the full recording is large; the part keeps what the table needs
+    walked: list[float] = []
+    for i, (name, path, fp) in enumerate(todo):
+      left = ""
+      if walked:
+        eta = (len(todo) - i) * sum(walked) / len(walked)
+        left = f", about {eta / 60:.0f} min left at {sum(walked) / len(walked):.0f} s each so far"
+      _progress(f"controller {i + 1} of {len(todo)}: {name}{left}")
+      tic = time.perf_counter()
+      _walk_one(cfg, model, name, path, fp, walkers, cl_cfg, ctrls, latent, parts, resume, results)
+      walked.append(time.perf_counter() - tic)
   results = {name: results[name] for name in cfg.eval.controllers}
   if cfg.yardstick.identify_directions:
     identification_table(cfg, model, os.path.join(parts, "identification.json"), ip_fp, resume)
   _progress("[4/4] metrics, table, figures")
-  summary = report.tabulate(cfg, results, correlation)
+  summary = report.tabulate(cfg, results, correlation, echo=False)
   summary["fit_rmse"] = reconstruction_report(model)
   summary["calibration"] = {}
   for name in CALIBRATED:
@@ -439,5 +455,30 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
     report.figures(cfg, model, results, mpc_setup(model, cfg, "mpip_knee"))
   except ImportError as e:  # matplotlib is a dependency; say so if an install lacks it
     _progress(f"figures skipped: {e}")
-  _progress(f"done in {summary['wall_s']:.0f} s; results in {cfg.run_dir}")
+  head = headline_lib.headline(results, summary)
+  headline_lib.save(os.path.join(cfg.run_dir, headline_lib.FILE), head)
+  files = sorted(f for f in os.listdir(cfg.run_dir) if os.path.isfile(os.path.join(cfg.run_dir, f)))
+  lines = [f"Table 1 ({cfg.eval.walkers} walkers x {cfg.eval.duration:g} s per controller):"]
+  lines += headline_lib.closing_lines(head, files)
+  lines += _reference_comparison(cfg, head)
+  print("\n".join(lines), flush=True)
+  _progress(f"done in {summary['wall_s']:.0f} s; results in {cfg.run_dir} (table: table1.md)")
   return summary
+
+
+def _reference_comparison(cfg: config_lib.Config, head: dict) -> list[str]:
+  """The run's headline numbers against the committed reference (``experiments/results/
+  <name>/headline.json``), also written to ``comparison.json`` in the run directory."""
+  ref_dir = headline_lib.reference_dir(cfg.name)
+  if os.path.realpath(ref_dir) == os.path.realpath(cfg.run_dir):
+    return [f"(this run wrote the reference itself: {ref_dir})"]
+  try:
+    ref = headline_lib.load(os.path.join(ref_dir, headline_lib.FILE))
+  except ValueError as e:
+    return [f"no comparison with the reference: {e}"]
+  if ref is None:
+    return [f"no reference results for {cfg.name!r} at {ref_dir}"]
+  rows = headline_lib.compare(head, ref)
+  with open(os.path.join(cfg.run_dir, "comparison.json"), "w") as f:
+    json.dump({"reference": ref_dir, "rows": rows}, f, indent=1)
+  return [f"Against the reference ({ref_dir}):"] + headline_lib.format_comparison(rows)
