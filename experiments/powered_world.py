@@ -34,8 +34,7 @@ from walker_variability import walk  # experiments/ (the script's directory)
 from mpipjax import controllers
 from mpipjax.config import WorldConfig
 from mpipjax.eval import closed_loop
-from mpipjax.primitives import ChannelLayout
-from mpipjax.sim import sensors, variability
+from mpipjax.sim import variability
 
 AMPLITUDES = (0.0, 0.1, 0.2, 0.3)
 WORLD = WorldConfig(spring_stiffness=450.0, offset_bounds=(-0.25, 0.15), torque_limit=150.0)
@@ -43,22 +42,24 @@ OUT = os.path.join(os.path.dirname(__file__), "results", "powered_world.json")
 
 
 def walk_controller(
-  amplitude: float, walkers: int = 8, duration: float = 20.0, threads: int | None = None
+  amplitude: float,
+  walkers: int = 8,
+  duration: float = 20.0,
+  threads: int | None = None,
+  walker: str = "amputee",
 ) -> dict:
   """Table 1's quasi-passive controller (A = 0: the passive row at zero offset) in ``WORLD``."""
   cfg = closed_loop.ClosedLoopConfig(
-    walkers=walkers, duration=duration, prosthesis_every=4, seed=100, threads=threads, world=WORLD
+    walkers=walkers,
+    duration=duration,
+    prosthesis_every=4,
+    seed=100,
+    threads=threads,
+    world=WORLD,
+    walker=walker,
   )
   pop = closed_loop.make_walkers(cfg)
-  obs = sensors.OBSERVED
-  layout = ChannelLayout(
-    tuple(c[0] for c in obs) + ("prosthesis_offset",),
-    tuple(c[1] for c in obs) + ("control",),
-    tuple(c[2] for c in obs) + ("rad",),
-    1,
-    1.0 / pop.control_dt,
-    True,
-  )
+  layout = closed_loop.sensor_layout(1.0 / pop.control_dt)  # the observed sensors + control
   ctrl_cfg = controllers.ControllerConfig(
     control=("prosthesis_offset",), control_rate=1.0 / (pop.control_dt * cfg.prosthesis_every)
   )
@@ -91,12 +92,17 @@ def main(argv=None):
   ap.add_argument("--duration", type=float, default=20.0)
   ap.add_argument("--threads", type=int, default=None)
   ap.add_argument("--prosthesis", choices=("controller", "policy"), default="controller")
+  ap.add_argument(
+    "--walker",
+    default="amputee",
+    help="committed walker set (amputee: tuned at 225 N·m/rad; amputee_powered: re-tuned here)",
+  )
   ap.add_argument("--out", default=OUT)
   args = ap.parse_args(argv)
   rows = []
   for amp in args.amplitude or AMPLITUDES:
     if args.prosthesis == "controller":
-      r = walk_controller(amp, args.walkers, args.duration, args.threads)
+      r = walk_controller(amp, args.walkers, args.duration, args.threads, args.walker)
     else:
       r = walk(
         world=WORLD,
@@ -123,7 +129,8 @@ def main(argv=None):
         offset_bounds=list(WORLD.offset_bounds),
         torque_limit=WORLD.torque_limit,
       ),
-      walker="amputee (tuned at 225 N·m/rad; not re-tuned)",
+      walker=args.walker
+      + (" (tuned at 225 N·m/rad; not re-tuned)" if args.walker == "amputee" else ""),
       engine="mujoco",
       walkers=args.walkers,
       duration=args.duration,

@@ -260,10 +260,20 @@ def test_powered_config():
   strip = lambda c: {
     k: (dict(v, quasi_passive=None, shape=None) if k == "demos" else v)
     for k, v in config.to_dict(c).items()
-    if k not in ("name", "world")
+    if k not in ("name", "world", "walker", "tune")
   }
-  # only the world, the quasi-passive amplitude and the excitation's range about it differ
+  # only the world, its walker (and how it was tuned), the quasi-passive amplitude and the
+  # excitation's range about it differ
   assert strip(cfg) == strip(base)
+  assert cfg.walker.params == "amputee_powered" and cfg.walker.noise() == base.walker.noise()
+  _, meta = W.load_params(cfg.walker.params)
+  t = cfg.tune  # the walker was tuned in this world, under this training prosthesis
+  assert meta["ankle_stiffness"] == t.stiffness == w.spring_stiffness
+  assert meta["torque_limit"] == t.torque_limit == w.torque_limit
+  assert tuple(meta["offset_bounds"]) == t.offset_bounds == w.offset_bounds
+  assert meta["training_prosthesis"]["quasi_passive"] == t.qp_amplitude == cfg.demos.quasi_passive
+  assert meta["training_prosthesis"]["excitation"] == t.excitation == cfg.demos.excitation
+  assert meta["mujoco"] == __import__("mujoco").__version__
 
 
 def test_each_population_meets_its_own_noise():
