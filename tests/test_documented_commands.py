@@ -1,7 +1,8 @@
 """Every `mpipjax` command written in the README and in the config files' headers parses and
 resolves its config (flags known, config keys valid, files named exist): what a user copies
-works up to the computation itself. The computations are tested on tiny inputs elsewhere
-(test_cli, test_table1, test_sweep)."""
+works up to the computation itself; the README's command-line chain runs end to end on tiny
+overrides. The other computations are tested on tiny inputs elsewhere (test_cli, test_table1,
+test_sweep)."""
 
 import glob
 import os
@@ -74,3 +75,40 @@ def test_documented_command_parses_and_resolves(where, argv, monkeypatch):
       if a.command in ("simulate", "reproduce") and a.config
     ]
     assert os.path.dirname(cfg.demos.path) in written, (cfg.demos.path, written)
+
+
+def test_the_readmes_command_line_chain_runs_end_to_end(tmp_path, monkeypatch, capsys):
+  """The README's simulate -> train -> export -> evaluate chain (configs/sim_small.toml) runs as
+  written, with tiny overrides: the walker's demonstrations, the IP, the exported file, and the
+  exported file walking the closed loop against passive (the commands share one config)."""
+  import jax
+
+  chain = [
+    argv
+    for where, argv in COMMANDS
+    if where == "README.md"
+    and argv[0] in ("simulate", "train", "export", "evaluate")
+    and "configs/sim_small.toml" in argv
+    and "--out" not in argv
+  ]
+  assert [a[0] for a in chain] == ["simulate", "train", "export", "evaluate"]
+  tiny = [
+    f"out_dir={tmp_path}",
+    "demos.walkers=2",
+    "demos.duration=6.0",
+    "eval.walkers=1",
+    "eval.duration=3.0",
+    "mpc.iterations=5",
+  ]
+  monkeypatch.chdir(ROOT)
+  before = jax.config.jax_enable_x64
+  try:
+    for argv in chain:
+      assert cli.main(argv + [w for s in tiny for w in ("--set", s)]) == 0, argv
+  finally:
+    jax.config.update("jax_enable_x64", before)
+  run = tmp_path / "sim_small"
+  for name in ("demos.npz", "checkpoint", "controller.npz", "evaluation/evaluation.json"):
+    assert (run / name).exists(), name
+  out = capsys.readouterr().out
+  assert "the exported NumPy runtime" in out and "vs passive per stride" in out
