@@ -250,3 +250,14 @@ def test_mjx_engine_sharded_over_two_devices_equals_one_device():
   )
   assert res.returncode == 0, res.stderr[-3000:]
   assert "SHARDED_OK" in res.stdout
+
+
+def test_count_printer_reports_items_done_and_ends_its_line(capsys):
+  from mpipjax.sim import engines as engines_lib
+
+  show = engines_lib.count_printer("channels", 3, every_s=0.0)
+  for k in range(4):
+    show(k)
+  err = capsys.readouterr().err
+  assert err.endswith("\n") and err.count("\n") == 1
+  assert "1/3 walkers" in err and "s left" in err and err.rstrip().split("\r")[-1].count("3/3")

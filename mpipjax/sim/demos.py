@@ -260,7 +260,9 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     res = runner.run(batched, states, prosthesis=policy, log=True, progress=show)
     assert res.log is not None  # log=True
     idx, side_i = tm.sensors, tm.spring_side
+    counted = engines.count_printer("channels", n)  # ~1-3 s per walker of 30 s, in Python
     for w in range(n):
+      counted(w)
       load = (
         res.log["sensordata"][w, :, idx.heel[side_i]] + res.log["sensordata"][w, :, idx.toe[side_i]]
       ) / idx.total_weight
@@ -280,6 +282,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
       )
       for a, b in bounds:
         trajs.append(samples[a - lo : b - lo])
+    counted(n)
   if len(trajs) < 2:
     raise ValueError(
       f"config: only {len(trajs)} clean strides from {n} walkers over {config.duration} s "

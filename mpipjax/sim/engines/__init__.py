@@ -23,7 +23,15 @@ from mpipjax.sim.engines.mujoco import ChannelReader, MujocoEngine
 from mpipjax.sim.step import RolloutConfig
 from mpipjax.sim.world import World
 
-__all__ = ["ENGINES", "ChannelReader", "MjxEngine", "MujocoEngine", "make", "progress_printer"]
+__all__ = [
+  "ENGINES",
+  "ChannelReader",
+  "MjxEngine",
+  "MujocoEngine",
+  "count_printer",
+  "make",
+  "progress_printer",
+]
 
 ENGINES = {"mujoco": MujocoEngine, "mjx": MjxEngine}
 
@@ -35,6 +43,32 @@ def make(
   if name not in ENGINES:
     raise ValueError(f"engine: expected one of {sorted(ENGINES)}, got {name!r}")
   return ENGINES[name](world, rollout_config, **kwargs)
+
+
+def count_printer(label: str, total: int, unit: str = "walkers", every_s: float = 5.0):
+  """A ``progress(done)`` callback that prints a bar to stderr every ``every_s`` wall seconds
+  (and at the end): items done of ``total``, seconds so far and an estimate of those left."""
+  t0 = time.perf_counter()
+  last = [t0]
+
+  def progress(done: int):
+    now = time.perf_counter()
+    end = done >= total
+    if now - last[0] > every_s or end:
+      last[0] = now
+      bar = "#" * int(30 * min(done / max(total, 1), 1.0))
+      left = (now - t0) / done * (total - done) if done else float("nan")
+      print(
+        f"\r  {label:<22s} [{bar:<30s}] {done}/{total} {unit}, {now - t0:5.0f} s"
+        + ("" if end or not done else f", ~{left:.0f} s left"),
+        end="",
+        file=sys.stderr,
+        flush=True,
+      )
+      if end:
+        print(file=sys.stderr)
+
+  return progress
 
 
 def progress_printer(label: str, duration: float, every_s: float = 5.0):
