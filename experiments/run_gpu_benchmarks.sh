@@ -11,9 +11,12 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh mpip4096", carry=[".whl"]) # ~5 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh curves", carry=[".whl"])   # <= 9 min, host CPUs
 #   run(command="bash experiments/run_gpu_benchmarks.sh yardstick", carry=[".whl"])  # ~5 min
-#   run(command="bash experiments/run_gpu_benchmarks.sh yardstick 300; \
-#                bash experiments/run_gpu_benchmarks.sh table 270 '' ORDER", carry=[".whl", TAR])
-#                                                   # the yardstick bench, then the table in one call
+#   run(command="T0=$(date +%s); bash experiments/run_gpu_benchmarks.sh yardstick 320; \
+#     bash experiments/run_gpu_benchmarks.sh table $(( 585 - $(date +%s) + T0 )) '' ORDER",
+#     carry=[".whl", TAR])   # the yardstick bench, then the table for the rest of one call; ORDER
+#     e.g. quasi_passive,passive,mpip_knee,mpip_muscle,reactive_ip,impedance,mpip_intact_knee,
+#     mpip_knee_increase,mpip_symmetry,best_fixed_knee,best_fixed_muscle,best_fixed_intact_knee
+#     (no search started in a short remainder: a search cut by the limit is lost)
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
 # filter: bench_enkf (1024/16384) and bench_mpc --quick;
