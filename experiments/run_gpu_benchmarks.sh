@@ -95,8 +95,10 @@ table)
   # call names: make the last call name all three (their parts carried) and any still missing.
   # The last call's table is the table; or, with every part back here (identification.json
   # too), build it on this CPU:
-  #   tar xf t1_parts.tar -C experiments/results/table1_sim_large && mpipjax reproduce \
-  #     --config configs/table1_sim_large.toml --resume
+  #   mkdir -p runs/table1_sim_large && tar xf experiments/results/table1_sim_large/t1_parts.tar \
+  #     -C runs/table1_sim_large && mpipjax reproduce --config configs/table1_sim_large.toml --resume
+  # (the config's out_dir is runs/; copy the table's small files to experiments/results/
+  # table1_sim_large/, the committed reference, as table1_sim's are)
   mkdir -p /tmp/t1/parts
   # a warm machine keeps /tmp/t1: only this call's table may come back
   rm -f /tmp/t1/table1.md /tmp/t1/table1.csv /tmp/t1/summary.json /tmp/t1/fig4_mpc_candidates.png \
