@@ -11,7 +11,7 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh mpip4096", carry=[".whl"]) # ~5 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh curves", carry=[".whl"])   # <= 9 min, host CPUs
 #   run(command="bash experiments/run_gpu_benchmarks.sh yardstick", carry=[".whl"])  # ~5 min
-#   run(command="T0=$(date +%s); bash experiments/run_gpu_benchmarks.sh yardstick 320; \
+#   run(command="T0=$(date +%s); bash experiments/run_gpu_benchmarks.sh yardstick 360; \
 #     bash experiments/run_gpu_benchmarks.sh table $(( 585 - $(date +%s) + T0 )) '' ORDER",
 #     carry=[".whl", TAR])   # the yardstick bench, then the table for the rest of one call; ORDER
 #     e.g. quasi_passive,passive,mpip_knee,mpip_muscle,reactive_ip,impedance,mpip_intact_knee,
@@ -172,13 +172,17 @@ curves)
   ;;
 yardstick)
   # best-curve evaluations/s and demonstration strides/s: MuJoCo 1 and 16 threads vs MJX (GPU)
-  # (~5 min on an H100 machine). The CPU default's training walks (20 s); 8 curves x 2 walkers
-  # for MuJoCo (16 walks: one round on 16 threads; the 1-thread row walks them twice, ~1 min),
-  # 256 curves x 2 walkers = 512 walkers for MJX (a large-config generation's batch, 16 x 32);
-  # evaluations/s scale as 1/walkers per curve, walker-seconds/s do not. Demonstrations: 16
-  # walkers x 10 s on 1 and 16 threads, 448 (the large config's) in MJX. $2: time limit (s).
+  # (~5 min on an H100 machine, estimated: on this 2-core CPU, loaded, one MuJoCo thread walked
+  # 2.1 walker-seconds/s of fixed curves and ~1 of demonstrations, channel pass included).
+  # Training walks of 10 s (the configs' are 20 s: evaluations/s there are half, walker-seconds/s
+  # the same); 8 curves x 2 walkers for MuJoCo (16 walks: one round on 16 threads; the 1-thread
+  # row walks them twice), 256 curves x 2 walkers = 512 walkers for MJX (a large-config
+  # generation's batch, 16 x 32; its first call, compiling, is reported apart); evaluations/s
+  # scale as 1/walkers per curve, walker-seconds/s do not. Demonstrations: 16 walkers x 10 s on
+  # 1 and 16 threads, 448 (the large config's count) in MJX, whose row's wall includes its
+  # compile (one simulate call). $2: time limit (s); the JSON is written only at the end.
   timeout "${2:-540}" python3 experiments/bench_yardstick.py --population 8 --walkers 2 \
-    --duration 20 --threads 16 --mjx --mjx-population 256 --demo-walkers 16 \
+    --duration 10 --threads 16 --mjx --mjx-population 256 --demo-walkers 16 \
     --mjx-demo-walkers 448 --demo-duration 10 \
     --out "$OUT/bench_yardstick_gpu.json" 2>&1 | quiet | tee "$OUT/bench_yardstick.log"
   ;;
