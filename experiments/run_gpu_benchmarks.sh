@@ -85,7 +85,7 @@ table)
   # keep it there for the next session) and carry it in the next call:
   #   carry=[".whl", "experiments/results/table1_sim_large/t1_parts.tar"]
   # Every mode needs all of .whl (50 MB: the best_fixed rows import evosax); beside it and the
-  # tree (~2.5 MB) the tar may hold ~14 MB within 64 MiB, about six controllers' parts at 1024
+  # tree (~2.8 MB) the tar may hold ~13 MB within 64 MiB, about six controllers' parts at 1024
   # walkers (~2 MB each). Once it holds more, carry a slim tar of what the missing rows need
   # (the IP and the searches) and name only the missing rows in $4; merge what comes back:
   #   d=experiments/results/table1_sim_large; tar xf $d/t1_parts.tar -C $d   # the full parts
