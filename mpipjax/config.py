@@ -585,7 +585,8 @@ class MPCSection:
     prediction: "conditional" (Gaussian conditional) or "paper" (raw cross-covariance).
     n_candidates: `K` candidate starts solved in parallel.
     iterations: `T` projected-gradient iterations per candidate.
-    optimizer: optax optimiser of the projected gradient ("adam" or "sgd").
+    optimizer: the projected gradient's steps: an optax optimiser ("adam" or "sgd"), or "fista"
+      (accelerated, step 1/L from the Hessian, Newton polish; ``mpc.box_qp_fista``).
     quadrature_order, quadrature_panels: Gauss–Legendre nodes per panel and panels per horizon
       piece of the non-quadratic terms.
     grid_size: phases of the predicted trajectories returned over the signal horizon.
@@ -611,7 +612,7 @@ class MPCSection:
   prediction: Literal["conditional", "paper"] = "conditional"
   n_candidates: int = 32
   iterations: int = 200
-  optimizer: Literal["adam", "sgd"] = "adam"
+  optimizer: Literal["adam", "sgd", "fista"] = "adam"
   quadrature_order: int = 8
   quadrature_panels: int = 4
   grid_size: int = 50

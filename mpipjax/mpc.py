@@ -54,6 +54,15 @@ candidate starts at once (``vmap``): the posterior mean, the IP prior mean, the 
 control weights, then uniform random points in the box, truncated / filled to `K` in that order.
 The best finite candidate wins; the command is `Phi_u(phi)^T v*`.
 
+The fast solver (``MPCConfig.optimizer = "fista"``) uses what is known: every built-in cost is a
+box-constrained quadratic with a known Hessian. It rescales the problem to the box-normalised,
+Jacobi-scaled coordinates `y` (unit diagonal, spectrum within [-1, 1]: well conditioned in
+float32 too, ``scale_box_qp``), runs FISTA with adaptive restart at step 1/L for `T` iterations
+(``box_qp_fista``), and finishes the best candidate with active-set Newton steps
+(``box_qp_polish``), which land on the exact optimum once the active set is found. On random
+MPC-shaped problems 30 iterations reach the exact optimum to 1e-6 relative (``bench.mpc``);
+the learning-rate numbers are unused. User terms (not quadratic) keep the Adam path.
+
 Control subspace (``MPCConfig.control_subspace = r >= 1``): the MPC moves the control weights
 only along the `r` principal directions `B` of the IP prior's control-weight covariance, through
 the posterior mean, `v = mu_u + B z`: the control shapes the demonstrations actually varied.
@@ -102,7 +111,20 @@ from mpipjax.costs import CostConfig, QuadraticTerms
 from mpipjax.primitives import IPModel
 
 PREDICTIONS = ("conditional", "paper")
-OPTIMIZERS = ("adam", "nadam", "amsgrad", "adabelief", "adamax", "yogi", "rmsprop", "sgd", "lion")
+# "fista" is the accelerated projected gradient with a Newton polish (``box_qp_fista``); the
+# others are optax optimisers (``learning_rate`` / ``final_learning_rate`` set their steps).
+OPTIMIZERS = (
+  "fista",
+  "adam",
+  "nadam",
+  "amsgrad",
+  "adabelief",
+  "adamax",
+  "yogi",
+  "rmsprop",
+  "sgd",
+  "lion",
+)
 # Under the square root of Adam-type second moments: keeps the unrolled gradient finite when a
 # coordinate's gradient is exactly zero (optax's documented use of eps_root for meta-gradients).
 _EPS_ROOT = 1e-20
@@ -119,8 +141,9 @@ class MPCConfig:
     prediction: "conditional" (Gaussian conditional, default) or "paper" (raw cross-covariance).
     n_candidates: `K` candidate starts solved in parallel.
     iterations: `T` projected-gradient iterations per candidate.
-    optimizer: name of an optax optimiser (one of ``OPTIMIZERS``), built with learning rate 1;
-      its updates are scaled by the traced schedule of ``MPCParams``.
+    optimizer: "fista" (the accelerated projected gradient with a Newton polish, see above;
+      with user terms it runs Adam), or the name of an optax optimiser (one of ``OPTIMIZERS``),
+      built with learning rate 1, its updates scaled by the traced schedule of ``MPCParams``.
     quadrature_order: Gauss–Legendre nodes per panel (non-quadratic terms, symmetry).
     quadrature_panels: panels per horizon piece; `Q = 2 panels order` nodes in all.
     grid_size: phases of the predicted trajectories returned over the signal horizon.
@@ -753,16 +776,219 @@ def term_values(problem: Problem, config: MPCConfig, v) -> jax.Array:
   return vals
 
 
+# ---- the accelerated projected gradient (optimizer "fista") -----------------------------
+
+_POLISH_STEPS = 4  # active-set Newton steps after the FISTA iterations
+_POWER_STEPS = 16  # power iterations of the step size's spectral radius
+_POWER_MARGIN = 1.25  # on the power iteration's estimate (which is from below)
+
+
+class ScaledBoxQP(NamedTuple):
+  """A box QP `v^T H v + 2 g^T v` on `[lo, hi]` in the scaled coordinates the solver runs in.
+
+  With `z = (v - lo) / s` (`s` the box widths), `D = diag(S H S)` (floored) and `y = D^{1/2} z`
+  the problem is `min y^T A y + 2 b^T y` on `0 <= y <= ub`, with
+
+      A = D^{-1/2} S H S D^{-1/2} / lam,   b = D^{-1/2} S (H lo + g) / lam,   ub = diag(D)^{1/2},
+
+  `lam = max |eig(D^{-1/2} S H S D^{-1/2})|`: `A` has unit-order entries, its diagonal is at most
+  1 and its spectrum lies in [-1, 1], so the gradient's Lipschitz constant is 2 and the step is
+  1/2 (`y - (A y + b)`), in any units and in float32 (`lam` is estimated from above, so the
+  spectrum lies within [-1, 1]).
+
+  Attributes:
+    hessian: `(U, U)` `A`.
+    linear: `(U,)` `b`.
+    upper: `(U,)` `ub` (the lower bound is 0).
+    scale: `(U,)` `s D^{-1/2}`: `v = lo + scale * y`.
+    free: `(U,)` bool, False where `lo == hi` (held at the bound).
+  """
+
+  hessian: jax.Array
+  linear: jax.Array
+  upper: jax.Array
+  scale: jax.Array
+  free: jax.Array
+
+
+def _spectral_radius(a, iterations: int = _POWER_STEPS):
+  """An upper estimate of `max |eig(a)|` of a small symmetric `a`: the Rayleigh quotient of
+  ``iterations`` power steps times ``_POWER_MARGIN``, capped by Gershgorin's bound (no LAPACK
+  call: on a CPU an eigenvalue routine costs more than the whole solve)."""
+  n = a.shape[0]
+  x = 1.0 + 0.5 * jnp.cos(jnp.arange(n, dtype=a.dtype) * 2.3)  # no eigenvector's orthogonal
+  tiny = jnp.finfo(a.dtype).tiny
+
+  def power(_, x):
+    y = a @ x
+    return y / jnp.maximum(jnp.max(jnp.abs(y)), tiny)
+
+  x = jax.lax.fori_loop(0, iterations, power, x)
+  y = a @ x
+  rayleigh = jnp.sqrt(jnp.maximum(y @ y, tiny) / jnp.maximum(x @ x, tiny))  # |lam| for a^2's
+  gershgorin = jnp.max(jnp.sum(jnp.abs(a), axis=1))
+  return jnp.maximum(jnp.minimum(_POWER_MARGIN * rayleigh, gershgorin), tiny)
+
+
+def _face_solve(m, rhs):
+  """`m^{-1} rhs` for a small symmetric positive-definite `m`: Gauss-Jordan elimination without
+  pivoting in a rolled loop (no LAPACK call). A non-positive pivot (an indefinite or singular
+  face) gives a finite but meaningless result, which the caller's cost test rejects."""
+  n = m.shape[0]
+  tiny = jnp.finfo(m.dtype).tiny
+  aug = jnp.concatenate([m, rhs[:, None]], axis=1)
+  index = jnp.arange(n)
+
+  def eliminate(k, aug):
+    pivot = aug[k, k]
+    pivot = jnp.where(pivot > tiny, pivot, 1.0)
+    row = aug[k] / pivot
+    col = jnp.where(index == k, 0.0, aug[:, k])
+    return (aug - col[:, None] * row[None, :]).at[k].set(row)
+
+  return jax.lax.fori_loop(0, n, eliminate, aug)[:, n]
+
+
+def scale_box_qp(h, g, lower, upper) -> ScaledBoxQP:
+  """``ScaledBoxQP`` of `min v^T H v + 2 g^T v` on `[lower, upper]` (Jacobi scaling of the
+  box-normalised problem; the spectral radius from ``_spectral_radius``)."""
+  span = upper - lower
+  free = span > 0
+  h = 0.5 * (h + h.T)
+  hz = span[:, None] * h * span[None, :]
+  gz = span * (h @ lower + g)
+  d = jnp.diag(hz)
+  tiny = jnp.finfo(hz.dtype).tiny
+  top = jnp.maximum(jnp.max(jnp.abs(d)), tiny)
+  # no curvature along a weight (fixed, or zero gain): unit scale there, as for a typical weight
+  d = jnp.where(d > jnp.finfo(hz.dtype).eps * top, d, top)
+  r = jax.lax.rsqrt(d)
+  a = r[:, None] * hz * r[None, :]
+  a = 0.5 * (a + a.T)
+  lam = _spectral_radius(a)
+  ub = jnp.where(free, jnp.sqrt(d), 0.0)
+  return ScaledBoxQP(a / lam, r * gz / lam, ub, span * r, free)
+
+
+def box_qp_fista(qp: ScaledBoxQP, y0, iterations: int, unroll: int = 1):
+  """Minimise `y^T A y + 2 b^T y` on `[0, ub]` from `y0` `(U,)` by FISTA (then, in the solver,
+  ``box_qp_polish``).
+
+  FISTA (Beck & Teboulle 2009) with step 1/L (`L = 2`, see ``ScaledBoxQP``) and adaptive gradient
+  restart (O'Donoghue & Candes 2015; the momentum resets when it points uphill, which also makes
+  the iteration robust on an indefinite `A`):
+
+      x_{k+1} = clip(w_k - (A w_k + b), 0, ub),   t_{k+1} = (1 + sqrt(1 + 4 t_k^2)) / 2,
+      w_{k+1} = x_{k+1} + (t_k - 1) / t_{k+1} (x_{k+1} - x_k)   (w = x, t = 1 on restart),
+
+  for a fixed number of iterations (``lax.scan``: differentiable, uniform under ``vmap``).
+  """
+  a, b, ub = qp.hessian, qp.linear, qp.upper
+
+  def body(carry, _):
+    x, w, t = carry
+    x_new = jnp.clip(w - (a @ w + b), 0.0, ub)
+    t_new = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * t * t))
+    restart = jnp.dot(w - x_new, x_new - x) > 0
+    w_new = jnp.where(restart, x_new, x_new + ((t - 1.0) / t_new) * (x_new - x))
+    return (x_new, w_new, jnp.where(restart, jnp.ones_like(t), t_new)), None
+
+  y0 = jnp.clip(y0, 0.0, ub)
+  (y, _, _), _ = jax.lax.scan(
+    body, (y0, y0, jnp.ones((), a.dtype)), None, length=iterations, unroll=unroll
+  )
+  return y
+
+
+def box_qp_cost(qp: ScaledBoxQP, y):
+  """`y^T A y + 2 b^T y` (the scaled problem's cost, without the constant)."""
+  return y @ (qp.hessian @ y + 2 * qp.linear)
+
+
+def box_qp_polish(qp: ScaledBoxQP, y, steps: int | None = None):
+  """``steps`` (default ``_POLISH_STEPS``) active-set Newton steps from a feasible `y` of the
+  scaled box QP.
+
+  The weights at a bound whose gradient pushes outward are held there, the others solve
+  `A_FF y_F = -(b_F + A_FH y_H)` (``_face_solve``); of the face's minimiser clipped into the box
+  and the longest step toward it that stays in the box (which holds the first bound it meets
+  next time), the better is kept if it lowers the cost. Once the held set is the optimum's
+  active set the step lands on the exact optimum (to rounding); a step never raises the cost.
+  """
+  a, b, ub = qp.hessian, qp.linear, qp.upper
+
+  def newton(y, _):
+    grad = a @ y + b
+    free = qp.free & ~(((y <= 0) & (grad > 0)) | ((y >= ub) & (grad < 0)))
+    held = jnp.where(free, 0.0, y)
+    m = jnp.where(free[:, None] & free[None, :], a, 0.0) + jnp.diag(jnp.where(free, 0.0, 1.0))
+    rhs = jnp.where(free, -(b + a @ held), y)
+    d = _face_solve(m, rhs) - y
+    dist = jnp.where(d > 0, ub - y, -y)
+    moving = d != 0
+    room = jnp.where(moving, dist / jnp.where(moving, d, 1.0), 1.0)
+    step = jnp.clip(jnp.min(room), 0.0, 1.0)
+    for y_new in (jnp.clip(y + d, 0.0, ub), jnp.clip(y + step * d, 0.0, ub)):
+      better = box_qp_cost(qp, y_new) < box_qp_cost(qp, y)  # False where non-finite, too
+      y = jnp.where(better, y_new, y)
+    return y, None
+
+  # a rolled loop: on a CPU, XLA runs a loop's body faster than the same ops unrolled
+  y, _ = jax.lax.scan(newton, y, None, length=_POLISH_STEPS if steps is None else steps)
+  return y
+
+
+def _general_fista(problem: Problem, h, g, v0, iterations: int, unroll: int):
+  """FISTA with restart where the feasible set is not a box (a control subspace and / or a trust
+  region): each iterate is made feasible by ``_feasible``; no Jacobi scaling and no polish. The
+  steps are taken in the box-normalised coordinates, or along the subspace's directions `B`
+  (`v = mu_u + B y`), with step 1/L, `L = 2 max |eig|` of the Hessian in those coordinates."""
+  span = problem.upper - problem.lower
+  b = problem.directions
+  h = 0.5 * (h + h.T)
+  hm = span[:, None] * h * span[None, :] if b is None else b.T @ h @ b
+  step = 0.5 / _spectral_radius(hm)
+
+  def move(w):  # a gradient step from w, made feasible
+    grad = 2 * (h @ w + g)
+    d = span * span * grad if b is None else b @ (b.T @ grad)
+    return _feasible(problem, w - step * d)
+
+  def body(carry, _):
+    x, w, t = carry
+    x_new = move(w)
+    t_new = 0.5 * (1.0 + jnp.sqrt(1.0 + 4.0 * t * t))
+    restart = jnp.dot(w - x_new, x_new - x) > 0
+    w_new = jnp.where(restart, x_new, x_new + ((t - 1.0) / t_new) * (x_new - x))
+    return (x_new, w_new, jnp.where(restart, jnp.ones_like(t), t_new)), None
+
+  (v, _, _), _ = jax.lax.scan(
+    body, (v0, v0, jnp.ones((), v0.dtype)), None, length=iterations, unroll=unroll
+  )
+  return v
+
+
 def solve_problem(
-  problem: Problem, config: MPCConfig, params: MPCParams, key: jax.Array
+  problem: Problem,
+  config: MPCConfig,
+  params: MPCParams,
+  key: jax.Array,
+  warm_start: jax.Array | None = None,
 ) -> Solution:
   """Projected gradient from `K` starts (vmapped), `T` iterations each (``lax.scan``).
+
+  With ``config.optimizer == "fista"`` and a quadratic cost (no user terms) every candidate runs
+  ``box_qp_fista`` on the Jacobi-scaled problem (``scale_box_qp``; with a control subspace or a
+  trust region ``_general_fista``); otherwise the optax optimiser's projected steps.
 
   Args:
     problem: from ``prepare`` (or ``quadratic_problem``).
     config: static settings (K, T, optimiser).
     params: traced numbers (cost weights and scales, learning-rate schedule).
     key: PRNG key of the random starts.
+    warm_start: `(U,)` or None: replaces the first candidate start (e.g. the previous tick's
+      `v*`: the weights are over the absolute phase of the cycle, so the previous solution is
+      already aligned with the moved horizon).
 
   Returns:
     ``Solution`` (differentiable in ``params``: the scan is unrolled by autodiff).
@@ -795,7 +1021,7 @@ def solve_problem(
 
   lo, hi = problem.lower, problem.upper
   span = hi - lo
-  opt = _optimizer(config.optimizer)
+  opt = _optimizer("adam" if config.optimizer == "fista" else config.optimizer)
   n_iter = config.iterations
   frac = jnp.arange(n_iter, dtype=lo.dtype) / max(n_iter - 1, 1)
   rates = params.learning_rate * params.final_learning_rate**frac
@@ -834,8 +1060,26 @@ def solve_problem(
       (v, _), _ = jax.lax.scan(body, (v0, opt.init(y0)), rates, unroll=config.unroll)
       return v
 
+  if warm_start is not None:
+    problem = problem._replace(starts=problem.starts.at[0].set(jnp.asarray(warm_start, lo.dtype)))
   starts = candidate_starts(problem, config.n_candidates, key)
-  finals = jax.vmap(run)(starts)
+  if config.optimizer == "fista" and not has_user:
+    if b is None and problem.trust is None:
+      qp = scale_box_qp(h, g, lo, hi)
+      y0 = jnp.where(qp.free, (starts - lo) / jnp.where(qp.free, qp.scale, 1.0), 0.0)
+      ys = jax.vmap(lambda y: box_qp_fista(qp, y, config.iterations, config.unroll))(y0)
+      # One polish, of the best candidate: every candidate of a convex problem ends near the
+      # one optimum, and the polish makes that candidate exact.
+      scaled_costs = jax.vmap(lambda y: box_qp_cost(qp, y))(ys)
+      lead = jnp.argmin(jnp.where(jnp.isfinite(scaled_costs), scaled_costs, jnp.inf))
+      ys = ys.at[lead].set(box_qp_polish(qp, ys[lead]))
+      finals = jnp.clip(lo + qp.scale * ys, lo, hi)
+    else:
+      finals = jax.vmap(
+        lambda v: _general_fista(problem, h, g, v, config.iterations, config.unroll)
+      )(starts)
+  else:
+    finals = jax.vmap(run)(starts)
   final_costs = jax.vmap(objective)(finals)
   finite = jnp.isfinite(final_costs)
   final_costs = jnp.where(finite, final_costs, jnp.inf)
@@ -951,7 +1195,12 @@ def command(model: IPModel, config: MPCConfig, control_weights, phase, lower=Non
 
 
 def solve(
-  model: IPModel, state: enkf.FilterState, config: MPCConfig, params: MPCParams, key: jax.Array
+  model: IPModel,
+  state: enkf.FilterState,
+  config: MPCConfig,
+  params: MPCParams,
+  key: jax.Array,
+  warm_start: jax.Array | None = None,
 ) -> MPCResult:
   """One receding-horizon MPC solve from the filter's posterior (pure, jittable, vmappable).
 
@@ -961,12 +1210,14 @@ def solve(
     config: static settings.
     params: traced numbers.
     key: PRNG key of the random candidate starts.
+    warm_start: `(U,)` or None: the first candidate's start instead of the posterior mean
+      (``solve_problem``), e.g. the previous tick's ``control_weights``.
 
   Returns:
     ``MPCResult``.
   """
   problem = prepare(model, state, config, params)
-  sol = solve_problem(problem, config, params, key)
+  sol = solve_problem(problem, config, params, key, warm_start)
   grid = costs_lib.shift_phase(
     problem.phase
     + params.signal_horizon * jnp.linspace(0.0, 1.0, config.grid_size, dtype=problem.phase.dtype),
