@@ -56,6 +56,24 @@ def _settings(model, n_candidates=12, iterations=40):
   )
 
 
+def _fista_settings(model, n_candidates=12, iterations=200):
+  """The fast solver with the Mahalanobis term (what the Table-1 model runs); 200 iterations so
+  that every tick's solve has converged, in float32 too (parity then holds to rounding: the
+  solver branches on active sets and restarts, so two unconverged runs, or float32 against the
+  runtime's float64 before convergence, can part by more than rounding: 2e-3 of the command
+  scale at 100 iterations in float32, 2e-5 at 200)."""
+  cfg = mpc.MPCConfig(
+    cost=COST, n_candidates=n_candidates, iterations=iterations, optimizer="fista"
+  )
+  weights = dict(WEIGHTS, control_mahalanobis=0.5)
+  return (
+    enkf.FilterConfig(update="sqrt"),
+    enkf.default_params(model, phase_process_noise=0.0),
+    cfg,
+    mpc.default_params(model, cfg, weights),
+  )
+
+
 def _closed_loop_recording(ctl: DeviceController, n_ticks: int, seed: int = 5):
   """Sensors of a synthetic walker whose prosthesis control is the controller's command.
 
@@ -83,10 +101,12 @@ def _closed_loop_recording(ctl: DeviceController, n_ticks: int, seed: int = 5):
   return obs, mask
 
 
-def _parity(x64: bool, kind: str, n_candidates: int, observe_command: bool = False):
+def _parity(
+  x64: bool, kind: str, n_candidates: int, observe_command: bool = False, settings=_settings
+):
   with jax.enable_x64(x64):
     model = _model(x64, kind)
-    fc, fp, cfg, mp = _settings(model, n_candidates)
+    fc, fp, cfg, mp = settings(model, n_candidates)
     key = jax.random.PRNGKey(3)
     frozen = freeze(model, fc, fp, cfg, mp, key=key, observe_command=observe_command)
     ctl = frozen.controller()
@@ -134,6 +154,44 @@ def test_runtime_equals_jax_mpip_controller_float32():
   np.testing.assert_allclose(phases, ref_phases, atol=1e-4)
 
 
+def _fista_parity(x64: bool):
+  """Commands, predicted costs and phases of the runtime and the JAX controller (fast solver)."""
+  with jax.enable_x64(x64):
+    model = _model(x64)
+    fc, fp, cfg, mp = _fista_settings(model)
+    key = jax.random.PRNGKey(3)
+    ctl = freeze(model, fc, fp, cfg, mp, key=key).controller()
+    obs, mask = _closed_loop_recording(ctl, 2 * LENGTH)
+    ctl.reset()
+    out = [(ctl.step(o, m), ctl.last_cost, ctl.phase) for o, m in zip(obs, mask)]
+    jax_ctl = controllers.mpip(model, cfg, mp, fc, fp)
+    _, ref, info = jax.jit(lambda o, m: controllers.run(jax_ctl, key, o, m))(obs, mask)
+    commands, costs, phases = (np.array(x) for x in zip(*out))
+    ref_costs, ref_phases = (np.asarray(x, np.float64) for x in (info.cost, info.phase))
+    return commands, np.asarray(ref, np.float64), costs, ref_costs, phases, ref_phases, ctl
+
+
+def test_fista_runtime_with_mahalanobis_equals_jax_controller_float64_and_float32():
+  commands, ref, costs, ref_costs, phases, ref_phases, ctl = _fista_parity(True)
+  assert ctl.optimizer == "fista" and ctl.coef_mahalanobis > 0
+  # The optimum's cost to rounding at every tick. Its weights too, except along directions in
+  # which the cost is flat to 1e-13 (a bound active with a zero multiplier): there the held
+  # set of the Newton polish can differ by rounding, and the command by up to 1e-8 (measured:
+  # 3 of 160 ticks at 200 iterations, costs equal to 1e-13).
+  np.testing.assert_allclose(costs, ref_costs, rtol=1e-11)
+  diff = np.abs(commands - ref)
+  assert np.mean(diff <= 1e-9) >= 0.95 and diff.max() <= 1e-7, np.sort(diff.ravel())[-5:]
+  np.testing.assert_allclose(phases, ref_phases, rtol=0, atol=1e-9)
+  assert np.ptp(ref) > 1e-3
+  # the Mahalanobis term is in the runtime's cost: without it the commands differ
+  plain = _parity(True, "vonmises", 12)[1]
+  assert np.abs(plain - ref).max() > 1e-3
+  commands, ref, costs, ref_costs, phases, ref_phases, _ = _fista_parity(False)
+  assert np.abs(commands - ref).max() <= 1e-4 * np.abs(ref).max()
+  np.testing.assert_allclose(costs, ref_costs, rtol=1e-4)
+  np.testing.assert_allclose(phases, ref_phases, atol=1e-4)
+
+
 def test_runtime_equals_mpc_solve_with_random_starts(x64):
   # K > 2 + E: the frozen random starts equal mpc.solve's with the MPC key of freeze.keys.
   model = _model(True)
@@ -164,13 +222,14 @@ def test_runtime_equals_mpc_solve_with_random_starts(x64):
 
 
 @functools.cache
-def _fuzz_controller(gate: float):
+def _fuzz_controller(gate: float, optimizer: str = "adam"):
   with jax.enable_x64(True):
     model = fit(
       synthetic.cyclic_demos(10, seed=1, mean_length=60),
       FitConfig(basis=BasisConfig("vonmises", 6)),
     )
-    fc, fp, cfg, mp = _settings(model, n_candidates=6, iterations=15)
+    settings = _fista_settings if optimizer == "fista" else _settings
+    fc, fp, cfg, mp = settings(model, n_candidates=6, iterations=15)
     return freeze(model, fc, fp, cfg, mp, sensor_gate=gate)
 
 
@@ -188,10 +247,11 @@ _STEPS = 200
   mask=hnp.arrays(np.bool_, (_STEPS, 4)),
   dt=st.sampled_from([None, 1.0, 0.0, np.nan, np.inf, 3.0]),
   gate=st.sampled_from([5.0, np.inf]),
+  optimizer=st.sampled_from(["adam", "fista"]),
 )
-def test_fuzz_never_nan_never_out_of_bounds(obs, mask, dt, gate):
+def test_fuzz_never_nan_never_out_of_bounds(obs, mask, dt, gate, optimizer):
   # 50 examples x 200 steps = 10,000 steps of random, NaN, inf, huge and missing inputs.
-  ctl = _fuzz_controller(gate).controller()
+  ctl = _fuzz_controller(gate, optimizer).controller()
   lo, hi = ctl.command_lo, ctl.command_hi
   for o, m in zip(obs, mask):
     command = ctl.step(o, m, dt)
@@ -431,12 +491,12 @@ def test_runtime_source_imports_only_numpy_and_the_standard_library():
   assert names - stdlib == {"numpy"}, names - stdlib
 
 
-def test_freeze_refuses_what_the_runtime_does_not_implement():
+def test_freeze_refuses_what_the_runtime_does_not_implement(x64):
   model = _model(True)
   fc, fp, cfg, _ = _settings(model)
   mahal = dict(WEIGHTS, control_mahalanobis=0.5)
-  with pytest.raises(ValueError, match="control_mahalanobis has weight 0.5"):
-    freeze(model, fc, fp, cfg, mpc.default_params(model, cfg, mahal))
+  ctl = freeze(model, fc, fp, cfg, mpc.default_params(model, cfg, mahal)).controller()
+  assert ctl.coef_mahalanobis > 0  # implemented now (parity: test_fista_runtime_...)
   trust = dataclasses.replace(cfg, use_trust_region=True)
   with pytest.raises(ValueError, match="mpc_config.trust_region"):
     freeze(model, fc, fp, trust)

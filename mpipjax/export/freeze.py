@@ -33,7 +33,7 @@ from mpipjax import mpc as mpc_lib
 from mpipjax.export import runtime
 from mpipjax.primitives import IPModel
 
-RUNTIME_OPTIMIZERS = ("adam", "sgd")
+RUNTIME_OPTIMIZERS = ("adam", "sgd", "fista")
 # Phase grid of the trained command range and the sensor gates.
 _RANGE_GRID = 501
 
@@ -107,8 +107,9 @@ def freeze(
     filter_config: must use ``update="sqrt"`` (the runtime is deterministic).
     filter_params: filter params (default ``enkf.default_params(model, phase_process_noise=0)``);
       ``phase_process_noise`` must be 0 (the runtime's predict samples nothing).
-    mpc_config: the static MPC settings; optimiser "adam" or "sgd"; user cost terms must have
-      zero weight (the runtime has only the built-in, closed-form terms).
+    mpc_config: the static MPC settings; optimiser "adam", "sgd" or "fista"; user cost terms
+      must have zero weight (the runtime has only the built-in, closed-form terms); no trust
+      region (the runtime has no ellipsoid projection).
     mpc_params: traced MPC numbers; default ``mpc.default_params(model, mpc_config, cost)``.
     cost: `{term: weight}`, used only when `mpc_params` is None.
     key: PRNG key; ``keys(key)`` gives the initial-ensemble and MPC keys. Default `PRNGKey(0)`.
@@ -165,11 +166,6 @@ def freeze(
   weights = np.asarray(mpc_params.cost_weights, np.float64)
   scales = np.asarray(mpc_params.term_scales, np.float64)
   for name, w in zip(names, weights):
-    if name == costs_lib.CONTROL_MAHALANOBIS and w != 0.0:
-      raise ValueError(
-        f"mpc_params.cost_weights: {name} has weight {w}; the device runtime does not "
-        "implement the Mahalanobis term yet (freeze with weight 0)"
-      )
     if name not in costs_lib.BUILTIN_TERMS and w != 0.0:
       raise ValueError(
         f"mpc_params.cost_weights: user term {name!r} has weight {w}; the device "
@@ -203,6 +199,11 @@ def freeze(
   n_iter = mpc_config.iterations
   frac = jnp.arange(n_iter, dtype=dtype) / max(n_iter - 1, 1)
   rates = mpc_params.learning_rate * mpc_params.final_learning_rate**frac
+
+  # The Mahalanobis term's prior (it depends on the model and traced numbers only).
+  mahal_mean, mahal_precision = costs_lib.control_prior(
+    model, iu, mpc_params.mahalanobis_floor, mpc_params.mahalanobis_ridge
+  )
 
   quad_x, quad_w = basis_lib.composite_gauss_legendre(  # costs.horizon_nodes
     mpc_config.quadrature_order, mpc_config.quadrature_panels
@@ -248,6 +249,8 @@ def freeze(
     "control_hi": f64(hi_u),
     "prior_control_mean": f64(model.weight_mean[iu]),
     "prior_weight_cov": f64(model.weight_cov),
+    "mahalanobis_mean": f64(mahal_mean),
+    "mahalanobis_precision": f64(mahal_precision),
     "random_unit_starts": f64(unit_starts),
     "cost_coefficients": weights / scales,
     "learning_rates": f64(rates),
@@ -301,6 +304,9 @@ def freeze(
       "adam_b2": 0.999,
       "adam_eps": 1e-8,
       "adam_eps_root": mpc_lib._EPS_ROOT,
+      "fista_polish_steps": int(mpc_lib._POLISH_STEPS),
+      "fista_power_steps": int(mpc_lib._POWER_STEPS),
+      "fista_power_margin": float(mpc_lib._POWER_MARGIN),
       "signal_horizon": _json_float(mpc_params.signal_horizon),
       "control_horizon": _json_float(mpc_params.control_horizon),
       "learning_rate": _json_float(mpc_params.learning_rate),

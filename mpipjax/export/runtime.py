@@ -9,8 +9,10 @@ This file is self-contained: copy it alone next to a controller file written by
 
 Each tick is the deterministic (square-root) EnBIP filter step of ``mpipjax.enkf`` (predict
 without process noise, serial square-root update over the observed channels) followed by the
-fixed-iteration projected-gradient MPC of ``mpipjax.mpc``, with the same arithmetic, so it matches
-the JAX controller on the same inputs. The time per tick is bounded: no loop depends on the data
+fixed-iteration projected-gradient MPC of ``mpipjax.mpc`` (Adam, SGD, or the fast solver
+"fista": Jacobi-scaled FISTA with restart and the Newton polish of the best candidate), with the
+same arithmetic and the same cost terms (the Mahalanobis term on the control weights included;
+not the trust region), so it matches the JAX controller on the same inputs. The time per tick is bounded: no loop depends on the data
 (the update visits at most D channels, the MPC runs a fixed number of iterations for a fixed
 number of candidate starts).
 
@@ -490,8 +492,10 @@ class DeviceController:
     self.prediction_form = m["prediction"]
     if self.prediction_form not in ("conditional", "paper"):
       raise ValueError(f"mpc.prediction {self.prediction_form!r} is unknown to this runtime")
-    if m["optimizer"] not in ("adam", "sgd"):
-      raise ValueError(f"mpc.optimizer {m['optimizer']!r}: this runtime implements adam, sgd")
+    if m["optimizer"] not in ("adam", "sgd", "fista"):
+      raise ValueError(
+        f"mpc.optimizer {m['optimizer']!r}: this runtime implements adam, sgd, fista"
+      )
     self.n_candidates = int(m["n_candidates"])
     self.iterations = int(m["iterations"])
     self.optimizer = m["optimizer"]
@@ -518,6 +522,12 @@ class DeviceController:
     self.coef_muscle = c["muscle_force_reduction"]
     self.coef_symmetry = c["ankle_symmetry"]
     self.coef_change = c["control_change"]
+    self.coef_mahalanobis = c.get("control_mahalanobis", 0.0)
+    if self.coef_mahalanobis != 0.0:  # (v - mu_c)^T P (v - mu_c): fixed, so formed once
+      mu_c, prec = a["mahalanobis_mean"], a["mahalanobis_precision"]
+      self._mahal_h = self.coef_mahalanobis * prec
+      self._mahal_g = -self._mahal_h @ mu_c
+      self._mahal_c = float(mu_c @ self._mahal_h @ mu_c)
     ch = self.header["cost"]["channels"]
     self.knee_ch = np.asarray(ch["knee"], np.int64)
     self.muscle_ch = np.asarray(ch["muscle"], np.int64)
@@ -541,6 +551,15 @@ class DeviceController:
       self._adam_a = (rates * c1 / np.sqrt(c2)).tolist()
       self._adam_er = (eps_root / c2).tolist()
       self._adam_eps_k = (eps / np.sqrt(c2)).tolist()
+    if self.optimizer == "fista":
+      self.polish_steps = int(m["fista_polish_steps"])
+      self.power_steps = int(m["fista_power_steps"])
+      self.power_margin = float(m["fista_power_margin"])
+      k = np.arange(n_u, dtype=np.float64)
+      self._power_start = 1.0 + 0.5 * np.cos(k * 2.3)
+      self._free = self.span > 0
+      self._tiny = float(np.finfo(np.float64).tiny)
+      self._eps = float(np.finfo(np.float64).eps)
     self._gain = np.zeros((self.n_state - 2, n_u))
     self._gain[self.iu] = np.eye(n_u)
     self._eye_u = np.eye(n_u)
@@ -633,6 +652,10 @@ class DeviceController:
       h += self.coef_change * h_u
       g += self.coef_change * (-h_u @ mu_u)
       c += self.coef_change * float(mu_u @ h_u @ mu_u)
+    if self.coef_mahalanobis != 0.0:
+      h += self._mahal_h
+      g += self._mahal_g
+      c += self._mahal_c
     if self.coef_symmetry != 0.0:
       nodes, w = self._horizon_nodes(phase)
       p = nodes + self.symmetry_shift
@@ -658,7 +681,7 @@ class DeviceController:
       [mu_u[None], self.prior_control[None], w[:, self.iu], self.random_starts]
     )[: self.n_candidates]
     starts = np.minimum(np.maximum(starts, lo), hi)
-    v = self._iterate(starts, h, g)
+    v = self._fista(starts, h, g) if self.optimizer == "fista" else self._iterate(starts, h, g)
     costs = np.add.reduce((v @ h) * v, axis=1) + 2 * (v @ g) + c
     finite = np.isfinite(costs)
     if not finite.any():
@@ -729,3 +752,90 @@ class DeviceController:
         sub(z, grad, out=z)
         clip(z, 0.0, 1.0, out=z)
     return lo + span * z[:, :n_u]
+
+  # -- the accelerated projected gradient (mpc.scale_box_qp, box_qp_fista, box_qp_polish) -----
+
+  def _scaled(self, h, g):
+    """``mpc.scale_box_qp``: `(A, b, ub, scale)` of the Jacobi-scaled, box-normalised QP."""
+    lo, span = self.lower, self.span
+    h = 0.5 * (h + h.T)
+    hz = span[:, None] * h * span[None, :]
+    gz = span * (h @ lo + g)
+    d = hz.diagonal().copy()
+    top = max(float(np.max(np.abs(d))), self._tiny)
+    d = np.where(d > self._eps * top, d, top)
+    r = 1.0 / np.sqrt(d)
+    a = r[:, None] * hz * r[None, :]
+    a = 0.5 * (a + a.T)
+    x = self._power_start
+    for _ in range(self.power_steps):
+      y = a @ x
+      x = y / max(float(np.max(np.abs(y))), self._tiny)
+    y = a @ x
+    rayleigh = math.sqrt(max(float(y @ y), self._tiny) / max(float(x @ x), self._tiny))
+    gershgorin = float(np.max(np.add.reduce(np.abs(a), axis=1)))
+    lam = max(min(self.power_margin * rayleigh, gershgorin), self._tiny)
+    ub = np.where(self._free, np.sqrt(d), 0.0)
+    return a / lam, r * gz / lam, ub, span * r
+
+  def _fista(self, v, h, g):
+    """FISTA with adaptive restart from all K starts at once, then the Newton polish of the best
+    candidate (``mpc.box_qp_fista`` / ``box_qp_polish``, the same arithmetic)."""
+    a, b, ub, scale = self._scaled(h, g)
+    lo, hi = self.lower, self.upper
+    k_count = v.shape[0]
+    x = np.where(self._free, (v - lo) / np.where(self._free, scale, 1.0), 0.0)
+    x = _clip(x, 0.0, ub)
+    w = x.copy()
+    t = np.ones(k_count)
+    dot, sub, mul, add, clip = np.dot, np.subtract, np.multiply, np.add, _clip
+    x_new = np.empty_like(x)
+    step = np.empty_like(x)
+    for _ in range(self.iterations):
+      dot(w, a, out=x_new)  # a is symmetric: w a = (a w)^T per row
+      add(x_new, b, out=x_new)
+      sub(w, x_new, out=x_new)
+      clip(x_new, 0.0, ub, out=x_new)
+      sub(w, x_new, out=w)  # w - x_new
+      sub(x_new, x, out=step)  # x_new - x
+      restart = np.add.reduce(mul(w, step, out=w), axis=1) > 0
+      t_new = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t * t))
+      mom = (t - 1.0) / t_new
+      mom[restart] = 0.0
+      t = np.where(restart, 1.0, t_new)
+      mul(step, mom[:, None], out=w)
+      add(w, x_new, out=w)
+      x, x_new = x_new, x
+    costs = np.add.reduce(x * (x @ a + 2 * b), axis=1)
+    lead = int(np.argmin(np.where(np.isfinite(costs), costs, np.inf)))
+    x[lead] = self._polish(a, b, ub, x[lead])
+    return np.minimum(np.maximum(lo + scale * x, lo), hi)
+
+  def _polish(self, a, b, ub, y):
+    """``mpc.box_qp_polish``: active-set Newton steps (Gauss-Jordan without pivoting)."""
+    n = y.shape[0]
+    cost = lambda y: float(y @ (a @ y + 2 * b))
+    for _ in range(self.polish_steps):
+      grad = a @ y + b
+      free = self._free & ~(((y <= 0) & (grad > 0)) | ((y >= ub) & (grad < 0)))
+      held = np.where(free, 0.0, y)
+      aug = np.empty((n, n + 1))
+      aug[:, :n] = np.where(free[:, None] & free[None, :], a, 0.0)
+      aug[:, :n].flat[:: n + 1] += np.where(free, 0.0, 1.0)
+      aug[:, n] = np.where(free, -(b + a @ held), y)
+      for k in range(n):
+        pivot = aug[k, k]
+        row = aug[k] / (pivot if pivot > self._tiny else 1.0)
+        col = aug[:, k].copy()
+        col[k] = 0.0
+        aug -= np.multiply.outer(col, row)
+        aug[k] = row
+      d = aug[:, n] - y
+      dist = np.where(d > 0, ub - y, -y)
+      moving = d != 0
+      room = np.where(moving, dist / np.where(moving, d, 1.0), 1.0)
+      step = min(max(float(np.min(room)), 0.0), 1.0)
+      for y_new in (_clip(y + d, 0.0, ub), _clip(y + step * d, 0.0, ub)):
+        if cost(y_new) < cost(y):
+          y = y_new
+    return y
