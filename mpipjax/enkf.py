@@ -30,6 +30,7 @@ For cyclic models the phase mean and anomalies are circular.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Literal, NamedTuple
 
 import jax
@@ -321,6 +322,76 @@ def step(
   state = update(model, params, state, obs, mask, k_upd, method)
   phase_mean, phase_std = phase_stats(model, state)
   return state, Diagnostics(phase_mean, phase_std, y_pred, used, jnp.ones((), bool))
+
+
+class OnlineFilter(NamedTuple):
+  """A filter for one stream, one observation at a time (``online``).
+
+  Attributes:
+    step: `(ensemble, key, obs, mask) -> (ensemble, key, phase_mean)`, jitted: predict and update
+      on one observation (`mask` `(D,)` bool, or NaN in `obs`, marks the unobserved channels).
+    ensemble: `(E, 2 + W)` the initial ensemble.
+    key: the key of the first step.
+    prior_weights: `(E, W)` the members' prior weights the wrap pulls toward (fixed).
+  """
+
+  step: Callable
+  ensemble: jax.Array
+  key: jax.Array
+  prior_weights: jax.Array
+
+
+def online(
+  model: IPModel,
+  config: FilterConfig,
+  params: FilterParams,
+  key: jax.Array,
+  *,
+  dt_steps=1.0,
+  donate: bool = True,
+) -> OnlineFilter:
+  """The fused online filter: ``step`` as one jitted call per observation, its constants baked in.
+
+  Everything that does not depend on the observation's values is done here, once: the shape and
+  structure checks of ``step`` / ``update`` (they ran at trace time anyway), the model and the
+  params (constants of the compiled program, not arguments), the prior weights (fixed for a
+  stream), the observation noise `R = noise_scale R_0`. Per call only the ensemble, the key, the
+  observation and its mask cross into the program, and only the ensemble, the next key and the
+  phase mean come back (every extra array costs per-call time from Python); the ensemble's
+  buffer is donated (updated in place where the backend allows). The arithmetic is ``step``'s:
+  the same ensemble to rounding (``tests/test_enkf_online.py``).
+
+  Args:
+    model, config, params: as for ``init`` / ``step`` (``config.update`` is the update).
+    key: PRNG key: split into the initial ensemble's and the first step's.
+    dt_steps: samples between observations (a Python float: a constant of the program).
+    donate: donate the ensemble's buffer to the step (the caller must not reuse the input).
+
+  Returns:
+    ``OnlineFilter``; a stream is ``e, k = f.ensemble, f.key`` then, per observation,
+    ``e, k, phase = f.step(e, k, y, m)``.
+
+  Raises:
+    ValueError: bad settings (as ``init``), a `dt_steps` that is not a finite number >= 0.
+  """
+  dt = float(dt_steps)
+  if not (np.isfinite(dt) and dt >= 0):
+    raise ValueError(f"dt_steps: expected a finite number >= 0, got {dt_steps!r}")
+  k_init, key = jax.random.split(key)
+  state0 = init(model, config, params, k_init)
+  prior = state0.prior_weights
+  method = config.update
+
+  def step_fn(ensemble, key, obs, mask):
+    key, k_step = jax.random.split(key)
+    state, diag = step(
+      model, params, FilterState(ensemble, prior), obs, mask, k_step, method=method, dt_steps=dt
+    )
+    return state.ensemble, key, diag.phase_mean
+
+  compiled = jax.jit(step_fn, donate_argnums=(0,) if donate else ())
+
+  return OnlineFilter(compiled, state0.ensemble, key, prior)
 
 
 def filter(

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 
@@ -113,7 +114,9 @@ def main(argv=None):
   mask = np.isfinite(obs)
   backend = jax.default_backend()
   device = str(jax.devices()[0].device_kind)
+  load_start = os.getloadavg()
   results = dict(
+    load_average_start=load_start,
     backend=backend,
     device=device,
     E=E,
@@ -143,6 +146,36 @@ def main(argv=None):
   single = args.steps / timed(lambda: run(state0, o, m, jax.random.PRNGKey(1)))
   results["single_steps_per_s"] = single
 
+  # (b') one step per call from Python: enkf.step jitted as is (state and diagnostics in and
+  # out), and the fused online step (enkf.online: constants baked in, 4 arrays in, 3 out).
+  obs_t = [jax.device_put(o[t]) for t in range(args.steps)]
+  mask_t = [jax.device_put(m[t]) for t in range(args.steps)]
+  plain = jax.jit(lambda s, y, mm, k: enkf.step(model, params, s, y, mm, k))
+  keys_t = list(jax.random.split(jax.random.PRNGKey(3), args.steps))
+  jax.block_until_ready(plain(state0, obs_t[0], mask_t[0], keys_t[0]))
+
+  def per_call_plain():
+    s = state0
+    for t in range(args.steps):
+      s, _ = plain(s, obs_t[t], mask_t[t], keys_t[t])
+    return s.ensemble
+
+  online = enkf.online(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
+  e0 = online.ensemble
+  jax.block_until_ready(online.step(jnp.array(e0), online.key, obs_t[0], mask_t[0]))
+
+  def per_call_online():
+    e, k = jnp.array(e0), online.key
+    for t in range(args.steps):
+      e, k, _ = online.step(e, k, obs_t[t], mask_t[t])
+    return e
+
+  results["step_call_us"] = 1e6 * timed(per_call_plain, repeats=5) / args.steps
+  results["online_step_call_us"] = 1e6 * timed(per_call_online, repeats=5) / args.steps
+  results["in_scan_step_us"] = 1e6 / single
+  results["online_vs_numpy_loop"] = (1e6 / results["online_step_call_us"]) / numpy_rate
+  results["online_call_vs_in_scan"] = results["online_step_call_us"] / results["in_scan_step_us"]
+
   # (c) vmapped batches.
   batched = jax.jit(jax.vmap(lambda k: enkf.filter(model, params, state0, o, m, k)[0].ensemble))
   for b in args.batch:
@@ -154,9 +187,19 @@ def main(argv=None):
   print(f"backend {backend} ({device}); E={E}, D={D}, {NB} basis functions each")
   print(f"(a) NumPy loop over members : {numpy_rate:12.0f} filter steps/s   1.0x")
   print(f"(b) jitted single filter    : {single:12.0f} filter steps/s {single / numpy_rate:6.1f}x")
+  for key, label in (
+    ("step_call_us", "enkf.step jitted, per call"),
+    ("online_step_call_us", "enkf.online step, per call"),
+  ):
+    rate = 1e6 / results[key]
+    print(
+      f"(b') {label:26s}: {rate:11.0f} filter steps/s {rate / numpy_rate:6.1f}x ({results[key]:.1f} us per call; in scan {results['in_scan_step_us']:.1f} us)"
+    )
   for b in args.batch:
     r = results[f"batch{b}_steps_per_s"]
     print(f"(c) vmapped batch of {b:<6d} : {r:12.0f} filter steps/s {r / numpy_rate:6.1f}x")
+  results["load_average_end"] = os.getloadavg()
+  print(f"load average {load_start[0]:.1f} -> {results['load_average_end'][0]:.1f} (1 min)")
   out = result_path(args.out, f"bench_enkf_{backend}.json")
   with open(out, "w") as f:
     json.dump(results, f, indent=1)

@@ -1,0 +1,62 @@
+"""The fused online filter step (``enkf.online``): the same ensemble as ``enkf.step`` with the
+same keys, for both updates, one compiled program per filter (no recompiles over a stream)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mpipjax import enkf, synthetic
+from mpipjax.basis import BasisConfig
+from mpipjax.primitives import FitConfig, fit
+
+
+@functools.cache
+def _model():
+  with jax.enable_x64(True):
+    return fit(synthetic.cyclic_demos(12, seed=0), FitConfig(basis=BasisConfig("vonmises", 6)))
+
+
+@pytest.mark.parametrize("method", ["stochastic", "sqrt"])
+def test_online_step_equals_step_with_the_same_keys_and_compiles_once(x64, method):
+  model = _model()
+  params = enkf.default_params(model)
+  config = enkf.FilterConfig(update=method)
+  obs, _ = synthetic.stream(1, seed=4)
+  obs = obs[:30]
+  mask = np.ones(obs.shape, bool)
+  mask[:, 4:] = False  # latent channels and the control unobserved
+  mask[7, 1] = False  # a dropout
+  obs[11, 0] = np.nan  # a glitch: unobserved too
+  f = enkf.online(model, config, params, jax.random.PRNGKey(0), dt_steps=2.0)
+  # the reference: enkf.step from the same initial state with the keys the online step splits
+  k_init, key = jax.random.split(jax.random.PRNGKey(0))
+  state = enkf.init(model, config, params, k_init)
+  np.testing.assert_array_equal(f.ensemble, state.ensemble)
+  ref_step = jax.jit(
+    lambda s, o, m, k: enkf.step(model, params, s, o, m, k, method=method, dt_steps=2.0)
+  )
+  e, k = jnp.array(f.ensemble), f.key
+  for t in range(len(obs)):
+    key, k_step = jax.random.split(key)
+    state, diag = ref_step(state, obs[t], mask[t], k_step)
+    e, k, phase = f.step(e, k, jnp.asarray(obs[t]), jnp.asarray(mask[t]))
+    np.testing.assert_allclose(e, state.ensemble, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(phase, diag.phase_mean, atol=1e-12)
+    np.testing.assert_array_equal(k, key)
+  assert np.ptp(np.asarray(e)[:, 0]) > 0 and np.all(np.isfinite(e))
+  assert f.step._cache_size() == 1  # every call of the stream ran one compiled program
+
+
+def test_online_rejects_bad_dt_and_bad_shapes():
+  model = _model()
+  with jax.enable_x64(True):
+    params = enkf.default_params(model)
+    with pytest.raises(ValueError, match="dt_steps"):
+      enkf.online(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0), dt_steps=-1.0)
+    f = enkf.online(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0), donate=False)
+    d = model.layout.n_channels
+    with pytest.raises(ValueError, match="obs: expected shape"):
+      f.step(f.ensemble, f.key, jnp.zeros(d + 1), jnp.ones(d + 1, bool))
