@@ -23,7 +23,15 @@ from mpipjax.export import freeze
 from mpipjax.primitives import FitConfig, fit
 
 PAPER_HZ = 15.0
-SETTINGS = {"device": (8, 40), "table1": (16, 100), "default": (32, 200)}
+# name -> (candidates, iterations, optimizer, cost weights; None: mpc.DEFAULT_COST)
+_TABLE1_COST = {"knee_force_reduction": 1.0, "control_change": 0.1, "control_mahalanobis": 3.0}
+SETTINGS = {
+  "device": (8, 40, "adam", None),  # configs/device.toml
+  "device_fista": (8, 40, "fista", None),
+  "table1": (8, 50, "adam", _TABLE1_COST),  # configs/table1_sim.toml's mpip_knee row
+  "table1_fista": (8, 50, "fista", _TABLE1_COST),
+  "default": (32, 200, "adam", None),  # mpc.MPCConfig()
+}
 
 
 def make_model(name: str):
@@ -87,11 +95,11 @@ def blocks(fn, n_ticks: int, n_blocks: int):
 
 def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
   model = make_model(model_name)
-  k, iters = SETTINGS[setting]
-  cfg = mpc.MPCConfig(cost=CostConfig(), n_candidates=k, iterations=iters)
+  k, iters, optimizer, cost = SETTINGS[setting]
+  cfg = mpc.MPCConfig(cost=CostConfig(), n_candidates=k, iterations=iters, optimizer=optimizer)
   fc = enkf.FilterConfig(update="sqrt")
   fp = enkf.default_params(model, phase_process_noise=0.0)
-  mp = mpc.default_params(model, cfg)
+  mp = mpc.default_params(model, cfg, cost)
   key = jax.random.PRNGKey(0)
   obs, mask = stream_for(model, ticks)
 
@@ -138,6 +146,8 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
     "channels": int(ctl.n_channels),
     "candidates": k,
     "iterations": iters,
+    "optimizer": optimizer,
+    "cost_weights": dict(cost or mpc.DEFAULT_COST),
     "numpy_ticks_per_s": np_hz,
     "numpy_ms_per_tick": {
       "median": 1e3 / np_hz,
@@ -168,13 +178,14 @@ def run(args: argparse.Namespace) -> None:
   if hasattr(os, "sched_setaffinity"):
     core = args.core if args.core is not None else min(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {core})
+  load_start = os.getloadavg() if hasattr(os, "getloadavg") else None
   rows = []
   for m in args.models.split(","):
     for s in args.settings.split(","):
       r = bench(m, s, args.ticks, args.blocks)
       rows.append(r)
       print(
-        f"{m:9s} {s:7s} E={r['ensemble']:3d} W={r['weights']:3d} K={r['candidates']:3d} "
+        f"{m:9s} {s:12s} E={r['ensemble']:3d} W={r['weights']:3d} K={r['candidates']:3d} "
         f"T={r['iterations']:3d} | NumPy {r['numpy_ticks_per_s']:7.0f} ticks/s "
         f"({r['numpy_ms_per_tick']['median']:.3f} ms), {r['numpy_ticks_per_cpu_s']:7.0f} "
         f"per CPU-s | JAX jit per tick {r['jax_ticks_per_s']:6.0f} ticks/s, "
@@ -185,6 +196,7 @@ def run(args: argparse.Namespace) -> None:
         flush=True,
       )
   load = os.getloadavg() if hasattr(os, "getloadavg") else None
+  print(f"load average at the end {load}", flush=True)
   out = {
     "what": "control ticks per second, one CPU core: frozen NumPy runtime vs jitted JAX "
     "MPIP controller called one tick at a time (float64, identical settings)",
@@ -197,6 +209,7 @@ def run(args: argparse.Namespace) -> None:
       "numpy": np.__version__,
       "jax": jax.__version__,
       "cpu_count": os.cpu_count(),
+      "load_average_at_start": load_start,
       "load_average_at_end": load,
     },
     "ticks": args.ticks,

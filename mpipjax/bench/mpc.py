@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
+import functools
 import json
 import os
 import platform
@@ -48,6 +48,12 @@ from mpipjax.bench import result_path
 from mpipjax.primitives import FitConfig, fit
 
 OBSERVED = [0, 1, 2, 3]
+# (name, config): the fast solver with one start and with 32, and the Adam path (the default).
+SOLVERS = (
+  ("fista_k1", mpc.MPCConfig(optimizer="fista", n_candidates=1, iterations=30)),
+  ("fista_k32", mpc.MPCConfig(optimizer="fista", n_candidates=32, iterations=30)),
+  ("adam_k32", mpc.MPCConfig(optimizer="adam", n_candidates=32, iterations=200)),
+)
 COSTS = (
   {costs.KNEE_FORCE_REDUCTION: 1.0, costs.CONTROL_CHANGE: 0.1},
   {costs.MUSCLE_FORCE_REDUCTION: 1.0, costs.CONTROL_CHANGE: 0.1},
@@ -194,6 +200,7 @@ def bench_family(name, probs, args, cfg, params):
   at_bound = (np.isclose(v_star, lo, atol=1e-9) | np.isclose(v_star, hi, atol=1e-9)).sum(1)
   out = dict(
     n_problems=n,
+    n_weights=int(h.shape[1]),
     active_bounds_mean=float(at_bound.mean()),
     frac_interior=float(np.mean(at_bound == 0)),
   )
@@ -215,53 +222,37 @@ def bench_family(name, probs, args, cfg, params):
     )
 
   dtype = np.dtype(jnp.asarray(0.0).dtype)
-  solve = jax.jit(
-    lambda h, g, c, lo, hi, s, k: (
-      mpc.solve_problem(mpc.quadratic_problem(h, g, c, lo, hi, s), cfg, params, k).control_weights
-    )
-  )
   host = [x.astype(dtype) for x in (h, g, c, lo, hi, starts)]
   keys = jax.random.split(jax.random.PRNGKey(0), n)
   n_single = min(args.single, n)
+  batch = min(args.batch, n)
   # One problem per call, its arrays already on the device: solve + dispatch, no transfers.
   singles = [jax.device_put([x[i] for x in host] + [keys[i]]) for i in range(n_single)]
-  jax.block_until_ready(solve(*singles[0]))  # compile
-  vs, ts = [], []
-  for inp in singles:
-    t0 = time.perf_counter()
-    v = jax.block_until_ready(solve(*inp))
-    ts.append(time.perf_counter() - t0)
-    vs.append(np.asarray(v, np.float64))
-  rel = gaps(h[:n_single], g[:n_single], c[:n_single], np.stack(vs), v_star[:n_single])
-  out["ours_single"] = dict(
-    n=n_single,
-    K=cfg.n_candidates,
-    iterations=cfg.iterations,
-    time_per_solve_s=float(np.mean(ts)),
-    time_median_s=float(np.median(ts)),
-    **summarize(rel),
-  )
-
-  batch = min(args.batch, n)
   inp = jax.device_put([x[:batch] for x in host] + [keys[:batch]])
-  # K = 32 as in the controller; K = 1 (from the posterior mean only) shows the cost of one
-  # candidate: for the convex costs here every candidate converges to the same optimum.
-  for name, k_cfg in (
-    ("ours_vmapped", cfg),
-    ("ours_vmapped_k1", dataclasses.replace(cfg, n_candidates=1)),
-  ):
-    batched = jax.jit(
-      jax.vmap(
-        lambda h, g, c, lo, hi, s, k: (
-          mpc.solve_problem(
-            mpc.quadratic_problem(h, g, c, lo, hi, s[:1] if k_cfg.n_candidates == 1 else s),
-            k_cfg,
-            params,
-            k,
-          ).control_weights
-        )
-      )
+  sl = out["slsqp_analytic_grad"]["time_per_solve_s"]
+  for name, cfg in SOLVERS:
+    one = functools.partial(_solve_weights, cfg=cfg, params=params)
+    solve = jax.jit(one)
+    jax.block_until_ready(solve(*singles[0]))  # compile
+    vs, ts = [], []
+    for _ in range(2):  # the second pass is timed (the first warms caches)
+      vs, ts = [], []
+      for x in singles:
+        t0 = time.perf_counter()
+        v = jax.block_until_ready(solve(*x))
+        ts.append(time.perf_counter() - t0)
+        vs.append(np.asarray(v, np.float64))
+    rel = gaps(h[:n_single], g[:n_single], c[:n_single], np.stack(vs), v_star[:n_single])
+    out[f"{name}_single"] = dict(
+      n=n_single,
+      K=cfg.n_candidates,
+      iterations=cfg.iterations,
+      optimizer=cfg.optimizer,
+      time_per_solve_s=float(np.mean(ts)),
+      time_median_s=float(np.median(ts)),
+      **summarize(rel),
     )
+    batched = jax.jit(jax.vmap(one))
     t0 = time.perf_counter()
     jax.block_until_ready(batched(*inp))
     compile_s = time.perf_counter() - t0
@@ -271,23 +262,26 @@ def bench_family(name, probs, args, cfg, params):
       v = jax.block_until_ready(batched(*inp))
       best = min(best, time.perf_counter() - t0)
     rel = gaps(h[:batch], g[:batch], c[:batch], np.asarray(v, np.float64), v_star[:batch])
-    out[name] = dict(
+    out[f"{name}_vmapped"] = dict(
       n=batch,
-      K=k_cfg.n_candidates,
+      K=cfg.n_candidates,
       iterations=cfg.iterations,
+      optimizer=cfg.optimizer,
       batch_time_s=best,
       time_per_solve_s=best / batch,
       compile_s=compile_s,
       **summarize(rel),
     )
-  sl = out["slsqp_analytic_grad"]["time_per_solve_s"]
-  out["speedup_single_vs_slsqp"] = sl / out["ours_single"]["time_per_solve_s"]
-  out["speedup_vmapped_vs_slsqp"] = sl / out["ours_vmapped"]["time_per_solve_s"]
-  out["speedup_vmapped_vs_slsqp_fd"] = (
-    out["slsqp_fd_grad"]["time_per_solve_s"] / out["ours_vmapped"]["time_per_solve_s"]
-  )
-  out["speedup_vmapped_k1_vs_slsqp"] = sl / out["ours_vmapped_k1"]["time_per_solve_s"]
+    for mode in ("single", "vmapped"):
+      out[f"speedup_{name}_{mode}_vs_slsqp"] = sl / out[f"{name}_{mode}"]["time_per_solve_s"]
   return out
+
+
+def _solve_weights(h, g, c, lo, hi, s, k, cfg, params):
+  """`v*` of one box QP (the starts `s` truncated to one for K = 1: the posterior mean)."""
+  s = s[:1] if cfg.n_candidates == 1 else s
+  prob = mpc.quadratic_problem(h, g, c, lo, hi, s)
+  return mpc.solve_problem(prob, cfg, params, k).control_weights
 
 
 def bench_tick(model, ticks: int):
@@ -297,9 +291,11 @@ def bench_tick(model, ticks: int):
   mask[:, OBSERVED] = True
   obs = np.where(mask, obs, np.nan)
   out = {}
+  fista = mpc.MPCConfig(optimizer="fista", iterations=30)
   for name, ctrl in (
     ("reactive_ip", controllers.reactive_ip(model)),
     ("mpip", controllers.mpip(model)),
+    ("mpip_fista", controllers.mpip(model, fista)),
   ):
     step = jax.jit(ctrl.step)
     state = ctrl.init(jax.random.PRNGKey(0))
@@ -336,6 +332,8 @@ def parser() -> argparse.ArgumentParser:
   ap.add_argument("--batch", type=int, default=1024, help="vmapped batch size")
   ap.add_argument("--slsqp", type=int, default=1024, help="problems solved by SLSQP")
   ap.add_argument("--single", type=int, default=512, help="problems solved one at a time")
+  ap.add_argument("--problems-20", type=int, default=1024, help="problems with U = 20")
+  ap.add_argument("--slsqp-20", type=int, default=256, help="U = 20 problems solved by SLSQP")
   ap.add_argument("--ticks", type=int, default=300, help="MPIP control ticks timed")
   ap.add_argument("--out", default=None)
   return ap
@@ -345,6 +343,7 @@ def main(argv=None):
   args = parser().parse_args(argv)
   if args.quick:
     args.problems, args.batch, args.slsqp, args.single, args.ticks = 256, 256, 64, 64, 60
+    args.problems_20, args.slsqp_20 = 256, 32
 
   load = os.getloadavg()
   print(
@@ -365,16 +364,19 @@ def main(argv=None):
     jax=jax.__version__,
     dtype=str(jnp.asarray(0.0).dtype),
     quick=args.quick,
-    solver=dict(
-      K=cfg.n_candidates,
-      iterations=cfg.iterations,
-      optimizer=cfg.optimizer,
-      learning_rate=float(params.learning_rate),
-      final_learning_rate=float(params.final_learning_rate),
-    ),
+    solvers={
+      name: dict(K=c.n_candidates, iterations=c.iterations, optimizer=c.optimizer)
+      for name, c in SOLVERS
+    },
+    adam_learning_rate=[float(params.learning_rate), float(params.final_learning_rate)],
   )
   results["mpc"] = bench_family("mpc", mpc_problems(model, args.problems, cfg), args, cfg, params)
   results["random"] = bench_family("random", random_problems(args.problems), args, cfg, params)
+  n20 = min(args.problems, args.problems_20)
+  args20 = argparse.Namespace(**{**vars(args), "slsqp": min(args.slsqp, args.slsqp_20)})
+  results["random20"] = bench_family(
+    "random20", random_problems(n20, seed=1, u=20, x=40), args20, cfg, params
+  )
   print("\n[tick] full control ticks ...", flush=True)
   results["tick"] = bench_tick(model, args.ticks)
   results["load_average_end"] = os.getloadavg()
@@ -387,20 +389,26 @@ def main(argv=None):
     f"{results['dtype']}; times are means per solve (x = speed-up over SLSQP with the "
     f"analytic gradient); cost gap (J - J*) / |J*| to the exact optimum"
   )
-  for fam in ("mpc", "random"):
+  for fam in ("mpc", "random", "random20"):
     r = results[fam]
     print(
-      f"[{fam}] {r['n_problems']} problems, mean active bounds {r['active_bounds_mean']:.1f}"
-      f"/8, interior optima {100 * r['frac_interior']:.0f}%"
+      f"[{fam}] {r['n_problems']} problems, U = {r['n_weights']}, mean active bounds "
+      f"{r['active_bounds_mean']:.1f}, interior optima {100 * r['frac_interior']:.0f}%"
     )
     sl = r["slsqp_analytic_grad"]["time_per_solve_s"]
-    for key, label in (
+    labels = [
       ("slsqp_fd_grad", "SLSQP, finite-diff gradient"),
       ("slsqp_analytic_grad", "SLSQP, analytic gradient"),
-      ("ours_single", f"ours, one problem, K={cfg.n_candidates}"),
-      ("ours_vmapped", f"ours, vmapped x{r['ours_vmapped']['n']}, K=32"),
-      ("ours_vmapped_k1", f"ours, vmapped x{r['ours_vmapped']['n']}, K=1"),
-    ):
+    ]
+    for name, c in SOLVERS:
+      labels.append((f"{name}_single", f"{c.optimizer} K={c.n_candidates} T={c.iterations}, one"))
+      labels.append(
+        (
+          f"{name}_vmapped",
+          f"{c.optimizer} K={c.n_candidates} T={c.iterations}, x{r['n_problems']}",
+        )
+      )
+    for key, label in labels:
       s = r[key]
       ratio = sl / s["time_per_solve_s"]
       med = f"(median {1e3 * s['time_median_s']:.3f})" if "time_median_s" in s else " " * 15
@@ -422,12 +430,12 @@ def main(argv=None):
           frac_gap_le_1e4=s["frac_gap_le_1e-4"],
         )
       )
-  for name in ("reactive_ip", "mpip"):
+  for name in ("reactive_ip", "mpip", "mpip_fista"):
     s = results["tick"][name]
     print(
       f"[tick] {name:12s} {1e3 * s['time_per_tick_s']:7.3f} ms/tick (p99 "
       f"{1e3 * s['time_p99_s']:.3f} ms) = {s['rate_hz']:8.0f} Hz"
-      + (f"  = {s['ratio_vs_paper_15hz']:.0f}x the paper's ~15 Hz" if name == "mpip" else "")
+      + (f"  = {s['rate_hz'] / 15.0:.0f}x the paper's ~15 Hz" if name != "reactive_ip" else "")
     )
     rows.append(
       dict(family="tick", solver=name, n=s["ticks"], time_per_solve_ms=1e3 * s["time_per_tick_s"])

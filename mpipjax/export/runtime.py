@@ -560,6 +560,12 @@ class DeviceController:
       self._free = self.span > 0
       self._tiny = float(np.finfo(np.float64).tiny)
       self._eps = float(np.finfo(np.float64).eps)
+      # FISTA's momentum after j iterations without a restart: t_0 = 1, t_{j+1} from t_j
+      t, self._momentum = 1.0, np.empty(self.iterations + 1)
+      for j in range(self.iterations + 1):
+        t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+        self._momentum[j] = (t - 1.0) / t_next
+        t = t_next
     self._gain = np.zeros((self.n_state - 2, n_u))
     self._gain[self.iu] = np.eye(n_u)
     self._eye_u = np.eye(n_u)
@@ -780,29 +786,37 @@ class DeviceController:
 
   def _fista(self, v, h, g):
     """FISTA with adaptive restart from all K starts at once, then the Newton polish of the best
-    candidate (``mpc.box_qp_fista`` / ``box_qp_polish``, the same arithmetic)."""
+    candidate (``mpc.box_qp_fista`` / ``box_qp_polish``, the same arithmetic).
+
+    The momentum `(t - 1) / t'` depends only on the iterations since a candidate's last restart,
+    so it is a table (``_momentum``) indexed by a counter; the gradient's constant rides on a
+    column of ones (``z @ [[A], [b]] = w A + b``)."""
     a, b, ub, scale = self._scaled(h, g)
     lo, hi = self.lower, self.upper
-    k_count = v.shape[0]
+    k_count, n_u = v.shape
     x = np.where(self._free, (v - lo) / np.where(self._free, scale, 1.0), 0.0)
     x = _clip(x, 0.0, ub)
-    w = x.copy()
-    t = np.ones(k_count)
-    dot, sub, mul, add, clip = np.dot, np.subtract, np.multiply, np.add, _clip
+    z = np.ones((k_count, n_u + 1))
+    z[:, :n_u] = x
+    w = z[:, :n_u]
+    az = np.empty((n_u + 1, n_u))
+    az[:n_u], az[n_u] = a, b  # a is symmetric: w a = (a w)^T per row
+    momentum = self._momentum
+    since = np.zeros(k_count, np.int64)
+    dot, sub, mul, add, clip, reduce = np.dot, np.subtract, np.multiply, np.add, _clip, np.add.reduce
     x_new = np.empty_like(x)
     step = np.empty_like(x)
     for _ in range(self.iterations):
-      dot(w, a, out=x_new)  # a is symmetric: w a = (a w)^T per row
-      add(x_new, b, out=x_new)
+      dot(z, az, out=x_new)
       sub(w, x_new, out=x_new)
       clip(x_new, 0.0, ub, out=x_new)
-      sub(w, x_new, out=w)  # w - x_new
       sub(x_new, x, out=step)  # x_new - x
-      restart = np.add.reduce(mul(w, step, out=w), axis=1) > 0
-      t_new = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * t * t))
-      mom = (t - 1.0) / t_new
-      mom[restart] = 0.0
-      t = np.where(restart, 1.0, t_new)
+      sub(w, x_new, out=w)  # w - x_new
+      keep = reduce(mul(w, step, out=w), axis=1) <= 0  # no restart
+      mom = momentum[since]
+      mom *= keep
+      since += 1
+      since *= keep
       mul(step, mom[:, None], out=w)
       add(w, x_new, out=w)
       x, x_new = x_new, x
@@ -835,7 +849,10 @@ class DeviceController:
       moving = d != 0
       room = np.where(moving, dist / np.where(moving, d, 1.0), 1.0)
       step = min(max(float(np.min(room)), 0.0), 1.0)
+      before = y
       for y_new in (_clip(y + d, 0.0, ub), _clip(y + step * d, 0.0, ub)):
         if cost(y_new) < cost(y):
           y = y_new
+      if y is before:  # a fixed point: every later step would repeat this one
+        break
     return y
