@@ -803,7 +803,14 @@ class DeviceController:
     az[:n_u], az[n_u] = a, b  # a is symmetric: w a = (a w)^T per row
     momentum = self._momentum
     since = np.zeros(k_count, np.int64)
-    dot, sub, mul, add, clip, reduce = np.dot, np.subtract, np.multiply, np.add, _clip, np.add.reduce
+    dot, sub, mul, add, clip, reduce = (
+      np.dot,
+      np.subtract,
+      np.multiply,
+      np.add,
+      _clip,
+      np.add.reduce,
+    )
     x_new = np.empty_like(x)
     step = np.empty_like(x)
     for _ in range(self.iterations):
