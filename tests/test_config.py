@@ -1,8 +1,8 @@
 """Configs: TOML onto frozen dataclasses, --set overrides, errors that name the key."""
 
+import dataclasses
 import glob
 import inspect
-import dataclasses
 import os
 import subprocess
 import sys
