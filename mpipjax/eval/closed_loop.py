@@ -364,6 +364,23 @@ def run_host(
       f"config.engine: a host (NumPy) controller walks in the MuJoCo engine, got {config.engine!r}"
     )
   t0 = time.perf_counter()
+  res = _walk(name, prosthesis, walkers, config, progress)
+  recorded = (
+    res.channel_names,
+    np.asarray(res.channels, np.float64),
+    res.time_alive,
+    res.fell,
+    res.commands,
+    None,
+    None,
+    None,
+  )
+  return _assemble(name, walkers, config, recorded, (), t0, list(res.chunk_s))
+
+
+def _walk(name, prosthesis, walkers: Walkers, config: ClosedLoopConfig, progress: bool):
+  """One engine run of every walker under `prosthesis`, its channels recorded (what
+  :func:`run` and :func:`run_host` share)."""
   engine = engine_for(walkers, config)
   show = engines.progress_printer(name, config.duration) if progress else None
   n = len(walkers.states)
@@ -376,17 +393,7 @@ def run_host(
     noise_index=np.arange(n) % (n // walkers.copies),
   )
   assert res.channels is not None and res.commands is not None
-  recorded = (
-    res.channel_names,
-    np.asarray(res.channels, np.float64),
-    res.time_alive,
-    res.fell,
-    res.commands,
-    None,
-    None,
-    None,
-  )
-  return _assemble(name, walkers, config, recorded, (), t0, list(res.chunk_s))
+  return res
 
 
 def _assemble(name, walkers, config, recorded, latent, t0, chunk_s) -> ClosedLoopRun:
@@ -503,7 +510,7 @@ def _record(
 ):
   """Walk ``controller`` on every walker: (names, values (n, T, C), time_alive, fell, commands
   (n, T), forecasts (n, T, L, A) or None, phase velocity (n, T) or None, MPC log or None)."""
-  engine = engine_for(walkers, config)
+  engine_for(walkers, config)  # built (and cached) outside the x64 context, as before
   step, record = _prosthesis_fns(walkers, controller, model, tuple(latent))
   # The MJX engine runs in float64 (its controller state is made there too, as its program
   # will see it); the MuJoCo engine in the caller's precision.
@@ -517,19 +524,9 @@ def _record(
   if not isinstance(init, FilterControllerState):
     record = None
   prosthesis = ControlledProsthesis(init, step, config.prosthesis_every, record)
-  show = engines.progress_printer(name, config.duration) if progress else None
   with x64:
-    n = len(walkers.states)
-    res = engine.run(
-      walkers.params,
-      walkers.states,
-      prosthesis=prosthesis,
-      channels=True,
-      progress=show,
-      noise_index=np.arange(n) % (n // walkers.copies),
-    )
+    res = _walk(name, prosthesis, walkers, config, progress)
   chunk_s.extend(res.chunk_s)
-  assert res.channels is not None and res.commands is not None
   n, t_len = res.channels.shape[:2]
   forecasts = velocity = mpc_log = None
   if res.records is not None:
