@@ -225,25 +225,40 @@ tm = Wd.make_world(M.ModelConfig(variant="amputee", visual_meshes=False))
 n = 3  # padded to 4 for two devices
 batched = W.WalkerParams(np.repeat(np.asarray(params.reflex)[None], n, 0),
                          np.repeat(np.asarray(params.init)[None], n, 0))
-states = Wd.initial_states(tm, batched, np.random.default_rng(1), n, joint_sd=0.02)
-rc = St.RolloutConfig(duration=0.05, control_dt=0.01)
-out = []
-for mesh in (parallel.batch_mesh(), parallel.batch_mesh(jax.devices()[:1])):
+# starts at which the two engines agree to rounding over these 5 steps (at some perturbed starts
+# they part by ~1e-2 rad within 10 ms, a discrete event; the 1-s walk above bounds it)
+states = Wd.initial_states(tm, batched, np.random.default_rng(0), n, joint_sd=0.02,
+                           speed_frac=0.05)
+noise = W.WalkerNoise(motor=0.2, sensory=0.02, tau=0.03, seed=4)
+offsets = np.array([0.0, 0.05, -0.05])
+out = {}
+for name, rc in (("quiet", St.RolloutConfig(duration=0.05, control_dt=0.01)),
+                 ("mujoco", St.RolloutConfig(duration=0.05, control_dt=0.01, noise=noise)),
+                 ("mjx", St.RolloutConfig(duration=0.05, control_dt=0.01, noise=noise))):
+  eng = (E.MjxEngine(tm, rc, chunk_seconds=0.05, mesh=parallel.batch_mesh()) if name == "mjx"
+         else E.MujocoEngine(tm, rc, nthread=1))
   steps = []
-  r = E.MjxEngine(tm, rc, chunk_seconds=0.05, mesh=mesh).run(
-    batched, states, prosthesis=np.array([0.0, 0.05, -0.05]),
-    on_step=lambda t, sd, st, c, a: steps.append(np.array(st)))
-  out.append((r, np.array(steps)))
-(a, sa), (b, sb) = out
-assert sa.shape == (5, 3, 1 + tm.model.nq)
-np.testing.assert_allclose(sa, sb, rtol=1e-9, atol=1e-12)
-np.testing.assert_allclose(a.distance, b.distance, rtol=1e-9, atol=1e-12)
-assert np.ptp(sa[-1, :, 1 + tm.layout.root_x_qpos]) > 1e-6  # the walkers differ
-print("SHARDED_OK")
+  r = eng.run(batched, states, prosthesis=offsets,
+              on_step=lambda t, sd, st, c, a: steps.append((np.array(st[:, :1 + tm.model.nq]),
+                                                             np.array(c))))
+  out[name] = (r, np.array([s for s, _ in steps]), np.array([c for _, c in steps]))
+(a, sa, ca), (b, sb, cb), quiet = out["mujoco"], out["mjx"], out["quiet"]
+assert sb.shape == (5, 3, 1 + tm.model.nq) and cb.shape == (5, 3, tm.model.nu)
+# the noise moves the excitations by far more than the engines differ, and both engines (the
+# sharded one with a padded walker) draw the same noise for walker i
+assert np.abs(ca - quiet[2]).max() > 0.05
+np.testing.assert_allclose(cb, ca, atol=1e-9)
+np.testing.assert_allclose(sb, sa, atol=1e-9)
+np.testing.assert_allclose(b.distance, a.distance, atol=1e-9)
+np.testing.assert_allclose(cb[:, :, tm.spring_actuator], np.broadcast_to(offsets, (5, 3)))
+assert np.ptp(sb[-1, :, 1 + tm.layout.root_x_qpos]) > 1e-6  # the walkers differ
+print("SHARDED_OK", np.abs(sb - sa).max(), np.abs(cb - ca).max())
 """
 
 
-def test_mjx_engine_sharded_over_two_devices_equals_one_device():
+def test_mjx_engine_sharded_over_two_devices_draws_the_mujoco_engines_noise():
+  """One MJX program sharded over two (forced host) devices, 3 walkers padded to 4, with the
+  walker's motor and sensory noise: the same walk and excitations as the MuJoCo engine."""
   env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
   res = subprocess.run(
     [sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True, env=env, timeout=900

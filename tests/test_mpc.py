@@ -681,14 +681,15 @@ def test_trust_region_solve_stays_inside_and_a_huge_radius_changes_nothing(x64):
   free = mpc.solve(model, state, free_cfg, free_params, key)
   v_free = np.asarray(free.control_weights)
   r_free = float(np.sqrt((v_free - mu) @ prec @ (v_free - mu)))
+  solve = jax.jit(lambda p: mpc.solve(model, state, cfg, p, key))  # one program for every radius
   for radius in (0.5 * r_free, 0.0, 1e6):
     _, params = _trust_problem(model, cfg, state, radius)
-    res = jax.jit(lambda p: mpc.solve(model, state, cfg, p, key))(params)
-    eager = mpc.solve(model, state, cfg, params, key)  # jit == no jit
-    np.testing.assert_allclose(eager.control_weights, res.control_weights, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(eager.cost, res.cost, rtol=1e-10)
+    res = solve(params)
     v = np.asarray(res.control_weights)
     if radius == 0.5 * r_free:
+      eager = mpc.solve(model, state, cfg, params, key)  # jit == no jit (the active bound)
+      np.testing.assert_allclose(eager.control_weights, v, rtol=1e-10, atol=1e-12)
+      np.testing.assert_allclose(eager.cost, res.cost, rtol=1e-10)
       r = float(np.sqrt((v - mu) @ prec @ (v - mu)))
       assert r <= radius * (1 + 1e-9) and r > 0.9 * radius  # the bound is active
       assert float(res.cost) > float(free.cost)

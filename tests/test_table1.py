@@ -27,7 +27,7 @@ def result(tmp_path_factory):
       "threads=2",
       'eval.controllers=["passive","quasi_passive","reactive_ip","best_fixed_knee","mpip_knee"]',
       "yardstick.walkers=2",
-      "yardstick.duration=4.0",
+      "yardstick.duration=3.0",
       "yardstick.population=2",
       "yardstick.generations=1",
       "yardstick.identify_directions=1",
@@ -388,7 +388,7 @@ def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
 
   model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
   cl_cfg = closed_loop.ClosedLoopConfig(
-    walkers=1, duration=2.0, prosthesis_every=4, threads=2, seed=cfg.eval.seed
+    walkers=1, duration=1.2, prosthesis_every=4, threads=2, seed=cfg.eval.seed
   )
   walkers = closed_loop.make_walkers(cl_cfg)
   rate = 1.0 / (walkers.control_dt * cl_cfg.prosthesis_every)

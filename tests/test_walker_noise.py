@@ -1,6 +1,7 @@
 """The walker's motor and sensory noise (human variability) and the powered prosthesis world:
-noise off is the committed walker exactly; noise on is reproducible, paired by walker index, the
-same in both engines; the stride CVs; the [world] torque limit reaches the compiled actuator."""
+noise off is the committed walker exactly; noise on is reproducible and paired by walker index
+(the same in both engines: tests/test_engines.py); the stride CVs; the [world] torque limit
+reaches the compiled actuator."""
 
 import math
 import os
@@ -126,26 +127,6 @@ def test_motor_noise_is_signal_dependent_and_sensory_noise_spares_absent_sensors
   # unflatten inverts flatten
   raw = jnp.arange(W.N_SENSORS, dtype=jnp.float32)
   np.testing.assert_array_equal(W.flatten_sensors(W.unflatten_sensors(raw)), raw)
-
-
-def test_both_engines_draw_the_same_noise(world):
-  tm, params = world
-  b, states = _population(tm, params, 2)
-  noise = W.WalkerNoise(motor=0.2, sensory=0.02, tau=0.03, seed=4)
-  rc = St.RolloutConfig(duration=0.2, control_dt=0.01, noise=noise)
-  ctrls = {}
-  for name, eng in (
-    ("mujoco", E.MujocoEngine(tm, rc, nthread=1)),
-    ("mjx", E.MjxEngine(tm, rc, chunk_seconds=0.1)),
-  ):
-    got = []
-    eng.run(b, states, on_step=lambda t, sd, st, ctrl, alive: got.append(np.array(ctrl)))
-    ctrls[name] = np.stack(got, 1)
-  quiet = _walk(tm, b, states, W.WalkerNoise(), duration=0.2).log["ctrl"]
-  # the noise moves the excitations by far more than the engines differ
-  assert np.max(np.abs(ctrls["mujoco"] - quiet)) > 0.05
-  np.testing.assert_allclose(ctrls["mjx"][:, :5], ctrls["mujoco"][:, :5], atol=1e-4)
-  np.testing.assert_allclose(ctrls["mjx"], ctrls["mujoco"], atol=2e-2)
 
 
 def test_walker_section_maps_to_the_noise_and_checks_it():

@@ -10,6 +10,7 @@ walker's physics state (``mj_forward`` per walker, then one jitted channel progr
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from collections.abc import Callable
 
 import jax
@@ -27,6 +28,28 @@ from mpipjax.sim.world import World
 __all__ = ["ChannelReader", "MujocoEngine"]
 
 _STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS
+
+# Jitted programs shared by the engines, readers and runs of one world object or controller step
+# (a new engine, reader or run would otherwise trace and compile them again: ~5 s per engine on a
+# CPU). Keyed by the object's identity and the settings the program closes over; the entry keeps
+# its object alive, so an identity is never reused while it is cached.
+_PROGRAMS: OrderedDict = OrderedDict()
+_PROGRAMS_KEPT = 16
+
+
+def _shared(anchor, key: tuple, build: Callable):
+  """``build()``'s programs for the object ``anchor`` and ``key``, built once (the least
+  recently used of :data:`_PROGRAMS_KEPT` entries dropped)."""
+  full = (id(anchor),) + key
+  hit = _PROGRAMS.get(full)
+  if hit is not None and hit[0] is anchor:
+    _PROGRAMS.move_to_end(full)
+    return hit[1]
+  programs = build()
+  _PROGRAMS[full] = (anchor, programs)
+  while len(_PROGRAMS) > _PROGRAMS_KEPT:
+    _PROGRAMS.popitem(last=False)
+  return programs
 
 
 class ChannelReader:
@@ -46,8 +69,14 @@ class ChannelReader:
     self.slay = sensors_lib.sensor_layout(world.model, world.model_config)
     self.d = mujoco.MjData(self.m)
     slay = self.slay
-    self._observed = jax.jit(jax.vmap(lambda x: sensors_lib.compute_observed(x, slay)))
-    self._all = jax.jit(jax.vmap(lambda x: sensors_lib.compute(x, slay)))
+    self._observed, self._all = _shared(
+      world,
+      ("channels",),
+      lambda: (
+        jax.jit(jax.vmap(lambda x: sensors_lib.compute_observed(x, slay))),
+        jax.jit(jax.vmap(lambda x: sensors_lib.compute(x, slay))),
+      ),
+    )
     self.channels = sensors_lib.channels(slay)
     self.names = tuple(c[0] for c in self.channels)
     self.observed_names = tuple(c[0] for c in sensors_lib.OBSERVED)
@@ -89,8 +118,14 @@ class _HostController:
   def __init__(self, p: ControlledProsthesis, reader: ChannelReader):
     self.p, self.reader = p, reader
     self.state = p.init
-    self._step = jax.jit(jax.vmap(p.step))
-    self._record = None if p.record is None else jax.jit(jax.vmap(p.record))
+    self._step, self._record = _shared(
+      p.step,
+      ("controller", p.record),
+      lambda: (
+        jax.jit(jax.vmap(p.step)),
+        None if p.record is None else jax.jit(jax.vmap(p.record)),
+      ),
+    )
     self.command: np.ndarray | None = None
     self.record: np.ndarray | None = None  # of the state after the last tick
     self.calls = 0
@@ -154,9 +189,15 @@ class MujocoEngine:
     self.nthread = nthread or max(1, (os.cpu_count() or 1))
     self.datas = [mujoco.MjData(world.model) for _ in range(self.nthread)]
     self.wc = step_lib.walker_config(world, rollout_config)
-    noise = rollout_config.noise
-    self._init = jax.jit(jax.vmap(step_lib.walker_init(world, self.wc, noise)))
-    self._step = jax.jit(jax.vmap(step_lib.walker_step(world, self.wc, noise)))
+    noise, wc = rollout_config.noise, self.wc
+    self._init, self._step = _shared(
+      world,
+      ("walker", wc, noise),
+      lambda: (
+        jax.jit(jax.vmap(step_lib.walker_init(world, wc, noise))),
+        jax.jit(jax.vmap(step_lib.walker_step(world, wc, noise))),
+      ),
+    )
     self._reader: ChannelReader | None = None
 
   @property
