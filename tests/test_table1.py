@@ -27,7 +27,7 @@ def result(tmp_path_factory):
       "threads=2",
       'eval.controllers=["passive","quasi_passive","reactive_ip","best_fixed_knee","mpip_knee"]',
       "yardstick.walkers=2",
-      "yardstick.duration=3.0",
+      "yardstick.duration=4.0",
       "yardstick.population=2",
       "yardstick.generations=1",
       "yardstick.identify_directions=1",

@@ -319,6 +319,12 @@ def identification_table(cfg, model: IPModel, path: str, ip_fp: str, resume: boo
   base = best_curve.curve(best_curve.quasi_passive_shape(cfg.demos.quasi_passive), training.bounds)
   m = training.measure(base[None])
   ok = m["strides"][0] > 0
+  if not ok.any():
+    raise ValueError(
+      f"yardstick.duration: {ys.duration} s gives no complete stride on any of the "
+      f"{ys.walkers} training walkers (the identification needs the mean stride time); "
+      "expected a longer walk"
+    )
   stride_time = float(np.mean(m["knee"]["stride"][0][ok] / m["knee"]["second"][0][ok]))
   extra = [(n, np.asarray(f["curve"]) - base) for n, f in found.items()]
   res = identification.identify(
