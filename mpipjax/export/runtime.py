@@ -93,15 +93,42 @@ def write(path, header: dict, arrays: dict) -> None:
     np.savez(f, **{HEADER_KEY: np.frombuffer(blob, np.uint8)}, **arrays)  # type: ignore[arg-type]
 
 
+# Largest array a controller file may hold (a header claiming more is refused before allocating).
+MAX_ARRAY_BYTES = 1 << 30
+
+
+def _check_members(path, where: str) -> None:
+  """Refuse, before NumPy allocates, a member whose `.npy` header claims more bytes than the
+  member holds or than ``MAX_ARRAY_BYTES`` (a corrupt or hostile header)."""
+  with zipfile.ZipFile(path) as z:
+    for info in z.infolist():
+      with z.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+          shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+        else:
+          shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+      n_bytes = math.prod(shape) * dtype.itemsize
+      if n_bytes > MAX_ARRAY_BYTES or n_bytes > info.file_size:
+        raise ControllerFileError(
+          f"{where}: member {info.filename!r} claims {n_bytes} bytes in {info.file_size} "
+          "(corrupt header)"
+        )
+
+
 def read(path) -> tuple[dict, dict]:
   """Read and verify a controller file. Returns `(header, arrays)`.
 
   Raises:
-    ControllerFileError: unreadable or corrupt file, wrong format or schema version, an edited
-      header, a missing or extra array, or an array whose SHA-256 does not match.
+    ControllerFileError: unreadable or corrupt file (any failure of reading it, whatever the
+      cause), wrong format or schema version, an edited header, a missing or extra array, or an
+      array whose SHA-256 does not match.
   """
   where = os.fspath(path)
   try:
+    if not zipfile.is_zipfile(path):
+      raise ControllerFileError(f"{where}: unreadable or corrupt file (not an .npz archive)")
+    _check_members(path, where)
     with np.load(path, allow_pickle=False) as f:
       names = set(f.files)
       if HEADER_KEY not in names:
@@ -110,13 +137,13 @@ def read(path) -> tuple[dict, dict]:
       data = {k: f[k] for k in names - {HEADER_KEY}}
   except ControllerFileError:
     raise
-  except (OSError, ValueError, zipfile.BadZipFile, EOFError, KeyError) as e:
+  except Exception as e:  # noqa: BLE001  the file is untrusted: any failure is a refusal
     raise ControllerFileError(
       f"{where}: unreadable or corrupt file ({type(e).__name__}: {e})"
     ) from None
   try:
     header = json.loads(raw.tobytes().decode())
-  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+  except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
     raise ControllerFileError(f"{where}: header is not valid JSON ({e})") from None
   if not isinstance(header, dict):
     raise ControllerFileError(f"{where}: header is not a JSON object")
@@ -127,7 +154,11 @@ def read(path) -> tuple[dict, dict]:
       f"{where}: schema version {header.get('schema_version')!r}, this "
       f"runtime reads version {SCHEMA_VERSION}"
     )
-  if header.get("header_sha256") != header_sha256(header):
+  try:
+    intact = header.get("header_sha256") == header_sha256(header)
+  except (TypeError, ValueError) as e:  # NaN or a non-JSON value in a hand-made header
+    raise ControllerFileError(f"{where}: header cannot be checksummed ({e})") from None
+  if not intact:
     raise ControllerFileError(
       f"{where}: header checksum mismatch (the header was edited or corrupted)"
     )
@@ -140,6 +171,8 @@ def read(path) -> tuple[dict, dict]:
     )
   for k, spec in specs.items():
     a = data[k]
+    if not isinstance(spec, dict):
+      raise ControllerFileError(f"{where}: header entry of array {k!r} is not an object")
     if a.dtype.str != spec.get("dtype") or list(a.shape) != spec.get("shape"):
       raise ControllerFileError(
         f"{where}: array {k!r} is {a.dtype.str}{list(a.shape)}, the "
@@ -148,6 +181,230 @@ def read(path) -> tuple[dict, dict]:
     if array_sha256(a) != spec.get("sha256"):
       raise ControllerFileError(f"{where}: checksum mismatch for array {k!r}")
   return header, data
+
+
+# ---- contents ----------------------------------------------------------------------------------
+
+_FLOAT_ARRAYS = (
+  "basis_centers",
+  "basis_width",
+  "initial_ensemble",
+  "prior_weights",
+  "observation_noise",
+  "sensor_lo",
+  "sensor_hi",
+  "command_lo",
+  "command_hi",
+  "mean_control_weights",
+  "control_lo",
+  "control_hi",
+  "prior_control_mean",
+  "prior_weight_cov",
+  "random_unit_starts",
+  "cost_coefficients",
+  "learning_rates",
+  "quadrature_x01",
+  "quadrature_w01",
+)
+_INDEX_ARRAYS = ("observed_index", "control_index", "control_weight_index", "other_weight_index")
+
+
+def _number(where: str, x, name: str, lo: float = -math.inf, positive: bool = False) -> float:
+  """A finite real number from the header (bool and strings are not numbers)."""
+  if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+    raise ControllerFileError(f"{where}: {name} is {x!r}, expected a finite number")
+  if (positive and not x > 0) or x < lo:
+    bound = "> 0" if positive else f">= {lo:g}"
+    raise ControllerFileError(f"{where}: {name} is {x!r}, expected {bound}")
+  return float(x)
+
+
+def _count(where: str, x, name: str, minimum: int) -> int:
+  if isinstance(x, bool) or not isinstance(x, int) or x < minimum:
+    raise ControllerFileError(f"{where}: {name} is {x!r}, expected an integer >= {minimum}")
+  return x
+
+
+def validate(header: dict, arrays: dict, where: str = "controller file") -> None:
+  """Check a verified file's contents before the first tick: finite bounds with `lo < hi`,
+  positive rates and noises, an ensemble of at least 2 members, channel indices in range and
+  consistent shapes. The checksums prove the file is what was written, not that it is sane.
+
+  Raises:
+    ControllerFileError: the first problem found, naming the entry.
+  """
+
+  def fail(msg):
+    raise ControllerFileError(f"{where}: {msg}")
+
+  def get(obj, *keys):
+    for k in keys:
+      if not isinstance(obj, dict) or k not in obj:
+        fail(f"header has no {'.'.join(keys)!r}")
+      obj = obj[k]
+    return obj
+
+  need = set(_FLOAT_ARRAYS) | set(_INDEX_ARRAYS)
+  if get(header, "basis_kind") == "vonmises":
+    need |= {"gl_x01", "gl_w01"}
+  if header["basis_kind"] == "polynomial":
+    need |= {"legendre_coeffs"}
+  if header["basis_kind"] not in ("gaussian", "vonmises", "polynomial"):
+    fail(f"basis_kind {header['basis_kind']!r} is unknown to this runtime")
+  for k in sorted(need):
+    if k not in arrays:
+      fail(f"array {k!r} is missing")
+  for k in _FLOAT_ARRAYS + ("gl_x01", "gl_w01", "legendre_coeffs"):
+    if k in arrays and np.asarray(arrays[k]).dtype.kind != "f":
+      fail(f"array {k!r} has dtype {np.asarray(arrays[k]).dtype}, expected floating point")
+  for k in _INDEX_ARRAYS:
+    if np.asarray(arrays[k]).dtype.kind not in "iu" or np.asarray(arrays[k]).ndim != 1:
+      fail(f"array {k!r} must be a 1-D integer array")
+  a = {k: np.asarray(v) for k, v in arrays.items()}
+  names, groups, units = (get(header, "channels", k) for k in ("names", "groups", "units"))
+  if not (isinstance(names, list) and isinstance(groups, list) and isinstance(units, list)):
+    fail("channels.names / groups / units must be lists")
+  d = len(names)
+  if d == 0 or len(groups) != d or len(units) != d:
+    fail(f"channels: {d} names, {len(groups)} groups, {len(units)} units")
+  if not all(isinstance(n, str) for n in names) or len(set(names)) != d:
+    fail("channels.names must be distinct strings")
+  b = _count(where, get(header, "n_basis"), "n_basis", 1)
+  if not isinstance(get(header, "cyclic"), bool):
+    fail(f"cyclic is {header['cyclic']!r}, expected true or false")
+  rates = get(header, "rates")
+  sample_rate = _number(where, get(rates, "sample_rate"), "rates.sample_rate", positive=True)
+  control_rate = _number(where, get(rates, "control_rate"), "rates.control_rate", positive=True)
+  if not math.isfinite(sample_rate / control_rate):
+    fail("rates: sample_rate / control_rate is not finite")
+  filt = get(header, "filter")
+  _number(where, get(filt, "wrap_pull"), "filter.wrap_pull", lo=0.0)
+  if filt["wrap_pull"] > 1:
+    fail(f"filter.wrap_pull is {filt['wrap_pull']!r}, expected a number in [0, 1]")
+
+  def shape(k, expected):
+    if a[k].shape != expected:
+      fail(f"array {k!r} has shape {a[k].shape}, expected {expected}")
+
+  def finite(k):
+    if not np.all(np.isfinite(a[k])):
+      fail(f"array {k!r} holds non-finite values")
+
+  def index(k, n, what):
+    i = a[k]
+    if i.size and (i.min() < 0 or i.max() >= n):
+      fail(f"array {k!r} holds {i.tolist()}, outside the {n} {what}")
+
+  shape("basis_centers", (b,))
+  shape("basis_width", ())
+  for k in ("basis_centers", "basis_width"):
+    finite(k)
+  if not a["basis_width"] > 0:
+    fail(f"basis_width is {float(a['basis_width'])}, expected > 0")
+  n_w = d * b
+  ens = a["initial_ensemble"]
+  if ens.ndim != 2 or ens.shape[1] != 2 + n_w:
+    fail(f"array 'initial_ensemble' has shape {ens.shape}, expected (E, {2 + n_w})")
+  e = ens.shape[0]
+  if e < 2:
+    fail(f"ensemble of {e} member(s); the filter needs at least 2")
+  shape("prior_weights", (e, n_w))
+  for k in ("initial_ensemble", "prior_weights"):
+    finite(k)
+  shape("observation_noise", (d,))
+  finite("observation_noise")
+  if not np.all(a["observation_noise"] > 0):
+    fail(f"observation_noise {a['observation_noise'].tolist()}: every noise must be > 0")
+  for k in ("sensor_lo", "sensor_hi"):
+    shape(k, (d,))
+    if np.isnan(a[k]).any():
+      fail(f"array {k!r} holds NaN")
+  if not np.all(a["sensor_lo"] < a["sensor_hi"]):
+    fail("sensor_lo must be below sensor_hi in every channel")
+  index("observed_index", d, "channels")
+  index("control_index", d, "channels")
+  n_obs, c = a["observed_index"].shape[0], a["control_index"].shape[0]
+  if n_obs == 0 or c == 0:
+    fail(f"{n_obs} observed and {c} control channels; need at least one of each")
+  if len(set(a["observed_index"].tolist())) != n_obs:
+    fail("observed_index repeats a channel")
+  for k in ("command_lo", "command_hi"):
+    shape(k, (c,))
+    finite(k)
+  if not np.all(a["command_lo"] < a["command_hi"]):
+    fail(
+      f"command bounds [{a['command_lo'].tolist()}, {a['command_hi'].tolist()}]: expected lo < hi"
+    )
+  shape("mean_control_weights", (c, b))
+  finite("mean_control_weights")
+  index("control_weight_index", n_w, "weights")
+  index("other_weight_index", n_w, "weights")
+  n_u = a["control_weight_index"].shape[0]
+  if n_u != c * b or n_u + a["other_weight_index"].shape[0] != n_w:
+    fail(f"{n_u} control weights and {a['other_weight_index'].shape[0]} others, of {n_w}")
+  for k in ("control_lo", "control_hi", "prior_control_mean"):
+    shape(k, (n_u,))
+    finite(k)
+  if not np.all(a["control_lo"] <= a["control_hi"]):
+    fail("control_lo must not exceed control_hi")
+  shape("prior_weight_cov", (n_w, n_w))
+  finite("prior_weight_cov")
+  starts = a["random_unit_starts"]
+  if starts.ndim != 2 or starts.shape[1] != n_u:
+    fail(f"array 'random_unit_starts' has shape {starts.shape}, expected (K, {n_u})")
+  finite("random_unit_starts")
+  m = get(header, "mpc")
+  iterations = _count(where, get(m, "iterations"), "mpc.iterations", 0)
+  _count(where, get(m, "n_candidates"), "mpc.n_candidates", 1)
+  shape("learning_rates", (iterations,))
+  finite("learning_rates")
+  for k in (
+    "shrinkage",
+    "ridge",
+    "prior_blend",
+    "signal_horizon",
+    "control_horizon",
+    "covariance_epsilon",
+  ):
+    _number(where, get(m, k), f"mpc.{k}", lo=0.0)
+  if m.get("optimizer") == "adam":
+    for k in ("adam_b1", "adam_b2", "adam_eps", "adam_eps_root"):
+      _number(where, get(m, k), f"mpc.{k}", lo=0.0)
+  cost = get(header, "cost")
+  terms = get(cost, "term_names")
+  if not isinstance(terms, list) or a["cost_coefficients"].shape != (len(terms),):
+    fail("cost.term_names and cost_coefficients differ in length")
+  finite("cost_coefficients")
+  for k in ("knee_force_reduction", "knee_force_increase", "muscle_force_reduction"):
+    if k not in terms:
+      fail(f"cost.term_names lacks {k!r}")
+  for k in ("ankle_symmetry", "control_change"):
+    if k not in terms:
+      fail(f"cost.term_names lacks {k!r}")
+  _number(where, get(cost, "symmetry_shift"), "cost.symmetry_shift")
+  ch = get(cost, "channels")
+  for k in ("knee", "muscle"):
+    idx = get(ch, k)
+    if not isinstance(idx, list) or not all(
+      isinstance(i, int) and not isinstance(i, bool) and 0 <= i < d for i in idx
+    ):
+      fail(f"cost.channels.{k} is {idx!r}, expected channel indices in [0, {d})")
+  for k in ("prosthesis_ankle", "intact_ankle"):
+    i = ch.get(k)
+    if i is not None and (isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < d):
+      fail(f"cost.channels.{k} is {i!r}, expected a channel index in [0, {d}) or null")
+  for k in ("quadrature_x01", "quadrature_w01", "gl_x01", "gl_w01"):
+    if k in a:
+      if a[k].ndim != 1:
+        fail(f"array {k!r} must be 1-D")
+      finite(k)
+  if a["quadrature_x01"].shape != a["quadrature_w01"].shape:
+    fail("quadrature_x01 and quadrature_w01 differ in shape")
+  if "gl_x01" in need and a["gl_x01"].shape != a["gl_w01"].shape:
+    fail("gl_x01 and gl_w01 differ in shape")
+  if header["basis_kind"] == "polynomial":
+    shape("legendre_coeffs", (b, b))
+    finite("legendre_coeffs")
 
 
 # ---- basis -----------------------------------------------------------------------------------
@@ -229,7 +486,34 @@ COUNTERS = (
   "filter_resets",
   "mpc_fallbacks",
   "commands_clipped",
+  "dt_invalid",
 )
+
+
+def _real_vector(x, name: str) -> np.ndarray:
+  """`x` as a float64 vector: a 1-D array of real numbers (ints or floats), else ValueError."""
+  try:
+    a = np.asarray(x)
+  except (ValueError, TypeError) as e:  # ragged nesting
+    raise ValueError(f"{name}: expected a 1-D vector of real numbers ({e})") from None
+  if a.dtype.kind not in "fiu":
+    raise ValueError(f"{name}: expected real numbers, got dtype {a.dtype}")
+  if a.ndim != 1:
+    raise ValueError(f"{name}: expected a 1-D vector, got shape {a.shape}")
+  return a.astype(np.float64)
+
+
+def _bool_vector(x, n: int) -> np.ndarray:
+  """`x` as a bool vector of length `n`: booleans only (no numbers, no strings), else ValueError."""
+  try:
+    a = np.asarray(x)
+  except (ValueError, TypeError) as e:
+    raise ValueError(f"mask: expected {n} booleans ({e})") from None
+  if a.dtype.kind != "b":
+    raise ValueError(f"mask: expected booleans, got dtype {a.dtype}")
+  if a.shape != (n,):
+    raise ValueError(f"mask: expected shape ({n},), got {a.shape}")
+  return a.copy()
 
 
 class DeviceController:
@@ -250,6 +534,7 @@ class DeviceController:
   """
 
   def __init__(self, header: dict, arrays: dict):
+    validate(header, arrays)
     self.header = header
     ch = header["channels"]
     self.names = tuple(ch["names"])
@@ -307,9 +592,13 @@ class DeviceController:
   def load(cls, path) -> DeviceController:
     """Read, verify and prepare a controller file (raises ``ControllerFileError``)."""
     header, arrays = read(path)
+    where = os.fspath(path)
     try:
+      validate(header, arrays, where)
       return cls(header, arrays)
-    except (KeyError, TypeError, ValueError, IndexError) as e:
+    except ControllerFileError:
+      raise
+    except Exception as e:  # noqa: BLE001  whatever a verified but wrong file provokes
       raise ControllerFileError(
         f"{os.fspath(path)}: inconsistent controller file ({type(e).__name__}: {e})"
       ) from None
@@ -391,28 +680,34 @@ class DeviceController:
   # -- the tick --------------------------------------------------------------------------------
 
   def _full_observation(self, obs, mask):
-    """Map `obs` (observed channels, or all D channels) onto `(y (D,), used (D,) bool)`."""
-    obs = np.asarray(obs, np.float64).reshape(-1)
-    d = self.n_channels
-    if obs.shape[0] == len(self.observed_index):
-      y = np.zeros(d)
-      used = np.zeros(d, bool)
-      y[self.observed_index] = obs
-      m = np.ones(obs.shape[0], bool) if mask is None else np.asarray(mask, bool).reshape(-1)
-      if m.shape != obs.shape:
-        raise ValueError(f"mask: expected shape {obs.shape}, got {m.shape}")
-      used[self.observed_index] = m
+    """Map `obs` onto `(y (D,), used (D,) bool)` under ``step``'s input contract.
+
+    The observed channels are the only measurements: in the full form the other slots are
+    ignored whatever they and the mask hold.
+    """
+    obs = _real_vector(obs, "obs")
+    d, n_obs = self.n_channels, len(self.observed_index)
+    if obs.shape[0] == n_obs:
+      m = np.ones(n_obs, bool) if mask is None else _bool_vector(mask, n_obs)
+      obs_observed = obs
     elif obs.shape[0] == d:
-      y = obs.copy()
-      used = np.ones(d, bool) if mask is None else np.asarray(mask, bool).reshape(-1).copy()
-      if used.shape != (d,):
-        raise ValueError(f"mask: expected shape ({d},), got {used.shape}")
+      if mask is None:
+        raise ValueError(
+          f"mask: required with the full form of obs ({d} values, all channels "
+          f"{list(self.names)}): True where an observed channel's value is valid"
+        )
+      m = _bool_vector(mask, d)[self.observed_index]
+      obs_observed = obs[self.observed_index]
     else:
       raise ValueError(
-        f"obs: expected {len(self.observed_index)} values (channels "
-        f"{list(self.observed)}) or {d} (all channels {list(self.names)}), got "
+        f"obs: expected {n_obs} values (channels "
+        f"{list(self.observed)}) or {d} (all channels {list(self.names)}) with a mask, got "
         f"{obs.shape[0]}"
       )
+    y = np.zeros(d)
+    used = np.zeros(d, bool)
+    y[self.observed_index] = obs_observed
+    used[self.observed_index] = m
     finite = np.isfinite(y)
     bad = used & ~finite
     self.counters["unobserved_nonfinite"] += int(bad.sum())
@@ -424,14 +719,44 @@ class DeviceController:
     y[~used] = 0.0
     return y, used
 
+  def _tick_dt(self, dt_steps) -> float:
+    """Samples since the last tick: ``None`` is the nominal ``dt_steps``; a non-finite or
+    non-positive number is missing time (counted in ``dt_invalid``; the nominal step is
+    predicted); anything but a real number is a ``ValueError``."""
+    if dt_steps is None:
+      return self.dt_steps
+    if isinstance(dt_steps, np.ndarray) and dt_steps.shape == ():
+      dt_steps = dt_steps[()]
+    if isinstance(dt_steps, (bool, np.bool_)) or not isinstance(
+      dt_steps, (int, float, np.integer, np.floating)
+    ):
+      raise ValueError(
+        f"dt_steps: expected a real number of samples or None, got {type(dt_steps).__name__}"
+      )
+    dt = float(dt_steps)
+    if not (math.isfinite(dt) and dt > 0):
+      self.counters["dt_invalid"] += 1
+      return self.dt_steps
+    return dt
+
   def step(self, obs, mask=None, dt_steps: float | None = None) -> np.ndarray:
     """One control tick: filter on `obs`, solve the MPC, return the command.
 
+    Input contract (anything else is a ``ValueError`` naming the argument):
+
+    * `obs` is a 1-D vector of real numbers (ints or floats; no bools, strings, dates), either
+      exactly one value per observed channel (``self.observed`` order), or one per model
+      channel (``self.names``) together with a mask. The observed channels are the only
+      measurements: in the full form the other slots are ignored whatever they hold.
+    * `mask` holds booleans (a bool array or a list of bools), one per value of `obs`; `None`
+      (all valid) only with the observed-channels form. Non-finite values count as missing
+      either way.
+    * `dt_steps` is a real number or `None`; a non-finite or non-positive value is missing
+      time: counted in ``counters["dt_invalid"]``, the nominal step is predicted.
+
     Args:
-      obs: sensor values, either one per observed channel (``self.observed`` order) or one per
-        model channel (``self.names``; unobserved ones may hold anything, e.g. NaN).
-      mask: bools of the same length, True where the value is valid; `None` = all (non-finite
-        values count as missing either way).
+      obs: sensor values (see above).
+      mask: booleans, True where the value is valid.
       dt_steps: samples (at the demonstrations' rate) since the last tick; `None` uses
         ``sample_rate / control_rate`` from the file.
 
@@ -443,9 +768,7 @@ class DeviceController:
     if self.observe_command:  # the device knows what it commanded last tick
       y[self.control_index] = self.last_command
       used[self.control_index] = True
-    dt = self.dt_steps if dt_steps is None else float(dt_steps)
-    if not math.isfinite(dt) or dt < 0:
-      dt = self.dt_steps
+    dt = self._tick_dt(dt_steps)
     self.counters["steps"] += 1
     with np.errstate(all="ignore"):
       self._predict(dt)
