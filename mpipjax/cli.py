@@ -26,6 +26,7 @@ import argparse
 import contextlib
 import hashlib
 import json
+import math
 import os
 import sys
 import time
@@ -96,6 +97,88 @@ def _write_json(path: str, obj) -> None:
     f.write("\n")
 
 
+def _json_safe(obj):
+  """`obj` with non-finite floats as the strings "inf", "-inf", "nan" (JSON has no such
+  numbers; e.g. ``export.sensor_gate = inf`` in a config stored in a file's header)."""
+  if isinstance(obj, float) and not math.isfinite(obj):
+    return "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+  if isinstance(obj, dict):
+    return {k: _json_safe(v) for k, v in obj.items()}
+  if isinstance(obj, (list, tuple)):
+    return [_json_safe(v) for v in obj]
+  return obj
+
+
+def _differences(a, b, prefix: str = "") -> list[str]:
+  """Dotted keys where two JSON trees differ, `key: a vs b`."""
+  if isinstance(a, dict) and isinstance(b, dict):
+    out = []
+    for k in sorted(set(a) & set(b)):  # a key one version lacks is no difference
+      out += _differences(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+    return out
+  return [] if a == b else [f"{prefix}: {a!r} vs {b!r}"]
+
+
+def _check_checkpoint_matches(cfg, ck, ckpt_path: str) -> None:
+  """Refuse a checkpoint fitted with other ``[ip]`` settings than `cfg`'s (another config's
+  checkpoint: its basis and channels would silently replace this config's)."""
+  mine = config_lib.to_dict(cfg)["ip"]
+  theirs = (ck.config or {}).get("ip")
+  diffs = [] if theirs is None else _differences(theirs, mine, "ip")
+  model = ck.model
+  basis = cfg.ip.fit.basis
+  if model.layout.n_basis != basis.n_basis:
+    diffs.append(f"ip.fit.basis.n_basis: {model.layout.n_basis} vs {basis.n_basis}")
+  if model.basis.kind != basis.kind:
+    diffs.append(f"ip.fit.basis.kind: {model.basis.kind!r} vs {basis.kind!r}")
+  if cfg.ip.channels and tuple(model.layout.names) != tuple(cfg.ip.channels):
+    diffs.append(f"ip.channels: {list(model.layout.names)} vs {list(cfg.ip.channels)}")
+  if diffs:
+    shown = "; ".join(dict.fromkeys(diffs))
+    raise ValueError(
+      f"--checkpoint: {ckpt_path!r} was fitted with other [ip] settings than this config "
+      f"(checkpoint vs config: {shown}); export it with the config it was trained with "
+      f"(e.g. {_config_path_for(ckpt_path)}) or train again"
+    )
+
+
+def _check_finite_model(model, demos_path: str) -> None:
+  """Refuse a fit with a non-finite array (e.g. a channel of 1e300: its covariance overflows)."""
+  import numpy as np
+
+  from mpipjax import checkpoint
+
+  bad = [k for k, a in checkpoint.model_arrays(model).items() if not np.all(np.isfinite(a))]
+  if bad:
+    names, b = model.layout.names, model.layout.n_basis
+    w = np.asarray(model.weight_cov)
+    rows = ~np.isfinite(w).all(axis=1) if w.ndim == 2 else np.zeros(0, bool)
+    chans = sorted({names[i // b] for i in np.flatnonzero(rows)})
+    where = f" (channels {chans})" if chans else ""
+    raise ValueError(
+      f"--demos: the fit of {demos_path!r} is not finite in {bad}{where}; check the "
+      "demonstrations' values and units (no checkpoint written)"
+    )
+
+
+def _check_finite_metrics(result: dict, what: str) -> None:
+  """A metric that came out NaN or infinite is an error, not a result."""
+  bad = []
+
+  def walk(obj, key):
+    if isinstance(obj, bool):
+      return
+    if isinstance(obj, float) and not math.isfinite(obj):
+      bad.append(key)
+    elif isinstance(obj, dict):
+      for k, v in obj.items():
+        walk(v, f"{key}.{k}" if key else str(k))
+
+  walk(result, "")
+  if bad:
+    raise ValueError(f"{what}: non-finite metrics {bad}; check the settings (nothing written)")
+
+
 # ---- subcommands -----------------------------------------------------------------------------
 
 
@@ -154,6 +237,7 @@ def cmd_train(args, cfg) -> int:
     flush=True,
   )
   model = fit(demos, cfg.ip.fit)
+  _check_finite_model(model, demos_path)
   report = reconstruction_report(model)
   meta = {
     "demos": os.path.abspath(demos_path),
@@ -206,12 +290,15 @@ def cmd_export(args, cfg) -> int:
   ckpt_path = args.checkpoint or _default_out(cfg, "checkpoint")
   out = args.out or _default_out(cfg, "controller.npz")
   ck = checkpoint.load_model(ckpt_path)
-  meta = {
-    "checkpoint": os.path.abspath(ckpt_path),
-    "checkpoint_step": ck.step,
-    "training": ck.metadata,
-    "config": config_lib.to_dict(cfg),
-  }
+  _check_checkpoint_matches(cfg, ck, ckpt_path)
+  meta = _json_safe(
+    {
+      "checkpoint": os.path.abspath(ckpt_path),
+      "checkpoint_step": ck.step,
+      "training": ck.metadata,
+      "config": config_lib.to_dict(cfg),
+    }
+  )
   frozen = build_controller(cfg, ck.model, meta)
   os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
   frozen.save(out)
@@ -402,6 +489,7 @@ def cmd_evaluate(args, cfg) -> int:
     result = device_loop.evaluate(cfg, controller, out_dir, progress=not args.quiet)
   else:
     result = evaluate_stream(controller, cfg, quiet=args.quiet)
+    _check_finite_metrics(result, "evaluate")
   _write_json(os.path.join(out_dir, "evaluation.json"), result)
   if twin:
     print(
@@ -762,9 +850,25 @@ def main(argv=None) -> int:
       cfg = config_lib.load(args.config, args.set)
     with _precision(args, cfg) if cfg is not None else contextlib.nullcontext():
       return int(args.fn(args, cfg) or 0)
-  except ValueError as e:  # bad configs, files, checkpoints: one line, no traceback
-    print(f"mpipjax {args.command}: error: {e}", file=sys.stderr)
+  except (ValueError, OSError) as e:  # bad configs, files, checkpoints: one line, no traceback
+    print(f"mpipjax {args.command}: error: {_one_line(e)}", file=sys.stderr)
     return 2
+  except KeyboardInterrupt:
+    print(f"mpipjax {args.command}: interrupted", file=sys.stderr)
+    return 130
+  except Exception as e:  # noqa: BLE001  a bug or an input no check foresaw: still one line
+    if os.environ.get("MPIPJAX_TRACEBACK"):
+      raise
+    print(
+      f"mpipjax {args.command}: error: {type(e).__name__}: {_one_line(e)} (unexpected; "
+      "MPIPJAX_TRACEBACK=1 shows the traceback)",
+      file=sys.stderr,
+    )
+    return 1
+
+
+def _one_line(e: BaseException) -> str:
+  return " ".join(str(e).split()) or type(e).__name__
 
 
 if __name__ == "__main__":

@@ -208,26 +208,56 @@ class Demonstrations:
 
   @classmethod
   def load_npz(cls, path: str | os.PathLike) -> Demonstrations:
-    with np.load(path, allow_pickle=False) as f:
-      for key in ("header", "samples", "lengths"):
-        if key not in f:
-          raise ValueError(f"{path}: not a demonstrations file (missing array {key!r})")
-      header = json.loads(f["header"].tobytes().decode())
-      samples, lengths = f["samples"], f["lengths"]
+    """Read a file of :meth:`save_npz`. Any unreadable, corrupt or inconsistent file is a
+    one-line ``ValueError`` naming it."""
+    try:
+      with np.load(path, allow_pickle=False) as f:
+        for key in ("header", "samples", "lengths"):
+          if key not in f:
+            raise ValueError(f"{path}: not a demonstrations file (missing array {key!r})")
+        raw, samples, lengths = f["header"], f["samples"], f["lengths"]
+    except ValueError:
+      raise
+    except Exception as e:  # noqa: BLE001  a truncated, empty or foreign file
+      raise ValueError(
+        f"{path}: unreadable demonstrations file ({type(e).__name__}: {e})"
+      ) from None
+    try:
+      header = json.loads(raw.tobytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+      raise ValueError(f"{path}: header is not valid JSON ({e})") from None
+    if not isinstance(header, dict):
+      raise ValueError(f"{path}: header is not a JSON object")
     if header.get("format") != NPZ_FORMAT:
       raise ValueError(f"{path}: format {header.get('format')!r}, expected {NPZ_FORMAT!r}")
     if header.get("version") != NPZ_VERSION:
       raise ValueError(
         f"{path}: file version {header.get('version')!r}, this mpipjax reads version {NPZ_VERSION}"
       )
+    for key in ("schema", "sample_rate"):
+      if key not in header:
+        raise ValueError(f"{path}: header has no {key!r}")
+    if lengths.ndim != 1 or lengths.dtype.kind not in "iu":
+      raise ValueError(
+        f"{path}: lengths must be a 1-D integer array, got {lengths.dtype}{list(lengths.shape)}"
+      )
+    if samples.ndim != 2:
+      raise ValueError(f"{path}: samples must be a (T, D) array, got shape {samples.shape}")
+    if lengths.size and lengths.min() < 1:
+      raise ValueError(f"{path}: lengths must be positive, got min {lengths.min()}")
     if lengths.sum() != samples.shape[0]:
       raise ValueError(
         f"{path}: lengths sum to {lengths.sum()} but there are {samples.shape[0]} samples"
       )
     splits = np.cumsum(lengths)[:-1]
-    return cls(
-      Schema.from_json(header["schema"]), tuple(np.split(samples, splits)), header["sample_rate"]
-    )
+    try:
+      return cls(
+        Schema.from_json(header["schema"]), tuple(np.split(samples, splits)), header["sample_rate"]
+      )
+    except ValueError as e:  # the file's contents: name the file
+      raise ValueError(f"{path}: {e}") from None
+    except (TypeError, KeyError, IndexError) as e:  # a malformed schema entry
+      raise ValueError(f"{path}: malformed header ({type(e).__name__}: {e})") from None
 
   # ---- CSV -------------------------------------------------------------------------------
 
@@ -260,8 +290,15 @@ class Demonstrations:
     meta_path = os.path.join(directory, "meta.json")
     if not os.path.exists(meta_path):
       raise ValueError(f"{directory}: missing meta.json (sample rate); not a demonstrations folder")
-    with open(meta_path) as f:
-      meta = json.load(f)
+    try:
+      with open(meta_path) as f:
+        meta = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+      raise ValueError(f"{meta_path}: unreadable ({e})") from None
+    if not isinstance(meta, dict):
+      raise ValueError(f"{meta_path}: expected a JSON object")
+    if "sample_rate" not in meta:
+      raise ValueError(f"{meta_path}: no 'sample_rate' (Hz)")
     if meta.get("version") != NPZ_VERSION:
       raise ValueError(f"{meta_path}: version {meta.get('version')!r}, expected {NPZ_VERSION}")
     files = sorted(p for p in os.listdir(directory) if p.startswith("demo_") and p.endswith(".csv"))

@@ -9,7 +9,7 @@ from mpipjax import config
 from mpipjax.paper import sweep
 
 
-def _cfg(tmp_path, **kw):
+def _cfg(tmp_path, out_dir=None, **kw):
   sweep_values = dict(
     n_basis=[6], control_every=[1, 2], noise_scale=[0.5, 2.0], signal_horizon=[0.2]
   )
@@ -17,7 +17,7 @@ def _cfg(tmp_path, **kw):
   return config.load(
     None,
     [
-      f"out_dir={tmp_path}",
+      f"out_dir={tmp_path if out_dir is None else out_dir}",
       "name=sw",
       "demos.n_demos=40",
       "filter.initial_phase_std=0.05",
@@ -55,6 +55,12 @@ def test_sweep_resumes_without_redoing_finished_groups(tmp_path, monkeypatch):
   # Sensible numbers: the phase is tracked and the latent forecast beats the channel's spread.
   assert vals[("1", "0.5", "phase_error")] < 0.05
   assert vals[("1", "0.5", "nrmse_knee_force_0.2")] < 0.5
+  # The same sweep reached by another spelling of out_dir resumes: nothing is left to run.
+  monkeypatch.chdir(tmp_path)
+  calls.clear()
+  for spelling in (".", f"{tmp_path}/./", "../" + tmp_path.name):
+    sweep.run(_cfg(tmp_path, out_dir=spelling), progress=False)
+  assert calls == []
   # A different config in the same directory is refused, not silently mixed.
   with pytest.raises(ValueError, match="different sweep config"):
     sweep.run(_cfg(tmp_path, noise_scale=[1.0, 3.0]), progress=False)

@@ -154,13 +154,41 @@ def demos_digest(demos: Demonstrations) -> str:
 
 def ip_fingerprint(cfg, demos: Demonstrations | None = None) -> str:
   """What decides the IP: the walker, the demonstrations (their settings, or their digest
-  when given) and the fit settings."""
+  when given) and the fit settings.
+
+  Given demonstrations equal in content to the run's own (``<run_dir>/demos.npz``, which a run
+  that simulated them wrote) are the simulated ones: ``reproduce --resume --demos
+  <run_dir>/demos.npz`` resumes the run's IP.
+  """
+  if demos is not None and _is_run_demos(cfg, demos):
+    demos = None
   source = (
     "simulated:" + _config_json(cfg, ("world", "walker", "demos"))
     if demos is None
     else "given:" + demos_digest(demos)
   )
   return _sha(f"ip/{FORMAT}", source, _config_json(cfg, ("ip",)))
+
+
+def _is_run_demos(cfg, demos: Demonstrations) -> bool:
+  """Whether `demos` equal, in content, the demonstrations this config's run simulated into its
+  folder (``<run_dir>/demos.npz``; one that ``mpipjax simulate`` wrote there with other
+  settings, its ``demos.config.json`` says so, is not the run's own)."""
+  own = os.path.join(cfg.run_dir, "demos.npz")
+  if cfg.demos.source == "file" or not os.path.isfile(own):
+    return False
+  beside = os.path.join(cfg.run_dir, "demos.config.json")
+  if os.path.exists(beside):
+    sim = ("world", "walker", "demos")
+    try:
+      if _config_json(config_lib.load(beside), sim) != _config_json(cfg, sim):
+        return False
+    except (OSError, ValueError):
+      return False
+  try:
+    return demos_digest(Demonstrations.load_npz(own)) == demos_digest(demos)
+  except ValueError:
+    return False
 
 
 def model_digest(model: IPModel) -> str:

@@ -37,6 +37,7 @@ from mpipjax import config as config_lib
 from mpipjax.basis import BasisConfig, make_basis
 from mpipjax.costs import CONTROL_CHANGE, KNEE_FORCE_REDUCTION, MUSCLE_FORCE_REDUCTION
 from mpipjax.data import Demonstrations, select_channels
+from mpipjax.eval import store
 from mpipjax.primitives import IPModel, fit
 
 AHEAD = (0.1, 0.2, 0.3)
@@ -165,6 +166,40 @@ def evaluate_group(cfg: config_lib.Config, demos: Demonstrations, group, traced,
   return np.stack(rows, 1), latent
 
 
+# Settings that say where a sweep is, not what it computes: the folder it resumes in decides them.
+_NOT_IDENTITY = ("name", "out_dir", "threads")
+
+
+def sweep_identity(config: dict, demos_sha256: str | None) -> dict:
+  """What a sweep checkpoint must share with a run to be resumed by it: the resolved config
+  without its place (``name``, ``out_dir``, however spelled) and threads, with a demonstrations
+  file named by its content (``demos_sha256``) instead of its path."""
+  d = {k: v for k, v in config.items() if k not in _NOT_IDENTITY}
+  demos = dict(d.get("demos") or {})
+  if demos.get("source") == "file":
+    demos.pop("path", None)
+  d["demos"] = demos
+  return {"config": d, "demos_sha256": demos_sha256}
+
+
+def _same_sweep(metadata: dict, identity: dict) -> bool:
+  if "identity" in metadata:
+    return metadata["identity"] == identity
+  # a checkpoint written before identities were stored: its config, placed anywhere
+  return sweep_identity(metadata.get("config") or {}, None)["config"] == identity["config"]
+
+
+def _check_finite(res: np.ndarray, label: str, names: Sequence[str], traced) -> None:
+  bad = ~np.isfinite(res)
+  if bad.any():
+    ti, mi = np.argwhere(bad)[0]
+    setting = ", ".join(f"{k}={v}" for k, v in zip(TRACED_KEYS, traced[ti]))
+    raise ValueError(
+      f"sweep: {int(bad.sum())} non-finite metric(s) at {label}, e.g. {names[mi]} with "
+      f"{setting}; check the swept values (the finished groups are kept)"
+    )
+
+
 def run(cfg: config_lib.Config, progress: bool = True) -> str:
   """Run (or resume) the sweep in ``cfg.run_dir``; returns the path of the tidy CSV."""
   os.makedirs(cfg.run_dir, exist_ok=True)
@@ -180,7 +215,9 @@ def run(cfg: config_lib.Config, progress: bool = True) -> str:
   }
   saved = checkpoint.restore_state(ckpt, like)
   state = like if saved is None else jax.tree.map(np.asarray, saved.state)
-  if saved is not None and saved.metadata.get("config") != config_lib.to_dict(cfg):
+  given = cfg.demos.source == "file"  # a file is named by its content, simulations by settings
+  identity = sweep_identity(config_lib.to_dict(cfg), store.demos_digest(demos) if given else None)
+  if saved is not None and not _same_sweep(saved.metadata, identity):
     raise ValueError(f"{ckpt}: checkpoint of a different sweep config; use another out_dir")
   t0 = time.perf_counter()
   for gi, group in enumerate(groups):
@@ -190,10 +227,14 @@ def run(cfg: config_lib.Config, progress: bool = True) -> str:
         print(f"  [{gi + 1}/{len(groups)}] {label}: done earlier, skipped", file=sys.stderr)
       continue
     res, _ = evaluate_group(cfg, demos, group, traced)
+    _check_finite(np.asarray(res), label, names, traced)
     state["results"][gi] = res
     state["done"][gi] = True
     checkpoint.save_state(
-      ckpt, int(state["done"].sum()), state, metadata={"config": config_lib.to_dict(cfg)}
+      ckpt,
+      int(state["done"].sum()),
+      state,
+      metadata={"config": config_lib.to_dict(cfg), "identity": identity},
     )
     if progress:
       bar = "#" * int(30 * (gi + 1) / len(groups))
