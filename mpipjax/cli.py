@@ -259,12 +259,27 @@ def cmd_train(args, cfg) -> int:
   return 0
 
 
+# The smallest initial phase spread from which the exported filter finds the phase of a walk
+# started anywhere in the stride (with the runtime's re-lock; experiments/bench_relock.py).
+MIN_INITIAL_PHASE_STD = 0.05
+
+
 def build_controller(cfg, model, metadata=None):
   """`export.freeze` of a model with the config's filter, MPC, cost and export settings."""
   import jax
 
   from mpipjax.export import freeze
 
+  if (
+    model.layout.cyclic
+    and cfg.export.relock
+    and cfg.filter.initial_phase_std < (MIN_INITIAL_PHASE_STD)
+  ):
+    raise ValueError(
+      f"filter.initial_phase_std: {cfg.filter.initial_phase_std:g} cannot find the phase of a "
+      f"walk started mid-stride (all members start at one phase); export with at least "
+      f"{MIN_INITIAL_PHASE_STD:g} (e.g. 0.25)"
+    )
   filter_config, filter_params = cfg.filter.build(model)
   mpc_config, mpc_params = cfg.mpc.build(model)
   e = cfg.export
@@ -281,6 +296,7 @@ def build_controller(cfg, model, metadata=None):
     command_margin=e.command_margin,
     observe_command=e.observe_command,
     metadata=metadata,
+    relock=e.relock,
   )
 
 

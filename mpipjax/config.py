@@ -824,6 +824,10 @@ class ExportConfig:
     command_margin: the command range is the trained range widened by this fraction of it.
     observe_command: feed the previous command to the filter as the control channel's
       observation.
+    relock: the device runtime watches its lock on the gait (innovations, phase velocity,
+      gaps) and re-locks by itself, sending the safe command (the IP's mean control over the
+      stride) while unlocked; with it, an export of a cyclic model needs
+      ``filter.initial_phase_std >= 0.05`` so that it finds the phase from any start.
   """
 
   observed: tuple[str, ...] = ()
@@ -831,6 +835,7 @@ class ExportConfig:
   sensor_gate: float = 5.0
   command_margin: float = 0.0
   observe_command: bool = False
+  relock: bool = True
 
   def __post_init__(self):
     if self.control_rate is not None and not (

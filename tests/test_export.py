@@ -88,7 +88,9 @@ def _parity(x64: bool, kind: str, n_candidates: int, observe_command: bool = Fal
     model = _model(x64, kind)
     fc, fp, cfg, mp = _settings(model, n_candidates)
     key = jax.random.PRNGKey(3)
-    frozen = freeze(model, fc, fp, cfg, mp, key=key, observe_command=observe_command)
+    # relock off: the JAX twin has no lock monitor (the observe_command recording loses the
+    # phase, which the runtime would answer with its safe command)
+    frozen = freeze(model, fc, fp, cfg, mp, key=key, observe_command=observe_command, relock=False)
     ctl = frozen.controller()
     obs, mask = _closed_loop_recording(ctl, 2 * LENGTH)
     ctl.reset()

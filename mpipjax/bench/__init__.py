@@ -30,6 +30,7 @@ BENCHMARKS = {
   "closed_loop": "closed-loop strides/s with the MPIP controller: one walker, MuJoCo threads, MJX",
   "enkf": "filter steps/s: the paper's NumPy loop vs our jitted filter, one and vmapped",
   "mpc": "MPC solve time and accuracy: SciPy SLSQP vs our solver, one and vmapped; MPIP tick",
+  "relock": "lock and re-lock of the frozen runtime after bad stretches; garbage fuzz; ticks/s",
   "runtime": "control ticks/s of the frozen NumPy runtime on one CPU core vs jitted JAX",
   "scaling": "MPIP controllers and sweep settings per second over 1, 2, 4 (, 8) devices",
   "sim": "walker physics steps/s: plain MuJoCo on one thread vs batched MJX rollouts",

@@ -99,6 +99,7 @@ def freeze(
   command_margin: float = 0.0,
   observe_command: bool = False,
   metadata: Mapping | None = None,
+  relock: bool = True,
 ) -> FrozenController:
   """Freeze a model plus filter and MPC settings for the NumPy runtime.
 
@@ -121,6 +122,8 @@ def freeze(
     observe_command: feed the previous command to the filter as the control channel's
       observation (``controllers.ControllerConfig.observe_command``).
     metadata: JSON-able notes stored in the header (e.g. the checkpoint it came from).
+    relock: the runtime watches its lock on the gait and re-locks by itself, with the safe
+      command while unlocked (``runtime.RELOCK_DEFAULTS``, ``DeviceController._setup_lock``).
 
   Returns:
     ``FrozenController``.
@@ -332,6 +335,7 @@ def freeze(
     },
     "metadata": dict(metadata or {}),
   }
+  header["relock"] = dict(runtime.RELOCK_DEFAULTS, enabled=bool(relock))
   return FrozenController(header, arrays)
 
 

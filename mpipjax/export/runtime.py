@@ -19,6 +19,13 @@ Safety (every event is counted in ``counters``):
 * a non-finite or masked-out sensor value is unobserved; so is a value outside the trained range
   widened by the file's ``sensor_gate`` (a glitch, not a person);
 * a non-finite filter state resets the filter to its prior;
+* lock on the gait (``DeviceController._setup_lock``, ``diagnostics()``): the filter counts as
+  lost when its innovations over a quarter stride grow to the signals' own variance, its phase
+  velocity leaves the trained range, or a time gap or sensor outage of a stride leaves the
+  phase unknown; while lost the command is the *safe command* (the IP prior's mean control over
+  the stride: the trained passive offset, within the bounds) and the runtime re-locks by itself:
+  it searches the phase (and velocity) at which the IP prior mean best explains the last half
+  stride of sensor values and re-seeds the ensemble from the prior members there;
 * a non-finite MPC result falls back to the IP mean command (the prior's control at the current
   phase);
 * the command is clipped to the trained command range and is never NaN.
@@ -487,7 +494,25 @@ COUNTERS = (
   "mpc_fallbacks",
   "commands_clipped",
   "dt_invalid",
+  "lock_lost",
+  "relock_searches",
+  "relocked",
+  "unlocked_ticks",
+  "time_gaps",
 )
+# The lock monitor's settings (``DeviceController._setup_lock``); a file's ``relock`` header
+# entry overrides them.
+RELOCK_DEFAULTS = {
+  "enabled": True,
+  "innovation_threshold": 0.75,
+  "relock_threshold": 0.4,
+  "lock_window_strides": 0.25,
+  "search_strides": 0.5,
+  "search_phases": 100,
+  "reseed_spread": 0.05,
+  "velocity_range": 2.0,
+  "max_gap_strides": 1.0,
+}
 
 
 def _real_vector(x, name: str) -> np.ndarray:
@@ -530,7 +555,11 @@ class DeviceController:
     last_command: `(C,)` the last command returned.
     counters: event counts since construction (`reset` keeps them; `reset_counters` clears):
       steps, unobserved_nonfinite / unobserved_gated (sensor values ignored), filter_resets,
-      mpc_fallbacks, commands_clipped.
+      mpc_fallbacks, commands_clipped, dt_invalid (non-finite or non-positive dt), lock_lost,
+      relock_searches, relocked, unlocked_ticks (safe commands sent), time_gaps.
+    locked, lock_reason: the lock state after the last tick ("innovation", "phase velocity",
+      "time gap", "outage" when lost); ``diagnostics()`` gives them with the phase spread.
+    safe_command: `(C,)` the command while unlocked.
   """
 
   def __init__(self, header: dict, arrays: dict):
@@ -584,6 +613,7 @@ class DeviceController:
       raise ValueError(f"basis_kind {self.basis.kind!r} is unknown to this runtime")
     self.counters = dict.fromkeys(COUNTERS, 0)
     self._setup_mpc()
+    self._setup_lock()
     self.reset()
 
   # -- construction ----------------------------------------------------------------------------
@@ -610,6 +640,7 @@ class DeviceController:
     self.last_command = np.clip(self._ip_command(self.ensemble), self.command_lo, self.command_hi)
     self.last_control_weights = None
     self.last_cost = math.nan
+    self._reset_lock()
 
   def predicted_channels(self) -> np.ndarray:
     """`(D,)` the ensemble mean of every channel at the members' phases (after the last tick):
@@ -676,6 +707,180 @@ class DeviceController:
     x_new += zbar[:n]
     x_new[:, 0] = self._wrap(x_new[:, 0])
     self.ensemble = np.ascontiguousarray(x_new)
+
+  # -- lock and re-lock ------------------------------------------------------------------------
+
+  def _setup_lock(self) -> None:
+    """Constants of the lock monitor (``header["relock"]``; defaults for files without it).
+
+    The filter is *locked* while the windowed mean of the normalised innovation squared of the
+    observed channels (NIS, ``(y - mean)^2 / (spread + R)``; about 1 when the filter tracks)
+    stays below ``innovation_threshold``, its mean phase velocity within the trained range
+    (``velocity_range`` times the prior members' min and max), and no more than
+    ``max_gap_strides`` strides pass without a valid sensor value or in one tick. Lost, the
+    command is the safe command and, every half search window, the phase is searched: the IP
+    prior mean's trajectory, at every phase of a grid and a few phase velocities, against the
+    last ``search_strides`` of valid sensor values; the ensemble is re-seeded from the prior
+    members around the best phase. Locked again after ``lock_window_strides`` of NIS below
+    ``relock_threshold``.
+    """
+    s = dict(RELOCK_DEFAULTS, **(self.header.get("relock") or {}))
+    self.relock = bool(s["enabled"]) and self.cyclic
+    self.innovation_threshold = float(s["innovation_threshold"])
+    self.relock_threshold = float(s["relock_threshold"])
+    v = self.initial_ensemble[:, 1]
+    v_mean = float(np.mean(v)) if np.mean(v) > 0 else 1.0 / 100.0
+    factor = float(s["velocity_range"])
+    self.velocity_lo, self.velocity_hi = float(v.min()) / factor, float(v.max()) * factor
+    self.stride_samples = 1.0 / v_mean
+    ticks = self.stride_samples / self.dt_steps
+    self.lock_window = max(3, int(round(float(s["lock_window_strides"]) * ticks)))
+    self.search_length = max(4, int(round(float(s["search_strides"]) * ticks)))
+    self.max_gap = float(s["max_gap_strides"]) * self.stride_samples
+    self.search_phases = int(s["search_phases"])
+    self.reseed_spread = float(s["reseed_spread"])
+    lo, hi = float(v.min()), float(v.max())
+    self.search_velocities = np.linspace(lo, hi, 5) if hi > lo else np.array([lo])
+    self.prior_mean_weights = self.prior_weights.mean(axis=0).reshape(self.n_channels, self.n_basis)
+    grid = np.linspace(0.0, 1.0, 64, endpoint=False)
+    traj = np.einsum("gb,edb->egd", self.basis.evaluate(grid), self._prior_weights_3d())
+    self.search_scale = traj.var(axis=0).mean(axis=0) + traj.mean(axis=0).var(axis=0) + self.noise
+    control = self.mean_control_weights @ self.basis.evaluate(grid).T  # (C, G)
+    # the IP prior's control averaged over the stride: the trained passive offset
+    self.safe_command = np.clip(control.mean(axis=1), self.command_lo, self.command_hi)
+    self._buf_y = np.zeros((self.search_length, self.n_channels))
+    self._buf_used = np.zeros((self.search_length, self.n_channels), bool)
+    self._buf_time = np.zeros(self.search_length)
+
+  def _prior_weights_3d(self):
+    return self.prior_weights.reshape(-1, self.n_channels, self.n_basis)
+
+  def _reset_lock(self) -> None:
+    self.locked = True
+    self.lock_reason = ""
+    self.innovation = 0.0
+    self._time = 0.0
+    self._last_valid = 0.0
+    self._buf_count = 0
+    self._since_search = 0
+    self._calm_ticks = 0
+    self._searched = False
+    self._seed_fits = False
+
+  def _lose_lock(self, reason: str) -> None:
+    if self.locked:
+      self.counters["lock_lost"] += 1
+    self.locked, self.lock_reason = False, reason
+    self._calm_ticks = 0
+    self._searched = False
+
+  def _watch_lock(self, y, used, dt: float) -> None:
+    """Before the update: the innovation of this tick, time gaps and outages."""
+    if not self.relock:
+      return
+    self._time += min(dt, self.max_gap)  # past a gap the buffer restarts: no huge clock values
+    sensors = used.copy()
+    if self.observe_command:
+      sensors[self.control_index] = False
+    if dt > self.max_gap:
+      self.counters["time_gaps"] += 1
+      self._buf_count = 0  # the buffer's times no longer line up with the walk's
+      self._lose_lock("time gap")
+    if sensors.any():
+      self._last_valid = self._time
+      mean = np.add.reduce(self._observe(self.ensemble), axis=0) / self.n_members
+      u = float(np.mean(((y - mean) ** 2 / self.search_scale)[sensors]))
+      u = min(u, 1e12) if math.isfinite(u) else 1e12
+      self.innovation += (u - self.innovation) / self.lock_window
+      i = self._buf_count % self.search_length
+      self._buf_y[i], self._buf_used[i], self._buf_time[i] = y, sensors, self._time
+      self._buf_count += 1
+    elif self._time - self._last_valid > self.max_gap:
+      self._lose_lock("outage")
+    if self.locked and self.innovation > self.innovation_threshold:
+      self._lose_lock("innovation")
+
+  def _check_lock(self) -> None:
+    """After the update: the phase velocity; while unlocked, search and re-seed, or lock."""
+    if not self.relock:
+      return
+    v = float(np.add.reduce(self.ensemble[:, 1]) / self.n_members)
+    if self.locked and not (self.velocity_lo <= v <= self.velocity_hi):
+      self._lose_lock("phase velocity")
+    if self.locked:
+      return
+    self.counters["unlocked_ticks"] += 1
+    self._since_search += 1
+    full = self._buf_count >= self.search_length
+    # the filter (or the last seed) is lost, or the last seed's window did not fit the walk
+    retry = self.innovation > self.innovation_threshold or not self._seed_fits
+    if full and (not self._searched or (retry and self._since_search >= self.search_length // 2)):
+      phase, velocity, misfit = self._phase_search()
+      self._reseed(phase, velocity)
+      self._seed_fits = misfit < self.relock_threshold
+      return
+    if self._searched and self._seed_fits and self.innovation < self.relock_threshold:
+      self._calm_ticks += 1
+      if self._calm_ticks >= self.lock_window:
+        self.locked, self.lock_reason = True, ""
+        self.counters["relocked"] += 1
+    else:
+      self._calm_ticks = 0
+
+  def _phase_search(self) -> tuple[float, float, float]:
+    """`(phase now, phase velocity, misfit)` of the IP prior mean that best explains the buffer
+    (misfit: its mean squared residual over the channels' variance; stuck or garbage values
+    fit no walk and give about 1 or more)."""
+    n = self.search_length
+    order = np.argsort(self._buf_time)  # the ring buffer in time order
+    y, used, t = self._buf_y[order], self._buf_used[order], self._buf_time[order] - self._time
+    g = np.arange(self.search_phases) / self.search_phases
+    v = self.search_velocities
+    phases = np.mod(g[:, None, None] + v[None, :, None] * t[None, None, :], 1.0)  # (G, V, n)
+    feats = self.basis.evaluate(phases.reshape(-1))  # (G V n, B)
+    pred = (feats @ self.prior_mean_weights.T).reshape(g.shape[0], v.shape[0], n, -1)
+    with np.errstate(all="ignore"):
+      r = np.where(used, (y - pred) ** 2 / self.search_scale, 0.0)
+      cost = np.add.reduce(r.reshape(g.shape[0], v.shape[0], -1), axis=2)
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    gi, vi = np.unravel_index(int(np.argmin(cost)), cost.shape)
+    misfit = float(cost[gi, vi]) / max(int(used.sum()), 1)
+    return float(g[gi]), float(v[vi]), misfit
+
+  def _reseed(self, phase: float, velocity: float) -> None:
+    """The prior members around `phase`, their velocities scaled to `velocity`."""
+    self.counters["relock_searches"] += 1
+    x = self.initial_ensemble.copy()
+    e = self.n_members
+    spread = (np.arange(e) / max(e - 1, 1) - 0.5) * (2.0 * self.reseed_spread)
+    x[:, 0] = np.mod(phase + spread, 1.0)
+    v = x[:, 1]
+    x[:, 1] = v * (velocity / float(np.mean(v))) if np.mean(v) > 0 else velocity
+    self.ensemble = x
+    self.phase = float(self._phase_mean(x[:, 0]))
+    self.innovation = 0.0  # a fresh window for the seed
+    self._searched, self._since_search, self._calm_ticks = True, 0, 0
+
+  def diagnostics(self) -> dict:
+    """The lock state after the last tick: `locked`, `reason` (why lost, "" when locked),
+    `innovation` (windowed NIS), `phase`, `phase_spread` (circular sd, cycles),
+    `phase_velocity` (per sample) and the counters."""
+    ph = self.ensemble[:, 0]
+    if self.cyclic:
+      ang = 2 * np.pi * ph
+      r = min(math.hypot(float(np.mean(np.sin(ang))), float(np.mean(np.cos(ang)))), 1.0)
+      spread = math.sqrt(-2.0 * math.log(max(r, 1e-300))) / (2 * np.pi)
+    else:
+      spread = float(np.std(ph))
+    return {
+      "locked": self.locked,
+      "reason": self.lock_reason,
+      "innovation": self.innovation,
+      "phase": self.phase,
+      "phase_spread": spread,
+      "phase_velocity": float(np.mean(self.ensemble[:, 1])),
+      "counters": dict(self.counters),
+    }
 
   # -- the tick --------------------------------------------------------------------------------
 
@@ -765,20 +970,26 @@ class DeviceController:
       ``[command_lo, command_hi]``.
     """
     y, used = self._full_observation(obs, mask)
-    if self.observe_command:  # the device knows what it commanded last tick
+    # the device knows what it commanded last tick: a model command, beside a sensor value
+    if self.observe_command and self.locked and used.any():
       y[self.control_index] = self.last_command
       used[self.control_index] = True
     dt = self._tick_dt(dt_steps)
     self.counters["steps"] += 1
     with np.errstate(all="ignore"):
       self._predict(dt)
+      self._watch_lock(y, used, dt)
       self._update(y, used)
       if not np.isfinite(self.ensemble).all():
         self.counters["filter_resets"] += 1
         self.reset()
+      self.phase = float(self._phase_mean(self.ensemble[:, 0]))
+      self._check_lock()  # may re-seed the ensemble
       x = self.ensemble
-      self.phase = float(self._phase_mean(x[:, 0]))
-      command = self._solve(x)
+      if not self.locked:  # lost: the documented safe command, no MPC on a lost state
+        command = self.safe_command
+      else:
+        command = self._solve(x)
       if command is None or not np.isfinite(command).all():
         self.counters["mpc_fallbacks"] += 1
         command = self._ip_command(x)
