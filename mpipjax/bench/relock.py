@@ -32,6 +32,8 @@ LENGTH = 100  # samples (ticks) per stride of the synthetic walk
 TOLERANCE = 0.02  # cycles
 WITHIN_STRIDES = 2
 STARTS = tuple(np.round(np.arange(20) / 20, 3))
+# the base channel of each extra channel of bench.runtime's Table-1-sized model
+_EXTRA_SOURCES = (0, 1, 2, 2, 2, 3, 4)
 STRETCHES = ("stuck", "gate_edge", "dt_stall", "dt_glitch", "time_gap", "outage")
 
 
@@ -86,14 +88,15 @@ def walk(n_channels: int, n_ticks: int, start: float, seed: int = 3):
   """`(sensors (T, D), true phase (T,))` of the synthetic walk from phase `start`."""
   from mpipjax import synthetic
 
-  obs, phase = synthetic.stream(n_ticks // LENGTH + 2, seed=seed, length=LENGTH)
-  k = int(round(start * (LENGTH - 1)))
-  obs, phase = obs[k : k + n_ticks], phase[k : k + n_ticks]
-  if n_channels > obs.shape[1]:  # the Table-1-sized model's extra channels (bench.runtime)
-    full = np.full((len(obs), n_channels), np.nan)
+  half = LENGTH // 2
+  raw, raw_phase = synthetic.stream(n_ticks // LENGTH + 3, seed=seed, length=LENGTH)
+  k = int(round(start * (LENGTH - 1))) + LENGTH - 1  # a stride in (the stream's period: L - 1)
+  obs, phase = raw[k : k + n_ticks], raw_phase[k : k + n_ticks]
+  if n_channels > obs.shape[1]:  # the Table-1-sized model's extra channels: as its demos,
+    full = np.full((len(obs), n_channels), np.nan)  # 0.9 x a base channel half a stride back
     full[:, : obs.shape[1]] = obs
     for j in range(obs.shape[1], n_channels):
-      full[:, j] = obs[:, [0, 1, 2, 2, 2, 3, 4][j - obs.shape[1]]]
+      full[:, j] = 0.9 * raw[k - half : k - half + n_ticks, _EXTRA_SOURCES[j - obs.shape[1]]]
     obs = full
   return obs, phase
 

@@ -679,10 +679,10 @@ class DeviceController:
         x[wrapped, 2:] = w[wrapped] + self.wrap_pull * (self.prior_weights[wrapped] - w[wrapped])
     x[:, 0] = self._wrap(phase)
 
-  def _update(self, y, used):
+  def _update(self, y, used, hx=None):
     x = self.ensemble
     e, n, d_count = self.n_members, self.n_state, self.n_channels
-    hx = self._observe(x)
+    hx = self._observe(x) if hx is None else hx
     mean = np.add.reduce(x, axis=0) / e
     z = np.empty((e, n + d_count))
     np.subtract(x, mean, out=z[:, :n])
@@ -767,15 +767,20 @@ class DeviceController:
     self._searched = False
     self._seed_fits = False
 
-  def _lose_lock(self, reason: str) -> None:
+  def _lose_lock(self, reason: str, stale: bool = False) -> None:
+    """Unlocked for `reason`; `stale`: the buffered sensor values no longer line up with the
+    walk (a time gap or an outage), so the search starts afresh on new ones."""
+    if self.locked or stale:
+      self._calm_ticks, self._searched, self._seed_fits = 0, False, False
     if self.locked:
       self.counters["lock_lost"] += 1
+    if stale:
+      self._buf_count = 0
     self.locked, self.lock_reason = False, reason
-    self._calm_ticks = 0
-    self._searched = False
 
-  def _watch_lock(self, y, used, dt: float) -> None:
-    """Before the update: the innovation of this tick, time gaps and outages."""
+  def _watch_lock(self, y, used, dt: float, hx) -> None:
+    """Before the update: the innovation of this tick (`hx`: the members' predictions), time
+    gaps and outages."""
     if not self.relock:
       return
     self._time += min(dt, self.max_gap)  # past a gap the buffer restarts: no huge clock values
@@ -784,19 +789,19 @@ class DeviceController:
       sensors[self.control_index] = False
     if dt > self.max_gap:
       self.counters["time_gaps"] += 1
-      self._buf_count = 0  # the buffer's times no longer line up with the walk's
-      self._lose_lock("time gap")
+      self._lose_lock("time gap", stale=True)
     if sensors.any():
       self._last_valid = self._time
-      mean = np.add.reduce(self._observe(self.ensemble), axis=0) / self.n_members
+      mean = np.add.reduce(hx, axis=0) / self.n_members
       u = float(np.mean(((y - mean) ** 2 / self.search_scale)[sensors]))
       u = min(u, 1e12) if math.isfinite(u) else 1e12
       self.innovation += (u - self.innovation) / self.lock_window
       i = self._buf_count % self.search_length
       self._buf_y[i], self._buf_used[i], self._buf_time[i] = y, sensors, self._time
       self._buf_count += 1
+      self._since_search += 1  # new values since the last search
     elif self._time - self._last_valid > self.max_gap:
-      self._lose_lock("outage")
+      self._lose_lock("outage", stale=True)
     if self.locked and self.innovation > self.innovation_threshold:
       self._lose_lock("innovation")
 
@@ -810,7 +815,6 @@ class DeviceController:
     if self.locked:
       return
     self.counters["unlocked_ticks"] += 1
-    self._since_search += 1
     full = self._buf_count >= self.search_length
     # the filter (or the last seed) is lost, or the last seed's window did not fit the walk
     retry = self.innovation > self.innovation_threshold or not self._seed_fits
@@ -978,8 +982,9 @@ class DeviceController:
     self.counters["steps"] += 1
     with np.errstate(all="ignore"):
       self._predict(dt)
-      self._watch_lock(y, used, dt)
-      self._update(y, used)
+      hx = self._observe(self.ensemble)  # the members' predictions, for the monitor and update
+      self._watch_lock(y, used, dt, hx)
+      self._update(y, used, hx)
       if not np.isfinite(self.ensemble).all():
         self.counters["filter_resets"] += 1
         self.reset()
