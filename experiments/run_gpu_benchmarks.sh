@@ -11,9 +11,12 @@
 #   run(command="bash experiments/run_gpu_benchmarks.sh mpip4096", carry=[".whl"]) # ~5 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh curves", carry=[".whl"])   # <= 9 min, host CPUs
 #   run(command="bash experiments/run_gpu_benchmarks.sh yardstick", carry=[".whl"])  # ~5 min
-#   run(command="bash experiments/run_gpu_benchmarks.sh yardstick 300; \
-#                bash experiments/run_gpu_benchmarks.sh table 270 '' ORDER", carry=[".whl", TAR])
-#                                                   # the yardstick bench, then the table in one call
+#   run(command="T0=$(date +%s); bash experiments/run_gpu_benchmarks.sh yardstick 360; \
+#     bash experiments/run_gpu_benchmarks.sh table $(( 585 - $(date +%s) + T0 )) '' ORDER",
+#     carry=[".whl", TAR])   # the yardstick bench, then the table for the rest of one call; ORDER
+#     e.g. quasi_passive,passive,mpip_knee,mpip_muscle,reactive_ip,impedance,mpip_intact_knee,
+#     mpip_knee_increase,mpip_symmetry,best_fixed_knee,best_fixed_muscle,best_fixed_intact_knee
+#     (no search started in a short remainder: a search cut by the limit is lost)
 # sim:    bench_sim float32 and float64 MJX physics at 16384 / 1024 / 4096 walkers;
 # loop:   bench_closed_loop: MPIP knee on 1 and 16 MuJoCo threads, then the MJX engine;
 # filter: bench_enkf (1024/16384) and bench_mpc --quick;
@@ -82,7 +85,7 @@ table)
   # keep it there for the next session) and carry it in the next call:
   #   carry=[".whl", "experiments/results/table1_sim_large/t1_parts.tar"]
   # Every mode needs all of .whl (50 MB: the best_fixed rows import evosax); beside it and the
-  # tree (~2.5 MB) the tar may hold ~14 MB within 64 MiB, about six controllers' parts at 1024
+  # tree (~2.8 MB) the tar may hold ~13 MB within 64 MiB, about six controllers' parts at 1024
   # walkers (~2 MB each). Once it holds more, carry a slim tar of what the missing rows need
   # (the IP and the searches) and name only the missing rows in $4; merge what comes back:
   #   d=experiments/results/table1_sim_large; tar xf $d/t1_parts.tar -C $d   # the full parts
@@ -92,8 +95,10 @@ table)
   # call names: make the last call name all three (their parts carried) and any still missing.
   # The last call's table is the table; or, with every part back here (identification.json
   # too), build it on this CPU:
-  #   tar xf t1_parts.tar -C experiments/results/table1_sim_large && mpipjax reproduce \
-  #     --config configs/table1_sim_large.toml --resume
+  #   mkdir -p runs/table1_sim_large && tar xf experiments/results/table1_sim_large/t1_parts.tar \
+  #     -C runs/table1_sim_large && mpipjax reproduce --config configs/table1_sim_large.toml --resume
+  # (the config's out_dir is runs/; copy the table's small files to experiments/results/
+  # table1_sim_large/, the committed reference, as table1_sim's are)
   mkdir -p /tmp/t1/parts
   # a warm machine keeps /tmp/t1: only this call's table may come back
   rm -f /tmp/t1/table1.md /tmp/t1/table1.csv /tmp/t1/summary.json /tmp/t1/fig4_mpc_candidates.png \
@@ -167,13 +172,17 @@ curves)
   ;;
 yardstick)
   # best-curve evaluations/s and demonstration strides/s: MuJoCo 1 and 16 threads vs MJX (GPU)
-  # (~5 min on an H100 machine). The CPU default's training walks (20 s); 8 curves x 2 walkers
-  # for MuJoCo (16 walks: one round on 16 threads; the 1-thread row walks them twice, ~1 min),
-  # 256 curves x 2 walkers = 512 walkers for MJX (a large-config generation's batch, 16 x 32);
-  # evaluations/s scale as 1/walkers per curve, walker-seconds/s do not. Demonstrations: 16
-  # walkers x 10 s on 1 and 16 threads, 448 (the large config's) in MJX. $2: time limit (s).
+  # (~5 min on an H100 machine, estimated: on this 2-core CPU, loaded, one MuJoCo thread walked
+  # 2.1 walker-seconds/s of fixed curves and ~1 of demonstrations, channel pass included).
+  # Training walks of 10 s (the configs' are 20 s: evaluations/s there are half, walker-seconds/s
+  # the same); 8 curves x 2 walkers for MuJoCo (16 walks: one round on 16 threads; the 1-thread
+  # row walks them twice), 256 curves x 2 walkers = 512 walkers for MJX (a large-config
+  # generation's batch, 16 x 32; its first call, compiling, is reported apart); evaluations/s
+  # scale as 1/walkers per curve, walker-seconds/s do not. Demonstrations: 16 walkers x 10 s on
+  # 1 and 16 threads, 448 (the large config's count) in MJX, whose row's wall includes its
+  # compile (one simulate call). $2: time limit (s); the JSON is written only at the end.
   timeout "${2:-540}" python3 experiments/bench_yardstick.py --population 8 --walkers 2 \
-    --duration 20 --threads 16 --mjx --mjx-population 256 --demo-walkers 16 \
+    --duration 10 --threads 16 --mjx --mjx-population 256 --demo-walkers 16 \
     --mjx-demo-walkers 448 --demo-duration 10 \
     --out "$OUT/bench_yardstick_gpu.json" 2>&1 | quiet | tee "$OUT/bench_yardstick.log"
   ;;

@@ -1,5 +1,6 @@
 """Configs: TOML onto frozen dataclasses, --set overrides, errors that name the key."""
 
+import dataclasses
 import glob
 import inspect
 import os
@@ -267,4 +268,7 @@ def test_the_committed_tables_configs_are_their_toml_files():
     ):
       continue  # the large table is re-measured on a GPU; its previous setup's results are kept
     made = config.load(os.path.join(ROOT, "experiments", "results", name, "config.json"))
-    assert made == config.load(os.path.join(ROOT, "configs", f"{name}.toml")), name
+    toml = config.load(os.path.join(ROOT, "configs", f"{name}.toml"))
+    # runs go to runs/<name>/; the reference was written with out_dir = "experiments/results"
+    assert toml.out_dir == "runs" and made.out_dir == "experiments/results", name
+    assert dataclasses.replace(made, out_dir=toml.out_dir) == toml, name
