@@ -877,7 +877,11 @@ class SweepConfig:
     n_basis, width_scale, ensemble_size (0: one member per demonstration), control_every:
       shape-changing settings, looped.
     noise_scale, phase_process_noise, wrap_pull, signal_horizon, knee_weight, muscle_weight,
-      control_change: traced settings, vmapped in one call per shape group.
+      control_change: traced settings, vmapped per shape group, in batches that fit the memory.
+    memory_gb: the memory one batch may take on each device, in GB (a CPU host is one device,
+      however many host devices XLA is told to form); 0: 60% of what is free when the group
+      starts (the host's MemAvailable, an accelerator's limit less what is in use).
+    batch_size: (setting, held-out stride) pairs per batch; 0: the most that fit ``memory_gb``.
   """
 
   holdout: float = 0.25
@@ -893,8 +897,20 @@ class SweepConfig:
   knee_weight: tuple[float, ...] = (1.0,)
   muscle_weight: tuple[float, ...] = (0.0,)
   control_change: tuple[float, ...] = (0.1,)
+  memory_gb: float = 0.0
+  batch_size: int = 0
 
   def __post_init__(self):
+    if not (isinstance(self.batch_size, int) and self.batch_size >= 0):
+      raise ValueError(
+        f"sweep.batch_size: expected an integer >= 0 (0: planned from the memory), got "
+        f"{self.batch_size!r}"
+      )
+    if not (math.isfinite(self.memory_gb) and self.memory_gb >= 0):
+      raise ValueError(
+        f"sweep.memory_gb: expected a finite number of GB >= 0 (0: from the free memory), got "
+        f"{self.memory_gb!r}"
+      )
     for k in SWEEP_SHAPE_KEYS + SWEEP_TRACED_KEYS:
       v = getattr(self, k)
       if not v:

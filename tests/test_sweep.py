@@ -1,6 +1,7 @@
 """Sweep: traced settings vmapped, shape groups looped, resume skips finished groups."""
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -66,14 +67,42 @@ def test_sweep_resumes_without_redoing_finished_groups(tmp_path, monkeypatch):
     sweep.run(_cfg(tmp_path, noise_scale=[1.0, 3.0]), progress=False)
 
 
-def test_vmapped_settings_equal_one_at_a_time(tmp_path):
+def test_vmapped_settings_equal_one_at_a_time_and_batches_equal_one_batch(tmp_path, capsys):
   cfg = _cfg(tmp_path, control_every=[1])
   demos = sweep._load_demos(cfg)
   group = sweep.shape_groups(cfg)[0]
   traced = sweep.traced_grid(cfg)
   both, _ = sweep.evaluate_group(cfg, demos, group, traced)
-  single, _ = sweep.evaluate_group(cfg, demos, group, traced[1:])
+  assert "in 1 batch(es)" in capsys.readouterr().err  # the memory plan, printed
+  # one setting alone, in batches of 3 (setting, held-out stride) pairs (the last one padded)
+  small = dataclasses.replace(cfg, sweep=dataclasses.replace(cfg.sweep, batch_size=3))
+  single, _ = sweep.evaluate_group(small, demos, group, traced[1:])
+  n_test = round(cfg.sweep.holdout * cfg.demos.n_demos)
+  assert f"{n_test} (setting, held-out stride) pairs in {-(-n_test // 3)} batch(es) of 3" in (
+    capsys.readouterr().err
+  )
   np.testing.assert_allclose(both[1], single[0], rtol=1e-4, atol=1e-6)
+
+
+def test_batch_plan_fits_the_budget():
+  linear = lambda c: 1000.0 + 100.0 * c  # bytes per device of a batch of c
+  assert sweep.plan_batches(100, 1, 1e9, linear) == (100, 11000.0)  # all at once
+  # the probe (16 per device, 2600 B) scaled linearly guesses 10 (2000 B): too much with the
+  # fixed part; halved to 5 (1500 B)
+  assert sweep.plan_batches(100, 1, 1650.0, linear) == (5, 1500.0)
+  assert sweep.plan_batches(7, 4, 1e9, linear)[0] == 8  # a multiple of the device count
+  assert sweep.plan_batches(100, 2, 3000.0, linear) == (10, 2000.0)
+  assert sweep.plan_batches(100, 1, 1.0, lambda c: None) == (100, None)  # memory unknown
+  assert sweep.plan_batches(100, 3, 1.0, linear, size=4) == (6, 1600.0)  # a given size
+  with pytest.raises(ValueError, match="raise sweep.memory_gb or lower ensemble_size"):
+    sweep.plan_batches(100, 1, 500.0, linear)
+
+
+def test_memory_budget_from_the_config_or_the_free_memory():
+  b, where = sweep.memory_budget(2.0)
+  assert b == 2e9 and "sweep.memory_gb" in where
+  b, where = sweep.memory_budget(0.0)
+  assert 0 < b and "60%" in where
 
 
 def test_bad_sweep_config():
@@ -81,3 +110,7 @@ def test_bad_sweep_config():
     config.SweepConfig(noise_scale=())
   with pytest.raises(ValueError, match="signal_horizon"):
     config.SweepConfig(signal_horizon=(1.5,))
+  with pytest.raises(ValueError, match="sweep.memory_gb: expected a finite number"):
+    config.SweepConfig(memory_gb=float("nan"))
+  with pytest.raises(ValueError, match="sweep.batch_size: expected an integer >= 0"):
+    config.SweepConfig(batch_size=-1)

@@ -12,7 +12,8 @@ of its first ``observe_fraction`` are fed in (later samples are unobserved), the
 * ``mpc_command_change``: |MPIP command - reactive IP command| (rad).
 
 Settings that keep shapes (noise scale, phase process noise, wrap pull, horizons, cost weights)
-are batched in one jitted ``vmap``; shape-changing ones (basis count and width, ensemble size,
+are batched in a jitted ``vmap`` over (setting, held-out stride) pairs, in batches planned from
+the memory free on each device (or ``sweep.memory_gb``; the plan is printed); shape-changing ones (basis count and width, ensemble size,
 control decimation) loop with a progress bar. After each shape group the results are
 checkpointed (orbax); a rerun with the same config resumes without redoing finished groups.
 Results: one tidy CSV (one row per setting and metric) and a summary plot.
@@ -31,6 +32,7 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from mpipjax import checkpoint, demonstrations, enkf, mpc, parallel
 from mpipjax import config as config_lib
@@ -88,6 +90,116 @@ def _test_arrays(model: IPModel, strides: Sequence[np.ndarray], observe_fraction
       if p <= 1.0:
         truth[i, k] = [np.interp(p, ph, s[:, j]) for j in range(d)]
   return obs, mask, true_phase, truth
+
+
+def memory_budget(memory_gb: float, mesh=None) -> tuple[float, str]:
+  """`(bytes one batch may take on each device, where that figure comes from)`.
+
+  ``memory_gb`` > 0 is that figure in GB (a CPU host, however many XLA host devices it forms,
+  counts as one device: its share is split between them); 0 takes 60% of what is free now: the
+  host's ``MemAvailable`` on a CPU, an accelerator's limit less what it holds."""
+  devices = list((parallel.batch_mesh() if mesh is None else mesh).devices.flat)
+  cpu = devices[0].platform == "cpu"
+  share = len(devices) if cpu else 1
+  if memory_gb > 0:
+    return memory_gb * 1e9 / share, f"sweep.memory_gb = {memory_gb:g}"
+  if not cpu:
+    stats = devices[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+      free = stats["bytes_limit"] - stats.get("bytes_in_use", 0)
+      return 0.6 * free, f"60% of the {free / 1e9:.1f} GB free on {devices[0].device_kind}"
+  try:
+    with open("/proc/meminfo") as fh:
+      info = dict(line.split(":", 1) for line in fh if ":" in line)
+    free = float(info["MemAvailable"].split()[0]) * 1024.0
+  except (OSError, KeyError, ValueError):
+    free = None
+  if free is None:
+    return 4e9 / share, "4 GB (free memory unknown here; set sweep.memory_gb)"
+  return 0.6 * free / share, f"60% of the host's {free / 1e9:.1f} GB available"
+
+
+def plan_batches(
+  n: int, n_dev: int, budget: float, memory_of, size: int = 0
+) -> tuple[int, float | None]:
+  """`(batch size, its bytes per device)`: the largest multiple of `n_dev`, at most `n`
+  rounded up, whose compiled program (``memory_of(size)``: its bytes per device, or None when
+  the backend does not say) fits `budget` bytes per device; `size` > 0: that size (rounded
+  up to a multiple of `n_dev`, at most `n`), whatever its memory.
+
+  A probe of at most 16 elements per device is compiled first and scaled linearly (its fixed
+  part counted in every element: an overestimate); the chosen size is compiled and halved
+  until it fits."""
+  full = n + (-n) % n_dev
+  if size > 0:
+    size = min(full, size + (-size) % n_dev)
+    return size, memory_of(size)
+  probe = min(full, 16 * n_dev)
+  used = memory_of(probe)
+  if used is None:
+    return full, None
+  size = min(full, max(n_dev, int(budget / max(used, 1.0) * probe) // n_dev * n_dev))
+  used = memory_of(size) if size != probe else used
+  while used > budget and size > n_dev:
+    size = max(n_dev, size // 2 // n_dev * n_dev)
+    used = memory_of(size)
+  if used > budget:
+    raise ValueError(
+      f"sweep: one setting on one held-out stride per device needs {used / 1e9:.3g} GB, more "
+      f"than the {budget / 1e9:.3g} GB budget; raise sweep.memory_gb or lower ensemble_size "
+      "(0: one member per training stride) or n_basis"
+    )
+  return size, used
+
+
+def _program_bytes(compiled) -> float | None:
+  m = compiled.memory_analysis()
+  if m is None:
+    return None
+  return float(
+    m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes
+  )
+
+
+def run_batched(
+  fn, n: int, n_strides: int, shared, budget: tuple[float, str], mesh=None, batch_size: int = 0
+):
+  """`fn(si, ni, *shared)` for the `n` pairs `(i // n_strides, i % n_strides)`, in batches that
+  fit ``budget`` (``memory_budget``; or of `batch_size` pairs), each split over `mesh`'s
+  devices; outputs stacked."""
+  mesh = parallel.batch_mesh() if mesh is None else mesh
+  n_dev = mesh.devices.size
+  batched = jax.jit(jax.vmap(fn, in_axes=(0, 0) + (None,) * len(shared)))
+  replicated = NamedSharding(mesh, PartitionSpec())
+  placed = jax.tree.map(lambda x: jax.device_put(x, replicated), shared)
+  programs: dict = {}
+
+  def indices(lo: int, size: int):
+    i = np.minimum(np.arange(lo, lo + size), n - 1)  # the last pair repeats: no garbage
+    si, ni = np.divmod(i, n_strides)
+    return parallel.shard_batch((jnp.asarray(si, jnp.int32), jnp.asarray(ni, jnp.int32)), mesh)
+
+  def program(size: int):
+    if size not in programs:
+      programs[size] = batched.lower(*indices(0, size), *placed).compile()
+    return programs[size]
+
+  size, used = plan_batches(n, n_dev, budget[0], lambda c: _program_bytes(program(c)), batch_size)
+  if batch_size:
+    budget = (budget[0], budget[1] + f"; batches of sweep.batch_size = {batch_size}")
+  n_batches = -(-n // size)
+  per = "unknown" if used is None else f"{used / 1e9:.3g} GB"
+  print(
+    f"  memory plan: {n} (setting, held-out stride) pairs in {n_batches} batch(es) of {size} "
+    f"on {n_dev} device(s), {per} per device each, budget {budget[0] / 1e9:.3g} GB per device "
+    f"({budget[1]})",
+    file=sys.stderr,
+    flush=True,
+  )
+  outs = []
+  for lo in range(0, n, size):
+    outs.append(jax.tree.map(np.asarray, program(size)(*indices(lo, size), *placed)))
+  return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *outs)
 
 
 def evaluate_group(cfg: config_lib.Config, demos: Demonstrations, group, traced, mesh=None):
@@ -149,14 +261,26 @@ def evaluate_group(cfg: config_lib.Config, demos: Demonstrations, group, traced,
       jnp.abs(res.command[0] - ip_cmd[0]),
     )
 
-  # Traced settings are the batch: split over every visible device (parallel.sharded_vmap).
-  per_setting = jax.vmap(one, in_axes=(None, 0, 0, 0, 0, 0))
-  batch = parallel.sharded_vmap(per_setting, mesh, in_axes=(0, None, None, None, None, None))
+  # Every (traced setting, held-out stride) pair is one element of the batch, run in batches
+  # that fit the memory budget (``plan_batches``), each split over every visible device.
   settings = jnp.asarray(np.array(traced, dtype=np.float64), model.weight_mean.dtype)
   keys = jax.random.split(jax.random.PRNGKey(0), obs.shape[0])
-  pe, err, rel, dcmd = batch(
-    settings, jnp.asarray(obs), jnp.asarray(mask), jnp.asarray(true_phase), jnp.asarray(truth), keys
+  shared = (
+    settings,
+    jnp.asarray(obs),
+    jnp.asarray(mask),
+    jnp.asarray(true_phase),
+    jnp.asarray(truth),
+    keys,
   )
+
+  def pair(si, ni, settings, o, m, tp, tr, k):
+    return one(settings[si], o[ni], m[ni], tp[ni], tr[ni], k[ni])
+
+  n_s, n_n = len(traced), obs.shape[0]
+  budget = memory_budget(cfg.sweep.memory_gb, mesh)
+  out = run_batched(pair, n_s * n_n, n_n, shared, budget, mesh, cfg.sweep.batch_size)
+  pe, err, rel, dcmd = (np.asarray(x).reshape((n_s, n_n) + np.shape(x)[1:]) for x in out)
   err = np.asarray(err)  # (S, N, L, A)
   rows = [np.nanmean(np.asarray(pe), axis=1)]
   for j in range(len(latent)):
