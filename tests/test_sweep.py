@@ -86,12 +86,23 @@ def test_vmapped_settings_equal_one_at_a_time_and_batches_equal_one_batch(tmp_pa
 
 def test_batch_plan_fits_the_budget():
   linear = lambda c: 1000.0 + 100.0 * c  # bytes per device of a batch of c
-  assert sweep.plan_batches(100, 1, 1e9, linear) == (100, 11000.0)  # all at once
-  # the probe (16 per device, 2600 B) scaled linearly guesses 10 (2000 B): too much with the
-  # fixed part; halved to 5 (1500 B)
-  assert sweep.plan_batches(100, 1, 1650.0, linear) == (5, 1500.0)
+  calls = []
+  counted = lambda c: (calls.append(c), linear(c))[1]
+  assert sweep.plan_batches(100, 1, 1e9, counted) == (100, 11000.0)  # all at once
+  assert calls == [100]  # one program compiled
+  # too big: scaled in proportion (1650 / 11000 x 100 = 15, 2500 B: too much with the fixed part),
+  # then along the line through both sizes (1000 + 100 c <= 1650: 6)
+  assert sweep.plan_batches(100, 1, 1650.0, linear) == (6, 1600.0)
   assert sweep.plan_batches(7, 4, 1e9, linear)[0] == 8  # a multiple of the device count
-  assert sweep.plan_batches(100, 2, 3000.0, linear) == (10, 2000.0)
+  assert sweep.plan_batches(100, 2, 3000.0, linear) == (20, 3000.0)
+  # memory off any line: whatever the guesses, the plan fits the budget
+  for mem in (
+    lambda c: 10.0 * c * c,
+    lambda c: 100.0 * c + (0.0 if c < 8 else 5000.0),
+    lambda c: 50.0 * c**1.5 + 300.0,
+  ):
+    size, used = sweep.plan_batches(100, 2, 2000.0, mem)
+    assert used == mem(size) <= 2000.0 and size % 2 == 0 and size >= 2
   assert sweep.plan_batches(100, 1, 1.0, lambda c: None) == (100, None)  # memory unknown
   assert sweep.plan_batches(100, 3, 1.0, linear, size=4) == (6, 1600.0)  # a given size
   with pytest.raises(ValueError, match="raise sweep.memory_gb or lower ensemble_size"):

@@ -127,19 +127,26 @@ def plan_batches(
   the backend does not say) fits `budget` bytes per device; `size` > 0: that size (rounded
   up to a multiple of `n_dev`, at most `n`), whatever its memory.
 
-  A probe of at most 16 elements per device is compiled first and scaled linearly (its fixed
-  part counted in every element: an overestimate); the chosen size is compiled and halved
+  The whole batch is compiled first (compiling costs about the same at any batch size, and the
+  memory analysis allocates nothing): if it fits, that is the plan, one program. Otherwise its
+  memory is scaled down in proportion, then, from the two sizes' memories, along the line
+  through them (fixed part plus a part per element); the size found is compiled and halved
   until it fits."""
   full = n + (-n) % n_dev
   if size > 0:
     size = min(full, size + (-size) % n_dev)
     return size, memory_of(size)
-  probe = min(full, 16 * n_dev)
-  used = memory_of(probe)
-  if used is None:
-    return full, None
-  size = min(full, max(n_dev, int(budget / max(used, 1.0) * probe) // n_dev * n_dev))
-  used = memory_of(size) if size != probe else used
+  used = memory_of(full)
+  if used is None or used <= budget:
+    return full, used
+  size = max(n_dev, int(budget / used * full) // n_dev * n_dev)
+  first, used_full = size, used
+  used = memory_of(size)
+  if used > budget and size > n_dev and used_full > used:  # the line through both sizes
+    per = (used_full - used) / (full - size)
+    size = max(n_dev, min(size, int((budget - (used - per * size)) / per)) // n_dev * n_dev)
+    if size != first:
+      used = memory_of(size)
   while used > budget and size > n_dev:
     size = max(n_dev, size // 2 // n_dev * n_dev)
     used = memory_of(size)
