@@ -65,13 +65,17 @@ def make_model(name: str):
 
 
 def stream_for(model, ticks: int):
-  obs, _ = synthetic.stream(ticks // 100 + 1, seed=3)
-  obs = obs[:ticks]
+  half = 50  # half a stride of synthetic.stream (100 samples per stride)
+  raw, _ = synthetic.stream(ticks // 100 + 3, seed=3)
+  obs = raw[2 * half : 2 * half + ticks]  # from a heel strike, where the filter's prior starts
   d = model.layout.n_channels
   full = np.full((ticks, d), np.nan)
   full[:, : obs.shape[1]] = obs
-  for j in range(obs.shape[1], d):  # the extra channels: copies as in make_model
-    full[:, j] = obs[:, [0, 1, 2, 2, 2, 3, 4][j - obs.shape[1]]]
+  # the extra channels as in make_model's demonstrations: 0.9 x a base channel half a stride
+  # back (copies in phase contradict the model: the lock monitor then unlocks and the runtime
+  # sends its safe command without solving the MPC)
+  for j in range(obs.shape[1], d):
+    full[:, j] = 0.9 * raw[half : half + ticks, [0, 1, 2, 2, 2, 3, 4][j - obs.shape[1]]]
   mask = np.array([g == "observed" for g in model.layout.groups])
   return full, np.broadcast_to(mask, full.shape).copy()
 
@@ -116,7 +120,10 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
   jctl = controllers.mpip(model, cfg, mp, fc, fp)
   step = jax.jit(jctl.step)
   state = jctl.init(key)
-  o_j, m_j = jax.device_put(obs), jax.device_put(mask)
+  # one vector per tick already on the device (indexing a device array in the timed tick is an
+  # eager op per index, which cost more than the tick; the NumPy side indexes NumPy rows)
+  o_j = [jax.device_put(x) for x in obs]
+  m_j = [jax.device_put(x) for x in mask]
   t0 = time.perf_counter()
   jax.block_until_ready(step(state, o_j[0], m_j[0]))
   compile_s = time.perf_counter() - t0

@@ -300,11 +300,16 @@ def bench_tick(model, ticks: int):
     step = jax.jit(ctrl.step)
     state = ctrl.init(jax.random.PRNGKey(0))
     o, m = jnp.asarray(obs), jnp.asarray(mask)
-    state, cmd, _ = jax.block_until_ready(step(state, o[0], m[0]))  # compile
+    # one vector per tick already on the device, as a sensor reading arrives (indexing a device
+    # array inside the timed loop is an eager op per index: it cost more than the tick)
+    o_t = [jax.device_put(obs[t]) for t in range(len(obs))]
+    m_t = [jax.device_put(mask[t]) for t in range(len(obs))]
+    state, cmd, _ = jax.block_until_ready(step(state, o_t[0], m_t[0]))  # compile
     ts = []
     for t in range(1, ticks + 1):
+      a, b = o_t[t % len(o_t)], m_t[t % len(o_t)]
       t0 = time.perf_counter()
-      state, cmd, _ = jax.block_until_ready(step(state, o[t % len(o)], m[t % len(o)]))
+      state, cmd, _ = jax.block_until_ready(step(state, a, b))
       ts.append(time.perf_counter() - t0)
     run = jax.jit(lambda k, oo, mm: controllers.run(ctrl, k, oo, mm)[1])
     jax.block_until_ready(run(jax.random.PRNGKey(0), o[:ticks], m[:ticks]))
