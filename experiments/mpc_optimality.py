@@ -74,17 +74,8 @@ def row_problems(model, mcfg, mp, ens, prior):
   @jax.jit
   def build(e):
     prob = mpc.prepare(model, enkf.FilterState(e, prior), mcfg, mp)
-    coef = mp.cost_weights / mp.term_scales
-    t = prob.terms
-    return (
-      jnp.einsum("l,luv->uv", coef, t.hessian),
-      coef @ t.linear,
-      coef @ t.constant,
-      prob.lower,
-      prob.upper,
-      prob.control_mean,
-      prob.phase,
-    )
+    h, g, c = mpc.weighted_quadratic(prob, mp)
+    return h, g, c, prob.lower, prob.upper, prob.control_mean, prob.phase
 
   return [np.asarray(x, np.float64) for x in jax.vmap(build)(jnp.asarray(ens))]
 

@@ -968,6 +968,14 @@ def _general_fista(problem: Problem, h, g, v0, iterations: int, unroll: int):
   return v
 
 
+def weighted_quadratic(problem: Problem, params: MPCParams):
+  """`(H, g, c)` of the built-in terms' weighted sum, `J(v) = v^T H v + 2 g^T v + c` (each term
+  weighted by ``cost_weights / term_scales``; user terms are not included)."""
+  coef = params.cost_weights / params.term_scales
+  t = problem.terms
+  return jnp.einsum("l,luv->uv", coef, t.hessian), coef @ t.linear, coef @ t.constant
+
+
 def solve_problem(
   problem: Problem,
   config: MPCConfig,
@@ -1002,12 +1010,9 @@ def solve_problem(
   if config.cost.user_terms and n_terms != config.cost.n_terms:
     raise ValueError(f"problem has {n_terms} terms but config.cost has {config.cost.n_terms}")
   coef = params.cost_weights / params.term_scales
-  t = problem.terms
   # The weighted quadratic, formed once outside the loop.
-  h = jnp.einsum("l,luv->uv", coef, t.hessian)
+  h, g, c = weighted_quadratic(problem, params)
   h = 0.5 * (h + h.T)
-  g = coef @ t.linear
-  c = coef @ t.constant
   has_user = bool(config.cost.user_terms)
 
   def objective(v):

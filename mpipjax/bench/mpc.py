@@ -92,19 +92,9 @@ def mpc_problems(model, n: int, cfg: mpc.MPCConfig):
 
   @jax.jit
   def build(e, w):
-    prob = mpc.prepare(
-      model, enkf.FilterState(e, state0.prior_weights), cfg, params._replace(cost_weights=w)
-    )
-    coef = w / params.term_scales
-    t = prob.terms
-    return (
-      jnp.einsum("l,luv->uv", coef, t.hessian),
-      coef @ t.linear,
-      coef @ t.constant,
-      prob.lower,
-      prob.upper,
-      prob.starts,
-    )
+    p = params._replace(cost_weights=w)
+    prob = mpc.prepare(model, enkf.FilterState(e, state0.prior_weights), cfg, p)
+    return (*mpc.weighted_quadratic(prob, p), prob.lower, prob.upper, prob.starts)
 
   out = jax.vmap(build)(jnp.asarray(ens), jnp.asarray(weights))
   return [np.asarray(x, np.float64) for x in out]
