@@ -296,7 +296,12 @@ def control_prior(model: IPModel, control_index, floor, ridge):
   """
   iu = np.asarray(control_index)
   cov = model.weight_cov[np.ix_(iu, iu)]
-  lam, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))
+  if isinstance(cov, jax.core.Tracer):
+    lam, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))
+  else:  # a fitted model's constant: decomposed once, while tracing (no eigh in every tick)
+    c = np.asarray(cov)
+    lam_np, vecs_np = np.linalg.eigh(0.5 * (c + c.T))
+    lam, vecs = jnp.asarray(lam_np, cov.dtype), jnp.asarray(vecs_np, cov.dtype)
   lam = jnp.maximum(lam, 0.0)
   tiny = jnp.finfo(cov.dtype).tiny
   top = jnp.maximum(lam[-1], tiny)

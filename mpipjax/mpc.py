@@ -386,12 +386,35 @@ def shrunk_posterior(model: IPModel, state: enkf.FilterState, shrinkage, ridge, 
   return mean, 0.5 * (cov + cov.T)
 
 
+def shrunk_posterior_columns(
+  model: IPModel, state: enkf.FilterState, control_index, shrinkage, ridge, prior_blend=0.0
+):
+  """``shrunk_posterior``'s mean `(W,)` and the control columns `Sigma_s[:, iu]` `(W, U)` of its
+  covariance: all that ``predictive_map`` reads, at `U / W` of the cost of the full matrix."""
+  iu = np.asarray(control_index)
+  w = state.weights
+  e = w.shape[0]
+  mean = w.mean(axis=0)
+  a = w - mean
+  cols = a.T @ a[:, iu] / (e - 1)
+  d = jnp.sum(a * a, axis=0) / (e - 1)
+  cols = (1 - prior_blend) * cols + prior_blend * model.weight_cov[:, iu]
+  d = (1 - prior_blend) * d + prior_blend * jnp.diag(model.weight_cov)
+  b = model.layout.n_basis
+  per_channel = jnp.repeat(d.reshape(-1, b).mean(axis=1), b)
+  eps = jnp.sqrt(jnp.finfo(cols.dtype).tiny)
+  cols = (1 - shrinkage) * cols
+  cols = cols.at[iu, np.arange(iu.size)].add(shrinkage * d[iu] + ridge * per_channel[iu] + eps)
+  return mean, cols.at[iu].set(0.5 * (cols[iu] + cols[iu].T))
+
+
 def predictive_map(mean, cov, control_index, prediction: str = "conditional"):
   """The affine prediction `w(v) = c + P v` of all stacked weights from control weights `v`.
 
   Args:
     mean: `(W,)` weight mean `mu`.
-    cov: `(W, W)` weight covariance `Sigma` (positive definite on the control block).
+    cov: `(W, W)` weight covariance `Sigma` (positive definite on the control block), or only
+      its control columns `Sigma[:, iu]` `(W, U)` (``shrunk_posterior_columns``).
     control_index: `(U,)` static indices of the control weights.
     prediction: "conditional": `w_x = mu_x + Sigma_xu Sigma_uu^{-1} (v - mu_u)` by Cholesky;
       "paper": `w_x = Sigma_xu v`. Control weights are `v` itself in both.
@@ -403,10 +426,13 @@ def predictive_map(mean, cov, control_index, prediction: str = "conditional"):
     raise ValueError(f"prediction: expected one of {PREDICTIONS}, got {prediction!r}")
   iu = np.asarray(control_index)
   n = mean.shape[0]
+  if cov.shape not in ((n, n), (n, iu.size)):
+    raise ValueError(f"cov: expected shape {(n, n)} or {(n, iu.size)}, got {cov.shape}")
+  cols = cov[:, iu] if cov.shape[1] == n else cov
   ix = np.setdiff1d(np.arange(n), iu)
-  s_xu = cov[np.ix_(ix, iu)]
+  s_xu = cols[ix]
   if prediction == "conditional":
-    chol = jnp.linalg.cholesky(cov[np.ix_(iu, iu)])
+    chol = jnp.linalg.cholesky(cols[iu])
     b_x = jax.scipy.linalg.cho_solve((chol, True), s_xu.T).T  # Sigma_xu Sigma_uu^{-1}
     a_x = mean[ix] - b_x @ mean[iu]
   else:
@@ -559,8 +585,10 @@ def prepare(
   ch = costs_lib.resolve(config.cost, layout)
   iu = layout.weight_indices(ch.control)
   phase, _ = enkf.phase_stats(model, state)
-  mean, cov = shrunk_posterior(model, state, params.shrinkage, params.ridge, params.prior_blend)
-  offset, gain = predictive_map(mean, cov, iu, config.prediction)
+  mean, cols = shrunk_posterior_columns(
+    model, state, iu, params.shrinkage, params.ridge, params.prior_blend
+  )
+  offset, gain = predictive_map(mean, cols, iu, config.prediction)
   mu_u = mean[iu]
   mu_c, precision = costs_lib.control_prior(
     model, iu, params.mahalanobis_floor, params.mahalanobis_ridge

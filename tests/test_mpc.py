@@ -216,7 +216,18 @@ def test_conditional_prediction_equals_dense_gaussian_conditional(x64):
     c_ref = (1 - s) * c + np.diag(s * d + r * ch)
     np.testing.assert_allclose(cov, c_ref, rtol=1e-10, atol=1e-12 * np.abs(c_ref).max())
     np.testing.assert_allclose(mean, w.mean(0), rtol=1e-12)
+    # the columns the MPC reads (prepare): the same numbers at U / W of the work
+    mean_c, cols = mpc.shrunk_posterior_columns(model, state, iu, s, r, lam)
+    np.testing.assert_allclose(cols, c_ref[:, iu], rtol=1e-10, atol=1e-12 * np.abs(c_ref).max())
+    np.testing.assert_allclose(mean_c, mean, rtol=1e-14)
+    for full, part in zip(
+      mpc.predictive_map(mean, cov, iu, "conditional"),
+      mpc.predictive_map(mean, cols, iu, "conditional"),
+    ):
+      np.testing.assert_allclose(part, full, rtol=1e-9, atol=1e-12 * np.abs(np.asarray(full)).max())
     if s == 0.0 and lam == 0.0:
+      with pytest.raises(ValueError, match=r"cov: expected shape \(56, 56\) or \(56, 8\)"):
+        mpc.predictive_map(mean, cols[:, :3], iu)
       c_ref = c_ref + 1e-6 * np.diag(ch)  # the raw ensemble covariance is rank deficient
       mean, cov = jnp.asarray(w.mean(0)), jnp.asarray(c_ref)
     offset, gain = mpc.predictive_map(mean, cov, iu, "conditional")
