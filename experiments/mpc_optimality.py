@@ -42,6 +42,11 @@ def parser() -> argparse.ArgumentParser:
   ap.add_argument("--rows", default="mpip_knee,mpip_muscle,mpip_intact_knee,mpip_symmetry")
   ap.add_argument("--strides", type=int, default=16, help="demonstration strides filtered")
   ap.add_argument("--every", type=int, default=5, help="samples between the states kept")
+  ap.add_argument(
+    "--fista-iterations",
+    default="",
+    help="comma-separated extra iteration counts of FISTA with one start, e.g. 5,10,20",
+  )
   ap.add_argument("--out", default=None, help="default experiments/results/mpc_optimality.json")
   return ap
 
@@ -124,6 +129,10 @@ def main(argv=None) -> int:
       ),
       f"fista_k1_t{mcfg.iterations}": dataclasses.replace(mcfg, optimizer="fista", n_candidates=1),
     }
+    for t in (int(x) for x in args.fista_iterations.split(",") if x):
+      solvers[f"fista_k1_t{t}"] = dataclasses.replace(
+        mcfg, optimizer="fista", n_candidates=1, iterations=t
+      )
     res = {"improvement_over_ip_median": float(np.median(j_ip - j_star))}
     for name, scfg in solvers.items():
 

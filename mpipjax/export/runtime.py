@@ -1040,12 +1040,15 @@ class DeviceController:
     self.optimizer = m["optimizer"]
     self.shrinkage, self.ridge = float(m["shrinkage"]), float(m["ridge"])
     self.prior_blend = float(m["prior_blend"])
-    self.prior_cov_blend = self.prior_blend * a["prior_weight_cov"]
     self.signal_horizon = float(m["signal_horizon"])
     self.control_horizon = float(m["control_horizon"])
     self.tiny_sqrt = float(m["covariance_epsilon"])
     self.iu = np.asarray(a["control_weight_index"], np.int64)
     self.ix = np.asarray(a["other_weight_index"], np.int64)
+    # the prior's share of the blended covariance, in the parts the MPC reads
+    prior_cov = a["prior_weight_cov"]
+    self._prior_cov_cols = self.prior_blend * prior_cov[:, self.iu]
+    self._prior_cov_diag = self.prior_blend * prior_cov.diagonal()
     n_u = self.iu.shape[0]
     self.n_control_weights = n_u
     self.lower, self.upper = a["control_lo"], a["control_hi"]
@@ -1112,42 +1115,48 @@ class DeviceController:
     self._iu_slice = (int(self.iu[0]), int(self.iu[0]) + n_u) if contiguous else None
 
   def _posterior(self, w):
-    """`mpc.shrunk_posterior`: sample mean and blended, shrunk covariance of the weights."""
-    e, n_w = w.shape
+    """`mpc.shrunk_posterior_columns`: the sample mean and the control columns `(W, U)` of the
+    blended, shrunk covariance of the weights (the only part the predictive map reads)."""
+    e = w.shape[0]
     mean = np.add.reduce(w, axis=0) / e
     a = w - mean
-    cov = np.dot(a.T, a)
-    cov /= e - 1
+    iu = self.iu
+    cols = np.dot(a.T, a[:, iu])
+    cols /= e - 1
+    d = np.add.reduce(a * a, axis=0)
+    d /= e - 1
     if self.prior_blend != 0.0:
-      cov *= 1 - self.prior_blend
-      cov += self.prior_cov_blend
-    d = cov.diagonal().copy()
-    per_channel = np.repeat(
-      np.add.reduce(d.reshape(-1, self.n_basis), axis=1) / self.n_basis, self.n_basis
-    )
-    cov *= 1 - self.shrinkage
-    cov.flat[:: n_w + 1] += self.shrinkage * d + self.ridge * per_channel + self.tiny_sqrt
-    cov += cov.T
-    cov *= 0.5
-    return mean, cov
+      cols *= 1 - self.prior_blend
+      cols += self._prior_cov_cols
+      d *= 1 - self.prior_blend
+      d += self._prior_cov_diag
+    per_channel = np.add.reduce(d.reshape(-1, self.n_basis), axis=1) / self.n_basis
+    cols *= 1 - self.shrinkage
+    diag = self.shrinkage * d[iu] + self.ridge * per_channel[iu // self.n_basis] + self.tiny_sqrt
+    n_u = iu.shape[0]
+    block = cols[iu]
+    block.flat[:: n_u + 1] += diag
+    block += block.T
+    block *= 0.5
+    cols[iu] = block
+    return mean, cols
 
-  def _predictive_map(self, mean, cov):
-    """`mpc.predictive_map`: `w(v) = offset + gain v`."""
+  def _predictive_map(self, mean, cols):
+    """`mpc.predictive_map`: `w(v) = offset + gain v` from the control columns `cols = cov[:, iu]`."""
     if self._iu_slice is not None:  # one contiguous block of control weights: plain slices
       lo, hi = self._iu_slice
-      s_all = cov[:, lo:hi]
       if self.prediction_form == "conditional":
-        gain = np.linalg.solve(cov[lo:hi, lo:hi], s_all.T).T.copy()
+        gain = np.linalg.solve(cols[lo:hi], cols.T).T
         offset = mean - gain @ mean[lo:hi]
       else:
-        gain, offset = s_all.copy(), np.zeros(mean.shape[0])
+        gain, offset = cols.copy(), np.zeros(mean.shape[0])
       offset[lo:hi] = 0.0
       gain[lo:hi] = self._eye_u
       return offset, gain
     iu, ix = self.iu, self.ix
-    s_xu = cov[np.ix_(ix, iu)]
+    s_xu = cols[ix]
     if self.prediction_form == "conditional":
-      b_x = np.linalg.solve(cov[np.ix_(iu, iu)], s_xu.T).T
+      b_x = np.linalg.solve(cols[iu], s_xu.T).T
       a_x = mean[ix] - b_x @ mean[iu]
     else:
       b_x, a_x = s_xu, np.zeros(ix.shape[0])
@@ -1217,8 +1226,8 @@ class DeviceController:
     """`mpc.solve`: prepare the problem, projected gradient from K starts, best candidate."""
     phase = self.phase
     w = x[:, 2:]
-    mean, cov = self._posterior(w)
-    offset, gain = self._predictive_map(mean, cov)
+    mean, cols = self._posterior(w)
+    offset, gain = self._predictive_map(mean, cols)
     mu_u = mean[self.iu]
     h, g, c = self._quadratic(phase, offset, gain, mu_u)
     lo, hi = self.lower, self.upper
@@ -1313,15 +1322,31 @@ class DeviceController:
     a = r[:, None] * hz * r[None, :]
     a = 0.5 * (a + a.T)
     x = self._power_start
-    for _ in range(self.power_steps):
-      y = a @ x
-      x = y / max(float(np.max(np.abs(y))), self._tiny)
+    if self.power_steps:  # x = a^steps x0 up to scale: binary powers of `a`, not steps matvecs
+      x = self._matrix_power(a, self.power_steps) @ x
+      x = x / max(float(np.max(np.abs(x))), self._tiny)
     y = a @ x
     rayleigh = math.sqrt(max(float(y @ y), self._tiny) / max(float(x @ x), self._tiny))
     gershgorin = float(np.max(np.add.reduce(np.abs(a), axis=1)))
     lam = max(min(self.power_margin * rayleigh, gershgorin), self._tiny)
     ub = np.where(self._free, np.sqrt(d), 0.0)
     return a / lam, r * gz / lam, ub, span * r
+
+  def _matrix_power(self, a, k: int):
+    """`a^k` up to a positive scale (rescaled at every product: no overflow), by binary powers.
+
+    The power iteration's direction `a^k x0` (``mpc._spectral_radius`` normalises every step;
+    the direction, and so the Rayleigh quotient, is the same to rounding) in log2(k) products."""
+    result, base = None, a
+    while True:
+      if k & 1:
+        result = base if result is None else result @ base
+        result = result / max(float(np.max(np.abs(result))), self._tiny)
+      k >>= 1
+      if not k:
+        return result
+      base = base @ base
+      base = base / max(float(np.max(np.abs(base))), self._tiny)
 
   def _fista(self, v, h, g):
     """FISTA with adaptive restart from all K starts at once, then the Newton polish of the best
@@ -1371,34 +1396,56 @@ class DeviceController:
     x[lead] = self._polish(a, b, ub, x[lead])
     return np.minimum(np.maximum(lo + scale * x, lo), hi)
 
+  def _face_solve(self, m, rhs):
+    """``mpc._face_solve``: `m^{-1} rhs`. A positive-definite `m` (every convex face) by LAPACK
+    (the same solution, to rounding, in two calls instead of a Python loop); otherwise the same Gauss-Jordan
+    elimination without pivoting as the JAX solver, whose meaningless result on an indefinite
+    face the cost test then judges alike."""
+    try:
+      np.linalg.cholesky(m)  # the test of definiteness
+    except np.linalg.LinAlgError:
+      pass
+    else:
+      return np.linalg.solve(m, rhs)
+    n = m.shape[0]
+    aug = np.empty((n, n + 1))
+    aug[:, :n], aug[:, n] = m, rhs
+    for k in range(n):
+      pivot = aug[k, k]
+      row = aug[k] / (pivot if pivot > self._tiny else 1.0)
+      col = aug[:, k].copy()
+      col[k] = 0.0
+      aug -= np.multiply.outer(col, row)
+      aug[k] = row
+    return aug[:, n]
+
   def _polish(self, a, b, ub, y):
-    """``mpc.box_qp_polish``: active-set Newton steps (Gauss-Jordan without pivoting)."""
+    """``mpc.box_qp_polish``: active-set Newton steps from `y`."""
     n = y.shape[0]
     cost = lambda y: float(y @ (a @ y + 2 * b))
+    landed = None  # the free set of the last step, where it landed on its face's minimiser
     for _ in range(self.polish_steps):
       grad = a @ y + b
       free = self._free & ~(((y <= 0) & (grad > 0)) | ((y >= ub) & (grad < 0)))
+      if landed is not None and np.array_equal(free, landed):
+        break  # at that face's minimiser, with the same face: the next steps move by rounding
       held = np.where(free, 0.0, y)
-      aug = np.empty((n, n + 1))
-      aug[:, :n] = np.where(free[:, None] & free[None, :], a, 0.0)
-      aug[:, :n].flat[:: n + 1] += np.where(free, 0.0, 1.0)
-      aug[:, n] = np.where(free, -(b + a @ held), y)
-      for k in range(n):
-        pivot = aug[k, k]
-        row = aug[k] / (pivot if pivot > self._tiny else 1.0)
-        col = aug[:, k].copy()
-        col[k] = 0.0
-        aug -= np.multiply.outer(col, row)
-        aug[k] = row
-      d = aug[:, n] - y
+      m = np.where(free[:, None] & free[None, :], a, 0.0)
+      m.flat[:: n + 1] += np.where(free, 0.0, 1.0)
+      rhs = np.where(free, -(b + a @ held), y)
+      face = self._face_solve(m, rhs)
+      d = face - y
       dist = np.where(d > 0, ub - y, -y)
       moving = d != 0
       room = np.where(moving, dist / np.where(moving, d, 1.0), 1.0)
       step = min(max(float(np.min(room)), 0.0), 1.0)
-      before = y
-      for y_new in (_clip(y + d, 0.0, ub), _clip(y + step * d, 0.0, ub)):
+      before, full = y, y + d
+      landed = None
+      for i, y_new in enumerate((_clip(full, 0.0, ub), _clip(y + step * d, 0.0, ub))):
         if cost(y_new) < cost(y):
           y = y_new
+          if i == 0 and np.array_equal(y_new, full):
+            landed = free
       if y is before:  # a fixed point: every later step would repeat this one
         break
     return y
