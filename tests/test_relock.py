@@ -183,3 +183,14 @@ def test_fuzz_with_relock_never_nan_never_out_of_bounds(ticks, observe_command):
     if not d["locked"]:
       np.testing.assert_array_equal(command, ctl.safe_command)
   assert ctl.counters["steps"] == len(ticks)
+
+
+@pytest.mark.parametrize("kind", ["outage", "dt_glitch"])
+def test_device_export_observing_its_command_relocks_within_two_strides(kind):
+  # the two benchmark cases that failed (213 / 223 ticks) while the command was observed again
+  # right after the re-lock: the MPC's commands pulled the re-seeded members' phase off
+  ctl = bench_relock.make_export("device", observe_command=True).controller()
+  assert abs(ctl.command_settle - LENGTH) <= 5  # one stride of ticks (from the prior velocity)
+  r = bench_relock.run_case(ctl, kind, 0.303, stretch_ticks=5000)
+  assert r["relocked"] and r["relock_ticks"] <= 2 * LENGTH, r
+  assert r["safe_command_while_unlocked"] and r["finite_and_in_bounds"]

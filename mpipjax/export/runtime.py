@@ -514,6 +514,7 @@ RELOCK_DEFAULTS = {
   "reseed_spread": 0.05,
   "velocity_range": 2.0,
   "max_gap_strides": 1.0,
+  "command_settle_strides": 1.0,
 }
 
 
@@ -724,7 +725,9 @@ class DeviceController:
     prior mean's trajectory, at every phase of a grid and a few phase velocities, against the
     last ``search_strides`` of valid sensor values; the ensemble is re-seeded from the prior
     members around the best phase. Locked again after ``lock_window_strides`` of NIS below
-    ``relock_threshold``.
+    ``relock_threshold``. With ``observe_command``, the command is observed again only
+    ``command_settle_strides`` after a re-lock (observed at once, the MPC's commands pulled the
+    re-seeded members' phase off by 0.02-0.04 cycles for a stride; ``mpipjax.bench.relock``).
     """
     s = dict(RELOCK_DEFAULTS, **(self.header.get("relock") or {}))
     self.relock = bool(s["enabled"]) and self.cyclic
@@ -737,6 +740,9 @@ class DeviceController:
     self.stride_samples = 1.0 / v_mean
     ticks = self.stride_samples / self.dt_steps
     self.lock_window = max(3, int(round(float(s["lock_window_strides"]) * ticks)))
+    # after a re-lock the command is observed again only once the re-seeded members have had a
+    # stride of sensors: observed early, the MPC's own commands pulled the phase off
+    self.command_settle = max(1, int(round(float(s["command_settle_strides"]) * ticks)))
     self.search_length = max(4, int(round(float(s["search_strides"]) * ticks)))
     self.max_gap = float(s["max_gap_strides"]) * self.stride_samples
     self.search_phases = int(s["search_phases"])
@@ -768,6 +774,7 @@ class DeviceController:
     self._calm_ticks = 0
     self._searched = False
     self._seed_fits = False
+    self._settled = math.inf  # ticks locked since the last re-lock (a fresh walk: settled)
 
   def _lose_lock(self, reason: str, stale: bool = False) -> None:
     """Unlocked for `reason`; `stale`: the buffered sensor values no longer line up with the
@@ -830,6 +837,7 @@ class DeviceController:
       if self._calm_ticks >= self.lock_window:
         self.locked, self.lock_reason = True, ""
         self.counters["relocked"] += 1
+        self._settled = 0
     else:
       self._calm_ticks = 0
 
@@ -977,7 +985,14 @@ class DeviceController:
     """
     y, used = self._full_observation(obs, mask)
     # the device knows what it commanded last tick: a model command, beside a sensor value
-    if self.observe_command and self.locked and used.any():
+    if self.locked:
+      self._settled += 1
+    if (
+      self.observe_command
+      and self.locked
+      and self._settled > self.command_settle
+      and used.any()
+    ):
       y[self.control_index] = self.last_command
       used[self.control_index] = True
     dt = self._tick_dt(dt_steps)
