@@ -987,12 +987,7 @@ class DeviceController:
     # the device knows what it commanded last tick: a model command, beside a sensor value
     if self.locked:
       self._settled += 1
-    if (
-      self.observe_command
-      and self.locked
-      and self._settled > self.command_settle
-      and used.any()
-    ):
+    if self.observe_command and self.locked and self._settled > self.command_settle and used.any():
       y[self.control_index] = self.last_command
       used[self.control_index] = True
     dt = self._tick_dt(dt_steps)
