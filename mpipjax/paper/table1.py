@@ -100,7 +100,7 @@ def default_config() -> config_lib.Config:
   base = config_lib.Config()
   cost = dataclasses.replace(
     base.mpc.cost,
-    weights=config_lib.CostWeights(control_change=0.1, control_mahalanobis=3.0),
+    weights=config_lib.CostWeights(control_change=0.1, control_mahalanobis=0.3),
     knee_channels=("knee_contact_vertical_r",),
     muscle_channels=(PROSTHETIC_MUSCLES,),
     prosthesis_ankle="prosthesis_ankle_angle",
@@ -124,8 +124,9 @@ def default_config() -> config_lib.Config:
     filter=dataclasses.replace(base.filter, initial_phase_std=0.25, phase_process_noise=1e-9),
     mpc=dataclasses.replace(
       base.mpc,
+      optimizer="fista",
       n_candidates=8,
-      iterations=50,
+      iterations=5,
       signal_horizon=0.3,
       control_horizon=0.3,
       learning_rate=0.1,
