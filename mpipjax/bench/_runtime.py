@@ -24,22 +24,28 @@ from mpipjax.primitives import FitConfig, fit
 
 PAPER_HZ = 15.0
 # name -> (candidates, iterations, optimizer, cost weights; None: mpc.DEFAULT_COST)
-_TABLE1_COST = {"knee_force_reduction": 1.0, "control_change": 0.1, "control_mahalanobis": 3.0}
+_TABLE1_COST = {"knee_force_reduction": 1.0, "control_change": 0.1, "control_mahalanobis": 0.3}
 SETTINGS = {
   "device": (8, 40, "adam", None),  # configs/device.toml
   "device_fista": (8, 40, "fista", None),
-  "table1": (8, 50, "adam", _TABLE1_COST),  # configs/table1_sim.toml's mpip_knee row
-  "table1_fista": (8, 50, "fista", _TABLE1_COST),
+  "table1": (8, 5, "fista", _TABLE1_COST),  # configs/table1_sim.toml's mpip_knee row
+  "table1_adam": (8, 50, "adam", _TABLE1_COST),  # the same row's solver until 2026-12-17
   "default": (32, 200, "adam", None),  # mpc.MPCConfig()
 }
 
 
+MODELS = ("synthetic", "table1", "table1_full")
+
+
 def make_model(name: str):
+  if name not in MODELS:
+    raise ValueError(f"model: expected one of {MODELS}, got {name!r}")
   if name == "synthetic":
     return fit(synthetic.cyclic_demos(20, seed=0), FitConfig(basis=BasisConfig("vonmises", 8)))
   # 14 channels like the Table 1 IP: the synthetic ones plus noisy, scaled copies
-  # (left-side forces and thighs, velocities, a second knee).
-  base = synthetic.cyclic_demos(40, seed=0)
+  # (left-side forces and thighs, velocities, a second knee). "table1_full": as many demos as
+  # Table 1's IP has strides (~2,400), so the filter has its ensemble of one member per stride.
+  base = synthetic.cyclic_demos(2400 if name == "table1_full" else 40, seed=0)
   extra = [
     ("heel_force_l", "observed", "N", 0),
     ("toe_force_l", "observed", "N", 1),

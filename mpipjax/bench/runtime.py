@@ -3,12 +3,14 @@ against the paper's ~15 Hz on the prosthesis' embedded computer and against the 
 controller jitted and called one tick at a time (the same settings, so the same commands).
 
 Models: "synthetic" (the 7-channel synthetic strides, 20 demos, 8 von Mises bases: E = 20,
-W = 56) and "table1" (14 channels like the Table 1 IP, 40 demos, 10 bases: E = 40, W = 140).
-MPC settings: "device" (8 candidates x 40 Adam iterations, configs/device.toml), "table1"
-(configs/table1_sim.toml's MPIP knee row: 8 x 50 Adam iterations, knee-force reduction with
-control-change 0.1 and control-Mahalanobis 3), the same two with the fast solver
-("device_fista", "table1_fista": mpc's optimizer "fista", the same iteration counts) and
-"default" (mpc.MPCConfig(): 32 x 200).
+W = 56), "table1" (14 channels like the Table 1 IP, 40 demos, 10 bases: E = 40, W = 140) and
+"table1_full" (the same with 2,400 demos: E = 2,400, one member per stride as Table 1's filter;
+not in the default list: ``--models table1_full``).
+MPC settings: "device" (8 candidates x 40 Adam iterations, configs/device.toml), "device_fista"
+(the same with mpc's optimizer "fista"), "table1" (configs/table1_sim.toml's MPIP knee row: 8
+candidates x 5 FISTA iterations and the Newton polish, knee-force reduction with control-change
+0.1 and control-Mahalanobis 0.3), "table1_adam" (that row's solver until 2026-12-17: 8 x 50 Adam
+iterations) and "default" (mpc.MPCConfig(): 32 x 200 Adam).
 
 Single core: BLAS/OpenMP threads are set to 1 before NumPy loads, the process is pinned to one
 core, and XLA's CPU client is limited to one thread. Each figure is the median over repeated
@@ -56,7 +58,7 @@ def parser() -> argparse.ArgumentParser:
   ap.add_argument("--ticks", type=int, default=1000)
   ap.add_argument("--blocks", type=int, default=10)
   ap.add_argument("--models", default="synthetic,table1")
-  ap.add_argument("--settings", default="device,device_fista,table1,table1_fista,default")
+  ap.add_argument("--settings", default="device,device_fista,table1,table1_adam,default")
   ap.add_argument(
     "--core", type=int, default=None, help="CPU core to pin to (default: the first allowed)"
   )
