@@ -221,13 +221,31 @@ def test_world_torque_limit_and_spring_reach_the_compiled_actuator(tmp_path):
     M.ModelConfig(torque_limit=-1.0)
 
 
+def _solver_free(mpc: dict) -> dict:
+  """An [mpc] section without its solver and Mahalanobis weight: these two configs keep the
+  Adam solver (8 x 50) and weight 3 their committed tables were made with, table1_sim.toml moved
+  to the exact solver (fista 8 x 5) and re-selected its weight (0.3) on 2026-12-17."""
+  weights = dict(mpc["cost"]["weights"], control_mahalanobis=None)
+  return dict(mpc, optimizer=None, iterations=None, cost=dict(mpc["cost"], weights=weights))
+
+
+def _adam_solver(cfg) -> bool:
+  m = cfg.mpc
+  return (m.optimizer, m.iterations, m.cost.weights.control_mahalanobis) == ("adam", 50, 3.0)
+
+
 def test_variability_config_walks_with_noise():
   cfg = config.load(os.path.join(ROOT, "configs", "table1_sim_variability.toml"))
   base = config.load(os.path.join(ROOT, "configs", "table1_sim.toml"))
   assert cfg.name == "table1_sim_variability"
   assert cfg.walker.noise() == W.WalkerNoise(motor=0.07, sensory=0.0, tau=0.0, seed=0)
-  strip = lambda c: {k: v for k, v in config.to_dict(c).items() if k not in ("name", "walker")}
-  assert strip(cfg) == strip(base)  # only the walker's noise differs
+  strip = lambda c: {
+    k: _solver_free(v) if k == "mpc" else v
+    for k, v in config.to_dict(c).items()
+    if k not in ("name", "walker")
+  }
+  assert strip(cfg) == strip(base)  # only the walker's noise (and the MPC's solver) differ
+  assert _adam_solver(cfg)
   assert cfg.walker.params == base.walker.params
 
 
@@ -239,10 +257,17 @@ def test_powered_config():
   assert (w.spring_stiffness, w.torque_limit, w.offset_bounds) == (450.0, 150.0, (-0.25, 0.15))
   assert cfg.demos.quasi_passive == 0.2 and cfg.demos.shape.amplitude == 0.05
   strip = lambda c: {
-    k: (dict(v, quasi_passive=None, shape=None) if k == "demos" else v)
+    k: (
+      dict(v, quasi_passive=None, shape=None)
+      if k == "demos"
+      else _solver_free(v)
+      if k == "mpc"
+      else v
+    )
     for k, v in config.to_dict(c).items()
     if k not in ("name", "world", "walker", "tune")
   }
+  assert _adam_solver(cfg)
   # only the world, its walker (and how it was tuned), the quasi-passive amplitude and the
   # excitation's range about it differ
   assert strip(cfg) == strip(base)
