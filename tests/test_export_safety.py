@@ -236,6 +236,10 @@ _CONTENT_CASES = {
   "negative_iterations": (lambda h: h["mpc"].update(iterations=-1), None),
   "missing_array": (None, lambda a: a.pop("learning_rates")),
   "channel_lists_differ": (lambda h: h["channels"]["units"].pop(), None),
+  "string_relock_window": (lambda h: h["relock"].update(lock_window_strides="0.25"), None),
+  "negative_relock_threshold": (lambda h: h["relock"].update(innovation_threshold=-1.0), None),
+  "unknown_relock_entry": (lambda h: h["relock"].update(lock_windw_strides=0.25), None),
+  "string_relock_enabled": (lambda h: h["relock"].update(enabled="false"), None),
 }
 _CONTENT_MESSAGES = {
   "nan_command_bound": "array 'command_hi' holds non-finite values",
@@ -252,6 +256,10 @@ _CONTENT_MESSAGES = {
   "negative_iterations": "mpc.iterations is -1",
   "missing_array": "array 'learning_rates' is missing",
   "channel_lists_differ": "channels: 7 names, 7 groups, 6 units",
+  "string_relock_window": "relock.lock_window_strides is '0.25', expected a finite number",
+  "negative_relock_threshold": "relock.innovation_threshold is -1.0, expected > 0",
+  "unknown_relock_entry": r"relock has unknown entries \['lock_windw_strides'\]",
+  "string_relock_enabled": "relock.enabled is 'false', expected true or false",
 }
 
 

@@ -414,6 +414,24 @@ def validate(header: dict, arrays: dict, where: str = "controller file") -> None
   if header["basis_kind"] == "polynomial":
     shape("legendre_coeffs", (b, b))
     finite("legendre_coeffs")
+  relock = header.get("relock")  # files written before the lock monitor have none: defaults
+  if relock is not None:
+    if not isinstance(relock, dict):
+      fail(f"relock is {relock!r}, expected a table of the lock monitor's settings")
+    unknown = sorted(set(relock) - set(RELOCK_DEFAULTS))
+    if unknown:
+      fail(f"relock has unknown entries {unknown}; known: {sorted(RELOCK_DEFAULTS)}")
+    if not isinstance(relock.get("enabled", True), bool):
+      fail(f"relock.enabled is {relock['enabled']!r}, expected true or false")
+    for k, v in relock.items():
+      if k == "search_phases":
+        _count(where, v, "relock.search_phases", 1)
+      elif k == "reseed_spread":
+        _number(where, v, "relock.reseed_spread", lo=0.0)
+      elif k == "velocity_range":
+        _number(where, v, "relock.velocity_range", lo=1.0)
+      elif k != "enabled":
+        _number(where, v, f"relock.{k}", positive=True)
 
 
 # ---- basis -----------------------------------------------------------------------------------
