@@ -9,8 +9,9 @@ walk is the synthetic one (``mpipjax.synthetic.stream``, 100 samples per stride,
 sample); during a stretch the person keeps walking.
 
 Exports: "device" (configs/device.toml's basis, filter and MPC on 20 synthetic strides) and
-"table1" (the 14-channel Table-1-sized model of ``mpipjax.bench.runtime``, Table 1's MPC size
-16 x 100, ``initial_phase_std = 0.25`` as Table 1). Fuzz: random NaN, inf, huge, denormal,
+"table1" (the 14-channel Table-1-sized model of ``mpipjax.bench.runtime``, E = 40, with Table
+1's MPC: FISTA 8 x 5, knee reduction, control change 0.1, control Mahalanobis 0.3;
+``initial_phase_std = 0.25`` as Table 1). Fuzz: random NaN, inf, huge, denormal,
 out-of-range and missing values and dt (NumPy generator, seeded), ``--fuzz-ticks`` per scenario.
 
     mpipjax bench relock                      # full size (about 10 minutes on one core)
@@ -64,15 +65,15 @@ def make_export(name: str, observe_command: bool = False, relock: bool = True):
   from mpipjax.primitives import FitConfig, fit
 
   with jax.enable_x64(True):
+    weights = {"knee_force_reduction": 1.0, "control_change": 0.1}
     if name == "device":
       model = fit(synthetic.cyclic_demos(20, seed=0), FitConfig(basis=BasisConfig("vonmises", 10)))
-      k, iters = 8, 40
-    else:
+      cfg = mpc.MPCConfig(n_candidates=8, iterations=40)
+    else:  # Table 1's MPC: its knee row's solver and weights (bench.runtime's "table1")
       model = _runtime.make_model("table1")
-      k, iters = 16, 100
-    cfg = mpc.MPCConfig(n_candidates=k, iterations=iters)
+      k, iters, optimizer, weights = _runtime.SETTINGS["table1"]
+      cfg = mpc.MPCConfig(n_candidates=k, iterations=iters, optimizer=optimizer)
     fp = enkf.default_params(model, phase_process_noise=0.0, initial_phase_std=0.25)
-    weights = {"knee_force_reduction": 1.0, "control_change": 0.1}
     return freeze(
       model,
       enkf.FilterConfig(update="sqrt"),
