@@ -376,21 +376,18 @@ def shrunk_posterior(model: IPModel, state: enkf.FilterState, shrinkage, ridge, 
   relative to each channel's units), `eps` the square root of the dtype's smallest normal
   number (keeps a fully collapsed ensemble factorisable).
   """
-  mean, cov = enkf.weight_posterior(state)
-  cov = (1 - prior_blend) * cov + prior_blend * model.weight_cov
-  d = jnp.diag(cov)
-  b = model.layout.n_basis
-  per_channel = jnp.repeat(d.reshape(-1, b).mean(axis=1), b)
-  eps = jnp.sqrt(jnp.finfo(cov.dtype).tiny)
-  cov = (1 - shrinkage) * cov + jnp.diag(shrinkage * d + ridge * per_channel + eps)
-  return mean, 0.5 * (cov + cov.T)
+  mean, cov = shrunk_posterior_columns(
+    model, state, np.arange(model.weight_mean.shape[0]), shrinkage, ridge, prior_blend
+  )
+  return mean, cov
 
 
 def shrunk_posterior_columns(
   model: IPModel, state: enkf.FilterState, control_index, shrinkage, ridge, prior_blend=0.0
 ):
-  """``shrunk_posterior``'s mean `(W,)` and the control columns `Sigma_s[:, iu]` `(W, U)` of its
-  covariance: all that ``predictive_map`` reads, at `U / W` of the cost of the full matrix."""
+  """``shrunk_posterior``'s mean `(W,)` and the columns `Sigma_s[:, iu]` `(W, U)` of its
+  covariance (the control columns are all that ``predictive_map`` reads, at `U / W` of the cost
+  of the full matrix; every index gives the full matrix)."""
   iu = np.asarray(control_index)
   w = state.weights
   e = w.shape[0]
