@@ -71,7 +71,8 @@ def make_export(name: str, observe_command: bool = False, relock: bool = True):
       cfg = mpc.MPCConfig(n_candidates=8, iterations=40)
     else:  # Table 1's MPC: its knee row's solver and weights (bench.runtime's "table1")
       model = _runtime.make_model("table1")
-      k, iters, optimizer, weights = _runtime.SETTINGS["table1"]
+      k, iters, optimizer, table1_weights = _runtime.SETTINGS["table1"]
+      weights = table1_weights or weights
       cfg = mpc.MPCConfig(n_candidates=k, iterations=iters, optimizer=optimizer)
     fp = enkf.default_params(model, phase_process_noise=0.0, initial_phase_std=0.25)
     return freeze(
