@@ -148,3 +148,48 @@ def test_thigh_velocity_sign():
   assert ch["thigh_velocity_l"] == pytest.approx(2.5, rel=1e-4)
   assert ch["thigh_velocity_r"] == pytest.approx(0.5, rel=1e-4)
   assert ch["heel_force_r"] == 0.0 or ch["heel_force_r"] >= 0.0
+
+
+def test_many_states_at_once_equal_one_at_a_time_and_a_per_contact_reference():
+  # A drop onto the ground: states with no contact, then with a varying number (the batch pads
+  # its contact slots). inputs_from_mujoco_states == inputs_from_mujoco state by state, and the
+  # spheres' forces == a per-contact sum written here from MuJoCo's own contact API.
+  cfg = M.ModelConfig(variant="amputee", visual_meshes=False)
+  m = M.build_model(cfg)
+  slay = S.sensor_layout(m, cfg)
+  d = mujoco.MjData(m)
+  d.qpos[:], _ = M.initial_state(m, cfg)
+  d.qpos[slay.base.root_z_qpos] += 0.04
+  spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+  states, ctrls = [], []
+  for k in range(400):
+    if k % 20 == 0:
+      s = np.zeros(mujoco.mj_stateSize(m, spec))
+      mujoco.mj_getState(m, d, s, spec)
+      states.append(s)
+      ctrls.append(np.full(m.nu, 0.05))
+    d.ctrl[:] = 0.05
+    mujoco.mj_step(m, d)
+  states, ctrls = np.array(states), np.array(ctrls)
+  batch = S.inputs_from_mujoco_states(m, mujoco.MjData(m), slay, states, ctrls)
+  assert batch.qpos.shape == (20, m.nq) and batch.sphere_force.shape == (20, 4, 3)
+  d = mujoco.MjData(m)
+  ncons, f6 = [], np.zeros(6)
+  for i in range(len(states)):
+    mujoco.mj_setState(m, d, states[i], spec)
+    d.ctrl[:] = ctrls[i]
+    mujoco.mj_forward(m, d)
+    one = S.inputs_from_mujoco(m, d, slay)
+    for name, a, b in zip(S.SensorInputs._fields, one, batch):
+      np.testing.assert_allclose(b[i], a, rtol=0, atol=1e-12, err_msg=name)
+    ncons.append(d.ncon)
+    want = np.zeros((4, 3))
+    for c in range(d.ncon):
+      mujoco.mj_contactForce(m, d, c, f6)
+      world = d.contact[c].frame.reshape(3, 3).T @ f6[:3]  # on geom2
+      for k, g in enumerate(slay.spheres):
+        want[k] += world * (int(d.contact[c].geom[1] == g) - int(d.contact[c].geom[0] == g))
+    np.testing.assert_allclose(batch.sphere_force[i], want, atol=1e-9)
+  assert min(ncons) == 0 and len(set(ncons)) >= 3  # in the air, then landing: slots padded
+  with pytest.raises(ValueError, match="states, ctrls"):
+    S.inputs_from_mujoco_states(m, d, slay, states, ctrls[:, :3])

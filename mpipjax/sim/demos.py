@@ -260,7 +260,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     res = runner.run(batched, states, prosthesis=policy, log=True, progress=show)
     assert res.log is not None  # log=True
     idx, side_i = tm.sensors, tm.spring_side
-    counted = engines.count_printer("channels", n)  # ~1-3 s per walker of 30 s, in Python
+    counted = engines.count_printer("channels", n)  # ~1 s per walker of 30 s (0.3 ms a sample)
     for w in range(n):
       counted(w)
       load = (

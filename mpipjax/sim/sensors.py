@@ -77,6 +77,7 @@ __all__ = [
   "channel_index",
   "inputs_from_mjx",
   "inputs_from_mujoco",
+  "inputs_from_mujoco_states",
   "compute",
   "compute_observed",
   "read_mjx",
@@ -258,23 +259,25 @@ def sensor_layout(model: mujoco.MjModel, config: ModelConfig = ModelConfig()) ->
 def _sphere_arrays(geom, frame, pos, force_cf, spheres, bottoms, xp=jnp):
   """Per-sphere force (world), normal force and contact point from per-contact arrays.
 
-  ``force_cf``: ``(ncon, 3)`` contact-frame force (normal, tangent 1, tangent 2) that geom1 exerts
-  on geom2; ``frame``: ``(ncon, 3, 3)`` rows = normal, tangents. A sphere without contact gets
-  zero force and its bottom point ``bottoms[k]``.
+  ``force_cf``: ``(..., ncon, 3)`` contact-frame force (normal, tangent 1, tangent 2) that geom1
+  exerts on geom2; ``frame``: ``(..., ncon, 3, 3)`` rows = normal, tangents; ``geom``
+  ``(..., ncon, 2)`` (-1 pads a batch's unused contact slots). A sphere without contact gets zero
+  force and its bottom point ``bottoms[..., k, :]``. Leading axes batch (one state, or many).
   """
-  world = xp.einsum("ci,cij->cj", force_cf, frame)
+  world = xp.einsum("...ci,...cij->...cj", force_cf, frame)
   out_f, out_n, out_p = [], [], []
   for k, g in enumerate(spheres):
-    on2 = (geom[:, 1] == g).astype(world.dtype)
-    on1 = (geom[:, 0] == g).astype(world.dtype)
-    f = xp.sum(world * (on2 - on1)[:, None], axis=0)  # the force on the sphere
-    w = force_cf[:, 0] * (on1 + on2)
-    n = xp.sum(w)
-    p = xp.where(n > 1e-9, xp.sum(pos * w[:, None], axis=0) / xp.maximum(n, 1e-9), bottoms[k])
+    on2 = (geom[..., 1] == g).astype(world.dtype)
+    on1 = (geom[..., 0] == g).astype(world.dtype)
+    f = xp.sum(world * (on2 - on1)[..., None], axis=-2)  # the force on the sphere
+    w = force_cf[..., 0] * (on1 + on2)
+    n = xp.sum(w, axis=-1)
+    centre = xp.sum(pos * w[..., None], axis=-2) / xp.maximum(n, 1e-9)[..., None]
+    p = xp.where((n > 1e-9)[..., None], centre, bottoms[..., k, :])
     out_f.append(f)
     out_n.append(n)
     out_p.append(p)
-  return xp.stack(out_f), xp.stack(out_n), xp.stack(out_p)
+  return xp.stack(out_f, axis=-2), xp.stack(out_n, axis=-1), xp.stack(out_p, axis=-2)
 
 
 def _sphere_bottoms(geom_xpos, geom_size, spheres):
@@ -324,6 +327,32 @@ def inputs_from_mjx(m, d, slay: SensorLayout, postconstraint: bool = True) -> Se
   )
 
 
+# the MjData fields a SensorInputs copies as they are (cfrc_int and the spheres are derived)
+_MUJOCO_FIELDS = (
+  "qpos",
+  "qvel",
+  "ctrl",
+  "xmat",
+  "xanchor",
+  "subtree_com",
+  "cvel",
+  "actuator_force",
+  "qfrc_actuator",
+  "site_xpos",
+)
+
+
+def _intersegmental_cfrc_int(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
+  """``cfrc_int`` with the muscles' forces counted (see :func:`inputs_from_mujoco`)."""
+  saved = np.array(d.actuator_force)
+  try:
+    d.actuator_force[:] = 0.0
+    mujoco.mj_rnePostConstraint(m, d)
+    return np.array(d.cfrc_int)
+  finally:
+    d.actuator_force[:] = saved
+
+
 def inputs_from_mujoco(m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout) -> SensorInputs:
   """Gather :class:`SensorInputs` (NumPy) from plain MuJoCo after ``mj_forward`` (or the forward
   part of a step); runs ``mj_rnePostConstraint`` itself.
@@ -333,50 +362,104 @@ def inputs_from_mujoco(m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout) 
   while MJX's ``rne_postconstraint`` counts only contacts and connect/weld equalities (its
   ``cfrc_int`` is the intersegmental force, muscles included). To give both backends the same
   meaning, ``cfrc_int`` here is computed with ``actuator_force`` zeroed during
-  ``mj_rnePostConstraint`` (accelerations ``qacc`` are unchanged; the forces are restored), i.e. the intersegmental force. Use
-  :func:`joint_structure_force_mujoco` for MuJoCo's own muscle-excluding value.
+  ``mj_rnePostConstraint`` (accelerations ``qacc`` are unchanged; the forces are restored), i.e.
+  the intersegmental force. Use :func:`joint_structure_force_mujoco` for MuJoCo's own
+  muscle-excluding value. :func:`inputs_from_mujoco_states` reads many states at once.
   """
-  saved = np.array(d.actuator_force)
-  try:
-    d.actuator_force[:] = 0.0
-    mujoco.mj_rnePostConstraint(m, d)
-    cfrc_int = np.array(d.cfrc_int)
-  finally:
-    d.actuator_force[:] = saved
-  ncon = d.ncon
-  geom = np.zeros((ncon, 2), np.int64)
-  frame = np.zeros((ncon, 3, 3))
-  pos = np.zeros((ncon, 3))
-  force_cf = np.zeros((ncon, 3))
-  f6 = np.zeros(6)
-  for c in range(ncon):
-    con = d.contact[c]
-    geom[c] = con.geom
-    frame[c] = con.frame.reshape(3, 3)
-    pos[c] = con.pos
-    mujoco.mj_contactForce(m, d, c, f6)
-    force_cf[c] = f6[:3]
-  bottoms = np.stack(
-    [d.geom_xpos[g] - np.array([0.0, 0.0, m.geom_size[g, 0]]) for g in slay.spheres]
-  )
-  sf, sn, sp = _sphere_arrays(geom, frame, pos, force_cf, slay.spheres, bottoms, xp=np)
-  f = lambda x: np.array(x, dtype=float)
-  return SensorInputs(
-    qpos=f(d.qpos),
-    qvel=f(d.qvel),
-    ctrl=f(d.ctrl),
-    xmat=f(d.xmat).reshape(-1, 3, 3),
-    xanchor=f(d.xanchor),
-    subtree_com=f(d.subtree_com),
-    cvel=f(d.cvel),
-    cfrc_int=cfrc_int,
-    actuator_force=f(d.actuator_force),
-    qfrc_actuator=f(d.qfrc_actuator),
-    site_xpos=f(d.site_xpos),
-    sphere_force=np.asarray(sf),
-    sphere_normal=np.asarray(sn),
-    sphere_point=np.asarray(sp),
-  )
+  x = _MujocoGather(m, d, slay, 1)
+  x.read(d, 0)
+  return jax.tree.map(lambda a: a[0], x.inputs())
+
+
+def inputs_from_mujoco_states(
+  m: mujoco.MjModel,
+  d: mujoco.MjData,
+  slay: SensorLayout,
+  states: np.ndarray,
+  ctrls: np.ndarray,
+  spec: int = mujoco.mjtState.mjSTATE_FULLPHYSICS,
+) -> SensorInputs:
+  """:class:`SensorInputs` of many physics states (``(N, nstate)`` of ``spec``, ctrl ``(N, nu)``),
+  each set on ``d`` in turn and forwarded (``mj_forward``; the solver warm-starts from the
+  previous one), with a leading axis ``N`` on every array (NumPy).
+
+  As :func:`inputs_from_mujoco` one state at a time, but only MuJoCo's calls and array copies run
+  per state; the spheres' forces are gathered over the whole batch at once.
+  """
+  states, ctrls = np.asarray(states), np.asarray(ctrls)
+  if states.ndim != 2 or ctrls.shape != (len(states), m.nu):
+    raise ValueError(
+      f"states, ctrls: expected (N, nstate) and (N, {m.nu}), got {states.shape} and {ctrls.shape}"
+    )
+  x = _MujocoGather(m, d, slay, len(states))
+  for i in range(len(states)):
+    mujoco.mj_setState(m, d, states[i], spec)
+    d.ctrl[:] = ctrls[i]
+    mujoco.mj_forward(m, d)
+    x.read(d, i)
+  return x.inputs()
+
+
+class _MujocoGather:
+  """Buffers for ``n`` states' :class:`SensorInputs`, filled by :meth:`read` after a forward."""
+
+  def __init__(self, m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout, n: int):
+    self.m, self.slay, self.n = m, slay, n
+    self.fields = {k: np.zeros((n,) + getattr(d, k).shape) for k in _MUJOCO_FIELDS}
+    self.cfrc_int = np.zeros((n, m.nbody, 6))
+    self.bottoms = np.zeros((n, len(slay.spheres), 3))
+    self.contacts: list = []  # per state: (geom (c, 2), frame (c, 9), pos (c, 3), force (c, 3))
+    self._f6 = np.zeros(6)
+
+  def read(self, d: mujoco.MjData, i: int) -> None:
+    m = self.m
+    self.cfrc_int[i] = _intersegmental_cfrc_int(m, d)
+    for k, buf in self.fields.items():
+      buf[i] = getattr(d, k)
+    spheres = list(self.slay.spheres)
+    self.bottoms[i] = d.geom_xpos[spheres]
+    self.bottoms[i, :, 2] -= m.geom_size[spheres, 0]
+    ncon = d.ncon
+    force = np.zeros((ncon, 3))
+    for c in range(ncon):
+      mujoco.mj_contactForce(m, d, c, self._f6)
+      force[c] = self._f6[:3]
+    con = d.contact
+    self.contacts.append(
+      (np.array(con.geom[:ncon]), np.array(con.frame[:ncon]), np.array(con.pos[:ncon]), force)
+    )
+    if len(self.contacts) > self.n:
+      raise ValueError(f"read: {len(self.contacts)} states read into buffers for {self.n}")
+
+  def inputs(self) -> SensorInputs:
+    if len(self.contacts) != self.n:
+      raise ValueError(f"inputs: {len(self.contacts)} of {self.n} states read")
+    c_max = max([len(c[3]) for c in self.contacts] + [1])
+    geom = np.full((self.n, c_max, 2), -1, np.int64)
+    frame = np.zeros((self.n, c_max, 3, 3))
+    pos = np.zeros((self.n, c_max, 3))
+    force = np.zeros((self.n, c_max, 3))
+    for i, (g, fr, p, f) in enumerate(self.contacts):
+      k = len(f)
+      geom[i, :k], frame[i, :k], pos[i, :k], force[i, :k] = g, fr.reshape(k, 3, 3), p, f
+    sf, sn, sp = _sphere_arrays(geom, frame, pos, force, self.slay.spheres, self.bottoms, xp=np)
+    fl = self.fields
+    return SensorInputs(
+      qpos=fl["qpos"],
+      qvel=fl["qvel"],
+      ctrl=fl["ctrl"],
+      xmat=fl["xmat"].reshape(self.n, -1, 3, 3),
+      xanchor=fl["xanchor"],
+      subtree_com=fl["subtree_com"],
+      cvel=fl["cvel"],
+      cfrc_int=self.cfrc_int,
+      actuator_force=fl["actuator_force"],
+      qfrc_actuator=fl["qfrc_actuator"],
+      site_xpos=fl["site_xpos"],
+      sphere_force=sf,
+      sphere_normal=sn,
+      sphere_point=sp,
+    )
 
 
 # ------------------------------------------------------------------------------------------

@@ -86,13 +86,8 @@ class ChannelReader:
     mujoco.mj_resetData(self.m, self.d)
 
   def _inputs(self, states, ctrls):
-    out = []
-    for s, u in zip(states, ctrls):
-      mujoco.mj_setState(self.m, self.d, s, _STATE)
-      self.d.ctrl[:] = u
-      mujoco.mj_forward(self.m, self.d)
-      out.append(sensors_lib.inputs_from_mujoco(self.m, self.d, self.slay))
-    return jax.tree.map(lambda *x: jnp.asarray(np.stack(x), self.dtype), *out)
+    x = sensors_lib.inputs_from_mujoco_states(self.m, self.d, self.slay, states, ctrls, _STATE)
+    return jax.tree.map(lambda a: jnp.asarray(a, self.dtype), x)
 
   def observed(self, states, ctrls) -> np.ndarray:
     """``(n, nstate), (n, nu) -> (n, n_observed)``: observed + control channels."""
