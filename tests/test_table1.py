@@ -422,26 +422,37 @@ def test_walkers_walk_different_cost_weights_in_one_closed_loop_run(result):
 def test_exported_controller_walks_the_table_walkers(result, tmp_path):
   """`mpipjax evaluate --controller F` in closed loop: the exported NumPy runtime (one per walker)
   walks Table 1's evaluation walkers; its passive baseline is Table 1's passive row (the same
-  walkers, the same engine); commands stay finite and within the file's bounds; the metrics are
-  Table 1's, paired against passive; a controller of another rate is refused before walking."""
+  walkers, the same engine); exported from the table's MPIP knee, it reports that row's paired
+  changes; commands stay finite and within the file's bounds; a controller of another rate is
+  refused before walking."""
   from mpipjax import cli
   from mpipjax.eval import device_loop, store
   from mpipjax.export.runtime import DeviceController
 
   cfg, summary, out = result
   model, _ = store.load_ip(str(out / "parts" / "ip.npz"), store.ip_fingerprint(cfg))
-  # the table's MPC, with what the runtime implements (no Mahalanobis term; export refuses it)
-  weights = dataclasses.replace(cfg.mpc.cost.weights, control_mahalanobis=0.0)
+  # the table's own MPC (FISTA, the Mahalanobis term) and filter; the runtime's predict is
+  # deterministic (the table's phase process noise is 1e-9)
   ecfg = dataclasses.replace(
     cfg,
-    mpc=dataclasses.replace(cfg.mpc, cost=dataclasses.replace(cfg.mpc.cost, weights=weights)),
     export=dataclasses.replace(cfg.export, control_rate=25.0),  # 100 Hz / prosthesis_every 4
-    filter=dataclasses.replace(cfg.filter, phase_process_noise=0.0),  # the runtime's predict
+    filter=dataclasses.replace(cfg.filter, phase_process_noise=0.0),
   )
   path = str(tmp_path / "controller.npz")
   cli.build_controller(ecfg, model).save(path)
   got = device_loop.evaluate(ecfg, path, str(tmp_path / "evaluation"), progress=False)
   table = {r["controller"]: r for r in summary["rows"]}
+  # The file is Table 1's MPIP knee: its walks report that row's metrics. Not bit for bit (the
+  # table's controller runs in float32 JAX, the runtime in float64 NumPy, and the walks part
+  # over seconds), but the same paired changes against passive within their walker-level CIs
+  # (measured: knee +4.05% against the row's +3.83%, muscles +5.35% against +4.73%).
+  assert got["strides"]["exported"] == table["mpip_knee"]["strides"]
+  for key in ("knee_cost_impulse", "muscle_impulse_r", "prosthetic_torque_impulse"):
+    a = got["paired_vs_passive"][key]["per_stride"]
+    b = table["mpip_knee"]["paired"]["passive"][key]["per_stride"]
+    assert a["n"] == b["n"] == cfg.eval.walkers and a["baseline_mean"] == b["baseline_mean"]
+    assert b["ci_low"] <= a["mean"] <= b["ci_high"] and a["ci_low"] <= b["mean"] <= a["ci_high"]
+    assert abs(a["percent"] - b["percent"]) < 1.5, (key, a["percent"], b["percent"])
   assert got["strides"]["passive"] == table["passive"]["strides"]
   assert got["falls"]["passive"] == table["passive"]["falls"]
   assert got["strides"]["exported"] >= 1
