@@ -46,7 +46,8 @@ def test_estimate_is_exact_at_the_physics_rate():
   states, samples = np.array(states), np.array(samples, float)
   names = list(slay.channel_names)
   est = A.knee_loads(m, lay, states, samples, names, m.opt.timestep)
-  assert set(est) == set(A.ESTIMATED)
+  assert set(est) == set(A.estimated_channels(names))  # the planar model's (no frontal plane)
+  assert set(A.estimated_channels(names)) < set(A.ESTIMATED)
   sl = slice(1, -1)  # the record's end samples have no outer neighbour
   for c, v in est.items():
     ref = samples[:, names.index(c)]
@@ -89,7 +90,7 @@ def test_walker_knee_loads_by_inverse_dynamics_agree_with_the_simulator(walker_c
   rep, ref, est = walker_check
   assert len(ref) >= 4 and ref.schema == est.schema
   names = list(ref.schema.names)
-  assert set(rep) == set(A.ESTIMATED)
+  assert set(rep) == set(A.estimated_channels(names))
   # every other channel is the simulator's, bit for bit; the estimated ones are not
   others = [i for i, c in enumerate(names) if c not in A.ESTIMATED]
   for a, b in zip(ref.trajectories, est.trajectories):

@@ -24,7 +24,12 @@ The channels it replaces (:data:`ESTIMATED`, both sides), with the meanings of
   pull of the muscles crossing the knee, taken from the musculoskeletal model (the simulator's
   muscle tensions, as the paper takes muscle forces from OpenSim; no device measures them):
   ``contact = reaction_ID + (contact_sim - reaction_sim)``, the last term being exactly the muscle
-  pull along the channel's direction.
+  pull along the channel's direction;
+* a 3D model's frontal plane (force plates with ``grf_y_{s}``, ``cop_y_{s}``):
+  ``knee_adduction_moment_{s}`` by inverse dynamics, ``knee_contact_adduction_moment_{s}`` the same
+  plus the muscles' frontal moment from the model (as their pull above), and
+  ``knee_contact_medial_{s}``, ``knee_contact_lateral_{s}`` the two-compartment split of those
+  estimates (:mod:`mpipjax.biomech.knee_frontal`).
 
 Every other channel stays the simulator's. :func:`cross_check` reports, per channel, how far
 the estimate is from the simulator's own value on the same demonstrations;
@@ -51,6 +56,7 @@ import mujoco
 import numpy as np
 
 from mpipjax.biomech import inverse_dynamics as ID
+from mpipjax.biomech import knee_frontal
 from mpipjax.config import KNEE_LOADS  # values of demos.knee_load
 from mpipjax.data import Demonstrations
 from mpipjax.sim.model import SIDES, ModelLayout
@@ -73,8 +79,16 @@ _CONTACT = {
   "knee_contact_vertical": "knee_reaction_vertical",
   "knee_contact_axial": "knee_reaction_axial",
 }
-ESTIMATED = tuple(f"{c}_{s}" for s in SIDES for c in _REACTION + tuple(_CONTACT))
-"""The channels that ``knee_load = "inverse_dynamics"`` estimates."""
+# the 3D model's frontal plane (mpipjax.biomech.knee_frontal)
+_FRONTAL = (
+  "knee_adduction_moment",
+  "knee_contact_adduction_moment",
+  "knee_contact_medial",
+  "knee_contact_lateral",
+)
+ESTIMATED = tuple(f"{c}_{s}" for s in SIDES for c in _REACTION + tuple(_CONTACT) + _FRONTAL)
+"""The channels that ``knee_load = "inverse_dynamics"`` estimates (the frontal-plane ones exist
+in a 3D model's recordings only)."""
 
 _LATERAL = np.array([0.0, -1.0, 0.0])  # right-pointing lateral axis (sensors' sagittal axis)
 
@@ -98,7 +112,7 @@ class _Capture:
     d = mujoco.MjData(model)
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     bodies = np.concatenate([self.foot.body_ids, self.shank.body_ids])
-    com, rot, ankle, knee, axis = [], [], [], [], []
+    com, rot, ankle, knee, frame = [], [], [], [], []
     for s in states:
       mujoco.mj_setState(model, d, s, spec)
       mujoco.mj_kinematics(model, d)
@@ -106,11 +120,13 @@ class _Capture:
       rot.append(d.ximat[bodies].reshape(-1, 3, 3).copy())
       ankle.append(d.xanchor[lay.ankle_jnt[side]].copy())
       knee.append(d.xanchor[lay.knee_jnt[side]].copy())
-      axis.append(d.xmat[lay.tibia_body[side]].reshape(3, 3)[:, 1].copy())
+      frame.append(d.xmat[lay.tibia_body[side]].reshape(3, 3).copy())
     nf = self.foot.body_ids.size
     self.com, self.rot = np.array(com), np.array(rot)
     self.foot_part, self.shank_part = slice(0, nf), slice(nf, None)
-    self.ankle, self.knee, self.axis = np.array(ankle), np.array(knee), np.array(axis)
+    self.ankle, self.knee = np.array(ankle), np.array(knee)
+    self.shank_frame = np.array(frame)  # the shank's body frames (a marker cluster's)
+    self.axis = self.shank_frame[:, :, 1]  # its long axis, up toward the knee
 
 
 def knee_loads(
@@ -159,7 +175,9 @@ def knee_loads(
   for si, s in enumerate(SIDES):
     if not any(c.endswith(f"_{s}") for c in want):
       continue
+    frontal = any(f"{c}_{s}" in want for c in _FRONTAL)
     need = [f"grf_x_{s}", f"grf_z_{s}", f"cop_x_{s}"]
+    need += [f"grf_y_{s}", f"cop_y_{s}"] if frontal else []
     missing = [c for c in need if c not in names]
     if missing:
       raise ValueError(f"names: inverse dynamics needs the force-plate channels {missing}")
@@ -167,8 +185,10 @@ def knee_loads(
     cap = _Capture(model, lay, states[lo:hi], si)
     grf = np.zeros((T, 3))
     grf[:, 0], grf[:, 2] = col(f"grf_x_{s}"), col(f"grf_z_{s}")
-    cop = np.zeros((T, 3))  # on the floor (z = 0), in the leg's plane
+    cop = np.zeros((T, 3))  # on the floor (z = 0); planar: in the leg's plane
     cop[:, 0], cop[:, 1] = col(f"cop_x_{s}"), cap.ankle[keep, 1]
+    if f"grf_y_{s}" in names and f"cop_y_{s}" in names:  # a 3D model's force plates
+      grf[:, 1], cop[:, 1] = col(f"grf_y_{s}"), col(f"cop_y_{s}")
     kin = ID.kinematics(cap.com, cap.rot, dt)
     part = lambda sl: ID.Kinematics(*(a[keep, sl] for a in kin))
     loads = ID.foot_shank(
@@ -193,6 +213,15 @@ def knee_loads(
       if f"{c}_{s}" in names and f"{ref}_{s}" in names:
         pull = col(f"{c}_{s}") - col(f"{ref}_{s}")  # the simulator's muscle pull
         est[c] = est[ref] + pull
+    if frontal:
+      kam = ID.knee_adduction_moment(loads, cap.shank_frame[keep], si)
+      est["knee_adduction_moment"] = kam
+      # the muscles' part of the moment from the musculoskeletal model, as their pull above
+      muscles = col(f"knee_contact_adduction_moment_{s}") - col(f"knee_adduction_moment_{s}")
+      est["knee_contact_adduction_moment"] = kam + muscles
+      axial = est.get("knee_contact_axial", col(f"knee_contact_axial_{s}"))
+      med, lat = knee_frontal.split(axial, est["knee_contact_adduction_moment"])
+      est["knee_contact_medial"], est["knee_contact_lateral"] = med, lat
     for c, v in est.items():
       if f"{c}_{s}" in want:
         out[f"{c}_{s}"] = v

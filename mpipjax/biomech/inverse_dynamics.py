@@ -14,7 +14,9 @@ angular velocity ``w_i`` and acceleration ``al_i``), the foot first, then the sh
 
 ``F_knee`` is the intersegmental knee force (muscle forces included), the quantity the
 simulator reports as ``knee_reaction_*`` (``sensors``): vertical compressive ``-F_knee[z]``,
-sagittal moment ``M_knee . (0, -1, 0)``.
+sagittal moment ``M_knee . (0, -1, 0)``. The loads are 3D vectors: in the frontal plane,
+:func:`knee_adduction_moment` gives the external knee adduction moment of a 3D model (the
+simulator's ``knee_adduction_moment_*``; conventions in :mod:`mpipjax.biomech.knee_frontal`).
 
 Segment masses, COMs and inertias come from the MuJoCo model (:func:`segments`); kinematics from
 sampled COM positions and orientations by finite differences (:func:`kinematics`), as from motion
@@ -28,9 +30,18 @@ from typing import NamedTuple
 import mujoco
 import numpy as np
 
+from mpipjax.biomech import knee_frontal
 from mpipjax.sim.model import ModelLayout
 
-__all__ = ["Segment", "Kinematics", "JointLoads", "segments", "kinematics", "foot_shank"]
+__all__ = [
+  "Segment",
+  "Kinematics",
+  "JointLoads",
+  "segments",
+  "kinematics",
+  "foot_shank",
+  "knee_adduction_moment",
+]
 
 
 class Segment(NamedTuple):
@@ -193,3 +204,16 @@ def foot_shank(
   f_knee = lin_s + f_ankle
   m_knee = ang_s + np.cross(ankle - knee, f_ankle) + m_ankle
   return JointLoads(f_ankle, m_ankle, f_knee, m_knee)
+
+
+def knee_adduction_moment(loads: JointLoads, shank_rot, side: int) -> np.ndarray:
+  """The frontal plane of `loads`: the external knee adduction moment ``(T,)`` (N·m, varus
+  positive) from the knee moment and the shank's body frames ``(T, 3, 3)`` (x forward, y up the
+  shank, z to the model's right; e.g. from a marker cluster); `side` 0 right, 1 left."""
+  rot = np.asarray(shank_rot, float)
+  if rot.shape != loads.knee_moment.shape + (3,):
+    raise ValueError(
+      f"shank_rot: expected shape {loads.knee_moment.shape + (3,)} (one frame per sample), "
+      f"got {rot.shape}"
+    )
+  return knee_frontal.adduction_moment(loads.knee_moment, rot, side)

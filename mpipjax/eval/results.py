@@ -46,9 +46,18 @@ def derived_values(run: closed_loop.ClosedLoopRun) -> tuple[tuple[str, ...], np.
 _batched_stride_metrics = jax.jit(jax.vmap(metrics_lib.stride_metrics, in_axes=(0, 0, None, None)))
 
 
+def knee_adduction_channels(names) -> tuple[str, str] | None:
+  """A 3D model's external knee adduction moment channels (r, l), None for a planar model."""
+  kam = tuple(f"knee_adduction_moment_{s}" for s in ("r", "l"))
+  return kam if all(c in names for c in kam) else None
+
+
 def run_metrics(run: closed_loop.ClosedLoopRun):
   names, values = derived_values(run)
-  signals = jax.vmap(lambda v: metrics_lib.gait_signals(v, names))(jnp.asarray(values))
+  kam = knee_adduction_channels(names)  # fills the medial knee impulse of a 3D world
+  signals = jax.vmap(lambda v: metrics_lib.gait_signals(v, names, knee_adduction_channels=kam))(
+    jnp.asarray(values)
+  )
   strides = jax.tree.map(jnp.asarray, run.strides)
   return _batched_stride_metrics(signals, strides, run.dt, run.body_mass), names, values
 

@@ -52,6 +52,19 @@ Latent (no device measures them):
 * ``ankle_angle_{s}`` (rad): each ankle hinge's angle (dorsiflexion positive; on the prosthetic
   side the same as ``prosthesis_ankle_angle``): the intact ankle of the symmetry cost.
 
+Frontal plane (3D model only, ``planar=False``; :mod:`mpipjax.biomech.knee_frontal` defines the
+conventions):
+
+* ``knee_adduction_moment_{s}`` (N·m): the external knee adduction moment, varus positive, from
+  the intersegmental moment (what inverse dynamics estimates; the medial knee impulse integrates
+  it).
+* ``knee_contact_adduction_moment_{s}`` (N·m): the part of it the joint contact resists (the
+  moments of the muscles crossing the knee, along their lines of action at the shank, removed).
+* ``knee_contact_medial_{s}``, ``knee_contact_lateral_{s}`` (N): the two-compartment split of
+  ``knee_contact_axial_{s}`` by that moment over a 40 mm intercondylar distance; they sum to it.
+* ``grf_y_{s}`` (N), ``cop_y_{s}`` (m): the ground reaction force's world ``y`` component and the
+  centre of pressure's ``y`` (the force plates' frontal-plane part).
+
 Use :func:`channels` for the ordered ``(name, group, unit)`` triples (the same triple as
 ``mpipjax.data.Channel``), :func:`read_mjx` / :func:`read_mujoco` for all channels, and
 :func:`observed_mjx` for the cheap observed + control subset (no ``rne_postconstraint``) that
@@ -67,6 +80,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mpipjax.biomech import knee_frontal
 from mpipjax.sim.model import PAPER_MUSCLE_GROUPS, SIDES, ModelConfig, ModelLayout, layout
 
 __all__ = [
@@ -103,6 +117,7 @@ class SensorLayout(NamedTuple):
     channel_names: all channel names in output order.
     n_observed: the first ``n_observed`` channels are observed + control.
     intact: True for the intact model (no prosthesis actuator).
+    planar: True for the sagittal-plane model (no frontal-plane knee channels).
   """
 
   base: ModelLayout
@@ -112,6 +127,7 @@ class SensorLayout(NamedTuple):
   channel_names: tuple[str, ...]
   n_observed: int
   intact: bool
+  planar: bool = True
 
 
 class SensorInputs(NamedTuple):
@@ -160,7 +176,7 @@ OBSERVED = (
 )
 
 
-def _latent(lay: ModelLayout) -> tuple[tuple[str, str, str], ...]:
+def _latent(lay: ModelLayout, planar: bool = True) -> tuple[tuple[str, str, str], ...]:
   out = []
   for s in SIDES:
     out += [
@@ -184,12 +200,22 @@ def _latent(lay: ModelLayout) -> tuple[tuple[str, str, str], ...]:
       out.append((f"group_{g}_{s}", "latent", "N"))
   out += [("pelvis_x", "latent", "m"), ("pelvis_z", "latent", "m"), ("pelvis_vx", "latent", "m/s")]
   out += [(f"ankle_angle_{s}", "latent", "rad") for s in SIDES]
+  if not planar:
+    for s in SIDES:
+      out += [
+        (f"knee_adduction_moment_{s}", "latent", "N*m"),
+        (f"knee_contact_adduction_moment_{s}", "latent", "N*m"),
+        (f"knee_contact_medial_{s}", "latent", "N"),
+        (f"knee_contact_lateral_{s}", "latent", "N"),
+        (f"grf_y_{s}", "latent", "N"),
+        (f"cop_y_{s}", "latent", "m"),
+      ]
   return tuple(out)
 
 
 def channels(slay: SensorLayout) -> tuple[tuple[str, str, str], ...]:
   """All channels as ordered ``(name, group, unit)`` triples (observed, control, latent)."""
-  return OBSERVED + _latent(slay.base)
+  return OBSERVED + _latent(slay.base, slay.planar)
 
 
 def channel_index(slay: SensorLayout, names) -> np.ndarray:
@@ -240,7 +266,7 @@ def sensor_layout(model: mujoco.MjModel, config: ModelConfig = ModelConfig()) ->
   """Static sensor indices for ``model`` built with ``config``."""
   lay = layout(model, config)
   spheres = (lay.heel_geom[0], lay.toe_geom[0], lay.heel_geom[1], lay.toe_geom[1])
-  names = tuple(c[0] for c in OBSERVED + _latent(lay))
+  names = tuple(c[0] for c in OBSERVED + _latent(lay, config.planar))
   return SensorLayout(
     base=lay,
     spheres=spheres,
@@ -249,6 +275,7 @@ def sensor_layout(model: mujoco.MjModel, config: ModelConfig = ModelConfig()) ->
     channel_names=names,
     n_observed=len(OBSERVED),
     intact=lay.prosthesis_actuator < 0,
+    planar=config.planar,
   )
 
 
@@ -507,18 +534,19 @@ def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
   lat = jnp.asarray(_LATERAL)
   c = x.subtree_com[slay.root_body]
   tension = -x.actuator_force
-  latent = []
+  latent, frontal = [], []
   for s in range(2):
     tib = lay.tibia_body[s]
     p = x.xanchor[lay.knee_jnt[s]]
     tau_c, f = x.cfrc_int[tib][:3], x.cfrc_int[tib][3:]
     tau_p = tau_c - jnp.cross(p - c, f)
     axis = x.xmat[tib][:, 1]  # shank long axis, pointing up toward the knee
-    pull = jnp.zeros(3)
+    pull, pull_moment = jnp.zeros(3), jnp.zeros(3)
     for a, prox, dist in slay.knee_muscles[s]:
       u = x.site_xpos[prox] - x.site_xpos[dist]
       u = u / jnp.maximum(jnp.linalg.norm(u), 1e-9)
       pull = pull + tension[a] * u
+      pull_moment = pull_moment + jnp.cross(x.site_xpos[dist] - p, tension[a] * u)
     contact = f - pull
     feet = (2 * s, 2 * s + 1)
     grf = x.sphere_force[feet[0]] + x.sphere_force[feet[1]]
@@ -533,6 +561,11 @@ def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
       / jnp.maximum(n, 1e-9),
       mid,
     )
+    if not slay.planar:
+      kam = knee_frontal.adduction_moment(tau_p, x.xmat[tib], s, xp=jnp)
+      kam_c = knee_frontal.adduction_moment(tau_p - pull_moment, x.xmat[tib], s, xp=jnp)
+      med, lat_f = knee_frontal.split(-jnp.dot(contact, axis), kam_c, xp=jnp)
+      frontal += [kam, kam_c, med, lat_f, grf[1], cop[1]]
     latent += [
       -f[2],
       f[0],
@@ -565,6 +598,7 @@ def compute(x: SensorInputs, slay: SensorLayout) -> jnp.ndarray:
       jnp.stack(pelvis),
       jnp.stack(ankles),
     ]
+    + ([] if slay.planar else [jnp.stack(frontal)])
   )
 
 

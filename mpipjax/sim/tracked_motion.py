@@ -29,6 +29,9 @@ class TrackedMotion(NamedTuple):
     sphere_force: ``(T, 4, 3)`` world force on each contact sphere (heel_r, toe_r, heel_l, toe_l).
     sphere_point: ``(T, 4, 3)`` their contact points; in_contact: ``(T, 4)`` bool, the
       simulator's own contact state (the sphere penetrates the floor, ``dist < 0``).
+    xmat: ``(T, nbody, 3, 3)`` body frames (the anatomical axes a marker set gives: x forward,
+      y up the segment, z to the model's right).
+    state: ``(T, nstate)`` the physics states (``mjSTATE_FULLPHYSICS``), as a rollout logs them.
   """
 
   time: np.ndarray
@@ -40,6 +43,8 @@ class TrackedMotion(NamedTuple):
   sphere_force: np.ndarray
   sphere_point: np.ndarray
   in_contact: np.ndarray
+  xmat: np.ndarray
+  state: np.ndarray
 
 
 def march_targets(t, period: float = 1.2, start: float = 0.3, hip: float = 0.6, knee: float = 1.0):
@@ -74,15 +79,21 @@ def tracked_motion_mujoco(
   upright by an external PD torque on the pelvis (a pure moment, so it adds no force to any leg
   and does not bias the knee forces). Ground contact is the model's own. With
   :func:`march_targets` this gives alternating single-leg stance with heel strikes and toe offs.
+  The 3D model (``planar=False``): its hip adduction and rotation joints are held too (targets
+  ``hip_adduction_<s>``, ``hip_rotation_<s>``), and the pelvis's whole orientation by a PD pure
+  moment on the free joint's rotational degrees of freedom (gains ``"pitch"``).
 
   Args:
     mj_model, model_config: the walker.
     duration: seconds to simulate.
     targets: ``t -> {joint name: angle}``.
-    gains: ``{"hip": (kp, kv), "knee": ..., "ankle": ..., "mtp": ..., "pitch": ...}`` overrides.
+    gains: ``{"hip": (kp, kv), "hip_frontal": ..., "knee": ..., "ankle": ..., "mtp": ...,
+      "pitch": ...}`` overrides.
   """
   g = {
     "hip": (1500.0, 40.0),
+    "hip_frontal": (1500.0, 10.0),  # 3D: hip adduction and rotation (less damping: the leg's
+    # inertia about its own axis is small, and explicit Euler's damping limits kv dt / I < 2)
     "knee": (1000.0, 20.0),
     "ankle": (300.0, 1.0),
     "mtp": (2.0, 0.02),
@@ -108,9 +119,23 @@ def tracked_motion_mujoco(
       if qa[s] < 0 or (key == "ankle" and s == lay.prosthesis_side):
         continue
       held.append((qa[s], da[s], *g[key], f"{jn}_{'rl'[s]}"))
+  free = lay.root_pitch_dof < 0  # the 3D model's free root
+  if free:
+    for sd in "rl":
+      for jn in (f"hip_adduction_{sd}", f"hip_rotation_{sd}"):
+        j = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, jn)
+        held.append(
+          (int(mj_model.jnt_qposadr[j]), int(mj_model.jnt_dofadr[j]), *g["hip_frontal"], jn)
+        )
+    root = int(mj_model.jnt_qposadr[0]), int(mj_model.jnt_dofadr[0])
+    quat0 = q0[root[0] + 3 : root[0] + 7].copy()
+    inv0, err_q, err_v = np.zeros(4), np.zeros(4), np.zeros(3)
+    mujoco.mju_negQuat(inv0, quat0)
   n = int(round(duration / mj_model.opt.timestep))
+  nstate = mujoco.mj_stateSize(mj_model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
   T: dict[str, list[Any]] = {
-    k: [] for k in ("time", "values", "xipos", "ximat", "xanchor", "sf", "sp", "con")
+    k: []
+    for k in ("time", "values", "xipos", "ximat", "xanchor", "sf", "sp", "con", "xmat", "state")
   }
   for _ in range(n):
     tg = targets(d.time)
@@ -119,15 +144,25 @@ def tracked_motion_mujoco(
       ref = float(tg.get(name, q0[q_adr]))
       d.qfrc_applied[v_adr] = -kp * (d.qpos[q_adr] - ref) - kv * d.qvel[v_adr]
     kp, kv = g["pitch"]
-    d.qfrc_applied[lay.root_pitch_dof] = (
-      -kp * d.qpos[lay.root_pitch_qpos] - kv * d.qvel[lay.root_pitch_dof]
-    )
+    if free:  # orientation error as a rotation vector in the pelvis frame; torque there too
+      mujoco.mju_mulQuat(err_q, inv0, d.qpos[root[0] + 3 : root[0] + 7])
+      mujoco.mju_quat2Vel(err_v, err_q, 1.0)
+      rot = slice(root[1] + 3, root[1] + 6)
+      d.qfrc_applied[rot] = -kp * err_v - kv * d.qvel[rot]
+    else:
+      d.qfrc_applied[lay.root_pitch_dof] = (
+        -kp * d.qpos[lay.root_pitch_qpos] - kv * d.qvel[lay.root_pitch_dof]
+      )
     mujoco.mj_forward(mj_model, d)
     x = _sensors.inputs_from_mujoco(mj_model, d, slay)
     T["time"].append(d.time)
     T["values"].append(np.asarray(_sensors._compute_jit(x, slay)))
     T["xipos"].append(d.xipos.copy())
     T["ximat"].append(d.ximat.reshape(-1, 3, 3).copy())
+    T["xmat"].append(d.xmat.reshape(-1, 3, 3).copy())
+    state = np.zeros(nstate)
+    mujoco.mj_getState(mj_model, d, state, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    T["state"].append(state)
     T["xanchor"].append(d.xanchor.copy())
     T["sf"].append(np.asarray(x.sphere_force))
     T["sp"].append(np.asarray(x.sphere_point))
@@ -149,4 +184,6 @@ def tracked_motion_mujoco(
     a["sf"],
     a["sp"],
     a["con"],
+    a["xmat"],
+    a["state"],
   )
