@@ -35,6 +35,8 @@ into this repository. :func:`build_spec` edits it in memory:
   primitives) is visual only; margins are zero; MyoLeg's mesh contact pairs and its sensors
   (touch and joint-limit-force sensors, which MJX does not support) are deleted. Sphere-sphere
   contacts are filtered out by contype/conaffinity so MJX sees exactly 4 contacts (one per sphere).
+  With ``foot_width > 0`` (the 3D model's mediolateral support) each heel and toe contact is a
+  capsule across the foot instead, touching the floor at both ends (8 contacts).
 
 Open it in the MuJoCo viewer with::
 
@@ -113,6 +115,13 @@ class ModelConfig:
     prosthetic_shank_mass: mass of ``pros_tibia_r`` (kg), osim-rl 1.854.
     prosthetic_foot_mass: mass of ``pros_foot_r`` (kg), osim-rl 0.426.
     contact_radius: radius of the heel/toe contact spheres (m).
+    hip_rotation: the 3D model's hip rotation joints (MyoLeg's); False removes them, leaving
+      flexion and adduction at each hip, as the paper's 14-degree-of-freedom osim-rl model
+      (``gait14dof22musc_pros``) and Song & Geyer's 3D walker have (no muscle of the 13 per leg
+      is a hip rotator). Ignored by the planar model, which has neither.
+    foot_width: 0 for point-like heel and toe contacts (spheres: the planar model's); > 0 (m)
+      makes each a capsule of that length across the foot (its two ends touch: mediolateral
+      support for the 3D model; an adult heel is ~0.06-0.07 m wide, the forefoot ~0.09-0.1 m).
     friction: sliding friction coefficient of foot-floor contacts.
     solver_iterations: constraint solver iterations (Newton). Few suffice for 4 sphere
       contacts and keep batched MJX steps uniform.
@@ -138,6 +147,8 @@ class ModelConfig:
   prosthetic_shank_mass: float = 1.854
   prosthetic_foot_mass: float = 0.426
   contact_radius: float = 0.02
+  foot_width: float = 0.0
+  hip_rotation: bool = True
   friction: float = 1.0
   solver_iterations: int = 8
   ls_iterations: int = 8
@@ -154,6 +165,8 @@ class ModelConfig:
       )
     if not isinstance(self.planar, bool):
       raise ValueError(f"ModelConfig.planar must be a bool, got {self.planar!r}")
+    if not isinstance(self.hip_rotation, bool):
+      raise ValueError(f"ModelConfig.hip_rotation must be a bool, got {self.hip_rotation!r}")
     if not (np.isfinite(self.timestep) and 0.0 < self.timestep <= 0.01):
       raise ValueError(
         f"ModelConfig.timestep must be a finite number in (0, 0.01] s, got {self.timestep!r}"
@@ -185,6 +198,8 @@ class ModelConfig:
         raise ValueError(f"ModelConfig.{name} must be a finite number > 0, got {v!r}")
     if self.contact_radius > 0.05:
       raise ValueError(f"ModelConfig.contact_radius must be <= 0.05 m, got {self.contact_radius!r}")
+    if not (np.isfinite(self.foot_width) and 0.0 <= self.foot_width <= 0.15):
+      raise ValueError(f"ModelConfig.foot_width must be in [0, 0.15] m, got {self.foot_width!r}")
     for name in ("coupled_armature", "via_point_mass"):
       v = getattr(self, name)
       if not (np.isfinite(v) and 0.0 < v <= 0.1):
@@ -386,8 +401,12 @@ def _add_sphere(body, name: str, site_pos: np.ndarray, config: ModelConfig, rgba
   )
   g = body.add_geom()
   g.name = name
-  g.type = mujoco.mjtGeom.mjGEOM_SPHERE
-  g.size = [config.contact_radius, 0.0, 0.0]
+  if config.foot_width > 0.0:  # a capsule across the foot (its axis: the foot frame's lateral z)
+    g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+    g.size = [config.contact_radius, 0.5 * config.foot_width, 0.0]
+  else:
+    g.type = mujoco.mjtGeom.mjGEOM_SPHERE
+    g.size = [config.contact_radius, 0.0, 0.0]
   g.pos = pos
   g.contype = _SPHERE_CONTYPE
   g.conaffinity = _SPHERE_CONAFFINITY
@@ -565,6 +584,8 @@ def build_spec(config: ModelConfig = ModelConfig()) -> mujoco.MjSpec:
     if config.planar:
       for dof in ("hip_adduction", "hip_rotation"):
         spec.delete(spec.joint(f"{dof}_{side}"))
+    elif not config.hip_rotation:
+      spec.delete(spec.joint(f"hip_rotation_{side}"))
 
   # Conditioning for float32 MJX (see ModelConfig.coupled_armature).
   for eq in spec.equalities:
@@ -807,7 +828,8 @@ def initial_state(
   Args:
     model: a model from :func:`build_model`.
     config: its configuration.
-    joints: joint-position overrides by joint name.
+    joints: joint-position overrides by joint name (the 3D model's free root takes
+      ``root_pitch`` too: its orientation turned about the lateral axis, as the planar hinge).
     velocities: joint-velocity overrides by joint name (rad/s or m/s).
     forward_speed: initial ``root_x`` velocity (m/s) if ``root_x`` is not in ``velocities``.
     ground_clearance: gap between the lowest sphere and the floor (m), >= 0.
@@ -824,6 +846,15 @@ def initial_state(
     raise ValueError(f"ground_clearance must be a finite number >= 0, got {ground_clearance!r}")
   qpos = np.array(model.qpos0, dtype=float)
   qvel = np.zeros(model.nv)
+  free = model.jnt_type[0] == mujoco.mjtJoint.mjJNT_FREE
+  if free and "root_pitch" in joints:  # the 3D model: pitch the free root's orientation
+    pitch = joints.pop("root_pitch")
+    if not np.isfinite(pitch):
+      raise ValueError(f"joints: value of 'root_pitch' must be finite, got {pitch!r}")
+    turn = np.zeros(4)  # about the lateral axis (world -y), as the planar root_pitch hinge
+    mujoco.mju_axisAngle2Quat(turn, np.array([0.0, -1.0, 0.0]), float(pitch))
+    a = model.jnt_qposadr[0] + 3
+    mujoco.mju_mulQuat(qpos[a : a + 4], turn, np.array(model.qpos0[a : a + 4]))
   for arg, mapping in (("joints", joints), ("velocities", velocities)):
     for name, value in mapping.items():
       j = _id(model, mujoco.mjtObj.mjOBJ_JOINT, name)

@@ -33,6 +33,7 @@ import mujoco
 import numpy as np
 
 from mpipjax.sim import walker as walker_lib
+from mpipjax.sim import walker_frontal
 from mpipjax.sim import world as world_lib
 from mpipjax.sim.world import World, walker_sensors
 
@@ -68,6 +69,9 @@ class RolloutConfig:
     max_pitch: a walker whose pelvis pitch exceeds this (rad) in magnitude has fallen.
     max_qvel: a walker any of whose joint speeds exceeds this (rad/s or m/s) has diverged and is
       treated as fallen (explicit integration blow-ups stay finite for a few steps).
+    frontal_assist: the 3D model only: a PD torque on the pelvis's roll and yaw (N·m/rad,
+      damping 0.1 s of it) that holds the frontal plane while a 3D walker is tuned by
+      continuation (released to 0 over the stages); 0 (the default) for every evaluation.
   """
 
   duration: float = 10.0
@@ -77,8 +81,12 @@ class RolloutConfig:
   min_pelvis_height: float = 0.6
   max_pitch: float = 1.0
   max_qvel: float = 500.0
+  frontal_assist: float = 0.0
 
   def __post_init__(self):
+    fa = self.frontal_assist
+    if not (isinstance(fa, (int, float, np.number)) and math.isfinite(fa) and fa >= 0):
+      raise ValueError(f"RolloutConfig.frontal_assist: must be a finite number >= 0, got {fa!r}")
     for name in ("duration", "control_dt", "min_pelvis_height", "max_pitch", "max_qvel"):
       v = getattr(self, name)
       if not (isinstance(v, (int, float, np.number)) and math.isfinite(v) and v > 0):
@@ -230,42 +238,72 @@ def walker_init(world: World, wc: walker_lib.WalkerConfig, noise=walker_lib.Walk
   idx = world.sensors
 
   def init(params, sd, key):
-    ws = walker_lib.init_state(params, walker_sensors(sd, idx), wc)
+    sagittal = walker_lib.WalkerParams(params.reflex[..., : walker_lib.N_REFLEX], params.init)
+    ws = walker_lib.init_state(sagittal, walker_sensors(sd, idx), wc)
     return (ws, walker_lib.noise_init(key)) if noise.on else ws
 
   return init
 
 
-def walker_step(world: World, wc: walker_lib.WalkerConfig, noise=walker_lib.WalkerNoise()):
+def walker_step(
+  world: World,
+  wc: walker_lib.WalkerConfig,
+  noise=walker_lib.WalkerNoise(),
+  assist_gain: float = 0.0,
+):
   """One control step of one walker, ``(params, state, sensordata, offset) -> (state, ctrl,
   mean squared excitation)``: the reflex step, its excitations scattered into ``ctrl`` (float32,
   undriven actuators 0) and the spring offset set. The new state keeps the old one's dtypes.
 
   With ``noise`` on, the walker senses ``sensordata`` plus the sensory noise and its excitations
   carry the motor noise (``walker.noisy_sensors``, ``walker.noisy_excitation``; the effort is
-  that of the noisy excitations); then the noise processes advance one control step."""
+  that of the noisy excitations); then the noise processes advance one control step.
+
+  The 3D model (``world.frontal_map``): the walker's reflex multipliers are ``(2, 51 + 9)``, the
+  sagittal set and the frontal layer's (:mod:`mpipjax.sim.walker_frontal`), which drives the
+  hip abductors and adductors; ``assist_gain`` (``RolloutConfig.frontal_assist``) > 0 adds the
+  frontal assist's torques on the pelvis's roll and yaw."""
   idx, nu = world.sensors, world.model.nu
   mm = jnp.asarray(np.where(world.muscle_map >= 0, world.muscle_map, nu))
   spring = world.spring_actuator
   present = world_lib.sensors_present(idx)
   decay = noise.decay(wc.control_dt)
+  frontal = world.frontal_map is not None  # the 3D walker: + the frontal layer (and assist)
+  if frontal and wc.delayed:
+    raise ValueError("rollout_config.delayed: the 3D walker's frontal layer has no delays yet")
+  fm = jnp.asarray(world.frontal_map) if frontal else None
+  assist = world.assist_actuators
 
   def step(params, wstate, sd, offset):
     sensors = walker_sensors(sd, idx)
+    sagittal = walker_lib.WalkerParams(params.reflex[..., : walker_lib.N_REFLEX], params.init)
     if noise.on:
       ws, ns = wstate
       sensors = walker_lib.noisy_sensors(sensors, noise, ns, present)
-      new, exc = walker_lib.step(params, ws, sensors, wc)
+      new, exc, phases = walker_lib.step_with_phases(sagittal, ws, sensors, wc)
       exc = walker_lib.noisy_excitation(exc, noise, ns)
       new = (new, walker_lib.noise_advance(ns, decay))
     else:
-      new, exc = walker_lib.step(params, wstate, sensors, wc)
+      new, exc, phases = walker_lib.step_with_phases(sagittal, wstate, sensors, wc)
     new = jax.tree_util.tree_map(lambda a, b: a.astype(b.dtype), new, wstate)
     ctrl = jnp.zeros((nu + 1,), jnp.float32).at[mm.reshape(-1)].set(exc.reshape(-1))[:nu]
     if spring >= 0:
       ctrl = ctrl.at[spring].set(offset)
-    return new, ctrl, jnp.mean(exc**2)
+    effort = jnp.mean(exc**2)
+    if frontal:
+      fs = world_lib.frontal_sensors(sd, idx)
+      fexc = walker_frontal.excitation(params.reflex[..., walker_lib.N_REFLEX :], fs, phases)
+      ctrl = ctrl.at[fm.reshape(-1)].set(fexc.reshape(-1))
+      effort = (jnp.sum(exc**2) + jnp.sum(fexc**2)) / (exc.size + fexc.size)
+      if rc_assist:
+        _, roll, yaw = world_lib.pelvis_attitude(sd[idx.pelvis_quat : idx.pelvis_quat + 4])
+        w = sd[idx.pelvis_angvel : idx.pelvis_angvel + 3]
+        k = jnp.float32(rc_assist)
+        ctrl = ctrl.at[assist[0]].set(-k * (roll + 0.1 * w[0]))
+        ctrl = ctrl.at[assist[1]].set(-k * (yaw + 0.1 * w[2]))
+    return new, ctrl, effort
 
+  rc_assist = float(assist_gain)
   return step
 
 
@@ -279,10 +317,17 @@ def fell(qpos, qvel, act, world: World, rc: RolloutConfig, xp=jnp):
     & xp.all(xp.isfinite(qvel), axis=-1)
     & xp.all(xp.isfinite(act), axis=-1)
   )
+  if lay.root_pitch_qpos >= 0:
+    upright = xp.abs(qpos[..., lay.root_pitch_qpos]) <= rc.max_pitch
+  else:  # the 3D model: the root's tilt from its upright reference (any direction)
+    a = world.model.jnt_qposadr[0] + 3
+    q, q0 = qpos[..., a : a + 4], xp.asarray(world.model.qpos0[a : a + 4], qpos.dtype)
+    cos_half = xp.abs(xp.sum(q * q0, axis=-1))  # |<q, q0>| = cos(angle / 2)
+    upright = cos_half >= math.cos(0.5 * rc.max_pitch)
   ok = (
     finite
     & (qpos[..., lay.root_z_qpos] >= rc.min_pelvis_height)
-    & (xp.abs(qpos[..., lay.root_pitch_qpos]) <= rc.max_pitch)
+    & upright
     & xp.all(xp.abs(qvel) < rc.max_qvel, axis=-1)
   )
   return ~ok

@@ -123,6 +123,7 @@ _REFLEX_SPEC = (
 )
 REFLEX_NAMES = tuple(s[0] for s in _REFLEX_SPEC)
 N_REFLEX = len(REFLEX_NAMES)  # 51
+N_FRONTAL_3D = 9  # the 3D walker's frontal-layer multipliers after these (walker_frontal)
 _R = {n: i for i, n in enumerate(REFLEX_NAMES)}
 REFLEX_SCALE = np.array([s[1] for s in _REFLEX_SPEC])
 REFLEX_OFFSET = np.array([s[2] for s in _REFLEX_SPEC])
@@ -468,8 +469,11 @@ def check_params(params: WalkerParams) -> None:
   """Structural check before entering jit: shapes and finiteness (ValueError names the field)."""
   reflex = np.asarray(params.reflex)
   init = np.asarray(params.init)
-  if reflex.shape[-2:] != (2, N_REFLEX):
-    raise ValueError(f"params.reflex: expected shape (..., 2, {N_REFLEX}), got {reflex.shape}")
+  if reflex.shape[-2:] not in ((2, N_REFLEX), (2, N_REFLEX + N_FRONTAL_3D)):
+    raise ValueError(
+      f"params.reflex: expected shape (..., 2, {N_REFLEX}) (the 3D walker's: (..., 2, "
+      f"{N_REFLEX + N_FRONTAL_3D})), got {reflex.shape}"
+    )
   if init.shape[-1:] != (N_INIT,):
     raise ValueError(f"params.init: expected shape (..., {N_INIT}), got {init.shape}")
   if not (np.all(np.isfinite(reflex)) and np.all(np.isfinite(init))):
@@ -532,12 +536,36 @@ def init_state(params: WalkerParams, sensors: WalkerSensors, config: WalkerConfi
   )
 
 
+class Phases(NamedTuple):
+  """A step's per-leg phase signals (each ``(2,)``, r, l), for the 3D walker's frontal layer
+  (:mod:`mpipjax.sim.walker_frontal`): stance, swing, stance with swing initiation (``st_sw0``),
+  and the ipsi- and contralateral foot loads (body weights) the modules gate with."""
+
+  stance: jax.Array
+  swing: jax.Array
+  st_sw0: jax.Array
+  load: jax.Array
+  load_contra: jax.Array
+
+
 def step(
   params: WalkerParams,
   state: WalkerState,
   sensors: WalkerSensors,
   config: WalkerConfig = WalkerConfig(),
 ) -> tuple[WalkerState, jax.Array]:
+  """One control step: new sensors in, muscle excitations out (:func:`step_with_phases` also
+  returns the step's :class:`Phases`)."""
+  new_state, excitation, _ = step_with_phases(params, state, sensors, config)
+  return new_state, excitation
+
+
+def step_with_phases(
+  params: WalkerParams,
+  state: WalkerState,
+  sensors: WalkerSensors,
+  config: WalkerConfig = WalkerConfig(),
+) -> tuple[WalkerState, jax.Array, Phases]:
   """One control step: new sensors in, muscle excitations out.
 
   Args:
@@ -548,7 +576,7 @@ def step(
 
   Returns:
     (new state, excitations Float[Array, "2 11"] in ``MUSCLES`` order, in [0, 1]; zero for
-    muscles an amputee lacks).
+    muscles an amputee lacks, the step's :class:`Phases`).
   """
   length = config.buffer_length
   ptr = state.ptr
@@ -721,7 +749,7 @@ def step(
     sw2_flag=f32(sw2_flag),
     in_contact=contact,
   )
-  return new_state, excitation
+  return new_state, excitation, Phases(stance, swing, st_sw0, load, load_c)
 
 
 # ---- plain-NumPy reference ----------------------------------------------------------------

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from mpipjax.sim import continuation
+from mpipjax.sim import continuation, walker_frontal
 from mpipjax.sim import model as model_lib
 from mpipjax.sim import walker as walker_lib
 
@@ -27,6 +27,8 @@ __all__ = [
   "SensorIndex",
   "World",
   "add_walker_sensors",
+  "frontal_sensors",
+  "pelvis_attitude",
   "initial_states",
   "knee_muscle_load",
   "make_world",
@@ -63,6 +65,14 @@ class SensorIndex(NamedTuple):
   muscle: tuple  # per leg, per FORCE_FEEDBACK muscle: (adr, F_max) or (-1, 1)
   total_weight: float
   knee_muscle: tuple = ()  # per leg, per KNEE_MUSCLES muscle: (adr, F_max) or (-1, 1)
+  # the 3D model (free root): the pelvis's position, linear velocity, orientation quaternion and
+  # angular velocity (world frame; first addresses of 3- / 4-vectors) and hip adduction; -1 absent
+  pelvis_pos: int = -1
+  pelvis_vel: int = -1
+  pelvis_quat: int = -1
+  pelvis_angvel: int = -1
+  hip_add: tuple = (-1, -1)
+  hip_add_vel: tuple = (-1, -1)
 
 
 def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> None:
@@ -77,10 +87,11 @@ def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> No
     s.objname = objname
 
   S, O = mujoco.mjtSensor, mujoco.mjtObj
-  for j in ("root_x", "root_z", "root_pitch"):
-    sensor(f"ws_pos_{j}", S.mjSENS_JOINTPOS, O.mjOBJ_JOINT, j)
-  for j in ("root_x", "root_pitch"):
-    sensor(f"ws_vel_{j}", S.mjSENS_JOINTVEL, O.mjOBJ_JOINT, j)
+  if config.planar:
+    for j in ("root_x", "root_z", "root_pitch"):
+      sensor(f"ws_pos_{j}", S.mjSENS_JOINTPOS, O.mjOBJ_JOINT, j)
+    for j in ("root_x", "root_pitch"):
+      sensor(f"ws_vel_{j}", S.mjSENS_JOINTVEL, O.mjOBJ_JOINT, j)
   for side in model_lib.SIDES:
     for j in ("hip_flexion", "knee_angle", "ankle_angle"):
       sensor(f"ws_pos_{j}_{side}", S.mjSENS_JOINTPOS, O.mjOBJ_JOINT, f"{j}_{side}")
@@ -98,6 +109,9 @@ def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> No
       site.name = f"ws_site_{part}_{side}"
       site.pos = list(g.pos)
       site.size = [1.5 * config.contact_radius, 0, 0]
+      if config.foot_width > 0.0:  # covering the capsule's two ends
+        site.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+        site.size = [1.5 * config.contact_radius, 0.5 * config.foot_width, 0]
       site.group = 5
       sensor(f"ws_touch_{part}_{side}", S.mjSENS_TOUCH, O.mjOBJ_SITE, site.name)
     for m in walker_lib.FORCE_FEEDBACK:
@@ -110,6 +124,20 @@ def add_walker_sensors(spec: mujoco.MjSpec, config: model_lib.ModelConfig) -> No
       name = f"{walker_lib.MYOLEG_MUSCLES[m]}_{side}"
       if m not in walker_lib.FORCE_FEEDBACK and any(a.name == name for a in spec.actuators):
         sensor(f"ws_frc_{name}", S.mjSENS_ACTUATORFRC, O.mjOBJ_ACTUATOR, name)
+  if not config.planar:  # the 3D walker's: the pelvis's frame, the hips' adduction
+    # the root body's origin, as the planar root slides read it ("the pelvis origin")
+    # (body frames, XBODY: a BODY frame sensor reads the inertial frame)
+    sensor("ws_pelvis_pos", S.mjSENS_FRAMEPOS, O.mjOBJ_XBODY, "Full Body")
+    sensor("ws_pelvis_vel", S.mjSENS_FRAMELINVEL, O.mjOBJ_XBODY, "Full Body")
+    sensor("ws_pelvis_quat", S.mjSENS_FRAMEQUAT, O.mjOBJ_XBODY, "pelvis")
+    sensor("ws_pelvis_angvel", S.mjSENS_FRAMEANGVEL, O.mjOBJ_XBODY, "pelvis")
+    for side in model_lib.SIDES:
+      sensor(
+        f"ws_pos_hip_adduction_{side}", S.mjSENS_JOINTPOS, O.mjOBJ_JOINT, f"hip_adduction_{side}"
+      )
+      sensor(
+        f"ws_vel_hip_adduction_{side}", S.mjSENS_JOINTVEL, O.mjOBJ_JOINT, f"hip_adduction_{side}"
+      )
 
 
 def sensor_index(model: mujoco.MjModel) -> SensorIndex:
@@ -157,11 +185,44 @@ def sensor_index(model: mujoco.MjModel) -> SensorIndex:
     muscle=forces(walker_lib.FORCE_FEEDBACK),
     total_weight=float(np.sum(model.body_mass)) * GRAVITY,
     knee_muscle=forces(KNEE_MUSCLES),
+    pelvis_pos=adr("ws_pelvis_pos"),
+    pelvis_vel=adr("ws_pelvis_vel"),
+    pelvis_quat=adr("ws_pelvis_quat"),
+    pelvis_angvel=adr("ws_pelvis_angvel"),
+    hip_add=legs("ws_pos_hip_adduction_{}"),
+    hip_add_vel=legs("ws_vel_hip_adduction_{}"),
   )
 
 
+def _rotate(q, v, xp):
+  """World vector of the body-frame constant ``v`` (3,) under unit quaternions ``q`` (..., 4)."""
+  w, u = q[..., :1], q[..., 1:]
+  v = xp.asarray(v, q.dtype)
+  t = 2.0 * xp.cross(u, xp.broadcast_to(v, u.shape))
+  return v + w * t + xp.cross(u, t)
+
+
+# The pelvis's body frame: x forward, y up, z to the model's right (every body of model.py).
+_PELVIS_UP, _PELVIS_FORWARD = (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)
+
+
+def pelvis_attitude(quat, xp=jnp):
+  """A 3D pelvis's ``(pitch, roll, yaw)`` (rad) from its orientation quaternions (..., 4):
+  pitch positive leaning forward, roll leaning toward the model's right, yaw turning left."""
+  up = _rotate(quat, _PELVIS_UP, xp)
+  fwd = _rotate(quat, _PELVIS_FORWARD, xp)
+  pitch = xp.arctan2(up[..., 0], up[..., 2])
+  roll = xp.arctan2(-up[..., 1], up[..., 2])
+  yaw = xp.arctan2(fwd[..., 1], fwd[..., 0])
+  return pitch, roll, yaw
+
+
 def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
-  """``sensordata`` (..., nsensordata) -> batched ``WalkerSensors`` (leg axis second to last)."""
+  """``sensordata`` (..., nsensordata) -> batched ``WalkerSensors`` (leg axis second to last).
+
+  The 3D model (free root): trunk pitch and its rate from the pelvis's orientation and world
+  angular velocity (:func:`pelvis_attitude`), the pelvis's forward position and velocity from
+  its frame sensors."""
   sd = xp.asarray(sd)
   col = lambda a: sd[..., a] if a >= 0 else xp.zeros(sd.shape[:-1], sd.dtype)
   legs = lambda adrs: xp.stack([col(a) for a in adrs], axis=-1)
@@ -169,11 +230,18 @@ def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
   force = xp.stack(
     [xp.stack([-col(a) / fmax for a, fmax in idx.muscle[i]], axis=-1) for i in range(2)], axis=-2
   )
+  if idx.pelvis_quat >= 0:
+    pitch, _, _ = pelvis_attitude(sd[..., idx.pelvis_quat : idx.pelvis_quat + 4], xp)
+    trunk = (pitch, col(idx.pelvis_angvel + 1))  # rotation about world +y leans forward
+    pelvis = (col(idx.pelvis_pos), col(idx.pelvis_vel))
+  else:
+    trunk = (-col(idx.root_pitch), -col(idx.root_pitch_vel))
+    pelvis = (col(idx.root_x), col(idx.root_vx))
   return walker_lib.WalkerSensors(
-    trunk_pitch=-col(idx.root_pitch),
-    trunk_pitch_vel=-col(idx.root_pitch_vel),
-    pelvis_x=col(idx.root_x),
-    pelvis_vx=col(idx.root_vx),
+    trunk_pitch=trunk[0],
+    trunk_pitch_vel=trunk[1],
+    pelvis_x=pelvis[0],
+    pelvis_vx=pelvis[1],
     load=load,
     hip=legs(idx.hip),
     hip_vel=legs(idx.hip_vel),
@@ -187,14 +255,30 @@ def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
   )
 
 
+def frontal_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_frontal.FrontalSensors:
+  """``sensordata`` -> the 3D walker's :class:`~mpipjax.sim.walker_frontal.FrontalSensors`
+  (hip adduction positive on both legs: the model's ``hip_adduction_l`` turns the other way)."""
+  if idx.pelvis_quat < 0:
+    raise ValueError("idx: the frontal layer needs the 3D model's pelvis sensors (planar=False)")
+  sd = xp.asarray(sd)
+  _, roll, _ = pelvis_attitude(sd[..., idx.pelvis_quat : idx.pelvis_quat + 4], xp)
+  add = xp.stack([sd[..., idx.hip_add[0]], -sd[..., idx.hip_add[1]]], axis=-1)
+  return walker_frontal.FrontalSensors(
+    trunk_roll=roll,
+    trunk_roll_vel=sd[..., idx.pelvis_angvel],  # rotation about world +x leans to the right
+    pelvis_vright=-sd[..., idx.pelvis_vel + 1],
+    hip_adduction=add,
+  )
+
+
 def sensors_present(idx: SensorIndex) -> np.ndarray:
   """``(walker.N_SENSORS,)`` bool: which entries of the walker's raw sensor vector
   (``walker.sensor_names``) a sensor of the model feeds (absent ones read 0)."""
   body = dict(
-    trunk_pitch=idx.root_pitch,
-    trunk_pitch_vel=idx.root_pitch_vel,
-    pelvis_x=idx.root_x,
-    pelvis_vx=idx.root_vx,
+    trunk_pitch=max(idx.root_pitch, idx.pelvis_quat),
+    trunk_pitch_vel=max(idx.root_pitch_vel, idx.pelvis_angvel),
+    pelvis_x=max(idx.root_x, idx.pelvis_pos),
+    pelvis_vx=max(idx.root_vx, idx.pelvis_vel),
   )
   legs = dict(
     load=tuple(max(h, t) for h, t in zip(idx.heel, idx.toe)),
@@ -242,6 +326,11 @@ class World(NamedTuple):
     muscle_map: ``(2, 11)`` actuator id per (leg, ``walker.MUSCLES``), or -1.
     spring_actuator: the ankle spring (prosthesis, or the continuation's), or -1.
     spring_side: leg index of that spring, or -1.
+    frontal_map: the 3D model's ``(2, 2)`` actuator ids of the hip abductor and adductor per
+      leg (the frontal layer's muscles), None for the planar model.
+    assist_actuators: the 3D model's ``(roll, yaw)`` torque actuators on the free root (about the
+      pelvis's forward and up axes), driven by the frontal assist of a rollout
+      (``RolloutConfig.frontal_assist``: the tuning's continuation); ``()`` when planar.
   """
 
   model: mujoco.MjModel
@@ -251,6 +340,10 @@ class World(NamedTuple):
   muscle_map: np.ndarray  # (2, 11) actuator id per (leg, MUSCLES) or -1
   spring_actuator: int  # ankle spring (prosthesis or continuation) or -1
   spring_side: int  # leg index of that spring or -1
+  # the 3D model: (2, 2) actuator ids of the frontal layer's muscles (leg, FRONTAL_MUSCLES), and
+  # the frontal assist's (roll, yaw) torque actuators on the free root; None / () when planar
+  frontal_map: np.ndarray | None = None
+  assist_actuators: tuple = ()
 
 
 def _muscle_map(model: mujoco.MjModel) -> np.ndarray:
@@ -276,6 +369,8 @@ def make_world(config: model_lib.ModelConfig, continuation_side: str | None = No
   if continuation_side is not None:
     continuation.add_spring(spec, config, continuation_side)
   add_walker_sensors(spec, config)
+  if not config.planar:
+    _add_assist(spec)
   with model_lib.quiet_empty_prefix():
     m = spec.compile()
   lay = model_lib.layout(m, config)
@@ -284,7 +379,47 @@ def make_world(config: model_lib.ModelConfig, continuation_side: str | None = No
     side = model_lib.SIDES.index(continuation_side)
   else:
     spring, side = lay.prosthesis_actuator, lay.prosthesis_side
-  return World(m, config, lay, sensor_index(m), _muscle_map(m), int(spring), int(side))
+  if config.planar:
+    return World(m, config, lay, sensor_index(m), _muscle_map(m), int(spring), int(side))
+  frontal = np.array(
+    [
+      [
+        mujoco.mj_name2id(
+          m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{walker_frontal.MYOLEG_FRONTAL[k]}_{s}"
+        )
+        for k in walker_frontal.FRONTAL_MUSCLES
+      ]
+      for s in model_lib.SIDES
+    ]
+  )
+  assist = tuple(
+    int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)) for n in ASSIST_ACTUATORS
+  )
+  return World(
+    m, config, lay, sensor_index(m), _muscle_map(m), int(spring), int(side), frontal, assist
+  )
+
+
+ASSIST_ACTUATORS = ("assist_roll", "assist_yaw")
+
+
+def _add_assist(spec: mujoco.MjSpec) -> None:
+  """Two torque motors on the 3D model's free root, about the pelvis's forward and up axes (in
+  the root body's frame at the model's reference pose): the frontal assist's actuators."""
+  with model_lib.quiet_empty_prefix():
+    m = spec.compile()
+  d = mujoco.MjData(m)
+  mujoco.mj_kinematics(m, d)
+  root = int(m.jnt_bodyid[0])
+  rot = d.xmat[root].reshape(3, 3)  # world <- root body
+  pelvis = d.xmat[m.body("pelvis").id].reshape(3, 3)
+  for name, axis in zip(ASSIST_ACTUATORS, (pelvis[:, 0], pelvis[:, 1])):
+    a = spec.add_actuator()
+    a.name = name
+    a.trntype = mujoco.mjtTrn.mjTRN_JOINT
+    a.target = m.joint(0).name
+    a.gear = [0.0, 0.0, 0.0, *(rot.T @ axis)]
+    a.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
 
 
 # ---- initial states -------------------------------------------------------------------------

@@ -152,7 +152,7 @@ class MjxEngine:
 
     w, rc, mx, nsub, dt = self.world, self.rc, self.mx, self.nsub, self.rc.control_dt
     qx = w.layout.root_x_qpos
-    walker_step = step_lib.walker_step(w, self.wc, rc.noise)
+    walker_step = step_lib.walker_step(w, self.wc, rc.noise, rc.frontal_assist)
     sense = jax.vmap(lambda d: self._sense(mjx.forward(mx, d), channels))
 
     def physics(d, ctrl):

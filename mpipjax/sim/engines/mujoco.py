@@ -187,10 +187,10 @@ class MujocoEngine:
     noise, wc = rollout_config.noise, self.wc
     self._init, self._step = _shared(
       world,
-      ("walker", wc, noise),
+      ("walker", wc, noise, rollout_config.frontal_assist),
       lambda: (
         jax.jit(jax.vmap(step_lib.walker_init(world, wc, noise))),
-        jax.jit(jax.vmap(step_lib.walker_step(world, wc, noise))),
+        jax.jit(jax.vmap(step_lib.walker_step(world, wc, noise, rollout_config.frontal_assist))),
       ),
     )
     self._reader: ChannelReader | None = None
