@@ -8,7 +8,11 @@ Stages (``--stages``, run in order):
                 asymmetric reflex multipliers (2 x 51 + 26 dims);
   amputee       the transtibial amputee model (``model.py``), passive prosthesis (offset 0);
   robust        the amputee with the training prosthesis (quasi-passive curve + random offsets
-                resampled per stride) and perturbed starts.
+                resampled per stride) and perturbed starts;
+  frontal:<r>   the 3D amputee (free root, hip flexion + adduction, capsule feet), reflex
+                multipliers 2 x (51 + 9) (the frontal layer: walker_frontal.py), its frontal
+                plane held by hip-adduction springs and a pelvis roll/yaw assist at (1 - r) of
+                full strength (tune/stages.py): from a planar set (r = 0) to a free 3D walker.
 
 Cost per rollout (mean over ``--rollouts`` per candidate: rollout 0 from the nominal start, the
 others from starts with joint angles +- N(0, 0.02 rad) and pelvis speed +-5 %):
@@ -286,7 +290,7 @@ def evaluate_main(argv=None):
   """``tune_walker.py evaluate``: a walker against the issue's bars (`bar.evaluate_bar`)."""
   ap = argparse.ArgumentParser(description="evaluate a walker against the issue's bars")
   ap.add_argument("--params", required=True)
-  ap.add_argument("--model", choices=("intact", "amputee"), required=True)
+  ap.add_argument("--model", choices=("intact", "amputee", "amputee_3d"), required=True)
   ap.add_argument("--offsets", choices=("none", "training"), default="none")
   ap.add_argument("--walkers", type=int, default=256)
   ap.add_argument("--strides", type=int, default=60)
@@ -314,15 +318,22 @@ def evaluate_main(argv=None):
   if args.engine == "mujoco":
     jax.config.update("jax_platforms", "cpu")
   params = stages.load_start(args.params)
-  tm = world_lib.make_world(
-    M.ModelConfig(
-      variant=args.model,
-      visual_meshes=False,
-      timestep=args.timestep,
-      ankle_stiffness=args.stiffness,
-      torque_limit=args.torque_limit,
+  if args.model == "amputee_3d":  # the frontal stages' world, released (no spring, no assist)
+    tm = world_lib.make_world(
+      stages.frontal_world(
+        TuneConfig(timestep=args.timestep, stiffness=args.stiffness, torque_limit=args.torque_limit)
+      )
     )
-  )
+  else:
+    tm = world_lib.make_world(
+      M.ModelConfig(
+        variant=args.model,
+        visual_meshes=False,
+        timestep=args.timestep,
+        ankle_stiffness=args.stiffness,
+        torque_limit=args.torque_limit,
+      )
+    )
   offsets = None
   if args.offsets == "training":
     offsets = stages.training_prosthesis(

@@ -104,7 +104,7 @@ def evaluate_bar(
   rng = np.random.default_rng(seed)
   states = world_lib.initial_states(tm, params, rng, n, joint_sd=0.02, speed_frac=0.05)
   batched = W.WalkerParams(
-    np.broadcast_to(np.asarray(params.reflex), (n, 2, W.N_REFLEX)),
+    np.broadcast_to(np.asarray(params.reflex), (n,) + np.shape(params.reflex)[-2:]),
     np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)),
   )
   rc = RolloutConfig(duration=duration, control_dt=control_dt)

@@ -262,7 +262,7 @@ def run_stage(
         cfg.out_dir,
         si,
         g,
-        stages_lib.decode(best_x, stage.symmetric),
+        stages_lib.decode(best_x, stage.symmetric, stage.width),
         checkpoint_step=step_offset + g,
         step_offset=step_offset,
       )
@@ -300,7 +300,7 @@ def run_stage(
       ok_fraction=float(np.mean(best_info["ok"])),
       rollouts=cfg.final_rollouts,
     )
-  best = stages_lib.decode(best_x, stage.symmetric)
+  best = stages_lib.decode(best_x, stage.symmetric, stage.width)
   c = cfg.cost
   record = dict(
     stage=name,
@@ -398,7 +398,7 @@ def run(
       res = run_stage(
         stage,
         si,
-        stages_lib.encode(best, stage.symmetric),
+        stages_lib.encode(stages_lib.with_width(best, stage.width), stage.symmetric),
         cfg,
         mgr,
         resume=resume if resume is not None and si == resume["stage"] else None,

@@ -24,6 +24,9 @@ from mpipjax import config_checks as check
 # Stage kinds without a parameter; ``cont:<a>`` is the fourth (see `parse_stage`).
 STAGE_KINDS = ("intact", "amputee", "robust")
 CONT_PREFIX = "cont:"
+# ``frontal:<r>``: the 3D amputee with its frontal plane held by the hip-adduction spring and the
+# pelvis assist at (1 - r) of full strength (`mpipjax.tune.stages`): r = 1 is released.
+FRONTAL_PREFIX = "frontal:"
 
 DEFAULT_STAGES = ("intact", "cont:0.25", "cont:0.5", "cont:0.75", "cont:1.0", "amputee")
 
@@ -37,6 +40,17 @@ def parse_stage(name: str) -> tuple[str, float | None]:
   """
   if name in STAGE_KINDS:
     return name, None
+  if isinstance(name, str) and name.startswith(FRONTAL_PREFIX):
+    text = name[len(FRONTAL_PREFIX) :]
+    try:
+      r = float(text)
+    except ValueError:
+      r = math.nan
+    if not 0.0 <= r <= 1.0:
+      raise ValueError(
+        f"stage {name!r}: expected frontal:<r> with a release r in [0, 1], got {text!r}"
+      )
+    return "frontal", r
   if isinstance(name, str) and name.startswith(CONT_PREFIX):
     text = name[len(CONT_PREFIX) :]
     try:
@@ -47,7 +61,8 @@ def parse_stage(name: str) -> tuple[str, float | None]:
       raise ValueError(f"stage {name!r}: expected cont:<a> with a number a in [0, 1], got {text!r}")
     return "cont", a
   raise ValueError(
-    f"stage {name!r}: expected one of {', '.join(STAGE_KINDS)} or cont:<a> (a in [0, 1])"
+    f"stage {name!r}: expected one of {', '.join(STAGE_KINDS)}, cont:<a> (a in [0, 1]) or "
+    "frontal:<r> (r in [0, 1])"
   )
 
 

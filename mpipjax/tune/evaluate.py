@@ -163,7 +163,7 @@ def evaluate(
   """
   P = xs.shape[0]
   K = cfg.rollouts if rollouts is None else rollouts
-  params = decode(np.repeat(xs, K, axis=0), stage.symmetric)
+  params = decode(np.repeat(xs, K, axis=0), stage.symmetric, stage.width)
   states = start_states(stage, params, cfg, P, K, gen_seed)
   offsets = None
   if stage.offset_policy:

@@ -10,7 +10,13 @@ Stages (``TuneConfig.stages``, run in order, each from the last one's best walke
 * ``amputee``: the transtibial amputee model (`mpipjax.sim.model`), passive prosthesis
   (offset 0), asymmetric;
 * ``robust``: the amputee with the training prosthesis (quasi-passive curve + random offsets
-  resampled per stride, `prosthesis.StrideOffsetPolicy`) on its odd rollouts, asymmetric.
+  resampled per stride, `prosthesis.StrideOffsetPolicy`) on its odd rollouts, asymmetric;
+* ``frontal:<r>``: the 3D amputee (free root, hip flexion and adduction, capsule feet
+  ``FRONTAL_FOOT_WIDTH`` wide; :data:`FRONTAL_WORLD`), passive prosthesis, reflex multipliers
+  ``2 x (51 + 9)`` (the sagittal set and the frontal layer, `mpipjax.sim.walker_frontal`), its
+  frontal plane held by a spring on both hips' adduction (``FRONTAL_SPRING`` N m/rad) and the
+  pelvis assist (``FRONTAL_ASSIST`` N m/rad on roll and yaw), both at ``1 - r`` of full
+  strength: a continuation from a planar set (held, ``r = 0``) to a free 3D walker (``r = 1``).
 
 A stage's search vector is the reflex multipliers (one row shared by both legs when symmetric,
 both rows otherwise) followed by the initial-state multipliers (`encode` / `decode`).
@@ -29,6 +35,7 @@ from mpipjax.config import ShapeExcitation
 from mpipjax.sim import continuation, engines
 from mpipjax.sim import model as M
 from mpipjax.sim import walker as W
+from mpipjax.sim import walker_frontal as WF
 from mpipjax.sim import world as world_lib
 from mpipjax.sim.prosthesis import StrideOffsetPolicy
 from mpipjax.sim.step import RolloutConfig
@@ -43,6 +50,8 @@ __all__ = [
   "model_variant",
   "parse_stage",
   "scale_start",
+  "set_frontal_spring",
+  "with_width",
 ]
 
 
@@ -85,18 +94,78 @@ def encode(params: W.WalkerParams, symmetric: bool) -> np.ndarray:
   return np.concatenate([r, np.asarray(params.init)]).astype(np.float32)
 
 
-def decode(x: np.ndarray, symmetric: bool) -> W.WalkerParams:
-  """(..., D) search vectors -> batched WalkerParams; multipliers clipped to [0, 3]."""
+def decode(x: np.ndarray, symmetric: bool, width: int = W.N_REFLEX) -> W.WalkerParams:
+  """(..., D) search vectors -> batched WalkerParams with reflex rows of ``width``
+  multipliers (51; the 3D walker's 60); multipliers clipped to [0, 3]."""
   x = np.clip(np.asarray(x, np.float32), 0.0, 3.0)
-  nr = W.N_REFLEX if symmetric else 2 * W.N_REFLEX
+  nr = width if symmetric else 2 * width
   r = x[..., :nr]
-  reflex = np.stack([r, r], -2) if symmetric else r.reshape(x.shape[:-1] + (2, W.N_REFLEX))
+  reflex = np.stack([r, r], -2) if symmetric else r.reshape(x.shape[:-1] + (2, width))
   return W.WalkerParams(reflex, x[..., nr:])
 
 
+# The frontal layer's multipliers a planar set starts the 3D stages with: gains at 0.2 of their
+# nominal scales (measured on the committed amputee set, 4 perturbed starts x 8 s: with the
+# frontal plane half held, r = 0.5, gains 0 and 0.2 walk every start at 0.97-1.12 m/s, 0.5 and
+# 1 fall in 3 of 4; released, r = 1, every start falls within 1.5 s), an upright lean target
+# and the foot-placement angle c0_f at 90 deg (neutral adduction; its nominal 80 deg abducts).
+FRONTAL_START = np.full(WF.N_FRONTAL, 0.2, np.float32)
+FRONTAL_START[WF.FRONTAL_NAMES.index("theta_f_tgt")] = 0.0
+FRONTAL_START[WF.FRONTAL_NAMES.index("c0_f")] = 1.5
+
+
+def with_width(params: W.WalkerParams, width: int) -> W.WalkerParams:
+  """``params`` with reflex rows of ``width``: a planar set (51) gets :data:`FRONTAL_START`
+  appended for a 3D stage (60); equal widths pass unchanged."""
+  reflex = np.asarray(params.reflex, np.float32)
+  if reflex.shape[-1] == width:
+    return params
+  if reflex.shape[-1] == W.N_REFLEX and width == W.N_REFLEX + WF.N_FRONTAL:
+    extra = np.broadcast_to(FRONTAL_START, reflex.shape[:-1] + (WF.N_FRONTAL,))
+    return W.WalkerParams(np.concatenate([reflex, extra], -1), params.init)
+  raise ValueError(
+    f"params.reflex: {reflex.shape[-1]} multipliers per leg cannot start a stage of {width} "
+    "(a 3D set does not walk a planar stage)"
+  )
+
+
+FRONTAL_FOOT_WIDTH = 0.08  # m, the 3D stages' capsule heel and toe contacts
+FRONTAL_SPRING = 2000.0  # N m/rad on each hip's adduction at r = 0 (damping 1/40 s of it)
+FRONTAL_ASSIST = 1000.0  # N m/rad on the pelvis's roll and yaw at r = 0
+
+
+def frontal_world(cfg: TuneConfig) -> M.ModelConfig:
+  """The 3D stages' model: the amputee with a free root, hip flexion and adduction."""
+  return M.ModelConfig(
+    variant="amputee",
+    visual_meshes=False,
+    planar=False,
+    hip_rotation=False,
+    foot_width=FRONTAL_FOOT_WIDTH,
+    timestep=cfg.timestep,
+    ankle_stiffness=cfg.stiffness,
+    torque_limit=cfg.torque_limit,
+  )
+
+
+def set_frontal_spring(tm: world_lib.World, stiffness: float) -> None:
+  """Set both hips' adduction spring (N m/rad about adduction 0; damping ``stiffness / 40``
+  N m s/rad) in ``tm.model``, in place (0 frees them)."""
+  m = tm.model
+  for side in M.SIDES:
+    j = m.joint(f"hip_adduction_{side}").id
+    m.jnt_stiffness[j] = stiffness
+    m.qpos_spring[m.jnt_qposadr[j]] = 0.0
+    m.dof_damping[m.jnt_dofadr[j]] = stiffness / 40.0
+
+
 def model_variant(name: str) -> str:
-  """The model a stage walks: ``"intact"`` (intact and continuation stages) or ``"amputee"``."""
-  return "amputee" if parse_stage(name)[0] in ("amputee", "robust") else "intact"
+  """The model a stage walks: ``"intact"`` (intact and continuation stages), ``"amputee"`` or
+  ``"amputee_3d"`` (the frontal stages)."""
+  kind = parse_stage(name)[0]
+  if kind == "frontal":
+    return "amputee_3d"
+  return "amputee" if kind in ("amputee", "robust") else "intact"
 
 
 class Stage(NamedTuple):
@@ -109,6 +178,7 @@ class Stage(NamedTuple):
     runner: a ``MujocoEngine`` or ``MjxEngine`` over ``tm``.
     offset_policy: ``robust``: ``(seed, mask) -> StrideOffsetPolicy`` of the training
       prosthesis on the walkers in ``mask``; None where the prosthesis is passive.
+    width: reflex multipliers per leg (51; 60 for the 3D stages).
   """
 
   name: str
@@ -116,6 +186,7 @@ class Stage(NamedTuple):
   symmetric: bool
   runner: engines.MujocoEngine | engines.MjxEngine
   offset_policy: Callable[[int, np.ndarray], StrideOffsetPolicy] | None
+  width: int = W.N_REFLEX
 
 
 def training_prosthesis(cfg: TuneConfig, seed: int, mask=None) -> StrideOffsetPolicy:
@@ -158,6 +229,11 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
     base = copy.deepcopy(tm.model)  # the unblended masses and forces
     continuation.set_continuation(tm, cast(float, a), base)  # parse_stage gives cont a float a
     symmetric = False
+  elif kind == "frontal":
+    tm = world_lib.make_world(frontal_world(cfg))
+    hold = 1.0 - cast(float, a)  # parse_stage gives frontal its release r
+    set_frontal_spring(tm, hold * FRONTAL_SPRING)
+    symmetric = False
   else:
     tm = world_lib.make_world(
       M.ModelConfig(
@@ -171,11 +247,13 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
     symmetric = False
     if kind == "robust":
       offset_policy = lambda seed, mask: training_prosthesis(cfg, seed, mask)
-  rc = RolloutConfig(duration=cfg.duration, control_dt=cfg.control_dt)
+  assist = (1.0 - cast(float, a)) * FRONTAL_ASSIST if kind == "frontal" else 0.0
+  rc = RolloutConfig(duration=cfg.duration, control_dt=cfg.control_dt, frontal_assist=assist)
   runner: engines.MujocoEngine | engines.MjxEngine
   if cfg.engine == "mjx":  # after set_continuation: the MJX model copies the blended one
     batch = max(cfg.population * cfg.rollouts, 2 * cfg.final_rollouts)
     runner = engines.MjxEngine(tm, rc, chunk_seconds=cfg.chunk_seconds, batch_size=batch)
   else:
     runner = engines.MujocoEngine(tm, rc, nthread=cfg.threads)
-  return Stage(name, tm, symmetric, runner, offset_policy)
+  width = W.N_REFLEX + (WF.N_FRONTAL if kind == "frontal" else 0)
+  return Stage(name, tm, symmetric, runner, offset_policy, width)

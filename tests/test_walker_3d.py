@@ -1,0 +1,167 @@
+"""The 3D walker: the frontal layer's reflexes, the 3D world's walker sensors, capsule feet, the
+fall criterion, and the tuner's frontal continuation stages."""
+
+import math
+
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from mpipjax.sim import engines as E
+from mpipjax.sim import model as M
+from mpipjax.sim import step as St
+from mpipjax.sim import walker as W
+from mpipjax.sim import walker_frontal as WF
+from mpipjax.sim import world as Wd
+from mpipjax.tune import stages as TS
+from mpipjax.tune.config import TuneConfig, parse_stage
+
+
+@pytest.fixture(scope="module")
+def world3d():
+  return Wd.make_world(TS.frontal_world(TuneConfig()))
+
+
+def _phases(stance, swing, st_sw0=(0.0, 0.0), load=(0.0, 0.0), load_contra=(0.0, 0.0)):
+  f = lambda x: jnp.asarray(x, jnp.float32)
+  return W.Phases(f(stance), f(swing), f(st_sw0), f(load), f(load_contra))
+
+
+def test_frontal_reflexes_by_hand():
+  m = np.ones((2, WF.N_FRONTAL))
+  g = {n: WF.frontal_gains(m, np)[0, i] for i, n in enumerate(WF.FRONTAL_NAMES)}
+  zero = WF.FrontalSensors(0.0, 0.0, 0.0, jnp.zeros(2))
+  # right leg in stance at full load, the trunk leaning 0.1 rad away from it (toward the left):
+  # its abductor fires (lifting the swing side), the adductor rests; the left leg in swing
+  lean = zero._replace(trunk_roll=jnp.float32(-0.1))
+  exc = np.asarray(WF.excitation(m, lean, _phases((1, 0), (0, 1), load=(1.0, 0.0))))
+  want_hab = W.BASE_STIM + g["3_HAB_PG"] * (0.1 + g["theta_f_tgt"])
+  assert exc[0, 0] == pytest.approx(min(want_hab, 1.0), rel=1e-5)
+  assert exc[0, 1] == pytest.approx(W.BASE_STIM)
+  # the left (swing) leg: alpha_f = 90 deg, target c0_f - theta_f (its lean is +0.1 toward it)
+  target = g["c0_f"] - 0.1
+  alpha = 0.5 * math.pi
+  want_l = W.BASE_STIM + g["6_HAB_PG"] * max(alpha - target, 0.0)
+  assert exc[1, 0] == pytest.approx(min(want_l, 1.0), rel=1e-5)
+  assert exc[1, 1] == pytest.approx(W.BASE_STIM + g["6_HAD_PG"] * max(target - alpha, 0.0))
+  # moving toward the right places the right swing leg wider (abducted: its adductor fires
+  # less, its abductor more than standing still)
+  still = np.asarray(WF.excitation(m, zero, _phases((0, 1), (1, 0))))
+  moving = np.asarray(WF.excitation(m, zero._replace(pelvis_vright=0.3), _phases((0, 1), (1, 0))))
+  assert moving[0, 0] >= still[0, 0] and moving[0, 1] <= still[0, 1]
+  assert moving[0, 0] - moving[0, 1] > still[0, 0] - still[0, 1]
+  # every excitation within [BASE_STIM, 1]
+  big = zero._replace(trunk_roll=jnp.float32(3.0), hip_adduction=jnp.asarray([-3.0, 3.0]))
+  e = np.asarray(WF.excitation(3 * m, big, _phases((1, 1), (1, 1), (1, 1), (5, 5), (5, 5))))
+  assert e.shape == (2, 2) and e.min() >= W.BASE_STIM and e.max() <= 1.0
+
+
+def test_3d_walker_sensors_pelvis_attitude_and_hip_adduction(world3d):
+  tm = world3d
+  m, idx = tm.model, tm.sensors
+  cfg = tm.model_config
+  q, _ = M.initial_state(m, cfg, joints={"root_pitch": -0.2})  # trunk 0.2 rad forward
+  d = mujoco.MjData(m)
+  d.qpos[:] = q
+  # a roll toward the right of 0.1 rad on top (rotation about world +x), and both hips adducted
+  a = m.jnt_qposadr[0] + 3
+  turn = np.zeros(4)
+  mujoco.mju_axisAngle2Quat(turn, np.array([1.0, 0.0, 0.0]), 0.1)
+  mujoco.mju_mulQuat(d.qpos[a : a + 4], turn, q[a : a + 4].copy())
+  d.qpos[m.jnt_qposadr[m.joint("hip_adduction_r").id]] = 0.05
+  d.qpos[m.jnt_qposadr[m.joint("hip_adduction_l").id]] = -0.05
+  d.qvel[m.jnt_dofadr[0] : m.jnt_dofadr[0] + 3] = [1.2, -0.3, 0.0]  # forward, toward the right
+  mujoco.mj_forward(m, d)
+  ws = Wd.walker_sensors(d.sensordata, idx, np)
+  fs = Wd.frontal_sensors(d.sensordata, idx, np)
+  up = d.xmat[m.body("pelvis").id].reshape(3, 3)[:, 1]
+  assert up[0] > 0 and up[1] < 0  # leaning forward and to the right
+  assert ws.trunk_pitch == pytest.approx(math.atan2(up[0], up[2]), abs=1e-6)
+  assert fs.trunk_roll == pytest.approx(math.atan2(-up[1], up[2]), abs=1e-6)
+  assert 0.15 < ws.trunk_pitch < 0.25 and 0.05 < fs.trunk_roll < 0.15
+  assert ws.pelvis_x == pytest.approx(d.xpos[m.jnt_bodyid[0], 0])
+  assert ws.pelvis_vx == pytest.approx(1.2, abs=1e-6) and fs.pelvis_vright == pytest.approx(0.3)
+  np.testing.assert_allclose(fs.hip_adduction, [0.05, 0.05], atol=1e-6)  # both adducted
+  # adduction moves each foot toward the midline (world +y is the model's left)
+  feet = [d.xpos[m.body(b).id, 1] for b in ("pros_foot_r", "calcn_l")]
+  d.qpos[m.jnt_qposadr[m.joint("hip_adduction_r").id]] = 0.0
+  d.qpos[m.jnt_qposadr[m.joint("hip_adduction_l").id]] = 0.0
+  mujoco.mj_forward(m, d)
+  assert feet[0] > d.xpos[m.body("pros_foot_r").id, 1]
+  assert feet[1] < d.xpos[m.body("calcn_l").id, 1]
+  # the planar model has no pelvis frame sensors: the frontal layer refuses it
+  planar = Wd.make_world(M.ModelConfig(visual_meshes=False))
+  with pytest.raises(ValueError, match="3D model"):
+    Wd.frontal_sensors(np.zeros(planar.model.nsensordata), planar.sensors)
+
+
+def test_capsule_feet_touch_at_both_ends_and_the_touch_sensors_see_them(world3d):
+  tm = world3d
+  m, idx = tm.model, tm.sensors
+  assert m.geom("heel_r").type == mujoco.mjtGeom.mjGEOM_CAPSULE
+  assert m.geom("heel_r").size[1] == pytest.approx(0.5 * TS.FRONTAL_FOOT_WIDTH)
+  d = mujoco.MjData(m)
+  d.qpos[:], _ = M.initial_state(m, tm.model_config, ground_clearance=0.0)
+  d.qpos[m.jnt_qposadr[0] + 2] -= 0.003  # press the feet into the floor
+  mujoco.mj_forward(m, d)
+  per_geom = {}
+  for c in range(d.ncon):
+    g = int(max(d.contact[c].geom))
+    per_geom[g] = per_geom.get(g, 0) + 1
+  # every capsule that touches does at both ends (the pose stands on some of them)
+  assert len(per_geom) >= 2 and set(per_geom.values()) == {2}
+  touch = sum(d.sensordata[a] for a in idx.heel + idx.toe)
+  normal = 0.0
+  f6 = np.zeros(6)
+  for c in range(d.ncon):
+    mujoco.mj_contactForce(m, d, c, f6)
+    normal += f6[0]
+  assert normal > 0 and touch == pytest.approx(normal, rel=1e-6)
+
+
+def test_the_planar_set_walks_the_held_3d_world_and_falls_when_tipped(world3d):
+  # The frontal plane held (hip adduction springs, pelvis assist: the first frontal stage) and
+  # the frontal reflexes off: the committed planar amputee set walks the 3D world.
+  tm = world3d
+  TS.set_frontal_spring(tm, TS.FRONTAL_SPRING)
+  params, _ = W.load_params("amputee")
+  frontal = np.zeros((2, WF.N_FRONTAL))
+  reflex = np.concatenate([np.asarray(params.reflex), frontal], 1)
+  batched = W.WalkerParams(reflex[None], np.asarray(params.init)[None])
+  states = Wd.initial_states(tm, batched, None, 1)
+  rc = St.RolloutConfig(duration=6.0, frontal_assist=TS.FRONTAL_ASSIST)
+  res = E.MujocoEngine(tm, rc, nthread=1).run(batched, states, prosthesis=np.zeros(1))
+  assert not res.fell[0] and res.distance[0] > 4.0 and res.strikes[0] >= 4
+  TS.set_frontal_spring(tm, 0.0)
+  # the fall criterion of the free root: a tilt beyond max_pitch, in any direction
+  q, v = M.initial_state(tm.model, tm.model_config)
+  a = tm.model.jnt_qposadr[0] + 3
+  for axis in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]):
+    for angle, fallen in ((0.9, False), (1.1, True)):
+      turn, tipped = np.zeros(4), q.copy()
+      mujoco.mju_axisAngle2Quat(turn, np.array(axis), angle)
+      mujoco.mju_mulQuat(tipped[a : a + 4], turn, q[a : a + 4].copy())
+      got = St.fell(tipped, v, np.zeros(tm.model.na), tm, St.RolloutConfig(), xp=np)
+      assert bool(got) is fallen, (axis, angle)
+
+
+def test_frontal_stages_widths_and_errors(world3d):
+  assert parse_stage("frontal:0.25") == ("frontal", 0.25)
+  with pytest.raises(ValueError, match="frontal:<r>"):
+    parse_stage("frontal:2")
+  planar, _ = W.load_params("amputee")
+  wide = TS.with_width(planar, W.N_REFLEX + WF.N_FRONTAL)
+  assert np.asarray(wide.reflex).shape == (2, 60)
+  np.testing.assert_array_equal(np.asarray(wide.reflex)[:, :51], np.asarray(planar.reflex))
+  np.testing.assert_array_equal(np.asarray(wide.reflex)[:, 51:], np.tile(TS.FRONTAL_START, (2, 1)))
+  x = TS.encode(wide, symmetric=False)
+  back = TS.decode(x, symmetric=False, width=60)
+  np.testing.assert_allclose(back.reflex, np.clip(wide.reflex, 0, 3))
+  with pytest.raises(ValueError, match="3D set"):
+    TS.with_width(wide, W.N_REFLEX)
+  W.check_params(wide)  # a 3D set passes the walker's shape check
+  with pytest.raises(ValueError, match="delays"):
+    St.walker_step(world3d, W.WalkerConfig(delayed=True))
+  with pytest.raises(ValueError, match="frontal_assist"):
+    St.RolloutConfig(frontal_assist=-1.0)
