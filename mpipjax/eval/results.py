@@ -46,7 +46,7 @@ def derived_values(run: closed_loop.ClosedLoopRun) -> tuple[tuple[str, ...], np.
 _batched_stride_metrics = jax.jit(jax.vmap(metrics_lib.stride_metrics, in_axes=(0, 0, None, None)))
 
 
-def knee_adduction_channels(names) -> tuple[str, str] | None:
+def knee_adduction_channels(names) -> tuple[str, ...] | None:
   """A 3D model's external knee adduction moment channels (r, l), None for a planar model."""
   kam = tuple(f"knee_adduction_moment_{s}" for s in ("r", "l"))
   return kam if all(c in names for c in kam) else None
