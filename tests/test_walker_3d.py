@@ -165,3 +165,36 @@ def test_frontal_stages_widths_and_errors(world3d):
     St.walker_step(world3d, W.WalkerConfig(delayed=True))
   with pytest.raises(ValueError, match="frontal_assist"):
     St.RolloutConfig(frontal_assist=-1.0)
+
+
+def test_the_bar_reports_step_width_and_the_knee_adduction_peak_in_3d(world3d):
+  # The bar on the held 3D world (the planar set, frontal reflexes off): step widths from the
+  # heels' positions at heel strikes and the knee adduction moment's stride peaks (%BW x height)
+  from mpipjax.tune import bar
+
+  tm = world3d
+  TS.set_frontal_spring(tm, TS.FRONTAL_SPRING)
+  params, _ = W.load_params("amputee")
+  reflex = np.concatenate([np.asarray(params.reflex), np.zeros((2, WF.N_FRONTAL))], 1)
+  res = bar.evaluate_bar(
+    tm,
+    W.WalkerParams(reflex, np.asarray(params.init)),
+    2,
+    3,
+    5.0,
+    None,
+    0,
+    2,
+    0.01,
+    knee_walkers=1,
+    frontal_assist=TS.FRONTAL_ASSIST,
+  )
+  TS.set_frontal_spring(tm, 0.0)
+  assert res["walked_fraction"] == 1.0
+  assert 0.02 < res["step_width_m"] < 0.4 and res["step_width_sd_m"] >= 0.0
+  peaks = res["knee_adduction_peak_pct_bw_ht"]
+  assert len(peaks) == 2 and all(np.isfinite(p) for p in peaks)
+  planar = bar.evaluate_bar(
+    Wd.make_world(M.ModelConfig(visual_meshes=False)), params, 1, 1, 2.0, None, 0, 1, 0.01, 0
+  )
+  assert "step_width_m" not in planar and "knee_adduction_peak_pct_bw_ht" not in planar

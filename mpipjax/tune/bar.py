@@ -22,6 +22,10 @@ from mpipjax.sim import world as world_lib
 from mpipjax.sim.step import RolloutConfig
 from mpipjax.tune.evaluate import STRIDE_CUT
 
+# The standing height (m) the knee adduction moment is normalised by (%BW x height): the
+# subject of OpenSim's gait2392 (1.80 m, 75.16 kg), from which MyoLeg26's legs descend.
+MODEL_HEIGHT = 1.80
+
 
 class GaitRecorder:
   """Per-walker foot loads and foot positions of both legs at every control step; heel strikes
@@ -30,9 +34,11 @@ class GaitRecorder:
 
   def __init__(self, tm: world_lib.World, n: int, control_dt: float):
     self.idx, self.n, self.dt = tm.sensors, n, control_dt
+    self.three_d = tm.sensors.pelvis_quat >= 0  # heel y too: step widths
     self._load_steps: list[np.ndarray] = []
     self._fx_steps: list[np.ndarray] = []
-    self.load = self.fx = np.zeros((0, n, 2))  # (T, n, 2) once stacked
+    self._fy_steps: list[np.ndarray] = []
+    self.load = self.fx = self.fy = np.zeros((0, n, 2))  # (T, n, 2) once stacked
 
   def __call__(self, t, sd, state, ctrl, alive):
     idx = self.idx
@@ -40,17 +46,22 @@ class GaitRecorder:
       np.stack([(sd[:, idx.heel[i]] + sd[:, idx.toe[i]]) / idx.total_weight for i in range(2)], 1)
     )
     self._fx_steps.append(np.stack([sd[:, idx.heel_x[i]] for i in range(2)], 1))  # heel x
+    if self.three_d:  # the heel position sensor's y (world +y: the model's left)
+      self._fy_steps.append(np.stack([sd[:, idx.heel_x[i] + 1] for i in range(2)], 1))
 
   def stack(self) -> None:
     """The recorded steps as ``(T, n, 2)`` arrays (once: each walker and leg reads them)."""
     self.load, self.fx = np.array(self._load_steps), np.array(self._fx_steps)
+    if self.three_d:
+      self.fy = np.array(self._fy_steps)
 
   def strikes(self, w: int, leg: int, t_alive: float) -> np.ndarray:
     load = self.load[: int(t_alive / self.dt), w, leg]
     return St.heel_strikes(load, self.dt, STRIDE_CUT)
 
   def metrics(self, w: int, t_alive: float, skip: int = 3):
-    """Stride time, stance fraction and step length per leg for walker w."""
+    """Stride time, stance fraction and step length per leg for walker w (a 3D world: and the
+    step width, the heels' mediolateral distance at each heel strike)."""
     load = self.load[:, w]
     fx = self.fx[:, w]
     out = {}
@@ -65,6 +76,8 @@ class GaitRecorder:
       out[f"stride_{i}"] = np.diff(hs) * self.dt
       out[f"stance_{i}"] = np.array(stance)
       out[f"step_{i}"] = fx[hs, i] - fx[hs, 1 - i]
+      if self.three_d:
+        out[f"width_{i}"] = np.abs(self.fy[hs, w, i] - self.fy[hs, w, 1 - i])
     return out
 
 
@@ -80,6 +93,7 @@ def evaluate_bar(
   control_dt: float,
   knee_walkers: int = 4,
   engine: str = "mujoco",
+  frontal_assist: float = 0.0,
 ):
   """``n`` walkers from perturbed starts (joint angles sd 0.02 rad, pelvis speed +-5 %): how many
   walk ``strides`` strides (spring-side / right heel strikes) without falling, and gait metrics.
@@ -97,6 +111,7 @@ def evaluate_bar(
     knee_walkers: walkers (of the first) whose knee reaction and contact peaks are measured from
       logged plain-MuJoCo rollouts of at most 20 s.
     engine: ``"mujoco"`` or ``"mjx"`` for the bar's rollouts.
+    frontal_assist: a 3D world's pelvis assist (``RolloutConfig.frontal_assist``; 0 for a bar).
 
   Returns:
     A JSON-able dict of the results.
@@ -107,7 +122,7 @@ def evaluate_bar(
     np.broadcast_to(np.asarray(params.reflex), (n,) + np.shape(params.reflex)[-2:]),
     np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)),
   )
-  rc = RolloutConfig(duration=duration, control_dt=control_dt)
+  rc = RolloutConfig(duration=duration, control_dt=control_dt, frontal_assist=frontal_assist)
   runner = engines.make(engine, tm, rc, nthread=threads)
   rec = GaitRecorder(tm, n, control_dt)
   t0 = time.time()
@@ -151,17 +166,26 @@ def evaluate_bar(
     wall_s=round(wall, 1),
     physics_steps_per_s=float(np.sum(r.time_alive) / tm.model.opt.timestep / wall),
   )
+  if rec.three_d:
+    width = np.concatenate([cat("width_0"), cat("width_1")])
+    res["step_width_m"] = float(np.mean(width)) if len(width) else None
+    res["step_width_sd_m"] = float(np.std(width)) if len(width) else None
   # Knee reaction peaks (BW) and offset-load relation on a few walkers, from sensors.read_mujoco.
   k = min(knee_walkers, n)
   if k > 0:
     runner_k = engines.MujocoEngine(
-      tm, RolloutConfig(duration=min(duration, 20.0), control_dt=control_dt), nthread=threads
+      tm,
+      RolloutConfig(
+        duration=min(duration, 20.0), control_dt=control_dt, frontal_assist=frontal_assist
+      ),
+      nthread=threads,
     )
     sub = W.WalkerParams(batched.reflex[:k], batched.init[:k])
     rk = runner_k.run(sub, states[:k], prosthesis=offsets, log=True)
     assert rk.log is not None  # log=True
     bw = tm.sensors.total_weight
     peaks: dict[int, list[float]] = {0: [], 1: [], 2: [], 3: []}
+    kam_peaks: list[list[float]] = [[], []]  # a 3D world's, %BW x height, per leg
     for w in range(k):
       T = int(rk.time_alive[w] / control_dt)
       ch, chans = D.channel_samples(tm, rk.log["state"][w, :T], rk.log["ctrl"][w, :T])
@@ -176,9 +200,12 @@ def evaluate_bar(
         rk.log["sensordata"][w, :T, idx.heel[leg]] + rk.log["sensordata"][w, :T, idx.toe[leg]]
       ) / idx.total_weight
       strikes = list(St.heel_strikes(load, control_dt, STRIDE_CUT))
+      kam = [names.index(f"knee_adduction_moment_{s}") for s in M.SIDES if rec.three_d]
       for a, b in zip(strikes[1:-1], strikes[2:]):
         for s in range(4):
           peaks[s].append(kr[a:b, s].max() / bw)
+        for s, c in enumerate(kam):
+          kam_peaks[s].append(100.0 * ch[a:b, c].max() / (bw * MODEL_HEIGHT))
     res["knee_reaction_peak_bw"] = [
       float(np.mean(peaks[0])) if peaks[0] else None,
       float(np.mean(peaks[1])) if peaks[1] else None,
@@ -189,4 +216,6 @@ def evaluate_bar(
     ]
     res["knee_peak_strides"] = len(peaks[0])
     res["knee_reaction_legs"] = "[r, l]"
+    if rec.three_d:  # healthy walking: peaks of about 2.5-3.5 %BW x height
+      res["knee_adduction_peak_pct_bw_ht"] = [float(np.mean(p)) if p else None for p in kam_peaks]
   return res
