@@ -30,17 +30,28 @@ def _phases(stance, swing, st_sw0=(0.0, 0.0), load=(0.0, 0.0), load_contra=(0.0,
 
 def test_frontal_reflexes_by_hand():
   m = np.ones((2, WF.N_FRONTAL))
+  m[:, WF.FRONTAL_NAMES.index("theta_f_tgt")] = 0.0  # an upright lean target
   g = {n: WF.frontal_gains(m, np)[0, i] for i, n in enumerate(WF.FRONTAL_NAMES)}
   zero = WF.FrontalSensors(0.0, 0.0, 0.0, jnp.zeros(2))
-  # right leg in stance at full load, the trunk leaning 0.1 rad away from it (toward the left):
-  # its abductor fires (lifting the swing side), the adductor rests; the left leg in swing
-  lean = zero._replace(trunk_roll=jnp.float32(-0.1))
+  # right leg in stance at full load, the trunk leaning 0.03 rad away from it (toward the left)
+  # and falling that way at 0.1 rad/s: its abductor fires (P and D), its adductor rests
+  lean = zero._replace(trunk_roll=jnp.float32(-0.03), trunk_roll_vel=jnp.float32(-0.1))
   exc = np.asarray(WF.excitation(m, lean, _phases((1, 0), (0, 1), load=(1.0, 0.0))))
-  want_hab = W.BASE_STIM + g["3_HAB_PG"] * (0.1 + g["theta_f_tgt"])
-  assert exc[0, 0] == pytest.approx(min(want_hab, 1.0), rel=1e-5)
+  want_hab = W.BASE_STIM + g["3_HAB_PG"] * 0.03 + g["3_HAB_DG"] * 0.1
+  assert 0.3 < want_hab < 1.0 and exc[0, 0] == pytest.approx(want_hab, rel=1e-5)
   assert exc[0, 1] == pytest.approx(W.BASE_STIM)
-  # the left (swing) leg: alpha_f = 90 deg, target c0_f - theta_f (its lean is +0.1 toward it)
-  target = g["c0_f"] - 0.1
+  # leaning toward the stance leg instead: its adductor fires, at half the load half as much
+  toward = np.asarray(
+    WF.excitation(
+      m, zero._replace(trunk_roll=jnp.float32(0.05)), _phases((1, 0), (0, 1), load=(0.5, 0))
+    )
+  )
+  assert toward[0, 1] == pytest.approx(W.BASE_STIM + 0.5 * g["3_HAD_PG"] * 0.05, rel=1e-5)
+  assert toward[0, 0] == pytest.approx(W.BASE_STIM)
+  lean = zero._replace(trunk_roll=jnp.float32(-0.03))
+  exc = np.asarray(WF.excitation(m, lean, _phases((1, 0), (0, 1), load=(1.0, 0.0))))
+  # the left (swing) leg: alpha_f = 90 deg, target c0_f - theta_f (its lean is +0.03 toward it)
+  target = g["c0_f"] - 0.03
   alpha = 0.5 * math.pi
   want_l = W.BASE_STIM + g["6_HAB_PG"] * max(alpha - target, 0.0)
   assert exc[1, 0] == pytest.approx(min(want_l, 1.0), rel=1e-5)
@@ -77,11 +88,11 @@ def test_3d_walker_sensors_pelvis_attitude_and_hip_adduction(world3d):
   fs = Wd.frontal_sensors(d.sensordata, idx, np)
   up = d.xmat[m.body("pelvis").id].reshape(3, 3)[:, 1]
   assert up[0] > 0 and up[1] < 0  # leaning forward and to the right
-  assert ws.trunk_pitch == pytest.approx(math.atan2(up[0], up[2]), abs=1e-6)
-  assert fs.trunk_roll == pytest.approx(math.atan2(-up[1], up[2]), abs=1e-6)
-  assert 0.15 < ws.trunk_pitch < 0.25 and 0.05 < fs.trunk_roll < 0.15
+  assert 0.19 < ws.trunk_pitch < 0.21 and 0.09 < fs.trunk_roll < 0.11
   assert ws.pelvis_x == pytest.approx(d.xpos[m.jnt_bodyid[0], 0])
-  assert ws.pelvis_vx == pytest.approx(1.2, abs=1e-6) and fs.pelvis_vright == pytest.approx(0.3)
+  assert ws.pelvis_vx == pytest.approx(1.2, abs=0.01) and fs.pelvis_vright == pytest.approx(
+    0.3, abs=0.03
+  )
   np.testing.assert_allclose(fs.hip_adduction, [0.05, 0.05], atol=1e-6)  # both adducted
   # adduction moves each foot toward the midline (world +y is the model's left)
   feet = [d.xpos[m.body(b).id, 1] for b in ("pros_foot_r", "calcn_l")]
@@ -137,13 +148,18 @@ def test_the_planar_set_walks_the_held_3d_world_and_falls_when_tipped(world3d):
   # the fall criterion of the free root: a tilt beyond max_pitch, in any direction
   q, v = M.initial_state(tm.model, tm.model_config)
   a = tm.model.jnt_qposadr[0] + 3
-  for axis in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]):
-    for angle, fallen in ((0.9, False), (1.1, True)):
+  for axis, turned in (([1.0, 0.0, 0.0], True), ([0.0, 1.0, 0.0], True), ([0.0, 0.0, 1.0], False)):
+    for angle, tipped_over in ((0.9, False), (1.1, True), (2.5, True)):
+      fallen = tipped_over and turned  # turning about the vertical is never a fall
       turn, tipped = np.zeros(4), q.copy()
       mujoco.mju_axisAngle2Quat(turn, np.array(axis), angle)
       mujoco.mju_mulQuat(tipped[a : a + 4], turn, q[a : a + 4].copy())
       got = St.fell(tipped, v, np.zeros(tm.model.na), tm, St.RolloutConfig(), xp=np)
       assert bool(got) is fallen, (axis, angle)
+      jgot = St.fell(
+        jnp.asarray(tipped), jnp.asarray(v), jnp.zeros(tm.model.na), tm, St.RolloutConfig()
+      )
+      assert bool(jgot) is fallen
 
 
 def test_frontal_stages_widths_and_errors(world3d):
@@ -198,3 +214,75 @@ def test_the_bar_reports_step_width_and_the_knee_adduction_peak_in_3d(world3d):
     Wd.make_world(M.ModelConfig(visual_meshes=False)), params, 1, 1, 2.0, None, 0, 1, 0.01, 0
   )
   assert "step_width_m" not in planar and "knee_adduction_peak_pct_bw_ht" not in planar
+
+
+def _posed(tm, yaw, pitch, roll):
+  """The 3D walker's start turned by ``yaw``, leaning ``pitch`` forward and ``roll`` to the
+  right in its heading (roll, then pitch, about the axes of a body still facing +x; then the
+  turn)."""
+  m = tm.model
+  q, _ = M.initial_state(m, tm.model_config)
+  a = m.jnt_qposadr[0] + 3
+  turn = np.zeros(4)
+  for axis, angle in (([1.0, 0.0, 0.0], roll), ([0.0, 1.0, 0.0], pitch), ([0.0, 0.0, 1.0], yaw)):
+    mujoco.mju_axisAngle2Quat(turn, np.asarray(axis, float), angle)
+    mujoco.mju_mulQuat(q[a : a + 4], turn, q[a : a + 4].copy())
+  d = mujoco.MjData(m)
+  d.qpos[:] = q
+  mujoco.mj_kinematics(m, d)
+  return d
+
+
+def test_3d_walker_sensors_read_the_heading_frame_and_their_rates_match_the_motion(world3d):
+  # A walker turned 0.6 rad to the left, leaning forward and to its right in its own heading,
+  # moving along its heading and to its right: the sensors read the lean and the velocities in
+  # the heading frame. Its pitch and roll rates (the angular velocity about the heading frame's
+  # lateral and forward axes, as a gyroscope reads them) equal the derivatives of pitch and roll
+  # (finite differences) for a rotation about that axis.
+  tm = world3d
+  m, idx = tm.model, tm.sensors
+  dof, root = m.jnt_dofadr[0], m.jnt_bodyid[0]
+  yaw = 0.6
+  h = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+  right = np.cross(h, [0.0, 0.0, 1.0])
+  d = _posed(tm, yaw, 0.2, 0.1)
+  d.qvel[dof : dof + 3] = 1.1 * h + 0.2 * right
+  mujoco.mj_forward(m, d)
+  ws = Wd.walker_sensors(d.sensordata, idx, np)
+  fs = Wd.frontal_sensors(d.sensordata, idx, np)
+  att = Wd.pelvis_attitude(d.sensordata[idx.pelvis_quat : idx.pelvis_quat + 4], np)
+  np.testing.assert_allclose(att, (0.2, 0.1 / math.cos(0.2), yaw), atol=1e-3)
+  assert ws.pelvis_vx == pytest.approx(1.1, abs=1e-6) and fs.pelvis_vright == pytest.approx(0.2)
+  foot = d.sensordata[idx.foot_x[0] : idx.foot_x[0] + 3]
+  assert ws.foot_x[0] == pytest.approx(foot @ h)  # the feet's forward positions: along h too
+  dt = 1e-6
+  for (pitch, roll), axis, which in (
+    ((0.2, 0.0), np.cross([0.0, 0.0, 1.0], h), 0),
+    ((0.0, 0.1), h, 1),
+  ):
+    d = _posed(tm, yaw, pitch, roll)
+    rot = d.xmat[root].reshape(3, 3)
+    d.qvel[dof + 3 : dof + 6] = rot.T @ (0.5 * axis)  # the free joint's body-frame rate
+    mujoco.mj_forward(m, d)
+    rate = (
+      Wd.walker_sensors(d.sensordata, idx, np).trunk_pitch_vel,
+      Wd.frontal_sensors(d.sensordata, idx, np).trunk_roll_vel,
+    )[which]
+    before = Wd.pelvis_attitude(d.sensordata[idx.pelvis_quat : idx.pelvis_quat + 4], np)[which]
+    q2 = d.qpos.copy()
+    mujoco.mj_integratePos(m, q2, d.qvel, dt)
+    d.qpos[:] = q2
+    mujoco.mj_forward(m, d)
+    after = Wd.pelvis_attitude(d.sensordata[idx.pelvis_quat : idx.pelvis_quat + 4], np)[which]
+    assert rate == pytest.approx(0.5, rel=1e-6)
+    assert (after - before) / dt == pytest.approx(0.5, rel=1e-4)
+  # a set of the wrong width for the world is refused when the step is traced
+  step = St.walker_step(tm, St.walker_config(tm, St.RolloutConfig()))
+  params, _ = W.load_params("amputee")
+  with pytest.raises(ValueError, match="60 multipliers per leg, got 51"):
+    step(
+      W.WalkerParams(jnp.asarray(params.reflex), jnp.asarray(params.init)),
+      None,
+      jnp.zeros(m.nsensordata),
+      0.0,
+    )

@@ -8,8 +8,10 @@ the shank's frontal axis
 
 .. math:: e_s = \\mathrm{medial}_s \\times \\mathrm{up}, \\qquad M_{add} = -M \\cdot e_s,
 
-``up`` the shank's long axis (pointing to the knee) and ``medial`` the horizontal direction
-toward the body's midline (right leg: the model's left; left leg: its right). Positive is varus:
+``up`` the shank's long axis (pointing to the knee) and ``medial`` the shank frame's axis
+toward the body's midline (its ``-z`` on the right leg, ``+z`` on the left: the frame's z points
+to the model's right), so ``e_s`` is the shank's own forward axis (``+x``) on the right leg and
+``-x`` on the left, tilting with the shank. Positive is varus:
 a ground reaction force passing medial to the knee, as in healthy stance, gives ``M_add > 0``
 (healthy peaks about 2.5–3.5 %BW·height).
 

@@ -66,7 +66,8 @@ class RolloutConfig:
     delayed: the walker's neural delays (``walker.WalkerConfig.delayed``).
     noise: the walker's motor and sensory noise (``walker.WalkerNoise``; default none).
     min_pelvis_height: a walker whose pelvis drops below this (m) has fallen (standing: ~0.92).
-    max_pitch: a walker whose pelvis pitch exceeds this (rad) in magnitude has fallen.
+    max_pitch: a walker whose pelvis pitch exceeds this (rad) in magnitude has fallen (the 3D
+      model: whose pelvis tilts more than this from vertical, in any direction).
     max_qvel: a walker any of whose joint speeds exceeds this (rad/s or m/s) has diverged and is
       treated as fallen (explicit integration blow-ups stay finite for a few steps).
     frontal_assist: the 3D model only: a PD torque on the pelvis's roll and yaw (N·m/rad,
@@ -272,9 +273,16 @@ def walker_step(
   if frontal and wc.delayed:
     raise ValueError("rollout_config.delayed: the 3D walker's frontal layer has no delays yet")
   fm = jnp.asarray(world.frontal_map) if frontal else None
-  assist = world.assist_actuators
+  assist, rc_assist = world.assist_actuators, float(assist_gain)
+
+  width = walker_lib.N_REFLEX + (walker_lib.N_FRONTAL_3D if frontal else 0)
 
   def step(params, wstate, sd, offset):
+    if params.reflex.shape[-1] != width:  # static: raised when the step is traced
+      raise ValueError(
+        f"params.reflex: this {'3D' if frontal else 'planar'} world's walker takes {width} "
+        f"multipliers per leg, got {params.reflex.shape[-1]}"
+      )
     sensors = walker_sensors(sd, idx)
     sagittal = walker_lib.WalkerParams(params.reflex[..., : walker_lib.N_REFLEX], params.init)
     if noise.on:
@@ -296,20 +304,17 @@ def walker_step(
       ctrl = ctrl.at[fm.reshape(-1)].set(fexc.reshape(-1))
       effort = (jnp.sum(exc**2) + jnp.sum(fexc**2)) / (exc.size + fexc.size)
       if rc_assist:
-        _, roll, yaw = world_lib.pelvis_attitude(sd[idx.pelvis_quat : idx.pelvis_quat + 4])
-        w = sd[idx.pelvis_angvel : idx.pelvis_angvel + 3]
-        k = jnp.float32(rc_assist)
-        ctrl = ctrl.at[assist[0]].set(-k * (roll + 0.1 * w[0]))
-        ctrl = ctrl.at[assist[1]].set(-k * (yaw + 0.1 * w[2]))
+        roll_t, yaw_t = world_lib.assist_torques(sd, idx, rc_assist)
+        ctrl = ctrl.at[assist[0]].set(roll_t).at[assist[1]].set(yaw_t)
     return new, ctrl, effort
 
-  rc_assist = float(assist_gain)
   return step
 
 
 def fell(qpos, qvel, act, world: World, rc: RolloutConfig, xp=jnp):
   """The fall criterion, ``(..., nq), (..., nv), (..., na) -> (...,)`` bool: a non-finite state,
-  the pelvis below ``min_pelvis_height``, pitched beyond ``max_pitch`` or a joint faster than
+  the pelvis below ``min_pelvis_height``, pitched beyond ``max_pitch`` (the 3D model: tilted
+  beyond it from vertical in any direction; its heading is free) or a joint faster than
   ``max_qvel`` (NaN fails every comparison, so it counts as fallen)."""
   lay = world.layout
   finite = (
@@ -319,11 +324,15 @@ def fell(qpos, qvel, act, world: World, rc: RolloutConfig, xp=jnp):
   )
   if lay.root_pitch_qpos >= 0:
     upright = xp.abs(qpos[..., lay.root_pitch_qpos]) <= rc.max_pitch
-  else:  # the 3D model: the root's tilt from its upright reference (any direction)
+  else:  # the 3D model: the tilt of the root's upright axis from vertical (any direction;
+    # turning is not falling)
     a = world.model.jnt_qposadr[0] + 3
-    q, q0 = qpos[..., a : a + 4], xp.asarray(world.model.qpos0[a : a + 4], qpos.dtype)
-    cos_half = xp.abs(xp.sum(q * q0, axis=-1))  # |<q, q0>| = cos(angle / 2)
-    upright = cos_half >= math.cos(0.5 * rc.max_pitch)
+    q = qpos[..., a : a + 4]
+    up = world_lib.root_up_axis(world.model)  # the root body's axis that is vertical at qpos0
+    w, u = q[..., :1], q[..., 1:]
+    t = 2.0 * xp.cross(u, xp.broadcast_to(xp.asarray(up, q.dtype), u.shape))
+    up_z = up[2] + w[..., 0] * t[..., 2] + xp.cross(u, t)[..., 2]
+    upright = up_z >= math.cos(rc.max_pitch)
   ok = (
     finite
     & (qpos[..., lay.root_z_qpos] >= rc.min_pelvis_height)

@@ -124,6 +124,8 @@ def tracked_motion_mujoco(
     for sd in "rl":
       for jn in (f"hip_adduction_{sd}", f"hip_rotation_{sd}"):
         j = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_JOINT, jn)
+        if j < 0:  # ModelConfig(hip_rotation=False) has no hip rotation joints
+          continue
         held.append(
           (int(mj_model.jnt_qposadr[j]), int(mj_model.jnt_dofadr[j]), *g["hip_frontal"], jn)
         )

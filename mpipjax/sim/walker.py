@@ -575,8 +575,8 @@ def step_with_phases(
     config: static ``WalkerConfig``.
 
   Returns:
-    (new state, excitations Float[Array, "2 11"] in ``MUSCLES`` order, in [0, 1]; zero for
-    muscles an amputee lacks, the step's :class:`Phases`).
+    (new state, excitations Float[Array, "2 11"] in ``MUSCLES`` order, in [0, 1] (zero for
+    muscles an amputee lacks), the step's :class:`Phases`).
   """
   length = config.buffer_length
   ptr = state.ptr

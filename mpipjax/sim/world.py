@@ -27,6 +27,7 @@ __all__ = [
   "SensorIndex",
   "World",
   "add_walker_sensors",
+  "assist_torques",
   "frontal_sensors",
   "pelvis_attitude",
   "initial_states",
@@ -207,22 +208,42 @@ _PELVIS_UP, _PELVIS_FORWARD = (0.0, 1.0, 0.0), (1.0, 0.0, 0.0)
 
 
 def pelvis_attitude(quat, xp=jnp):
-  """A 3D pelvis's ``(pitch, roll, yaw)`` (rad) from its orientation quaternions (..., 4):
-  pitch positive leaning forward, roll leaning toward the model's right, yaw turning left."""
+  """A 3D pelvis's ``(pitch, roll, yaw)`` (rad) from its orientation quaternions (..., 4), in its
+  heading frame (the horizontal forward direction ``h`` of the pelvis and ``right = h x z``):
+  pitch positive leaning forward, roll leaning toward the model's right, yaw turning left from
+  world ``+x``. A turned walker's lean reads the same as an unturned one's."""
   up = _rotate(quat, _PELVIS_UP, xp)
   fwd = _rotate(quat, _PELVIS_FORWARD, xp)
-  pitch = xp.arctan2(up[..., 0], up[..., 2])
-  roll = xp.arctan2(-up[..., 1], up[..., 2])
   yaw = xp.arctan2(fwd[..., 1], fwd[..., 0])
+  c, s = xp.cos(yaw), xp.sin(yaw)
+  pitch = xp.arctan2(up[..., 0] * c + up[..., 1] * s, up[..., 2])
+  roll = xp.arctan2(up[..., 0] * s - up[..., 1] * c, up[..., 2])
   return pitch, roll, yaw
+
+
+def _heading(sd, idx: SensorIndex, xp):
+  """The 3D walker's heading terms: ``(pitch, roll, yaw)``, their rates (pitch about ``z x h``,
+  roll about ``h``, yaw about ``z``: world angular velocity projected), and ``along(v)``,
+  ``across(v)``: a world vector's (..., 3) components along ``h`` and toward the right."""
+  pitch, roll, yaw = pelvis_attitude(sd[..., idx.pelvis_quat : idx.pelvis_quat + 4], xp)
+  c, s = xp.cos(yaw), xp.sin(yaw)
+  along = lambda v: v[..., 0] * c + v[..., 1] * s
+  across = lambda v: v[..., 0] * s - v[..., 1] * c
+  w = sd[..., idx.pelvis_angvel : idx.pelvis_angvel + 3]
+  rates = (w[..., 1] * c - w[..., 0] * s, along(w), w[..., 2])
+  return (pitch, roll, yaw), rates, along, across
+
+
+def _vec(sd, a: int):
+  return sd[..., a : a + 3]
 
 
 def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
   """``sensordata`` (..., nsensordata) -> batched ``WalkerSensors`` (leg axis second to last).
 
-  The 3D model (free root): trunk pitch and its rate from the pelvis's orientation and world
-  angular velocity (:func:`pelvis_attitude`), the pelvis's forward position and velocity from
-  its frame sensors."""
+  The 3D model (free root): in the pelvis's heading frame (:func:`pelvis_attitude`), the trunk
+  pitch and its rate, and the pelvis's and the feet's positions and velocities along the
+  heading (the sagittal reflexes' "forward"; only their differences matter)."""
   sd = xp.asarray(sd)
   col = lambda a: sd[..., a] if a >= 0 else xp.zeros(sd.shape[:-1], sd.dtype)
   legs = lambda adrs: xp.stack([col(a) for a in adrs], axis=-1)
@@ -231,12 +252,16 @@ def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
     [xp.stack([-col(a) / fmax for a, fmax in idx.muscle[i]], axis=-1) for i in range(2)], axis=-2
   )
   if idx.pelvis_quat >= 0:
-    pitch, _, _ = pelvis_attitude(sd[..., idx.pelvis_quat : idx.pelvis_quat + 4], xp)
-    trunk = (pitch, col(idx.pelvis_angvel + 1))  # rotation about world +y leans forward
-    pelvis = (col(idx.pelvis_pos), col(idx.pelvis_vel))
+    (pitch, _, _), (pitch_vel, _, _), along, _ = _heading(sd, idx, xp)
+    trunk = (pitch, pitch_vel)
+    pelvis = (along(_vec(sd, idx.pelvis_pos)), along(_vec(sd, idx.pelvis_vel)))
+    feet = tuple(
+      xp.stack([along(_vec(sd, a)) for a in adrs], axis=-1) for adrs in (idx.foot_x, idx.foot_vx)
+    )
   else:
     trunk = (-col(idx.root_pitch), -col(idx.root_pitch_vel))
     pelvis = (col(idx.root_x), col(idx.root_vx))
+    feet = (legs(idx.foot_x), legs(idx.foot_vx))
   return walker_lib.WalkerSensors(
     trunk_pitch=trunk[0],
     trunk_pitch_vel=trunk[1],
@@ -249,26 +274,34 @@ def walker_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_lib.WalkerSensors:
     knee_vel=legs(idx.knee_vel),
     ankle=legs(idx.ankle),
     mtp=legs(idx.mtp),
-    foot_x=legs(tuple(a if a < 0 else a for a in idx.foot_x)),
-    foot_vx=legs(idx.foot_vx),
+    foot_x=feet[0],
+    foot_vx=feet[1],
     muscle_force=force,
   )
 
 
 def frontal_sensors(sd, idx: SensorIndex, xp=jnp) -> walker_frontal.FrontalSensors:
-  """``sensordata`` -> the 3D walker's :class:`~mpipjax.sim.walker_frontal.FrontalSensors`
-  (hip adduction positive on both legs: the model's ``hip_adduction_l`` turns the other way)."""
+  """``sensordata`` -> the 3D walker's :class:`~mpipjax.sim.walker_frontal.FrontalSensors`, in
+  the pelvis's heading frame (hip adduction positive on both legs: the model's
+  ``hip_adduction_l`` turns the other way)."""
   if idx.pelvis_quat < 0:
     raise ValueError("idx: the frontal layer needs the 3D model's pelvis sensors (planar=False)")
   sd = xp.asarray(sd)
-  _, roll, _ = pelvis_attitude(sd[..., idx.pelvis_quat : idx.pelvis_quat + 4], xp)
+  (_, roll, _), (_, roll_vel, _), _, across = _heading(sd, idx, xp)
   add = xp.stack([sd[..., idx.hip_add[0]], -sd[..., idx.hip_add[1]]], axis=-1)
   return walker_frontal.FrontalSensors(
     trunk_roll=roll,
-    trunk_roll_vel=sd[..., idx.pelvis_angvel],  # rotation about world +x leans to the right
-    pelvis_vright=-sd[..., idx.pelvis_vel + 1],
+    trunk_roll_vel=roll_vel,
+    pelvis_vright=across(_vec(sd, idx.pelvis_vel)),
     hip_adduction=add,
   )
+
+
+def assist_torques(sd, idx: SensorIndex, gain: float, xp=jnp):
+  """The frontal assist's ``(roll, yaw)`` torques (N m): ``-gain (angle + 0.1 s rate)`` of the
+  pelvis's roll and yaw (:func:`pelvis_attitude`)."""
+  (_, roll, yaw), (_, roll_vel, yaw_vel), _, _ = _heading(xp.asarray(sd), idx, xp)
+  return -gain * (roll + 0.1 * roll_vel), -gain * (yaw + 0.1 * yaw_vel)
 
 
 def sensors_present(idx: SensorIndex) -> np.ndarray:
@@ -401,6 +434,16 @@ def make_world(config: model_lib.ModelConfig, continuation_side: str | None = No
 
 
 ASSIST_ACTUATORS = ("assist_roll", "assist_yaw")
+
+
+def root_up_axis(model: mujoco.MjModel) -> np.ndarray:
+  """The 3D model's root-body axis (its own frame) that points up at the reference pose."""
+  q0 = np.array(model.qpos0[model.jnt_qposadr[0] + 3 : model.jnt_qposadr[0] + 7])
+  out = np.zeros(3)
+  neg = np.zeros(4)
+  mujoco.mju_negQuat(neg, q0)
+  mujoco.mju_rotVecQuat(out, np.array([0.0, 0.0, 1.0]), neg)
+  return out
 
 
 def _add_assist(spec: mujoco.MjSpec) -> None:

@@ -12,7 +12,7 @@ Stages (``TuneConfig.stages``, run in order, each from the last one's best walke
 * ``robust``: the amputee with the training prosthesis (quasi-passive curve + random offsets
   resampled per stride, `prosthesis.StrideOffsetPolicy`) on its odd rollouts, asymmetric;
 * ``frontal:<r>``: the 3D amputee (free root, hip flexion and adduction, capsule feet
-  ``FRONTAL_FOOT_WIDTH`` wide; :data:`FRONTAL_WORLD`), passive prosthesis, reflex multipliers
+  ``FRONTAL_FOOT_WIDTH`` wide; :func:`frontal_world`), passive prosthesis, reflex multipliers
   ``2 x (51 + 9)`` (the sagittal set and the frontal layer, `mpipjax.sim.walker_frontal`), its
   frontal plane held by a spring on both hips' adduction (``FRONTAL_SPRING`` N m/rad) and the
   pelvis assist (``FRONTAL_ASSIST`` N m/rad on roll and yaw), both at ``1 - r`` of full
@@ -25,6 +25,7 @@ both rows otherwise) followed by the initial-state multipliers (`encode` / `deco
 from __future__ import annotations
 
 import copy
+import functools
 import json
 from collections.abc import Callable
 from typing import NamedTuple, cast
@@ -148,15 +149,23 @@ def frontal_world(cfg: TuneConfig) -> M.ModelConfig:
   )
 
 
+@functools.lru_cache(maxsize=8)
+def _model_damping(config: M.ModelConfig) -> np.ndarray:
+  return np.array(M.build_model(config).dof_damping)
+
+
 def set_frontal_spring(tm: world_lib.World, stiffness: float) -> None:
-  """Set both hips' adduction spring (N m/rad about adduction 0; damping ``stiffness / 40``
-  N m s/rad) in ``tm.model``, in place (0 frees them)."""
+  """Set both hips' adduction spring (N m/rad about adduction 0, and ``stiffness / 40`` N m s/rad
+  of damping on top of the model's own) in ``tm.model``, in place; 0 restores the model's
+  joints (MyoLeg's damping, no spring)."""
   m = tm.model
+  base = _model_damping(tm.model_config)
   for side in M.SIDES:
     j = m.joint(f"hip_adduction_{side}").id
     m.jnt_stiffness[j] = stiffness
     m.qpos_spring[m.jnt_qposadr[j]] = 0.0
-    m.dof_damping[m.jnt_dofadr[j]] = stiffness / 40.0
+    dof = m.jnt_dofadr[j]
+    m.dof_damping[dof] = base[dof] + stiffness / 40.0
 
 
 def model_variant(name: str) -> str:
