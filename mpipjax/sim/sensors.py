@@ -307,8 +307,8 @@ def _sphere_arrays(geom, frame, pos, force_cf, spheres, bottoms, xp=jnp):
   return xp.stack(out_f, axis=-2), xp.stack(out_n, axis=-1), xp.stack(out_p, axis=-2)
 
 
-def _sphere_bottoms(geom_xpos, geom_size, spheres):
-  return jnp.stack([geom_xpos[g] - jnp.array([0.0, 0.0, 1.0]) * geom_size[g, 0] for g in spheres])
+def _sphere_bottoms(geom_xpos, geom_size, spheres, xp=jnp):
+  return xp.stack([geom_xpos[g] - xp.array([0.0, 0.0, 1.0]) * geom_size[g, 0] for g in spheres])
 
 
 def inputs_from_mjx(m, d, slay: SensorLayout, postconstraint: bool = True) -> SensorInputs:
@@ -443,9 +443,7 @@ class _MujocoGather:
     self.cfrc_int[i] = _intersegmental_cfrc_int(m, d)
     for k, buf in self.fields.items():
       buf[i] = getattr(d, k)
-    spheres = list(self.slay.spheres)
-    self.bottoms[i] = d.geom_xpos[spheres]
-    self.bottoms[i, :, 2] -= m.geom_size[spheres, 0]
+    self.bottoms[i] = _sphere_bottoms(d.geom_xpos, m.geom_size, self.slay.spheres, xp=np)
     ncon = d.ncon
     force = np.zeros((ncon, 3))
     for c in range(ncon):
@@ -455,8 +453,6 @@ class _MujocoGather:
     self.contacts.append(
       (np.array(con.geom[:ncon]), np.array(con.frame[:ncon]), np.array(con.pos[:ncon]), force)
     )
-    if len(self.contacts) > self.n:
-      raise ValueError(f"read: {len(self.contacts)} states read into buffers for {self.n}")
 
   def inputs(self) -> SensorInputs:
     if len(self.contacts) != self.n:

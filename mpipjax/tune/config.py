@@ -40,26 +40,21 @@ def parse_stage(name: str) -> tuple[str, float | None]:
   """
   if name in STAGE_KINDS:
     return name, None
-  if isinstance(name, str) and name.startswith(FRONTAL_PREFIX):
-    text = name[len(FRONTAL_PREFIX) :]
-    try:
-      r = float(text)
-    except ValueError:
-      r = math.nan
-    if not 0.0 <= r <= 1.0:
-      raise ValueError(
-        f"stage {name!r}: expected frontal:<r> with a release r in [0, 1], got {text!r}"
-      )
-    return "frontal", r
-  if isinstance(name, str) and name.startswith(CONT_PREFIX):
-    text = name[len(CONT_PREFIX) :]
-    try:
-      a = float(text)
-    except ValueError:
-      a = math.nan
-    if not 0.0 <= a <= 1.0:
-      raise ValueError(f"stage {name!r}: expected cont:<a> with a number a in [0, 1], got {text!r}")
-    return "cont", a
+  for prefix, kind, what in (
+    (FRONTAL_PREFIX, "frontal", "a release r"),
+    (CONT_PREFIX, "cont", "a number a"),
+  ):
+    if isinstance(name, str) and name.startswith(prefix):
+      text = name[len(prefix) :]
+      try:
+        level = float(text)
+      except ValueError:
+        level = math.nan
+      if not 0.0 <= level <= 1.0:
+        raise ValueError(
+          f"stage {name!r}: expected {prefix}<{what[-1]}> with {what} in [0, 1], got {text!r}"
+        )
+      return kind, level
   raise ValueError(
     f"stage {name!r}: expected one of {', '.join(STAGE_KINDS)}, cont:<a> (a in [0, 1]) or "
     "frontal:<r> (r in [0, 1])"
