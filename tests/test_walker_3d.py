@@ -8,12 +8,14 @@ import mujoco
 import numpy as np
 import pytest
 
+from mpipjax.sim import demos
 from mpipjax.sim import engines as E
 from mpipjax.sim import model as M
 from mpipjax.sim import step as St
 from mpipjax.sim import walker as W
 from mpipjax.sim import walker_frontal as WF
 from mpipjax.sim import world as Wd
+from mpipjax.tune import cmaes
 from mpipjax.tune import stages as TS
 from mpipjax.tune.config import TuneConfig, parse_stage
 
@@ -129,6 +131,16 @@ def test_capsule_feet_touch_at_both_ends_and_the_touch_sensors_see_them(world3d)
     mujoco.mj_contactForce(m, d, c, f6)
     normal += f6[0]
   assert normal > 0 and touch == pytest.approx(normal, rel=1e-6)
+  # each contact resists twist (condim 4: a capsule end is a single point, a heel pad is not)
+  torsion = M.WALKING_3D["torsional_friction"]
+  assert tm.model_config.torsional_friction == torsion > 0
+  assert all(d.contact[c].dim == 4 for c in range(d.ncon))
+  assert all(d.contact[c].friction[2] == pytest.approx(torsion) for c in range(d.ncon))
+  # the planar model's contacts stay points (condim 3): its walkers were tuned on them
+  planar = M.build_model(M.ModelConfig(visual_meshes=False))
+  assert set(planar.geom_condim[planar.geom_contype > 0].tolist()) == {3}
+  with pytest.raises(ValueError, match="torsional_friction"):
+    M.ModelConfig(torsional_friction=-0.01)
 
 
 def test_the_planar_set_walks_the_held_3d_world_and_falls_when_tipped(world3d):
@@ -286,3 +298,22 @@ def test_3d_walker_sensors_read_the_heading_frame_and_their_rates_match_the_moti
       jnp.zeros(m.nsensordata),
       0.0,
     )
+
+
+def test_a_3d_set_records_and_rebuilds_its_world():
+  # What a frontal stage saves with its walker is enough to rebuild the world it walked.
+  cfg = TuneConfig()
+  meta = cmaes.provenance(cfg, "frontal:1", "cmd", {})
+  assert meta["model"] == "amputee_3d"
+  rebuilt, tuned = demos.model_config_for(meta), TS.frontal_world(cfg)
+  for k in ("planar", "hip_rotation", "foot_width", "torsional_friction", "ankle_stiffness"):
+    assert getattr(rebuilt, k) == getattr(tuned, k), k
+  # a set saved before torsion was recorded was tuned without it; planar sets stay planar
+  old = {k: v for k, v in meta.items() if k != "torsional_friction"}
+  assert demos.model_config_for(old).torsional_friction == 0.0
+  assert demos.model_config_for(cmaes.provenance(cfg, "robust", "cmd", {})).planar
+  # one set tiled for n walkers keeps its width (60 for 3D, 51 planar)
+  p = TS.with_width(W.default_params(), W.N_REFLEX + W.N_FRONTAL_3D)
+  t = W.tile_params(p, 3)
+  assert t.reflex.shape == (3, 2, W.N_REFLEX + W.N_FRONTAL_3D) and t.init.shape == (3, W.N_INIT)
+  np.testing.assert_array_equal(t.reflex[2], np.asarray(p.reflex))

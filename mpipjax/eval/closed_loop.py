@@ -198,18 +198,15 @@ def controller_keys(walkers: Walkers, seed: int) -> jax.Array:
 
 def make_walkers(config: ClosedLoopConfig) -> Walkers:
   params, meta = walker_lib.load_params(config.walker)
-  if meta.get("model") != "amputee":
+  if meta.get("model") not in demos_lib.AMPUTEE_MODELS:
     raise ValueError(
       f"walker: set {config.walker!r} was tuned on {meta.get('model')!r}; "
-      "closed-loop evaluation needs an amputee walker"
+      f"closed-loop evaluation needs an amputee walker ({' or '.join(demos_lib.AMPUTEE_MODELS)})"
     )
   control_dt = float(meta.get("control_dt", 0.01))
   tm = world_lib.make_world(demos_lib.model_config_for(meta, config.world))
   n = config.walkers
-  batched = walker_lib.WalkerParams(
-    np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
-    np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)),
-  )
+  batched = walker_lib.tile_params(params, n)
   states = world_lib.initial_states(
     tm,
     batched,

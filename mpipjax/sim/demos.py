@@ -134,15 +134,24 @@ class SimulateConfig:
       )
 
 
+AMPUTEE_MODELS = ("amputee", "amputee_3d")  # walker sets' worlds the amputee pipeline walks
+
+
 def model_config_for(meta: dict, world: WorldConfig = WorldConfig()) -> model_lib.ModelConfig:
   """The amputee ModelConfig of a committed walker set (its metadata say what it was tuned
   on) in `world` (whose prosthesis settings replace the tuned ones where it sets them)."""
   tuned = float(meta.get("ankle_stiffness", model_lib.ModelConfig.ankle_stiffness))
+  three_d = {}
+  if meta.get("model") == "amputee_3d":  # the world the set recorded (sets before torsional
+    # friction was recorded were tuned without it)
+    three_d = {k: meta.get(k, v) for k, v in model_lib.WALKING_3D.items()}
+    three_d["torsional_friction"] = float(meta.get("torsional_friction", 0.0))
   return model_lib.ModelConfig(
     variant="amputee",
     visual_meshes=False,
     timestep=float(meta.get("timestep", 0.002)),
     prosthesis_side=meta.get("prosthesis_side", "r"),
+    **three_d,
     **world.model_overrides(tuned),
   )
 
@@ -194,19 +203,16 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
   if not isinstance(config, SimulateConfig):
     raise ValueError(f"config: expected a SimulateConfig, got {type(config).__name__}")
   params, meta = walker_lib.load_params(config.params)
-  if meta.get("model") != "amputee":
+  if meta.get("model") not in AMPUTEE_MODELS:
     raise ValueError(
       f"params: set {config.params!r} was tuned on {meta.get('model')!r}, "
-      "demonstrations need an amputee walker"
+      f"demonstrations need an amputee walker ({' or '.join(AMPUTEE_MODELS)})"
     )
   control_dt = float(meta.get("control_dt", 0.01))
   tm = world_lib.make_world(model_config_for(meta, config.world))
   n = config.walkers
   rng = np.random.default_rng(config.seed)
-  batched = walker_lib.WalkerParams(
-    np.broadcast_to(np.asarray(params.reflex), (n, 2, walker_lib.N_REFLEX)),
-    np.broadcast_to(np.asarray(params.init), (n, walker_lib.N_INIT)),
-  )
+  batched = walker_lib.tile_params(params, n)
   states = world_lib.initial_states(tm, batched, rng, n, joint_sd=0.02, speed_frac=0.05)
   policy = StrideOffsetPolicy(
     quasi_passive=config.quasi_passive,

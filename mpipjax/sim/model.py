@@ -123,6 +123,13 @@ class ModelConfig:
       makes each a capsule of that length across the foot (its two ends touch: mediolateral
       support for the 3D model; an adult heel is ~0.06-0.07 m wide, the forefoot ~0.09-0.1 m).
     friction: sliding friction coefficient of foot-floor contacts.
+    torsional_friction: 0 (the planar model's): point contacts (``condim`` 3) that resist no
+      twist about the floor's normal; > 0 (m): ``condim`` 4 with this torsional coefficient, the
+      torque a contact resists per newton of normal force. A rigid foot without a subtalar joint
+      lands on one end of a capsule (it tilts with the adducted leg), and a single point pivots
+      freely: the 3D walker's stance foot spun 0.4 rad a step. A real heel pad resists twist over
+      its patch: ``2/3 mu a`` for a uniformly loaded disc of radius ``a`` (0.03 m at mu = 1,
+      a = 4.5 cm).
     solver_iterations: constraint solver iterations (Newton). Few suffice for 4 sphere
       contacts and keep batched MJX steps uniform.
     ls_iterations: line-search iterations of the solver.
@@ -150,6 +157,7 @@ class ModelConfig:
   foot_width: float = 0.0
   hip_rotation: bool = True
   friction: float = 1.0
+  torsional_friction: float = 0.0
   solver_iterations: int = 8
   ls_iterations: int = 8
   coupled_armature: float = 1e-3
@@ -200,6 +208,10 @@ class ModelConfig:
       raise ValueError(f"ModelConfig.contact_radius must be <= 0.05 m, got {self.contact_radius!r}")
     if not (np.isfinite(self.foot_width) and 0.0 <= self.foot_width <= 0.15):
       raise ValueError(f"ModelConfig.foot_width must be in [0, 0.15] m, got {self.foot_width!r}")
+    if not (np.isfinite(self.torsional_friction) and 0.0 <= self.torsional_friction <= 0.1):
+      raise ValueError(
+        f"ModelConfig.torsional_friction must be in [0, 0.1] m, got {self.torsional_friction!r}"
+      )
     for name in ("coupled_armature", "via_point_mass"):
       v = getattr(self, name)
       if not (np.isfinite(v) and 0.0 < v <= 0.1):
@@ -393,6 +405,12 @@ def _touch_points(spec: mujoco.MjSpec, side: str) -> tuple[np.ndarray, np.ndarra
   return heel, toe
 
 
+# The 3D walking world's contact and joint settings (the frontal tuning stages walk them; a
+# committed 3D walker set records them): capsule heel and toe contacts 8 cm across the foot,
+# torsional friction of a heel pad, no hip rotation.
+WALKING_3D = dict(planar=False, hip_rotation=False, foot_width=0.08, torsional_friction=0.03)
+
+
 def _add_sphere(body, name: str, site_pos: np.ndarray, config: ModelConfig, rgba) -> None:
   # Foot frames have +y up at zero ankle angle: lift the centre so the sphere's bottom is level
   # with the bottom of MyoLeg's touch site.
@@ -410,8 +428,9 @@ def _add_sphere(body, name: str, site_pos: np.ndarray, config: ModelConfig, rgba
   g.pos = pos
   g.contype = _SPHERE_CONTYPE
   g.conaffinity = _SPHERE_CONAFFINITY
-  g.condim = 3
-  g.friction = [config.friction, 0.005, 0.0001]
+  # condim and friction combine as the max of foot and floor: the foot geoms set the torsion.
+  g.condim = 4 if config.torsional_friction > 0.0 else 3
+  g.friction = [config.friction, config.torsional_friction or 0.005, 0.0001]
   g.margin = 0.0
   g.gap = 0.0
   g.mass = 0.0  # massless: body inertias are set explicitly

@@ -465,6 +465,14 @@ def default_params(symmetric_reflex=None) -> WalkerParams:
   return WalkerParams(jnp.asarray(reflex), jnp.ones((N_INIT,), jnp.float32))
 
 
+def tile_params(params: WalkerParams, n: int) -> WalkerParams:
+  """One set's multipliers repeated for ``n`` walkers (NumPy views; planar or 3D width)."""
+  reflex, init = np.asarray(params.reflex), np.asarray(params.init)
+  return WalkerParams(
+    np.broadcast_to(reflex, (n,) + reflex.shape[-2:]), np.broadcast_to(init, (n, N_INIT))
+  )
+
+
 def check_params(params: WalkerParams) -> None:
   """Structural check before entering jit: shapes and finiteness (ValueError names the field)."""
   reflex = np.asarray(params.reflex)

@@ -118,10 +118,7 @@ def evaluate_bar(
   """
   rng = np.random.default_rng(seed)
   states = world_lib.initial_states(tm, params, rng, n, joint_sd=0.02, speed_frac=0.05)
-  batched = W.WalkerParams(
-    np.broadcast_to(np.asarray(params.reflex), (n,) + np.shape(params.reflex)[-2:]),
-    np.broadcast_to(np.asarray(params.init), (n, W.N_INIT)),
-  )
+  batched = W.tile_params(params, n)
   rc = RolloutConfig(duration=duration, control_dt=control_dt, frontal_assist=frontal_assist)
   runner = engines.make(engine, tm, rc, nthread=threads)
   rec = GaitRecorder(tm, n, control_dt)

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mpipjax.sim import model as M
 from mpipjax.sim import walker as W
 from mpipjax.tune import stages as stages_lib
 from mpipjax.tune.config import TuneConfig
@@ -117,6 +118,8 @@ def provenance(cfg: TuneConfig, stage_name: str, command: str, extra: dict) -> d
     ),
     model=stages_lib.model_variant(stage_name),
     prosthesis_side="r",
+    # a 3D set's world (demos.model_config_for rebuilds it from these)
+    **(M.WALKING_3D if stages_lib.model_variant(stage_name) == "amputee_3d" else {}),
     **extra,
   )
 

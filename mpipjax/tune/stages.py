@@ -130,7 +130,7 @@ def with_width(params: W.WalkerParams, width: int) -> W.WalkerParams:
   )
 
 
-FRONTAL_FOOT_WIDTH = 0.08  # m, the 3D stages' capsule heel and toe contacts
+FRONTAL_FOOT_WIDTH = M.WALKING_3D["foot_width"]  # m, the 3D stages' capsule heel and toe contacts
 FRONTAL_SPRING = 2000.0  # N m/rad on each hip's adduction at r = 0 (damping 1/40 s of it)
 FRONTAL_ASSIST = 1000.0  # N m/rad on the pelvis's roll and yaw at r = 0
 
@@ -140,9 +140,7 @@ def frontal_world(cfg: TuneConfig) -> M.ModelConfig:
   return M.ModelConfig(
     variant="amputee",
     visual_meshes=False,
-    planar=False,
-    hip_rotation=False,
-    foot_width=FRONTAL_FOOT_WIDTH,
+    **M.WALKING_3D,
     timestep=cfg.timestep,
     ankle_stiffness=cfg.stiffness,
     torque_limit=cfg.torque_limit,
