@@ -21,7 +21,7 @@ FRONTAL = ("knee_adduction_moment", "knee_contact_adduction_moment", "knee_conta
 
 @pytest.fixture(scope="module")
 def world():
-  cfg = M.ModelConfig(variant="amputee", visual_meshes=False, planar=False)
+  cfg = M.ModelConfig(variant="amputee", visual_meshes=False, **M.WALKING_3D)  # the walked world
   m = M.build_model(cfg)
   return cfg, m, S.sensor_layout(m, cfg)
 
@@ -53,8 +53,12 @@ def test_3d_model_structure(world):
   lay = slay.base
   assert m.joint("root").type == mujoco.mjtJoint.mjJNT_FREE and lay.root_pitch_qpos == -1
   for s in "rl":
-    for j in ("hip_flexion", "hip_adduction", "hip_rotation", "knee_angle", "ankle_angle"):
+    for j in ("hip_flexion", "hip_adduction", "knee_angle", "ankle_angle"):
       assert m.joint(f"{j}_{s}").type == mujoco.mjtJoint.mjJNT_HINGE, (j, s)
+    with pytest.raises(KeyError):  # the walked world has no hip rotation (the paper's model)
+      m.joint(f"hip_rotation_{s}")
+  full = M.build_model(M.ModelConfig(variant="amputee", visual_meshes=False, planar=False))
+  assert full.joint("hip_rotation_r").type == mujoco.mjtJoint.mjJNT_HINGE  # MyoLeg's, by default
   assert m.joint("mtp_angle_l").id >= 0
   with pytest.raises(KeyError):
     m.joint("mtp_angle_r")  # the prosthetic foot is one rigid body
