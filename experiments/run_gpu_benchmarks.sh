@@ -9,6 +9,7 @@
 #                                                   # the table until LIMIT s, then 16384 walkers until END s
 #   run(command="bash experiments/run_gpu_benchmarks.sh tune", carry=[".whl"])    # <= 10 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh mpip4096", carry=[".whl"]) # ~5 min
+#   run(command="bash experiments/run_gpu_benchmarks.sh world3d", carry=[".whl"])  # <= 9.5 min
 #   run(command="bash experiments/run_gpu_benchmarks.sh curves", carry=[".whl"])   # <= 9 min, host CPUs
 #   run(command="bash experiments/run_gpu_benchmarks.sh yardstick", carry=[".whl"])  # ~5 min
 #   run(command="T0=$(date +%s); bash experiments/run_gpu_benchmarks.sh yardstick 360; \
@@ -23,6 +24,7 @@
 # table:  configs/table1_sim_large.toml with the MJX engine, resumable over calls;
 # mpip4096: bench_closed_loop's MJX MPIP-knee row at 4096 walkers alone (the row the loop mode's
 #         time limit cut twice; the IP's demonstrations are simulated on the host first);
+# world3d: bench_sim and bench_tune_walker in the 3D world (the 3D set committed under tune3d);
 # tune:   bench_tune_walker (walker-tuning evaluations/s, MJX vs MuJoCo threads); optional $2:
 #         a time limit (s) for its first measurement only.
 # Logs and result files land in $OUT (copied back into experiments/results/ by hand).
@@ -186,10 +188,20 @@ yardstick)
     --mjx-demo-walkers 448 --demo-duration 10 \
     --out "$OUT/bench_yardstick_gpu.json" 2>&1 | quiet | tee "$OUT/bench_yardstick.log"
   ;;
+world3d)
+  # the 3D world (model.WALKING_3D): MJX physics + walker steps/s at 1024/4096 walkers against one
+  # MuJoCo thread, then tuning evaluations/s (MJX vs 16 MuJoCo threads) on the frontal:1 stage
+  S3=experiments/results/tune3d/walker_frontal_1_unfinished.json
+  timeout -k 5 250 python3 experiments/bench_sim.py --gpu --world 3d --start $S3 \
+    --walkers 1024 4096 --timeout 200 --out-dir "$OUT" 2>&1 | quiet | tee "$OUT/bench_sim_3d.log"
+  timeout 300 python3 experiments/bench_tune_walker.py --stage frontal:1 --start $S3 \
+    --popsize 512 --cpu-popsize 16 --rollouts 4 --duration 5 --threads 16 \
+    --out "$OUT/bench_tune_walker_frontal_gpu.json" 2>&1 | quiet | tee "$OUT/bench_tune_walker_3d.log"
+  ;;
 mpip4096)
   timeout "${2:-540}" python3 experiments/bench_closed_loop.py --skip-cpu --threads 16 \
     --mjx-walkers 4096 --mjx-controllers mpip_knee --duration 8 --chunk-seconds 2 \
     --out "$OUT/bench_closed_loop_gpu_4096.json" 2>&1 | quiet | tee "$OUT/bench_closed_loop_4096.log"
   ;;
-*) echo "mode: sim, sim16k, filter, table, tune, loop, curves, yardstick or mpip4096, got $mode"; exit 2 ;;
+*) echo "mode: sim, sim16k, filter, table, tune, loop, curves, yardstick, world3d or mpip4096, got $mode"; exit 2 ;;
 esac

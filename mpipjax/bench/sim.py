@@ -4,6 +4,7 @@
     python experiments/bench_sim.py            # the same
     python experiments/bench_sim.py --gpu      # (a) + (c) MJX on the GPU at 1024/4096/16384
     python experiments/bench_sim.py --gpu --walkers 1024 4096          # other batch sizes
+    python experiments/bench_sim.py --gpu --world 3d   # the 3D world (bench_sim_3d_<backend>)
 
 Each MJX measurement is the MJX engine (:class:`mpipjax.sim.engines.MjxEngine`, float64 physics:
 the reflex walker falls in float32) walking the committed amputee walker from perturbed starts
@@ -38,12 +39,34 @@ from mpipjax.bench import RESULTS
 GOAL_STEPS_PER_S = 5.5e6 / 60.0
 
 
-def bench_mujoco(seconds: float) -> dict:
+# The 3D world's walker for --world 3d: the tuner's latest 3D set (committed with its provenance).
+START_3D = os.path.join("experiments", "results", "tune3d", "walker_frontal_1_unfinished.json")
+
+
+def _world_and_params(kind: str, start: str | None):
+  """The benchmarked world's ``ModelConfig`` and walker: the committed planar amputee, or a 3D
+  set (``model.WALKING_3D``, as it was tuned) for ``kind == "3d"``."""
+  from mpipjax.sim import demos, walker
+  from mpipjax.tune import stages
+
+  if kind == "planar":
+    params, meta = walker.load_params("amputee")
+  else:
+    path = start or START_3D
+    params = stages.load_start(path)
+    with open(path) as f:
+      meta = json.load(f)
+    if meta.get("model") != "amputee_3d":
+      raise ValueError(f"--start: {path!r} is not a 3D walker set (model {meta.get('model')!r})")
+  return demos.model_config_for(meta), params, meta
+
+
+def bench_mujoco(seconds: float, cfg=None) -> dict:
   import mujoco
 
   from mpipjax.sim import model as M
 
-  cfg = M.ModelConfig()
+  cfg = M.ModelConfig() if cfg is None else cfg
   m = M.build_model(cfg)
   lay = M.layout(m, cfg)
   q0, v0 = M.initial_state(m, cfg)
@@ -84,21 +107,18 @@ def _give_up(B, timeout_s):
 
 
 def bench_mjx(
-  walkers: list[int], chunk_steps: int, chunks: int, timeout_s: float = 600.0
+  walkers: list[int],
+  chunk_steps: int,
+  chunks: int,
+  timeout_s: float = 600.0,
+  kind: str = "planar",
+  start: str | None = None,
 ) -> list[dict]:
   """Time the MJX engine for each batch size (one compile per size, sequential)."""
   from mpipjax.sim import engines, step, walker, world
-  from mpipjax.sim import model as M
 
-  params, meta = walker.load_params("amputee")
-  w = world.make_world(
-    M.ModelConfig(
-      variant="amputee",
-      visual_meshes=False,
-      timestep=meta["timestep"],
-      ankle_stiffness=meta["ankle_stiffness"],
-    )
-  )
+  cfg, params, meta = _world_and_params(kind, start)
+  w = world.make_world(cfg)
   dt = float(w.model.opt.timestep)
   chunk_s = chunk_steps * dt
   rc = step.RolloutConfig(duration=(chunks + 1) * chunk_s, control_dt=meta["control_dt"])
@@ -111,10 +131,7 @@ def bench_mjx(
     timer = threading.Timer(left, _give_up, args=(B, left))
     timer.daemon = True
     timer.start()
-    batched = walker.WalkerParams(
-      np.repeat(np.asarray(params.reflex)[None], B, 0),
-      np.repeat(np.asarray(params.init)[None], B, 0),
-    )
+    batched = walker.tile_params(params, B)
     states = world.initial_states(w, batched, np.random.default_rng(0), B, joint_sd=0.02)
     engine = engines.MjxEngine(w, rc, chunk_seconds=chunk_s)
     res = engine.run(batched, states, channels=True)
@@ -147,6 +164,13 @@ def parser() -> argparse.ArgumentParser:
   ap = argparse.ArgumentParser(prog="mpipjax bench sim", description=(__doc__ or "").split("\n")[0])
   ap.add_argument("--gpu", action="store_true", help="run (c) on the GPU instead of (b) on the CPU")
   ap.add_argument("--walkers", type=int, nargs="*", help="override the batch sizes")
+  ap.add_argument(
+    "--world",
+    choices=("planar", "3d"),
+    default="planar",
+    help="the planar amputee, or the 3D world (model.WALKING_3D) with a 3D walker set",
+  )
+  ap.add_argument("--start", default=None, help=f"--world 3d: the 3D set (default {START_3D})")
   ap.add_argument("--mujoco-seconds", type=float, default=5.0)
   ap.add_argument("--chunk-steps", type=int, default=None)
   ap.add_argument("--chunks", type=int, default=None)
@@ -187,7 +211,8 @@ def main(argv=None):
   print(f"backend {backend} ({device}), {os.cpu_count()} CPU cores", flush=True)
 
   print("(a) plain MuJoCo, one thread", flush=True)
-  res = [bench_mujoco(args.mujoco_seconds)]
+  cfg, _, _ = _world_and_params(args.world, args.start)  # bad --start fails before timing
+  res = [bench_mujoco(args.mujoco_seconds, cfg)]
   base = res[0]["steps_per_s"]
   print(f"  MuJoCo: {base:,.0f} steps/s", flush=True)
   print(f"({'c' if args.gpu else 'b'}) MJX rollouts on {backend}", flush=True)
@@ -199,14 +224,15 @@ def main(argv=None):
     jax=jax.__version__,
     mujoco=mujoco.__version__,
     timestep=0.002,
-    model="amputee planar",
+    model="amputee planar" if args.world == "planar" else "amputee 3D (model.WALKING_3D)",
+    start=args.start or (START_3D if args.world == "3d" else "amputee"),
     mjx_dtype="float64",
     argv=argv,
     time=time.strftime("%Y-%m-%d %H:%M:%S"),
   )
   global _WRITE
   _WRITE = lambda mjx_res: write(res + mjx_res, base, meta, args.out_dir)
-  res += bench_mjx(walkers, chunk_steps, chunks, timeout_s)
+  res += bench_mjx(walkers, chunk_steps, chunks, timeout_s, args.world, args.start)
   write(res, base, meta, args.out_dir)
 
 
@@ -226,7 +252,8 @@ def write(res, base, meta, out_dir=RESULTS):
     f"(best {best:,.0f} steps/s, need {GOAL_STEPS_PER_S:,.0f})"
   )
   Path(out_dir).mkdir(parents=True, exist_ok=True)
-  stem = Path(out_dir) / f"bench_sim_{meta['backend']}_x64"
+  world = "" if meta["model"] == "amputee planar" else "_3d"
+  stem = Path(out_dir) / f"bench_sim{world}_{meta['backend']}_x64"
   stem.with_suffix(".json").write_text(json.dumps(dict(meta=meta, results=res), indent=2))
   with open(stem.with_suffix(".csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=sorted({k for r in res for k in r}))

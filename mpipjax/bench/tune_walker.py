@@ -37,7 +37,7 @@ import numpy as np
 
 from mpipjax.bench import result_path
 from mpipjax.tune import stages
-from mpipjax.tune.config import TuneConfig
+from mpipjax.tune.config import TuneConfig, parse_stage
 from mpipjax.tune.evaluate import evaluate
 
 # the committed amputee walker (package data)
@@ -53,7 +53,12 @@ def parser() -> argparse.ArgumentParser:
     formatter_class=argparse.RawTextHelpFormatter,
   )
   ap.add_argument("--start", default=START)
-  ap.add_argument("--stage", default="amputee", choices=("amputee", "robust", "intact"))
+  ap.add_argument(
+    "--stage",
+    default="amputee",
+    help="a tuner stage (amputee, robust, intact, cont:<a>, frontal:<r>: the 3D world; give "
+    "--start a 3D set, e.g. experiments/results/tune3d/walker_frontal_1_unfinished.json)",
+  )
   ap.add_argument("--popsize", type=int, default=8)
   ap.add_argument(
     "--cpu-popsize",
@@ -84,6 +89,7 @@ def main(argv=None):
       raise ValueError(f"--{name}: needs >= 1, got {getattr(a, name)}")
   if not a.duration > 0:
     raise ValueError(f"--duration: needs > 0 s, got {a.duration}")
+  parse_stage(a.stage)  # a bad stage name fails here, before any rollout
   base = TuneConfig(
     start=a.start,
     out_dir="/tmp/unused",
@@ -100,7 +106,7 @@ def main(argv=None):
   for engine, threads in plan:
     cfg = dataclasses.replace(base, engine=engine, threads=threads)
     stage = stages.make_stage(a.stage, cfg)
-    x0 = stages.encode(start, stage.symmetric)
+    x0 = stages.encode(stages.with_width(start, stage.width), stage.symmetric)
     P = a.popsize if engine == "mjx" else (a.cpu_popsize or a.popsize)
     # the same candidates for every engine (the MuJoCo rows may take the first P of them)
     xs = x0 + a.sigma * np.random.default_rng(0).standard_normal((a.popsize, x0.size)).astype(
@@ -166,7 +172,9 @@ def main(argv=None):
   else:
     agreement = None
   dev = jax.devices()[0]
-  out = result_path(a.out, f"bench_tune_walker_{a.stage}_{jax.default_backend()}.json")
+  out = result_path(
+    a.out, f"bench_tune_walker_{a.stage.replace(':', '_')}_{jax.default_backend()}.json"
+  )
   with open(out, "w") as f:
     json.dump(
       dict(
