@@ -825,7 +825,7 @@ def build_parser() -> argparse.ArgumentParser:
     "The result goes to <out_dir>/<name>/parts/best_fixed_<cost>.json, where "
     "'reproduce --resume' takes it for its best_fixed_<cost> row.",
   )
-  p.add_argument("--cost", required=True, choices=["knee", "muscle", "intact_knee"])
+  p.add_argument("--cost", required=True, choices=["knee", "muscle", "intact_knee", "medial_knee"])
   p.add_argument(
     "--out", help="result JSON (default <out_dir>/<name>/parts/best_fixed_<cost>.json)"
   )

@@ -25,7 +25,7 @@ def _counts(rng):
   return rng.integers(3, S + 1, W)  # unequal counted strides per walker
 
 
-def _result(name, walker_level, scale, time_scale, counts, rng, fell=()):
+def _result(name, walker_level, scale, time_scale, counts, rng, fell=(), three_d=False):
   """A ControllerResult whose impulses are `walker_level * scale` plus stride noise; strides
   last `time_scale` times a walker's base stride time. A walker in `fell` falls after 2
   strides (its later strides are not counted); a walker with count 0 has none."""
@@ -36,7 +36,8 @@ def _result(name, walker_level, scale, time_scale, counts, rng, fell=()):
   fields = {}
   for f in metrics_lib.StrideMetrics._fields:
     fields[f] = (walker_level[:, None] * scale + rng.normal(0.0, 20.0, (W, S))) * valid
-  fields["medial_knee_impulse_r"] = fields["medial_knee_impulse_l"] = None
+  if not three_d:  # a planar model has no frontal-plane knee moment
+    fields["medial_knee_impulse_r"] = fields["medial_knee_impulse_l"] = None
   base_time = 1.0 + 0.05 * np.arange(W)[:, None]
   fields["stride_time"] = base_time * time_scale * rng.uniform(0.97, 1.03, (W, S)) * valid
   fields["valid"] = fields["steps_found"] = valid
@@ -215,7 +216,7 @@ def test_captured_fraction_matches_ratio_ci(table):
   assert json.loads(json.dumps(summary, default=float))["captured"][0]["measure"]  # summary.json
   caught = {c["controller"]: c for c in summary["captured"]}
   assert set(caught) == {"mpip_knee", "mpip_muscle", "mpip_intact_knee"}
-  for name, yard, key in report.CAPTURED:
+  for name, yard, key in [c for c in report.CAPTURED if c[0] in results]:
     for per_second, label in ((False, "per_stride"), (True, "per_second")):
       x, y, b = (_hand_walker(results[r], key, per_second) for r in (name, yard, "quasi_passive"))
       keep = ~np.isnan(x) & ~np.isnan(y) & ~np.isnan(b)
@@ -251,6 +252,49 @@ def test_captured_fraction_matches_ratio_ci(table):
     r"mpip_intact_knee, knee_contact_impulse_l: captured: \S+% \(no bounded 95% CI: mean\(b\) is not significantly nonzero",
     md,
   )
+
+
+def test_a_3d_table_reports_both_medial_impulses_and_the_medial_rows_capture(table, tmp_path):
+  _, _, planar_md, _ = table
+  assert "Planar MyoLeg26" in planar_md and "Medial knee impulse l" not in planar_md
+  rng = np.random.default_rng(2)
+  level = rng.normal(30.0, 5.0, W)
+  spec = {
+    "passive": 1.0,
+    "quasi_passive": 1.02,
+    "mpip_medial_knee": 0.95,
+    "best_fixed_medial_knee": 0.90,
+  }
+  results = {
+    n: _result(n, level, sc, 1.0, _counts(rng), rng, three_d=True) for n, sc in spec.items()
+  }
+  cfg = config.Config()
+  cfg = dataclasses.replace(
+    cfg, out_dir=str(tmp_path), name="t", eval=dataclasses.replace(cfg.eval, walkers=W)
+  )
+  (tmp_path / "t").mkdir()
+  summary = report.tabulate(cfg, results, {})
+  md = (tmp_path / "t" / "table1.md").read_text()
+  assert "3D MyoLeg26" in md and "Medial knee impulse l (N·m·s)" in md
+  row = _rows(summary)["mpip_medial_knee"]
+  for key in ("medial_knee_impulse_r", "medial_knee_impulse_l"):
+    assert row[key]["available"]
+    d = row["paired"]["passive"][key]["per_second"]  # an impulse: per second too
+    x, b = (_hand_walker(results[n], key, True) for n in ("mpip_medial_knee", "passive"))
+    assert d["mean"] == pytest.approx(np.nanmean(x - b), rel=1e-10)
+  (c,) = summary["captured"]
+  assert (c["controller"], c["yardstick"], c["measure"]) == (
+    "mpip_medial_knee",
+    "best_fixed_medial_knee",
+    "medial_knee_impulse_r",
+  )
+  x, y, b = (
+    _hand_walker(results[n], "medial_knee_impulse_r", False)
+    for n in ("mpip_medial_knee", "best_fixed_medial_knee", "quasi_passive")
+  )
+  assert c["per_stride"]["estimate"] == pytest.approx(np.mean(x - b) / np.mean(y - b), rel=1e-10)
+  walker_vs = summary["walker_vs_quasi_passive"]["mpip_medial_knee"]
+  assert walker_vs["measure"] == "medial_knee_impulse_r"
 
 
 def test_without_the_captured_rows_nothing_is_captured(tmp_path):

@@ -134,6 +134,16 @@ def test_bad_table_config():
     table1.check_config(table1.load_config(None, ["demos.source=synthetic"]))
   with pytest.raises(ValueError, match="mpc.cost.knee_channels: 'nope' is not among ip.channels"):
     table1.check_config(table1.load_config(None, ['mpc.cost.knee_channels=["nope"]']))
+  # the medial-knee rows need a 3D walker; the planar default's IP has no adduction moment
+  assert not set(table1.THREE_D_ROWS) & set(table1.default_config().eval.controllers)
+  with pytest.raises(ValueError, match=r"row 'mpip_medial_knee' needs channel 'knee_adduction"):
+    table1.check_config(
+      table1.load_config(None, ['eval.controllers=["passive", "mpip_medial_knee"]'])
+    )
+  with pytest.raises(ValueError, match=r"need a 3D walker .* tuned on 'amputee'"):
+    table1.check_config(
+      table1.load_config(None, ['eval.controllers=["passive", "best_fixed_medial_knee"]'])
+    )
 
 
 def test_table1_sim_toml_is_the_default_config():

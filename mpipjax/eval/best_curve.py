@@ -47,6 +47,8 @@ COSTS = {
   "knee": "knee_contact_vertical_r",
   "intact_knee": "knee_contact_vertical_l",
   "muscle": "muscle_impulse_r",
+  # a 3D walker's medial knee impulse (prosthetic side), I[max(M_add, 0)]; NaN for a planar one
+  "medial_knee": "medial_knee_impulse_r",
 }
 PER = ("stride", "second")
 # Search box of each shape parameter (rad; phase units for centre and width).
@@ -228,6 +230,11 @@ def walker_measures(run: closed_loop.ClosedLoopRun, knee: str = COSTS["knee"]) -
       values, names, COSTS["intact_knee"], run.strides, run.dt
     ),
     "muscle": np.asarray(m.muscle_impulse_r),
+    "medial_knee": (
+      np.full(valid.shape, np.nan)
+      if m.medial_knee_impulse_r is None
+      else np.asarray(m.medial_knee_impulse_r)
+    ),
   }
   count = valid.sum(1)
   out: dict = {"strides": count}
@@ -306,6 +313,11 @@ class Objective:
       curve(quasi_passive_shape(cfg.demos.quasi_passive), self.bounds)[None]
     )
     self.reference_falls = int(qp["fell"][0].sum())
+    if cost == "medial_knee" and np.all(np.isnan(qp[cost][per][0])):
+      raise ValueError(
+        f"cost: 'medial_knee' needs a 3D walker (walker.params {cfg.walker.params!r} walks the "
+        "planar model, which has no frontal-plane knee moment)"
+      )
     self.reference = float(np.nanmean(qp[cost][per][0]))
 
   def __call__(self, xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

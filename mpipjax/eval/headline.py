@@ -27,11 +27,14 @@ OWN_MEASURE = {
   "best_fixed_muscle": "muscle_impulse_r",
   "mpip_intact_knee": "knee_contact_impulse_l",
   "best_fixed_intact_knee": "knee_contact_impulse_l",
+  "mpip_medial_knee": "medial_knee_impulse_r",
+  "best_fixed_medial_knee": "medial_knee_impulse_r",
 }
 SHORT = {
   "knee_cost_impulse": "knee",
   "knee_contact_impulse_l": "intact knee",
   "muscle_impulse_r": "muscle",
+  "medial_knee_impulse_r": "medial knee",
 }
 
 

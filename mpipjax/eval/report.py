@@ -44,6 +44,7 @@ COST_MEASURES = {
   "mpip_knee": "knee_cost_impulse",
   "mpip_muscle": "muscle_impulse_r",
   "mpip_intact_knee": "knee_contact_impulse_l",
+  "mpip_medial_knee": "medial_knee_impulse_r",
 }
 # (controller, yardstick, measure): the fraction of the yardstick's (the best fixed curve's)
 # reduction of the measure against quasi-passive that the controller captures.
@@ -51,11 +52,13 @@ CAPTURED = (
   ("mpip_knee", "best_fixed_knee", "knee_cost_impulse"),
   ("mpip_muscle", "best_fixed_muscle", "muscle_impulse_r"),
   ("mpip_intact_knee", "best_fixed_intact_knee", "knee_contact_impulse_l"),
+  ("mpip_medial_knee", "best_fixed_medial_knee", "medial_knee_impulse_r"),
 )
 CAPTURED_BASELINE = "quasi_passive"
 
 COLUMNS = (
   ("medial_knee_impulse_r", "Medial knee impulse (N·m·s)"),
+  ("medial_knee_impulse_l", "Medial knee impulse l (N·m·s)"),
   ("knee_cost_impulse", "Vertical knee impulse, cost knee {knee} (N·s)"),
   ("vertical_knee_impulse_r", "Vertical knee reaction impulse r (N·s)"),
   ("vertical_knee_impulse_l", "Vertical knee reaction impulse l (N·s)"),
@@ -69,9 +72,12 @@ COLUMNS = (
   ("step_length_symmetry", "Step-length SI"),
   ("stance_time_symmetry", "Stance-time SI"),
 )
+# Columns a planar table leaves out (it keeps the medial knee impulse's n/a column, with its reason).
+THREE_D_ONLY = ("medial_knee_impulse_l",)
 # The columns integrated over a stride: also compared per second (impulse / stride time).
 IMPULSE_COLUMNS = (
   "medial_knee_impulse_r",
+  "medial_knee_impulse_l",
   "knee_cost_impulse",
   "vertical_knee_impulse_r",
   "vertical_knee_impulse_l",
@@ -312,7 +318,10 @@ def _captured_csv(c):
 def write_tables(cfg, rows, walker_vs, correlation, caught=(), echo: bool = True):
   """``table1.md`` and ``table1.csv`` under ``cfg.run_dir`` (and the Markdown to stdout)."""
   knee = knee_channel(cfg)
-  heads = [h.format(knee=knee) for _, h in COLUMNS]
+  three_d = any(row["medial_knee_impulse_r"].available for row in rows)
+  # the planar tables keep their one (n/a) medial column; a 3D world's shows both knees
+  columns = [c for c in COLUMNS if three_d or c[0] not in THREE_D_ONLY]
+  heads = [h.format(knee=knee) for _, h in columns]
   table_head = [
     "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
     "|" + "---|" * (len(heads) + 4),
@@ -320,7 +329,7 @@ def write_tables(cfg, rows, walker_vs, correlation, caught=(), echo: bool = True
   md = [
     f"# {cfg.name}: closed-loop simulation (Table 1)",
     "",
-    f"Planar MyoLeg26 transtibial amputee (prosthesis right), reflex walker "
+    f"{'3D' if three_d else 'Planar'} MyoLeg26 transtibial amputee (prosthesis right), reflex walker "
     f"`{cfg.walker.params}`; {cfg.eval.walkers} walkers x {cfg.eval.duration:.0f} s per controller, "
     "same starts; mean ± sd over strides (n); " + WALKER_STATS.format(base="passive"),
     "",
@@ -330,7 +339,7 @@ def write_tables(cfg, rows, walker_vs, correlation, caught=(), echo: bool = True
   csv = [_csv_header()]
   for row in rows:
     cells = []
-    for key, _ in COLUMNS:
+    for key, _ in columns:
       s = row[key]
       c = _cell(s)
       pair = row["paired"].get("passive", {}).get(key)
@@ -367,7 +376,7 @@ def write_tables(cfg, rows, walker_vs, correlation, caught=(), echo: bool = True
         continue
       cells = [
         _delta_cell(row["paired"]["quasi_passive"][key]) if row[key].available else "n/a"
-        for key, _ in COLUMNS
+        for key, _ in columns
       ]
       md.append(
         f"| {row['controller']} | {row['strides']} | {row['falls']}/{row['walkers']} | "

@@ -37,6 +37,7 @@ ROW_MEASURES = {
   "mpip_knee": "knee",
   "mpip_muscle": "muscle",
   "mpip_intact_knee": "intact_knee",
+  "mpip_medial_knee": "medial_knee",
   "mpip_knee_increase": "knee",
 }
 

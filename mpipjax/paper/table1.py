@@ -70,12 +70,16 @@ DEFAULT_CHANNELS = (
   "prosthesis_offset",
 )
 CONTROLLERS = config_lib.CONTROLLERS
+MEDIAL_KNEE_CHANNEL = "knee_adduction_moment_r"
 # The MPIP rows: the cost term at weight 1 and the knee channel it acts on (None: the config's
 # ``mpc.cost.knee_channels[0]``).
 MPIP_ROWS = {
   "mpip_knee": (KNEE_FORCE_REDUCTION, None),
   "mpip_muscle": (MUSCLE_FORCE_REDUCTION, None),
   "mpip_intact_knee": (KNEE_FORCE_REDUCTION, "knee_contact_vertical_l"),
+  # a 3D walker's: the squared external knee adduction moment of the prosthetic side's knee
+  # (the quadratic the MPC solves; the table's measure is its medial impulse, I[max(M, 0)])
+  "mpip_medial_knee": (KNEE_FORCE_REDUCTION, MEDIAL_KNEE_CHANNEL),
   "mpip_knee_increase": (KNEE_FORCE_INCREASE, None),
   "mpip_symmetry": (ANKLE_SYMMETRY, None),
 }
@@ -86,13 +90,17 @@ CALIBRATED = {
   "mpip_knee": None,
   "mpip_muscle": "muscle",
   "mpip_intact_knee": "knee_contact_vertical_l",
+  "mpip_medial_knee": MEDIAL_KNEE_CHANNEL,
 }
 # The best-fixed-curve rows and the cost each one's curve minimises (``eval.best_curve``).
 BEST_FIXED_ROWS = {
   "best_fixed_knee": "knee",
   "best_fixed_muscle": "muscle",
   "best_fixed_intact_knee": "intact_knee",
+  "best_fixed_medial_knee": "medial_knee",
 }
+# The rows only a 3D walker can walk (the planar model has no frontal-plane knee moment).
+THREE_D_ROWS = ("mpip_medial_knee", "best_fixed_medial_knee")
 
 
 def default_config() -> config_lib.Config:
@@ -135,7 +143,7 @@ def default_config() -> config_lib.Config:
     eval=dataclasses.replace(
       base.eval,
       mode="closed_loop",
-      controllers=CONTROLLERS,
+      controllers=tuple(c for c in CONTROLLERS if c not in THREE_D_ROWS),
       walkers=8,
       duration=20.0,
       prosthesis_every=4,
@@ -184,6 +192,16 @@ def check_config(cfg: config_lib.Config) -> None:
     for what, channel in needs:
       if cfg.ip.channels and channel not in cfg.ip.channels:
         raise ValueError(f"{what}: row {name!r} needs channel {channel!r} among ip.channels")
+  three_d = [n for n in cfg.eval.controllers if n in THREE_D_ROWS]
+  if three_d and cfg.demos.source == "walker":
+    from mpipjax.sim import walker as walker_lib
+
+    model = walker_lib.load_params(cfg.walker.params)[1].get("model")
+    if model != "amputee_3d":
+      raise ValueError(
+        f"eval.controllers: {three_d} need a 3D walker (the medial knee impulse); "
+        f"walker.params {cfg.walker.params!r} was tuned on {model!r}"
+      )
   if (
     any(n in BEST_FIXED_ROWS for n in cfg.eval.controllers) and cfg.yardstick.seed == cfg.eval.seed
   ):
