@@ -820,7 +820,8 @@ def build_parser() -> argparse.ArgumentParser:
     parents=[common],
     help="search the best fixed offset curve of a cost",
     description="Search the fixed offset curve over the stride phase that minimises a cost "
-    "(prosthetic knee, intact knee or muscle impulse, per stride or per second: "
+    "(prosthetic knee, intact knee or muscle impulse, or a 3D walker's medial knee impulse; per "
+    "stride or per second: "
     "[yardstick].per) by CMA-ES on [yardstick]'s training walkers (mpipjax.eval.best_curve). "
     "The result goes to <out_dir>/<name>/parts/best_fixed_<cost>.json, where "
     "'reproduce --resume' takes it for its best_fixed_<cost> row.",
