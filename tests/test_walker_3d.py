@@ -1,7 +1,9 @@
 """The 3D walker: the frontal layer's reflexes, the 3D world's walker sensors, capsule feet, the
 fall criterion, and the tuner's frontal continuation stages."""
 
+import json
 import math
+import os
 
 import jax.numpy as jnp
 import mujoco
@@ -317,3 +319,30 @@ def test_a_3d_set_records_and_rebuilds_its_world():
   t = W.tile_params(p, 3)
   assert t.reflex.shape == (3, 2, W.N_REFLEX + W.N_FRONTAL_3D) and t.init.shape == (3, W.N_INIT)
   np.testing.assert_array_equal(t.reflex[2], np.asarray(p.reflex))
+
+
+TORSION_SET = os.path.join(
+  os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+  "experiments",
+  "results",
+  "tune3d",
+  "walker_frontal_1_torsion.json",
+)
+
+
+def test_the_committed_3d_set_walks_the_released_world_a_few_strides():
+  # The tuner's 3D set in the world it records (model.WALKING_3D: torsional friction), nothing
+  # held: no hip-adduction spring, no pelvis assist; from the nominal start it walks 5 s.
+  with open(TORSION_SET) as f:
+    meta = json.load(f)
+  mc = demos.model_config_for(meta)
+  assert mc == TS.frontal_world(TuneConfig())  # the set records the world the stages walk
+  tm = Wd.make_world(mc)
+  params = TS.load_start(TORSION_SET)
+  assert np.shape(params.reflex) == (2, W.N_REFLEX + WF.N_FRONTAL)
+  batched = W.tile_params(params, 1)
+  states = Wd.initial_states(tm, batched, None, 1)
+  res = E.MujocoEngine(tm, St.RolloutConfig(duration=5.0), nthread=1).run(
+    batched, states, prosthesis=np.zeros(1)
+  )
+  assert not res.fell[0] and res.distance[0] > 3.0 and res.strikes[0] >= 4
