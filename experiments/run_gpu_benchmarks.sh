@@ -191,7 +191,7 @@ yardstick)
 world3d)
   # the 3D world (model.WALKING_3D): MJX physics + walker steps/s at 1024/4096 walkers against one
   # MuJoCo thread, then tuning evaluations/s (MJX vs 16 MuJoCo threads) on the frontal:1 stage
-  S3=experiments/results/tune3d/walker_frontal_1_unfinished.json
+  S3=experiments/results/tune3d/walker_frontal_1_torsion.json
   timeout -k 5 250 python3 experiments/bench_sim.py --gpu --world 3d --start $S3 \
     --walkers 1024 4096 --timeout 200 --out-dir "$OUT" 2>&1 | quiet | tee "$OUT/bench_sim_3d.log"
   timeout 300 python3 experiments/bench_tune_walker.py --stage frontal:1 --start $S3 \

@@ -40,7 +40,7 @@ GOAL_STEPS_PER_S = 5.5e6 / 60.0
 
 
 # The 3D world's walker for --world 3d: the tuner's latest 3D set (committed with its provenance).
-START_3D = os.path.join("experiments", "results", "tune3d", "walker_frontal_1_unfinished.json")
+START_3D = os.path.join("experiments", "results", "tune3d", "walker_frontal_1_torsion.json")
 
 
 def _world_and_params(kind: str, start: str | None):

@@ -57,7 +57,7 @@ def parser() -> argparse.ArgumentParser:
     "--stage",
     default="amputee",
     help="a tuner stage (amputee, robust, intact, cont:<a>, frontal:<r>: the 3D world; give "
-    "--start a 3D set, e.g. experiments/results/tune3d/walker_frontal_1_unfinished.json)",
+    "--start a 3D set, e.g. experiments/results/tune3d/walker_frontal_1_torsion.json)",
   )
   ap.add_argument("--popsize", type=int, default=8)
   ap.add_argument(
