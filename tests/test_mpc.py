@@ -12,6 +12,7 @@ from scipy.optimize import lsq_linear
 
 from mpipjax import costs, enkf, mpc, synthetic
 from mpipjax.basis import BasisConfig
+from mpipjax.bench.mpc import random_box_qp as _random_box_qp  # the bench draws the same
 from mpipjax.primitives import FitConfig, fit
 
 KNEE, MUSCLE, ANKLE, CONTROL = 4, 5, 3, 6
@@ -94,30 +95,6 @@ def _exact_box_qp(h, g, c, lo, hi):
   v[free] = ref.x
   at_bound = np.isclose(v, lo, rtol=0, atol=1e-9) | np.isclose(v, hi, rtol=0, atol=1e-9)
   return v, v @ h @ v + 2 * g @ v + c, int(np.sum(at_bound & free))
-
-
-def _random_box_qp(rng, u=8, x=16, b=8):
-  """An MPC-shaped box QP: random PSD Gram matrices, a random covariance and its conditional.
-
-  Cost `(a + B v)^T G_x (a + B v) + beta (v - mu_u)^T G_u (v - mu_u)`, `B = S_xu S_uu^{-1}`;
-  box `mu_u +- k sd_u` with random `k` (wide boxes leave the optimum interior).
-  """
-  m = rng.normal(size=(b, b))
-  gram = m @ m.T / b
-  mu = rng.normal(size=u + x)
-  a_ = rng.normal(size=(u + x, u + x))
-  cov = a_ @ a_.T / (u + x) + 0.1 * np.eye(u + x)
-  gain = cov[:x, x:] @ np.linalg.inv(cov[x:, x:])
-  a = mu[:x] - gain @ mu[x:]
-  gx = np.kron(np.eye(x // b), gram)
-  mg = rng.normal(size=(u, u))
-  gu = mg @ mg.T / u
-  beta = 10 ** rng.uniform(-2, 0)
-  hess = gain.T @ gx @ gain + beta * gu
-  lin = gain.T @ gx @ a - beta * gu @ mu[x:]
-  const = a @ gx @ a + beta * mu[x:] @ gu @ mu[x:]
-  half = np.sqrt(np.diag(cov[x:, x:])) * rng.uniform(0.2, 3.0, u)
-  return hess, lin, const, mu[x:] - half, mu[x:] + half
 
 
 def test_projected_gradient_matches_exact_box_qp_optimum():

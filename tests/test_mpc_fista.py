@@ -14,29 +14,10 @@ from scipy.optimize import lsq_linear
 
 from mpipjax import enkf, mpc, synthetic
 from mpipjax.basis import BasisConfig
+from mpipjax.bench.mpc import random_box_qp as _random_box_qp  # the bench draws the same
 from mpipjax.primitives import FitConfig, fit
 
 FISTA = mpc.MPCConfig(optimizer="fista", n_candidates=1, iterations=30)
-
-
-def _random_box_qp(rng, u=8, x=16, b=8):
-  """An MPC-shaped box QP (as in tests/test_mpc.py): a Gaussian conditional's Gram cost plus a
-  control-change term, box `mu_u +- k sd_u`."""
-  m = rng.normal(size=(b, b))
-  gx = np.kron(np.eye(x // b), m @ m.T / b)
-  mu = rng.normal(size=u + x)
-  a_ = rng.normal(size=(u + x, u + x))
-  cov = a_ @ a_.T / (u + x) + 0.1 * np.eye(u + x)
-  gain = cov[:x, x:] @ np.linalg.inv(cov[x:, x:])
-  a = mu[:x] - gain @ mu[x:]
-  mg = rng.normal(size=(u, u))
-  gu = mg @ mg.T / u
-  beta = 10 ** rng.uniform(-2, 0)
-  hess = gain.T @ gx @ gain + beta * gu
-  lin = gain.T @ gx @ a - beta * gu @ mu[x:]
-  const = a @ gx @ a + beta * mu[x:] @ gu @ mu[x:]
-  half = np.sqrt(np.diag(cov[x:, x:])) * rng.uniform(0.2, 3.0, u)
-  return hess, lin, const, mu[x:] - half, mu[x:] + half
 
 
 def _bvls(h, g, lo, hi):

@@ -100,28 +100,37 @@ def mpc_problems(model, n: int, cfg: mpc.MPCConfig):
   return [np.asarray(x, np.float64) for x in out]
 
 
+def random_box_qp(rng: np.random.Generator, u: int = 8, x: int = 16, b: int = 8):
+  """An MPC-shaped box QP ``(H, g, c, lo, hi)``: random PSD Gram matrices, a random covariance
+  and its Gaussian conditional (the tests' exact-optimum checks draw the same problems).
+
+  Cost `(a + B v)^T G_x (a + B v) + beta (v - mu_u)^T G_u (v - mu_u)`, `B = S_xu S_uu^{-1}`,
+  `G_x` block-diagonal of `b x b` blocks; box `mu_u +- k sd_u` with random `k` (wide boxes leave
+  the optimum interior).
+  """
+  m = rng.normal(size=(b, b))
+  gram = np.kron(np.eye(x // b), m @ m.T / b)
+  mu = rng.normal(size=u + x)
+  a_ = rng.normal(size=(u + x, u + x))
+  cov = a_ @ a_.T / (u + x) + 0.1 * np.eye(u + x)
+  gain = cov[:x, x:] @ np.linalg.inv(cov[x:, x:])
+  a = mu[:x] - gain @ mu[x:]
+  mg = rng.normal(size=(u, u))
+  gu = mg @ mg.T / u
+  beta = 10 ** rng.uniform(-2, 0)
+  hess = gain.T @ gram @ gain + beta * gu
+  lin = gain.T @ gram @ a - beta * gu @ mu[x:]
+  const = a @ gram @ a + beta * mu[x:] @ gu @ mu[x:]
+  half = np.sqrt(np.diag(cov[x:, x:])) * rng.uniform(0.2, 3.0, u)
+  return hess, lin, const, mu[x:] - half, mu[x:] + half
+
+
 def random_problems(n: int, seed: int = 0, u: int = 8, x: int = 16, b: int = 8):
+  """``n`` :func:`random_box_qp` problems, stacked, and their box centres as the starts."""
   rng = np.random.default_rng(seed)
-  hs, gs, cs, los, his = [], [], [], [], []
-  for _ in range(n):
-    m = rng.normal(size=(b, b))
-    gram = np.kron(np.eye(x // b), m @ m.T / b)
-    mu = rng.normal(size=u + x)
-    a_ = rng.normal(size=(u + x, u + x))
-    cov = a_ @ a_.T / (u + x) + 0.1 * np.eye(u + x)
-    gain = cov[:x, x:] @ np.linalg.inv(cov[x:, x:])
-    a = mu[:x] - gain @ mu[x:]
-    mg = rng.normal(size=(u, u))
-    gu = mg @ mg.T / u
-    beta = 10 ** rng.uniform(-2, 0)
-    hs.append(gain.T @ gram @ gain + beta * gu)
-    gs.append(gain.T @ gram @ a - beta * gu @ mu[x:])
-    cs.append(a @ gram @ a + beta * mu[x:] @ gu @ mu[x:])
-    half = np.sqrt(np.diag(cov[x:, x:])) * rng.uniform(0.2, 3.0, u)
-    los.append(mu[x:] - half)
-    his.append(mu[x:] + half)
-  lo, hi = np.stack(los), np.stack(his)
-  return [np.stack(hs), np.stack(gs), np.array(cs), lo, hi, (0.5 * (lo + hi))[:, None]]
+  probs = [random_box_qp(rng, u, x, b) for _ in range(n)]
+  hs, gs, cs, lo, hi = (np.stack([p[i] for p in probs]) for i in range(5))
+  return [hs, gs, cs, lo, hi, (0.5 * (lo + hi))[:, None]]
 
 
 def cost(h, g, c, v):
