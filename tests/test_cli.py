@@ -131,6 +131,19 @@ def test_bench_names_the_available_benchmarks(capsys):
     cli.main(["bench"])
 
 
+def test_the_3d_benchmarks_refuse_a_start_of_the_wrong_world_before_timing(monkeypatch):
+  monkeypatch.chdir(ROOT)
+  with pytest.raises(ValueError, match="--start: only with --world 3d"):
+    bench.main("sim")(["--start", "x.json"])
+  with pytest.raises(ValueError, match=r"--start: .* is a planar set .* walks a 3D world"):
+    bench.main("tune_walker")(["--stage", "frontal:1"])
+  s3 = os.path.join("experiments", "results", "tune3d", "walker_frontal_1_torsion.json")
+  with pytest.raises(ValueError, match=r"--start: .* is a 3D set .* walks a planar world"):
+    bench.main("tune_walker")(["--stage", "amputee", "--start", s3])
+  with pytest.raises(ValueError, match="stage 'nope'"):
+    bench.main("tune_walker")(["--stage", "nope"])
+
+
 @pytest.mark.parametrize("name", bench.names())
 def test_each_benchmark_parses_help_without_running(name, capsys, monkeypatch):
   """Every registered benchmark's ``main`` imports and parses its own flags (``--help`` exits 0

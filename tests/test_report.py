@@ -15,6 +15,7 @@ from scipy import stats as scipy_stats
 from mpipjax import config
 from mpipjax.biomech import metrics as metrics_lib
 from mpipjax.biomech import stats as st
+from mpipjax.eval import headline as headline_lib
 from mpipjax.eval import report
 from mpipjax.eval.store import ControllerResult
 
@@ -276,7 +277,9 @@ def test_a_3d_table_reports_both_medial_impulses_and_the_medial_rows_capture(tab
   summary = report.tabulate(cfg, results, {})
   md = (tmp_path / "t" / "table1.md").read_text()
   assert "3D MyoLeg26" in md and "Medial knee impulse l (N·m·s)" in md
+  assert "Medial knee impulse r (N·m·s)" in md
   row = _rows(summary)["mpip_medial_knee"]
+  assert row["medial_knee_impulse_r"]["note"] == ""  # measured: no planar n/a reason
   for key in ("medial_knee_impulse_r", "medial_knee_impulse_l"):
     assert row[key]["available"]
     d = row["paired"]["passive"][key]["per_second"]  # an impulse: per second too
@@ -295,6 +298,16 @@ def test_a_3d_table_reports_both_medial_impulses_and_the_medial_rows_capture(tab
   assert c["per_stride"]["estimate"] == pytest.approx(np.mean(x - b) / np.mean(y - b), rel=1e-10)
   walker_vs = summary["walker_vs_quasi_passive"]["mpip_medial_knee"]
   assert walker_vs["measure"] == "medial_knee_impulse_r"
+  # the headline and the forest plot gain the medial panel (a planar one keeps its three)
+  planar_results = table[0]
+  assert all("medial_knee_impulse_r" not in r for r in report.forest_rows(planar_results))
+  rows = report.forest_rows(results)
+  assert all("medial_knee_impulse_r" in r for r in rows)
+  head = headline_lib.headline(results, summary)
+  line = next(x for x in headline_lib.closing_lines(head, []) if "mpip_medial_knee " in x)
+  cell = next(r for r in rows if r["controller"] == "mpip_medial_knee")["medial_knee_impulse_r"]
+  assert "medial knee" in line and f"{cell['per_stride']['percent']:+.1f}%" in line
+  assert report.figure_forest(results, str(tmp_path / "forest.png"))
 
 
 def test_without_the_captured_rows_nothing_is_captured(tmp_path):

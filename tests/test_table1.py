@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mpipjax import config
-from mpipjax.eval import closed_loop, report
+from mpipjax.eval import best_curve, closed_loop, report
 from mpipjax.eval import results as results_lib
 from mpipjax.paper import table1
 
@@ -136,14 +136,16 @@ def test_bad_table_config():
     table1.check_config(table1.load_config(None, ['mpc.cost.knee_channels=["nope"]']))
   # the medial-knee rows need a 3D walker; the planar default's IP has no adduction moment
   assert not set(table1.THREE_D_ROWS) & set(table1.default_config().eval.controllers)
-  with pytest.raises(ValueError, match=r"row 'mpip_medial_knee' needs channel 'knee_adduction"):
-    table1.check_config(
-      table1.load_config(None, ['eval.controllers=["passive", "mpip_medial_knee"]'])
-    )
-  with pytest.raises(ValueError, match=r"need a 3D walker .* tuned on 'amputee'"):
-    table1.check_config(
-      table1.load_config(None, ['eval.controllers=["passive", "best_fixed_medial_knee"]'])
-    )
+  for row, source in (("mpip_medial_knee", "walker"), ("best_fixed_medial_knee", "file")):
+    with pytest.raises(ValueError, match=rf"\['{row}'\] need a 3D walker .* tuned on 'amputee'"):
+      table1.check_config(
+        table1.load_config(
+          None,
+          [f'eval.controllers=["passive", "{row}"]', f"demos.source={source}", "demos.path=d.npz"],
+        )
+      )
+  with pytest.raises(ValueError, match=r"cost: 'medial_knee' needs a 3D walker .* 'amputee'"):
+    best_curve.Objective(table1.default_config(), "medial_knee")  # before any walk
 
 
 def test_table1_sim_toml_is_the_default_config():

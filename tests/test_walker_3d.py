@@ -314,6 +314,9 @@ def test_a_3d_set_records_and_rebuilds_its_world():
   old = {k: v for k, v in meta.items() if k != "torsional_friction"}
   assert demos.model_config_for(old).torsional_friction == 0.0
   assert demos.model_config_for(cmaes.provenance(cfg, "robust", "cmd", {})).planar
+  # a held stage's set falls in the released world: refused
+  with pytest.raises(ValueError, match="stage 'frontal:0.985' walked with its frontal plane held"):
+    demos.model_config_for(cmaes.provenance(cfg, "frontal:0.985", "cmd", {}))
   # one set tiled for n walkers keeps its width (60 for 3D, 51 planar)
   p = TS.with_width(W.default_params(), W.N_REFLEX + W.N_FRONTAL_3D)
   t = W.tile_params(p, 3)

@@ -4,7 +4,7 @@
     python experiments/bench_sim.py            # the same
     python experiments/bench_sim.py --gpu      # (a) + (c) MJX on the GPU at 1024/4096/16384
     python experiments/bench_sim.py --gpu --walkers 1024 4096          # other batch sizes
-    python experiments/bench_sim.py --gpu --world 3d   # the 3D world (bench_sim_3d_<backend>)
+    python experiments/bench_sim.py --gpu --world 3d   # the 3D world (bench_sim_3d_<backend>_x64)
 
 Each MJX measurement is the MJX engine (:class:`mpipjax.sim.engines.MjxEngine`, float64 physics:
 the reflex walker falls in float32) walking the committed amputee walker from perturbed starts
@@ -50,6 +50,10 @@ def _world_and_params(kind: str, start: str | None):
   from mpipjax.tune import stages
 
   if kind == "planar":
+    if start is not None:
+      raise ValueError(
+        f"--start: only with --world 3d (the planar world walks 'amputee'), got {start!r}"
+      )
     params, meta = walker.load_params("amputee")
   else:
     path = start or START_3D
@@ -212,7 +216,9 @@ def main(argv=None):
 
   print("(a) plain MuJoCo, one thread", flush=True)
   cfg, _, _ = _world_and_params(args.world, args.start)  # bad --start fails before timing
-  res = [bench_mujoco(args.mujoco_seconds, cfg)]
+  # the planar baseline steps the default model, as the committed rows did (visual meshes: the
+  # same dynamics); the 3D one the set's world
+  res = [bench_mujoco(args.mujoco_seconds, None if args.world == "planar" else cfg)]
   base = res[0]["steps_per_s"]
   print(f"  MuJoCo: {base:,.0f} steps/s", flush=True)
   print(f"({'c' if args.gpu else 'b'}) MJX rollouts on {backend}", flush=True)
@@ -225,7 +231,7 @@ def main(argv=None):
     mujoco=mujoco.__version__,
     timestep=0.002,
     model="amputee planar" if args.world == "planar" else "amputee 3D (model.WALKING_3D)",
-    start=args.start or (START_3D if args.world == "3d" else "amputee"),
+    start=(args.start or START_3D) if args.world == "3d" else "amputee",
     mjx_dtype="float64",
     argv=argv,
     time=time.strftime("%Y-%m-%d %H:%M:%S"),

@@ -36,6 +36,8 @@ import mujoco
 import numpy as np
 
 from mpipjax.bench import result_path
+from mpipjax.sim import walker as W
+from mpipjax.sim import walker_frontal as WF
 from mpipjax.tune import stages
 from mpipjax.tune.config import TuneConfig, parse_stage
 from mpipjax.tune.evaluate import evaluate
@@ -89,7 +91,7 @@ def main(argv=None):
       raise ValueError(f"--{name}: needs >= 1, got {getattr(a, name)}")
   if not a.duration > 0:
     raise ValueError(f"--duration: needs > 0 s, got {a.duration}")
-  parse_stage(a.stage)  # a bad stage name fails here, before any rollout
+  frontal = parse_stage(a.stage)[0] == "frontal"  # a bad stage name fails here, before any rollout
   base = TuneConfig(
     start=a.start,
     out_dir="/tmp/unused",
@@ -100,13 +102,20 @@ def main(argv=None):
     final_rollouts=0,
   )
   start = stages.load_start(a.start)
+  width = np.shape(start.reflex)[-1]
+  if frontal != (width == W.N_REFLEX + WF.N_FRONTAL):
+    raise ValueError(
+      f"--start: {a.start!r} is a {'3D' if width > W.N_REFLEX else 'planar'} set ({width} "
+      f"multipliers per leg); --stage {a.stage!r} walks a {'3D' if frontal else 'planar'} world "
+      "(give a frontal stage a 3D set, e.g. experiments/results/tune3d/walker_frontal_1_torsion.json)"
+    )
   rows, costs = [], {}
   plan = [] if a.skip_cpu else [("mujoco", 1), ("mujoco", a.threads)]
   plan.append(("mjx", None))
   for engine, threads in plan:
     cfg = dataclasses.replace(base, engine=engine, threads=threads)
     stage = stages.make_stage(a.stage, cfg)
-    x0 = stages.encode(stages.with_width(start, stage.width), stage.symmetric)
+    x0 = stages.encode(start, stage.symmetric)
     P = a.popsize if engine == "mjx" else (a.cpu_popsize or a.popsize)
     # the same candidates for every engine (the MuJoCo rows may take the first P of them)
     xs = x0 + a.sigma * np.random.default_rng(0).standard_normal((a.popsize, x0.size)).astype(
@@ -184,6 +193,7 @@ def main(argv=None):
         mujoco=mujoco.__version__,
         jax=jax.__version__,
         stage=a.stage,
+        start=a.start,
         popsize=a.popsize,
         cpu_popsize=a.cpu_popsize or a.popsize,
         rollouts=a.rollouts,

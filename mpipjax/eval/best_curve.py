@@ -1,7 +1,7 @@
 """The best fixed curve: the yardstick of what a prosthesis controller could achieve here.
 
 For a named cost (the prosthetic knee's contact impulse, the intact knee's, the six-group
-prosthetic-side muscle impulse; per stride or per second) it searches the fixed offset curve over
+prosthetic-side muscle impulse, or a 3D walker's medial knee impulse; per stride or per second) it searches the fixed offset curve over
 the stride phase that minimises the cost in closed loop, by CMA-ES (evosax) over a small family
 of curves, on *training* walkers (their own seed, never the evaluation's). The curve found then
 walks the evaluation walkers as one more Table 1 row (``best_fixed_<cost>``), and a controller's
@@ -41,6 +41,7 @@ from mpipjax import config as config_lib
 from mpipjax import controllers as controllers_lib
 from mpipjax.eval import closed_loop
 from mpipjax.eval import results as results_lib
+from mpipjax.sim import walker as walker_lib
 
 CURVE_POINTS = 101
 COSTS = {
@@ -307,16 +308,23 @@ class Objective:
     if per not in PER:
       raise ValueError(f"per: expected one of {PER}, got {per!r}")
     self.cost, self.per = cost, per
+    if cost == "medial_knee" and walkers is None:  # before anything walks
+      model = walker_lib.load_params(cfg.walker.params)[1].get("model")
+      if model != "amputee_3d":
+        raise ValueError(
+          f"cost: 'medial_knee' needs a 3D walker (the frontal-plane knee moment); walker.params "
+          f"{cfg.walker.params!r} was tuned on {model!r}"
+        )
     self.training = TrainingWalkers(cfg) if walkers is None else walkers
     self.bounds = self.training.bounds
     qp = self.training.measure(
       curve(quasi_passive_shape(cfg.demos.quasi_passive), self.bounds)[None]
     )
     self.reference_falls = int(qp["fell"][0].sum())
-    if cost == "medial_knee" and np.all(np.isnan(qp[cost][per][0])):
+    if np.all(np.isnan(qp[cost][per][0])):
       raise ValueError(
-        f"cost: 'medial_knee' needs a 3D walker (walker.params {cfg.walker.params!r} walks the "
-        "planar model, which has no frontal-plane knee moment)"
+        f"cost: no training walker has a counted stride of {cost!r} under the quasi-passive "
+        f"curve ([yardstick] walkers {cfg.yardstick.walkers}, duration {cfg.yardstick.duration} s)"
       )
     self.reference = float(np.nanmean(qp[cost][per][0]))
 

@@ -102,7 +102,7 @@ def _cells(head: dict):
   """``(controller, measure, per) -> cell`` of every headline number."""
   out = {}
   for row in head["rows"]:
-    for key in report.FOREST_PANELS:
+    for key in report.FOREST_PANELS + (report.MEDIAL_PANEL,):  # the medial one: a 3D walker's
       for per in ("per_stride", "per_second"):
         cell = row.get(key[0], {}).get(per)
         if cell is not None:

@@ -168,7 +168,7 @@ def tabulate(cfg: config_lib.Config, results: dict, correlation, echo: bool = Tr
     for key, _ in COLUMNS:
       vals, valid = _column(res, key)
       bvals, bvalid = _column(results[base], key)
-      note = metrics_lib.PLANAR_MEDIAL_REASON if key.startswith("medial") else ""
+      note = metrics_lib.PLANAR_MEDIAL_REASON if key.startswith("medial") and vals is None else ""
       s = metrics_lib.summarize(vals, valid, bvals if name != base else None, bvalid, note=note)
       row[key] = s
     row["paired"] = {
@@ -322,6 +322,8 @@ def write_tables(cfg, rows, walker_vs, correlation, caught=(), echo: bool = True
   # the planar tables keep their one (n/a) medial column; a 3D world's shows both knees
   columns = [c for c in COLUMNS if three_d or c[0] not in THREE_D_ONLY]
   heads = [h.format(knee=knee) for _, h in columns]
+  if three_d:  # both knees' medial impulses: name the first one's side too
+    heads[0] = heads[0].replace("Medial knee impulse (", "Medial knee impulse r (")
   table_head = [
     "| Controller | strides | falls | " + " | ".join(heads) + " | LDS λ (1/stride) |",
     "|" + "---|" * (len(heads) + 4),
@@ -450,7 +452,18 @@ FOREST_PANELS = (
   ("knee_contact_impulse_l", "intact knee contact impulse"),
   ("muscle_impulse_r", "prosthetic-side muscle impulse (six groups)"),
 )
+# A 3D walker's panel beside them (the planar figure and headline keep the three).
+MEDIAL_PANEL = ("medial_knee_impulse_r", "prosthetic medial knee impulse")
 FOREST_BASELINE = "quasi_passive"
+
+
+def forest_panels(results: dict) -> tuple[tuple[str, str], ...]:
+  """:data:`FOREST_PANELS`, plus :data:`MEDIAL_PANEL` when the results have the medial knee
+  impulse (a 3D walker's)."""
+  three_d = any(res.metrics.medial_knee_impulse_r is not None for res in results.values())
+  return FOREST_PANELS + ((MEDIAL_PANEL,) if three_d else ())
+
+
 # Figure style: readable at the README's width (one rc context per figure, nothing global).
 STYLE: Any = {  # a plain dict for plt.rc_context
   "font.size": 10,
@@ -478,7 +491,7 @@ def forest_rows(results: dict, baseline: str = FOREST_BASELINE) -> list[dict]:
       "falls": int(np.asarray(res.fell).sum()),
       "admissible": int(np.asarray(res.fell).sum()) <= base_falls,
     }
-    for key, _ in FOREST_PANELS:
+    for key, _ in forest_panels(results):
       pair = walker_difference(res, base, key)
       cell: dict[str, dict | None] = {}
       for per in ("per_stride", "per_second"):
@@ -499,8 +512,8 @@ def forest_rows(results: dict, baseline: str = FOREST_BASELINE) -> list[dict]:
 
 
 def figure_forest(results: dict, path: str, baseline: str = FOREST_BASELINE) -> str | None:
-  """The headline: each controller's paired change against `baseline` on the three cost
-  measures (walker-level 95% CI; filled: per stride, open: per second); rows making more
+  """The headline: each controller's paired change against `baseline` on the cost measures
+  (:func:`forest_panels`) (walker-level 95% CI; filled: per stride, open: per second); rows making more
   walkers fall than the baseline are drawn in grey and marked "not admissible". Returns the
   path, or None when `baseline` is not among the results."""
   if baseline not in results:
@@ -508,13 +521,14 @@ def figure_forest(results: dict, path: str, baseline: str = FOREST_BASELINE) -> 
   import matplotlib.pyplot as plt
 
   rows = forest_rows(results, baseline)
+  panels = forest_panels(results)
   n_walkers = len(np.asarray(results[baseline].fell))
   with plt.rc_context(STYLE):
     fig, axes = plt.subplots(
-      1, len(FOREST_PANELS), figsize=(11, 0.42 * len(rows) + 1.8), sharey=True
+      1, len(panels), figsize=(11 * len(panels) / 3, 0.42 * len(rows) + 1.8), sharey=True
     )
     y = np.arange(len(rows))[::-1]
-    for ax, (key, title) in zip(axes, FOREST_PANELS):
+    for ax, (key, title) in zip(axes, panels):
       ax.axvline(0.0, color="0.3", lw=0.8)
       for yi, row in zip(y, rows):
         color = "C0" if row["admissible"] else "0.6"

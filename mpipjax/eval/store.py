@@ -55,6 +55,7 @@ MPC_FREE = (
   "best_fixed_knee",
   "best_fixed_muscle",
   "best_fixed_intact_knee",
+  "best_fixed_medial_knee",
 )
 # Stride metrics a result may lack (None: not defined for the model; `save_result` stores no
 # entry): the medial knee impulses of the planar model. Any other missing field refuses the file.

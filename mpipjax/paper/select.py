@@ -76,6 +76,8 @@ def select(cfg: config_lib.Config, model, row: str, grid: Mapping[str, Sequence[
     raise ValueError(f"row: expected one of {list(ROW_MEASURES)}, got {row!r}")
   combos = settings(grid)
   measure = ROW_MEASURES[row]
+  # the row's MPC builds on this model (its channel among the IP's) before anything walks
+  params = [table1.mpc_setup(model, _with_weights(cfg, c), row)[1] for c in combos]
   training = best_curve.TrainingWalkers(cfg)
   n = len(training.walkers.states)
   qp = training.measure(
@@ -83,7 +85,6 @@ def select(cfg: config_lib.Config, model, row: str, grid: Mapping[str, Sequence[
   )
   ref = qp[measure]["stride"][0]
   ref_falls = int(qp["fell"][0].sum())
-  params = [table1.mpc_setup(model, _with_weights(cfg, c), row)[1] for c in combos]
   stacked = jax.tree.map(lambda *x: jnp.repeat(jnp.stack(x), n, axis=0), *params)
   rate = 1.0 / (training.walkers.control_dt * cfg.eval.prosthesis_every)
   ctrl = table1.build_controllers(

@@ -142,6 +142,12 @@ def model_config_for(meta: dict, world: WorldConfig = WorldConfig()) -> model_li
   on) in `world` (whose prosthesis settings replace the tuned ones where it sets them)."""
   tuned = float(meta.get("ankle_stiffness", model_lib.ModelConfig.ankle_stiffness))
   three_d = {}
+  name = str(meta.get("name", ""))
+  if name.startswith("frontal:") and name != "frontal:1":  # a held stage's set
+    raise ValueError(
+      f"meta: the 3D set of stage {name!r} walked with its frontal plane held (hip-adduction "
+      "springs, a pelvis assist); the released world needs a frontal:1 set"
+    )
   if meta.get("model") == "amputee_3d":  # the world the set recorded (sets before torsional
     # friction was recorded were tuned without it)
     three_d = {k: meta.get(k, v) for k, v in model_lib.WALKING_3D.items()}
