@@ -290,7 +290,9 @@ def evaluate_main(argv=None):
   """``tune_walker.py evaluate``: a walker against the issue's bars (`bar.evaluate_bar`)."""
   ap = argparse.ArgumentParser(description="evaluate a walker against the issue's bars")
   ap.add_argument("--params", required=True)
-  ap.add_argument("--model", choices=("intact", "amputee", "amputee_3d"), required=True)
+  ap.add_argument(
+    "--model", choices=("intact", "amputee", "amputee_3d", "intact_3d"), required=True
+  )
   ap.add_argument("--offsets", choices=("none", "training"), default="none")
   ap.add_argument("--walkers", type=int, default=256)
   ap.add_argument("--strides", type=int, default=60)
@@ -318,10 +320,13 @@ def evaluate_main(argv=None):
   if args.engine == "mujoco":
     jax.config.update("jax_platforms", "cpu")
   params = stages.load_start(args.params)
-  if args.model == "amputee_3d":  # the frontal stages' world, released (no spring, no assist)
+  if args.model.endswith("_3d"):  # the frontal stages' world, released (no spring, no assist)
     tm = world_lib.make_world(
       stages.frontal_world(
-        TuneConfig(timestep=args.timestep, stiffness=args.stiffness, torque_limit=args.torque_limit)
+        TuneConfig(
+          timestep=args.timestep, stiffness=args.stiffness, torque_limit=args.torque_limit
+        ),
+        args.model[: -len("_3d")],
       )
     )
   else:

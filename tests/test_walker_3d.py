@@ -195,6 +195,19 @@ def test_frontal_stages_widths_and_errors(world3d):
     St.walker_step(world3d, W.WalkerConfig(delayed=True))
   with pytest.raises(ValueError, match="frontal_assist"):
     St.RolloutConfig(frontal_assist=-1.0)
+  # the intact model's 3D stages: symmetric, the same world and hold
+  assert parse_stage("frontal_intact:0.5") == ("frontal_intact", 0.5)
+  assert TS.model_variant("frontal_intact:1") == "intact_3d"
+  with pytest.raises(ValueError, match="frontal_intact:<r>"):
+    parse_stage("frontal_intact:x")
+  held = TS.make_stage("frontal_intact:0.5", TuneConfig(threads=1))
+  mc = held.tm.model_config
+  assert held.symmetric and held.width == 60 and mc.variant == "intact" and not mc.planar
+  assert mc.torsional_friction == M.WALKING_3D["torsional_friction"]
+  assert held.runner.rc.frontal_assist == pytest.approx(0.5 * TS.FRONTAL_ASSIST)
+  j = held.tm.model.joint("hip_adduction_l").id
+  assert held.tm.model.jnt_stiffness[j] == pytest.approx(0.5 * TS.FRONTAL_SPRING)
+  assert cmaes.provenance(TuneConfig(), "frontal_intact:1", "c", {})["foot_width"] == 0.08
 
 
 def test_the_bar_reports_step_width_and_the_knee_adduction_peak_in_3d(world3d):

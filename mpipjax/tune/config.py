@@ -27,6 +27,8 @@ CONT_PREFIX = "cont:"
 # ``frontal:<r>``: the 3D amputee with its frontal plane held by the hip-adduction spring and the
 # pelvis assist at (1 - r) of full strength (`mpipjax.tune.stages`): r = 1 is released.
 FRONTAL_PREFIX = "frontal:"
+# ``frontal_intact:<r>``: the same continuation on the 3D intact model (symmetric multipliers).
+FRONTAL_INTACT_PREFIX = "frontal_intact:"
 
 DEFAULT_STAGES = ("intact", "cont:0.25", "cont:0.5", "cont:0.75", "cont:1.0", "amputee")
 
@@ -42,6 +44,7 @@ def parse_stage(name: str) -> tuple[str, float | None]:
     return name, None
   for prefix, kind, what in (
     (FRONTAL_PREFIX, "frontal", "a release r"),
+    (FRONTAL_INTACT_PREFIX, "frontal_intact", "a release r"),
     (CONT_PREFIX, "cont", "a number a"),
   ):
     if isinstance(name, str) and name.startswith(prefix):
@@ -56,8 +59,8 @@ def parse_stage(name: str) -> tuple[str, float | None]:
         )
       return kind, level
   raise ValueError(
-    f"stage {name!r}: expected one of {', '.join(STAGE_KINDS)}, cont:<a> (a in [0, 1]) or "
-    "frontal:<r> (r in [0, 1])"
+    f"stage {name!r}: expected one of {', '.join(STAGE_KINDS)}, cont:<a> (a in [0, 1]), "
+    "frontal:<r> or frontal_intact:<r> (r in [0, 1])"
   )
 
 

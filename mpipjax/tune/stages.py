@@ -16,7 +16,8 @@ Stages (``TuneConfig.stages``, run in order, each from the last one's best walke
   ``2 x (51 + 9)`` (the sagittal set and the frontal layer, `mpipjax.sim.walker_frontal`), its
   frontal plane held by a spring on both hips' adduction (``FRONTAL_SPRING`` N m/rad) and the
   pelvis assist (``FRONTAL_ASSIST`` N m/rad on roll and yaw), both at ``1 - r`` of full
-  strength: a continuation from a planar set (held, ``r = 0``) to a free 3D walker (``r = 1``).
+  strength: a continuation from a planar set (held, ``r = 0``) to a free 3D walker (``r = 1``);
+* ``frontal_intact:<r>``: the same on the 3D intact model (symmetric multipliers, 60 + 26 dims).
 
 A stage's search vector is the reflex multipliers (one row shared by both legs when symmetric,
 both rows otherwise) followed by the initial-state multipliers (`encode` / `decode`).
@@ -135,10 +136,11 @@ FRONTAL_SPRING = 2000.0  # N m/rad on each hip's adduction at r = 0 (damping 1/4
 FRONTAL_ASSIST = 1000.0  # N m/rad on the pelvis's roll and yaw at r = 0
 
 
-def frontal_world(cfg: TuneConfig) -> M.ModelConfig:
-  """The 3D stages' model: the amputee with a free root, hip flexion and adduction."""
+def frontal_world(cfg: TuneConfig, variant: str = "amputee") -> M.ModelConfig:
+  """The 3D stages' model (``model.WALKING_3D``): the amputee (or ``variant="intact"``) with a
+  free root, hip flexion and adduction."""
   return M.ModelConfig(
-    variant="amputee",
+    variant=variant,
     visual_meshes=False,
     **M.WALKING_3D,
     timestep=cfg.timestep,
@@ -172,6 +174,8 @@ def model_variant(name: str) -> str:
   kind = parse_stage(name)[0]
   if kind == "frontal":
     return "amputee_3d"
+  if kind == "frontal_intact":
+    return "intact_3d"
   return "amputee" if kind in ("amputee", "robust") else "intact"
 
 
@@ -236,11 +240,12 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
     base = copy.deepcopy(tm.model)  # the unblended masses and forces
     continuation.set_continuation(tm, cast(float, a), base)  # parse_stage gives cont a float a
     symmetric = False
-  elif kind == "frontal":
-    tm = world_lib.make_world(frontal_world(cfg))
-    hold = 1.0 - cast(float, a)  # parse_stage gives frontal its release r
+  elif kind in ("frontal", "frontal_intact"):
+    intact = kind == "frontal_intact"
+    tm = world_lib.make_world(frontal_world(cfg, "intact" if intact else "amputee"))
+    hold = 1.0 - cast(float, a)  # parse_stage gives the frontal stages their release r
     set_frontal_spring(tm, hold * FRONTAL_SPRING)
-    symmetric = False
+    symmetric = intact
   else:
     tm = world_lib.make_world(
       M.ModelConfig(
@@ -254,7 +259,8 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
     symmetric = False
     if kind == "robust":
       offset_policy = lambda seed, mask: training_prosthesis(cfg, seed, mask)
-  assist = (1.0 - cast(float, a)) * FRONTAL_ASSIST if kind == "frontal" else 0.0
+  frontal = kind in ("frontal", "frontal_intact")
+  assist = (1.0 - cast(float, a)) * FRONTAL_ASSIST if frontal else 0.0
   rc = RolloutConfig(duration=cfg.duration, control_dt=cfg.control_dt, frontal_assist=assist)
   runner: engines.MujocoEngine | engines.MjxEngine
   if cfg.engine == "mjx":  # after set_continuation: the MJX model copies the blended one
@@ -262,5 +268,5 @@ def make_stage(name: str, cfg: TuneConfig) -> Stage:
     runner = engines.MjxEngine(tm, rc, chunk_seconds=cfg.chunk_seconds, batch_size=batch)
   else:
     runner = engines.MujocoEngine(tm, rc, nthread=cfg.threads)
-  width = W.N_REFLEX + (WF.N_FRONTAL if kind == "frontal" else 0)
+  width = W.N_REFLEX + (WF.N_FRONTAL if frontal else 0)
   return Stage(name, tm, symmetric, runner, offset_policy, width)
