@@ -408,7 +408,9 @@ def _touch_points(spec: mujoco.MjSpec, side: str) -> tuple[np.ndarray, np.ndarra
 # The 3D walking world's contact and joint settings (the frontal tuning stages walk them; a
 # committed 3D walker set records them): capsule heel and toe contacts 8 cm across the foot,
 # torsional friction of a heel pad, no hip rotation.
-WALKING_3D = dict(planar=False, hip_rotation=False, foot_width=0.08, torsional_friction=0.03)
+WALKING_3D: dict[str, Any] = dict(
+  planar=False, hip_rotation=False, foot_width=0.08, torsional_friction=0.03
+)
 
 
 def _add_sphere(body, name: str, site_pos: np.ndarray, config: ModelConfig, rgba) -> None:
