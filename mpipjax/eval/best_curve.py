@@ -293,6 +293,17 @@ class TrainingWalkers:
     return out
 
 
+def require_3d_walker(cfg: config_lib.Config, what: str) -> None:
+  """Raise ``ValueError`` (``what`` + why) unless ``cfg.walker.params`` is a 3D walker set: the
+  medial knee impulse needs the frontal-plane knee moment."""
+  model = walker_lib.load_params(cfg.walker.params)[1].get("model")
+  if model != "amputee_3d":
+    raise ValueError(
+      f"{what} a 3D walker (the medial knee impulse); walker.params {cfg.walker.params!r} was "
+      f"tuned on {model!r}"
+    )
+
+
 class Objective:
   """The closed-loop objective of a curve search on the training walkers.
 
@@ -309,12 +320,7 @@ class Objective:
       raise ValueError(f"per: expected one of {PER}, got {per!r}")
     self.cost, self.per = cost, per
     if cost == "medial_knee" and walkers is None:  # before anything walks
-      model = walker_lib.load_params(cfg.walker.params)[1].get("model")
-      if model != "amputee_3d":
-        raise ValueError(
-          f"cost: 'medial_knee' needs a 3D walker (the frontal-plane knee moment); walker.params "
-          f"{cfg.walker.params!r} was tuned on {model!r}"
-        )
+      require_3d_walker(cfg, "cost: 'medial_knee' needs")
     self.training = TrainingWalkers(cfg) if walkers is None else walkers
     self.bounds = self.training.bounds
     qp = self.training.measure(

@@ -181,14 +181,7 @@ def check_config(cfg: config_lib.Config) -> None:
       raise ValueError(f"{what}: {chans[0]!r} is not among ip.channels")
   three_d = [n for n in cfg.eval.controllers if n in THREE_D_ROWS]
   if three_d:  # the closed loop walks walker.params whatever the demonstrations' source
-    from mpipjax.sim import walker as walker_lib
-
-    model = walker_lib.load_params(cfg.walker.params)[1].get("model")
-    if model != "amputee_3d":
-      raise ValueError(
-        f"eval.controllers: {three_d} need a 3D walker (the medial knee impulse); "
-        f"walker.params {cfg.walker.params!r} was tuned on {model!r}"
-      )
+    best_curve.require_3d_walker(cfg, f"eval.controllers: {three_d} need")
   for name in cfg.eval.controllers:
     needs: list[tuple[str, str]] = []
     if name in MPIP_ROWS and MPIP_ROWS[name][1] is not None:
