@@ -300,6 +300,62 @@ def test_reset_restores_the_prior():
   assert ctl.counters["steps"] == 0
 
 
+@pytest.mark.parametrize("used", ["all", "some", "none"])
+def test_runtime_update_is_the_serial_update_and_the_exact_kalman_posterior(used):
+  """The closed-form update (one Cholesky) against its step-by-step form and against the exact
+  Kalman posterior of the augmented linear-Gaussian model that the ensemble represents."""
+  with jax.enable_x64(True):
+    ctl = freeze(*((m := _model(True)),) + _settings(m)).controller()
+  rng = np.random.default_rng(7)
+  e, n, d = ctl.n_members, ctl.n_state, ctl.n_channels
+  x = ctl.initial_ensemble + 0.3 * rng.standard_normal((e, n)) * ctl.initial_ensemble.std(0)
+  x[:, 0] = 0.5 + 0.05 * rng.standard_normal(e)  # no phase wraps: the update is then linear
+  y = ctl._observe(x).mean(0) + rng.standard_normal(d)
+  mask = {"all": np.ones(d, bool), "some": rng.random(d) < 0.5, "none": np.zeros(d, bool)}[used]
+  ctl.ensemble = x.copy()
+  ctl._update(y, mask)
+  closed = ctl.ensemble
+  hx = ctl._observe(x)
+  z = np.concatenate([x - x.mean(0), hx - hx.mean(0)], 1)
+  ctl._update_serial(z.copy(), x.mean(0), hx.mean(0), y, np.flatnonzero(mask))
+  np.testing.assert_allclose(closed, ctl.ensemble, rtol=1e-10, atol=1e-10)
+  # Kalman on [state, predictions] with H selecting the used predictions
+  prior_mean = np.concatenate([x.mean(0), hx.mean(0)])
+  prior_cov = z.T @ z / (e - 1)
+  h = np.eye(n + d)[n + np.flatnonzero(mask)]
+  s = h @ prior_cov @ h.T + np.diag(ctl.noise[mask])
+  gain = prior_cov @ h.T @ np.linalg.inv(s)
+  mean = prior_mean + gain @ (y[mask] - h @ prior_mean)
+  cov = prior_cov - gain @ h @ prior_cov
+  np.testing.assert_allclose(closed.mean(0), mean[:n], rtol=1e-9, atol=1e-9)
+  a = closed - closed.mean(0)
+  np.testing.assert_allclose(a.T @ a / (e - 1), cov[:n, :n], rtol=1e-8, atol=1e-9)
+
+
+def test_runtime_vonmises_basis_equals_the_jax_basis():
+  """The runtime's von Mises features and Gram (cos/sin products, weights in the exponent)
+  against ``mpipjax.basis`` in float64, over wrapping, full and empty intervals."""
+  from mpipjax import basis as jbasis
+
+  with jax.enable_x64(True):
+    ctl = freeze(*((m := _model(True)),) + _settings(m)).controller()
+    ref = jbasis.make_basis(BasisConfig("vonmises", 7), jnp.float64)
+    phases = np.linspace(-0.3, 1.4, 23)
+    np.testing.assert_allclose(
+      ctl.basis.evaluate(phases), np.asarray(ref.evaluate(phases)), rtol=1e-13, atol=1e-15
+    )
+    np.testing.assert_allclose(
+      ctl.basis.evaluate(0.37), np.asarray(ref.evaluate(0.37)), rtol=1e-13, atol=1e-15
+    )
+    for a, length in [(0.1, 0.25), (0.9, 0.25), (0.0, 1.0), (0.6, 0.0)]:
+      np.testing.assert_allclose(
+        ctl.basis.horizon_gram(a, length, True),
+        np.asarray(ref.horizon_gram(a, length, True)),
+        rtol=1e-12,
+        atol=1e-15,
+      )
+
+
 def test_step_checks_shapes():
   ctl = _fuzz_controller(5.0).controller()
   with pytest.raises(ValueError, match=r"obs: expected 4 values \(channels \['heel_force'"):

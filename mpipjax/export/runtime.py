@@ -462,6 +462,16 @@ class _Basis:
       k = np.arange(2 * self.n - 1)
       self._hankel = np.arange(self.n)[:, None] + np.arange(self.n)[None, :]
       self._pow = k + 1
+    if kind == "vonmises":
+      # exp(kappa cos(2 pi (phi - c)) - kappa) = exp([cos 2pi phi, sin 2pi phi, 1] @ coef):
+      # one cosine and one sine per phase instead of one cosine per phase and centre.
+      ang = 2 * np.pi * c
+      self._trig_coef = np.stack(
+        [self.width * np.cos(ang), self.width * np.sin(ang), np.ones(self.n)]
+      )
+      # the Gram's quadrature: sqrt(w) folded into the exponent (log w per node)
+      with np.errstate(divide="ignore"):
+        self._half_log_w01 = 0.5 * np.log(np.asarray(gl_w01, np.float64)) - self.width
 
   def evaluate(self, phi):
     """`(..., B)` features at phases `phi`."""
@@ -469,7 +479,9 @@ class _Basis:
     if self.kind == "gaussian":
       return np.exp(-((phi - self.centers) ** 2) / (2 * self.width**2))
     if self.kind == "vonmises":
-      return np.exp(self.width * (np.cos(2 * np.pi * (phi - self.centers)) - 1.0))
+      if phi.size < 8:  # a few phases: one cosine per centre is cheaper than the product
+        return np.exp(self.width * (np.cos(2 * np.pi * (phi - self.centers)) - 1.0))
+      return np.exp(self._trig(phi[..., 0], -self.width) @ self._trig_coef)
     x = 2 * phi[..., 0] - 1
     out = [np.ones_like(x)]
     if self.n > 1:
@@ -485,12 +497,28 @@ class _Basis:
       diff = np.array([erf((b - m) / h) - erf((a - m) / h) for m in self._mid.tolist()])
       return self._gram_scale * diff[self._mid_index]
     if self.kind == "vonmises":
-      x = a + (b - a) * self.gl_x01
-      w = (b - a) * self.gl_w01
-      f = self.evaluate(x)
-      return (f * w[:, None]).T @ f
+      if not b > a:  # empty (or reversed) interval: the plain rule
+        x = a + (b - a) * self.gl_x01
+        f = self.evaluate(x)
+        return (f * ((b - a) * self.gl_w01)[:, None]).T @ f
+      # rows sqrt(w_q) Phi(x_q): the weights ride in the exponent, so one exp and one product
+      f = np.exp(
+        self._trig(a + (b - a) * self.gl_x01, self._half_log_w01 + 0.5 * math.log(b - a))
+        @ self._trig_coef
+      )
+      return f.T @ f
     mono = (b**self._pow - a**self._pow) / self._pow
     return self.legendre @ mono[self._hankel] @ self.legendre.T
+
+  @staticmethod
+  def _trig(phi, last) -> np.ndarray:
+    """`(..., 3)` rows `[cos 2 pi phi, sin 2 pi phi, last]` (`last` broadcast)."""
+    ang = 2 * np.pi * phi
+    out = np.empty(ang.shape + (3,))
+    np.cos(ang, out=out[..., 0])
+    np.sin(ang, out=out[..., 1])
+    out[..., 2] = last
+    return out
 
   def horizon_gram(self, a: float, length: float, cyclic: bool) -> np.ndarray:
     b = a + length
@@ -617,6 +645,7 @@ class DeviceController:
     self.prior_weights = a["prior_weights"]
     self.noise = a["observation_noise"]  # already times noise_scale
     self._noise_list = self.noise.tolist()
+    self._eye_channels = np.eye(self.n_channels)
     self.wrap_pull = float(header["filter"]["wrap_pull"])
     self.sensor_lo, self.sensor_hi = a["sensor_lo"], a["sensor_hi"]
     self.command_lo, self.command_hi = a["command_lo"], a["command_hi"]
@@ -701,11 +730,26 @@ class DeviceController:
     x[:, 0] = self._wrap(phase)
 
   def _update(self, y, used, hx=None):
+    """``enkf.update(method="sqrt")``: the serial square-root update over the used channels, in
+    closed form.
+
+    Each serial step maps the augmented anomalies `z` (members x (state + channels)) to
+    `(I - alpha_j h_j h_j^T / ((E - 1) s_j)) z`, `h_j` the current column of channel `j`. With
+    `Y` the used channels' initial anomalies (E x m), `P = Y^T z0` and the innovation
+    covariance `C = Y^T Y + (E - 1) R = L_c L_c^T` (Cholesky, `l = diag L_c`), the steps
+    compose to
+
+        s_j = l_j^2 / (E - 1),   alpha_j = 1 / (1 + sqrt(r_j / s_j)),
+        z = z0 - Y U^{-1} diag(alpha / l) L_c^{-1} P,   U = I + diag(alpha) (diag(1/l) L_c^T - I),
+
+    and the mean moves by the Kalman gain, `innovation^T C^{-1} P`: the serial arithmetic of the
+    JAX scan up to rounding, in a fixed dozen operations rather than a dozen per channel.
+    ``_update_serial`` is the step-by-step form, kept for a factorisation that fails."""
     x = self.ensemble
-    e, n, d_count = self.n_members, self.n_state, self.n_channels
+    e, n = self.n_members, self.n_state
     hx = self._observe(x) if hx is None else hx
     mean = np.add.reduce(x, axis=0) / e
-    z = np.empty((e, n + d_count))
+    z = np.empty((e, n + self.n_channels))
     np.subtract(x, mean, out=z[:, :n])
     if self.cyclic:
       pm = self._phase_mean(x[:, 0])
@@ -713,10 +757,43 @@ class DeviceController:
       z[:, 0] = np.mod(x[:, 0] - pm + 0.5, 1.0) - 0.5
     hbar = np.add.reduce(hx, axis=0) / e
     np.subtract(hx, hbar, out=z[:, n:])
+    x_new = z[:, :n]
+    channels = np.flatnonzero(used)
+    if channels.shape[0]:
+      em1 = e - 1
+      y_anom = z[:, n + channels]  # (E, m)
+      p = np.dot(y_anom.T, x_new)  # (m, S)
+      c = np.dot(y_anom.T, y_anom)
+      r = self.noise[channels]
+      c.flat[:: channels.shape[0] + 1] += em1 * r
+      innovation = y[channels] - hbar[channels]
+      try:
+        chol = np.linalg.cholesky(c)
+      except np.linalg.LinAlgError:
+        return self._update_serial(z, mean, hbar, y, channels)
+      l_diag = chol.diagonal()
+      alpha = 1.0 / (1.0 + np.sqrt(em1 * r) / l_diag)
+      u = chol.T / l_diag[:, None]
+      u -= self._eye_channels[: channels.shape[0], : channels.shape[0]]
+      u *= alpha[:, None]
+      u.flat[:: channels.shape[0] + 1] += 1.0
+      # m x m inverses, then products: LAPACK's solve with S right-hand sides costs more here
+      chol_inv = np.linalg.inv(chol)
+      gain = np.dot(np.linalg.inv(u), (alpha / l_diag)[:, None] * chol_inv)
+      x_new -= np.dot(np.dot(y_anom, gain), p)
+      mean += np.dot(np.dot(np.dot(chol_inv, innovation), chol_inv), p)
+    x_new += mean
+    x_new[:, 0] = self._wrap(x_new[:, 0])
+    self.ensemble = np.ascontiguousarray(x_new)
+
+  def _update_serial(self, z, mean, hbar, y, channels) -> None:
+    """The serial update channel by channel (`z`: the augmented anomalies, `mean`/`hbar`: the
+    state's and the predictions' means)."""
+    n = self.n_state
     zbar = np.concatenate([mean, hbar])
     r = self._noise_list
-    em1 = e - 1
-    for d in np.flatnonzero(used).tolist():  # at most D channels: bounded time
+    em1 = self.n_members - 1
+    for d in channels.tolist():  # at most D channels: bounded time
       hd = z[:, n + d].copy()
       s = float(hd @ hd) / em1 + r[d]
       k = np.dot(hd, z)
@@ -1072,6 +1149,7 @@ class DeviceController:
     self.control_horizon = float(m["control_horizon"])
     self.tiny_sqrt = float(m["covariance_epsilon"])
     self.iu = np.asarray(a["control_weight_index"], np.int64)
+    self._iu_channel = self.iu // self.n_basis
     self.ix = np.asarray(a["other_weight_index"], np.int64)
     # the prior's share of the blended covariance, in the parts the MPC reads
     prior_cov = a["prior_weight_cov"]
@@ -1160,7 +1238,7 @@ class DeviceController:
       d += self._prior_cov_diag
     per_channel = np.add.reduce(d.reshape(-1, self.n_basis), axis=1) / self.n_basis
     cols *= 1 - self.shrinkage
-    diag = self.shrinkage * d[iu] + self.ridge * per_channel[iu // self.n_basis] + self.tiny_sqrt
+    diag = self.shrinkage * d[iu] + self.ridge * per_channel[self._iu_channel] + self.tiny_sqrt
     n_u = iu.shape[0]
     block = cols[iu]
     block.flat[:: n_u + 1] += diag
@@ -1173,8 +1251,8 @@ class DeviceController:
     """`mpc.predictive_map`: `w(v) = offset + gain v` from the control columns `cols = cov[:, iu]`."""
     if self._iu_slice is not None:  # one contiguous block of control weights: plain slices
       lo, hi = self._iu_slice
-      if self.prediction_form == "conditional":
-        gain = np.linalg.solve(cols[lo:hi], cols.T).T
+      if self.prediction_form == "conditional":  # cols B^{-1} (B symmetric: = solve(B, cols^T)^T)
+        gain = np.dot(cols, np.linalg.inv(cols[lo:hi]))
         offset = mean - gain @ mean[lo:hi]
       else:
         gain, offset = cols.copy(), np.zeros(mean.shape[0])
@@ -1350,18 +1428,22 @@ class DeviceController:
     a = r[:, None] * hz * r[None, :]
     a = 0.5 * (a + a.T)
     x = self._power_start
+    gershgorin = float(np.max(np.add.reduce(np.abs(a), axis=1)))
     if self.power_steps:  # x = a^steps x0 up to scale: binary powers of `a`, not steps matvecs
-      x = self._matrix_power(a, self.power_steps) @ x
+      # |a^k| <= gershgorin^k; >= 1 entrywise somewhere (a's largest diagonal is +-1): rescaled
+      # only where the powers could overflow or lose range
+      rescale = not (self.power_steps * math.log(max(gershgorin, 1.0)) < 600.0)
+      x = self._matrix_power(a, self.power_steps, rescale) @ x
       x = x / max(float(np.max(np.abs(x))), self._tiny)
     y = a @ x
     rayleigh = math.sqrt(max(float(y @ y), self._tiny) / max(float(x @ x), self._tiny))
-    gershgorin = float(np.max(np.add.reduce(np.abs(a), axis=1)))
     lam = max(min(self.power_margin * rayleigh, gershgorin), self._tiny)
     ub = np.where(self._free, np.sqrt(d), 0.0)
     return a / lam, r * gz / lam, ub, span * r
 
-  def _matrix_power(self, a, k: int):
-    """`a^k` up to a positive scale (rescaled at every product: no overflow), by binary powers.
+  def _matrix_power(self, a, k: int, rescale: bool = True):
+    """`a^k` up to a positive scale, by binary powers; with `rescale` every product is divided by
+    its largest entry (no overflow), else the caller has bounded `|a|^k`.
 
     The power iteration's direction `a^k x0` (``mpc._spectral_radius`` normalises every step;
     the direction, and so the Rayleigh quotient, is the same to rounding) in log2(k) products."""
@@ -1369,12 +1451,14 @@ class DeviceController:
     while True:
       if k & 1:
         result = base if result is None else result @ base
-        result = result / max(float(np.max(np.abs(result))), self._tiny)
+        if rescale:
+          result = result / max(float(np.max(np.abs(result))), self._tiny)
       k >>= 1
       if not k:
         return result
       base = base @ base
-      base = base / max(float(np.max(np.abs(base))), self._tiny)
+      if rescale:
+        base = base / max(float(np.max(np.abs(base))), self._tiny)
 
   def _fista(self, v, h, g):
     """FISTA with adaptive restart from all K starts at once, then the Newton polish of the best
