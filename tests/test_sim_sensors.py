@@ -191,5 +191,22 @@ def test_many_states_at_once_equal_one_at_a_time_and_a_per_contact_reference():
         want[k] += world * (int(d.contact[c].geom[1] == g) - int(d.contact[c].geom[0] == g))
     np.testing.assert_allclose(batch.sphere_force[i], want, atol=1e-9)
   assert min(ncons) == 0 and len(set(ncons)) >= 3  # in the air, then landing: slots padded
+  # the observed-only gather (what the host controllers read each tick): the same observed
+  # channels bit for bit, the fields it skips left zero
+  lean = S.inputs_from_mujoco_states(m, mujoco.MjData(m), slay, states, ctrls, observed_only=True)
+  for i in range(len(states)):
+    full_i = S.SensorInputs(*(a[i] for a in batch))
+    lean_i = S.SensorInputs(*(a[i] for a in lean))
+    np.testing.assert_array_equal(
+      np.asarray(S.compute_observed(lean_i, slay)), np.asarray(S.compute_observed(full_i, slay))
+    )
+  for name in ("cfrc_int", "xanchor", "subtree_com", "actuator_force", "qfrc_actuator"):
+    assert not getattr(lean, name).any(), name
+  np.testing.assert_array_equal(lean.sphere_point, batch.sphere_point)
+  gather = S._MujocoGather(m, d, slay, 1)  # the spheres' bottoms, vectorised, == the formula
+  gather.read(d, 0)
+  np.testing.assert_array_equal(
+    gather.bottoms[0], S._sphere_bottoms(d.geom_xpos, m.geom_size, slay.spheres, xp=np)
+  )
   with pytest.raises(ValueError, match="states, ctrls"):
     S.inputs_from_mujoco_states(m, d, slay, states, ctrls[:, :3])

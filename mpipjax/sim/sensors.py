@@ -369,6 +369,10 @@ _MUJOCO_FIELDS = (
 )
 
 
+# what compute_observed reads of them
+_OBSERVED_FIELDS = ("qpos", "qvel", "ctrl", "xmat", "cvel")
+
+
 def _intersegmental_cfrc_int(m: mujoco.MjModel, d: mujoco.MjData) -> np.ndarray:
   """``cfrc_int`` with the muscles' forces counted (see :func:`inputs_from_mujoco`)."""
   saved = np.array(d.actuator_force)
@@ -405,10 +409,16 @@ def inputs_from_mujoco_states(
   states: np.ndarray,
   ctrls: np.ndarray,
   spec: int = mujoco.mjtState.mjSTATE_FULLPHYSICS,
+  observed_only: bool = False,
 ) -> SensorInputs:
   """:class:`SensorInputs` of many physics states (``(N, nstate)`` of ``spec``, ctrl ``(N, nu)``),
   each set on ``d`` in turn and forwarded (``mj_forward``; the solver warm-starts from the
   previous one), with a leading axis ``N`` on every array (NumPy).
+
+  ``observed_only``: gather only what :func:`compute_observed` reads (the contacts, ``qpos``,
+  ``qvel``, ``ctrl``, ``xmat``, ``cvel``); the other fields, ``cfrc_int`` included (no
+  ``mj_rnePostConstraint``), stay zero. The forward passes, and so the observed channels, are
+  the same.
 
   As :func:`inputs_from_mujoco` one state at a time, but only MuJoCo's calls and array copies run
   per state; the spheres' forces are gathered over the whole batch at once.
@@ -418,7 +428,7 @@ def inputs_from_mujoco_states(
     raise ValueError(
       f"states, ctrls: expected (N, nstate) and (N, {m.nu}), got {states.shape} and {ctrls.shape}"
     )
-  x = _MujocoGather(m, d, slay, len(states))
+  x = _MujocoGather(m, d, slay, len(states), observed_only)
   for i in range(len(states)):
     mujoco.mj_setState(m, d, states[i], spec)
     d.ctrl[:] = ctrls[i]
@@ -430,20 +440,35 @@ def inputs_from_mujoco_states(
 class _MujocoGather:
   """Buffers for ``n`` states' :class:`SensorInputs`, filled by :meth:`read` after a forward."""
 
-  def __init__(self, m: mujoco.MjModel, d: mujoco.MjData, slay: SensorLayout, n: int):
+  def __init__(
+    self,
+    m: mujoco.MjModel,
+    d: mujoco.MjData,
+    slay: SensorLayout,
+    n: int,
+    observed_only: bool = False,
+  ):
     self.m, self.slay, self.n = m, slay, n
     self.fields = {k: np.zeros((n,) + getattr(d, k).shape) for k in _MUJOCO_FIELDS}
+    self.observed_only = observed_only
+    self._read = _OBSERVED_FIELDS if observed_only else _MUJOCO_FIELDS
     self.cfrc_int = np.zeros((n, m.nbody, 6))
     self.bottoms = np.zeros((n, len(slay.spheres), 3))
     self.contacts: list = []  # per state: (geom (c, 2), frame (c, 9), pos (c, 3), force (c, 3))
     self._f6 = np.zeros(6)
+    spheres = np.asarray(slay.spheres, np.int64)
+    self._spheres = spheres
+    # the bottom of each sphere: its centre minus (0, 0, radius), as ``_sphere_bottoms``
+    self._drop = np.array([0.0, 0.0, 1.0]) * m.geom_size[spheres, 0][:, None]
 
   def read(self, d: mujoco.MjData, i: int) -> None:
     m = self.m
-    self.cfrc_int[i] = _intersegmental_cfrc_int(m, d)
-    for k, buf in self.fields.items():
-      buf[i] = getattr(d, k)
-    self.bottoms[i] = _sphere_bottoms(d.geom_xpos, m.geom_size, self.slay.spheres, xp=np)
+    if not self.observed_only:
+      self.cfrc_int[i] = _intersegmental_cfrc_int(m, d)
+    fields = self.fields
+    for k in self._read:
+      fields[k][i] = getattr(d, k)
+    np.subtract(d.geom_xpos[self._spheres], self._drop, out=self.bottoms[i])
     ncon = d.ncon
     force = np.zeros((ncon, 3))
     for c in range(ncon):

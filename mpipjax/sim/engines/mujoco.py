@@ -85,13 +85,18 @@ class ChannelReader:
     """Forget the previous readings (the solver's warm start)."""
     mujoco.mj_resetData(self.m, self.d)
 
-  def _inputs(self, states, ctrls):
-    x = sensors_lib.inputs_from_mujoco_states(self.m, self.d, self.slay, states, ctrls, _STATE)
-    return jax.tree.map(lambda a: jnp.asarray(a, self.dtype), x)
+  def _inputs(self, states, ctrls, observed_only: bool = False):
+    x = sensors_lib.inputs_from_mujoco_states(
+      self.m, self.d, self.slay, states, ctrls, _STATE, observed_only
+    )
+    # NumPy arrays straight into the jitted program (an eager jnp.asarray per field cost more
+    # than the channel math); a dtype is converted by NumPy, rounding as XLA would
+    dtype = None if self.dtype is None else np.dtype(self.dtype)
+    return jax.tree.map(lambda a: np.asarray(a, dtype), x)
 
   def observed(self, states, ctrls) -> np.ndarray:
     """``(n, nstate), (n, nu) -> (n, n_observed)``: observed + control channels."""
-    return np.asarray(self._observed(self._inputs(states, ctrls)), np.float64)
+    return np.asarray(self._observed(self._inputs(states, ctrls, True)), np.float64)
 
   def all(self, states, ctrls, chunk: int = 512) -> np.ndarray:
     """``(N, nstate), (N, nu) -> (N, C)``: every channel, in chunks of one compiled shape."""
@@ -100,9 +105,7 @@ class ChannelReader:
       batch = self._inputs(states[i : i + chunk], ctrls[i : i + chunk])
       n = len(states[i : i + chunk])
       if n < chunk and len(states) > chunk:  # pad: one compiled shape
-        batch = jax.tree.map(
-          lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], chunk - n, 0)]), batch
-        )
+        batch = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], chunk - n, 0)]), batch)
       parts.append(np.asarray(self._all(batch), np.float64)[:n])
     return np.concatenate(parts, 0)
 
@@ -288,7 +291,7 @@ class MujocoEngine:
           off = const
         commands.append(np.array(off, np.float64))
         wstate, ctrl_j, eff = self._step(
-          params, wstate, jnp.asarray(sd, jnp.float32), jnp.asarray(off, jnp.float32)
+          params, wstate, np.asarray(sd, np.float32), np.asarray(off, np.float32)
         )
         ctrl = np.asarray(ctrl_j, np.float64)
         live = np.nonzero(alive)[0]
