@@ -337,24 +337,24 @@ def test_a_3d_set_records_and_rebuilds_its_world():
   np.testing.assert_array_equal(t.reflex[2], np.asarray(p.reflex))
 
 
-TORSION_SET = os.path.join(
-  os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-  "experiments",
-  "results",
-  "tune3d",
-  "walker_frontal_1_torsion.json",
+TUNE3D = os.path.join(
+  os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "experiments", "results", "tune3d"
 )
 
 
-def test_the_committed_3d_set_walks_the_released_world_a_few_strides():
-  # The tuner's 3D set in the world it records (model.WALKING_3D: torsional friction), nothing
-  # held: no hip-adduction spring, no pelvis assist; from the nominal start it walks 5 s.
-  with open(TORSION_SET) as f:
+@pytest.mark.parametrize(
+  "name", ["walker_frontal_1_torsion.json", "walker_frontal_1_torsion_15s.json"]
+)
+def test_the_committed_3d_set_walks_the_released_world_a_few_strides(name):
+  # The tuner's 3D sets in the world they record (model.WALKING_3D: torsional friction), nothing
+  # held: no hip-adduction spring, no pelvis assist; from the nominal start each walks 5 s.
+  path = os.path.join(TUNE3D, name)
+  with open(path) as f:
     meta = json.load(f)
   mc = demos.model_config_for(meta)
   assert mc == TS.frontal_world(TuneConfig())  # the set records the world the stages walk
   tm = Wd.make_world(mc)
-  params = TS.load_start(TORSION_SET)
+  params = TS.load_start(path)
   assert np.shape(params.reflex) == (2, W.N_REFLEX + WF.N_FRONTAL)
   batched = W.tile_params(params, 1)
   states = Wd.initial_states(tm, batched, None, 1)
