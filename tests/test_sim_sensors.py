@@ -203,10 +203,9 @@ def test_many_states_at_once_equal_one_at_a_time_and_a_per_contact_reference():
   for name in ("cfrc_int", "xanchor", "subtree_com", "actuator_force", "qfrc_actuator"):
     assert not getattr(lean, name).any(), name
   np.testing.assert_array_equal(lean.sphere_point, batch.sphere_point)
-  gather = S._MujocoGather(m, d, slay, 1)  # the spheres' bottoms, vectorised, == the formula
+  gather = S._MujocoGather(m, d, slay, 1)  # the spheres' bottoms: centre minus (0, 0, radius)
   gather.read(d, 0)
-  np.testing.assert_array_equal(
-    gather.bottoms[0], S._sphere_bottoms(d.geom_xpos, m.geom_size, slay.spheres, xp=np)
-  )
+  want = [d.geom_xpos[g] - np.array([0.0, 0.0, m.geom_size[g, 0]]) for g in slay.spheres]
+  np.testing.assert_array_equal(gather.bottoms[0], np.stack(want))
   with pytest.raises(ValueError, match="states, ctrls"):
     S.inputs_from_mujoco_states(m, d, slay, states, ctrls[:, :3])

@@ -307,8 +307,13 @@ def _sphere_arrays(geom, frame, pos, force_cf, spheres, bottoms, xp=jnp):
   return xp.stack(out_f, axis=-2), xp.stack(out_n, axis=-1), xp.stack(out_p, axis=-2)
 
 
+def _sphere_drop(geom_size, spheres, xp=jnp):
+  """`(S, 3)`: from each contact sphere's centre down to its bottom, `(0, 0, radius)`."""
+  return xp.array([0.0, 0.0, 1.0]) * geom_size[xp.asarray(spheres), 0][:, None]
+
+
 def _sphere_bottoms(geom_xpos, geom_size, spheres, xp=jnp):
-  return xp.stack([geom_xpos[g] - xp.array([0.0, 0.0, 1.0]) * geom_size[g, 0] for g in spheres])
+  return geom_xpos[xp.asarray(spheres)] - _sphere_drop(geom_size, spheres, xp)
 
 
 def inputs_from_mjx(m, d, slay: SensorLayout, postconstraint: bool = True) -> SensorInputs:
@@ -456,10 +461,10 @@ class _MujocoGather:
     self.bottoms = np.zeros((n, len(slay.spheres), 3))
     self.contacts: list = []  # per state: (geom (c, 2), frame (c, 9), pos (c, 3), force (c, 3))
     self._f6 = np.zeros(6)
-    spheres = np.asarray(slay.spheres, np.int64)
-    self._spheres = spheres
-    # the bottom of each sphere: its centre minus (0, 0, radius), as ``_sphere_bottoms``
-    self._drop = np.array([0.0, 0.0, 1.0]) * m.geom_size[spheres, 0][:, None]
+    self._spheres = np.asarray(slay.spheres, np.int64)
+    self._drop = _sphere_drop(
+      m.geom_size, self._spheres, np
+    )  # ``_sphere_bottoms``, the model's part
 
   def read(self, d: mujoco.MjData, i: int) -> None:
     m = self.m
