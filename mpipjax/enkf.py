@@ -21,7 +21,8 @@ Phi(phi_j)^T w_{j,d}`, `A = X - mean`, `HA = HX - mean`:
 Unobserved channels get identity rows/columns in `S` and zero gain columns; shapes never change.
 The deterministic square-root update ("sqrt") is a serial ensemble square-root filter (Whitaker &
 Hamill 2002) over the observed channels, with the predicted observations carried as augmented
-state: no random numbers, and for a linear observation it gives the exact Kalman posterior mean
+state, computed in closed form from one Cholesky factor of the innovation covariance
+(``_sqrt_transform``): no random numbers, and for a linear observation it gives the exact Kalman posterior mean
 and covariance of the ensemble prior at any ensemble size. The device runtime uses it.
 
 For cyclic models the phase mean and anomalies are circular.
@@ -281,26 +282,41 @@ def update(
     innovation = (y + jnp.sqrt(r) * eps - hx) * m
     x_new = x + innovation @ gain_t
   else:
-    n_state = x.shape[1]
-    z = jnp.concatenate([a, ha], axis=1)  # augmented anomalies (E, S + D)
-    zbar = jnp.concatenate([mean, hbar])
-
-    def assimilate(carry, d):
-      z, zbar = carry
-      hd = z[:, n_state + d]
-      p = hd @ hd / (e - 1)
-      s = p + r[d]
-      k = (z.T @ hd) / ((e - 1) * s)
-      zbar = zbar + m[d] * k * (y[d] - zbar[n_state + d])
-      alpha = 1.0 / (1.0 + jnp.sqrt(r[d] / s))
-      z = z - m[d] * alpha * hd[:, None] * k[None, :]
-      return (z, zbar), None
-
-    (z, zbar), _ = jax.lax.scan(assimilate, (z, zbar), jnp.arange(model.layout.n_channels))
-    x_new = zbar[:n_state] + z[:, :n_state]
+    shrink, shift = _sqrt_transform(ha * m, a, (y - hbar) * m, r, e)
+    x_new = (mean + shift) + (a - shrink)
 
   phase = _wrap_phase(model, x_new[:, 0])
   return state._replace(ensemble=x_new.at[:, 0].set(phase))
+
+
+def _sqrt_transform(y_anom, a, innovation, r, e: int):
+  """The serial square-root update (Whitaker & Hamill) over all channels, in closed form.
+
+  Serial step `j` maps the augmented anomalies `z` to `(I - alpha_j h_j h_j^T / ((E-1) s_j)) z`
+  (`h_j` the current anomalies of channel `j`, `s_j` their variance plus `r_j`, `alpha_j =
+  1 / (1 + sqrt(r_j / s_j))`); composed over the channels, with `Y` the initial anomalies of the
+  predictions (zero columns where unobserved), `P = Y^T A` and the innovation covariance
+  `C = Y^T Y + (E - 1) R = L L^T` (Cholesky, `l = diag L`):
+
+      s_j = l_j^2 / (E - 1),   U = I + diag(alpha) (diag(1/l) L^T - I)   (unit upper triangular),
+      A <- A - Y U^{-1} diag(alpha / l) L^{-1} P,   mean <- mean + innovation^T C^{-1} P,
+
+  which is the serial arithmetic up to rounding, in one factorisation instead of a scan of `D`
+  rank-one updates of the whole ensemble (an unobserved channel: zero column of `Y`, zero
+  innovation, so it moves nothing). Returns `(shrink, shift)`: `A - shrink`, `mean + shift`."""
+  em1 = e - 1
+  eye = jnp.eye(y_anom.shape[1], dtype=a.dtype)
+  c = y_anom.T @ y_anom + em1 * jnp.diag(r)
+  chol = jnp.linalg.cholesky(c)
+  l_diag = jnp.diag(chol)
+  alpha = 1.0 / (1.0 + jnp.sqrt(em1 * r) / l_diag)
+  u = eye + alpha[:, None] * (chol.T / l_diag[:, None] - eye)
+  chol_inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
+  gain = jax.scipy.linalg.solve_triangular(u, (alpha / l_diag)[:, None] * chol_inv, lower=False)
+  p = y_anom.T @ a
+  shrink = (y_anom @ gain) @ p
+  shift = ((chol_inv @ innovation) @ chol_inv) @ p
+  return shrink, shift
 
 
 def step(

@@ -65,6 +65,37 @@ def test_sqrt_update_is_exact_kalman_at_any_ensemble_size(x64):
     np.testing.assert_allclose(post.phase, 0.37)  # no phase spread: phase untouched
 
 
+def test_sqrt_update_equals_the_serial_square_root_steps(x64):
+  """The closed form (one Cholesky factor) is the serial filter's own square root, member by
+  member, not only its mean and covariance: a NumPy loop over the used channels as reference,
+  with the phase spread (so the predictions are nonlinear in the state) and a partial mask."""
+  model = _model(True)
+  params = enkf.default_params(model)
+  rng = np.random.default_rng(4)
+  e = 12
+  w = model.weight_mean + 0.5 * rng.normal(size=(e, model.weight_mean.shape[0])) * np.sqrt(
+    np.diag(np.asarray(model.weight_cov))
+  )
+  ens = np.concatenate([0.4 + 0.03 * rng.normal(size=(e, 1)), np.ones((e, 1)), w], axis=1)
+  y = np.asarray(synthetic.profiles(0.41, np.ones(4), 0.02))
+  mask = np.array([True, False, True, True, False, True, False])
+  post = enkf.update(
+    model, params, enkf.FilterState(jnp.asarray(ens), jnp.asarray(w)), y, mask, method="sqrt"
+  )
+  hx = np.asarray(enkf.observe(model, jnp.asarray(ens)))
+  r = np.asarray(params.noise_scale * params.observation_noise)
+  z = np.concatenate([ens - ens.mean(0), hx - hx.mean(0)], 1)
+  zbar = np.concatenate([ens.mean(0), hx.mean(0)])
+  n = ens.shape[1]
+  for d in np.flatnonzero(mask):
+    hd = z[:, n + d].copy()
+    s = hd @ hd / (e - 1) + r[d]
+    k = hd @ z / ((e - 1) * s)
+    zbar = zbar + k * (y[d] - zbar[n + d])
+    z = z - np.outer(hd / (1 + np.sqrt(r[d] / s)), k)
+  np.testing.assert_allclose(np.asarray(post.ensemble), zbar[:n] + z[:, :n], rtol=1e-9, atol=1e-12)
+
+
 def test_stochastic_update_converges_to_exact_conditional(x64):
   model = _model(True)
   params = enkf.default_params(model)
