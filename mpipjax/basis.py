@@ -70,7 +70,11 @@ class Basis:
     if self.kind == "gaussian":
       return jnp.exp(-((phi - c) ** 2) / (2 * h**2))
     if self.kind == "vonmises":
-      return jnp.exp(h * (jnp.cos(2 * jnp.pi * (phi - c)) - 1.0))
+      # cos(2 pi (phi - c)) = cos(2 pi phi) cos(2 pi c) + sin(2 pi phi) sin(2 pi c): one cosine
+      # and one sine per phase instead of one cosine per phase and basis function (on a CPU a
+      # vectorised cosine costs several times an exponential)
+      t, tc = 2 * jnp.pi * phi, 2 * jnp.pi * c
+      return jnp.exp(h * (jnp.cos(t) * jnp.cos(tc) + jnp.sin(t) * jnp.sin(tc) - 1.0))
     return _legendre(phi[..., 0], self.n_basis)
 
   __call__ = evaluate

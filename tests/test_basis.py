@@ -22,6 +22,20 @@ def test_integral_and_gram_match_quadrature(x64, kind, a, b):
   np.testing.assert_allclose(basis.gram(a, b), gram, atol=tol, rtol=tol)
 
 
+def test_vonmises_features_equal_the_textbook_formula(x64):
+  # evaluate() expands cos(2 pi (phi - c)) by the angle-difference identity (one cosine and one
+  # sine per phase); the reference is the formula as written, over phases beyond one cycle too
+  basis = make_basis(BasisConfig("vonmises", 9))
+  c, h = np.asarray(basis.centers), float(basis.width)
+  phi = np.linspace(-2.0, 3.0, 1001)
+  want = np.exp(h * (np.cos(2 * np.pi * (phi[:, None] - c)) - 1.0))
+  np.testing.assert_allclose(np.asarray(basis(phi)), want, rtol=1e-13, atol=1e-300)
+  # float32: within a few float32 ulps of the float64 formula (scaled by the width)
+  b32 = make_basis(BasisConfig("vonmises", 9), dtype=np.float32)
+  got = np.asarray(b32(phi.astype(np.float32)), np.float64)
+  assert got.dtype == np.float64 and np.abs(got - want).max() < 20 * h * np.finfo(np.float32).eps
+
+
 def test_vonmises_is_periodic_and_gaussian_is_not(x64):
   vm = make_basis(BasisConfig("vonmises", 8))
   np.testing.assert_allclose(vm(0.0), vm(1.0), atol=1e-12)
