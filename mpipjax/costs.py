@@ -295,12 +295,14 @@ def control_prior(model: IPModel, control_index, floor, ridge):
     `(mu_c (U,), precision (U, U))`.
   """
   iu = np.asarray(control_index)
-  cov = model.weight_cov[np.ix_(iu, iu)]
-  if isinstance(cov, jax.core.Tracer):
+  if isinstance(model.weight_cov, jax.core.Tracer):
+    cov = model.weight_cov[np.ix_(iu, iu)]
     lam, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))
-  else:  # a fitted model's constant: decomposed once, while tracing (no eigh in every tick)
-    c = np.asarray(cov)
+  else:  # a fitted model's constant: decomposed once, while tracing (no eigh in every tick);
+    # indexed as NumPy, since indexing the array inside a trace would stage it
+    c = np.asarray(model.weight_cov)[np.ix_(iu, iu)]
     lam_np, vecs_np = np.linalg.eigh(0.5 * (c + c.T))
+    cov = model.weight_cov
     lam, vecs = jnp.asarray(lam_np, cov.dtype), jnp.asarray(vecs_np, cov.dtype)
   lam = jnp.maximum(lam, 0.0)
   tiny = jnp.finfo(cov.dtype).tiny

@@ -585,6 +585,21 @@ def test_mahalanobis_term_value_gradient_and_scale(x64):
   assert float(w[i]) == 2.0 and float(w.sum()) == 2.0
 
 
+def test_the_control_prior_of_a_fitted_model_is_decomposed_once_not_in_every_tick(x64):
+  # a fitted model is a constant of the compiled tick: its eigendecomposition runs while tracing
+  # (an eigh per tick cost ~30 us of a ~400 us MPIP tick on a CPU); a traced model keeps it
+  model = _model(True)
+  iu = mpc.control_weight_indices(model, mpc.MPCConfig())
+  fn = lambda f, r: costs.control_prior(model, iu, f, r)[1]
+  assert "eigh" not in str(jax.make_jaxpr(fn)(1e-3, 0.0))
+  mu, prec = _np_precision(model, iu, 1e-3, 0.0)
+  np.testing.assert_allclose(
+    jax.jit(fn)(1e-3, 0.0), prec, rtol=1e-9, atol=1e-12 * np.abs(prec).max()
+  )
+  traced = lambda cov, f: costs.control_prior(model._replace(weight_cov=cov), iu, f, 0.0)[1]
+  assert "eigh" in str(jax.make_jaxpr(traced)(model.weight_cov, 1e-3))
+
+
 def test_large_mahalanobis_weight_pulls_the_solution_to_the_prior_mean():
   model = _model(False)
   state = _state(False)
