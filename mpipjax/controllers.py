@@ -892,3 +892,87 @@ def run(controller: Controller, key: jax.Array, observations, masks):
 
   state, (cmds, infos) = jax.lax.scan(body, controller.init(key), (observations, masks))
   return state, cmds, infos
+
+
+# ---- one tick at a time from Python -------------------------------------------------------
+
+
+class OnlineController(NamedTuple):
+  """A controller for one stream, one tick at a time from Python (``online``).
+
+  Attributes:
+    step: `(packed, obs, mask) -> (packed, command)`, jitted; the input's buffers are donated
+      (updated in place where the backend allows: do not reuse them).
+    init: `() -> packed`, the initial state (``controller.init(key)``) packed afresh: a tuple of
+      flat buffers, one per dtype.
+    unpack: `packed -> state`, the controller's own state pytree (e.g. the MPIP log).
+    pack: `state -> packed` (e.g. a state from ``with_mpc_params``).
+  """
+
+  step: Callable
+  init: Callable
+  unpack: Callable
+  pack: Callable
+
+
+def online(controller: Controller, key: jax.Array, *, donate: bool = True) -> OnlineController:
+  """The controller's ``step`` as one jitted call per tick whose state crosses as few arrays.
+
+  From Python every array that crosses into or out of a compiled program costs per-call time,
+  and a controller's state has many (the MPIP state ~25: the ensemble, the key, the MPC numbers,
+  the log); here the state's leaves are packed into one flat buffer per dtype (three for MPIP)
+  inside the program, so per tick only those buffers, `obs` and `mask` cross in and the buffers
+  and the command come back (no ``StepInfo``: take it from ``controller.step`` where needed).
+  The arithmetic is ``step``'s: the same commands and states bit for bit
+  (``tests/test_controllers.py``).
+
+  Args:
+    controller: any controller of this module.
+    key: the key of ``controller.init``.
+    donate: donate the packed buffers to each step.
+
+  Returns:
+    ``OnlineController``; a stream is ``s = c.init()`` then, per tick,
+    ``s, command = c.step(s, obs, mask)``.
+
+  Raises:
+    ValueError: a state with a key of the new typed kind (``jax.random.key``); use
+      ``jax.random.PRNGKey``.
+  """
+  state0 = controller.init(key)
+  leaves, treedef = jax.tree.flatten(state0)
+  for leaf in leaves:
+    if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+      raise ValueError(
+        "key: a typed PRNG key in the state cannot be packed; pass a jax.random.PRNGKey"
+      )
+  dtypes = sorted({np.dtype(leaf.dtype) for leaf in leaves}, key=str)
+  groups = [[i for i, leaf in enumerate(leaves) if np.dtype(leaf.dtype) == d] for d in dtypes]
+  shapes = [np.shape(leaf) for leaf in leaves]
+
+  def pack(state):
+    flat = jax.tree.leaves(state)
+    if len(flat) != len(leaves):
+      raise ValueError(f"state: expected {len(leaves)} leaves (the controller's), got {len(flat)}")
+    return tuple(
+      jnp.concatenate([jnp.ravel(jnp.asarray(flat[i], d)) for i in g])
+      for d, g in zip(dtypes, groups)
+    )
+
+  def unpack(packed):
+    out: list = [None] * len(leaves)
+    for buf, g in zip(packed, groups):
+      at = 0
+      for i in g:
+        n = int(np.prod(shapes[i], dtype=np.int64))
+        out[i] = buf[at : at + n].reshape(shapes[i])
+        at += n
+    return jax.tree.unflatten(treedef, out)
+
+  def step(packed, obs, mask):
+    state, command, _ = controller.step(unpack(packed), obs, mask)
+    return pack(state), command
+
+  compiled = jax.jit(step, donate_argnums=(0,) if donate else ())
+  pack_j = jax.jit(pack)
+  return OnlineController(compiled, lambda: pack_j(state0), jax.jit(unpack), pack_j)

@@ -347,3 +347,44 @@ def test_fixed_curve_follows_its_curve_on_the_quasi_passive_clock():
     ctl.fixed_curve(model.layout, [0.0, np.nan], clock)
   with pytest.raises(ValueError, match="not a fixed_curve controller"):
     ctl.with_curves(jax.vmap(qp.init)(keys), curves)
+
+
+def test_online_controller_equals_the_jitted_step_bit_for_bit_and_compiles_once():
+  model = _model()
+  obs, mask, _, _ = _stream(n=30)
+  cfg = mpc.MPCConfig(n_candidates=4, iterations=5, optimizer="fista")
+  for c in (
+    ctl.mpip(model, cfg, filter_config=enkf.FilterConfig(update="sqrt")),
+    ctl.impedance(model.layout, model=model),  # int32 and bool leaves besides floats
+  ):
+    key = jax.random.PRNGKey(4)
+    on = ctl.online(c, key)
+    step = jax.jit(c.step)
+    s, packed, first = c.init(key), on.init(), []
+    for t in range(len(obs)):
+      s, want, _ = step(s, obs[t], mask[t])
+      packed, got = on.step(packed, obs[t], mask[t])
+      np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+      first.append(np.asarray(got))
+    for a, b in zip(jax.tree.leaves(on.unpack(packed)), jax.tree.leaves(s)):
+      assert a.dtype == b.dtype and a.shape == b.shape
+      np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # more streams, from init() again (fresh buffers: the first stream's were donated) and from
+    # a re-packed state: the same program (no recompilation), the same first commands
+    for packed in (on.init(), on.pack(c.init(key))):
+      for t in range(3):
+        packed, got = on.step(packed, obs[t], mask[t])
+        np.testing.assert_array_equal(np.asarray(got), first[t])
+    assert on.step._cache_size() == 1
+  # impedance: its floats, its FSM state (int32) and its key (uint32), one buffer each
+  assert sorted(b.dtype.kind for b in on.init()) == ["f", "i", "u"]
+
+
+def test_online_controller_rejects_a_typed_key_and_a_foreign_state():
+  model = _model()
+  c = ctl.reactive_ip(model, enkf.FilterConfig(update="sqrt"))
+  with pytest.raises(ValueError, match="typed PRNG key"):
+    ctl.online(c, jax.random.key(0))
+  on = ctl.online(c, jax.random.PRNGKey(0))
+  with pytest.raises(ValueError, match="leaves"):
+    on.pack({"x": jnp.zeros(3)})

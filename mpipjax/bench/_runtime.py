@@ -144,11 +144,31 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
   for t in range(min(ticks, 200)):
     jax_commands.append(np.asarray(jax_tick(t)))
   box[0] = jctl.init(key)
-  jax_times, jax_cpu = blocks(jax_tick, min(ticks, 400), max(n_blocks // 2, 2))
+  step_times, _ = blocks(jax_tick, min(ticks, 400), max(n_blocks // 2, 2))
+
+  # the online controller (controllers.online): the same step with its state packed into one
+  # buffer per dtype, so that three arrays cross per tick instead of ~25
+  on = controllers.online(jctl, key)
+  t0 = time.perf_counter()
+  jax.block_until_ready(on.step(on.pack(state), o_j[0], m_j[0]))
+  compile_s += time.perf_counter() - t0
+  packed = [on.init()]
+
+  def online_tick(t):
+    packed[0], cmd = on.step(packed[0], o_j[t], m_j[t])
+    cmd.block_until_ready()
+    return cmd
+
+  online_commands = [np.asarray(online_tick(t)) for t in range(min(ticks, 200))]
+  packed[0] = on.init()
+  jax_times, jax_cpu = blocks(online_tick, min(ticks, 400), max(n_blocks // 2, 2))
+  if not np.array_equal(np.array(online_commands), np.array(jax_commands)):
+    raise AssertionError("controllers.online: commands differ from the jitted step's")
   diff = float(np.abs(np.array(np_commands) - np.array(jax_commands)).max())
 
   np_hz = 1.0 / float(np.median(np_times))
   jax_hz = 1.0 / float(np.median(jax_times))
+  step_hz = 1.0 / float(np.median(step_times))
   np_cpu_hz = 1.0 / float(np.median(np_cpu))
   jax_cpu_hz = 1.0 / float(np.median(jax_cpu))
   return {
@@ -173,6 +193,8 @@ def bench(model_name: str, setting: str, ticks: int, n_blocks: int) -> dict:
       "min": 1e3 * float(jax_times.min()),
       "max": 1e3 * float(jax_times.max()),
     },
+    "jax_step_ticks_per_s": step_hz,
+    "jax_online_vs_step": jax_hz / step_hz,
     "numpy_ticks_per_cpu_s": np_cpu_hz,
     "jax_ticks_per_cpu_s": jax_cpu_hz,
     "numpy_vs_jax_cpu": np_cpu_hz / jax_cpu_hz,
@@ -201,7 +223,8 @@ def run(args: argparse.Namespace) -> None:
         f"{m:9s} {s:12s} E={r['ensemble']:3d} W={r['weights']:3d} K={r['candidates']:3d} "
         f"T={r['iterations']:3d} | NumPy {r['numpy_ticks_per_s']:7.0f} ticks/s "
         f"({r['numpy_ms_per_tick']['median']:.3f} ms), {r['numpy_ticks_per_cpu_s']:7.0f} "
-        f"per CPU-s | JAX jit per tick {r['jax_ticks_per_s']:6.0f} ticks/s, "
+        f"per CPU-s | JAX online {r['jax_ticks_per_s']:6.0f} ticks/s "
+        f"(jitted step {r['jax_step_ticks_per_s']:6.0f}), "
         f"{r['jax_ticks_per_cpu_s']:6.0f} per CPU-s | NumPy/paper "
         f"{r['numpy_vs_paper_15hz']:5.0f}x | NumPy/JAX {r['numpy_vs_jax']:4.2f}x wall, "
         f"{r['numpy_vs_jax_cpu']:4.2f}x CPU | max |cmd diff| "
@@ -211,8 +234,9 @@ def run(args: argparse.Namespace) -> None:
   load = os.getloadavg() if hasattr(os, "getloadavg") else None
   print(f"load average at the end {load}", flush=True)
   out = {
-    "what": "control ticks per second, one CPU core: frozen NumPy runtime vs jitted JAX "
-    "MPIP controller called one tick at a time (float64, identical settings)",
+    "what": "control ticks per second, one CPU core: frozen NumPy runtime vs the JAX MPIP "
+    "controller called one tick at a time (controllers.online; jax_step_ticks_per_s: its jitted "
+    "step with the whole state as arguments) (float64, identical settings)",
     "paper_hz": PAPER_HZ,
     "goal_hz": 1000.0,
     "machine": {

@@ -1,6 +1,9 @@
 """Control ticks per second of the frozen NumPy runtime (filter update + MPC) on one CPU core,
 against the paper's ~15 Hz on the prosthesis' embedded computer and against the JAX MPIP
-controller jitted and called one tick at a time (the same settings, so the same commands).
+controller called one tick at a time (the same settings, so the same commands): as an online
+controller (``controllers.online``: its state packed into one buffer per dtype, three arrays
+crossing per tick; the headline JAX figure) and as its plain jitted step (the whole state, ~25
+arrays, as arguments and results; ``jax_step_ticks_per_s``).
 
 Models: "synthetic" (the 7-channel synthetic strides, 20 demos, 8 von Mises bases: E = 20,
 W = 56), "table1" (14 channels like the Table 1 IP, 40 demos, 10 bases: E = 40, W = 140) and
