@@ -284,7 +284,8 @@ def _solve_weights(h, g, c, lo, hi, s, k, cfg, params):
 
 
 def bench_tick(model, ticks: int):
-  """Rate of one full MPIP control tick: filter step + MPC solve, jitted, called per tick."""
+  """Rate of one full MPIP control tick: filter step + MPC solve, jitted, called per tick (the
+  plain step with its whole state, and ``controllers.online``)."""
   obs, _ = synthetic.stream(4, seed=7, offset=0.01)
   mask = np.zeros(obs.shape, bool)
   mask[:, OBSERVED] = True
@@ -310,6 +311,15 @@ def bench_tick(model, ticks: int):
       t0 = time.perf_counter()
       state, cmd, _ = jax.block_until_ready(step(state, a, b))
       ts.append(time.perf_counter() - t0)
+    # the same ticks through controllers.online (the state packed: 3 arrays cross, not ~25)
+    on = controllers.online(ctrl, jax.random.PRNGKey(0))
+    packed, _ = jax.block_until_ready(on.step(on.init(), o_t[0], m_t[0]))  # compile
+    ts_online = []
+    for t in range(1, ticks + 1):
+      a, b = o_t[t % len(o_t)], m_t[t % len(o_t)]
+      t0 = time.perf_counter()
+      packed, cmd = jax.block_until_ready(on.step(packed, a, b))
+      ts_online.append(time.perf_counter() - t0)
     run = jax.jit(lambda k, oo, mm: controllers.run(ctrl, k, oo, mm)[1])
     jax.block_until_ready(run(jax.random.PRNGKey(0), o[:ticks], m[:ticks]))
     t0 = time.perf_counter()
@@ -321,6 +331,8 @@ def bench_tick(model, ticks: int):
       time_median_s=float(np.median(ts)),
       time_p99_s=float(np.quantile(ts, 0.99)),
       rate_hz=1.0 / float(np.mean(ts)),
+      online_time_per_tick_s=float(np.mean(ts_online)),
+      online_rate_hz=1.0 / float(np.mean(ts_online)),
       scan_time_per_tick_s=scan_s,
     )
   out["mpip"]["ratio_vs_paper_15hz"] = out["mpip"]["rate_hz"] / 15.0
@@ -440,6 +452,7 @@ def main(argv=None):
       f"[tick] {name:12s} {1e3 * s['time_per_tick_s']:7.3f} ms/tick (p99 "
       f"{1e3 * s['time_p99_s']:.3f} ms) = {s['rate_hz']:8.0f} Hz"
       + (f"  = {s['rate_hz'] / 15.0:.0f}x the paper's ~15 Hz" if name != "reactive_ip" else "")
+      + f"; online {1e3 * s['online_time_per_tick_s']:.3f} ms = {s['online_rate_hz']:.0f} Hz"
     )
     rows.append(
       dict(family="tick", solver=name, n=s["ticks"], time_per_solve_ms=1e3 * s["time_per_tick_s"])
