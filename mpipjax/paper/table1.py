@@ -108,7 +108,7 @@ def default_config() -> config_lib.Config:
   base = config_lib.Config()
   cost = dataclasses.replace(
     base.mpc.cost,
-    weights=config_lib.CostWeights(control_change=0.1, control_mahalanobis=0.3),
+    weights=config_lib.CostWeights(control_change=0.1, control_mahalanobis=3.0),
     knee_channels=("knee_contact_vertical_r",),
     muscle_channels=(PROSTHETIC_MUSCLES,),
     prosthesis_ankle="prosthesis_ankle_angle",
