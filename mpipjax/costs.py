@@ -273,6 +273,24 @@ def shift_phase(phases, shift, cyclic: bool):
 # ---- the terms --------------------------------------------------------------------------
 
 
+def control_prior_eigh(model: IPModel, control_index):
+  """`(lam (U,), V (U, U))`: ascending eigenvalues and eigenvectors of the IP prior covariance of
+  the control weights (``model.weight_cov`` restricted to `control_index`, symmetrised).
+
+  A fitted model's covariance is a constant of any compiled tick: it is decomposed once, in NumPy
+  while tracing (indexed as NumPy first: indexing the array inside a trace would stage the
+  decomposition into every tick). A traced model (e.g. vmapped over models) is decomposed in JAX.
+  """
+  iu = np.asarray(control_index)
+  if isinstance(model.weight_cov, jax.core.Tracer):
+    cov = model.weight_cov[np.ix_(iu, iu)]
+    return jnp.linalg.eigh(0.5 * (cov + cov.T))
+  c = np.asarray(model.weight_cov)[np.ix_(iu, iu)]
+  lam, vecs = np.linalg.eigh(0.5 * (c + c.T))
+  dtype = model.weight_cov.dtype
+  return jnp.asarray(lam, dtype), jnp.asarray(vecs, dtype)
+
+
 def control_prior(model: IPModel, control_index, floor, ridge):
   """Mean `(U,)` and regularised precision `(U, U)` of the IP prior over the control weights.
 
@@ -295,20 +313,13 @@ def control_prior(model: IPModel, control_index, floor, ridge):
     `(mu_c (U,), precision (U, U))`.
   """
   iu = np.asarray(control_index)
-  if isinstance(model.weight_cov, jax.core.Tracer):
-    cov = model.weight_cov[np.ix_(iu, iu)]
-    lam, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))
-  else:  # a fitted model's constant: decomposed once, while tracing (no eigh in every tick);
-    # indexed as NumPy, since indexing the array inside a trace would stage it
-    c = np.asarray(model.weight_cov)[np.ix_(iu, iu)]
-    lam_np, vecs_np = np.linalg.eigh(0.5 * (c + c.T))
-    cov = model.weight_cov
-    lam, vecs = jnp.asarray(lam_np, cov.dtype), jnp.asarray(vecs_np, cov.dtype)
+  lam, vecs = control_prior_eigh(model, iu)
+  dtype = model.weight_cov.dtype
   lam = jnp.maximum(lam, 0.0)
-  tiny = jnp.finfo(cov.dtype).tiny
+  tiny = jnp.finfo(dtype).tiny
   top = jnp.maximum(lam[-1], tiny)
   lam = jnp.maximum(lam, floor * top) + ridge * top
-  lam = jnp.maximum(lam, jnp.finfo(cov.dtype).eps * top)
+  lam = jnp.maximum(lam, jnp.finfo(dtype).eps * top)
   precision = (vecs / lam) @ vecs.T
   return model.weight_mean[iu], 0.5 * (precision + precision.T)
 

@@ -567,9 +567,7 @@ def shrink_into_ellipsoid(trust: TrustRegion, v):
 
 def principal_control_directions(model: IPModel, control_index, r: int) -> jax.Array:
   """`(U, r)` top-`r` eigenvectors of the prior covariance of the control weights."""
-  iu = np.asarray(control_index)
-  cov = model.weight_cov[iu][:, iu]
-  _, vecs = jnp.linalg.eigh(0.5 * (cov + cov.T))  # ascending eigenvalues
+  _, vecs = costs_lib.control_prior_eigh(model, control_index)  # ascending eigenvalues
   return vecs[:, ::-1][:, :r]
 
 

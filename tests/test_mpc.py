@@ -598,6 +598,9 @@ def test_the_control_prior_of_a_fitted_model_is_decomposed_once_not_in_every_tic
   )
   traced = lambda cov, f: costs.control_prior(model._replace(weight_cov=cov), iu, f, 0.0)[1]
   assert "eigh" in str(jax.make_jaxpr(traced)(model.weight_cov, 1e-3))
+  # the control subspace's directions come from the same decomposition, once
+  dirs = lambda: mpc.principal_control_directions(model, iu, 2)
+  assert "eigh" not in str(jax.make_jaxpr(dirs)())
 
 
 def test_large_mahalanobis_weight_pulls_the_solution_to_the_prior_mean():
