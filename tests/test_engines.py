@@ -276,3 +276,30 @@ def test_count_printer_reports_items_done_and_ends_its_line(capsys):
   err = capsys.readouterr().err
   assert err.endswith("\n") and err.count("\n") == 1
   assert "1/3 walkers" in err and "s left" in err and err.rstrip().split("\r")[-1].count("3/3")
+
+
+def test_channel_reader_walkers_reads_each_walker_afresh_in_threads(setup):
+  # reader.walkers == reset + all() walker by walker (bit for bit), whatever the thread count
+  # and whichever other walkers are read with it; the engine's channels are these readings
+  tm, out = setup
+  res = out["mujoco"][0]
+  batched, states = _population(tm, 3)
+  eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.3, control_dt=0.01), nthread=2)
+  r = eng.run(batched, states, prosthesis=np.array([0.0, 0.05, -0.05]), log=True, channels=True)
+  st, u = r.log["state"], r.log["ctrl"]
+  serial = E.ChannelReader(tm, nthread=1)
+  want = []
+  for j in range(3):
+    serial.reset()
+    want.append(serial.all(st[j], u[j], chunk=16))
+  for nthread in (1, 2, 3):
+    got = E.ChannelReader(tm, nthread=nthread).walkers(st, u, chunk=16)
+    for j in range(3):
+      np.testing.assert_array_equal(got[j], want[j])
+  alone = E.ChannelReader(tm, nthread=2).walkers([st[2], st[1][:7]], [u[2], u[1][:7]], chunk=16)
+  np.testing.assert_array_equal(alone[0], want[2])
+  np.testing.assert_array_equal(alone[1], want[1][:7])
+  np.testing.assert_array_equal(r.channels[1], E.ChannelReader(tm).walkers([st[1]], [u[1]])[0])
+  assert res.channels is None  # (the fixture's runs keep no channels)
+  with pytest.raises(ValueError, match="one series per walker"):
+    serial.walkers(st, u[:2])

@@ -268,13 +268,12 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
     channels = triples
   else:
     runner = engines.MujocoEngine(tm, rc, nthread=config.threads)
-    reader = engines.ChannelReader(tm, dtype=None)
+    reader = engines.ChannelReader(tm, dtype=None, nthread=config.threads)
     res = runner.run(batched, states, prosthesis=policy, log=True, progress=show)
     assert res.log is not None  # log=True
     idx, side_i = tm.sensors, tm.spring_side
-    counted = engines.count_printer("channels", n)  # ~1 s per walker of 30 s (0.3 ms a sample)
+    cuts = []  # (walker, stride bounds) of the walkers with strides
     for w in range(n):
-      counted(w)
       load = (
         res.log["sensordata"][w, :, idx.heel[side_i]] + res.log["sensordata"][w, :, idx.toe[side_i]]
       ) / idx.total_weight
@@ -282,19 +281,29 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
         load, control_dt, cut, t_alive=res.time_alive[w], duration=config.duration
       )
       bounds = [(int(a), int(b)) for a, b in zip(start, stop)]
-      if not bounds:
-        continue
-      lo, hi = bounds[0][0], bounds[-1][1]
-      samples, channels = channel_samples(
-        tm, res.log["state"][w, lo : hi + 1], res.log["ctrl"][w, lo : hi + 1], reader
+      if bounds:
+        cuts.append((w, bounds))
+    channels = reader.channels
+    names = [c[0] for c in channels]
+    # each walker's span from its first stride's start to its last's end, read from a fresh
+    # solver state (channel_samples), in blocks of walkers spread over the reader's threads
+    counted = engines.count_printer("channels", len(cuts))  # ~0.1 ms a sample on one core
+    block = 4 * reader.nthread
+    for i in range(0, len(cuts), block):
+      counted(i)
+      part = cuts[i : i + block]
+      spans = [(bounds[0][0], bounds[-1][1] + 1) for _, bounds in part]
+      read = reader.walkers(
+        [res.log["state"][w, lo:hi] for (w, _), (lo, hi) in zip(part, spans)],
+        [res.log["ctrl"][w, lo:hi] for (w, _), (lo, hi) in zip(part, spans)],
       )
-      names = [c[0] for c in channels]
-      samples = augment.with_knee_loads(
-        config.knee_load, tm.model, tm.layout, res.log["state"][w], samples, names, control_dt, lo
-      )
-      for a, b in bounds:
-        trajs.append(samples[a - lo : b - lo])
-    counted(n)
+      for (w, bounds), (lo, _), samples in zip(part, spans, read):
+        samples = augment.with_knee_loads(
+          config.knee_load, tm.model, tm.layout, res.log["state"][w], samples, names, control_dt, lo
+        )
+        for a, b in bounds:
+          trajs.append(samples[a - lo : b - lo])
+    counted(len(cuts))
   if len(trajs) < 2:
     raise ValueError(
       f"config: only {len(trajs)} clean strides from {n} walkers over {config.duration} s "

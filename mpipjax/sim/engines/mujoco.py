@@ -56,18 +56,22 @@ class ChannelReader:
   """Sensor channels of many plain-MuJoCo physics states (one jitted channel program).
 
   ``dtype``: the channel math's float type (None: JAX's default, float64 under x64).
+  ``nthread``: threads of :meth:`walkers` (default: every CPU).
 
   Readings are ``mj_forward`` passes on one ``MjData`` in the order given, and the constraint
   solver of each starts from the last one's accelerations (``qacc_warmstart``), which moves the
   contact forces at the solver's tolerance. :meth:`reset` starts afresh, so that a run does not
-  depend on what was read before it.
+  depend on what was read before it; :meth:`walkers` reads each walker's series from a fresh
+  solver state, so that a walker's channels depend on its own states only.
   """
 
-  def __init__(self, world: World, dtype=jnp.float32):
+  def __init__(self, world: World, dtype=jnp.float32, nthread: int | None = None):
     self.dtype = dtype
     self.m = world.model
     self.slay = sensors_lib.sensor_layout(world.model, world.model_config)
     self.d = mujoco.MjData(self.m)
+    self.nthread = max(1, int(nthread or os.cpu_count() or 1))
+    self._datas: list[mujoco.MjData] = []  # one per thread of :meth:`walkers`
     slay = self.slay
     self._observed, self._all = _shared(
       world,
@@ -85,9 +89,9 @@ class ChannelReader:
     """Forget the previous readings (the solver's warm start)."""
     mujoco.mj_resetData(self.m, self.d)
 
-  def _inputs(self, states, ctrls, observed_only: bool = False):
+  def _inputs(self, states, ctrls, observed_only: bool = False, d: mujoco.MjData | None = None):
     x = sensors_lib.inputs_from_mujoco_states(
-      self.m, self.d, self.slay, states, ctrls, _STATE, observed_only
+      self.m, self.d if d is None else d, self.slay, states, ctrls, _STATE, observed_only
     )
     # NumPy arrays straight into the jitted program (an eager jnp.asarray per field cost more
     # than the channel math); a dtype is converted by NumPy, rounding as XLA would
@@ -100,14 +104,48 @@ class ChannelReader:
 
   def all(self, states, ctrls, chunk: int = 512) -> np.ndarray:
     """``(N, nstate), (N, nu) -> (N, C)``: every channel, in chunks of one compiled shape."""
+    return self._all_on(self.d, states, ctrls, chunk)
+
+  def _all_on(self, d: mujoco.MjData, states, ctrls, chunk: int) -> np.ndarray:
     parts = []
     for i in range(0, len(states), chunk):
-      batch = self._inputs(states[i : i + chunk], ctrls[i : i + chunk])
+      batch = self._inputs(states[i : i + chunk], ctrls[i : i + chunk], d=d)
       n = len(states[i : i + chunk])
       if n < chunk and len(states) > chunk:  # pad: one compiled shape
         batch = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], chunk - n, 0)]), batch)
       parts.append(np.asarray(self._all(batch), np.float64)[:n])
     return np.concatenate(parts, 0)
+
+  def walkers(self, states, ctrls, chunk: int = 512) -> list[np.ndarray]:
+    """Every channel of each walker's series: ``states[j] (T_j, nstate), ctrls[j] (T_j, nu) ->
+    [(T_j, C)]``.
+
+    Each walker is read in time order from a fresh solver state (``reset`` and then
+    :meth:`all` on it alone: the same numbers), on its own ``MjData``; walkers run in
+    ``nthread`` threads (MuJoCo's calls release the GIL; the NumPy gathering between them
+    does not), so the result does not depend on the thread count or on the other walkers.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    if len(states) != len(ctrls):
+      raise ValueError(f"states, ctrls: expected one series per walker, got {len(states)} and {len(ctrls)}")
+    nthread = min(self.nthread, len(states))
+    while len(self._datas) < nthread:
+      self._datas.append(mujoco.MjData(self.m))
+    free = list(self._datas[:nthread])
+
+    def read(j: int) -> np.ndarray:
+      d = free.pop()  # list.pop is atomic: each running task holds its own MjData
+      try:
+        mujoco.mj_resetData(self.m, d)
+        return self._all_on(d, states[j], ctrls[j], chunk)
+      finally:
+        free.append(d)
+
+    if nthread == 1:
+      return [read(j) for j in range(len(states))]
+    with ThreadPoolExecutor(nthread) as pool:
+      return list(pool.map(read, range(len(states))))
 
 
 class _HostController:
@@ -202,7 +240,7 @@ class MujocoEngine:
   def reader(self) -> ChannelReader:
     """The channel reader of this engine's world (built on first use)."""
     if self._reader is None:
-      self._reader = ChannelReader(self.world)
+      self._reader = ChannelReader(self.world, nthread=self.nthread)
     return self._reader
 
   def run(
@@ -332,10 +370,8 @@ class MujocoEngine:
     values: np.ndarray | None = None
     names: tuple[str, ...] = ()
     if channels:
-      st, u = stacked["state"], stacked["ctrl"]
-      t_len = st.shape[1]
-      values = self.reader.all(st.reshape(n * t_len, -1), u.reshape(n * t_len, -1))
-      values = values.reshape(n, t_len, -1)
+      # each walker on a fresh solver state, the walkers in threads
+      values = np.stack(self.reader.walkers(stacked["state"], stacked["ctrl"]), 0)
       names = self.reader.names
     return RolloutResult(
       t_alive,
