@@ -303,3 +303,28 @@ def test_channel_reader_walkers_reads_each_walker_afresh_in_threads(setup):
   assert res.channels is None  # (the fixture's runs keep no channels)
   with pytest.raises(ValueError, match="one series per walker"):
     serial.walkers(st, u[:2])
+
+
+def test_a_large_controller_state_steps_one_walker_at_a_time(setup):
+  # above PER_WALKER_BYTES the engine loops the single-walker step over the walkers (the
+  # vmapped program runs out of cache); the walk is the same as the vmapped one's
+  tm, _ = setup
+  batched, states = _population(tm, 2)
+  eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.08, control_dt=0.01), nthread=1)
+
+  def step(c, obs):
+    c = 0.5 * c + jnp.sum(obs) * 1e-3
+    return c, -0.01 * jnp.tanh(c[0] + c[-1])
+
+  record = lambda c: c[:2]
+  runs = {}
+  for size in (16, E.PER_WALKER_BYTES // 4 + 1):  # float32 entries: below and above
+    p = P.ControlledProsthesis(jnp.zeros((2, size), jnp.float32), step, every=2, record=record)
+    assert E.state_bytes_per_walker(p.init) == 4 * size
+    assert E.mujoco._HostController(p, eng.reader).looped == (size > 16)
+    runs[size] = eng.run(batched, states, prosthesis=p, channels=True)
+  small, large = runs.values()
+  np.testing.assert_array_equal(large.commands, small.commands)
+  np.testing.assert_array_equal(large.records, small.records)
+  np.testing.assert_array_equal(large.channels, small.channels)
+  assert np.ptp(large.commands[0]) > 0  # the commands moved

@@ -466,14 +466,14 @@ def engine_for(walkers: Walkers, config: ClosedLoopConfig):
 
 
 def _prosthesis_fns(walkers: Walkers, controller: Controller, model, latent: tuple):
-  """The engine-side step and record functions of ``controller`` reading ``model``'s channels,
-  made once per (controller, model, latent) and population (``walkers.engines`` keeps them and
-  the objects they were made for): an engine compiles one program per function, so the next
-  run of the same controller reuses it."""
+  """The engine-side step and record functions of ``controller`` reading ``model``'s channels
+  and its jitted batched init, made once per (controller, model, latent) and population
+  (``walkers.engines`` keeps them and the objects they were made for): an engine compiles one
+  program per function, so the next run of the same controller reuses them."""
   key = ("prosthesis", id(controller), id(model), latent)
   hit = walkers.engines.get(key)
   if hit is not None and hit[0] is controller and hit[1] is model:
-    return hit[2], hit[3]
+    return hit[2], hit[3], hit[4]
   obs_index, obs_mask = _observation_map(model)
   take, mask = jnp.asarray(np.maximum(obs_index, 0)), jnp.asarray(obs_mask)
   dtype = model.weight_mean.dtype if model is not None else jnp.float32
@@ -498,8 +498,9 @@ def _prosthesis_fns(walkers: Walkers, controller: Controller, model, latent: tup
         parts.append(controllers_lib.mpip_log_vector(c.log))
       return jnp.concatenate(parts)
 
-  walkers.engines[key] = (controller, model, step, record)
-  return step, record
+  init = jax.jit(jax.vmap(controller.init))  # one program for every run of the controller
+  walkers.engines[key] = (controller, model, step, record, init)
+  return step, record, init
 
 
 def _record(
@@ -508,13 +509,13 @@ def _record(
   """Walk ``controller`` on every walker: (names, values (n, T, C), time_alive, fell, commands
   (n, T), forecasts (n, T, L, A) or None, phase velocity (n, T) or None, MPC log or None)."""
   engine_for(walkers, config)  # built (and cached) outside the x64 context, as before
-  step, record = _prosthesis_fns(walkers, controller, model, tuple(latent))
+  step, record, init_fn = _prosthesis_fns(walkers, controller, model, tuple(latent))
   # The MJX engine runs in float64 (its controller state is made there too, as its program
   # will see it); the MuJoCo engine in the caller's precision.
   x64 = jax.enable_x64(True) if config.engine == "mjx" else contextlib.nullcontext()
   with x64:
     init = _with_settings(
-      jax.jit(jax.vmap(controller.init))(controller_keys(walkers, config.seed + 7)),
+      init_fn(controller_keys(walkers, config.seed + 7)),
       mpc_params,
       curves,
     )

@@ -19,7 +19,12 @@ import time
 import numpy as np
 
 from mpipjax.sim.engines.mjx import MjxEngine
-from mpipjax.sim.engines.mujoco import ChannelReader, MujocoEngine
+from mpipjax.sim.engines.mujoco import (
+  PER_WALKER_BYTES,
+  ChannelReader,
+  MujocoEngine,
+  state_bytes_per_walker,
+)
 from mpipjax.sim.step import RolloutConfig
 from mpipjax.sim.world import World
 
@@ -28,9 +33,11 @@ __all__ = [
   "ChannelReader",
   "MjxEngine",
   "MujocoEngine",
+  "PER_WALKER_BYTES",
   "count_printer",
   "make",
   "progress_printer",
+  "state_bytes_per_walker",
 ]
 
 ENGINES = {"mujoco": MujocoEngine, "mjx": MjxEngine}

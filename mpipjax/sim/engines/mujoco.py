@@ -128,7 +128,9 @@ class ChannelReader:
     from concurrent.futures import ThreadPoolExecutor
 
     if len(states) != len(ctrls):
-      raise ValueError(f"states, ctrls: expected one series per walker, got {len(states)} and {len(ctrls)}")
+      raise ValueError(
+        f"states, ctrls: expected one series per walker, got {len(states)} and {len(ctrls)}"
+      )
     nthread = min(self.nthread, len(states))
     while len(self._datas) < nthread:
       self._datas.append(mujoco.MjData(self.m))
@@ -148,31 +150,61 @@ class ChannelReader:
       return list(pool.map(read, range(len(states))))
 
 
+# A controller state larger than this per walker is stepped one walker at a time (one jitted
+# single-walker program in a loop) rather than vmapped over the walkers. Measured on a 2-core
+# CPU with the Table 1 MPIP controller (2,377 ensemble members, 1.4 MB of float32 ensemble per
+# walker): 8 walkers vmapped 56-69 ms a tick, one at a time 8 x 3.3 ms, because the vmapped
+# program's [8, 2377, 150] passes run out of cache. The two orders round the float32 matrix
+# products differently (a loop step is bit for bit the single-walker step, not the vmapped one).
+PER_WALKER_BYTES = 1 << 20
+
+
+def state_bytes_per_walker(init) -> float:
+  """The bytes of a batched controller state ``init`` per walker (its leading axis)."""
+  leaves = jax.tree.leaves(init)
+  n = np.shape(leaves[0])[0] if leaves and np.ndim(leaves[0]) else 1
+  return sum(np.dtype(x.dtype).itemsize * np.size(x) for x in leaves) / max(n, 1)
+
+
 class _HostController:
-  """A :class:`ControlledProsthesis` called from the host at its ticks."""
+  """A :class:`ControlledProsthesis` called from the host at its ticks: vmapped over the
+  walkers, or one walker at a time where its state exceeds :data:`PER_WALKER_BYTES`."""
 
   def __init__(self, p: ControlledProsthesis, reader: ChannelReader):
     self.p, self.reader = p, reader
-    self.state = p.init
+    self.looped = state_bytes_per_walker(p.init) > PER_WALKER_BYTES
+    wrap = (lambda f: f) if self.looped else jax.vmap
     self._step, self._record = _shared(
       p.step,
-      ("controller", p.record),
-      lambda: (
-        jax.jit(jax.vmap(p.step)),
-        None if p.record is None else jax.jit(jax.vmap(p.record)),
-      ),
+      ("controller", p.record, self.looped),
+      lambda: (jax.jit(wrap(p.step)), None if p.record is None else jax.jit(wrap(p.record))),
     )
+    if self.looped:
+      n = np.shape(jax.tree.leaves(p.init)[0])[0]
+      self.states = [jax.tree.map(lambda x, j=j: x[j], p.init) for j in range(n)]
+    else:
+      self.state = p.init
     self.command: np.ndarray | None = None
     self.record: np.ndarray | None = None  # of the state after the last tick
     self.calls = 0
 
   def __call__(self, states, ctrls) -> np.ndarray:
     if self.calls % self.p.every == 0:
-      observed = self.reader.observed(states, ctrls)
-      self.state, cmd = self._step(self.state, jnp.asarray(observed))
-      self.command = np.asarray(cmd, np.float64).reshape(-1)
-      if self._record is not None:
-        self.record = np.asarray(self._record(self.state))
+      observed = jnp.asarray(self.reader.observed(states, ctrls))
+      if self.looped:
+        rows = np.asarray(observed)  # the vmapped path's dtype, one row per walker
+        cmds = []
+        for j, row in enumerate(rows):
+          self.states[j], cmd = self._step(self.states[j], row)
+          cmds.append(cmd)
+        self.command = np.asarray(jnp.stack(cmds), np.float64).reshape(-1)
+        if self._record is not None:
+          self.record = np.stack([np.asarray(self._record(s)) for s in self.states])
+      else:
+        self.state, cmd = self._step(self.state, observed)
+        self.command = np.asarray(cmd, np.float64).reshape(-1)
+        if self._record is not None:
+          self.record = np.asarray(self._record(self.state))
     self.calls += 1
     assert self.command is not None
     return self.command
