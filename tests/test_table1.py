@@ -524,3 +524,23 @@ def device_loop_sensor_channels():
   from mpipjax.sim import sensors
 
   return sensors.OBSERVED
+
+
+def test_training_walkers_walk_a_set_of_curves_once(result):
+  # the searches and the identification of a run share one TrainingWalkers: a set measured
+  # before (the quasi-passive reference) returns the first walk's numbers, as copies; a walk
+  # is deterministic (a fresh object walks the same numbers)
+  cfg, _, _ = result
+  tw = best_curve.TrainingWalkers(cfg)
+  qp = best_curve.curve(best_curve.quasi_passive_shape(cfg.demos.quasi_passive), tw.bounds)
+  first = tw.measure(qp[None])
+  first["knee"]["stride"][:] = -1.0  # the caller's copy
+  again = tw.measure(qp[None])
+  assert tw.walked == 1
+  fresh = best_curve.TrainingWalkers(cfg).measure(qp[None])
+  for cost in ("knee", "intact_knee", "muscle"):
+    np.testing.assert_array_equal(again[cost]["stride"], fresh[cost]["stride"])
+  np.testing.assert_array_equal(again["fell"], fresh["fell"])
+  assert np.all(again["knee"]["stride"] > 0)
+  tw.measure(np.stack([qp, 0.5 * qp]))
+  assert tw.walked == 3

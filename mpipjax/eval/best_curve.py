@@ -251,7 +251,12 @@ def walker_measures(run: closed_loop.ClosedLoopRun, knee: str = COSTS["knee"]) -
 
 class TrainingWalkers:
   """The training walkers of ``cfg.yardstick`` (its seed, walkers, duration and engine; the
-  world, walker and prosthesis tick of ``cfg``), walking fixed curves: :meth:`measure`."""
+  world, walker and prosthesis tick of ``cfg``), walking fixed curves: :meth:`measure`.
+
+  One object serves every search and identification of a run: the engine's programs are
+  compiled once, and a set of curves measured before (the quasi-passive reference of each
+  search) is not walked again (a walk is deterministic: the same curves give the same numbers).
+  """
 
   def __init__(self, cfg: config_lib.Config):
     ys = cfg.yardstick
@@ -269,11 +274,19 @@ class TrainingWalkers:
     self.controller = make_controller(cfg, self.walkers, curve(quasi_passive_shape(0.0)))
     self.tiled: dict[int, closed_loop.Walkers] = {}
     self.walked = 0  # curves walked so far
+    self._measured: dict[tuple, dict] = {}  # measure's results by the curves' bytes
 
   def measure(self, curves: np.ndarray) -> dict:
     """Walk ``curves`` (P, G), each on a copy of the walkers, in one run: ``{cost: {per:
-    (P, n)}}`` walker measures (:func:`walker_measures`), ``"fell"`` and ``"strides"`` (P, n)."""
+    (P, n)}}`` walker measures (:func:`walker_measures`), ``"fell"`` and ``"strides"`` (P, n).
+    The same ``curves`` measured again return the first walk's numbers (copies) unwalked."""
     curves = np.asarray(curves, np.float64)
+    key = (curves.shape, curves.tobytes())
+    if key not in self._measured:
+      self._measured[key] = self._walk(curves)
+    return _copy_measures(self._measured[key])
+
+  def _walk(self, curves: np.ndarray) -> dict:
     p, n = len(curves), len(self.walkers.states)
     if p not in self.tiled:
       self.tiled[p] = closed_loop.tile_walkers(self.walkers, p) if p > 1 else self.walkers
@@ -291,6 +304,10 @@ class TrainingWalkers:
     out["strides"] = m["strides"].reshape(p, n)
     self.walked += p
     return out
+
+
+def _copy_measures(m: dict) -> dict:
+  return {k: _copy_measures(v) if isinstance(v, dict) else np.array(v) for k, v in m.items()}
 
 
 def require_3d_walker(cfg: config_lib.Config, what: str) -> None:
@@ -362,15 +379,22 @@ def make_controller(cfg: config_lib.Config, walkers: closed_loop.Walkers, offset
   )
 
 
-def search(cfg: config_lib.Config, cost: str, per: str | None = None, log=None) -> dict:
-  """The best fixed curve for ``cost`` on ``cfg.yardstick``'s training walkers: a JSON-able
+def search(
+  cfg: config_lib.Config,
+  cost: str,
+  per: str | None = None,
+  log=None,
+  walkers: TrainingWalkers | None = None,
+) -> dict:
+  """The best fixed curve for ``cost`` on ``cfg.yardstick``'s training walkers (``walkers``: a
+  :class:`TrainingWalkers` of ``cfg`` to reuse, e.g. across the costs of one run): a JSON-able
   dict with the shape, the tabulated curve, the training cost (% vs quasi-passive), falls,
   the search history and its speed."""
   ys = cfg.yardstick
   per = ys.per if per is None else per
   say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
   t0 = time.perf_counter()
-  obj = Objective(cfg, cost, per)
+  obj = Objective(cfg, cost, per, walkers)
   say(
     f"best fixed curve ({cost}, per {per}): {ys.walkers} training walkers x {ys.duration:.0f} s, "
     f"population {ys.population}, {ys.generations} generations"

@@ -303,10 +303,13 @@ def calibration_part(cfg, name: str, run: closed_loop.ClosedLoopRun, path: str) 
   return res
 
 
-def identification_table(cfg, model: IPModel, path: str, ip_fp: str, resume: bool) -> dict:
+def identification_table(
+  cfg, model: IPModel, path: str, ip_fp: str, resume: bool, training=None
+) -> dict:
   """The identification table (``eval.identification``) of ``model`` on the training walkers
-  of ``[yardstick]``: its principal control directions and the direction of every best fixed
-  curve of this run, about the quasi-passive curve; written to ``cfg.run_dir`` and ``path``."""
+  of ``[yardstick]`` (``training``: a ``best_curve.TrainingWalkers`` of ``cfg`` to reuse): its
+  principal control directions and the direction of every best fixed curve of this run, about
+  the quasi-passive curve; written to ``cfg.run_dir`` and ``path``."""
   import json as json_lib
 
   found = {}
@@ -327,7 +330,7 @@ def identification_table(cfg, model: IPModel, path: str, ip_fp: str, resume: boo
     f"identification: {ys.identify_directions} principal directions + {len(found)} best "
     f"curves, +-{ys.identify_step} rad on {ys.walkers} training walkers"
   )
-  training = best_curve.TrainingWalkers(cfg)
+  training = best_curve.TrainingWalkers(cfg) if training is None else training
   base = best_curve.curve(best_curve.quasi_passive_shape(cfg.demos.quasi_passive), training.bounds)
   m = training.measure(base[None])
   ok = m["strides"][0] > 0
@@ -349,17 +352,19 @@ def identification_table(cfg, model: IPModel, path: str, ip_fp: str, resume: boo
   return res
 
 
-def best_fixed_curve(cfg: config_lib.Config, name: str, path: str, resume: bool = False) -> dict:
+def best_fixed_curve(
+  cfg: config_lib.Config, name: str, path: str, resume: bool = False, training=None
+) -> dict:
   """The search result of row ``name`` (:data:`BEST_FIXED_ROWS`): read from ``path`` when
-  resuming and its settings match, else searched on ``[yardstick]``'s training walkers and
-  written there."""
+  resuming and its settings match, else searched on ``[yardstick]``'s training walkers
+  (``training``: a ``best_curve.TrainingWalkers`` of ``cfg`` to reuse) and written there."""
   fp = store.yardstick_fingerprint(cfg, BEST_FIXED_ROWS[name])
   if resume and os.path.exists(path):
     found = best_curve.load(path)
     if found.get("fingerprint") == fp:
       _progress(f"resumed the {name} curve from {path}")
       return found
-  found = best_curve.search(cfg, BEST_FIXED_ROWS[name], log=_progress)
+  found = best_curve.search(cfg, BEST_FIXED_ROWS[name], log=_progress, walkers=training)
   found["fingerprint"] = fp
   best_curve.save(path, found)
   _progress(
@@ -373,10 +378,15 @@ def _progress(msg):
   print(msg, file=sys.stderr, flush=True)
 
 
-def _walk_one(cfg, model, name, path, fp, walkers, cl_cfg, ctrls, latent, parts, resume, results):
-  """Walk one controller of the table and save its part (``results[name]`` set)."""
+def _walk_one(
+  cfg, model, name, path, fp, walkers, cl_cfg, ctrls, latent, parts, resume, results, training
+):
+  """Walk one controller of the table and save its part (``results[name]`` set); ``training()``
+  gives the run's shared ``best_curve.TrainingWalkers``."""
   if name in BEST_FIXED_ROWS:
-    found = best_fixed_curve(cfg, name, os.path.join(parts, f"{name}.json"), resume)
+    found = best_fixed_curve(
+      cfg, name, os.path.join(parts, f"{name}.json"), resume, training=training()
+    )
     ctrl = best_curve.make_controller(cfg, walkers, np.asarray(found["curve"]))
     r = closed_loop.run(name, ctrl, walkers, cl_cfg)
     results[name] = results_lib.controller_result(cfg, model, name, r)
@@ -420,6 +430,13 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
     _progress(f"[2/4] fit IP on {len(ipd)} strides, {len(ipd.schema)} channels")
     model = fit(ipd, cfg.ip.fit)
     store.save_ip(ip_path, model, correlation, ip_fp)
+  shared: dict = {}
+
+  def training() -> best_curve.TrainingWalkers:  # one for the searches and identification
+    if "walkers" not in shared:
+      shared["walkers"] = best_curve.TrainingWalkers(cfg)
+    return shared["walkers"]
+
   results, todo = {}, []
   for name in cfg.eval.controllers:
     path, fp = os.path.join(parts, f"{name}.npz"), store.result_fingerprint(cfg, model, name)
@@ -452,11 +469,27 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
         left = f", about {eta / 60:.0f} min left at {sum(walked) / len(walked):.0f} s each so far"
       _progress(f"controller {i + 1} of {len(todo)}: {name}{left}")
       tic = time.perf_counter()
-      _walk_one(cfg, model, name, path, fp, walkers, cl_cfg, ctrls, latent, parts, resume, results)
+      _walk_one(
+        cfg,
+        model,
+        name,
+        path,
+        fp,
+        walkers,
+        cl_cfg,
+        ctrls,
+        latent,
+        parts,
+        resume,
+        results,
+        training,
+      )
       walked.append(time.perf_counter() - tic)
   results = {name: results[name] for name in cfg.eval.controllers}
   if cfg.yardstick.identify_directions:
-    identification_table(cfg, model, os.path.join(parts, "identification.json"), ip_fp, resume)
+    identification_table(
+      cfg, model, os.path.join(parts, "identification.json"), ip_fp, resume, training()
+    )
   _progress("[4/4] metrics, table, figures")
   summary = report.tabulate(cfg, results, correlation, echo=False)
   summary["fit_rmse"] = reconstruction_report(model)
