@@ -2,7 +2,10 @@
 
   (a) SciPy SLSQP (the paper's solver) from the posterior mean, with the analytic gradient and
       with SciPy's default finite-difference gradient,
-  (b) our jitted projected-gradient solver on one problem at a time (K = 32 candidates),
+  (b) our jitted projected-gradient solver on one problem at a time, called from Python
+      ("single": each call pays JAX's dispatch, ~15-30 us on a CPU) and one after the other
+      inside one program ("sequential", ``lax.map``: the solve's own cost, as a control tick
+      pays it), K = 1 and K = 32 candidates,
   (c) our solver vmapped over a batch of problems (default 1024),
 
 each compared with the exact box-QP optimum (bounded-variable least squares, an active-set
@@ -271,7 +274,26 @@ def bench_family(name, probs, args, cfg, params):
       compile_s=compile_s,
       **summarize(rel),
     )
-    for mode in ("single", "vmapped"):
+    # One problem at a time inside one program (lax.map: no batching, no Python dispatch):
+    # the solve's own cost, which a control tick pays.
+    sequential = jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a))
+    jax.block_until_ready(sequential(*inp))
+    best = np.inf
+    for _ in range(3):
+      t0 = time.perf_counter()
+      v = jax.block_until_ready(sequential(*inp))
+      best = min(best, time.perf_counter() - t0)
+    rel = gaps(h[:batch], g[:batch], c[:batch], np.asarray(v, np.float64), v_star[:batch])
+    out[f"{name}_sequential"] = dict(
+      n=batch,
+      K=cfg.n_candidates,
+      iterations=cfg.iterations,
+      optimizer=cfg.optimizer,
+      batch_time_s=best,
+      time_per_solve_s=best / batch,
+      **summarize(rel),
+    )
+    for mode in ("single", "sequential", "vmapped"):
       out[f"speedup_{name}_{mode}_vs_slsqp"] = sl / out[f"{name}_{mode}"]["time_per_solve_s"]
   return out
 
@@ -418,6 +440,9 @@ def main(argv=None):
     ]
     for name, c in SOLVERS:
       labels.append((f"{name}_single", f"{c.optimizer} K={c.n_candidates} T={c.iterations}, one"))
+      labels.append(
+        (f"{name}_sequential", f"{c.optimizer} K={c.n_candidates} T={c.iterations}, in-program")
+      )
       labels.append(
         (
           f"{name}_vmapped",
