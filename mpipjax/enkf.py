@@ -174,12 +174,20 @@ def init(model: IPModel, config: FilterConfig, params: FilterParams, key: jax.Ar
 
 
 def predict(
-  model: IPModel, params: FilterParams, state: FilterState, key: jax.Array, dt_steps=1.0
+  model: IPModel,
+  params: FilterParams,
+  state: FilterState,
+  key: jax.Array | None,
+  dt_steps=1.0,
+  noise=None,
 ) -> FilterState:
-  """Propagate every member `dt_steps` samples (constant phase velocity + process noise)."""
+  """Propagate every member `dt_steps` samples (constant phase velocity + process noise).
+
+  ``noise``: `(E,)` the standard normal draws of the process noise (default: drawn from
+  ``key``, as :func:`step_noise` draws them)."""
   x = state.ensemble
   dt = jnp.asarray(dt_steps, x.dtype)
-  eps = jax.random.normal(key, (x.shape[0],), x.dtype)
+  eps = jax.random.normal(key, (x.shape[0],), x.dtype) if noise is None else noise
   # Q = q g g^T with g = [dt^2/2, dt] is rank one: sample it through g.
   noise = jnp.sqrt(params.phase_process_noise) * eps
   phase = x[:, 0] + x[:, 1] * dt + noise * dt**2 / 2
@@ -245,6 +253,7 @@ def update(
   mask=None,
   key: jax.Array | None = None,
   method: str = FilterSection.update,
+  noise=None,
 ) -> FilterState:
   """Condition the ensemble on one observation (channels with `mask` False or NaN are skipped).
 
@@ -256,6 +265,8 @@ def update(
     mask: `(D,)` bool, True where observed; `None` observes every finite channel.
     key: PRNG key for the perturbed observations (stochastic method only).
     method: "stochastic" or "sqrt" (deterministic).
+    noise: `(E, D)` standard normal draws of the perturbations instead of ``key``'s
+      (stochastic method only; :func:`step_noise`).
   """
   if method not in UPDATES:
     raise ValueError(f"method: expected one of {UPDATES}, got {method!r}")
@@ -270,7 +281,7 @@ def update(
   ha = hx - hbar
 
   if method == "stochastic":
-    if key is None:
+    if key is None and noise is None:
       raise ValueError("key: the stochastic update needs a PRNG key")
     s = ha.T @ ha / (e - 1) + jnp.diag(r)
     mm = m[:, None] * m[None, :]
@@ -278,7 +289,7 @@ def update(
     cross = (a.T @ ha / (e - 1)) * m  # (S, D), zero columns where unobserved
     chol = jnp.linalg.cholesky(s)
     gain_t = jax.scipy.linalg.cho_solve((chol, True), cross.T)  # (D, S) = K^T
-    eps = jax.random.normal(key, hx.shape, y.dtype)
+    eps = jax.random.normal(key, hx.shape, y.dtype) if noise is None else noise
     innovation = (y + jnp.sqrt(r) * eps - hx) * m
     x_new = x + innovation @ gain_t
   else:
@@ -332,12 +343,27 @@ def step(
 ):
   """Predict `dt_steps` samples ahead, then update on `obs`. Returns `(state, Diagnostics)`."""
   k_pred, k_upd = jax.random.split(key)
-  state = predict(model, params, state, k_pred, dt_steps)
+  return _step_with(model, params, state, obs, mask, k_pred, k_upd, None, None, method, dt_steps)
+
+
+def _step_with(model, params, state, obs, mask, k_pred, k_upd, eps_pred, eps_upd, method, dt_steps):
+  """``step`` with its keys, or its draws (``step_noise``) where given."""
+  state = predict(model, params, state, k_pred, dt_steps, noise=eps_pred)
   y_pred = observe(model, state.ensemble).mean(axis=0)
   _, used = _clean(model, obs, mask)
-  state = update(model, params, state, obs, mask, k_upd, method)
+  state = update(model, params, state, obs, mask, k_upd, method, noise=eps_upd)
   phase_mean, phase_std = phase_stats(model, state)
   return state, Diagnostics(phase_mean, phase_std, y_pred, used, jnp.ones((), bool))
+
+
+def step_noise(model: IPModel, key: jax.Array, ensemble_size: int, method: str, dtype):
+  """The standard normal draws :func:`step` makes from ``key``: `(E,)` process noise and, for
+  the stochastic update, `(E, D)` observation perturbations (None for "sqrt")."""
+  k_pred, k_upd = jax.random.split(key)
+  eps_pred = jax.random.normal(k_pred, (ensemble_size,), dtype)
+  if method != "stochastic":
+    return eps_pred, None
+  return eps_pred, jax.random.normal(k_upd, (ensemble_size, model.layout.n_channels), dtype)
 
 
 class OnlineFilter(NamedTuple):
@@ -408,6 +434,93 @@ def online(
   compiled = jax.jit(step_fn, donate_argnums=(0,) if donate else ())
 
   return OnlineFilter(compiled, state0.ensemble, key, prior)
+
+
+class OnlineStream:
+  """One stream filtered one observation at a time, its random draws made ahead in blocks.
+
+  The same filter as :func:`online` (the same keys, draws and arithmetic: the same ensemble to
+  rounding), but the per-call program takes the step's standard normal draws as an argument:
+  they are drawn ``block`` steps at a time by one program (:func:`step_noise` in a scan over the
+  stream's key chain). On a CPU the step's own three PRNG calls (two key splits and the draw)
+  cost about half of a call from Python (threefry runs as rolled loops there); a block of 64
+  costs ~6 us a step. State is kept here: ``phase = s.step(obs, mask)``; ``s.ensemble`` is the
+  current ensemble, ``s.key`` the key the next block is drawn from.
+
+  Made by :func:`online_stream`.
+  """
+
+  def __init__(self, model, config, params, key, dt_steps: float, block: int):
+    f = online(model, config, params, key, dt_steps=dt_steps)
+    self.prior_weights = f.prior_weights
+    self.ensemble = f.ensemble
+    self.key = f.key
+    self.block = block
+    method, dt, prior = config.update, float(dt_steps), f.prior_weights
+    e, dtype = f.ensemble.shape[0], f.ensemble.dtype
+
+    def draws(key):
+      def body(key, _):
+        key, k_step = jax.random.split(key)  # as online's step
+        return key, step_noise(model, k_step, e, method, dtype)
+
+      return jax.lax.scan(body, key, None, length=block)
+
+    def step_fn(ensemble, eps_pred, eps_upd, obs, mask):
+      state, diag = _step_with(
+        model,
+        params,
+        FilterState(ensemble, prior),
+        obs,
+        mask,
+        None,
+        None,
+        eps_pred,
+        eps_upd,
+        method,
+        dt,
+      )
+      return state.ensemble, diag.phase_mean
+
+    self._draws = jax.jit(draws)
+    self._step = jax.jit(step_fn, donate_argnums=(0,))
+    self._pred: np.ndarray | None = None
+    self._upd: np.ndarray | None = None
+    self._next = block  # the row of the block the next step uses
+
+  def step(self, obs, mask):
+    """Predict and update on one observation (`obs` `(D,)`, `mask` `(D,)` bool, or NaN in
+    `obs`, marks the unobserved channels); returns the phase mean (a device scalar)."""
+    if self._next == self.block:
+      self.key, (pred, upd) = self._draws(self.key)
+      self._pred = np.asarray(pred)
+      self._upd = None if upd is None else np.asarray(upd)
+      self._next = 0
+    i = self._next
+    upd = None if self._upd is None else self._upd[i]
+    self.ensemble, phase = self._step(self.ensemble, self._pred[i], upd, obs, mask)
+    self._next += 1
+    return phase
+
+
+def online_stream(
+  model: IPModel,
+  config: FilterConfig,
+  params: FilterParams,
+  key: jax.Array,
+  *,
+  dt_steps=1.0,
+  block: int = 64,
+) -> OnlineStream:
+  """An :class:`OnlineStream`: :func:`online`'s filter (same arguments) with its random draws
+  made ``block`` steps ahead.
+
+  Raises:
+    ValueError: as :func:`online`; a ``block`` that is not an int >= 1.
+  """
+  if not (isinstance(block, (int, np.integer)) and not isinstance(block, bool) and block >= 1):
+    raise ValueError(f"block: expected an int >= 1 (steps drawn ahead), got {block!r}")
+  return OnlineStream(model, config, params, key, dt_steps, int(block))
 
 
 def filter(

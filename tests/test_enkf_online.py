@@ -60,3 +60,44 @@ def test_online_rejects_bad_dt_and_bad_shapes():
     d = model.layout.n_channels
     with pytest.raises(ValueError, match="obs: expected shape"):
       f.step(f.ensemble, f.key, jnp.zeros(d + 1), jnp.ones(d + 1, bool))
+
+
+@pytest.mark.parametrize("method", ["stochastic", "sqrt"])
+def test_online_stream_draws_ahead_the_online_steps_draws(x64, method):
+  # enkf.online_stream: the same stream as enkf.online (same keys and draws, made 8 steps
+  # ahead in one program), across block boundaries; one compiled program each
+  model = _model()
+  params = enkf.default_params(model)
+  config = enkf.FilterConfig(update=method)
+  obs, _ = synthetic.stream(1, seed=4)
+  obs = obs[:30]
+  mask = np.ones(obs.shape, bool)
+  mask[:, 4:] = False
+  obs[11, 0] = np.nan
+  f = enkf.online(model, config, params, jax.random.PRNGKey(1), dt_steps=2.0, donate=False)
+  s = enkf.online_stream(model, config, params, jax.random.PRNGKey(1), dt_steps=2.0, block=8)
+  np.testing.assert_array_equal(s.ensemble, f.ensemble)
+  e, k = f.ensemble, f.key
+  for t in range(len(obs)):
+    e, k, phase = f.step(e, k, jnp.asarray(obs[t]), jnp.asarray(mask[t]))
+    got = s.step(jnp.asarray(obs[t]), jnp.asarray(mask[t]))
+    np.testing.assert_allclose(s.ensemble, e, rtol=1e-13, atol=1e-12)  # rounding
+    np.testing.assert_allclose(got, phase, atol=1e-12)
+  # the stream's key is that of the step after its last block: 4 blocks drawn for 30 steps
+  for _ in range(2):
+    k, _ = jax.random.split(k)
+  np.testing.assert_array_equal(s.key, k)
+  assert s._step._cache_size() == 1 and s._draws._cache_size() == 1
+
+
+def test_online_stream_rejects_a_bad_block_and_bad_shapes():
+  model = _model()
+  with jax.enable_x64(True):
+    params = enkf.default_params(model)
+    for block in (0, 2.5, True):
+      with pytest.raises(ValueError, match="block"):
+        enkf.online_stream(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0), block=block)
+    s = enkf.online_stream(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
+    d = model.layout.n_channels
+    with pytest.raises(ValueError, match="obs: expected shape"):
+      s.step(jnp.zeros(d + 1), jnp.ones(d + 1, bool))

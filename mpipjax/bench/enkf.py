@@ -170,8 +170,20 @@ def main(argv=None):
       e, k, _ = online.step(e, k, obs_t[t], mask_t[t])
     return e
 
+  # the same stream with its random draws made 64 steps ahead (enkf.online_stream)
+  stream = enkf.online_stream(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
+  stream.step(obs_t[0], mask_t[0])
+
+  def per_call_stream():
+    for t in range(args.steps):
+      stream.step(obs_t[t], mask_t[t])
+    return stream.ensemble
+
   results["step_call_us"] = 1e6 * timed(per_call_plain, repeats=5) / args.steps
   results["online_step_call_us"] = 1e6 * timed(per_call_online, repeats=5) / args.steps
+  results["stream_step_call_us"] = 1e6 * timed(per_call_stream, repeats=5) / args.steps
+  results["stream_vs_numpy_loop"] = (1e6 / results["stream_step_call_us"]) / numpy_rate
+  results["stream_vs_online"] = results["online_step_call_us"] / results["stream_step_call_us"]
   results["in_scan_step_us"] = 1e6 / single
   results["online_vs_numpy_loop"] = (1e6 / results["online_step_call_us"]) / numpy_rate
   results["online_call_vs_in_scan"] = results["online_step_call_us"] / results["in_scan_step_us"]
@@ -190,6 +202,7 @@ def main(argv=None):
   for key, label in (
     ("step_call_us", "enkf.step jitted, per call"),
     ("online_step_call_us", "enkf.online step, per call"),
+    ("stream_step_call_us", "enkf.online_stream, per call"),
   ):
     rate = 1e6 / results[key]
     print(
