@@ -187,7 +187,14 @@ def predict(
   ``key``, as :func:`step_noise` draws them)."""
   x = state.ensemble
   dt = jnp.asarray(dt_steps, x.dtype)
-  eps = jax.random.normal(key, (x.shape[0],), x.dtype) if noise is None else noise
+  if noise is None:
+    eps = jax.random.normal(key, (x.shape[0],), x.dtype)
+  elif jnp.shape(noise) != (x.shape[0],):
+    raise ValueError(
+      f"noise: expected shape ({x.shape[0]},) (one draw per member), got {jnp.shape(noise)}"
+    )
+  else:
+    eps = noise
   # Q = q g g^T with g = [dt^2/2, dt] is rank one: sample it through g.
   noise = jnp.sqrt(params.phase_process_noise) * eps
   phase = x[:, 0] + x[:, 1] * dt + noise * dt**2 / 2
@@ -289,6 +296,10 @@ def update(
     cross = (a.T @ ha / (e - 1)) * m  # (S, D), zero columns where unobserved
     chol = jnp.linalg.cholesky(s)
     gain_t = jax.scipy.linalg.cho_solve((chol, True), cross.T)  # (D, S) = K^T
+    if noise is not None and jnp.shape(noise) != hx.shape:
+      raise ValueError(
+        f"noise: expected shape {hx.shape} (members x channels), got {jnp.shape(noise)}"
+      )
     eps = jax.random.normal(key, hx.shape, y.dtype) if noise is None else noise
     innovation = (y + jnp.sqrt(r) * eps - hx) * m
     x_new = x + innovation @ gain_t
@@ -363,7 +374,9 @@ def step_noise(model: IPModel, key: jax.Array, ensemble_size: int, method: str, 
   eps_pred = jax.random.normal(k_pred, (ensemble_size,), dtype)
   if method != "stochastic":
     return eps_pred, None
-  return eps_pred, jax.random.normal(k_upd, (ensemble_size, model.layout.n_channels), dtype)
+  # the update draws in the model's dtype (its cleaned observation's), as ``update`` does
+  shape = (ensemble_size, model.layout.n_channels)
+  return eps_pred, jax.random.normal(k_upd, shape, model.weight_mean.dtype)
 
 
 class OnlineFilter(NamedTuple):
@@ -445,12 +458,16 @@ class OnlineStream:
   stream's key chain). On a CPU the step's own three PRNG calls (two key splits and the draw)
   cost about half of a call from Python (threefry runs as rolled loops there); a block of 64
   costs ~6 us a step. State is kept here: ``phase = s.step(obs, mask)``; ``s.ensemble`` is the
-  current ensemble, ``s.key`` the key the next block is drawn from.
+  current ensemble (its buffer is donated to the next step: copy it to keep it), ``s.key`` the
+  key the next block is drawn from.
 
   Made by :func:`online_stream`.
   """
 
-  def __init__(self, model, config, params, key, dt_steps: float, block: int):
+  def __init__(self, model, config, params, key, dt_steps: float = 1.0, block: int = 64):
+    if not (isinstance(block, (int, np.integer)) and not isinstance(block, bool) and block >= 1):
+      raise ValueError(f"block: expected an int >= 1 (steps drawn ahead), got {block!r}")
+    block = int(block)
     f = online(model, config, params, key, dt_steps=dt_steps)
     self.prior_weights = f.prior_weights
     self.ensemble = f.ensemble
@@ -518,9 +535,7 @@ def online_stream(
   Raises:
     ValueError: as :func:`online`; a ``block`` that is not an int >= 1.
   """
-  if not (isinstance(block, (int, np.integer)) and not isinstance(block, bool) and block >= 1):
-    raise ValueError(f"block: expected an int >= 1 (steps drawn ahead), got {block!r}")
-  return OnlineStream(model, config, params, key, dt_steps, int(block))
+  return OnlineStream(model, config, params, key, dt_steps, block)
 
 
 def filter(

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -281,8 +282,7 @@ def test_count_printer_reports_items_done_and_ends_its_line(capsys):
 def test_channel_reader_walkers_reads_each_walker_afresh_in_threads(setup):
   # reader.walkers == reset + all() walker by walker (bit for bit), whatever the thread count
   # and whichever other walkers are read with it; the engine's channels are these readings
-  tm, out = setup
-  res = out["mujoco"][0]
+  tm, _ = setup
   batched, states = _population(tm, 3)
   eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.3, control_dt=0.01), nthread=2)
   r = eng.run(batched, states, prosthesis=np.array([0.0, 0.05, -0.05]), log=True, channels=True)
@@ -300,7 +300,14 @@ def test_channel_reader_walkers_reads_each_walker_afresh_in_threads(setup):
   np.testing.assert_array_equal(alone[0], want[2])
   np.testing.assert_array_equal(alone[1], want[1][:7])
   np.testing.assert_array_equal(r.channels[1], E.ChannelReader(tm).walkers([st[1]], [u[1]])[0])
-  assert res.channels is None  # (the fixture's runs keep no channels)
+  # the threads keep the caller's x64 context (thread-local): float64 channel math in each
+  with jax.enable_x64(True):
+    one = E.ChannelReader(tm, dtype=None, nthread=1).walkers(st, u, chunk=16)
+    two = E.ChannelReader(tm, dtype=None, nthread=2).walkers(st, u, chunk=16)
+  for a, b in zip(one, two):
+    np.testing.assert_array_equal(a, b)
+  assert np.abs(one[0] - want[0]).max() > 0  # float64 against the float32 reading
+  assert E.ChannelReader(tm).walkers([], []) == []
   with pytest.raises(ValueError, match="one series per walker"):
     serial.walkers(st, u[:2])
 
@@ -309,7 +316,8 @@ def test_a_large_controller_state_steps_one_walker_at_a_time(setup):
   # above PER_WALKER_BYTES the engine loops the single-walker step over the walkers (the
   # vmapped program runs out of cache); the walk is the same as the vmapped one's
   tm, _ = setup
-  batched, states = _population(tm, 2)
+  batched, _ = _population(tm, 2)
+  states = Wd.initial_states(tm, batched, np.random.default_rng(1), 2, joint_sd=0.02)
   eng = E.MujocoEngine(tm, St.RolloutConfig(duration=0.08, control_dt=0.01), nthread=1)
 
   def step(c, obs):
@@ -328,3 +336,4 @@ def test_a_large_controller_state_steps_one_walker_at_a_time(setup):
   np.testing.assert_array_equal(large.records, small.records)
   np.testing.assert_array_equal(large.channels, small.channels)
   assert np.ptp(large.commands[0]) > 0  # the commands moved
+  assert not np.array_equal(large.commands[0], large.commands[1])  # each walker its own

@@ -90,6 +90,26 @@ def test_online_stream_draws_ahead_the_online_steps_draws(x64, method):
   assert s._step._cache_size() == 1 and s._draws._cache_size() == 1
 
 
+def test_online_stream_draws_in_the_dtypes_of_step(x64):
+  # a float32 model with float64 params: the ensemble is float64, the update's perturbations
+  # are drawn in the model's dtype (as enkf.update draws them)
+  with jax.enable_x64(False):
+    model = fit(synthetic.cyclic_demos(12, seed=0), FitConfig(basis=BasisConfig("vonmises", 6)))
+  params = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), enkf.default_params(model))
+  config = enkf.FilterConfig(update="stochastic")
+  obs, _ = synthetic.stream(1, seed=4)
+  mask = np.ones(obs.shape, bool)
+  mask[:, 4:] = False
+  f = enkf.online(model, config, params, jax.random.PRNGKey(2), donate=False)
+  s = enkf.online_stream(model, config, params, jax.random.PRNGKey(2), block=4)
+  assert model.weight_mean.dtype == np.float32 and f.ensemble.dtype == np.float64
+  e, k = f.ensemble, f.key
+  for t in range(6):
+    e, k, _ = f.step(e, k, jnp.asarray(obs[t]), jnp.asarray(mask[t]))
+    s.step(jnp.asarray(obs[t]), jnp.asarray(mask[t]))
+    np.testing.assert_allclose(s.ensemble, e, rtol=1e-9, atol=1e-6)
+
+
 def test_online_stream_rejects_a_bad_block_and_bad_shapes():
   model = _model()
   with jax.enable_x64(True):
@@ -97,6 +117,11 @@ def test_online_stream_rejects_a_bad_block_and_bad_shapes():
     for block in (0, 2.5, True):
       with pytest.raises(ValueError, match="block"):
         enkf.online_stream(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0), block=block)
+      with pytest.raises(ValueError, match="block"):
+        enkf.OnlineStream(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0), block=block)
+    state = enkf.init(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match="noise: expected shape"):
+      enkf.predict(model, params, state, None, noise=jnp.zeros(3))
     s = enkf.online_stream(model, enkf.FilterConfig(), params, jax.random.PRNGKey(0))
     d = model.layout.n_channels
     with pytest.raises(ValueError, match="obs: expected shape"):

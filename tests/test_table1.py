@@ -537,10 +537,16 @@ def test_training_walkers_walk_a_set_of_curves_once(result):
   first["knee"]["stride"][:] = -1.0  # the caller's copy
   again = tw.measure(qp[None])
   assert tw.walked == 1
-  fresh = best_curve.TrainingWalkers(cfg).measure(qp[None])
+  fresh_walkers = best_curve.TrainingWalkers(cfg)
+  fresh_walkers.measure(np.stack([0.5 * qp, -0.5 * qp]))  # another walk first: no history
+  fresh = fresh_walkers.measure(qp[None])
   for cost in ("knee", "intact_knee", "muscle"):
     np.testing.assert_array_equal(again[cost]["stride"], fresh[cost]["stride"])
   np.testing.assert_array_equal(again["fell"], fresh["fell"])
   assert np.all(again["knee"]["stride"] > 0)
   tw.measure(np.stack([qp, 0.5 * qp]))
   assert tw.walked == 3
+  tw.measure(qp[None], reuse=False)  # walked again when asked (timing)
+  assert tw.walked == 4
+  with pytest.raises(ValueError, match="another config"):
+    best_curve.Objective(dataclasses.replace(cfg, threads=1), "knee", walkers=tw)

@@ -75,7 +75,7 @@ def _row(label, engine, threads, curves, cfg, log) -> tuple[dict, np.ndarray]:
   m = tw.measure(curves)
   first = time.perf_counter() - t0
   t1 = time.perf_counter()
-  m = tw.measure(curves)
+  m = tw.measure(curves, reuse=False)  # walked again (not the first walk's numbers)
   wall = time.perf_counter() - t1
   ys = c.yardstick
   cost = np.nanmean(np.where(m["strides"] > 0, m["knee"]["stride"], np.nan), axis=1)

@@ -276,13 +276,14 @@ class TrainingWalkers:
     self.walked = 0  # curves walked so far
     self._measured: dict[tuple, dict] = {}  # measure's results by the curves' bytes
 
-  def measure(self, curves: np.ndarray) -> dict:
+  def measure(self, curves: np.ndarray, reuse: bool = True) -> dict:
     """Walk ``curves`` (P, G), each on a copy of the walkers, in one run: ``{cost: {per:
     (P, n)}}`` walker measures (:func:`walker_measures`), ``"fell"`` and ``"strides"`` (P, n).
-    The same ``curves`` measured again return the first walk's numbers (copies) unwalked."""
+    The same ``curves`` measured again return the first walk's numbers (copies) unwalked, unless
+    ``reuse`` is False (e.g. to time a walk)."""
     curves = np.asarray(curves, np.float64)
     key = (curves.shape, curves.tobytes())
-    if key not in self._measured:
+    if not reuse or key not in self._measured:
       self._measured[key] = self._walk(curves)
     return _copy_measures(self._measured[key])
 
@@ -336,8 +337,10 @@ class Objective:
     if per not in PER:
       raise ValueError(f"per: expected one of {PER}, got {per!r}")
     self.cost, self.per = cost, per
-    if cost == "medial_knee" and walkers is None:  # before anything walks
+    if cost == "medial_knee":  # before anything walks
       require_3d_walker(cfg, "cost: 'medial_knee' needs")
+    if walkers is not None and walkers.cfg != cfg:
+      raise ValueError("walkers: a TrainingWalkers of another config than cfg's")
     self.training = TrainingWalkers(cfg) if walkers is None else walkers
     self.bounds = self.training.bounds
     qp = self.training.measure(

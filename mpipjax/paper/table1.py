@@ -307,7 +307,7 @@ def identification_table(
   cfg, model: IPModel, path: str, ip_fp: str, resume: bool, training=None
 ) -> dict:
   """The identification table (``eval.identification``) of ``model`` on the training walkers
-  of ``[yardstick]`` (``training``: a ``best_curve.TrainingWalkers`` of ``cfg`` to reuse): its
+  of ``[yardstick]`` (``training()``: a ``best_curve.TrainingWalkers`` of ``cfg`` to reuse): its
   principal control directions and the direction of every best fixed curve of this run, about
   the quasi-passive curve; written to ``cfg.run_dir`` and ``path``."""
   import json as json_lib
@@ -330,7 +330,7 @@ def identification_table(
     f"identification: {ys.identify_directions} principal directions + {len(found)} best "
     f"curves, +-{ys.identify_step} rad on {ys.walkers} training walkers"
   )
-  training = best_curve.TrainingWalkers(cfg) if training is None else training
+  training = best_curve.TrainingWalkers(cfg) if training is None else training()
   base = best_curve.curve(best_curve.quasi_passive_shape(cfg.demos.quasi_passive), training.bounds)
   m = training.measure(base[None])
   ok = m["strides"][0] > 0
@@ -357,14 +357,16 @@ def best_fixed_curve(
 ) -> dict:
   """The search result of row ``name`` (:data:`BEST_FIXED_ROWS`): read from ``path`` when
   resuming and its settings match, else searched on ``[yardstick]``'s training walkers
-  (``training``: a ``best_curve.TrainingWalkers`` of ``cfg`` to reuse) and written there."""
+  (``training()``: a ``best_curve.TrainingWalkers`` of ``cfg`` to reuse, made only for a
+  search) and written there."""
   fp = store.yardstick_fingerprint(cfg, BEST_FIXED_ROWS[name])
   if resume and os.path.exists(path):
     found = best_curve.load(path)
     if found.get("fingerprint") == fp:
       _progress(f"resumed the {name} curve from {path}")
       return found
-  found = best_curve.search(cfg, BEST_FIXED_ROWS[name], log=_progress, walkers=training)
+  walkers = None if training is None else training()
+  found = best_curve.search(cfg, BEST_FIXED_ROWS[name], log=_progress, walkers=walkers)
   found["fingerprint"] = fp
   best_curve.save(path, found)
   _progress(
@@ -384,9 +386,7 @@ def _walk_one(
   """Walk one controller of the table and save its part (``results[name]`` set); ``training()``
   gives the run's shared ``best_curve.TrainingWalkers``."""
   if name in BEST_FIXED_ROWS:
-    found = best_fixed_curve(
-      cfg, name, os.path.join(parts, f"{name}.json"), resume, training=training()
-    )
+    found = best_fixed_curve(cfg, name, os.path.join(parts, f"{name}.json"), resume, training)
     ctrl = best_curve.make_controller(cfg, walkers, np.asarray(found["curve"]))
     r = closed_loop.run(name, ctrl, walkers, cl_cfg)
     results[name] = results_lib.controller_result(cfg, model, name, r)
@@ -488,7 +488,7 @@ def run(cfg: config_lib.Config, demos: Demonstrations | None = None, resume: boo
   results = {name: results[name] for name in cfg.eval.controllers}
   if cfg.yardstick.identify_directions:
     identification_table(
-      cfg, model, os.path.join(parts, "identification.json"), ip_fp, resume, training()
+      cfg, model, os.path.join(parts, "identification.json"), ip_fp, resume, training
     )
   _progress("[4/4] metrics, table, figures")
   summary = report.tabulate(cfg, results, correlation, echo=False)

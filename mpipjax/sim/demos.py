@@ -310,7 +310,7 @@ def simulate(config: SimulateConfig = SimulateConfig()) -> data_lib.Demonstratio
       f"(time alive {np.round(res.time_alive, 1).tolist()}); the walker set "
       f"{config.params!r} does not walk well enough for demonstrations"
     )
-  assert channels is not None  # set by each walker with strides, and there were some
+  assert channels is not None  # the engine's channels (MuJoCo: the reader's)
   schema = data_lib.Schema(tuple(data_lib.Channel(*c) for c in channels))
   demos = data_lib.Demonstrations(schema, tuple(trajs), 1.0 / control_dt)
   if config.out:

@@ -106,12 +106,12 @@ class ChannelReader:
     """``(N, nstate), (N, nu) -> (N, C)``: every channel, in chunks of one compiled shape."""
     return self._all_on(self.d, states, ctrls, chunk)
 
-  def _all_on(self, d: mujoco.MjData, states, ctrls, chunk: int) -> np.ndarray:
+  def _all_on(self, d: mujoco.MjData, states, ctrls, chunk: int, pad: bool = False) -> np.ndarray:
     parts = []
     for i in range(0, len(states), chunk):
       batch = self._inputs(states[i : i + chunk], ctrls[i : i + chunk], d=d)
       n = len(states[i : i + chunk])
-      if n < chunk and len(states) > chunk:  # pad: one compiled shape
+      if n < chunk and (pad or len(states) > chunk):  # pad: one compiled shape
         batch = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], chunk - n, 0)]), batch)
       parts.append(np.asarray(self._all(batch), np.float64)[:n])
     return np.concatenate(parts, 0)
@@ -123,7 +123,9 @@ class ChannelReader:
     Each walker is read in time order from a fresh solver state (``reset`` and then
     :meth:`all` on it alone: the same numbers), on its own ``MjData``; walkers run in
     ``nthread`` threads (MuJoCo's calls release the GIL; the NumPy gathering between them
-    does not), so the result does not depend on the thread count or on the other walkers.
+    does not), so the result does not depend on the thread count or on the other walkers. The
+    threads run under the caller's ``jax.enable_x64`` setting (a thread-local context), and a
+    series shorter than ``chunk`` is padded to it (one compiled program for any length).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -131,16 +133,20 @@ class ChannelReader:
       raise ValueError(
         f"states, ctrls: expected one series per walker, got {len(states)} and {len(ctrls)}"
       )
+    if len(states) == 0:
+      return []
     nthread = min(self.nthread, len(states))
     while len(self._datas) < nthread:
       self._datas.append(mujoco.MjData(self.m))
     free = list(self._datas[:nthread])
+    x64 = bool(jax.config.jax_enable_x64)  # the caller's (a context is thread-local)
 
     def read(j: int) -> np.ndarray:
       d = free.pop()  # list.pop is atomic: each running task holds its own MjData
       try:
         mujoco.mj_resetData(self.m, d)
-        return self._all_on(d, states[j], ctrls[j], chunk)
+        with jax.enable_x64(x64):
+          return self._all_on(d, states[j], ctrls[j], chunk, pad=True)
       finally:
         free.append(d)
 
@@ -163,7 +169,7 @@ def state_bytes_per_walker(init) -> float:
   """The bytes of a batched controller state ``init`` per walker (its leading axis)."""
   leaves = jax.tree.leaves(init)
   n = np.shape(leaves[0])[0] if leaves and np.ndim(leaves[0]) else 1
-  return sum(np.dtype(x.dtype).itemsize * np.size(x) for x in leaves) / max(n, 1)
+  return sum(x.dtype.itemsize * np.size(x) for x in leaves) / max(n, 1)  # typed keys too
 
 
 class _HostController:
