@@ -188,6 +188,8 @@ def predict(
   x = state.ensemble
   dt = jnp.asarray(dt_steps, x.dtype)
   if noise is None:
+    if key is None:
+      raise ValueError("key: predict draws its process noise from a PRNG key or takes noise")
     eps = jax.random.normal(key, (x.shape[0],), x.dtype)
   elif jnp.shape(noise) != (x.shape[0],):
     raise ValueError(
@@ -300,7 +302,11 @@ def update(
       raise ValueError(
         f"noise: expected shape {hx.shape} (members x channels), got {jnp.shape(noise)}"
       )
-    eps = jax.random.normal(key, hx.shape, y.dtype) if noise is None else noise
+    if noise is not None:
+      eps = noise
+    else:
+      assert key is not None  # checked above
+      eps = jax.random.normal(key, hx.shape, y.dtype)
     innovation = (y + jnp.sqrt(r) * eps - hx) * m
     x_new = x + innovation @ gain_t
   else:

@@ -139,7 +139,7 @@ class ChannelReader:
     while len(self._datas) < nthread:
       self._datas.append(mujoco.MjData(self.m))
     free = list(self._datas[:nthread])
-    x64 = bool(jax.config.jax_enable_x64)  # the caller's (a context is thread-local)
+    x64 = bool(jax.config.read("jax_enable_x64"))  # the caller's (a context is thread-local)
 
     def read(j: int) -> np.ndarray:
       d = free.pop()  # list.pop is atomic: each running task holds its own MjData
