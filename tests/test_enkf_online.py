@@ -19,17 +19,23 @@ def _model():
     return fit(synthetic.cyclic_demos(12, seed=0), FitConfig(basis=BasisConfig("vonmises", 6)))
 
 
-@pytest.mark.parametrize("method", ["stochastic", "sqrt"])
-def test_online_step_equals_step_with_the_same_keys_and_compiles_once(x64, method):
-  model = _model()
-  params = enkf.default_params(model)
-  config = enkf.FilterConfig(update=method)
+def _stream():
+  """30 observations of a synthetic walk with unobserved channels, a dropout and a glitch."""
   obs, _ = synthetic.stream(1, seed=4)
   obs = obs[:30]
   mask = np.ones(obs.shape, bool)
   mask[:, 4:] = False  # latent channels and the control unobserved
   mask[7, 1] = False  # a dropout
   obs[11, 0] = np.nan  # a glitch: unobserved too
+  return obs, mask
+
+
+@pytest.mark.parametrize("method", ["stochastic", "sqrt"])
+def test_online_step_equals_step_with_the_same_keys_and_compiles_once(x64, method):
+  model = _model()
+  params = enkf.default_params(model)
+  config = enkf.FilterConfig(update=method)
+  obs, mask = _stream()
   f = enkf.online(model, config, params, jax.random.PRNGKey(0), dt_steps=2.0)
   # the reference: enkf.step from the same initial state with the keys the online step splits
   k_init, key = jax.random.split(jax.random.PRNGKey(0))
@@ -69,11 +75,7 @@ def test_online_stream_draws_ahead_the_online_steps_draws(x64, method):
   model = _model()
   params = enkf.default_params(model)
   config = enkf.FilterConfig(update=method)
-  obs, _ = synthetic.stream(1, seed=4)
-  obs = obs[:30]
-  mask = np.ones(obs.shape, bool)
-  mask[:, 4:] = False
-  obs[11, 0] = np.nan
+  obs, mask = _stream()
   f = enkf.online(model, config, params, jax.random.PRNGKey(1), dt_steps=2.0, donate=False)
   s = enkf.online_stream(model, config, params, jax.random.PRNGKey(1), dt_steps=2.0, block=8)
   np.testing.assert_array_equal(s.ensemble, f.ensemble)

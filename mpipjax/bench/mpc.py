@@ -254,45 +254,32 @@ def bench_family(name, probs, args, cfg, params):
       time_median_s=float(np.median(ts)),
       **summarize(rel),
     )
-    batched = jax.jit(jax.vmap(one))
-    t0 = time.perf_counter()
-    jax.block_until_ready(batched(*inp))
-    compile_s = time.perf_counter() - t0
-    best = np.inf
-    for _ in range(3):
-      t0 = time.perf_counter()
-      v = jax.block_until_ready(batched(*inp))
-      best = min(best, time.perf_counter() - t0)
-    rel = gaps(h[:batch], g[:batch], c[:batch], np.asarray(v, np.float64), v_star[:batch])
-    out[f"{name}_vmapped"] = dict(
-      n=batch,
-      K=cfg.n_candidates,
-      iterations=cfg.iterations,
-      optimizer=cfg.optimizer,
-      batch_time_s=best,
-      time_per_solve_s=best / batch,
-      compile_s=compile_s,
-      **summarize(rel),
+    # vmapped over the batch; and one problem at a time inside one program (lax.map: no
+    # batching, no Python dispatch): the solve's own cost, which a control tick pays
+    programs = (
+      ("vmapped", jax.jit(jax.vmap(one))),
+      ("sequential", jax.jit(lambda *a, one=one: jax.lax.map(lambda x: one(*x), a))),
     )
-    # One problem at a time inside one program (lax.map: no batching, no Python dispatch):
-    # the solve's own cost, which a control tick pays.
-    sequential = jax.jit(lambda *a: jax.lax.map(lambda x: one(*x), a))
-    jax.block_until_ready(sequential(*inp))
-    best = np.inf
-    for _ in range(3):
+    for mode, program in programs:
       t0 = time.perf_counter()
-      v = jax.block_until_ready(sequential(*inp))
-      best = min(best, time.perf_counter() - t0)
-    rel = gaps(h[:batch], g[:batch], c[:batch], np.asarray(v, np.float64), v_star[:batch])
-    out[f"{name}_sequential"] = dict(
-      n=batch,
-      K=cfg.n_candidates,
-      iterations=cfg.iterations,
-      optimizer=cfg.optimizer,
-      batch_time_s=best,
-      time_per_solve_s=best / batch,
-      **summarize(rel),
-    )
+      jax.block_until_ready(program(*inp))
+      compile_s = time.perf_counter() - t0
+      best = np.inf
+      for _ in range(3):
+        t0 = time.perf_counter()
+        v = jax.block_until_ready(program(*inp))
+        best = min(best, time.perf_counter() - t0)
+      rel = gaps(h[:batch], g[:batch], c[:batch], np.asarray(v, np.float64), v_star[:batch])
+      out[f"{name}_{mode}"] = dict(
+        n=batch,
+        K=cfg.n_candidates,
+        iterations=cfg.iterations,
+        optimizer=cfg.optimizer,
+        batch_time_s=best,
+        time_per_solve_s=best / batch,
+        compile_s=compile_s,
+        **summarize(rel),
+      )
     for mode in ("single", "sequential", "vmapped"):
       out[f"speedup_{name}_{mode}_vs_slsqp"] = sl / out[f"{name}_{mode}"]["time_per_solve_s"]
   return out
