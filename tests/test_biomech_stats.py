@@ -242,3 +242,30 @@ def test_ratio_ci_unbounded_sets_are_reported_not_numbers():
   assert one.estimate == 0.5 and not one.bounded and "at least 2" in one.reason
   with pytest.raises(ValueError, match="pairs"):
     st.ratio_ci([1.0, 2.0], [1.0])
+
+
+@pytest.mark.parametrize(
+  "count,exposure,level", [(0, 50.0, 0.95), (3, 200.0, 0.95), (17, 40.0, 0.9)]
+)
+def test_rate_ci_bounds_are_where_the_poisson_tails_equal_alpha_half(count, exposure, level):
+  # independent of the chi-square form: the bounds solve the Poisson tail equations
+  r = st.rate_ci(count, exposure, level)
+  a = (1 - level) / 2
+  assert r.rate == count / exposure and r.count == count and r.exposure == exposure
+  np.testing.assert_allclose(scipy_stats.poisson.cdf(count, r.ci_high * exposure), a, rtol=1e-9)
+  if count == 0:
+    assert r.ci_low == 0.0
+  else:
+    np.testing.assert_allclose(scipy_stats.poisson.sf(count - 1, r.ci_low * exposure), a, rtol=1e-9)
+  assert r.ci_low <= r.rate < r.ci_high
+
+
+def test_rate_ci_checks_its_arguments():
+  for count in (-1, 1.5, True):
+    with pytest.raises(ValueError, match="count: expected a non-negative integer"):
+      st.rate_ci(count, 10.0)
+  for exposure in (0.0, -3.0, math.inf, math.nan):
+    with pytest.raises(ValueError, match="exposure: expected a positive finite"):
+      st.rate_ci(1, exposure)
+  with pytest.raises(ValueError, match="level"):
+    st.rate_ci(1, 10.0, level=1.0)

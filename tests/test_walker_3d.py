@@ -234,6 +234,13 @@ def test_the_bar_reports_step_width_and_the_knee_adduction_peak_in_3d(world3d):
   )
   TS.set_frontal_spring(tm, 0.0)
   assert res["walked_fraction"] == 1.0
+  # no falls: a zero rate whose interval's upper end is the exact 3.69 falls over the strides
+  assert res["strides_walked"] >= 4 and res["fall_time_median_s"] is None
+  rate, low, high = res["falls_per_100_strides"]
+  assert rate == 0.0 == low and high == pytest.approx(
+    100 * 3.6889 / res["strides_walked"], rel=1e-4
+  )
+  assert res["projected_walked_fraction"][0] == 1.0
   assert 0.02 < res["step_width_m"] < 0.4 and res["step_width_sd_m"] >= 0.0
   peaks = res["knee_adduction_peak_pct_bw_ht"]
   assert len(peaks) == 2 and all(np.isfinite(p) for p in peaks)

@@ -13,6 +13,8 @@
   two controllers do not pair: each walker's mean over its own counted strides (or its rate,
   summed values over summed stride times) under each controller, then the paired t-interval
   across the walkers that have a value under both.
+* :func:`rate_ci`: a Poisson rate (events per unit of exposure, e.g. falls per stride) with the
+  exact (Garwood) interval from chi-square quantiles.
 * :func:`ratio_ci`: the ratio ``mean(a) / mean(b)`` of two paired samples with Fieller's
   interval, the ``rho`` for which the paired t test of ``a - rho b`` does not reject (a bounded
   interval only when ``mean(b)`` is significantly nonzero).
@@ -41,6 +43,8 @@ __all__ = [
   "walker_paired_ci",
   "RatioCI",
   "ratio_ci",
+  "RateCI",
+  "rate_ci",
 ]
 
 
@@ -364,3 +368,44 @@ def ratio_ci(a, b, level: float = 0.95) -> RatioCI:
   else:
     why += "every real number" if qc <= 0 else "empty (a - rho b does not depend on rho)"
   return RatioCI(estimate, math.nan, math.nan, level, n, False, why)
+
+
+class RateCI(NamedTuple):
+  """A Poisson rate with its exact confidence interval.
+
+  Attributes:
+    rate: ``count / exposure``.
+    ci_low, ci_high: the exact (Garwood) interval of the rate.
+    count: events.
+    exposure: the exposure the events occurred in (e.g. strides walked).
+    level: confidence level.
+  """
+
+  rate: float
+  ci_low: float
+  ci_high: float
+  count: int
+  exposure: float
+  level: float
+
+
+def rate_ci(count: int, exposure: float, level: float = 0.95) -> RateCI:
+  """The rate of ``count`` Poisson events in ``exposure`` and its exact interval (Garwood 1936):
+  ``chi2_{(1-level)/2}(2k) / 2`` to ``chi2_{(1+level)/2}(2k + 2) / 2`` events, over the
+  exposure; the lower end is 0 for no events. The bounds are where the Poisson tail
+  probabilities of ``k`` equal ``(1 - level) / 2`` (``P(X >= k | low) = P(X <= k | high)``).
+
+  Raises:
+    ValueError: a negative or non-integer count, a non-positive or non-finite exposure, or a
+      level outside (0, 1).
+  """
+  _check_level(level)
+  if isinstance(count, bool) or int(count) != count or count < 0:
+    raise ValueError(f"count: expected a non-negative integer, got {count!r}")
+  if not (math.isfinite(exposure) and exposure > 0):
+    raise ValueError(f"exposure: expected a positive finite number, got {exposure!r}")
+  k = int(count)
+  alpha = 1.0 - level
+  low = 0.0 if k == 0 else float(scipy_stats.chi2.ppf(alpha / 2, 2 * k)) / 2
+  high = float(scipy_stats.chi2.ppf(1 - alpha / 2, 2 * k + 2)) / 2
+  return RateCI(k / exposure, low / exposure, high / exposure, k, float(exposure), level)

@@ -3,16 +3,21 @@
 `evaluate_bar` walks ``n`` copies of a walker from perturbed starts (joint angles sd 0.02 rad,
 pelvis speed +-5 %) and reports how many walk the required strides without falling, their speed,
 stride times, stance fractions, step lengths and asymmetry, and, from the logged sensors of a few
-of them, the knee reaction and contact peaks per stride (BW). ``experiments/tune_walker.py
-evaluate`` is its command line.
+of them, the knee reaction and contact peaks per stride (BW); and the falls per 100 strides
+walked with their exact Poisson interval, with the fraction that rate projects to walk the
+required strides under a constant hazard (``exp(-rate x strides)``): a walker far from the bar
+is measured more finely by its fall rate over many strides than by a pass count.
+``experiments/tune_walker.py evaluate`` is its command line.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
+from mpipjax.biomech import stats as stats_lib
 from mpipjax.biomech import strides as St
 from mpipjax.sim import demos as D
 from mpipjax.sim import engines
@@ -139,12 +144,26 @@ def evaluate_bar(
     float(np.mean(step_p)) if len(step_p) else float("nan"),
     float(np.mean(step_o)) if len(step_o) else float("nan"),
   )
+  # falls per stride walked (the counted leg's complete strides, before a fall or the end)
+  falls = int(np.sum(r.fell))
+  exposure = int(np.sum(n_strides))
+  rate = stats_lib.rate_ci(falls, exposure) if exposure > 0 else None
   res = dict(
     walkers=n,
     strides_required=strides,
     walked_fraction=float(np.mean(walked_ok)),
     fell_fraction=float(np.mean(r.fell)),
     median_strides=float(np.median(n_strides)),
+    strides_walked=exposure,
+    falls_per_100_strides=(
+      [100 * rate.rate, 100 * rate.ci_low, 100 * rate.ci_high] if rate is not None else None
+    ),
+    projected_walked_fraction=(
+      [math.exp(-x * strides) for x in (rate.rate, rate.ci_high, rate.ci_low)]
+      if rate is not None
+      else None
+    ),
+    fall_time_median_s=float(np.median(r.time_alive[r.fell])) if falls else None,
     speed_mean=float(np.mean(speed[walked_ok])) if walked_ok.any() else float(np.mean(speed)),
     speed_sd=float(np.std(speed[walked_ok])) if walked_ok.any() else float(np.std(speed)),
     speed_in_band_fraction=float(np.mean(walked_ok & (speed >= 0.9) & (speed <= 1.4))),
