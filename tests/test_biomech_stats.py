@@ -251,7 +251,7 @@ def test_rate_ci_bounds_are_where_the_poisson_tails_equal_alpha_half(count, expo
   # independent of the chi-square form: the bounds solve the Poisson tail equations
   r = st.rate_ci(count, exposure, level)
   a = (1 - level) / 2
-  assert r.rate == count / exposure and r.count == count and r.exposure == exposure
+  assert r.rate == count / exposure and r.events == count and r.exposure == exposure
   np.testing.assert_allclose(scipy_stats.poisson.cdf(count, r.ci_high * exposure), a, rtol=1e-9)
   if count == 0:
     assert r.ci_low == 0.0

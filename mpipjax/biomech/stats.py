@@ -376,7 +376,7 @@ class RateCI(NamedTuple):
   Attributes:
     rate: ``count / exposure``.
     ci_low, ci_high: the exact (Garwood) interval of the rate.
-    count: events.
+    events: the event count.
     exposure: the exposure the events occurred in (e.g. strides walked).
     level: confidence level.
   """
@@ -384,7 +384,7 @@ class RateCI(NamedTuple):
   rate: float
   ci_low: float
   ci_high: float
-  count: int
+  events: int
   exposure: float
   level: float
 
