@@ -350,7 +350,12 @@ TUNE3D = os.path.join(
 
 
 @pytest.mark.parametrize(
-  "name", ["walker_frontal_1_torsion.json", "walker_frontal_1_torsion_15s.json"]
+  "name",
+  [
+    "walker_frontal_1_torsion.json",
+    "walker_frontal_1_torsion_15s.json",
+    "walker_frontal_1_torsion_20s_sd.json",
+  ],
 )
 def test_the_committed_3d_set_walks_the_released_world_a_few_strides(name):
   # The tuner's 3D sets in the world they record (model.WALKING_3D: torsional friction), nothing
