@@ -374,7 +374,7 @@ class RateCI(NamedTuple):
   """A Poisson rate with its exact confidence interval.
 
   Attributes:
-    rate: ``count / exposure``.
+    rate: ``events / exposure``.
     ci_low, ci_high: the exact (Garwood) interval of the rate.
     events: the event count.
     exposure: the exposure the events occurred in (e.g. strides walked).
