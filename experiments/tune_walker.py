@@ -152,6 +152,15 @@ FLAGS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     dict(type=float, help="the prosthesis actuator's peak torque (N·m; default unlimited)"),
   ),
   (
+    "--impratio",
+    "impratio",
+    dict(
+      type=float,
+      help="3D stages: frictional-to-normal contact impedance ratio (1: MuJoCo's default, "
+      "loaded feet creep; larger: harder friction)",
+    ),
+  ),
+  (
     "--knee-weight",
     "cost.weights.knee_load",
     dict(
@@ -286,6 +295,15 @@ def main(argv=None):
   return tune.run(cfg)
 
 
+def _set_impratio(path: str) -> float:
+  """The contact impedance ratio a walker set (.json) was tuned at (1: sets before it was
+  recorded, and MyoAssist .txt starts)."""
+  if not path.endswith(".json"):
+    return 1.0
+  with open(path) as f:
+    return float(json.load(f).get("impratio", 1.0))
+
+
 def evaluate_main(argv=None):
   """``tune_walker.py evaluate``: a walker against the issue's bars (`bar.evaluate_bar`)."""
   ap = argparse.ArgumentParser(description="evaluate a walker against the issue's bars")
@@ -307,6 +325,12 @@ def evaluate_main(argv=None):
   ap.add_argument("--shape-amplitude", type=float, default=0.05)
   ap.add_argument("--offset-bounds", type=_bounds, default=(-0.2, 0.2), metavar="LO,HI")
   ap.add_argument("--torque-limit", type=float, default=None)
+  ap.add_argument(
+    "--impratio",
+    type=float,
+    default=None,
+    help="3D: the contact impedance ratio (default: the set's own, 1 for sets without one)",
+  )
   ap.add_argument("--knee-walkers", type=int, default=4)
   ap.add_argument("--seed", type=int, default=123)
   ap.add_argument(
@@ -324,7 +348,10 @@ def evaluate_main(argv=None):
     tm = world_lib.make_world(
       stages.frontal_world(
         TuneConfig(
-          timestep=args.timestep, stiffness=args.stiffness, torque_limit=args.torque_limit
+          timestep=args.timestep,
+          stiffness=args.stiffness,
+          torque_limit=args.torque_limit,
+          impratio=args.impratio if args.impratio is not None else _set_impratio(args.params),
         ),
         args.model[: -len("_3d")],
       )
@@ -371,6 +398,7 @@ def evaluate_main(argv=None):
     model=args.model,
     offsets=args.offsets,
     mujoco=mujoco.__version__,
+    impratio=float(tm.model.opt.impratio),
     engine=args.engine,
     backend=jax.default_backend(),
     command=" ".join(shlex.quote(a) for a in sys.argv),

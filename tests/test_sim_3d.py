@@ -112,6 +112,40 @@ def test_3d_channels_in_mjx_equal_mujoco(world):
     assert abs(got[i] - ref[i]) < 0.02 * bw * 0.05, (s, got[i], ref[i])  # 2 % BW x 5 cm
 
 
+def test_harder_contact_friction_reaches_mujoco_and_mjx_alike(world):
+  # ModelConfig.impratio sets the model's opt.impratio. With the settled stance sliding forward
+  # (0.3 m/s), MJX's constraint accelerations equal MuJoCo's at 1 and at 10; pushed forward by
+  # 0.2 BW (below mu = 1) for 0.2 s, a loaded heel creeps at 1 and holds at 10.
+  import dataclasses
+
+  from mujoco import mjx
+
+  cfg, m, _ = world
+  assert m.opt.impratio == 1.0  # MuJoCo's default: today's worlds
+  hard = M.build_model(dataclasses.replace(cfg, impratio=10.0))
+  assert hard.opt.impratio == 10.0 and (hard.nq, hard.nv, hard.ngeom) == (m.nq, m.nv, m.ngeom)
+  held = _stance(world, 0.0).state[-1]
+  qacc = jax.jit(lambda mx, dx: mjx.forward(mx, dx).qacc)
+  creep = {}
+  for model in (m, hard):
+    d = mujoco.MjData(model)
+    mujoco.mj_setState(model, d, held, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    d.qvel[0] = 0.3  # the free root's world x velocity: the feet slide forward
+    d.qacc_warmstart[:] = 0.0
+    got = np.asarray(qacc(mjx.put_model(model, impl="jax"), mjx.put_data(model, d, impl="jax")))
+    mujoco.mj_forward(model, d)
+    np.testing.assert_allclose(got[:3], d.qacc[:3], rtol=0.02, atol=0.05)
+    mujoco.mj_setState(model, d, held, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    mujoco.mj_forward(model, d)
+    heel, pelvis = model.geom("heel_l").id, model.body("pelvis").id
+    x0 = d.geom_xpos[heel, 0]
+    d.xfrc_applied[pelvis, 0] = 0.2 * np.sum(model.body_mass) * G
+    for _ in range(int(0.2 / model.opt.timestep)):
+      mujoco.mj_step(model, d)
+    creep[model.opt.impratio] = abs(d.geom_xpos[heel, 0] - x0)
+  assert creep[1.0] > 2e-4 and creep[10.0] < 0.1 * creep[1.0], creep
+
+
 def test_adduction_moment_convention_on_a_known_load():
   # A shank standing upright, facing +x (body frame: x forward, y up, z the model's right =
   # world -y); a vertical ground force F at a point d medial of and h below the knee: the

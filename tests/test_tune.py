@@ -175,6 +175,8 @@ def test_script_reads_the_config_trees_tune_section(tmp_path, monkeypatch):
     (dict(offset_bounds=(0.1, 0.2)), r"tune.offset_bounds: expected \[lo, hi\] with lo < 0 < hi"),
     (dict(offset_bounds=(-0.1,)), r"tune.offset_bounds: expected \[lo, hi\]"),
     (dict(torque_limit=0.0), "tune.torque_limit: expected a positive number"),
+    (dict(impratio=0.5), r"tune.impratio: expected a number in \[1, 100\]"),
+    (dict(impratio=float("nan")), "tune.impratio: expected a positive number"),
     (dict(shape_amplitude=-0.1), "tune.shape_amplitude: expected a number >= 0"),
   ],
 )

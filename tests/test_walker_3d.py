@@ -143,6 +143,9 @@ def test_capsule_feet_touch_at_both_ends_and_the_touch_sensors_see_them(world3d)
   assert set(planar.geom_condim[planar.geom_contype > 0].tolist()) == {3}
   with pytest.raises(ValueError, match="torsional_friction"):
     M.ModelConfig(torsional_friction=-0.01)
+  for bad in (0.5, float("nan"), "10"):
+    with pytest.raises(ValueError, match=r"ModelConfig.impratio must be a number in \[1, 100\]"):
+      M.ModelConfig(impratio=bad)
 
 
 def test_the_planar_set_walks_the_held_3d_world_and_falls_when_tipped(world3d):
@@ -324,15 +327,19 @@ def test_3d_walker_sensors_read_the_heading_frame_and_their_rates_match_the_moti
 
 def test_a_3d_set_records_and_rebuilds_its_world():
   # What a frontal stage saves with its walker is enough to rebuild the world it walked.
-  cfg = TuneConfig()
+  cfg = TuneConfig(impratio=1.5)  # a step of the harder-friction continuation
   meta = cmaes.provenance(cfg, "frontal:1", "cmd", {})
-  assert meta["model"] == "amputee_3d"
+  assert meta["model"] == "amputee_3d" and meta["impratio"] == 1.5
   rebuilt, tuned = demos.model_config_for(meta), TS.frontal_world(cfg)
-  for k in ("planar", "hip_rotation", "foot_width", "torsional_friction", "ankle_stiffness"):
+  keys = ("planar", "hip_rotation", "foot_width", "torsional_friction", "ankle_stiffness")
+  for k in keys + ("impratio",):
     assert getattr(rebuilt, k) == getattr(tuned, k), k
-  # a set saved before torsion was recorded was tuned without it; planar sets stay planar
-  old = {k: v for k, v in meta.items() if k != "torsional_friction"}
+  assert M.build_model(rebuilt).opt.impratio == 1.5
+  # a set saved before torsion (or the impedance ratio) was recorded was tuned without it
+  # (MuJoCo's default ratio, 1); planar sets stay planar
+  old = {k: v for k, v in meta.items() if k not in ("torsional_friction", "impratio")}
   assert demos.model_config_for(old).torsional_friction == 0.0
+  assert demos.model_config_for(old).impratio == 1.0
   assert demos.model_config_for(cmaes.provenance(cfg, "robust", "cmd", {})).planar
   # a held stage's set falls in the released world: refused
   with pytest.raises(ValueError, match="stage 'frontal:0.985' walked with its frontal plane held"):

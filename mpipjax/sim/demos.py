@@ -152,6 +152,8 @@ def model_config_for(meta: dict, world: WorldConfig = WorldConfig()) -> model_li
     # friction was recorded were tuned without it)
     three_d = {k: meta.get(k, v) for k, v in model_lib.WALKING_3D.items()}
     three_d["torsional_friction"] = float(meta.get("torsional_friction", 0.0))
+    # sets before the contact impedance ratio was recorded were tuned at MuJoCo's default
+    three_d["impratio"] = float(meta.get("impratio", 1.0))
   return model_lib.ModelConfig(
     variant="amputee",
     visual_meshes=False,

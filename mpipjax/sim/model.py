@@ -130,6 +130,12 @@ class ModelConfig:
       freely: the 3D walker's stance foot spun 0.4 rad a step. A real heel pad resists twist over
       its patch: ``2/3 mu a`` for a uniformly loaded disc of radius ``a`` (0.03 m at mu = 1,
       a = 4.5 cm).
+    impratio: MuJoCo's ratio of frictional to normal constraint impedance (``opt.impratio``),
+      >= 1. At MuJoCo's default 1 the soft friction of a loaded contact creeps: measured on the
+      committed 3D set, loaded heel and toe contact points slide at a median 3.5-14 cm/s (p90
+      17-29 cm/s) and the stance foot pivots at a median 0.5-1.4 rad/s; the planar walker's
+      heels slide at 4-6 cm/s. Larger values make friction harder (less slip) without stiffening
+      the normal direction; walker sets hold only for the value they were tuned on.
     solver_iterations: constraint solver iterations (Newton). Few suffice for 4 sphere
       contacts and keep batched MJX steps uniform.
     ls_iterations: line-search iterations of the solver.
@@ -158,6 +164,7 @@ class ModelConfig:
   hip_rotation: bool = True
   friction: float = 1.0
   torsional_friction: float = 0.0
+  impratio: float = 1.0
   solver_iterations: int = 8
   ls_iterations: int = 8
   coupled_armature: float = 1e-3
@@ -212,6 +219,8 @@ class ModelConfig:
       raise ValueError(
         f"ModelConfig.torsional_friction must be in [0, 0.1] m, got {self.torsional_friction!r}"
       )
+    if not (isinstance(self.impratio, (int, float)) and 1.0 <= self.impratio <= 100.0):
+      raise ValueError(f"ModelConfig.impratio must be a number in [1, 100], got {self.impratio!r}")
     for name in ("coupled_armature", "via_point_mass"):
       v = getattr(self, name)
       if not (np.isfinite(v) and 0.0 < v <= 0.1):
@@ -650,6 +659,7 @@ def build_spec(config: ModelConfig = ModelConfig()) -> mujoco.MjSpec:
   opt.ls_iterations = config.ls_iterations
   opt.solver = mujoco.mjtSolver.mjSOL_NEWTON
   opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+  opt.impratio = float(config.impratio)
   return spec
 
 

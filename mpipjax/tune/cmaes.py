@@ -119,7 +119,11 @@ def provenance(cfg: TuneConfig, stage_name: str, command: str, extra: dict) -> d
     model=stages_lib.model_variant(stage_name),
     prosthesis_side="r",
     # a 3D set's world (demos.model_config_for rebuilds it from these)
-    **(M.WALKING_3D if stages_lib.model_variant(stage_name).endswith("_3d") else {}),
+    **(
+      dict(M.WALKING_3D, impratio=cfg.impratio)
+      if stages_lib.model_variant(stage_name).endswith("_3d")
+      else {}
+    ),
     **extra,
   )
 

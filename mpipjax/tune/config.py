@@ -191,6 +191,9 @@ class TuneConfig:
       ``[world] offset_bounds``.
     torque_limit: ``--torque-limit``: the prosthesis actuator's peak torque (N·m), as
       ``[world] torque_limit``; None: unlimited (the paper's passive prosthesis).
+    impratio: ``--impratio``: the 3D stages' frictional-to-normal contact impedance ratio
+      (``model.ModelConfig.impratio``; 1, MuJoCo's default, lets loaded feet creep; larger is
+      harder friction). A continuation walks it up in steps, each run starting from the last set.
     cost: the rollout cost (``--v-lo``, ``--v-hi``, ``--*-weight``, ``--*-target``,
       ``--load-percentile``).
     keep_ok: ``--keep-ok``: rank candidates whose rollouts all pass above any that does not.
@@ -226,6 +229,7 @@ class TuneConfig:
   shape_amplitude: float = 0.05
   offset_bounds: tuple[float, float] = (-0.2, 0.2)
   torque_limit: float | None = None
+  impratio: float = 1.0
   cost: TuneCostConfig = TuneCostConfig()
   keep_ok: bool = False
   seed: int = 0
@@ -291,6 +295,9 @@ class TuneConfig:
     object.__setattr__(self, "offset_bounds", (float(b[0]), float(b[1])))
     if self.torque_limit is not None:
       check.number(self, p, "torque_limit", positive=True)
+    check.number(self, p, "impratio", positive=True)
+    if not 1.0 <= self.impratio <= 100.0:
+      raise ValueError(f"{p}.impratio: expected a number in [1, 100], got {self.impratio!r}")
     nsub = self.control_dt / self.timestep
     if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
       raise ValueError(

@@ -138,7 +138,7 @@ FRONTAL_ASSIST = 1000.0  # N m/rad on the pelvis's roll and yaw at r = 0
 
 def frontal_world(cfg: TuneConfig, variant: str = "amputee") -> M.ModelConfig:
   """The 3D stages' model (``model.WALKING_3D``): the amputee (or ``variant="intact"``) with a
-  free root, hip flexion and adduction."""
+  free root, hip flexion and adduction, its contact friction as hard as ``cfg.impratio``."""
   return M.ModelConfig(
     variant=variant,
     visual_meshes=False,
@@ -146,6 +146,7 @@ def frontal_world(cfg: TuneConfig, variant: str = "amputee") -> M.ModelConfig:
     timestep=cfg.timestep,
     ankle_stiffness=cfg.stiffness,
     torque_limit=cfg.torque_limit,
+    impratio=cfg.impratio,
   )
 
 
