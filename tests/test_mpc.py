@@ -8,10 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.optimize import lsq_linear
 
 from mpipjax import costs, enkf, mpc, synthetic
 from mpipjax.basis import BasisConfig
+from mpipjax.bench.mpc import exact as _bvls_exact  # SciPy BVLS, the bench's reference too
 from mpipjax.bench.mpc import random_box_qp as _random_box_qp  # the bench draws the same
 from mpipjax.primitives import FitConfig, fit
 
@@ -75,26 +75,12 @@ def _prior_state(model, phase):
 
 
 def _exact_box_qp(h, g, c, lo, hi):
-  """Exact `min v^T H v + 2 g^T v + c` on `[lo, hi]` (H positive definite): bounded-variable
-  least squares (an active-set method) on `||L^T v + L^{-1} g||^2`, `H = L L^T`, with the
-  coordinates where `lo == hi` eliminated first."""
-  fixed = lo == hi
-  v = np.where(fixed, lo, 0.0)
-  free = ~fixed
-  hf = h[np.ix_(free, free)]
-  gf = g[free] + h[np.ix_(free, fixed)] @ v[fixed]
-  chol = np.linalg.cholesky(hf)
-  ref = lsq_linear(
-    chol.T,
-    -np.linalg.solve(chol, gf),
-    bounds=(lo[free], hi[free]),
-    method="bvls",
-    tol=1e-15,
-    lsq_solver="exact",
-  )
-  v[free] = ref.x
+  """Exact `min v^T H v + 2 g^T v + c` on `[lo, hi]` (H positive definite), by SciPy's
+  bounded-variable least squares (`bench.mpc.exact`): the optimum, its value and how many free
+  coordinates sit at a bound."""
+  v = _bvls_exact(h, g, c, lo, hi)
   at_bound = np.isclose(v, lo, rtol=0, atol=1e-9) | np.isclose(v, hi, rtol=0, atol=1e-9)
-  return v, v @ h @ v + 2 * g @ v + c, int(np.sum(at_bound & free))
+  return v, v @ h @ v + 2 * g @ v + c, int(np.sum(at_bound & (lo != hi)))
 
 
 def test_projected_gradient_matches_exact_box_qp_optimum():

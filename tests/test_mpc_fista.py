@@ -10,10 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.optimize import lsq_linear
 
 from mpipjax import enkf, mpc, synthetic
 from mpipjax.basis import BasisConfig
+from mpipjax.bench.mpc import exact as _bvls_exact  # SciPy BVLS, the bench's reference too
 from mpipjax.bench.mpc import random_box_qp as _random_box_qp  # the bench draws the same
 from mpipjax.primitives import FitConfig, fit
 
@@ -21,23 +21,8 @@ FISTA = mpc.MPCConfig(optimizer="fista", n_candidates=1, iterations=30)
 
 
 def _bvls(h, g, lo, hi):
-  """Exact box-QP optimum: bounded-variable least squares on the Cholesky factor (fixed
-  coordinates eliminated)."""
-  fixed = lo == hi
-  v = np.where(fixed, lo, 0.0)
-  free = ~fixed
-  chol = np.linalg.cholesky(h[np.ix_(free, free)])
-  gf = g[free] + h[np.ix_(free, fixed)] @ v[fixed]
-  res = lsq_linear(
-    chol.T,
-    -np.linalg.solve(chol, gf),
-    bounds=(lo[free], hi[free]),
-    method="bvls",
-    tol=1e-15,
-    lsq_solver="exact",
-  )
-  v[free] = res.x
-  return v
+  """Exact box-QP optimum: SciPy's bounded-variable least squares (`bench.mpc.exact`)."""
+  return _bvls_exact(h, g, 0.0, lo, hi)
 
 
 def _enumerate(h, g, lo, hi):
