@@ -158,7 +158,8 @@ class WalkerSection:
 
   Attributes:
     params: committed parameter set, ``mpipjax/data/walker_<params>.json`` (tuned by
-      ``mpipjax.tune`` for one MuJoCo version; its metadata say which).
+      ``mpipjax.tune`` for one MuJoCo version; its metadata say which), or the path of a set
+      file the tuner wrote (``*.json``; e.g. a 3D set under ``experiments/results/tune3d/``).
     motor_noise: sd of the signal-dependent (multiplicative) noise on every muscle excitation,
       ``u' = clip(u (1 + motor_noise n), 0, 1)`` (e.g. 0.1: 10 % of the excitation).
     sensory_noise: sd of the additive noise on every reflex input in its SI unit (joint and
@@ -176,7 +177,9 @@ class WalkerSection:
 
   def __post_init__(self):
     if not self.params:
-      raise ValueError("walker.params: expected the name of a committed walker set, got ''")
+      raise ValueError(
+        "walker.params: expected the name of a committed walker set or a set file, got ''"
+      )
     for name in ("motor_noise", "sensory_noise", "noise_tau"):
       v = getattr(self, name)
       if not (math.isfinite(v) and v >= 0):

@@ -1,6 +1,7 @@
 """Tests of the reflex walker: purity, jit, delays, a NumPy reference, and a short real rollout."""
 
 import math
+import os
 
 import jax
 import jax.numpy as jnp
@@ -8,6 +9,8 @@ import numpy as np
 import pytest
 
 from mpipjax.sim import walker as W
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _sensor_sequence(n, seed=0):
@@ -175,8 +178,24 @@ def test_bad_input_raises():
     W.WalkerConfig(control_dt=0.0)
   with pytest.raises(ValueError, match="params.reflex"):
     W.check_params(W.WalkerParams(np.ones((2, 50)), np.ones(W.N_INIT)))
-  with pytest.raises(ValueError, match="name"):
+  with pytest.raises(ValueError, match="name: no walker parameter set 'no_such_set'"):
     W.load_params("no_such_set")
+  with pytest.raises(ValueError, match="name: no walker set file 'no/such.json'"):
+    W.load_params("no/such.json")
+
+
+def test_a_set_file_loads_by_path_as_the_committed_name_does(tmp_path):
+  # walker.params may name a tuner's set file (a 3D set under experiments/results/tune3d/)
+  params, meta = W.load_params("amputee")
+  path = str(tmp_path / "walker_copy.json")
+  W.save_params(path, params, **meta)
+  again, meta2 = W.load_params(path)
+  np.testing.assert_array_equal(np.asarray(again.reflex), np.asarray(params.reflex))
+  np.testing.assert_array_equal(np.asarray(again.init), np.asarray(params.init))
+  assert meta2 == meta
+  three_d = os.path.join(ROOT, "experiments", "results", "tune3d", "walker_frontal_1_torsion.json")
+  p3, m3 = W.load_params(three_d)
+  assert m3["model"] == "amputee_3d" and np.shape(p3.reflex) == (2, W.N_REFLEX + W.N_FRONTAL_3D)
 
 
 @pytest.mark.parametrize("name,variant", [("intact", "intact"), ("amputee", "amputee")])

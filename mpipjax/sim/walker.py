@@ -989,12 +989,19 @@ _DATA_DIR = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data")
 
 
 def load_params(name: str) -> tuple[WalkerParams, dict]:
-  """Load a committed parameter set ``mpipjax/data/walker_<name>.json``.
+  """Load a committed parameter set ``mpipjax/data/walker_<name>.json``, or a set file the
+  tuner wrote (``name`` a path ending in ``.json``, e.g. a 3D set under
+  ``experiments/results/tune3d/``).
 
   Returns:
     (WalkerParams, metadata dict: model/walker configs, command, seed, MuJoCo version, results).
   """
-  path = os.path.join(_DATA_DIR, f"walker_{name}.json")
+  if name.endswith(".json"):
+    path = name
+    if not os.path.isfile(path):
+      raise ValueError(f"name: no walker set file {path!r}")
+  else:
+    path = os.path.join(_DATA_DIR, f"walker_{name}.json")
   if not os.path.exists(path):
     available = (
       sorted(
