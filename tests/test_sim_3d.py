@@ -1,6 +1,8 @@
 """The 3D amputee world (``planar=False``): its structure in MuJoCo and MJX, and the frontal-plane
 knee channels (adduction moment, compartment split) against statics and inverse dynamics."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -85,6 +87,19 @@ def test_3d_model_structure(world):
   assert results.knee_adduction_channels(planar.channel_names) is None
 
 
+@functools.lru_cache(maxsize=1)
+def _mjx_forward(slay):
+  """One jitted MJX forward -> (channels, qacc) for every model of the world's structure
+  (``opt.impratio`` is traced): the two MJX tests below share its compile."""
+  from mujoco import mjx
+
+  def read(mx, dx):
+    f = mjx.forward(mx, dx)
+    return S.read_mjx(mx, f, slay), f.qacc
+
+  return jax.jit(read)
+
+
 def test_3d_channels_in_mjx_equal_mujoco(world):
   # A settled stance read by MJX (jitted forward + rne_postconstraint)
   # and by MuJoCo: the same channels, frontal plane included.
@@ -96,8 +111,7 @@ def test_3d_channels_in_mjx_equal_mujoco(world):
   mujoco.mj_setState(m, d, held.state[-1], mujoco.mjtState.mjSTATE_FULLPHYSICS)
   d.qacc_warmstart[:] = 0.0
   mx = mjx.put_model(m, impl="jax")
-  read = jax.jit(lambda dx: S.read_mjx(mx, mjx.forward(mx, dx), slay))
-  got = np.asarray(read(mjx.put_data(m, d, impl="jax")))
+  got = np.asarray(_mjx_forward(slay)(mx, mjx.put_data(m, d, impl="jax"))[0])
   mujoco.mj_forward(m, d)
   ref = S.read_mujoco(m, d, slay)
   names = list(slay.channel_names)
@@ -120,19 +134,19 @@ def test_harder_contact_friction_reaches_mujoco_and_mjx_alike(world):
 
   from mujoco import mjx
 
-  cfg, m, _ = world
+  cfg, m, slay = world
   assert m.opt.impratio == 1.0  # MuJoCo's default: today's worlds
   hard = M.build_model(dataclasses.replace(cfg, impratio=10.0))
   assert hard.opt.impratio == 10.0 and (hard.nq, hard.nv, hard.ngeom) == (m.nq, m.nv, m.ngeom)
   held = _stance(world, 0.0).state[-1]
-  qacc = jax.jit(lambda mx, dx: mjx.forward(mx, dx).qacc)
   creep = {}
   for model in (m, hard):
     d = mujoco.MjData(model)
     mujoco.mj_setState(model, d, held, mujoco.mjtState.mjSTATE_FULLPHYSICS)
     d.qvel[0] = 0.3  # the free root's world x velocity: the feet slide forward
     d.qacc_warmstart[:] = 0.0
-    got = np.asarray(qacc(mjx.put_model(model, impl="jax"), mjx.put_data(model, d, impl="jax")))
+    mx, dx = mjx.put_model(model, impl="jax"), mjx.put_data(model, d, impl="jax")
+    got = np.asarray(_mjx_forward(slay)(mx, dx)[1])
     mujoco.mj_forward(model, d)
     np.testing.assert_allclose(got[:3], d.qacc[:3], rtol=0.02, atol=0.05)
     mujoco.mj_setState(model, d, held, mujoco.mjtState.mjSTATE_FULLPHYSICS)

@@ -45,6 +45,7 @@ OLD_DEFAULTS = {
   "shape_amplitude": ("shape_amplitude", 0.05),
   "offset_bounds": ("offset_bounds", (-0.2, 0.2)),
   "torque_limit": ("torque_limit", None),
+  "impratio": ("impratio", 1.0),
   "knee_weight": ("cost.weights.knee_load", 0.0),
   "knee_target": ("cost.knee_target", 4.0),
   "grf_weight": ("cost.weights.grf", 0.0),
