@@ -348,6 +348,7 @@ def evaluate_main(argv=None):
     tm = world_lib.make_world(
       stages.frontal_world(
         TuneConfig(
+          stages=("frontal:1",),  # the released 3D world (its variant below)
           timestep=args.timestep,
           stiffness=args.stiffness,
           torque_limit=args.torque_limit,

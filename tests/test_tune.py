@@ -178,6 +178,7 @@ def test_script_reads_the_config_trees_tune_section(tmp_path, monkeypatch):
     (dict(torque_limit=0.0), "tune.torque_limit: expected a positive number"),
     (dict(impratio=0.5), r"tune.impratio: expected a number in \[1, 100\]"),
     (dict(impratio=float("nan")), "tune.impratio: expected a positive number"),
+    (dict(impratio=2.0), r"tune.impratio: only the 3D stages .* \['intact', 'cont:0.25'"),
     (dict(shape_amplitude=-0.1), "tune.shape_amplitude: expected a number >= 0"),
   ],
 )

@@ -327,7 +327,7 @@ def test_3d_walker_sensors_read_the_heading_frame_and_their_rates_match_the_moti
 
 def test_a_3d_set_records_and_rebuilds_its_world():
   # What a frontal stage saves with its walker is enough to rebuild the world it walked.
-  cfg = TuneConfig(impratio=1.5)  # a step of the harder-friction continuation
+  cfg = TuneConfig(stages=("frontal:1",), impratio=1.5)  # a harder-friction continuation step
   meta = cmaes.provenance(cfg, "frontal:1", "cmd", {})
   assert meta["model"] == "amputee_3d" and meta["impratio"] == 1.5
   rebuilt, tuned = demos.model_config_for(meta), TS.frontal_world(cfg)

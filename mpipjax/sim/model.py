@@ -132,10 +132,11 @@ class ModelConfig:
       a = 4.5 cm).
     impratio: MuJoCo's ratio of frictional to normal constraint impedance (``opt.impratio``),
       >= 1. At MuJoCo's default 1 the soft friction of a loaded contact creeps: measured on the
-      committed 3D set, loaded heel and toe contact points slide at a median 3.5-14 cm/s (p90
-      17-29 cm/s) and the stance foot pivots at a median 0.5-1.4 rad/s; the planar walker's
-      heels slide at 4-6 cm/s. Larger values make friction harder (less slip) without stiffening
-      the normal direction; walker sets hold only for the value they were tuned on.
+      latest 3D set, loaded heel and toe contact points slide at a median 3.9-6.9 cm/s (p90
+      7-17.5) with shear a median 0.12-0.27 of the normal force, and the stance foot pivots at a
+      median 0.5-1.4 rad/s; the planar walker's at 1.2-2.7 cm/s. Larger values make friction
+      harder (less creep) without stiffening the normal direction; walker sets hold only for the
+      value they were tuned on.
     solver_iterations: constraint solver iterations (Newton). Few suffice for 4 sphere
       contacts and keep batched MJX steps uniform.
     ls_iterations: line-search iterations of the solver.

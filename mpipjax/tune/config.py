@@ -193,7 +193,8 @@ class TuneConfig:
       ``[world] torque_limit``; None: unlimited (the paper's passive prosthesis).
     impratio: ``--impratio``: the 3D stages' frictional-to-normal contact impedance ratio
       (``model.ModelConfig.impratio``; 1, MuJoCo's default, lets loaded feet creep; larger is
-      harder friction). A continuation walks it up in steps, each run starting from the last set.
+      harder friction; only with 3D stages). A continuation walks it up in steps, each run
+      starting from the last set.
     cost: the rollout cost (``--v-lo``, ``--v-hi``, ``--*-weight``, ``--*-target``,
       ``--load-percentile``).
     keep_ok: ``--keep-ok``: rank candidates whose rollouts all pass above any that does not.
@@ -298,6 +299,12 @@ class TuneConfig:
     check.number(self, p, "impratio", positive=True)
     if not 1.0 <= self.impratio <= 100.0:
       raise ValueError(f"{p}.impratio: expected a number in [1, 100], got {self.impratio!r}")
+    planar = [s for s in self.stages if parse_stage(s)[0] not in ("frontal", "frontal_intact")]
+    if self.impratio != 1.0 and planar:
+      raise ValueError(
+        f"{p}.impratio: only the 3D stages (frontal:<r>, frontal_intact:<r>) walk it; "
+        f"{planar} walk the planar world at 1"
+      )
     nsub = self.control_dt / self.timestep
     if abs(nsub - round(nsub)) > 1e-6 or round(nsub) < 1:
       raise ValueError(
