@@ -74,6 +74,7 @@ import mujoco
 from mpipjax import config as config_lib
 from mpipjax import tune
 from mpipjax.sim import model as M
+from mpipjax.sim import walker as W
 from mpipjax.sim import world as world_lib
 from mpipjax.tune import bar, stages
 from mpipjax.tune.config import TuneConfig
@@ -300,8 +301,7 @@ def _set_impratio(path: str) -> float:
   recorded, and MyoAssist .txt starts)."""
   if not path.endswith(".json"):
     return 1.0
-  with open(path) as f:
-    return float(json.load(f).get("impratio", 1.0))
+  return float(W.load_params(path)[1].get("impratio", 1.0))
 
 
 def evaluate_main(argv=None):
