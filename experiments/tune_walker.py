@@ -304,26 +304,41 @@ def _set_impratio(path: str) -> float:
   return float(W.load_params(path)[1].get("impratio", 1.0))
 
 
-def evaluate_main(argv=None):
-  """``tune_walker.py evaluate``: a walker against the issue's bars (`bar.evaluate_bar`)."""
-  ap = argparse.ArgumentParser(description="evaluate a walker against the issue's bars")
+def _world(args: argparse.Namespace) -> world_lib.World:
+  """The world ``--model`` names (a 3D one: the frontal stages' world, released: no spring, no
+  assist, the set's own contact impedance ratio unless ``--impratio`` overrides it)."""
+  if args.model.endswith("_3d"):
+    return world_lib.make_world(
+      stages.frontal_world(
+        TuneConfig(
+          stages=("frontal:1",),  # the released 3D world (its variant below)
+          timestep=args.timestep,
+          stiffness=args.stiffness,
+          torque_limit=args.torque_limit,
+          impratio=args.impratio if args.impratio is not None else _set_impratio(args.params),
+        ),
+        args.model[: -len("_3d")],
+      )
+    )
+  return world_lib.make_world(
+    M.ModelConfig(
+      variant=args.model,
+      visual_meshes=False,
+      timestep=args.timestep,
+      ankle_stiffness=args.stiffness,
+      torque_limit=args.torque_limit,
+    )
+  )
+
+
+def _world_args(ap: argparse.ArgumentParser) -> None:
+  """The flags `_world` reads."""
   ap.add_argument("--params", required=True)
   ap.add_argument(
     "--model", choices=("intact", "amputee", "amputee_3d", "intact_3d"), required=True
   )
-  ap.add_argument("--offsets", choices=("none", "training"), default="none")
-  ap.add_argument("--walkers", type=int, default=256)
-  ap.add_argument("--strides", type=int, default=60)
-  ap.add_argument("--duration", type=float, default=80.0)
-  ap.add_argument("--threads", type=int, default=None)
   ap.add_argument("--timestep", type=float, default=0.002)
-  ap.add_argument("--control-dt", type=float, default=0.01)
   ap.add_argument("--stiffness", type=float, default=225.0)
-  ap.add_argument("--qp-amplitude", type=float, default=0.1)
-  ap.add_argument("--random-offset", type=float, default=0.05)
-  ap.add_argument("--excitation", choices=("offset", "shape"), default="offset")
-  ap.add_argument("--shape-amplitude", type=float, default=0.05)
-  ap.add_argument("--offset-bounds", type=_bounds, default=(-0.2, 0.2), metavar="LO,HI")
   ap.add_argument("--torque-limit", type=float, default=None)
   ap.add_argument(
     "--impratio",
@@ -331,6 +346,23 @@ def evaluate_main(argv=None):
     default=None,
     help="3D: the contact impedance ratio (default: the set's own, 1 for sets without one)",
   )
+
+
+def evaluate_main(argv=None):
+  """``tune_walker.py evaluate``: a walker against the issue's bars (`bar.evaluate_bar`)."""
+  ap = argparse.ArgumentParser(description="evaluate a walker against the issue's bars")
+  _world_args(ap)
+  ap.add_argument("--offsets", choices=("none", "training"), default="none")
+  ap.add_argument("--walkers", type=int, default=256)
+  ap.add_argument("--strides", type=int, default=60)
+  ap.add_argument("--duration", type=float, default=80.0)
+  ap.add_argument("--threads", type=int, default=None)
+  ap.add_argument("--control-dt", type=float, default=0.01)
+  ap.add_argument("--qp-amplitude", type=float, default=0.1)
+  ap.add_argument("--random-offset", type=float, default=0.05)
+  ap.add_argument("--excitation", choices=("offset", "shape"), default="offset")
+  ap.add_argument("--shape-amplitude", type=float, default=0.05)
+  ap.add_argument("--offset-bounds", type=_bounds, default=(-0.2, 0.2), metavar="LO,HI")
   ap.add_argument("--knee-walkers", type=int, default=4)
   ap.add_argument("--seed", type=int, default=123)
   ap.add_argument(
@@ -344,29 +376,7 @@ def evaluate_main(argv=None):
   if args.engine == "mujoco":
     jax.config.update("jax_platforms", "cpu")
   params = stages.load_start(args.params)
-  if args.model.endswith("_3d"):  # the frontal stages' world, released (no spring, no assist)
-    tm = world_lib.make_world(
-      stages.frontal_world(
-        TuneConfig(
-          stages=("frontal:1",),  # the released 3D world (its variant below)
-          timestep=args.timestep,
-          stiffness=args.stiffness,
-          torque_limit=args.torque_limit,
-          impratio=args.impratio if args.impratio is not None else _set_impratio(args.params),
-        ),
-        args.model[: -len("_3d")],
-      )
-    )
-  else:
-    tm = world_lib.make_world(
-      M.ModelConfig(
-        variant=args.model,
-        visual_meshes=False,
-        timestep=args.timestep,
-        ankle_stiffness=args.stiffness,
-        torque_limit=args.torque_limit,
-      )
-    )
+  tm = _world(args)
   offsets = None
   if args.offsets == "training":
     offsets = stages.training_prosthesis(
@@ -411,8 +421,77 @@ def evaluate_main(argv=None):
   return res
 
 
+def screen_main(argv=None):
+  """``tune_walker.py screen``: the falls of a set's one-at-a-time variants (`screen.screen`)."""
+  from mpipjax.tune import screen
+
+  ap = argparse.ArgumentParser(
+    description="the falls of a walker set and of its one-at-a-time multiplier variants on "
+    "common perturbed starts (exact McNemar tests, Holm-adjusted)"
+  )
+  _world_args(ap)
+  ap.add_argument(
+    "--names",
+    default="all",
+    help="comma-separated multiplier names (walker.REFLEX_NAMES; f_<name> for the frontal "
+    "layer) or groups all, sagittal, frontal",
+  )
+  ap.add_argument("--deltas", default="-0.1,0.1", help="comma-separated steps (multiplier units)")
+  ap.add_argument("--legs", default="r,l")
+  ap.add_argument("--walkers", type=int, default=32)
+  ap.add_argument("--duration", type=float, default=8.0)
+  ap.add_argument("--threads", type=int, default=None)
+  ap.add_argument("--control-dt", type=float, default=0.01)
+  ap.add_argument("--seed", type=int, default=101)
+  ap.add_argument("--out", default=None)
+  args = ap.parse_args(argv)
+  jax.config.update("jax_platforms", "cpu")
+  try:
+    deltas = [float(x) for x in args.deltas.split(",")]
+  except ValueError:
+    ap.error(f"--deltas: expected comma-separated numbers, got {args.deltas!r}")
+  params = stages.load_start(args.params)
+  res = screen.screen(
+    _world(args),
+    params,
+    args.names.split(","),
+    deltas,
+    args.walkers,
+    args.duration,
+    args.seed,
+    args.threads,
+    args.control_dt,
+    legs=args.legs.split(","),
+  )
+  res.update(
+    params=args.params,
+    model=args.model,
+    mujoco=mujoco.__version__,
+    command=" ".join(shlex.quote(a) for a in sys.argv),
+  )
+  top = sorted(res["variants"], key=lambda r: (r["falls"], r["p"]))
+  print(
+    f"set: {res['falls']} of {res['starts']} starts fell; {res['summary']}; {res['wall_s']} s",
+    flush=True,
+  )
+  for r in top[:10] + [None] + top[-10:]:
+    if r is None:
+      print("  ...")
+      continue
+    print(
+      f"  {r['leg']} {r['name']:>16} {r['delta']:+.3f}: falls {r['falls']:3d} "
+      f"(worse {r['worse']}, better {r['better']}, p {r['p']:.3f}, Holm {r['p_holm']:.3f})"
+    )
+  if args.out:
+    with open(args.out, "w") as f:
+      json.dump(res, f, indent=1)
+  return res
+
+
 if __name__ == "__main__":
   if len(sys.argv) > 1 and sys.argv[1] == "evaluate":
     evaluate_main(sys.argv[2:])
+  elif len(sys.argv) > 1 and sys.argv[1] == "screen":
+    screen_main(sys.argv[2:])
   else:
     main()
