@@ -13,6 +13,8 @@ Modules:
 * `mpipjax.tune.evaluate`: a generation's rollouts and their summary and cost;
 * `mpipjax.tune.cmaes`: the CMA-ES loop of a stage and the staged, resumable run;
 * `mpipjax.tune.bar`: a tuned walker against the issue's bars.
+* `mpipjax.tune.screen`: which multipliers a set's robustness hinges on (one-at-a-time
+  variants' falls on common starts, exact McNemar tests).
 
 Importing this package imports only `mpipjax.tune.config`; ``run`` and ``run_stage`` (of
 `mpipjax.tune.cmaes`) load the rest (JAX, MuJoCo, evosax) on first use.
