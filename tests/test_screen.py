@@ -87,6 +87,8 @@ def test_screen_equals_direct_runs_of_its_variants_on_the_same_starts():
   v = res["variants"][0]
   assert (v["leg"], v["name"], v["column"], v["worse"], v["better"]) == ("r", "1_VAS_FG", col, 2, 0)
   assert v["value"] == pytest.approx(float(params.reflex[0, col]) - 1.0, abs=1e-6)
+  assert not v["in_search_space"] and res["variants"][1]["in_search_space"]  # -0.48; 0.57
+  assert res["summary"]["outside_search_space"] == 1
   assert v["p"] == pytest.approx(0.5)  # 2 discordant starts, both worse
   assert v["p_holm"] == pytest.approx(1.0)  # 2 tests: 0.5 x 2
   assert res["summary"]["more_falls"] == 1 and res["summary"]["significantly_more"] == 0

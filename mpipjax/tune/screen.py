@@ -24,6 +24,7 @@ from mpipjax.sim import walker as W
 from mpipjax.sim import walker_frontal as WF
 from mpipjax.sim import world as world_lib
 from mpipjax.sim.step import RolloutConfig
+from mpipjax.tune.stages import MULTIPLIER_BOUNDS
 
 __all__ = ["GROUPS", "holm", "mcnemar_p", "multiplier_names", "resolve_names", "screen"]
 
@@ -127,7 +128,9 @@ def screen(
   Returns:
     A JSON-able dict: the set's falls and mean time alive, and per variant its leg, name, delta,
     falls, mean time alive, ``worse`` / ``better`` discordant starts, the exact McNemar p and
-    its Holm adjustment over the screen's variants (``p_holm``).
+    its Holm adjustment over the screen's variants (``p_holm``), and whether its value is in the
+    tuner's search space (``in_search_space``: ``stages.MULTIPLIER_BOUNDS``; a variant outside
+    it is walked and reported all the same).
   """
   reflex = np.asarray(params.reflex, np.float64)
   init = np.asarray(params.init, np.float64)
@@ -195,6 +198,10 @@ def screen(
         column=c,
         delta=d,
         value=float(reflex[W.LEGS.index(leg), c] + d),
+        # a value the tuner cannot reach (its search space clips multipliers)
+        in_search_space=bool(
+          MULTIPLIER_BOUNDS[0] <= reflex[W.LEGS.index(leg), c] + d <= MULTIPLIER_BOUNDS[1]
+        ),
         falls=int(fv.sum()),
         time_alive_mean=float(av.mean()),
         worse=worse,
@@ -215,6 +222,7 @@ def screen(
     variants=out_rows,
     summary=dict(
       variants=len(out_rows),
+      outside_search_space=sum(int(not r["in_search_space"]) for r in out_rows),
       fewer_falls=sum(int(r["falls"] < nb) for r in out_rows),
       more_falls=sum(int(r["falls"] > nb) for r in out_rows),
       # Holm-adjusted p < 0.05 over the screen's variants

@@ -96,10 +96,14 @@ def encode(params: W.WalkerParams, symmetric: bool) -> np.ndarray:
   return np.concatenate([r, np.asarray(params.init)]).astype(np.float32)
 
 
+# The tuner's search space: every multiplier in [lo, hi].
+MULTIPLIER_BOUNDS = (0.0, 3.0)
+
+
 def decode(x: np.ndarray, symmetric: bool, width: int = W.N_REFLEX) -> W.WalkerParams:
   """(..., D) search vectors -> batched WalkerParams with reflex rows of ``width``
-  multipliers (51; the 3D walker's 60); multipliers clipped to [0, 3]."""
-  x = np.clip(np.asarray(x, np.float32), 0.0, 3.0)
+  multipliers (51; the 3D walker's 60); multipliers clipped to :data:`MULTIPLIER_BOUNDS`."""
+  x = np.clip(np.asarray(x, np.float32), *MULTIPLIER_BOUNDS)
   nr = width if symmetric else 2 * width
   r = x[..., :nr]
   reflex = np.stack([r, r], -2) if symmetric else r.reshape(x.shape[:-1] + (2, width))
