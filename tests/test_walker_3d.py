@@ -363,6 +363,7 @@ TUNE3D = os.path.join(
     "walker_frontal_1_torsion_15s.json",
     "walker_frontal_1_torsion_20s_sd.json",
     "walker_frontal_1_torsion_r16.json",
+    "walker_frontal_1_torsion_r16_asym.json",
   ],
 )
 def test_the_committed_3d_set_walks_the_released_world_a_few_strides(name):
