@@ -161,27 +161,24 @@ def screen(
     r[W.LEGS.index(leg), c] += d
     rows.append(r)
   runner = engines.make("mujoco", tm, rc, nthread=threads)
-  per = max(1, int(batch_walkers) // n)  # variants per engine run
+  per = int(batch_walkers) // n  # variants per engine run (>= 1: batch_walkers >= n)
+  # the same starts for every variant: they depend on the set's initial-state multipliers only,
+  # which no variant moves
+  starts = world_lib.initial_states(
+    tm,
+    W.WalkerParams(reflex.astype(np.float32), init.astype(np.float32)),
+    np.random.default_rng(seed),
+    n,
+    joint_sd=0.02,
+    speed_frac=0.05,
+  )
   fell, alive = [], []
   t0 = time.time()
   for i in range(0, len(rows), per):
     chunk = rows[i : i + per]
     rp = np.repeat(np.stack(chunk), n, axis=0).astype(np.float32)
     ip = np.broadcast_to(init.astype(np.float32), (len(rp), W.N_INIT))
-    # the same draws for every variant: one generator per variant, seeded alike
-    st = np.concatenate(
-      [
-        world_lib.initial_states(
-          tm,
-          W.WalkerParams(r.astype(np.float32), init.astype(np.float32)),
-          np.random.default_rng(seed),
-          n,
-          joint_sd=0.02,
-          speed_frac=0.05,
-        )
-        for r in chunk
-      ]
-    )
+    st = np.tile(starts, (len(chunk), 1))
     res = runner.run(W.WalkerParams(rp, ip), st)
     fell.append(np.asarray(res.fell).reshape(len(chunk), n))
     alive.append(np.asarray(res.time_alive).reshape(len(chunk), n))
